@@ -1,0 +1,169 @@
+//! The in-memory dataset of SPEC §7: geometry, frames, tracker samples, optional truth.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::{ImageGeometry, Pose};
+use crate::image::GrayImage;
+
+/// Default largest gap between the two tracker samples a frame's pose is
+/// interpolated from (`max_pose_gap_s` in dataset.json overrides it).
+pub const DEFAULT_MAX_POSE_GAP_S: f64 = 0.1;
+
+/// `dataset.json`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct DatasetMeta {
+    pub image: ImageGeometry,
+    pub bracket_origin_in_tracker_mm: [f64; 3],
+    pub bracket_to_breast_translation_mm: [f64; 3],
+    /// Known breast-frame marker positions: `[C1, C2]`, marker 1 first.
+    pub markers_mm: [Vec<[f64; 3]>; 2],
+    pub fps: f64,
+    pub frames_per_cycle: u32,
+    pub max_pose_gap_s: f64,
+}
+
+impl DatasetMeta {
+    /// The paper's setting (Tables 1–2, §4, §6.1): 640×480, 0.1148 mm/px, origin (19, 19),
+    /// p = 9 mm, bracket at (277.31, −235.02, −2217.08), t0 = (0, 100, 30), 30 fps, 90 frames.
+    pub fn paper_default() -> Self {
+        DatasetMeta {
+            image: ImageGeometry {
+                width: 640,
+                height: 480,
+                mm_per_px: [0.1148, 0.1148],
+                origin_px: [19.0, 19.0],
+                probe_thickness_mm: 9.0,
+            },
+            bracket_origin_in_tracker_mm: [277.31, -235.02, -2217.08],
+            bracket_to_breast_translation_mm: [0.0, 100.0, 30.0],
+            markers_mm: [
+                vec![[82.0, 0.0, 41.0], [74.0, 0.0, 33.0], [66.0, 0.0, 25.0], [58.0, 0.0, 17.0]],
+                vec![[0.0, 82.0, 41.0], [0.0, 74.0, 33.0], [0.0, 66.0, 25.0], [0.0, 58.0, 17.0]],
+            ],
+            fps: 30.0,
+            frames_per_cycle: 90,
+            max_pose_gap_s: DEFAULT_MAX_POSE_GAP_S,
+        }
+    }
+
+    pub fn markers(&self, sequence: u8) -> &[[f64; 3]] {
+        &self.markers_mm[(sequence as usize).saturating_sub(1).min(1)]
+    }
+}
+
+/// Where a frame's pixels are.
+#[derive(Debug, Clone)]
+pub enum FrameSource {
+    /// A PNG file (already checked to exist).
+    File(PathBuf),
+    /// Pixels held in memory (simulated data handed straight to the engine).
+    Memory(Arc<GrayImage>),
+}
+
+/// One row of `frames.csv`.
+#[derive(Debug, Clone)]
+pub struct FrameEntry {
+    /// 1 (I1, curve C1) or 2 (I2, curve C2).
+    pub sequence: u8,
+    pub frame: u32,
+    pub timestamp_s: f64,
+    pub source: FrameSource,
+    /// 1-based line in frames.csv (0 for in-memory data).
+    pub line: usize,
+}
+
+/// One row of `poses.csv`: probe-to-tracker at a tracker timestamp.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PoseSample {
+    pub timestamp_s: f64,
+    pub pose: Pose,
+    pub line: usize,
+}
+
+/// `truth.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Truth {
+    pub phases: Vec<TruthPhase>,
+    /// Per sequence ("1", "2"), per frame, the ball centres' pixel positions, marker 1 first.
+    pub markers_px: std::collections::BTreeMap<String, Vec<Vec<[f64; 2]>>>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct TruthPhase {
+    pub cycle: u32,
+    pub phase: u32,
+    pub rotation_vector: [f64; 3],
+}
+
+impl Truth {
+    pub fn rotation(&self, cycle: u32, phase: u32) -> Option<[f64; 3]> {
+        self.phases.iter().find(|p| p.cycle == cycle && p.phase == phase).map(|p| p.rotation_vector)
+    }
+
+    pub fn markers(&self, sequence: u8, frame: u32) -> Option<&[[f64; 2]]> {
+        self.markers_px.get(&sequence.to_string())?.get(frame as usize).map(|v| v.as_slice())
+    }
+}
+
+/// A dataset ready for the engine: frames sorted by (sequence, frame), poses per sequence
+/// sorted by time.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    /// The folder it was read from (`None` for in-memory data).
+    pub root: Option<PathBuf>,
+    pub meta: DatasetMeta,
+    pub frames: Vec<FrameEntry>,
+    /// `[sequence 1, sequence 2]`.
+    pub poses: [Vec<PoseSample>; 2],
+    pub truth: Option<Truth>,
+    /// Non-fatal findings while reading (e.g. quaternion norms slightly off).
+    pub warnings: Vec<String>,
+}
+
+impl Dataset {
+    /// Number of complete or partial cycles the frames span.
+    pub fn cycles(&self) -> u32 {
+        let fpc = self.meta.frames_per_cycle.max(1);
+        self.frames.iter().map(|f| f.frame / fpc + 1).max().unwrap_or(0)
+    }
+
+    /// The probe pose at time `t` for a sequence: slerp + lerp between the two tracker
+    /// samples around `t`, which must be at most `max_pose_gap_s` apart. A sample at
+    /// exactly `t` is used as is.
+    pub fn pose_at(&self, sequence: u8, t: f64) -> Result<Pose, String> {
+        let samples = &self.poses[(sequence as usize).saturating_sub(1).min(1)];
+        pose_at(samples, t, self.meta.max_pose_gap_s)
+    }
+}
+
+/// See [`Dataset::pose_at`]. `samples` must be sorted by time.
+pub fn pose_at(samples: &[PoseSample], t: f64, max_gap: f64) -> Result<Pose, String> {
+    if samples.is_empty() {
+        return Err("no tracker samples for this sequence".into());
+    }
+    let i = samples.partition_point(|s| s.timestamp_s < t);
+    if i < samples.len() && samples[i].timestamp_s == t {
+        return Ok(samples[i].pose);
+    }
+    if i == 0 || i == samples.len() {
+        let nearest = if i == 0 { samples[0].timestamp_s } else { samples[samples.len() - 1].timestamp_s };
+        return Err(format!(
+            "no tracker pose within reach at t = {t:.6} s (tracker samples span {:.6}..{:.6} s, nearest {nearest:.6} s)",
+            samples[0].timestamp_s,
+            samples[samples.len() - 1].timestamp_s
+        ));
+    }
+    let (a, b) = (&samples[i - 1], &samples[i]);
+    let gap = b.timestamp_s - a.timestamp_s;
+    if gap > max_gap {
+        return Err(format!(
+            "no tracker pose within reach at t = {t:.6} s: the samples around it ({:.6} s, {:.6} s) are {gap:.3} s apart, more than {max_gap} s",
+            a.timestamp_s, b.timestamp_s
+        ));
+    }
+    let s = (t - a.timestamp_s) / gap;
+    Ok(a.pose.interpolate(&b.pose, s))
+}

@@ -1,0 +1,295 @@
+//! ORB exactly as OpenCV computes it (`../shared/ORB.md`; OpenCV
+//! `features2d/src/orb.cpp`): pyramid, FAST-9 + non-max suppression, border filter,
+//! `retainBest(2·quota)` by FAST score, Harris, `retainBest(quota)`, intensity-centroid
+//! orientation, and rotated BRIEF on the 7×7 float-Gaussian-blurred level.
+//!
+//! Contract: for the default parameters the keypoint set (x, y, size, angle, response,
+//! octave, as f32 bit patterns) and each keypoint's 32-byte descriptor equal OpenCV's,
+//! compared as sets (OpenCV's order is not part of its contract). Tested against the
+//! OpenCV 5.1 golden files for nfeatures 500 and 10.
+
+use crate::detect::{fast, pyramid};
+use crate::image::GrayImage;
+
+pub const EDGE_THRESHOLD: usize = 31;
+pub const PATCH_SIZE: usize = 31;
+pub const HARRIS_BLOCK: usize = 7;
+pub const HARRIS_K: f32 = 0.04;
+pub const DEFAULT_NFEATURES: usize = 500;
+
+/// Row half-widths of the radius-15 circular patch (OpenCV's `umax`).
+const UMAX: [i32; 16] = [15, 15, 15, 15, 14, 14, 14, 13, 13, 12, 11, 10, 9, 8, 6, 3];
+
+/// OpenCV's `bit_pattern_31_`: 256 point pairs `(x1, y1, x2, y2)`.
+pub static PATTERN: [[i8; 4]; 256] = include!("bit_pattern_31.in");
+
+/// One ORB keypoint in level-0 coordinates, as OpenCV reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Keypoint {
+    pub x: f32,
+    pub y: f32,
+    pub size: f32,
+    pub angle: f32,
+    pub response: f32,
+    pub octave: u32,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct OrbResult {
+    pub keypoints: Vec<Keypoint>,
+    pub descriptors: Vec<[u8; 32]>,
+}
+
+/// Keypoints per level: OpenCV's float recurrence
+/// `n0 = N(1 − f)/(1 − f^nlevels)`, level L gets `round(n0 f^L)`, the last the rest.
+pub fn level_quotas(nfeatures: usize) -> [usize; pyramid::N_LEVELS] {
+    let nlevels = pyramid::N_LEVELS;
+    let factor = (1.0f64 / pyramid::SCALE_FACTOR as f64) as f32;
+    let mut per_scale = nfeatures as f32 * (1.0 - factor) / (1.0 - (factor as f64).powi(nlevels as i32) as f32);
+    let mut out = [0usize; pyramid::N_LEVELS];
+    let mut sum = 0usize;
+    for q in out.iter_mut().take(nlevels - 1) {
+        *q = per_scale.round_ties_even().max(0.0) as usize;
+        sum += *q;
+        per_scale *= factor;
+    }
+    out[nlevels - 1] = nfeatures.saturating_sub(sum);
+    out
+}
+
+/// A candidate on one level (integer level coordinates).
+#[derive(Debug, Clone, Copy)]
+struct LevelPoint {
+    x: u32,
+    y: u32,
+    response: f32,
+}
+
+/// OpenCV's `KeyPointsFilter::retainBest`: keep every point whose response is at least
+/// the n-th largest (ties at the boundary all survive); `n = 0` keeps none.
+fn retain_best(points: &mut Vec<LevelPoint>, n: usize) {
+    if points.len() <= n {
+        return;
+    }
+    if n == 0 {
+        points.clear();
+        return;
+    }
+    let mut r: Vec<f32> = points.iter().map(|p| p.response).collect();
+    r.select_nth_unstable_by(n - 1, |a, b| b.total_cmp(a));
+    let boundary = r[n - 1];
+    points.retain(|p| p.response >= boundary);
+}
+
+/// Harris response over the 7×7 block centred on `(x, y)`, integer sums then f32
+/// exactly as OpenCV's `HarrisResponses` (no fused multiply-add).
+pub fn harris_response(img: &GrayImage, x: usize, y: usize) -> f32 {
+    let w = img.width;
+    let d = &img.data;
+    let r = HARRIS_BLOCK / 2;
+    let (mut a, mut b, mut c) = (0i32, 0i32, 0i32);
+    for yy in y - r..=y + r {
+        for xx in x - r..=x + r {
+            let p = |dx: isize, dy: isize| d[((yy as isize + dy) as usize) * w + (xx as isize + dx) as usize] as i32;
+            let ix = (p(1, 0) - p(-1, 0)) * 2 + (p(1, -1) - p(-1, -1)) + (p(1, 1) - p(-1, 1));
+            let iy = (p(0, 1) - p(0, -1)) * 2 + (p(-1, 1) - p(-1, -1)) + (p(1, 1) - p(1, -1));
+            a += ix * ix;
+            b += iy * iy;
+            c += ix * iy;
+        }
+    }
+    let scale = 1.0f32 / ((4 * HARRIS_BLOCK) as f32 * 255.0);
+    let s4 = scale * scale * scale * scale;
+    let (fa, fb, fc) = (a as f32, b as f32, c as f32);
+    let sum = fa + fb;
+    (fa * fb - fc * fc - HARRIS_K * sum * sum) * s4
+}
+
+/// OpenCV's `fastAtan2` in degrees, `[0, 360)`, in plain f32.
+pub fn fast_atan2(y: f32, x: f32) -> f32 {
+    let k = (180.0f64 / std::f64::consts::PI) as f32;
+    let p1 = 0.999_787_841_279_480_7f64 as f32 * k;
+    let p3 = -0.325_808_397_464_097_5f64 as f32 * k;
+    let p5 = 0.155_578_651_846_328_1f64 as f32 * k;
+    let p7 = -0.044_326_555_547_921_28f64 as f32 * k;
+    let (ax, ay) = (x.abs(), y.abs());
+    let eps = f64::EPSILON as f32;
+    let mut a = if ax >= ay {
+        let c = ay / (ax + eps);
+        let c2 = c * c;
+        (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c
+    } else {
+        let c = ax / (ay + eps);
+        let c2 = c * c;
+        90.0 - (((p7 * c2 + p5) * c2 + p3) * c2 + p1) * c
+    };
+    if x < 0.0 {
+        a = 180.0 - a;
+    }
+    if y < 0.0 {
+        a = 360.0 - a;
+    }
+    a
+}
+
+/// Intensity-centroid orientation on the radius-15 circular patch (OpenCV `ICAngles`).
+pub fn ic_angle(img: &GrayImage, x: usize, y: usize) -> f32 {
+    let w = img.width as isize;
+    let d = &img.data;
+    let c = (y * img.width + x) as isize;
+    let at = |o: isize| d[(c + o) as usize] as i32;
+    let (mut m01, mut m10) = (0i32, 0i32);
+    for u in -15..=15isize {
+        m10 += u as i32 * at(u);
+    }
+    for v in 1..=15isize {
+        let dd = UMAX[v as usize] as isize;
+        let mut v_sum = 0i32;
+        for u in -dd..=dd {
+            let plus = at(u + v * w);
+            let minus = at(u - v * w);
+            v_sum += plus - minus;
+            m10 += u as i32 * (plus + minus);
+        }
+        m01 += v as i32 * v_sum;
+    }
+    fast_atan2(m01 as f32, m10 as f32)
+}
+
+/// OpenCV's σ = 2, 7-tap Gaussian (`getGaussianKernel(7, 2, CV_32F)`): computed in f64,
+/// normalised, stored as f32.
+pub fn blur_taps() -> [f32; 7] {
+    let mut k = [0f64; 7];
+    let mut sum = 0.0;
+    for (i, v) in k.iter_mut().enumerate() {
+        let x = i as f64 - 3.0;
+        *v = (-(x * x) / (2.0 * 4.0)).exp();
+        sum += *v;
+    }
+    k.map(|v| (v / sum) as f32)
+}
+
+/// The float-path 7×7 Gaussian blur at one pixel (row filter: Σ k_i·I in tap order;
+/// column filter: symmetric, `k3·c + Σ k·(up + down)`), rounded to nearest even.
+/// Valid where the 7×7 window is inside the image.
+#[inline]
+fn blurred_at(img: &GrayImage, taps: &[f32; 7], x: usize, y: usize) -> u8 {
+    let w = img.width;
+    let mut rows = [0f32; 7];
+    for (j, r) in rows.iter_mut().enumerate() {
+        let base = (y + j - 3) * w + x - 3;
+        let px = &img.data[base..base + 7];
+        let mut s = 0f32;
+        for i in 0..7 {
+            s += taps[i] * px[i] as f32;
+        }
+        *r = s;
+    }
+    let mut s = taps[3] * rows[3];
+    for k in 1..=3 {
+        s += taps[3 + k] * (rows[3 + k] + rows[3 - k]);
+    }
+    s.round_ties_even().clamp(0.0, 255.0) as u8
+}
+
+/// Rotated BRIEF for a keypoint at integer level position `(cx, cy)`.
+fn describe(img: &GrayImage, taps: &[f32; 7], cx: usize, cy: usize, angle: f32) -> [u8; 32] {
+    let theta = angle * (std::f64::consts::PI / 180.0) as f32;
+    let (a, b) = ((theta as f64).cos() as f32, (theta as f64).sin() as f32);
+    let sample = |px: i8, py: i8| -> u8 {
+        let (px, py) = (px as f32, py as f32);
+        let ix = (px * a - py * b).round_ties_even() as isize;
+        let iy = (px * b + py * a).round_ties_even() as isize;
+        blurred_at(img, taps, (cx as isize + ix) as usize, (cy as isize + iy) as usize)
+    };
+    let mut desc = [0u8; 32];
+    for (i, byte) in desc.iter_mut().enumerate() {
+        let mut val = 0u8;
+        for j in 0..8 {
+            let p = PATTERN[i * 8 + j];
+            if sample(p[0], p[1]) < sample(p[2], p[3]) {
+                val |= 1 << j;
+            }
+        }
+        *byte = val;
+    }
+    desc
+}
+
+/// ORB keypoints and descriptors of an 8-bit image with OpenCV's defaults and the
+/// given `nfeatures`.
+pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
+    let levels = pyramid::build(img);
+    let quotas = level_quotas(nfeatures);
+    let taps = blur_taps();
+    let mut keypoints = Vec::new();
+    let mut descriptors = Vec::new();
+    for (l, level) in levels.iter().enumerate() {
+        let quota = quotas[l];
+        let (w, h) = (level.width, level.height);
+        if quota == 0 || w <= 2 * EDGE_THRESHOLD || h <= 2 * EDGE_THRESHOLD {
+            continue;
+        }
+        let mut pts: Vec<LevelPoint> = fast::detect(level, fast::FAST_THRESHOLD, true)
+            .into_iter()
+            .filter(|c| {
+                let (x, y) = (c.x as usize, c.y as usize);
+                x >= EDGE_THRESHOLD && x < w - EDGE_THRESHOLD && y >= EDGE_THRESHOLD && y < h - EDGE_THRESHOLD
+            })
+            .map(|c| LevelPoint { x: c.x, y: c.y, response: c.score as f32 })
+            .collect();
+        retain_best(&mut pts, 2 * quota);
+        for p in &mut pts {
+            p.response = harris_response(level, p.x as usize, p.y as usize);
+        }
+        retain_best(&mut pts, quota);
+        let s = pyramid::level_scale(l);
+        let inv = 1.0f32 / s;
+        for p in pts {
+            let angle = ic_angle(level, p.x as usize, p.y as usize);
+            let kp = Keypoint {
+                x: p.x as f32 * s,
+                y: p.y as f32 * s,
+                size: PATCH_SIZE as f32 * s,
+                angle,
+                response: p.response,
+                octave: l as u32,
+            };
+            // OpenCV samples at cvRound(pt · (1/s)), i.e. back in level coordinates.
+            let cx = (kp.x * inv).round_ties_even() as usize;
+            let cy = (kp.y * inv).round_ties_even() as usize;
+            descriptors.push(describe(level, &taps, cx, cy, angle));
+            keypoints.push(kp);
+        }
+    }
+    OrbResult { keypoints, descriptors }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quotas_match_opencv() {
+        assert_eq!(level_quotas(500), [109, 90, 75, 63, 52, 44, 36, 31]);
+        assert_eq!(level_quotas(10), [2, 2, 2, 1, 1, 1, 1, 0]);
+    }
+
+    #[test]
+    fn blur_taps_match_spec() {
+        let t = blur_taps();
+        let spec = [0.0701593, 0.1310749, 0.1907128, 0.2161059];
+        for i in 0..4 {
+            assert!((t[i] - spec[i]).abs() < 5e-8 && t[i] == t[6 - i], "{i}: {}", t[i]);
+        }
+    }
+
+    #[test]
+    fn fast_atan2_quadrants() {
+        assert!((fast_atan2(0.0, 1.0) - 0.0).abs() < 1e-3);
+        assert!((fast_atan2(1.0, 0.0) - 90.0).abs() < 1e-2);
+        assert!((fast_atan2(0.0, -1.0) - 180.0).abs() < 1e-3);
+        assert!((fast_atan2(-1.0, 0.0) - 270.0).abs() < 1e-2);
+        assert!((fast_atan2(1.0, 1.0) - 45.0).abs() < 1e-2);
+    }
+}

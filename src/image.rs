@@ -1,0 +1,36 @@
+//! 8-bit grayscale images.
+
+/// An 8-bit grayscale image, row-major, no padding.
+#[derive(Clone, PartialEq, Eq)]
+pub struct GrayImage {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<u8>,
+}
+
+impl std::fmt::Debug for GrayImage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "GrayImage({}×{})", self.width, self.height)
+    }
+}
+
+impl GrayImage {
+    pub fn new(width: usize, height: usize) -> Self {
+        GrayImage { width, height, data: vec![0; width * height] }
+    }
+
+    /// `None` when `data` does not hold exactly `width × height` bytes.
+    pub fn from_vec(width: usize, height: usize, data: Vec<u8>) -> Option<Self> {
+        (width.checked_mul(height)? == data.len()).then_some(GrayImage { width, height, data })
+    }
+
+    #[inline]
+    pub fn get(&self, x: usize, y: usize) -> u8 {
+        self.data[y * self.width + x]
+    }
+
+    #[inline]
+    pub fn row(&self, y: usize) -> &[u8] {
+        &self.data[y * self.width..(y + 1) * self.width]
+    }
+}

@@ -1,0 +1,389 @@
+//! Reading and writing the dataset folder of SPEC §7.
+//!
+//! Reading checks everything that is cheap to check up front (every key, every CSV
+//! row, that every listed frame exists and has a tracker pose within reach, timestamp
+//! order); pixels are read later, one frame at a time, by [`load_frame`], which checks
+//! the PNG's format and size.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::dataset::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_MAX_POSE_GAP_S};
+use crate::error::{Error, Result};
+use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
+use crate::image::GrayImage;
+
+pub const FORMAT: &str = "sonocal-dataset/1";
+pub const FRAMES_HEADER: &str = "sequence,frame,timestamp_s,file";
+pub const POSES_HEADER: &str = "sequence,timestamp_s,qw,qx,qy,qz,tx,ty,tz";
+
+#[derive(Debug, Serialize, Deserialize)]
+struct MetaFile {
+    format: String,
+    image: ImageFile,
+    bracket_origin_in_tracker_mm: [f64; 3],
+    bracket_to_breast_translation_mm: [f64; 3],
+    markers_mm: MarkersFile,
+    fps: f64,
+    frames_per_cycle: u32,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    max_pose_gap_s: Option<f64>,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct ImageFile {
+    width: u32,
+    height: u32,
+    mm_per_px: [f64; 2],
+    origin_px: [f64; 2],
+    probe_thickness_mm: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize)]
+struct MarkersFile {
+    c1: Vec<[f64; 3]>,
+    c2: Vec<[f64; 3]>,
+}
+
+/// Parses and checks `dataset.json`.
+pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
+    let m: MetaFile = serde_json::from_str(text).map_err(|e| {
+        let msg = e.to_string();
+        // serde_json appends " at line L column C"; put the line first, as every other error does.
+        match msg.rfind(" at line ") {
+            Some(i) if e.line() > 0 => Error::line(path, e.line(), format!("{} ({})", &msg[..i], &msg[i + 4..])),
+            _ => Error::file(path, msg),
+        }
+    })?;
+    let bad = |field: &str, why: &str| Error::file(path, format!("field `{field}`: {why}"));
+    if m.format != FORMAT {
+        return Err(bad("format", &format!("is {:?}, expected {FORMAT:?}", m.format)));
+    }
+    let finite = |field: &str, xs: &[f64]| -> Result<()> {
+        if xs.iter().all(|x| x.is_finite()) {
+            Ok(())
+        } else {
+            Err(bad(field, "must be finite numbers"))
+        }
+    };
+    if m.image.width == 0 || m.image.height == 0 || m.image.width > 16384 || m.image.height > 16384 {
+        return Err(bad("image.width/height", "must be between 1 and 16384"));
+    }
+    finite("image.mm_per_px", &m.image.mm_per_px)?;
+    if m.image.mm_per_px.iter().any(|&k| k <= 0.0) {
+        return Err(bad("image.mm_per_px", "must be positive (millimetres per pixel, never α)"));
+    }
+    finite("image.origin_px", &m.image.origin_px)?;
+    finite("image.probe_thickness_mm", &[m.image.probe_thickness_mm])?;
+    if m.image.probe_thickness_mm <= 0.0 {
+        return Err(bad("image.probe_thickness_mm", "must be positive"));
+    }
+    finite("bracket_origin_in_tracker_mm", &m.bracket_origin_in_tracker_mm)?;
+    finite("bracket_to_breast_translation_mm", &m.bracket_to_breast_translation_mm)?;
+    for (name, list) in [("markers_mm.c1", &m.markers_mm.c1), ("markers_mm.c2", &m.markers_mm.c2)] {
+        if list.is_empty() || list.len() > 8 {
+            return Err(bad(name, "must list 1 to 8 markers"));
+        }
+        finite(name, &list.concat())?;
+    }
+    if !(m.fps.is_finite() && m.fps > 0.0) {
+        return Err(bad("fps", "must be a positive number"));
+    }
+    if m.frames_per_cycle == 0 {
+        return Err(bad("frames_per_cycle", "must be at least 1"));
+    }
+    let gap = m.max_pose_gap_s.unwrap_or(DEFAULT_MAX_POSE_GAP_S);
+    if !(gap.is_finite() && gap > 0.0) {
+        return Err(bad("max_pose_gap_s", "must be a positive number"));
+    }
+    Ok(DatasetMeta {
+        image: ImageGeometry {
+            width: m.image.width,
+            height: m.image.height,
+            mm_per_px: m.image.mm_per_px,
+            origin_px: m.image.origin_px,
+            probe_thickness_mm: m.image.probe_thickness_mm,
+        },
+        bracket_origin_in_tracker_mm: m.bracket_origin_in_tracker_mm,
+        bracket_to_breast_translation_mm: m.bracket_to_breast_translation_mm,
+        markers_mm: [m.markers_mm.c1, m.markers_mm.c2],
+        fps: m.fps,
+        frames_per_cycle: m.frames_per_cycle,
+        max_pose_gap_s: gap,
+    })
+}
+
+pub fn meta_json(meta: &DatasetMeta) -> String {
+    let m = MetaFile {
+        format: FORMAT.into(),
+        image: ImageFile {
+            width: meta.image.width,
+            height: meta.image.height,
+            mm_per_px: meta.image.mm_per_px,
+            origin_px: meta.image.origin_px,
+            probe_thickness_mm: meta.image.probe_thickness_mm,
+        },
+        bracket_origin_in_tracker_mm: meta.bracket_origin_in_tracker_mm,
+        bracket_to_breast_translation_mm: meta.bracket_to_breast_translation_mm,
+        markers_mm: MarkersFile { c1: meta.markers_mm[0].clone(), c2: meta.markers_mm[1].clone() },
+        fps: meta.fps,
+        frames_per_cycle: meta.frames_per_cycle,
+        max_pose_gap_s: (meta.max_pose_gap_s != DEFAULT_MAX_POSE_GAP_S).then_some(meta.max_pose_gap_s),
+    };
+    serde_json::to_string_pretty(&m).unwrap_or_default()
+}
+
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}
+
+/// Non-empty data lines after the header, with their 1-based line numbers.
+fn csv_rows<'a>(path: &Path, text: &'a str, header: &str) -> Result<Vec<(usize, Vec<&'a str>)>> {
+    let mut lines = text.lines().enumerate();
+    let first = lines.next().map(|(_, l)| l.trim().trim_start_matches('\u{feff}')).unwrap_or("");
+    let norm: String = first.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+    if norm != header {
+        return Err(Error::line(path, 1, format!("header is {first:?}, expected {header:?}")));
+    }
+    let n = header.split(',').count();
+    let mut rows = Vec::new();
+    for (i, line) in lines {
+        let line = line.trim();
+        if line.is_empty() {
+            continue;
+        }
+        let cells: Vec<&str> = line.split(',').map(str::trim).collect();
+        if cells.len() != n {
+            return Err(Error::line(path, i + 1, format!("{} fields, expected {n} ({header})", cells.len())));
+        }
+        rows.push((i + 1, cells));
+    }
+    Ok(rows)
+}
+
+fn parse_num<T: std::str::FromStr>(path: &Path, line: usize, field: &str, s: &str) -> Result<T> {
+    s.parse().map_err(|_| Error::line(path, line, format!("field `{field}`: {s:?} is not a valid number")))
+}
+
+fn parse_f64(path: &Path, line: usize, field: &str, s: &str) -> Result<f64> {
+    let x: f64 = parse_num(path, line, field, s)?;
+    if !x.is_finite() {
+        return Err(Error::line(path, line, format!("field `{field}` is {s}, not a finite number")));
+    }
+    Ok(x)
+}
+
+fn parse_sequence(path: &Path, line: usize, s: &str) -> Result<u8> {
+    match s {
+        "1" => Ok(1),
+        "2" => Ok(2),
+        _ => Err(Error::line(path, line, format!("field `sequence` is {s:?}; it must be 1 or 2"))),
+    }
+}
+
+/// Reads a dataset folder. Pixels are not read here (see [`load_frame`]).
+pub fn read_dataset(root: &Path) -> Result<Dataset> {
+    if !root.is_dir() {
+        return Err(Error::file(root, "not a dataset folder (no such directory)"));
+    }
+    let meta_path = root.join("dataset.json");
+    let meta = parse_meta(&meta_path, &read_text(&meta_path)?)?;
+    let mut warnings = Vec::new();
+
+    // poses.csv
+    let poses_path = root.join("poses.csv");
+    let mut poses: [Vec<PoseSample>; 2] = [Vec::new(), Vec::new()];
+    for (line, c) in csv_rows(&poses_path, &read_text(&poses_path)?, POSES_HEADER)? {
+        let seq = parse_sequence(&poses_path, line, c[0])?;
+        let t = parse_f64(&poses_path, line, "timestamp_s", c[1])?;
+        let names = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"];
+        let mut v = [0.0; 7];
+        for k in 0..7 {
+            v[k] = parse_f64(&poses_path, line, names[k], c[k + 2])?;
+        }
+        let q = [v[0], v[1], v[2], v[3]];
+        match check_quaternion(q) {
+            QuatCheck::Reject(n) => {
+                return Err(Error::line(&poses_path, line, format!("quaternion norm {n:.4} is more than 0.05 from 1")));
+            }
+            QuatCheck::Warn(n) => warnings.push(format!(
+                "{} line {line}: quaternion norm {n:.5} is more than 1e-3 from 1 (normalised)",
+                poses_path.display()
+            )),
+            QuatCheck::Ok => {}
+        }
+        let list = &mut poses[seq as usize - 1];
+        if let Some(prev) = list.last() {
+            if t <= prev.timestamp_s {
+                return Err(Error::line(
+                    &poses_path,
+                    line,
+                    format!("timestamp {t} s is not after the previous sample of sequence {seq} ({} s, line {})", prev.timestamp_s, prev.line),
+                ));
+            }
+        }
+        list.push(PoseSample { timestamp_s: t, pose: Pose::from_ndi(q, [v[4], v[5], v[6]]), line });
+    }
+
+    // frames.csv
+    let frames_path = root.join("frames.csv");
+    let mut frames = Vec::new();
+    let mut seen = HashSet::new();
+    for (line, c) in csv_rows(&frames_path, &read_text(&frames_path)?, FRAMES_HEADER)? {
+        let sequence = parse_sequence(&frames_path, line, c[0])?;
+        let frame: u32 = parse_num(&frames_path, line, "frame", c[1])?;
+        let timestamp_s = parse_f64(&frames_path, line, "timestamp_s", c[2])?;
+        if c[3].is_empty() {
+            return Err(Error::line(&frames_path, line, "field `file` is empty"));
+        }
+        let file = root.join(c[3]);
+        if !file.is_file() {
+            return Err(Error::line(&frames_path, line, format!("frame file {} does not exist", file.display())));
+        }
+        if !seen.insert((sequence, frame)) {
+            return Err(Error::line(&frames_path, line, format!("sequence {sequence} frame {frame} is listed twice")));
+        }
+        frames.push(FrameEntry { sequence, frame, timestamp_s, source: FrameSource::File(file), line });
+    }
+    if frames.is_empty() {
+        return Err(Error::file(&frames_path, "lists no frames"));
+    }
+    frames.sort_by_key(|f| (f.sequence, f.frame));
+    for w in frames.windows(2) {
+        if w[0].sequence == w[1].sequence && w[1].timestamp_s <= w[0].timestamp_s {
+            return Err(Error::line(
+                &frames_path,
+                w[1].line,
+                format!(
+                    "timestamps out of order: sequence {} frame {} at {} s is not after frame {} at {} s (line {})",
+                    w[1].sequence, w[1].frame, w[1].timestamp_s, w[0].frame, w[0].timestamp_s, w[0].line
+                ),
+            ));
+        }
+    }
+
+    let truth_path = root.join("truth.json");
+    let truth = if truth_path.exists() {
+        let t: Truth = serde_json::from_str(&read_text(&truth_path)?)
+            .map_err(|e| Error::line(&truth_path, e.line().max(1), e.to_string()))?;
+        Some(t)
+    } else {
+        None
+    };
+
+    let ds = Dataset { root: Some(root.to_path_buf()), meta, frames, poses, truth, warnings };
+    for f in &ds.frames {
+        ds.pose_at(f.sequence, f.timestamp_s)
+            .map_err(|msg| Error::line(&frames_path, f.line, format!("sequence {} frame {}: {msg}", f.sequence, f.frame)))?;
+    }
+    Ok(ds)
+}
+
+/// Pixels of one frame, checked against the dataset's image size.
+pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayImage>> {
+    let img = match &f.source {
+        FrameSource::Memory(img) => img.clone(),
+        FrameSource::File(path) => std::sync::Arc::new(super::png::read_gray8(path).map_err(|e| match e {
+            Error::File { path, msg } => Error::Frame { path, sequence: f.sequence, frame: f.frame, msg },
+            other => other,
+        })?),
+    };
+    let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);
+    if img.width != w || img.height != h {
+        let path = match &f.source {
+            FrameSource::File(p) => p.clone(),
+            FrameSource::Memory(_) => PathBuf::from("<memory>"),
+        };
+        return Err(Error::Frame {
+            path,
+            sequence: f.sequence,
+            frame: f.frame,
+            msg: format!("image is {}×{}, dataset.json says {w}×{h}", img.width, img.height),
+        });
+    }
+    Ok(img)
+}
+
+/// Writes a dataset folder with its frames as PNG, atomically: everything goes into a
+/// hidden sibling folder that is renamed into place at the end. `out` must not exist
+/// or be an empty folder.
+pub fn write_dataset(out: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
+    if out.exists() {
+        let empty = out.is_dir() && std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_none();
+        if !empty {
+            return Err(Error::file(out, "already exists and is not an empty folder; not overwriting it"));
+        }
+    }
+    let staging = super::temp_sibling(out);
+    let _ = std::fs::remove_dir_all(&staging);
+    let result = write_into(&staging, ds, progress).and_then(|_| {
+        if out.exists() {
+            std::fs::remove_dir(out).map_err(|e| Error::io(out, e))?;
+        }
+        std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    result
+}
+
+fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
+    let io = |p: &Path| {
+        let p = p.to_path_buf();
+        move |e| Error::io(p, e)
+    };
+    std::fs::create_dir_all(dir.join("frames")).map_err(io(dir))?;
+    std::fs::write(dir.join("dataset.json"), meta_json(&ds.meta)).map_err(io(&dir.join("dataset.json")))?;
+
+    let mut poses = String::from(POSES_HEADER);
+    poses.push('\n');
+    for (i, list) in ds.poses.iter().enumerate() {
+        for s in list {
+            let q = s.pose.rotation.quaternion();
+            let t = s.pose.translation;
+            poses.push_str(&format!("{},{},{},{},{},{},{},{},{}\n", i + 1, s.timestamp_s, q.w, q.i, q.j, q.k, t.x, t.y, t.z));
+        }
+    }
+    std::fs::write(dir.join("poses.csv"), poses).map_err(io(&dir.join("poses.csv")))?;
+
+    // Frames: encode on all cores.
+    let names: Vec<String> = ds.frames.iter().map(|f| format!("frames/s{}_{:05}.png", f.sequence, f.frame)).collect();
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let chunk = ds.frames.len().div_ceil(threads).max(1);
+    let results: Vec<Result<()>> = std::thread::scope(|s| {
+        let handles: Vec<_> = ds
+            .frames
+            .chunks(chunk)
+            .zip(names.chunks(chunk))
+            .map(|(fs, ns)| {
+                s.spawn(move || -> Result<()> {
+                    for (f, name) in fs.iter().zip(ns) {
+                        let img = load_frame(ds, f)?;
+                        let path = dir.join(name);
+                        let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+                        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+                        progress();
+                    }
+                    Ok(())
+                })
+            })
+            .collect();
+        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(Error::Invalid("frame writer thread failed".into())))).collect()
+    });
+    results.into_iter().collect::<Result<Vec<()>>>()?;
+
+    let mut frames = String::from(FRAMES_HEADER);
+    frames.push('\n');
+    for (f, name) in ds.frames.iter().zip(&names) {
+        frames.push_str(&format!("{},{},{},{}\n", f.sequence, f.frame, f.timestamp_s, name));
+    }
+    std::fs::write(dir.join("frames.csv"), frames).map_err(io(&dir.join("frames.csv")))?;
+    if let Some(t) = &ds.truth {
+        let text = serde_json::to_string(t).map_err(|e| Error::Invalid(e.to_string()))?;
+        std::fs::write(dir.join("truth.json"), text).map_err(io(&dir.join("truth.json")))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,21 @@
+//! sonocal: dynamic ultrasound calibration for a breast intervention robot, after
+//! Guo et al., "Calibration method for a breast intervention robot based on
+//! four-dimensional ultrasound image guidance", Autonomous Robots (2022).
+//!
+//! The CPU reference path: simulate or read a dataset ([`sim`], [`io`]), find the
+//! markers in every frame ([`detect`]), solve the breast rotation of every breathing
+//! phase ([`solve`]), and evaluate CR and TRE ([`eval`]). [`calibrate`] runs it all.
+
+pub mod dataset;
+pub mod detect;
+pub mod error;
+pub mod geometry;
+pub mod image;
+pub mod io;
+pub mod rng;
+pub mod sim;
+pub mod solve;
+
+pub use dataset::{Dataset, DatasetMeta};
+pub use error::{Error, Result};
+pub use image::GrayImage;

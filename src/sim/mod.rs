@@ -1,0 +1,196 @@
+//! The simulated 4-D phantom (`sonocal simulate`): two sequences × N cycles × 90
+//! frames of B-mode images with tracked probe poses and the ground truth.
+
+pub mod phantom;
+pub mod ultrasound;
+
+use std::sync::Arc;
+
+use nalgebra::Vector3;
+
+pub use phantom::{Fidelity, MotionConfig};
+pub use ultrasound::UltrasoundConfig;
+
+use crate::dataset::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase};
+use crate::geometry::rotation_vector;
+use crate::image::GrayImage;
+use crate::rng::SplitMix64;
+use phantom::{tracker_noise, Motion};
+use ultrasound::{BallInImage, Scene};
+
+#[derive(Debug, Clone)]
+pub struct SimConfig {
+    pub fidelity: Fidelity,
+    pub cycles: u32,
+    pub seed: u64,
+    pub meta: DatasetMeta,
+    pub motion: MotionConfig,
+    pub ultrasound: UltrasoundConfig,
+}
+
+impl SimConfig {
+    pub fn new(fidelity: Fidelity, cycles: u32, seed: u64) -> Self {
+        SimConfig {
+            fidelity,
+            cycles: cycles.max(1),
+            seed,
+            meta: DatasetMeta::paper_default(),
+            motion: MotionConfig::default(),
+            ultrasound: UltrasoundConfig::default(),
+        }
+    }
+}
+
+/// Frame times, tracker samples and truth of one acquisition, without pixels.
+#[derive(Debug, Clone)]
+pub struct Plan {
+    pub motion: Motion,
+    /// (sequence, frame, timestamp, scene).
+    pub frames: Vec<(u8, u32, f64, Scene)>,
+    pub poses: [Vec<PoseSample>; 2],
+    pub truth: Truth,
+}
+
+/// Lays out the acquisition: where every ball is in every frame, what the tracker reports.
+pub fn plan(config: &SimConfig) -> Plan {
+    let meta = &config.meta;
+    let motion = Motion::new(meta, &config.motion, config.fidelity, config.cycles, config.seed);
+    let realistic = config.fidelity == Fidelity::Realistic;
+    let fpc = meta.frames_per_cycle;
+    let n_frames = fpc * config.cycles;
+    let mut jitter_rng = SplitMix64::derive(config.seed, 2);
+    let mut frames = Vec::new();
+    let mut markers_px = std::collections::BTreeMap::new();
+    for seq in 1..=2u8 {
+        let mut per_frame = Vec::new();
+        for f in 0..n_frames {
+            let nominal = motion.sequence_start_s[seq as usize - 1] + f as f64 / meta.fps;
+            let t = if realistic { nominal + config.motion.frame_jitter_s * jitter_rng.normal() } else { nominal };
+            let scene = scene_at(&motion, seq, t, &config.ultrasound);
+            per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
+            frames.push((seq, f, t, scene));
+        }
+        markers_px.insert(seq.to_string(), per_frame);
+    }
+
+    let mut noise_rng = SplitMix64::derive(config.seed, 3);
+    let poses = std::array::from_fn(|i| {
+        let seq = i as u8 + 1;
+        let times: Vec<f64> = if realistic {
+            // The tracker's own clock: 60 Hz from a random offset, spanning the frames.
+            let first = motion.sequence_start_s[i] - 0.05;
+            let last = motion.sequence_start_s[i] + n_frames as f64 / meta.fps + 0.05;
+            let dt = 1.0 / config.motion.tracker_hz;
+            let start = first + noise_rng.uniform() * dt;
+            (0..).map(|k| start + k as f64 * dt).take_while(|&t| t <= last).collect()
+        } else {
+            // Synchronised with the frame grabber: exact poses at the frame times.
+            frames.iter().filter(|f| f.0 == seq).map(|f| f.2).collect()
+        };
+        times
+            .into_iter()
+            .enumerate()
+            .map(|(k, t)| {
+                let mut pose = motion.probe_in_tracker(seq, t);
+                if realistic {
+                    pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));
+                }
+                PoseSample { timestamp_s: t, pose, line: k + 2 }
+            })
+            .collect()
+    });
+
+    let phases = (0..config.cycles)
+        .flat_map(|c| (0..fpc).map(move |p| (c, p)))
+        .map(|(cycle, phase)| {
+            let r = motion.breast_rotation(cycle, phase as f64 / fpc as f64);
+            let rv = rotation_vector(r.matrix());
+            TruthPhase { cycle, phase, rotation_vector: [rv.x, rv.y, rv.z] }
+        })
+        .collect();
+    Plan { motion, frames, poses, truth: Truth { phases, markers_px } }
+}
+
+/// Where each ball of the sequence's curve is in the image at clock time `t`.
+fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Scene {
+    let meta = &motion.meta;
+    let g = &meta.image;
+    let probe_in_breast = motion.probe_in_breast(sequence, t);
+    let breast_to_probe = probe_in_breast.inverse();
+    let balls: Vec<BallInImage> = meta
+        .markers(sequence)
+        .iter()
+        .map(|p| {
+            let ps = breast_to_probe.transform_point(&Vector3::from(*p));
+            let [u, v] = g.probe_to_pixel(&ps);
+            BallInImage { u, v, out_of_plane_mm: ps.z + g.probe_thickness_mm / 2.0 }
+        })
+        .collect();
+    // The balls sit on the skin: the skin line runs one radius below their centres.
+    let n = balls.len() as f64;
+    let (mu, mv) = (balls.iter().map(|b| b.u).sum::<f64>() / n, balls.iter().map(|b| b.v).sum::<f64>() / n);
+    let (mut suv, mut suu) = (0.0, 0.0);
+    for b in &balls {
+        suv += (b.u - mu) * (b.v - mv);
+        suu += (b.u - mu) * (b.u - mu);
+    }
+    let slope = if suu > 0.0 { suv / suu } else { 0.0 };
+    let drop = us.ball_radius_mm / g.mm_per_px[1] * (1.0 + slope * slope).sqrt();
+    let skin = (mv - slope * mu + drop, slope);
+    Scene {
+        width: g.width as usize,
+        height: g.height as usize,
+        mm_per_px: g.mm_per_px,
+        probe_thickness_mm: g.probe_thickness_mm,
+        balls,
+        skin,
+    }
+}
+
+/// Renders every frame, on all cores, calling `progress` once per frame.
+pub fn render_frames(config: &SimConfig, plan: &Plan, progress: &(dyn Fn() + Sync)) -> Vec<GrayImage> {
+    let n = plan.frames.len();
+    let mut out: Vec<Option<GrayImage>> = vec![None; n];
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(n.max(1));
+    let chunk = n.div_ceil(threads.max(1)).max(1);
+    std::thread::scope(|s| {
+        for (ci, slot) in out.chunks_mut(chunk).enumerate() {
+            s.spawn(move || {
+                for (k, o) in slot.iter_mut().enumerate() {
+                    let i = ci * chunk + k;
+                    let (seq, f, _, scene) = &plan.frames[i];
+                    let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
+                    *o = Some(ultrasound::render(scene, &config.ultrasound, &mut rng));
+                    progress();
+                }
+            });
+        }
+    });
+    out.into_iter().map(|o| o.unwrap_or_else(|| GrayImage::new(0, 0))).collect()
+}
+
+/// Simulates an acquisition into an in-memory [`Dataset`].
+pub fn simulate(config: &SimConfig, progress: &(dyn Fn() + Sync)) -> Dataset {
+    let plan = plan(config);
+    let images = render_frames(config, &plan, progress);
+    let frames = plan
+        .frames
+        .iter()
+        .zip(images)
+        .map(|((seq, f, t, _), img)| FrameEntry {
+            sequence: *seq,
+            frame: *f,
+            timestamp_s: *t,
+            source: FrameSource::Memory(Arc::new(img)),
+            line: 0,
+        })
+        .collect();
+    Dataset {
+        root: None,
+        meta: config.meta.clone(),
+        frames,
+        poses: plan.poses,
+        truth: Some(plan.truth),
+        warnings: Vec::new(),
+    }
+}

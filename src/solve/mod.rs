@@ -1,0 +1,64 @@
+//! The per-phase solver: the swarm (global search, f32, same on CPU and GPU) and
+//! the Levenberg–Marquardt refinement (local, f64).
+
+pub mod fitness;
+pub mod pso;
+pub mod refine;
+
+use serde::Serialize;
+
+pub use fitness::{FitnessMode, MarkerObservation};
+pub use pso::{StopRule, SwarmConfig};
+
+use crate::geometry::RotationMode;
+
+/// Everything the solver reports for one phase.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PhaseSolution {
+    /// Parameters in the rotation mode's own layout (`θ, x, y, z` or a rotation vector).
+    pub params: Vec<f64>,
+    /// F at the swarm's best, recomputed in f64.
+    pub fitness_swarm: f64,
+    /// F after refinement (equal to `fitness_swarm` when refinement is off).
+    pub fitness: f64,
+    pub iterations: u32,
+    pub stop: StopRule,
+    pub refine_iterations: u32,
+}
+
+/// Solver settings shared by every phase.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SolverConfig {
+    pub rotation: RotationMode,
+    pub fitness: FitnessMode,
+    pub swarm: SwarmConfig,
+    pub refine: bool,
+    pub seed: u32,
+}
+
+/// Solves one phase: swarm, then refinement. `None` when the phase has no markers.
+pub fn solve(config: &SolverConfig, phase_key: u32, markers: &[MarkerObservation]) -> Option<PhaseSolution> {
+    if markers.is_empty() {
+        return None;
+    }
+    let sm = fitness::swarm_markers(markers, config.fitness);
+    let swarm = pso::solve_phase(config.rotation, &sm, &config.swarm, config.seed, phase_key);
+    let dims = config.rotation.dims();
+    let start: Vec<f64> = swarm.params[..dims].iter().map(|&x| x as f64).collect();
+    let fitness_swarm = fitness::fitness_f64(config.rotation, config.fitness, &start, markers);
+    let (params, fit, refine_iterations) = if config.refine {
+        let r = refine::refine(config.rotation, config.fitness, &start, markers);
+        // Refinement only ever accepts decreasing steps.
+        (r.params, r.fitness, r.iterations)
+    } else {
+        (start, fitness_swarm, 0)
+    };
+    Some(PhaseSolution {
+        params,
+        fitness_swarm,
+        fitness: fit,
+        iterations: swarm.iterations,
+        stop: swarm.stop,
+        refine_iterations,
+    })
+}

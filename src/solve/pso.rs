@@ -1,0 +1,213 @@
+//! The particle swarm of SPEC §5 (paper §5, errata E1 and E5).
+//!
+//! Synchronous PSO in f32, shaped like its GPU twin (one workgroup per phase):
+//!
+//! * initial positions `x = lo + u·(hi − lo)` with `u = swarm_uniform(seed, phase,
+//!   particle, 0, d)`; initial velocities 0; personal bests = initial positions;
+//! * iteration `s ≥ 1`, per particle and dimension, with `r1 = u(…, s, 2d)` and
+//!   `r2 = u(…, s, 2d + 1)`:
+//!   `v = ω·v + c1·r1·(p − x) + c2·r2·(g − x)` (standard PSO, erratum E1), clamped to
+//!   `±vmax_fraction·(hi − lo)`; `x += v`; a position past a bound is clamped to the
+//!   bound and that velocity component set to 0 (an absorbing wall);
+//! * after all particles moved: personal bests update where strictly better; the
+//!   global best is the argmin of the personal bests, lowest index on ties;
+//! * stop rules, checked in this order after each iteration (and the target also on
+//!   the initial swarm): `target` (global best ≤ target fitness), `stagnation` (the
+//!   global best improved by less than `stall_rel`·best over `stall_iters`
+//!   iterations), `max_iter`.
+
+use serde::{Deserialize, Serialize};
+
+use crate::geometry::RotationMode;
+use crate::rng::swarm_uniform;
+use crate::solve::fitness::{fitness_f32, SwarmMarker};
+
+/// Paper §6.4: N = 50.
+pub const PSO_PARTICLES: usize = 50;
+/// Largest parameter count of any rotation mode.
+pub const PSO_MAX_DIMS: usize = 4;
+
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct SwarmConfig {
+    pub particles: usize,
+    /// ω (paper: 0.8).
+    pub inertia: f32,
+    /// c1 (paper: 0.5).
+    pub c1: f32,
+    /// c2 (paper: 0.5).
+    pub c2: f32,
+    pub max_iter: u32,
+    /// Stop when the best fitness is at or below this (paper: 0.001).
+    pub target: f32,
+    pub stall_iters: u32,
+    pub stall_rel: f32,
+    /// Velocity limit per dimension, as a fraction of the bound's width.
+    pub vmax_fraction: f32,
+}
+
+impl Default for SwarmConfig {
+    fn default() -> Self {
+        SwarmConfig {
+            particles: PSO_PARTICLES,
+            inertia: 0.8,
+            c1: 0.5,
+            c2: 0.5,
+            max_iter: 300,
+            target: 1e-3,
+            stall_iters: 25,
+            stall_rel: 1e-4,
+            vmax_fraction: 0.25,
+        }
+    }
+}
+
+/// Which stop rule ended a phase's swarm.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum StopRule {
+    Target,
+    MaxIter,
+    Stagnation,
+}
+
+impl StopRule {
+    pub fn name(self) -> &'static str {
+        match self {
+            StopRule::Target => "target",
+            StopRule::MaxIter => "max_iter",
+            StopRule::Stagnation => "stagnation",
+        }
+    }
+}
+
+/// Search bounds of each rotation mode.
+pub fn bounds(mode: RotationMode) -> ([f32; PSO_MAX_DIMS], [f32; PSO_MAX_DIMS]) {
+    use std::f32::consts::PI;
+    match mode {
+        // Paper §5 item 1.
+        RotationMode::Paper => ([0.0, 0.0, 0.0, 0.0], [PI, 1.0, 1.0, 1.0]),
+        // The rotation-vector cube of half-width π holds every rotation.
+        RotationMode::Unit => ([-PI, -PI, -PI, 0.0], [PI, PI, PI, 0.0]),
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SwarmResult {
+    pub params: [f32; PSO_MAX_DIMS],
+    pub fitness: f32,
+    /// Iterations run after the initial swarm.
+    pub iterations: u32,
+    pub stop: StopRule,
+}
+
+/// Runs the swarm for one phase. `markers` must not be empty.
+pub fn solve_phase(
+    mode: RotationMode,
+    markers: &[SwarmMarker],
+    config: &SwarmConfig,
+    seed: u32,
+    phase: u32,
+) -> SwarmResult {
+    let dims = mode.dims();
+    let n = config.particles.max(1);
+    let (lo, hi) = bounds(mode);
+    let mut vmax = [0.0f32; PSO_MAX_DIMS];
+    for d in 0..dims {
+        vmax[d] = config.vmax_fraction * (hi[d] - lo[d]);
+    }
+
+    let mut x = vec![[0.0f32; PSO_MAX_DIMS]; n];
+    let mut v = vec![[0.0f32; PSO_MAX_DIMS]; n];
+    for (j, xj) in x.iter_mut().enumerate() {
+        for d in 0..dims {
+            let u = swarm_uniform(seed, phase, j as u32, 0, d as u32);
+            xj[d] = lo[d] + u * (hi[d] - lo[d]);
+        }
+    }
+    let mut pbest = x.clone();
+    let mut pfit: Vec<f32> = x.iter().map(|p| fitness_f32(mode, p, markers)).collect();
+    let mut g = argmin(&pfit);
+    let mut gfit = pfit[g];
+
+    let mut stall_ref = gfit;
+    let mut stall_count = 0u32;
+    let mut iterations = 0u32;
+    let stop = if gfit <= config.target {
+        StopRule::Target
+    } else {
+        loop {
+            iterations += 1;
+            let s = iterations;
+            let gpos = pbest[g];
+            for j in 0..n {
+                for d in 0..dims {
+                    let r1 = swarm_uniform(seed, phase, j as u32, s, 2 * d as u32);
+                    let r2 = swarm_uniform(seed, phase, j as u32, s, 2 * d as u32 + 1);
+                    let mut vel = config.inertia * v[j][d]
+                        + config.c1 * r1 * (pbest[j][d] - x[j][d])
+                        + config.c2 * r2 * (gpos[d] - x[j][d]);
+                    vel = vel.clamp(-vmax[d], vmax[d]);
+                    let mut pos = x[j][d] + vel;
+                    if pos < lo[d] {
+                        pos = lo[d];
+                        vel = 0.0;
+                    } else if pos > hi[d] {
+                        pos = hi[d];
+                        vel = 0.0;
+                    }
+                    x[j][d] = pos;
+                    v[j][d] = vel;
+                }
+            }
+            for j in 0..n {
+                let f = fitness_f32(mode, &x[j], markers);
+                if f < pfit[j] {
+                    pfit[j] = f;
+                    pbest[j] = x[j];
+                }
+            }
+            g = argmin(&pfit);
+            gfit = pfit[g];
+
+            if gfit <= config.target {
+                break StopRule::Target;
+            }
+            if gfit < stall_ref - config.stall_rel * stall_ref {
+                stall_ref = gfit;
+                stall_count = 0;
+            } else {
+                stall_count += 1;
+                if stall_count >= config.stall_iters {
+                    break StopRule::Stagnation;
+                }
+            }
+            if s >= config.max_iter {
+                break StopRule::MaxIter;
+            }
+        }
+    };
+    SwarmResult { params: pbest[g], fitness: gfit, iterations, stop }
+}
+
+/// Index of the smallest value; the lowest index wins ties (and NaN never wins).
+pub fn argmin(values: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &f) in values.iter().enumerate().skip(1) {
+        if f < values[best] || (values[best].is_nan() && !f.is_nan()) {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn argmin_lowest_index_on_ties() {
+        assert_eq!(argmin(&[3.0, 1.0, 1.0, 2.0]), 1);
+        assert_eq!(argmin(&[f32::NAN, 1.0, 0.5]), 2);
+        assert_eq!(argmin(&[2.0]), 0);
+    }
+}
