@@ -6,12 +6,17 @@
 //! markers in every frame ([`detect`]), solve the breast rotation of every breathing
 //! phase ([`solve`]), and evaluate CR and TRE ([`eval`]). [`calibrate`] runs it all.
 
+pub mod calibrate;
 pub mod dataset;
 pub mod detect;
 pub mod error;
 pub mod geometry;
 pub mod image;
+pub mod eval;
 pub mod io;
+pub mod paper;
+pub mod plot;
+pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod solve;

@@ -1,1 +1,414 @@
-fn main(){}
+//! The `sonocal` command line (SPEC §10).
+
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use clap::{Parser, Subcommand, ValueEnum};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use sonocal::calibrate::{calibrate_detected, detect_frames, Calibration, CalibrationConfig, Progress};
+use sonocal::dataset::Dataset;
+use sonocal::detect::markers::Detector;
+use sonocal::detect::orb;
+use sonocal::geometry::{describe_rotation, RotationMode};
+use sonocal::io::{self, dataset::read_dataset};
+use sonocal::paper;
+use sonocal::plot::{self, Series};
+use sonocal::report::{self, Table4Row};
+use sonocal::sim::{self, Fidelity, SimConfig};
+use sonocal::solve::FitnessMode;
+
+#[derive(Parser)]
+#[command(name = "sonocal", version, about = "Dynamic ultrasound calibration for a breast intervention robot (Guo et al. 2022)")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FidelityArg {
+    Ideal,
+    Realistic,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum BackendArg {
+    Cpu,
+    Gpu,
+    Auto,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum DetectorArg {
+    Markers,
+    Orb,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum FitnessArg {
+    Paper,
+    Full,
+}
+
+#[derive(Clone, Copy, ValueEnum)]
+enum RotationArg {
+    Paper,
+    Unit,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Simulate the built-in phantom, calibrate it, print the paper's Tables 3–4 with
+    /// this engine's measured rows, write the result JSON and the θ(t) figure.
+    Demo {
+        /// Folder for result.json and theta.png (created if missing).
+        #[arg(long, default_value = "sonocal-demo")]
+        out: PathBuf,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value_t = 2)]
+        cycles: u32,
+        /// Keep the simulated dataset folder in OUT/dataset instead of a temporary folder.
+        #[arg(long)]
+        keep_data: bool,
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
+    },
+    /// Write a simulated dataset folder (SPEC §7) with its ground truth.
+    Simulate {
+        out: PathBuf,
+        #[arg(long, value_enum, default_value = "realistic")]
+        fidelity: FidelityArg,
+        #[arg(long, default_value_t = 2)]
+        cycles: u32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+    /// Calibrate a dataset folder and report CR/TRE (and errors against truth if present).
+    Calibrate {
+        dataset: PathBuf,
+        /// Write the SPEC §8 result here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the θ(t) figure here (PNG).
+        #[arg(long)]
+        figure: Option<PathBuf>,
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
+        #[arg(long, value_enum, default_value = "markers")]
+        detector: DetectorArg,
+        #[arg(long, value_enum, default_value = "full")]
+        fitness: FitnessArg,
+        #[arg(long, value_enum, default_value = "unit")]
+        rotation: RotationArg,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Skip the Levenberg–Marquardt refinement after the swarm.
+        #[arg(long)]
+        no_refine: bool,
+    },
+    /// OpenCV-compatible ORB on one 8-bit PNG.
+    Orb {
+        image: PathBuf,
+        #[arg(long, default_value_t = orb::DEFAULT_NFEATURES)]
+        nfeatures: usize,
+        #[arg(long)]
+        json: PathBuf,
+    },
+    /// The paper's printed worked example under both readings of α.
+    Paper {
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
+}
+
+fn bar(len: usize, what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(len as u64);
+    if let Ok(style) = ProgressStyle::with_template("{msg:>12} [{bar:40}] {pos}/{len} {elapsed}") {
+        pb.set_style(style.progress_chars("=> "));
+    }
+    pb.set_message(what.to_string());
+    pb
+}
+
+/// The backend that runs, and why. This build has only the CPU path.
+fn backend(b: BackendArg) -> anyhow::Result<&'static str> {
+    match b {
+        BackendArg::Cpu => Ok("cpu"),
+        BackendArg::Auto => {
+            eprintln!("backend: cpu (this build has no GPU path yet)");
+            Ok("cpu")
+        }
+        BackendArg::Gpu => bail!("--backend gpu: this build has no GPU path yet; use --backend cpu"),
+    }
+}
+
+fn config(detector: DetectorArg, fitness: FitnessArg, rotation: RotationArg, seed: u64, refine: bool) -> CalibrationConfig {
+    CalibrationConfig {
+        detector: match detector {
+            DetectorArg::Markers => Detector::Markers,
+            DetectorArg::Orb => Detector::Orb,
+        },
+        fitness: match fitness {
+            FitnessArg::Paper => FitnessMode::Paper,
+            FitnessArg::Full => FitnessMode::Full,
+        },
+        rotation: match rotation {
+            RotationArg::Paper => RotationMode::Paper,
+            RotationArg::Unit => RotationMode::Unit,
+        },
+        seed,
+        refine,
+        ..CalibrationConfig::default()
+    }
+}
+
+fn run_calibration(ds: &Dataset, cfg: &CalibrationConfig) -> anyhow::Result<Calibration> {
+    let fb = bar(ds.frames.len(), "markers");
+    let detections = detect_frames(ds, cfg, &|| fb.inc(1))?;
+    fb.finish_and_clear();
+    let pb = bar(ds.frames.len() / 2, "phases");
+    let cal = calibrate_detected(ds, cfg, &detections, &Progress { frame: None, phase: Some(&|| pb.inc(1)) })?;
+    pb.finish_and_clear();
+    Ok(cal)
+}
+
+/// θ(t) over the cycle, truth (lines) against solved (dots), one colour per cycle.
+fn theta_figure(ds: &Dataset, cal: &Calibration) -> plot::Canvas {
+    let colors = [plot::BLUE, plot::GREEN, [148, 103, 189], [140, 86, 75]];
+    let mut series = Vec::new();
+    let cycles = cal.phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0);
+    for c in 0..cycles {
+        let color = colors[c as usize % colors.len()];
+        if let Some(t) = &ds.truth {
+            let pts = t
+                .phases
+                .iter()
+                .filter(|p| p.cycle == c)
+                .map(|p| (p.phase as f64, nalgebra::Vector3::from(p.rotation_vector).norm().to_degrees()))
+                .collect();
+            series.push(Series { label: format!("truth, cycle {c}"), points: pts, color, joined: true });
+        }
+        let pts = cal
+            .phases
+            .iter()
+            .filter(|p| p.cycle == c)
+            .filter_map(|p| {
+                let s = p.solution.as_ref()?;
+                let (theta, _, rv) = describe_rotation(cal.config.rotation, &s.params);
+                let deg = if cal.config.rotation == RotationMode::Unit { theta } else { nalgebra::Vector3::from(rv).norm() };
+                Some((p.phase as f64, deg.to_degrees()))
+            })
+            .collect();
+        let dot = if c == 0 { plot::RED } else { [255, 127, 14] };
+        series.push(Series { label: format!("solved, cycle {c}"), points: pts, color: dot, joined: false });
+    }
+    plot::chart("breast rotation θ(t) over the breathing cycle", "phase (frame within the cycle)", "θ (deg)", &series, 960, 540)
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
+    let text = serde_json::to_string_pretty(value)?;
+    io::write_atomic(path, text.as_bytes())?;
+    Ok(())
+}
+
+fn cmd_simulate(out: &Path, fidelity: FidelityArg, cycles: u32, seed: u64) -> anyhow::Result<()> {
+    let fidelity = match fidelity {
+        FidelityArg::Ideal => Fidelity::Ideal,
+        FidelityArg::Realistic => Fidelity::Realistic,
+    };
+    if cycles == 0 {
+        bail!("--cycles must be at least 1");
+    }
+    let cfg = SimConfig::new(fidelity, cycles, seed);
+    let n = (cfg.meta.frames_per_cycle * cycles * 2) as usize;
+    let pb = bar(n, "simulate");
+    let ds = sim::simulate(&cfg, &|| pb.inc(1));
+    pb.finish_and_clear();
+    let pb = bar(n, "write");
+    io::dataset::write_dataset(out, &ds, &|| pb.inc(1))?;
+    pb.finish_and_clear();
+    println!("wrote {} ({} frames, {} cycles, {:?}, seed {seed})", out.display(), n, cycles, fidelity);
+    Ok(())
+}
+
+fn cmd_calibrate(
+    dataset: &Path,
+    json_out: Option<&Path>,
+    figure: Option<&Path>,
+    backend_arg: BackendArg,
+    cfg: CalibrationConfig,
+) -> anyhow::Result<()> {
+    let backend = backend(backend_arg)?;
+    let ds = read_dataset(dataset)?;
+    for w in &ds.warnings {
+        eprintln!("warning: {w}");
+    }
+    let cal = run_calibration(&ds, &cfg)?;
+    print!("{}", report::summary(&cal));
+    if let Some(p) = json_out {
+        write_json(p, &report::result_json(&ds, &cal, backend))?;
+        println!("wrote {}", p.display());
+    }
+    if let Some(p) = figure {
+        io::write_atomic(p, &theta_figure(&ds, &cal).png()?)?;
+        println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn cmd_orb(image: &Path, nfeatures: usize, json_out: &Path) -> anyhow::Result<()> {
+    let img = io::png::read_gray8(image)?;
+    let r = orb::detect_and_compute(&img, nfeatures);
+    let kps: Vec<_> = r
+        .keypoints
+        .iter()
+        .map(|k| json!({"x": k.x, "y": k.y, "size": k.size, "angle": k.angle, "response": k.response, "octave": k.octave}))
+        .collect();
+    let desc: Vec<String> = r.descriptors.iter().map(|d| d.iter().map(|b| format!("{b:02x}")).collect()).collect();
+    write_json(json_out, &json!({ "image": image.display().to_string(), "nfeatures": nfeatures, "keypoints": kps, "descriptors": desc }))?;
+    println!("{} keypoints → {}", r.keypoints.len(), json_out.display());
+    Ok(())
+}
+
+fn cmd_paper(seed: u64) -> anyhow::Result<()> {
+    println!("The paper's worked example (Tables 1–2, NDI poses and bracket of §6.1, p = {} mm).", paper::PROBE_THICKNESS_MM);
+    println!("Printed solution B = (7.2°, 0.052, 0.044, 0.011); the paper stops at F ≤ 0.001 (eq. 12, mm²).\n");
+    println!(" {:<44} | {:<8} | {:<7} | {:>12} | {:>12} | {:>12} | solution", "reading", "rotation", "fitness", "F at B", "F swarm", "F refined");
+    for r in paper::run_all(seed) {
+        let s = &r.solution;
+        let (theta, axis, _) = describe_rotation(r.rotation, &s.params);
+        let fb = r.fitness_at_printed_b.map(|f| format!("{f:12.4e}")).unwrap_or_else(|| format!("{:>12}", "—"));
+        println!(
+            " {:<44} | {:<8} | {:<7} | {fb} | {:12.4e} | {:12.4e} | θ {:.3}°, axis ({:.3}, {:.3}, {:.3}), stop {}",
+            r.reading.label(),
+            r.rotation.name(),
+            r.fitness.name(),
+            s.fitness_swarm,
+            s.fitness,
+            theta.to_degrees(),
+            axis[0],
+            axis[1],
+            axis[2],
+            s.stop.name()
+        );
+    }
+    println!("\nNeither reading reaches F ≤ 0.001 at B or anywhere the solvers find: the printed inputs do not");
+    println!("reproduce the printed solution (SPEC §3, E4). These are the numbers the example actually yields.");
+    Ok(())
+}
+
+fn measured_row(method: &str, cal: &Calibration, protocol: &str) -> Table4Row {
+    let e = match protocol {
+        "cross-cycle" => cal.evaluation.cross_cycle,
+        _ => cal.evaluation.leave_one_phase_out,
+    };
+    Table4Row {
+        method: format!("{method} [{protocol}]"),
+        source: "measured: this run, simulated phantom".into(),
+        cr_mm: e.map(|e| e.cr_mm),
+        tre_mm: e.map(|e| e.tre_mm),
+    }
+}
+
+fn cmd_demo(out: &Path, seed: u64, cycles: u32, keep_data: bool, backend_arg: BackendArg) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let backend = backend(backend_arg)?;
+    if cycles < 2 {
+        bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the output folder", out.display()))?;
+    let data_dir = if keep_data { out.join("dataset") } else { std::env::temp_dir().join(format!("sonocal-demo-{}", std::process::id())) };
+    if keep_data && data_dir.exists() {
+        std::fs::remove_dir_all(&data_dir).with_context(|| format!("{}: cannot replace", data_dir.display()))?;
+    }
+    println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
+    cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
+    let result = (|| -> anyhow::Result<()> {
+        let ds = read_dataset(&data_dir)?;
+        let base = CalibrationConfig { seed, ..CalibrationConfig::default() };
+        let fb = bar(ds.frames.len(), "markers");
+        let det_markers = detect_frames(&ds, &base, &|| fb.inc(1))?;
+        fb.finish_and_clear();
+        let variants: [(&str, FitnessMode, RotationMode); 4] = [
+            ("this engine: markers, full fitness, unit rotation (default)", FitnessMode::Full, RotationMode::Unit),
+            ("markers, paper fitness (eq. 12), unit rotation", FitnessMode::Paper, RotationMode::Unit),
+            ("markers, full fitness, paper rotation (eq. 2-3)", FitnessMode::Full, RotationMode::Paper),
+            ("markers, paper fitness, paper rotation", FitnessMode::Paper, RotationMode::Paper),
+        ];
+        let mut rows = report::paper_table4();
+        let mut default_cal = None;
+        for (name, fitness, rotation) in variants {
+            let cfg = CalibrationConfig { fitness, rotation, ..base };
+            let cal = calibrate_detected(&ds, &cfg, &det_markers, &Progress::default())?;
+            rows.push(measured_row(name, &cal, "leave-one-phase-out"));
+            rows.push(measured_row(name, &cal, "cross-cycle"));
+            if default_cal.is_none() {
+                default_cal = Some(cal);
+            }
+        }
+        let paper_cfg = CalibrationConfig { seed, ..CalibrationConfig::paper() };
+        let fb = bar(ds.frames.len(), "ORB");
+        let det_orb = detect_frames(&ds, &paper_cfg, &|| fb.inc(1))?;
+        fb.finish_and_clear();
+        let paper_cal = calibrate_detected(&ds, &paper_cfg, &det_orb, &Progress::default())?;
+        rows.push(measured_row("the paper's method: ORB, paper fitness, paper rotation", &paper_cal, "leave-one-phase-out"));
+        rows.push(measured_row("the paper's method: ORB, paper fitness, paper rotation", &paper_cal, "cross-cycle"));
+
+        let cal = default_cal.context("no calibration ran")?;
+        println!();
+        print!("{}", report::summary(&cal));
+        println!();
+        print!("{}", report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out));
+        println!("(The paper's own Table 3 cannot be re-run: its physical positions are not its Table 1 markers, SPEC E6.)\n");
+        print!("{}", report::table4(&rows));
+        println!("\nThe paper's method on the same frames:");
+        print!("{}", report::summary(&paper_cal));
+
+        let json_path = out.join("result.json");
+        let mut value = report::result_json(&ds, &cal, backend);
+        value["demo"] = json!({
+            "simulation": { "fidelity": "realistic", "cycles": cycles, "seed": seed },
+            "table4": rows.iter().map(|r| json!({"method": r.method, "source": r.source, "cr_mm": r.cr_mm, "tre_mm": r.tre_mm})).collect::<Vec<_>>(),
+        });
+        write_json(&json_path, &value)?;
+        write_json(&out.join("result_paper_method.json"), &report::result_json(&ds, &paper_cal, backend))?;
+        let fig = out.join("theta.png");
+        io::write_atomic(&fig, &theta_figure(&ds, &cal).png()?)?;
+        println!("\nwrote {}, {}, {}", json_path.display(), out.join("result_paper_method.json").display(), fig.display());
+        Ok(())
+    })();
+    if !keep_data {
+        let _ = std::fs::remove_dir_all(&data_dir);
+    }
+    result?;
+    println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    let r = match cli.command {
+        Command::Demo { out, seed, cycles, keep_data, backend } => cmd_demo(&out, seed, cycles, keep_data, backend),
+        Command::Simulate { out, fidelity, cycles, seed } => cmd_simulate(&out, fidelity, cycles, seed),
+        Command::Calibrate { dataset, json, figure, backend, detector, fitness, rotation, seed, no_refine } => cmd_calibrate(
+            &dataset,
+            json.as_deref(),
+            figure.as_deref(),
+            backend,
+            config(detector, fitness, rotation, seed, !no_refine),
+        ),
+        Command::Orb { image, nfeatures, json } => cmd_orb(&image, nfeatures, &json),
+        Command::Paper { seed } => cmd_paper(seed),
+    };
+    match r {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            ExitCode::from(1)
+        }
+    }
+}

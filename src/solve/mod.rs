@@ -26,6 +26,19 @@ pub struct PhaseSolution {
     pub refine_iterations: u32,
 }
 
+/// In `unit` mode the rotation vector with angle in `[0, π]` (the swarm's cube reaches
+/// angles up to π√3, which name the same rotations); `paper` parameters are left as solved.
+pub fn canonical(mode: RotationMode, params: Vec<f64>) -> Vec<f64> {
+    match mode {
+        RotationMode::Unit => {
+            let r = nalgebra::Rotation3::new(nalgebra::Vector3::new(params[0], params[1], params[2]));
+            let rv = r.scaled_axis();
+            vec![rv.x, rv.y, rv.z]
+        }
+        RotationMode::Paper => params,
+    }
+}
+
 /// Solver settings shared by every phase.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SolverConfig {
@@ -54,7 +67,7 @@ pub fn solve(config: &SolverConfig, phase_key: u32, markers: &[MarkerObservation
         (start, fitness_swarm, 0)
     };
     Some(PhaseSolution {
-        params,
+        params: canonical(config.rotation, params),
         fitness_swarm,
         fitness: fit,
         iterations: swarm.iterations,

@@ -1,0 +1,433 @@
+//! The whole calibration on the CPU: markers in every frame → per-phase problems →
+//! swarm + refinement → CR/TRE under both protocols → errors against truth.
+
+use nalgebra::{Matrix4, Vector3};
+use serde::Serialize;
+
+use crate::dataset::Dataset;
+use crate::detect::markers::{detect_markers, paper_orb_markers, Detection, Detector, MarkerParams};
+use crate::error::Result;
+use crate::eval::{median, predict_left_out, CrTre};
+use crate::geometry::{
+    bracket_point, bracket_to_breast, breast_rotation, describe_rotation, image_to_bracket, rotation_angle_between, RotationMode,
+};
+use crate::io::dataset::load_frame;
+use crate::rng::fold_seed;
+use crate::solve::{self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig};
+
+/// A truth marker counts as found when a detection with its identity lies this close.
+pub const RECALL_GATE_PX: f64 = 3.0;
+/// Identity tracking: a marker is followed from one frame to the next within this distance.
+pub const TRACK_GATE_PX: f64 = 15.0;
+/// The paper's extraction merges keypoints closer than this (a ball is ~17 px wide at
+/// 0.1148 mm/px; neighbouring balls are ~98 px apart).
+pub const ORB_MERGE_PX: f64 = 20.0;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CalibrationConfig {
+    pub detector: Detector,
+    pub fitness: FitnessMode,
+    pub rotation: RotationMode,
+    pub seed: u64,
+    pub swarm: SwarmConfig,
+    pub refine: bool,
+    pub ball_radius_mm: f64,
+}
+
+impl Default for CalibrationConfig {
+    fn default() -> Self {
+        CalibrationConfig {
+            detector: Detector::Markers,
+            fitness: FitnessMode::Full,
+            rotation: RotationMode::Unit,
+            seed: 1,
+            swarm: SwarmConfig::default(),
+            refine: true,
+            ball_radius_mm: 1.0,
+        }
+    }
+}
+
+impl CalibrationConfig {
+    /// The paper's own choices: ORB extraction, eq. 12, eq. 2–3 as printed.
+    pub fn paper() -> Self {
+        CalibrationConfig {
+            detector: Detector::Orb,
+            fitness: FitnessMode::Paper,
+            rotation: RotationMode::Paper,
+            ..Self::default()
+        }
+    }
+}
+
+/// One frame's markers, identities assigned (`markers[i]` is marker i of the curve).
+#[derive(Debug, Clone)]
+pub struct FrameMarkers {
+    pub sequence: u8,
+    pub frame: u32,
+    pub image_to_bracket: Matrix4<f64>,
+    pub markers: Vec<Option<[f64; 2]>>,
+    /// Detections the detector returned (before identity assignment).
+    pub detected: usize,
+}
+
+impl FrameMarkers {
+    pub fn found(&self) -> usize {
+        self.markers.iter().filter(|m| m.is_some()).count()
+    }
+}
+
+/// Detects the markers of every frame (on all cores), reading each frame's pixels once.
+pub fn detect_frames(ds: &Dataset, config: &CalibrationConfig, progress: &(dyn Fn() + Sync)) -> Result<Vec<Vec<Detection>>> {
+    let n = ds.frames.len();
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(n.max(1));
+    let chunk = n.div_ceil(threads).max(1);
+    let results: Vec<Result<Vec<Vec<Detection>>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = ds
+            .frames
+            .chunks(chunk)
+            .map(|frames| {
+                s.spawn(move || -> Result<Vec<Vec<Detection>>> {
+                    let mut out = Vec::with_capacity(frames.len());
+                    for f in frames {
+                        let img = load_frame(ds, f)?;
+                        let count = ds.meta.markers(f.sequence).len();
+                        let d = match config.detector {
+                            Detector::Markers => {
+                                let p = MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count);
+                                detect_markers(&img, &p)
+                            }
+                            Detector::Orb => paper_orb_markers(&img, count, ORB_MERGE_PX),
+                        };
+                        out.push(d);
+                        progress();
+                    }
+                    Ok(out)
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|_| Err(crate::Error::Invalid("detector thread failed".into()))))
+            .collect()
+    });
+    let mut all = Vec::with_capacity(n);
+    for r in results {
+        all.extend(r?);
+    }
+    Ok(all)
+}
+
+/// Assigns marker identities: a frame with every marker found is ordered along its
+/// curve (the detections' bracket-frame points projected on the direction from marker
+/// 1 to the last marker); a frame with fewer follows the previous frame's identified
+/// markers within [`TRACK_GATE_PX`]. Nothing is invented: unmatched markers stay `None`.
+pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<Vec<FrameMarkers>> {
+    let g = &ds.meta.image;
+    let mut out: Vec<FrameMarkers> = Vec::with_capacity(ds.frames.len());
+    for (f, dets) in ds.frames.iter().zip(detections) {
+        let pose = ds.pose_at(f.sequence, f.timestamp_s).map_err(|msg| crate::Error::Frame {
+            path: ds.root.clone().unwrap_or_default().join("frames.csv"),
+            sequence: f.sequence,
+            frame: f.frame,
+            msg,
+        })?;
+        let itb = image_to_bracket(g, &pose, ds.meta.bracket_origin_in_tracker_mm);
+        let truth = ds.meta.markers(f.sequence);
+        let n = truth.len();
+        let mut markers = vec![None; n];
+        let prev = out.last().filter(|p| p.sequence == f.sequence && p.frame + 1 == f.frame);
+        if dets.len() == n {
+            let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
+            let mut order: Vec<(f64, [f64; 2])> =
+                dets.iter().map(|d| (bracket_point(&itb, g, d.u, d.v).dot(&dir), [d.u, d.v])).collect();
+            order.sort_by(|a, b| a.0.total_cmp(&b.0));
+            for (i, (_, p)) in order.into_iter().enumerate() {
+                markers[i] = Some(p);
+            }
+        } else if let Some(prev) = prev {
+            // Greedy nearest pairs, closest first.
+            let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+            for (di, d) in dets.iter().enumerate() {
+                for (mi, m) in prev.markers.iter().enumerate() {
+                    if let Some(m) = m {
+                        let dist = ((d.u - m[0]).powi(2) + (d.v - m[1]).powi(2)).sqrt();
+                        if dist <= TRACK_GATE_PX {
+                            pairs.push((dist, di, mi));
+                        }
+                    }
+                }
+            }
+            pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+            let mut used = vec![false; dets.len()];
+            for (_, di, mi) in pairs {
+                if !used[di] && markers[mi].is_none() {
+                    used[di] = true;
+                    markers[mi] = Some([dets[di].u, dets[di].v]);
+                }
+            }
+        }
+        out.push(FrameMarkers { sequence: f.sequence, frame: f.frame, image_to_bracket: itb, markers, detected: dets.len() });
+    }
+    Ok(out)
+}
+
+/// One phase of one cycle, solved or not.
+#[derive(Debug, Clone)]
+pub struct PhaseResult {
+    pub cycle: u32,
+    pub phase: u32,
+    /// Index into the frame-marker list of each sequence's frame for this phase.
+    pub frames: [Option<usize>; 2],
+    pub solution: Option<PhaseSolution>,
+}
+
+/// Per-marker statistics of the leave-one-phase-out test (the paper's Table 3).
+#[derive(Debug, Clone, Serialize)]
+pub struct MarkerRow {
+    pub curve: u8,
+    pub index: u8,
+    pub calibrated_mm: [f64; 3],
+    pub physical_mm: [f64; 3],
+    pub mean_error_mm: f64,
+    pub tests: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Evaluation {
+    pub leave_one_phase_out: Option<CrTre>,
+    pub cross_cycle: Option<CrTre>,
+    pub markers: Vec<MarkerRow>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthEvaluation {
+    pub rotation_error_deg_median: Option<f64>,
+    pub rotation_error_deg_max: Option<f64>,
+    pub rotation_error_deg: Vec<f64>,
+    pub detection_error_px_rms: Option<f64>,
+    pub recall: f64,
+    pub markers_truth: usize,
+    pub markers_recalled: usize,
+}
+
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    pub config: CalibrationConfig,
+    pub frames: Vec<FrameMarkers>,
+    pub phases: Vec<PhaseResult>,
+    pub evaluation: Evaluation,
+    pub truth: Option<TruthEvaluation>,
+}
+
+impl Calibration {
+    /// The rotation block of `T_M'^M` of a solved phase.
+    pub fn rotation(&self, p: &PhaseResult) -> Option<nalgebra::Matrix3<f64>> {
+        p.solution.as_ref().map(|s| breast_rotation(self.config.rotation, &s.params))
+    }
+
+    /// `T_I^M` of a solved phase for one sequence (1 or 2).
+    pub fn image_to_breast(&self, ds: &Dataset, p: &PhaseResult, sequence: u8) -> Option<Matrix4<f64>> {
+        let r = self.rotation(p)?;
+        let fm = &self.frames[p.frames[sequence as usize - 1]?];
+        Some(bracket_to_breast(&r, ds.meta.bracket_to_breast_translation_mm) * fm.image_to_bracket)
+    }
+
+    pub fn frames_short(&self) -> impl Iterator<Item = &FrameMarkers> {
+        self.frames.iter().filter(|f| f.found() < f.markers.len())
+    }
+}
+
+/// A phase's solver input: every identified marker of both sequences' frames.
+fn observations(ds: &Dataset, frames: &[FrameMarkers], idx: [Option<usize>; 2]) -> Vec<MarkerObservation> {
+    let t0 = Vector3::from(ds.meta.bracket_to_breast_translation_mm);
+    let mut obs = Vec::new();
+    for (s, fi) in idx.iter().enumerate() {
+        let Some(fi) = fi else { continue };
+        let fm = &frames[*fi];
+        let truth = ds.meta.markers(s as u8 + 1);
+        for (i, m) in fm.markers.iter().enumerate() {
+            if let Some([u, v]) = m {
+                obs.push(MarkerObservation {
+                    curve: s as u8 + 1,
+                    index: i as u8,
+                    q: bracket_point(&fm.image_to_bracket, &ds.meta.image, *u, *v),
+                    b: Vector3::from(truth[i]) - t0,
+                });
+            }
+        }
+    }
+    obs
+}
+
+/// Groups frames into (cycle, phase) and solves every phase (on all cores).
+pub fn solve_phases(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    config: &CalibrationConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<PhaseResult> {
+    let fpc = ds.meta.frames_per_cycle;
+    let mut map: std::collections::BTreeMap<(u32, u32), [Option<usize>; 2]> = Default::default();
+    for (i, f) in frames.iter().enumerate() {
+        map.entry((f.frame / fpc, f.frame % fpc)).or_default()[f.sequence as usize - 1] = Some(i);
+    }
+    let mut phases: Vec<PhaseResult> =
+        map.into_iter().map(|((cycle, phase), frames)| PhaseResult { cycle, phase, frames, solution: None }).collect();
+    let solver = SolverConfig {
+        rotation: config.rotation,
+        fitness: config.fitness,
+        swarm: config.swarm,
+        refine: config.refine,
+        seed: fold_seed(config.seed),
+    };
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let chunk = phases.len().div_ceil(threads).max(1);
+    std::thread::scope(|s| {
+        for part in phases.chunks_mut(chunk) {
+            let solver = &solver;
+            s.spawn(move || {
+                for p in part {
+                    let obs = observations(ds, frames, p.frames);
+                    p.solution = solve::solve(solver, p.cycle * fpc + p.phase, &obs);
+                    progress();
+                }
+            });
+        }
+    });
+    phases
+}
+
+/// Marker errors `|T·P_I − P_B|` of one phase's frames under a rotation block.
+fn test_errors(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    idx: [Option<usize>; 2],
+    r: &nalgebra::Matrix3<f64>,
+    mut each: impl FnMut(u8, u8, Vector3<f64>, f64),
+) {
+    for obs in observations(ds, frames, idx) {
+        let t0 = Vector3::from(ds.meta.bracket_to_breast_translation_mm);
+        let p = r * obs.q + t0;
+        let err = (p - (obs.b + t0)).norm();
+        each(obs.curve, obs.index, p, err);
+    }
+}
+
+pub fn evaluate(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], mode: RotationMode) -> Evaluation {
+    let fpc = ds.meta.frames_per_cycle as usize;
+    let cycles = phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0) as usize;
+    // params[cycle][phase]
+    let mut params: Vec<Vec<Option<Vec<f64>>>> = vec![vec![None; fpc]; cycles];
+    let mut index: Vec<Vec<Option<&PhaseResult>>> = vec![vec![None; fpc]; cycles];
+    for p in phases {
+        params[p.cycle as usize][p.phase as usize] = p.solution.as_ref().map(|s| s.params.clone());
+        index[p.cycle as usize][p.phase as usize] = Some(p);
+    }
+    let mut lopo = Vec::new();
+    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> = Default::default();
+    for c in 0..cycles {
+        for t in 0..fpc {
+            let Some(p) = index[c][t] else { continue };
+            let Some(r) = predict_left_out(mode, &params[c], t) else { continue };
+            test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
+                lopo.push(e);
+                let row = rows.entry((curve, i)).or_insert((Vector3::zeros(), 0.0, 0));
+                row.0 += pos;
+                row.1 += e;
+                row.2 += 1;
+            });
+        }
+    }
+    let mut cross = Vec::new();
+    for c in 1..cycles {
+        for t in 0..fpc {
+            let (Some(p), Some(train)) = (index[c][t], &params[0][t]) else { continue };
+            let r = breast_rotation(mode, train);
+            test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
+        }
+    }
+    let markers = rows
+        .into_iter()
+        .map(|((curve, index), (sum, err, n))| MarkerRow {
+            curve,
+            index,
+            calibrated_mm: (sum / n as f64).into(),
+            physical_mm: ds.meta.markers(curve)[index as usize],
+            mean_error_mm: err / n as f64,
+            tests: n,
+        })
+        .collect();
+    Evaluation { leave_one_phase_out: CrTre::from_errors(&lopo), cross_cycle: CrTre::from_errors(&cross), markers }
+}
+
+pub fn evaluate_truth(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], mode: RotationMode) -> Option<TruthEvaluation> {
+    let truth = ds.truth.as_ref()?;
+    let mut rot = Vec::new();
+    for p in phases {
+        let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else { continue };
+        let (_, _, solved_rv) = describe_rotation(mode, &s.params);
+        let solved = breast_rotation(RotationMode::Unit, &solved_rv);
+        let t = breast_rotation(RotationMode::Unit, &rv);
+        rot.push(rotation_angle_between(&solved, &t).to_degrees());
+    }
+    let (mut n_truth, mut n_found, mut sq) = (0usize, 0usize, 0.0f64);
+    for f in frames {
+        let Some(tm) = truth.markers(f.sequence, f.frame) else { continue };
+        for (i, t) in tm.iter().enumerate() {
+            n_truth += 1;
+            if let Some(Some(m)) = f.markers.get(i) {
+                let d2 = (m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2);
+                if d2.sqrt() <= RECALL_GATE_PX {
+                    n_found += 1;
+                    sq += d2;
+                }
+            }
+        }
+    }
+    Some(TruthEvaluation {
+        rotation_error_deg_median: median(&rot),
+        rotation_error_deg_max: rot.iter().copied().reduce(f64::max),
+        rotation_error_deg: rot,
+        detection_error_px_rms: (n_found > 0).then(|| (sq / n_found as f64).sqrt()),
+        recall: if n_truth > 0 { n_found as f64 / n_truth as f64 } else { 0.0 },
+        markers_truth: n_truth,
+        markers_recalled: n_found,
+    })
+}
+
+/// Progress callbacks for the three long stages.
+#[derive(Default)]
+pub struct Progress<'a> {
+    pub frame: Option<&'a (dyn Fn() + Sync)>,
+    pub phase: Option<&'a (dyn Fn() + Sync)>,
+}
+
+impl std::fmt::Debug for Progress<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Progress")
+    }
+}
+
+/// Runs the whole calibration on a dataset.
+pub fn calibrate(ds: &Dataset, config: &CalibrationConfig, progress: &Progress<'_>) -> Result<Calibration> {
+    let nop = || {};
+    let detections = detect_frames(ds, config, progress.frame.unwrap_or(&nop))?;
+    calibrate_detected(ds, config, &detections, progress)
+}
+
+/// The calibration from detections already made (several solver settings can share one
+/// detection pass).
+pub fn calibrate_detected(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    detections: &[Vec<Detection>],
+    progress: &Progress<'_>,
+) -> Result<Calibration> {
+    let nop = || {};
+    let frames = assign_identities(ds, detections)?;
+    let phases = solve_phases(ds, &frames, config, progress.phase.unwrap_or(&nop));
+    let evaluation = evaluate(ds, &frames, &phases, config.rotation);
+    let truth = evaluate_truth(ds, &frames, &phases, config.rotation);
+    Ok(Calibration { config: *config, frames, phases, evaluation, truth })
+}

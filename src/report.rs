@@ -1,0 +1,204 @@
+//! The result file (SPEC §8) and the tables the command line prints.
+
+use serde_json::{json, Value};
+
+use crate::calibrate::{Calibration, MarkerRow};
+use crate::dataset::Dataset;
+use crate::eval::CrTre;
+use crate::geometry::describe_rotation;
+
+/// Format tag of the result file.
+pub const RESULT_FORMAT: &str = "sonocal-result/1";
+
+fn matrix16(m: &nalgebra::Matrix4<f64>) -> Vec<f64> {
+    (0..4).flat_map(|r| (0..4).map(move |c| m[(r, c)])).collect()
+}
+
+fn crtre(e: &Option<CrTre>) -> Value {
+    match e {
+        Some(e) => json!({ "cr_mm": e.cr_mm, "tre_mm": e.tre_mm, "markers": e.markers }),
+        None => Value::Null,
+    }
+}
+
+/// The SPEC §8 result as JSON.
+pub fn result_json(ds: &Dataset, cal: &Calibration, backend: &str) -> Value {
+    let cfg = &cal.config;
+    let phases: Vec<Value> = cal
+        .phases
+        .iter()
+        .map(|p| {
+            let markers = |s: usize| -> Value {
+                match p.frames[s] {
+                    Some(fi) => json!(cal.frames[fi].markers),
+                    None => Value::Null,
+                }
+            };
+            let frame_no = |s: usize| p.frames[s].map(|fi| cal.frames[fi].frame);
+            let mut v = json!({
+                "cycle": p.cycle,
+                "phase": p.phase,
+                "frames": { "1": frame_no(0), "2": frame_no(1) },
+                "markers_px": { "1": markers(0), "2": markers(1) },
+                "solved": p.solution.is_some(),
+            });
+            if let Some(s) = &p.solution {
+                let (theta, axis, rv) = describe_rotation(cfg.rotation, &s.params);
+                let obj = v.as_object_mut().expect("object literal");
+                obj.insert("theta_rad".into(), json!(theta));
+                obj.insert("axis".into(), json!(axis));
+                obj.insert("rotation_vector".into(), json!(rv));
+                obj.insert("params".into(), json!(s.params));
+                obj.insert("fitness".into(), json!(s.fitness));
+                obj.insert("fitness_swarm".into(), json!(s.fitness_swarm));
+                obj.insert("iterations".into(), json!(s.iterations));
+                obj.insert("refine_iterations".into(), json!(s.refine_iterations));
+                obj.insert("stop".into(), json!(s.stop.name()));
+                let itb = |seq: u8| cal.image_to_breast(ds, p, seq).map(|m| matrix16(&m));
+                obj.insert("image_to_breast".into(), json!({ "1": itb(1), "2": itb(2) }));
+            }
+            v
+        })
+        .collect();
+    let short: Vec<Value> = cal
+        .frames_short()
+        .map(|f| json!({ "sequence": f.sequence, "frame": f.frame, "found": f.found(), "expected": f.markers.len(), "detected": f.detected }))
+        .collect();
+    let mut out = json!({
+        "format": RESULT_FORMAT,
+        "detector": cfg.detector.name(),
+        "fitness_mode": cfg.fitness.name(),
+        "rotation_mode": cfg.rotation.name(),
+        "backend": backend,
+        "seed": cfg.seed,
+        "refine": cfg.refine,
+        "swarm": cfg.swarm,
+        "dataset": ds.root.as_ref().map(|p| p.display().to_string()),
+        "phases": phases,
+        "frames_with_missing_markers": short,
+        "evaluation": {
+            "leave_one_phase_out": crtre(&cal.evaluation.leave_one_phase_out),
+            "markers": cal.evaluation.markers,
+        },
+        "warnings": ds.warnings,
+    });
+    if let Some(cc) = &cal.evaluation.cross_cycle {
+        out["evaluation"]["cross_cycle"] = crtre(&Some(*cc));
+    }
+    if let Some(t) = &cal.truth {
+        out["truth"] = json!(t);
+    }
+    out
+}
+
+fn fmt3(x: f64) -> String {
+    format!("{x:8.2}")
+}
+
+/// The paper's Table 3: per-marker calibrated vs physical positions (leave-one-phase-out
+/// test positions averaged over phases) and their mean error.
+pub fn table3(rows: &[MarkerRow], lopo: &Option<CrTre>) -> String {
+    let mut s = String::new();
+    s.push_str("Table 3 — dynamic calibration, per marker (leave-one-phase-out test positions, mean over phases)\n");
+    s.push_str(" marker |      calibrated P_M (mm)   |       physical P_B (mm)    | mean |P_M−P_B| (mm)\n");
+    s.push_str("        |     x        y        z    |     x        y        z    |\n");
+    for (k, r) in rows.iter().enumerate() {
+        s.push_str(&format!(
+            "   {:>2}   | {} {} {} | {} {} {} |   {:.3}\n",
+            k + 1,
+            fmt3(r.calibrated_mm[0]),
+            fmt3(r.calibrated_mm[1]),
+            fmt3(r.calibrated_mm[2]),
+            fmt3(r.physical_mm[0]),
+            fmt3(r.physical_mm[1]),
+            fmt3(r.physical_mm[2]),
+            r.mean_error_mm
+        ));
+    }
+    if let Some(e) = lopo {
+        s.push_str(&format!("        CR {:.3} mm   TRE {:.3} mm   ({} test markers)\n", e.cr_mm, e.tre_mm, e.markers));
+    }
+    s
+}
+
+/// One measured row of Table 4.
+#[derive(Debug, Clone)]
+pub struct Table4Row {
+    pub method: String,
+    pub source: String,
+    pub cr_mm: Option<f64>,
+    pub tre_mm: Option<f64>,
+}
+
+/// The paper's Table 4 figures, quoted (Guo et al. 2022, Table 4).
+pub fn paper_table4() -> Vec<Table4Row> {
+    let q = |m: &str, cr, tre| Table4Row {
+        method: m.into(),
+        source: "quoted: Guo et al. 2022, Table 4".into(),
+        cr_mm: Some(cr),
+        tre_mm: Some(tre),
+    };
+    vec![
+        q("N-wire phantom (Carbajal et al. 2013)", 1.97, 2.06),
+        q("Multi-wedge phantom (Najafi et al. 2014)", 1.58, 1.80),
+        q("4-D dynamic phantom (Guo et al., their experiment)", 0.83, 0.89),
+    ]
+}
+
+pub fn table4(rows: &[Table4Row]) -> String {
+    let w = rows.iter().map(|r| r.method.len()).max().unwrap_or(10).max(6);
+    let ws = rows.iter().map(|r| r.source.len()).max().unwrap_or(10).max(6);
+    let mut s = String::from("Table 4 — comparison of calibration methods\n");
+    s.push_str(&format!(" {:<w$} | CR (mm) | TRE (mm) | {:<ws$}\n", "method", "where the numbers come from"));
+    let f = |x: Option<f64>| x.map(|v| format!("{v:7.3}")).unwrap_or_else(|| "    n/a".into());
+    for r in rows {
+        s.push_str(&format!(" {:<w$} | {} | {}  | {:<ws$}\n", r.method, f(r.cr_mm), f(r.tre_mm), r.source));
+    }
+    s
+}
+
+/// A short human summary of a calibration.
+pub fn summary(cal: &Calibration) -> String {
+    let mut s = String::new();
+    let solved = cal.phases.iter().filter(|p| p.solution.is_some()).count();
+    let mut stops: std::collections::BTreeMap<&str, usize> = Default::default();
+    for p in &cal.phases {
+        if let Some(sol) = &p.solution {
+            *stops.entry(sol.stop.name()).or_default() += 1;
+        }
+    }
+    s.push_str(&format!(
+        "detector {}, fitness {}, rotation {}: {solved}/{} phases solved; swarm stops: {}\n",
+        cal.config.detector.name(),
+        cal.config.fitness.name(),
+        cal.config.rotation.name(),
+        cal.phases.len(),
+        stops.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+    ));
+    let short: Vec<_> = cal.frames_short().collect();
+    if !short.is_empty() {
+        s.push_str(&format!("{} frames with fewer markers than expected", short.len()));
+        let list: Vec<String> =
+            short.iter().take(8).map(|f| format!("s{} f{} ({}/{})", f.sequence, f.frame, f.found(), f.markers.len())).collect();
+        s.push_str(&format!(": {}{}\n", list.join(", "), if short.len() > 8 { ", …" } else { "" }));
+    }
+    let e = &cal.evaluation;
+    if let Some(l) = &e.leave_one_phase_out {
+        s.push_str(&format!("leave-one-phase-out: CR {:.3} mm, TRE {:.3} mm\n", l.cr_mm, l.tre_mm));
+    }
+    if let Some(c) = &e.cross_cycle {
+        s.push_str(&format!("cross-cycle:         CR {:.3} mm, TRE {:.3} mm\n", c.cr_mm, c.tre_mm));
+    }
+    if let Some(t) = &cal.truth {
+        s.push_str(&format!(
+            "against truth: rotation error median {:.4}° (max {:.4}°), detection error {:.3} px RMS, recall {:.1}% ({}/{})\n",
+            t.rotation_error_deg_median.unwrap_or(f64::NAN),
+            t.rotation_error_deg_max.unwrap_or(f64::NAN),
+            t.detection_error_px_rms.unwrap_or(f64::NAN),
+            100.0 * t.recall,
+            t.markers_recalled,
+            t.markers_truth
+        ));
+    }
+    s
+}
