@@ -125,25 +125,18 @@ pub fn detect_frames(ds: &Dataset, config: &CalibrationConfig, progress: &(dyn F
 pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<Vec<FrameMarkers>> {
     let g = &ds.meta.image;
     let mut out: Vec<FrameMarkers> = Vec::with_capacity(ds.frames.len());
-    for (f, dets) in ds.frames.iter().zip(detections) {
-        let pose = ds.pose_at(f.sequence, f.timestamp_s).map_err(|msg| crate::Error::Frame {
-            path: ds.root.clone().unwrap_or_default().join("frames.csv"),
-            sequence: f.sequence,
-            frame: f.frame,
-            msg,
-        })?;
-        let itb = image_to_bracket(g, &pose, ds.meta.bracket_origin_in_tracker_mm);
-        let truth = ds.meta.markers(f.sequence);
+    for (i, dets) in detections.iter().enumerate() {
+        let mut fm = frame_geometry(ds, i)?;
+        let truth = ds.meta.markers(fm.sequence);
         let n = truth.len();
-        let mut markers = vec![None; n];
-        let prev = out.last().filter(|p| p.sequence == f.sequence && p.frame + 1 == f.frame);
+        let prev = out.last().filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
         if dets.len() == n {
             let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
             let mut order: Vec<(f64, [f64; 2])> =
-                dets.iter().map(|d| (bracket_point(&itb, g, d.u, d.v).dot(&dir), [d.u, d.v])).collect();
+                dets.iter().map(|d| (bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir), [d.u, d.v])).collect();
             order.sort_by(|a, b| a.0.total_cmp(&b.0));
-            for (i, (_, p)) in order.into_iter().enumerate() {
-                markers[i] = Some(p);
+            for (k, (_, p)) in order.into_iter().enumerate() {
+                fm.markers[k] = Some(p);
             }
         } else if let Some(prev) = prev {
             // Greedy nearest pairs, closest first.
@@ -161,15 +154,49 @@ pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<
             pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
             let mut used = vec![false; dets.len()];
             for (_, di, mi) in pairs {
-                if !used[di] && markers[mi].is_none() {
+                if !used[di] && fm.markers[mi].is_none() {
                     used[di] = true;
-                    markers[mi] = Some([dets[di].u, dets[di].v]);
+                    fm.markers[mi] = Some([dets[di].u, dets[di].v]);
                 }
             }
         }
-        out.push(FrameMarkers { sequence: f.sequence, frame: f.frame, image_to_bracket: itb, markers, detected: dets.len() });
+        fm.detected = dets.len();
+        out.push(fm);
     }
     Ok(out)
+}
+
+/// Frame `i` of the dataset with its pose-dependent chain and no markers yet.
+fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
+    let f = &ds.frames[i];
+    let pose = ds.pose_at(f.sequence, f.timestamp_s).map_err(|msg| crate::Error::Frame {
+        path: ds.root.clone().unwrap_or_default().join("frames.csv"),
+        sequence: f.sequence,
+        frame: f.frame,
+        msg,
+    })?;
+    Ok(FrameMarkers {
+        sequence: f.sequence,
+        frame: f.frame,
+        image_to_bracket: image_to_bracket(&ds.meta.image, &pose, ds.meta.bracket_origin_in_tracker_mm),
+        markers: vec![None; ds.meta.markers(f.sequence).len()],
+        detected: 0,
+    })
+}
+
+/// Frames whose marker positions (identities already known) come from elsewhere: the
+/// truth, a previous run, another detector.
+pub fn frames_with_markers(ds: &Dataset, markers: &[Vec<Option<[f64; 2]>>]) -> Result<Vec<FrameMarkers>> {
+    (0..ds.frames.len().min(markers.len()))
+        .map(|i| {
+            let mut fm = frame_geometry(ds, i)?;
+            for (slot, m) in fm.markers.iter_mut().zip(&markers[i]) {
+                *slot = *m;
+            }
+            fm.detected = fm.found();
+            Ok(fm)
+        })
+        .collect()
 }
 
 /// One phase of one cycle, solved or not.
