@@ -5,15 +5,20 @@ use nalgebra::{Matrix4, Vector3};
 use serde::Serialize;
 
 use crate::dataset::Dataset;
-use crate::detect::markers::{detect_markers, paper_orb_markers, Detection, Detector, MarkerParams};
+use crate::detect::markers::{
+    detect_markers, paper_orb_markers, Detection, Detector, MarkerParams,
+};
 use crate::error::Result;
 use crate::eval::{median, predict_left_out, CrTre};
 use crate::geometry::{
-    bracket_point, bracket_to_breast, breast_rotation, describe_rotation, image_to_bracket, rotation_angle_between, RotationMode,
+    bracket_point, bracket_to_breast, breast_rotation, describe_rotation, image_to_bracket,
+    rotation_angle_between, RotationMode,
 };
 use crate::io::dataset::load_frame;
 use crate::rng::fold_seed;
-use crate::solve::{self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig};
+use crate::solve::{
+    self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig,
+};
 
 /// A truth marker counts as found when a detection with its identity lies this close.
 pub const RECALL_GATE_PX: f64 = 3.0;
@@ -78,9 +83,16 @@ impl FrameMarkers {
 }
 
 /// Detects the markers of every frame (on all cores), reading each frame's pixels once.
-pub fn detect_frames(ds: &Dataset, config: &CalibrationConfig, progress: &(dyn Fn() + Sync)) -> Result<Vec<Vec<Detection>>> {
+pub fn detect_frames(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Vec<Vec<Detection>>> {
     let n = ds.frames.len();
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(n.max(1));
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(n.max(1));
     let chunk = n.div_ceil(threads).max(1);
     let results: Vec<Result<Vec<Vec<Detection>>>> = std::thread::scope(|s| {
         let handles: Vec<_> = ds
@@ -94,7 +106,11 @@ pub fn detect_frames(ds: &Dataset, config: &CalibrationConfig, progress: &(dyn F
                         let count = ds.meta.markers(f.sequence).len();
                         let d = match config.detector {
                             Detector::Markers => {
-                                let p = MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count);
+                                let p = MarkerParams::new(
+                                    config.ball_radius_mm,
+                                    ds.meta.image.mm_per_px,
+                                    count,
+                                );
                                 detect_markers(&img, &p)
                             }
                             Detector::Orb => paper_orb_markers(&img, count, ORB_MERGE_PX),
@@ -108,7 +124,10 @@ pub fn detect_frames(ds: &Dataset, config: &CalibrationConfig, progress: &(dyn F
             .collect();
         handles
             .into_iter()
-            .map(|h| h.join().unwrap_or_else(|_| Err(crate::Error::Invalid("detector thread failed".into()))))
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(crate::Error::Invalid("detector thread failed".into())))
+            })
             .collect()
     });
     let mut all = Vec::with_capacity(n);
@@ -129,11 +148,20 @@ pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<
         let mut fm = frame_geometry(ds, i)?;
         let truth = ds.meta.markers(fm.sequence);
         let n = truth.len();
-        let prev = out.last().filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
+        let prev = out
+            .last()
+            .filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
         if dets.len() == n {
             let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
-            let mut order: Vec<(f64, [f64; 2])> =
-                dets.iter().map(|d| (bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir), [d.u, d.v])).collect();
+            let mut order: Vec<(f64, [f64; 2])> = dets
+                .iter()
+                .map(|d| {
+                    (
+                        bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir),
+                        [d.u, d.v],
+                    )
+                })
+                .collect();
             order.sort_by(|a, b| a.0.total_cmp(&b.0));
             for (k, (_, p)) in order.into_iter().enumerate() {
                 fm.markers[k] = Some(p);
@@ -169,16 +197,22 @@ pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<
 /// Frame `i` of the dataset with its pose-dependent chain and no markers yet.
 fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
     let f = &ds.frames[i];
-    let pose = ds.pose_at(f.sequence, f.timestamp_s).map_err(|msg| crate::Error::Frame {
-        path: ds.root.clone().unwrap_or_default().join("frames.csv"),
-        sequence: f.sequence,
-        frame: f.frame,
-        msg,
-    })?;
+    let pose = ds
+        .pose_at(f.sequence, f.timestamp_s)
+        .map_err(|msg| crate::Error::Frame {
+            path: ds.root.clone().unwrap_or_default().join("frames.csv"),
+            sequence: f.sequence,
+            frame: f.frame,
+            msg,
+        })?;
     Ok(FrameMarkers {
         sequence: f.sequence,
         frame: f.frame,
-        image_to_bracket: image_to_bracket(&ds.meta.image, &pose, ds.meta.bracket_origin_in_tracker_mm),
+        image_to_bracket: image_to_bracket(
+            &ds.meta.image,
+            &pose,
+            ds.meta.bracket_origin_in_tracker_mm,
+        ),
         markers: vec![None; ds.meta.markers(f.sequence).len()],
         detected: 0,
     })
@@ -186,7 +220,10 @@ fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
 
 /// Frames whose marker positions (identities already known) come from elsewhere: the
 /// truth, a previous run, another detector.
-pub fn frames_with_markers(ds: &Dataset, markers: &[Vec<Option<[f64; 2]>>]) -> Result<Vec<FrameMarkers>> {
+pub fn frames_with_markers(
+    ds: &Dataset,
+    markers: &[Vec<Option<[f64; 2]>>],
+) -> Result<Vec<FrameMarkers>> {
     (0..ds.frames.len().min(markers.len()))
         .map(|i| {
             let mut fm = frame_geometry(ds, i)?;
@@ -250,11 +287,18 @@ pub struct Calibration {
 impl Calibration {
     /// The rotation block of `T_M'^M` of a solved phase.
     pub fn rotation(&self, p: &PhaseResult) -> Option<nalgebra::Matrix3<f64>> {
-        p.solution.as_ref().map(|s| breast_rotation(self.config.rotation, &s.params))
+        p.solution
+            .as_ref()
+            .map(|s| breast_rotation(self.config.rotation, &s.params))
     }
 
     /// `T_I^M` of a solved phase for one sequence (1 or 2).
-    pub fn image_to_breast(&self, ds: &Dataset, p: &PhaseResult, sequence: u8) -> Option<Matrix4<f64>> {
+    pub fn image_to_breast(
+        &self,
+        ds: &Dataset,
+        p: &PhaseResult,
+        sequence: u8,
+    ) -> Option<Matrix4<f64>> {
         let r = self.rotation(p)?;
         let fm = &self.frames[p.frames[sequence as usize - 1]?];
         Some(bracket_to_breast(&r, ds.meta.bracket_to_breast_translation_mm) * fm.image_to_bracket)
@@ -266,7 +310,11 @@ impl Calibration {
 }
 
 /// A phase's solver input: every identified marker of both sequences' frames.
-fn observations(ds: &Dataset, frames: &[FrameMarkers], idx: [Option<usize>; 2]) -> Vec<MarkerObservation> {
+fn observations(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    idx: [Option<usize>; 2],
+) -> Vec<MarkerObservation> {
     let t0 = Vector3::from(ds.meta.bracket_to_breast_translation_mm);
     let mut obs = Vec::new();
     for (s, fi) in idx.iter().enumerate() {
@@ -299,8 +347,15 @@ pub fn solve_phases(
     for (i, f) in frames.iter().enumerate() {
         map.entry((f.frame / fpc, f.frame % fpc)).or_default()[f.sequence as usize - 1] = Some(i);
     }
-    let mut phases: Vec<PhaseResult> =
-        map.into_iter().map(|((cycle, phase), frames)| PhaseResult { cycle, phase, frames, solution: None }).collect();
+    let mut phases: Vec<PhaseResult> = map
+        .into_iter()
+        .map(|((cycle, phase), frames)| PhaseResult {
+            cycle,
+            phase,
+            frames,
+            solution: None,
+        })
+        .collect();
     let solver = SolverConfig {
         rotation: config.rotation,
         fitness: config.fitness,
@@ -308,7 +363,9 @@ pub fn solve_phases(
         refine: config.refine,
         seed: fold_seed(config.seed),
     };
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let chunk = phases.len().div_ceil(threads).max(1);
     std::thread::scope(|s| {
         for part in phases.chunks_mut(chunk) {
@@ -341,7 +398,12 @@ fn test_errors(
     }
 }
 
-pub fn evaluate(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], mode: RotationMode) -> Evaluation {
+pub fn evaluate(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+    mode: RotationMode,
+) -> Evaluation {
     let fpc = ds.meta.frames_per_cycle as usize;
     let cycles = phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0) as usize;
     // params[cycle][phase]
@@ -352,11 +414,14 @@ pub fn evaluate(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], m
         index[p.cycle as usize][p.phase as usize] = Some(p);
     }
     let mut lopo = Vec::new();
-    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> = Default::default();
+    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> =
+        Default::default();
     for c in 0..cycles {
         for t in 0..fpc {
             let Some(p) = index[c][t] else { continue };
-            let Some(r) = predict_left_out(mode, &params[c], t) else { continue };
+            let Some(r) = predict_left_out(mode, &params[c], t) else {
+                continue;
+            };
             test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
                 lopo.push(e);
                 let row = rows.entry((curve, i)).or_insert((Vector3::zeros(), 0.0, 0));
@@ -369,7 +434,9 @@ pub fn evaluate(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], m
     let mut cross = Vec::new();
     for c in 1..cycles {
         for t in 0..fpc {
-            let (Some(p), Some(train)) = (index[c][t], &params[0][t]) else { continue };
+            let (Some(p), Some(train)) = (index[c][t], &params[0][t]) else {
+                continue;
+            };
             let r = breast_rotation(mode, train);
             test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
         }
@@ -385,14 +452,25 @@ pub fn evaluate(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], m
             tests: n,
         })
         .collect();
-    Evaluation { leave_one_phase_out: CrTre::from_errors(&lopo), cross_cycle: CrTre::from_errors(&cross), markers }
+    Evaluation {
+        leave_one_phase_out: CrTre::from_errors(&lopo),
+        cross_cycle: CrTre::from_errors(&cross),
+        markers,
+    }
 }
 
-pub fn evaluate_truth(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResult], mode: RotationMode) -> Option<TruthEvaluation> {
+pub fn evaluate_truth(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+    mode: RotationMode,
+) -> Option<TruthEvaluation> {
     let truth = ds.truth.as_ref()?;
     let mut rot = Vec::new();
     for p in phases {
-        let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else { continue };
+        let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else {
+            continue;
+        };
         let (_, _, solved_rv) = describe_rotation(mode, &s.params);
         let solved = breast_rotation(RotationMode::Unit, &solved_rv);
         let t = breast_rotation(RotationMode::Unit, &rv);
@@ -400,7 +478,9 @@ pub fn evaluate_truth(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResu
     }
     let (mut n_truth, mut n_found, mut sq) = (0usize, 0usize, 0.0f64);
     for f in frames {
-        let Some(tm) = truth.markers(f.sequence, f.frame) else { continue };
+        let Some(tm) = truth.markers(f.sequence, f.frame) else {
+            continue;
+        };
         for (i, t) in tm.iter().enumerate() {
             n_truth += 1;
             if let Some(Some(m)) = f.markers.get(i) {
@@ -417,7 +497,11 @@ pub fn evaluate_truth(ds: &Dataset, frames: &[FrameMarkers], phases: &[PhaseResu
         rotation_error_deg_max: rot.iter().copied().reduce(f64::max),
         rotation_error_deg: rot,
         detection_error_px_rms: (n_found > 0).then(|| (sq / n_found as f64).sqrt()),
-        recall: if n_truth > 0 { n_found as f64 / n_truth as f64 } else { 0.0 },
+        recall: if n_truth > 0 {
+            n_found as f64 / n_truth as f64
+        } else {
+            0.0
+        },
         markers_truth: n_truth,
         markers_recalled: n_found,
     })
@@ -437,7 +521,11 @@ impl std::fmt::Debug for Progress<'_> {
 }
 
 /// Runs the whole calibration on a dataset.
-pub fn calibrate(ds: &Dataset, config: &CalibrationConfig, progress: &Progress<'_>) -> Result<Calibration> {
+pub fn calibrate(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    progress: &Progress<'_>,
+) -> Result<Calibration> {
     let nop = || {};
     let detections = detect_frames(ds, config, progress.frame.unwrap_or(&nop))?;
     calibrate_detected(ds, config, &detections, progress)
@@ -456,5 +544,11 @@ pub fn calibrate_detected(
     let phases = solve_phases(ds, &frames, config, progress.phase.unwrap_or(&nop));
     let evaluation = evaluate(ds, &frames, &phases, config.rotation);
     let truth = evaluate_truth(ds, &frames, &phases, config.rotation);
-    Ok(Calibration { config: *config, frames, phases, evaluation, truth })
+    Ok(Calibration {
+        config: *config,
+        frames,
+        phases,
+        evaluation,
+        truth,
+    })
 }

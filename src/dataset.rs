@@ -40,8 +40,18 @@ impl DatasetMeta {
             bracket_origin_in_tracker_mm: [277.31, -235.02, -2217.08],
             bracket_to_breast_translation_mm: [0.0, 100.0, 30.0],
             markers_mm: [
-                vec![[82.0, 0.0, 41.0], [74.0, 0.0, 33.0], [66.0, 0.0, 25.0], [58.0, 0.0, 17.0]],
-                vec![[0.0, 82.0, 41.0], [0.0, 74.0, 33.0], [0.0, 66.0, 25.0], [0.0, 58.0, 17.0]],
+                vec![
+                    [82.0, 0.0, 41.0],
+                    [74.0, 0.0, 33.0],
+                    [66.0, 0.0, 25.0],
+                    [58.0, 0.0, 17.0],
+                ],
+                vec![
+                    [0.0, 82.0, 41.0],
+                    [0.0, 74.0, 33.0],
+                    [0.0, 66.0, 25.0],
+                    [0.0, 58.0, 17.0],
+                ],
             ],
             fps: 30.0,
             frames_per_cycle: 90,
@@ -100,11 +110,17 @@ pub struct TruthPhase {
 
 impl Truth {
     pub fn rotation(&self, cycle: u32, phase: u32) -> Option<[f64; 3]> {
-        self.phases.iter().find(|p| p.cycle == cycle && p.phase == phase).map(|p| p.rotation_vector)
+        self.phases
+            .iter()
+            .find(|p| p.cycle == cycle && p.phase == phase)
+            .map(|p| p.rotation_vector)
     }
 
     pub fn markers(&self, sequence: u8, frame: u32) -> Option<&[[f64; 2]]> {
-        self.markers_px.get(&sequence.to_string())?.get(frame as usize).map(|v| v.as_slice())
+        self.markers_px
+            .get(&sequence.to_string())?
+            .get(frame as usize)
+            .map(|v| v.as_slice())
     }
 }
 
@@ -127,7 +143,11 @@ impl Dataset {
     /// Number of complete or partial cycles the frames span.
     pub fn cycles(&self) -> u32 {
         let fpc = self.meta.frames_per_cycle.max(1);
-        self.frames.iter().map(|f| f.frame / fpc + 1).max().unwrap_or(0)
+        self.frames
+            .iter()
+            .map(|f| f.frame / fpc + 1)
+            .max()
+            .unwrap_or(0)
     }
 
     /// The probe pose at time `t` for a sequence: slerp + lerp between the two tracker
@@ -149,7 +169,11 @@ pub fn pose_at(samples: &[PoseSample], t: f64, max_gap: f64) -> Result<Pose, Str
         return Ok(samples[i].pose);
     }
     if i == 0 || i == samples.len() {
-        let nearest = if i == 0 { samples[0].timestamp_s } else { samples[samples.len() - 1].timestamp_s };
+        let nearest = if i == 0 {
+            samples[0].timestamp_s
+        } else {
+            samples[samples.len() - 1].timestamp_s
+        };
         return Err(format!(
             "no tracker pose within reach at t = {t:.6} s (tracker samples span {:.6}..{:.6} s, nearest {nearest:.6} s)",
             samples[0].timestamp_s,

@@ -10,10 +10,19 @@ pub enum Error {
     File { path: PathBuf, msg: String },
     /// A problem at one line of a text file.
     #[error("{} line {line}: {msg}", path.display())]
-    Line { path: PathBuf, line: usize, msg: String },
+    Line {
+        path: PathBuf,
+        line: usize,
+        msg: String,
+    },
     /// A problem with one frame.
     #[error("{}: sequence {sequence} frame {frame}: {msg}", path.display())]
-    Frame { path: PathBuf, sequence: u8, frame: u32, msg: String },
+    Frame {
+        path: PathBuf,
+        sequence: u8,
+        frame: u32,
+        msg: String,
+    },
     #[error("{}: {source}", path.display())]
     Io {
         path: PathBuf,
@@ -27,15 +36,25 @@ pub enum Error {
 
 impl Error {
     pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
-        Error::File { path: path.into(), msg: msg.into() }
+        Error::File {
+            path: path.into(),
+            msg: msg.into(),
+        }
     }
 
     pub fn line(path: impl Into<PathBuf>, line: usize, msg: impl Into<String>) -> Self {
-        Error::Line { path: path.into(), line, msg: msg.into() }
+        Error::Line {
+            path: path.into(),
+            line,
+            msg: msg.into(),
+        }
     }
 
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        Error::Io { path: path.into(), source }
+        Error::Io {
+            path: path.into(),
+            source,
+        }
     }
 }
 

@@ -56,7 +56,11 @@ pub fn interpolate_rotation(mode: RotationMode, a: &[f64], b: &[f64], s: f64) ->
 /// Leave-one-phase-out prediction for phase `t` of a cycle whose solved parameters are
 /// `params[phase]` (`None` where unsolved): the nearest solved phase on each side,
 /// cyclically. `None` when fewer than two other phases are solved.
-pub fn predict_left_out(mode: RotationMode, params: &[Option<Vec<f64>>], t: usize) -> Option<Matrix3<f64>> {
+pub fn predict_left_out(
+    mode: RotationMode,
+    params: &[Option<Vec<f64>>],
+    t: usize,
+) -> Option<Matrix3<f64>> {
     let n = params.len();
     if n < 3 {
         return None;
@@ -80,7 +84,12 @@ pub fn predict_left_out(mode: RotationMode, params: &[Option<Vec<f64>>], t: usiz
         // Both sides found the same single phase.
         return None;
     }
-    Some(interpolate_rotation(mode, pb, pa, kb as f64 / (kb + ka) as f64))
+    Some(interpolate_rotation(
+        mode,
+        pb,
+        pa,
+        kb as f64 / (kb + ka) as f64,
+    ))
 }
 
 /// Median of a list (mean of the middle two for even lengths).
@@ -91,7 +100,11 @@ pub fn median(values: &[f64]) -> Option<f64> {
     let mut v = values.to_vec();
     v.sort_by(|a, b| a.total_cmp(b));
     let m = v.len() / 2;
-    Some(if v.len() % 2 == 1 { v[m] } else { 0.5 * (v[m - 1] + v[m]) })
+    Some(if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    })
 }
 
 #[cfg(test)]
@@ -108,7 +121,9 @@ mod tests {
 
     #[test]
     fn left_out_phase_is_midway_between_neighbours() {
-        let params: Vec<Option<Vec<f64>>> = (0..10).map(|i| Some(vec![0.01 * i as f64, 0.0, 0.0])).collect();
+        let params: Vec<Option<Vec<f64>>> = (0..10)
+            .map(|i| Some(vec![0.01 * i as f64, 0.0, 0.0]))
+            .collect();
         let r = predict_left_out(RotationMode::Unit, &params, 5).unwrap();
         let expect = breast_rotation(RotationMode::Unit, &[0.05, 0.0, 0.0]);
         assert!((r - expect).norm() < 1e-12);
@@ -116,7 +131,12 @@ mod tests {
         let mut p2 = params.clone();
         p2[1] = None;
         let r0 = predict_left_out(RotationMode::Unit, &p2, 0).unwrap();
-        let expect0 = interpolate_rotation(RotationMode::Unit, &[0.09, 0.0, 0.0], &[0.02, 0.0, 0.0], 1.0 / 3.0);
+        let expect0 = interpolate_rotation(
+            RotationMode::Unit,
+            &[0.09, 0.0, 0.0],
+            &[0.02, 0.0, 0.0],
+            1.0 / 3.0,
+        );
         assert!((r0 - expect0).norm() < 1e-12);
     }
 

@@ -97,7 +97,10 @@ pub fn check_quaternion(q: [f64; 4]) -> QuatCheck {
 
 impl Pose {
     pub fn identity() -> Self {
-        Pose { rotation: UnitQuaternion::identity(), translation: Vector3::zeros() }
+        Pose {
+            rotation: UnitQuaternion::identity(),
+            translation: Vector3::zeros(),
+        }
     }
 
     /// From an NDI sample `(w, x, y, z)` + `(tx, ty, tz)`; the quaternion is normalised.
@@ -113,7 +116,8 @@ impl Pose {
     /// `T_S^R` (eq. 5) as a homogeneous matrix.
     pub fn matrix(&self) -> Matrix4<f64> {
         let mut m = Matrix4::identity();
-        m.fixed_view_mut::<3, 3>(0, 0).copy_from(self.rotation.to_rotation_matrix().matrix());
+        m.fixed_view_mut::<3, 3>(0, 0)
+            .copy_from(self.rotation.to_rotation_matrix().matrix());
         m.fixed_view_mut::<3, 1>(0, 3).copy_from(&self.translation);
         m
     }
@@ -127,7 +131,10 @@ impl Pose {
 
     pub fn inverse(&self) -> Pose {
         let r = self.rotation.inverse();
-        Pose { rotation: r, translation: -(r * self.translation) }
+        Pose {
+            rotation: r,
+            translation: -(r * self.translation),
+        }
     }
 
     pub fn transform_point(&self, p: &Vector3<f64>) -> Vector3<f64> {
@@ -142,8 +149,15 @@ impl Pose {
         if self.rotation.coords.dot(&b.coords) < 0.0 {
             b = UnitQuaternion::new_unchecked(-b.into_inner());
         }
-        let rotation = self.rotation.try_slerp(&b, s, 1e-12).unwrap_or(if s < 0.5 { self.rotation } else { b });
-        Pose { rotation, translation: self.translation.lerp(&other.translation, s) }
+        let rotation = self.rotation.try_slerp(&b, s, 1e-12).unwrap_or(if s < 0.5 {
+            self.rotation
+        } else {
+            b
+        });
+        Pose {
+            rotation,
+            translation: self.translation.lerp(&other.translation, s),
+        }
     }
 }
 
@@ -220,13 +234,21 @@ pub fn describe_rotation(mode: RotationMode, params: &[f64]) -> (f64, [f64; 3], 
         RotationMode::Paper => {
             let axis = Vector3::new(params[1], params[2], params[3]);
             let n = axis.norm();
-            let rv = if n > 0.0 { axis * (params[0] / n) } else { Vector3::zeros() };
+            let rv = if n > 0.0 {
+                axis * (params[0] / n)
+            } else {
+                Vector3::zeros()
+            };
             (params[0], [axis.x, axis.y, axis.z], [rv.x, rv.y, rv.z])
         }
         RotationMode::Unit => {
             let rv = Vector3::new(params[0], params[1], params[2]);
             let theta = rv.norm();
-            let axis = if theta > 0.0 { rv / theta } else { Vector3::z() };
+            let axis = if theta > 0.0 {
+                rv / theta
+            } else {
+                Vector3::z()
+            };
             (theta, [axis.x, axis.y, axis.z], [rv.x, rv.y, rv.z])
         }
     }
@@ -243,12 +265,21 @@ pub fn bracket_to_breast(rotation: &Matrix3<f64>, translation_mm: [f64; 3]) -> M
 }
 
 /// `T_R^M' · T_S^R · T_I^S`: everything in the chain that is known per frame.
-pub fn image_to_bracket(geometry: &ImageGeometry, probe_pose: &Pose, bracket_origin: [f64; 3]) -> Matrix4<f64> {
+pub fn image_to_bracket(
+    geometry: &ImageGeometry,
+    probe_pose: &Pose,
+    bracket_origin: [f64; 3],
+) -> Matrix4<f64> {
     tracker_to_bracket(bracket_origin) * probe_pose.matrix() * geometry.image_to_probe()
 }
 
 /// `Q = T_R^M' · T_S^R · T_I^S · P_I` for one pixel, in the bracket frame M'.
-pub fn bracket_point(image_to_bracket: &Matrix4<f64>, geometry: &ImageGeometry, u: f64, v: f64) -> Vector3<f64> {
+pub fn bracket_point(
+    image_to_bracket: &Matrix4<f64>,
+    geometry: &ImageGeometry,
+    u: f64,
+    v: f64,
+) -> Vector3<f64> {
     let q = image_to_bracket * geometry.pixel_point(u, v);
     Vector3::new(q.x, q.y, q.z)
 }
@@ -258,7 +289,13 @@ pub fn rotation_angle_between(a: &Matrix3<f64>, b: &Matrix3<f64>) -> f64 {
     let r = a.transpose() * b;
     let c = ((r.trace() - 1.0) / 2.0).clamp(-1.0, 1.0);
     // acos is ill-conditioned near 0; use the skew part for small angles.
-    let s = Vector3::new(r[(2, 1)] - r[(1, 2)], r[(0, 2)] - r[(2, 0)], r[(1, 0)] - r[(0, 1)]).norm() / 2.0;
+    let s = Vector3::new(
+        r[(2, 1)] - r[(1, 2)],
+        r[(0, 2)] - r[(2, 0)],
+        r[(1, 0)] - r[(0, 1)],
+    )
+    .norm()
+        / 2.0;
     s.atan2(c)
 }
 
@@ -293,24 +330,46 @@ mod tests {
         let axis = Vector3::new(0.6, 0.64, 0.48).normalize();
         let theta = 0.3;
         let m = breast_rotation(RotationMode::Paper, &[theta, axis.x, axis.y, axis.z]);
-        let u = breast_rotation(RotationMode::Unit, &[axis.x * theta, axis.y * theta, axis.z * theta]);
+        let u = breast_rotation(
+            RotationMode::Unit,
+            &[axis.x * theta, axis.y * theta, axis.z * theta],
+        );
         assert!((m - u).norm() < 1e-12);
         assert!((m.determinant() - 1.0).abs() < 1e-12);
     }
 
     #[test]
-    fn paper_matrix_is_not_rotation_for_short_axis() {
-        // The paper's printed solution B: the axis (0.052, 0.044, 0.011) is far from unit.
-        let m = breast_rotation(RotationMode::Paper, &[7.2f64.to_radians(), 0.052, 0.044, 0.011]);
-        assert!((m.transpose() * m - Matrix3::identity()).norm() > 1e-4);
+    fn printed_b_is_not_the_rotation_it_names() {
+        // The paper's printed solution B: the axis (0.052, 0.044, 0.011) is far from unit,
+        // so eq. 2 is not quite a rotation, and the nearest rotation turns by ~0.5°, not 7.2°.
+        let m = breast_rotation(
+            RotationMode::Paper,
+            &[7.2f64.to_radians(), 0.052, 0.044, 0.011],
+        );
+        let ortho = (m.transpose() * m - Matrix3::identity()).norm();
+        assert!(ortho > 1e-7, "{ortho}");
+        let svd = m.svd(true, true);
+        let (u, vt) = (svd.u.unwrap(), svd.v_t.unwrap());
+        let nearest = u * vt;
+        let angle = rotation_angle_between(&Matrix3::identity(), &nearest).to_degrees();
+        assert!(angle > 0.3 && angle < 1.0, "{angle}");
     }
 
     #[test]
     fn quaternion_norm_rules() {
         assert_eq!(check_quaternion([1.0, 0.0, 0.0, 0.0]), QuatCheck::Ok);
-        assert!(matches!(check_quaternion([1.002, 0.0, 0.0, 0.0]), QuatCheck::Warn(_)));
-        assert!(matches!(check_quaternion([1.06, 0.0, 0.0, 0.0]), QuatCheck::Reject(_)));
-        assert!(matches!(check_quaternion([f64::NAN, 0.0, 0.0, 0.0]), QuatCheck::Reject(_)));
+        assert!(matches!(
+            check_quaternion([1.002, 0.0, 0.0, 0.0]),
+            QuatCheck::Warn(_)
+        ));
+        assert!(matches!(
+            check_quaternion([1.06, 0.0, 0.0, 0.0]),
+            QuatCheck::Reject(_)
+        ));
+        assert!(matches!(
+            check_quaternion([f64::NAN, 0.0, 0.0, 0.0]),
+            QuatCheck::Reject(_)
+        ));
     }
 
     #[test]
@@ -323,7 +382,10 @@ mod tests {
         assert!((m.translation - Vector3::new(5.0, 0.0, -2.0)).norm() < 1e-12);
         assert!((a.interpolate(&b, 1.0).rotation.angle_to(&b.rotation)).abs() < 1e-12);
         // The sign of a quaternion does not change the pose: short arc either way.
-        let neg = Pose { rotation: UnitQuaternion::new_unchecked(-b.rotation.into_inner()), ..b };
+        let neg = Pose {
+            rotation: UnitQuaternion::new_unchecked(-b.rotation.into_inner()),
+            ..b
+        };
         assert!((a.interpolate(&neg, 0.5).rotation.angle() - 0.25).abs() < 1e-12);
     }
 

@@ -16,12 +16,20 @@ impl std::fmt::Debug for GrayImage {
 
 impl GrayImage {
     pub fn new(width: usize, height: usize) -> Self {
-        GrayImage { width, height, data: vec![0; width * height] }
+        GrayImage {
+            width,
+            height,
+            data: vec![0; width * height],
+        }
     }
 
     /// `None` when `data` does not hold exactly `width × height` bytes.
     pub fn from_vec(width: usize, height: usize, data: Vec<u8>) -> Option<Self> {
-        (width.checked_mul(height)? == data.len()).then_some(GrayImage { width, height, data })
+        (width.checked_mul(height)? == data.len()).then_some(GrayImage {
+            width,
+            height,
+            data,
+        })
     }
 
     #[inline]

@@ -6,12 +6,24 @@ use nalgebra::Vector3;
 use crate::geometry::{bracket_point, image_to_bracket, ImageGeometry, Pose, RotationMode};
 use crate::rng::fold_seed;
 use crate::solve::fitness::fitness_f64;
-use crate::solve::{self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig};
+use crate::solve::{
+    self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig,
+};
 
 /// Table 1: breast-frame marker positions (mm), C1 then C2.
 pub const TABLE1: [[[f64; 3]; 4]; 2] = [
-    [[82.0, 0.0, 41.0], [74.0, 0.0, 33.0], [66.0, 0.0, 25.0], [58.0, 0.0, 17.0]],
-    [[0.0, 82.0, 41.0], [0.0, 74.0, 33.0], [0.0, 66.0, 25.0], [0.0, 58.0, 17.0]],
+    [
+        [82.0, 0.0, 41.0],
+        [74.0, 0.0, 33.0],
+        [66.0, 0.0, 25.0],
+        [58.0, 0.0, 17.0],
+    ],
+    [
+        [0.0, 82.0, 41.0],
+        [0.0, 74.0, 33.0],
+        [0.0, 66.0, 25.0],
+        [0.0, 58.0, 17.0],
+    ],
 ];
 /// Table 2: marker pixel positions, C1 then C2.
 pub const TABLE2: [[[f64; 2]; 4]; 2] = [
@@ -100,12 +112,30 @@ pub struct ExampleRun {
     pub solution: PhaseSolution,
 }
 
-pub fn run(reading: AlphaReading, rotation: RotationMode, fitness: FitnessMode, seed: u64) -> Option<ExampleRun> {
+pub fn run(
+    reading: AlphaReading,
+    rotation: RotationMode,
+    fitness: FitnessMode,
+    seed: u64,
+) -> Option<ExampleRun> {
     let obs = observations(reading);
-    let config = SolverConfig { rotation, fitness, swarm: SwarmConfig::default(), refine: true, seed: fold_seed(seed) };
+    let config = SolverConfig {
+        rotation,
+        fitness,
+        swarm: SwarmConfig::default(),
+        refine: true,
+        seed: fold_seed(seed),
+    };
     let solution = solve::solve(&config, 0, &obs)?;
-    let fitness_at_printed_b = (rotation == RotationMode::Paper).then(|| fitness_f64(rotation, fitness, &PRINTED_B, &obs));
-    Some(ExampleRun { reading, rotation, fitness, fitness_at_printed_b, solution })
+    let fitness_at_printed_b =
+        (rotation == RotationMode::Paper).then(|| fitness_f64(rotation, fitness, &PRINTED_B, &obs));
+    Some(ExampleRun {
+        reading,
+        rotation,
+        fitness,
+        fitness_at_printed_b,
+        solution,
+    })
 }
 
 /// Every combination the `paper` command reports.

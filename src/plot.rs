@@ -72,7 +72,11 @@ pub struct Canvas {
 
 impl Canvas {
     pub fn new(width: usize, height: usize) -> Self {
-        Canvas { width, height, rgb: vec![255; width * height * 3] }
+        Canvas {
+            width,
+            height,
+            rgb: vec![255; width * height * 3],
+        }
     }
 
     pub fn put(&mut self, x: i64, y: i64, c: Rgb) {
@@ -89,7 +93,11 @@ impl Canvas {
             let (x, y) = (x0 + t * (x1 - x0), y0 + t * (y1 - y0));
             for dy in 0..thick {
                 for dx in 0..thick {
-                    self.put(x.round() as i64 + dx - thick / 2, y.round() as i64 + dy - thick / 2, c);
+                    self.put(
+                        x.round() as i64 + dx - thick / 2,
+                        y.round() as i64 + dy - thick / 2,
+                        c,
+                    );
                 }
             }
         }
@@ -109,14 +117,22 @@ impl Canvas {
     /// Text with its top-left at `(x, y)`, glyphs scaled by `s`.
     pub fn text(&mut self, x: i64, y: i64, s: &str, c: Rgb, scale: i64) {
         for (k, ch) in s.chars().enumerate() {
-            let ch = if ch.is_ascii_uppercase() { ch.to_ascii_lowercase() } else { ch };
+            let ch = if ch.is_ascii_uppercase() {
+                ch.to_ascii_lowercase()
+            } else {
+                ch
+            };
             let g = glyph(ch);
             for (row, bits) in g.iter().enumerate() {
                 for col in 0..5 {
                     if bits & (0x10 >> col) != 0 {
                         for sy in 0..scale {
                             for sx in 0..scale {
-                                self.put(x + (k as i64 * 6 + col) * scale + sx, y + row as i64 * scale + sy, c);
+                                self.put(
+                                    x + (k as i64 * 6 + col) * scale + sx,
+                                    y + row as i64 * scale + sy,
+                                    c,
+                                );
                             }
                         }
                     }
@@ -130,7 +146,8 @@ impl Canvas {
     }
 
     pub fn png(&self) -> Result<Vec<u8>> {
-        crate::io::png::encode_rgb8(self.width, self.height, &self.rgb).map_err(crate::Error::Invalid)
+        crate::io::png::encode_rgb8(self.width, self.height, &self.rgb)
+            .map_err(crate::Error::Invalid)
     }
 }
 
@@ -167,7 +184,14 @@ fn label(v: f64, step: f64) -> String {
 }
 
 /// Draws an x–y chart of the series with axes, ticks, a title and a legend.
-pub fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series], width: usize, height: usize) -> Canvas {
+pub fn chart(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[Series],
+    width: usize,
+    height: usize,
+) -> Canvas {
     let mut c = Canvas::new(width, height);
     let (left, right, top, bottom) = (90.0, 20.0, 50.0, 60.0);
     let pts = series.iter().flat_map(|s| s.points.iter());
@@ -199,7 +223,13 @@ pub fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series], width
     while t <= y1 {
         c.line(left, sy(t), left + pw, sy(t), GREY, 1);
         let s = label(t, ys);
-        c.text(left as i64 - 8 - Canvas::text_width(&s, 2), sy(t) as i64 - 7, &s, BLACK, 2);
+        c.text(
+            left as i64 - 8 - Canvas::text_width(&s, 2),
+            sy(t) as i64 - 7,
+            &s,
+            BLACK,
+            2,
+        );
         t += ys;
     }
     let xs = tick_step(x1 - x0, 8);
@@ -207,7 +237,13 @@ pub fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series], width
     while t <= x1 + 1e-9 {
         c.line(sx(t), top, sx(t), top + ph, GREY, 1);
         let s = label(t, xs);
-        c.text(sx(t) as i64 - Canvas::text_width(&s, 2) / 2, (top + ph) as i64 + 8, &s, BLACK, 2);
+        c.text(
+            sx(t) as i64 - Canvas::text_width(&s, 2) / 2,
+            (top + ph) as i64 + 8,
+            &s,
+            BLACK,
+            2,
+        );
         t += xs;
     }
     c.line(left, top, left, top + ph, BLACK, 2);
@@ -224,7 +260,13 @@ pub fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series], width
         }
     }
     c.text(left as i64, 14, title, BLACK, 2);
-    c.text((left + pw / 2.0) as i64 - Canvas::text_width(x_label, 2) / 2, height as i64 - 24, x_label, BLACK, 2);
+    c.text(
+        (left + pw / 2.0) as i64 - Canvas::text_width(x_label, 2) / 2,
+        height as i64 - 24,
+        x_label,
+        BLACK,
+        2,
+    );
     c.text(8, 14 + 22, y_label, BLACK, 2);
     // Legend, top right.
     let mut ly = top as i64 + 10;
@@ -232,7 +274,14 @@ pub fn chart(title: &str, x_label: &str, y_label: &str, series: &[Series], width
         let lw = Canvas::text_width(&s.label, 2);
         let lx = (left + pw) as i64 - lw - 40;
         if s.joined {
-            c.line(lx as f64, ly as f64 + 7.0, lx as f64 + 24.0, ly as f64 + 7.0, s.color, 3);
+            c.line(
+                lx as f64,
+                ly as f64 + 7.0,
+                lx as f64 + 24.0,
+                ly as f64 + 7.0,
+                s.color,
+                3,
+            );
         } else {
             c.dot(lx as f64 + 12.0, ly as f64 + 7.0, 4.0, s.color);
         }

@@ -11,7 +11,9 @@ use crate::geometry::describe_rotation;
 pub const RESULT_FORMAT: &str = "sonocal-result/1";
 
 fn matrix16(m: &nalgebra::Matrix4<f64>) -> Vec<f64> {
-    (0..4).flat_map(|r| (0..4).map(move |c| m[(r, c)])).collect()
+    (0..4)
+        .flat_map(|r| (0..4).map(move |c| m[(r, c)]))
+        .collect()
 }
 
 fn crtre(e: &Option<CrTre>) -> Value {
@@ -55,7 +57,10 @@ pub fn result_json(ds: &Dataset, cal: &Calibration, backend: &str) -> Value {
                 obj.insert("refine_iterations".into(), json!(s.refine_iterations));
                 obj.insert("stop".into(), json!(s.stop.name()));
                 let itb = |seq: u8| cal.image_to_breast(ds, p, seq).map(|m| matrix16(&m));
-                obj.insert("image_to_breast".into(), json!({ "1": itb(1), "2": itb(2) }));
+                obj.insert(
+                    "image_to_breast".into(),
+                    json!({ "1": itb(1), "2": itb(2) }),
+                );
             }
             v
         })
@@ -100,7 +105,9 @@ fn fmt3(x: f64) -> String {
 pub fn table3(rows: &[MarkerRow], lopo: &Option<CrTre>) -> String {
     let mut s = String::new();
     s.push_str("Table 3 — dynamic calibration, per marker (leave-one-phase-out test positions, mean over phases)\n");
-    s.push_str(" marker |      calibrated P_M (mm)   |       physical P_B (mm)    | mean |P_M−P_B| (mm)\n");
+    s.push_str(
+        " marker |      calibrated P_M (mm)   |       physical P_B (mm)    | mean |P_M−P_B| (mm)\n",
+    );
     s.push_str("        |     x        y        z    |     x        y        z    |\n");
     for (k, r) in rows.iter().enumerate() {
         s.push_str(&format!(
@@ -116,7 +123,10 @@ pub fn table3(rows: &[MarkerRow], lopo: &Option<CrTre>) -> String {
         ));
     }
     if let Some(e) = lopo {
-        s.push_str(&format!("        CR {:.3} mm   TRE {:.3} mm   ({} test markers)\n", e.cr_mm, e.tre_mm, e.markers));
+        s.push_str(&format!(
+            "        CR {:.3} mm   TRE {:.3} mm   ({} test markers)\n",
+            e.cr_mm, e.tre_mm, e.markers
+        ));
     }
     s
 }
@@ -141,18 +151,44 @@ pub fn paper_table4() -> Vec<Table4Row> {
     vec![
         q("N-wire phantom (Carbajal et al. 2013)", 1.97, 2.06),
         q("Multi-wedge phantom (Najafi et al. 2014)", 1.58, 1.80),
-        q("4-D dynamic phantom (Guo et al., their experiment)", 0.83, 0.89),
+        q(
+            "4-D dynamic phantom (Guo et al., their experiment)",
+            0.83,
+            0.89,
+        ),
     ]
 }
 
 pub fn table4(rows: &[Table4Row]) -> String {
-    let w = rows.iter().map(|r| r.method.len()).max().unwrap_or(10).max(6);
-    let ws = rows.iter().map(|r| r.source.len()).max().unwrap_or(10).max(6);
+    let w = rows
+        .iter()
+        .map(|r| r.method.len())
+        .max()
+        .unwrap_or(10)
+        .max(6);
+    let ws = rows
+        .iter()
+        .map(|r| r.source.len())
+        .max()
+        .unwrap_or(10)
+        .max(6);
     let mut s = String::from("Table 4 — comparison of calibration methods\n");
-    s.push_str(&format!(" {:<w$} | CR (mm) | TRE (mm) | {:<ws$}\n", "method", "where the numbers come from"));
-    let f = |x: Option<f64>| x.map(|v| format!("{v:7.3}")).unwrap_or_else(|| "    n/a".into());
+    s.push_str(&format!(
+        " {:<w$} | CR (mm) | TRE (mm) | {:<ws$}\n",
+        "method", "where the numbers come from"
+    ));
+    let f = |x: Option<f64>| {
+        x.map(|v| format!("{v:7.3}"))
+            .unwrap_or_else(|| "    n/a".into())
+    };
     for r in rows {
-        s.push_str(&format!(" {:<w$} | {} | {}  | {:<ws$}\n", r.method, f(r.cr_mm), f(r.tre_mm), r.source));
+        s.push_str(&format!(
+            " {:<w$} | {} | {}  | {:<ws$}\n",
+            r.method,
+            f(r.cr_mm),
+            f(r.tre_mm),
+            r.source
+        ));
     }
     s
 }
@@ -173,21 +209,49 @@ pub fn summary(cal: &Calibration) -> String {
         cal.config.fitness.name(),
         cal.config.rotation.name(),
         cal.phases.len(),
-        stops.iter().map(|(k, v)| format!("{k} {v}")).collect::<Vec<_>>().join(", ")
+        stops
+            .iter()
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", ")
     ));
     let short: Vec<_> = cal.frames_short().collect();
     if !short.is_empty() {
-        s.push_str(&format!("{} frames with fewer markers than expected", short.len()));
-        let list: Vec<String> =
-            short.iter().take(8).map(|f| format!("s{} f{} ({}/{})", f.sequence, f.frame, f.found(), f.markers.len())).collect();
-        s.push_str(&format!(": {}{}\n", list.join(", "), if short.len() > 8 { ", …" } else { "" }));
+        s.push_str(&format!(
+            "{} frames with fewer markers than expected",
+            short.len()
+        ));
+        let list: Vec<String> = short
+            .iter()
+            .take(8)
+            .map(|f| {
+                format!(
+                    "s{} f{} ({}/{})",
+                    f.sequence,
+                    f.frame,
+                    f.found(),
+                    f.markers.len()
+                )
+            })
+            .collect();
+        s.push_str(&format!(
+            ": {}{}\n",
+            list.join(", "),
+            if short.len() > 8 { ", …" } else { "" }
+        ));
     }
     let e = &cal.evaluation;
     if let Some(l) = &e.leave_one_phase_out {
-        s.push_str(&format!("leave-one-phase-out: CR {:.3} mm, TRE {:.3} mm\n", l.cr_mm, l.tre_mm));
+        s.push_str(&format!(
+            "leave-one-phase-out: CR {:.3} mm, TRE {:.3} mm\n",
+            l.cr_mm, l.tre_mm
+        ));
     }
     if let Some(c) = &e.cross_cycle {
-        s.push_str(&format!("cross-cycle:         CR {:.3} mm, TRE {:.3} mm\n", c.cr_mm, c.tre_mm));
+        s.push_str(&format!(
+            "cross-cycle:         CR {:.3} mm, TRE {:.3} mm\n",
+            c.cr_mm, c.tre_mm
+        ));
     }
     if let Some(t) = &cal.truth {
         s.push_str(&format!(

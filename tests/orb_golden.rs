@@ -9,13 +9,17 @@ use sonocal::detect::{fast, orb};
 use sonocal::GrayImage;
 
 fn data(name: &str) -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("tests/data/orb").join(name)
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/orb")
+        .join(name)
 }
 
 fn load(name: &str) -> (GrayImage, Value) {
     let img = sonocal::io::png::read_gray8(&data(&format!("{name}.png"))).expect("golden png");
-    let json: Value = serde_json::from_str(&std::fs::read_to_string(data(&format!("{name}.opencv.json"))).expect("json"))
-        .expect("golden json");
+    let json: Value = serde_json::from_str(
+        &std::fs::read_to_string(data(&format!("{name}.opencv.json"))).expect("json"),
+    )
+    .expect("golden json");
     (img, json)
 }
 
@@ -37,13 +41,20 @@ fn check_orb(name: &str, nfeatures: usize) {
     let mut missing = Vec::new();
     let mut mismatched = Vec::new();
     for (g, d) in gk.iter().zip(gd) {
-        let key = (g["octave"].as_u64().expect("octave") as u32, f32_of(&g["x"]).to_bits(), f32_of(&g["y"]).to_bits());
+        let key = (
+            g["octave"].as_u64().expect("octave") as u32,
+            f32_of(&g["x"]).to_bits(),
+            f32_of(&g["y"]).to_bits(),
+        );
         let Some(&i) = by_key.get(&key) else {
             missing.push(g.clone());
             continue;
         };
         let k = ours.keypoints[i];
-        let hex: String = ours.descriptors[i].iter().map(|b| format!("{b:02x}")).collect();
+        let hex: String = ours.descriptors[i]
+            .iter()
+            .map(|b| format!("{b:02x}"))
+            .collect();
         let same = k.size.to_bits() == f32_of(&g["size"]).to_bits()
             && k.angle.to_bits() == f32_of(&g["angle"]).to_bits()
             && k.response.to_bits() == f32_of(&g["response"]).to_bits()
@@ -70,14 +81,28 @@ fn check_fast(name: &str) {
         .as_array()
         .expect("fast")
         .iter()
-        .map(|c| (f32_of(&c["x"]) as u32, f32_of(&c["y"]) as u32, f32_of(&c["response"]) as u8))
+        .map(|c| {
+            (
+                f32_of(&c["x"]) as u32,
+                f32_of(&c["y"]) as u32,
+                f32_of(&c["response"]) as u8,
+            )
+        })
         .collect();
-    let mut ours: Vec<(u32, u32, u8)> = fast::detect(&img, 20, true).iter().map(|c| (c.x, c.y, c.score)).collect();
+    let mut ours: Vec<(u32, u32, u8)> = fast::detect(&img, 20, true)
+        .iter()
+        .map(|c| (c.x, c.y, c.score))
+        .collect();
     let mut g = golden.clone();
     ours.sort();
     g.sort();
     let first_diff = ours.iter().zip(&g).position(|(a, b)| a != b);
-    assert!(ours == g, "{name}: {} corners vs OpenCV {}; first difference at sorted index {first_diff:?}", ours.len(), g.len());
+    assert!(
+        ours == g,
+        "{name}: {} corners vs OpenCV {}; first difference at sorted index {first_diff:?}",
+        ours.len(),
+        g.len()
+    );
 }
 
 #[test]

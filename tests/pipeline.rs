@@ -1,6 +1,8 @@
 //! The whole CPU path on the simulated phantom, against its known truth.
 
-use sonocal::calibrate::{calibrate, frames_with_markers, solve_phases, CalibrationConfig, Progress};
+use sonocal::calibrate::{
+    calibrate, frames_with_markers, solve_phases, CalibrationConfig, Progress,
+};
 use sonocal::geometry::{breast_rotation, rotation_angle_between, RotationMode};
 use sonocal::report::result_json;
 use sonocal::sim::{simulate, Fidelity, SimConfig};
@@ -11,8 +13,15 @@ use sonocal::solve::FitnessMode;
 fn realistic_accuracy_over_five_seeds() {
     for seed in 1..=5u64 {
         let ds = simulate(&SimConfig::new(Fidelity::Realistic, 2, seed), &|| {});
-        let cal = calibrate(&ds, &CalibrationConfig { seed, ..CalibrationConfig::default() }, &Progress::default())
-            .expect("calibration");
+        let cal = calibrate(
+            &ds,
+            &CalibrationConfig {
+                seed,
+                ..CalibrationConfig::default()
+            },
+            &Progress::default(),
+        )
+        .expect("calibration");
         let t = cal.truth.as_ref().expect("truth");
         let cross = cal.evaluation.cross_cycle.expect("two cycles");
         let lopo = cal.evaluation.leave_one_phase_out.expect("lopo");
@@ -25,9 +34,20 @@ fn realistic_accuracy_over_five_seeds() {
         assert_eq!(t.recall, 1.0, "seed {seed}: recall");
         assert!(det <= 0.3, "seed {seed}: detection error {det} px");
         assert!(rot <= 0.3, "seed {seed}: median rotation error {rot}°");
-        assert!(cross.tre_mm <= 0.5, "seed {seed}: cross-cycle TRE {}", cross.tre_mm);
-        assert!(cross.cr_mm <= 0.45, "seed {seed}: cross-cycle CR {}", cross.cr_mm);
-        assert!(cal.phases.iter().all(|p| p.solution.is_some()), "seed {seed}: unsolved phase");
+        assert!(
+            cross.tre_mm <= 0.5,
+            "seed {seed}: cross-cycle TRE {}",
+            cross.tre_mm
+        );
+        assert!(
+            cross.cr_mm <= 0.45,
+            "seed {seed}: cross-cycle CR {}",
+            cross.cr_mm
+        );
+        assert!(
+            cal.phases.iter().all(|p| p.solution.is_some()),
+            "seed {seed}: unsolved phase"
+        );
     }
 }
 
@@ -36,7 +56,14 @@ fn truth_pixel_frames(ds: &sonocal::Dataset) -> Vec<sonocal::calibrate::FrameMar
     let markers: Vec<Vec<Option<[f64; 2]>>> = ds
         .frames
         .iter()
-        .map(|f| truth.markers(f.sequence, f.frame).expect("truth pixels").iter().map(|p| Some(*p)).collect())
+        .map(|f| {
+            truth
+                .markers(f.sequence, f.frame)
+                .expect("truth pixels")
+                .iter()
+                .map(|p| Some(*p))
+                .collect()
+        })
         .collect();
     frames_with_markers(ds, &markers).expect("frames")
 }
@@ -53,7 +80,10 @@ fn ideal_truth_pixels_recover_rotation_within_1e6_rad() {
     let frames = truth_pixel_frames(&ds);
     {
         let (rotation, bound) = (RotationMode::Unit, 1e-6);
-        let cfg = CalibrationConfig { rotation, ..CalibrationConfig::default() };
+        let cfg = CalibrationConfig {
+            rotation,
+            ..CalibrationConfig::default()
+        };
         let phases = solve_phases(&ds, &frames, &cfg, &|| {});
         assert_eq!(phases.len(), 90);
         let mut worst = 0.0f64;
@@ -61,11 +91,17 @@ fn ideal_truth_pixels_recover_rotation_within_1e6_rad() {
             let s = p.solution.as_ref().expect("solved");
             let (_, _, rv) = sonocal::geometry::describe_rotation(rotation, &s.params);
             let solved = breast_rotation(RotationMode::Unit, &rv);
-            let t = breast_rotation(RotationMode::Unit, &truth.rotation(p.cycle, p.phase).expect("truth rotation"));
+            let t = breast_rotation(
+                RotationMode::Unit,
+                &truth.rotation(p.cycle, p.phase).expect("truth rotation"),
+            );
             worst = worst.max(rotation_angle_between(&solved, &t));
         }
         eprintln!("{rotation:?}: worst rotation error {worst:e} rad");
-        assert!(worst <= bound, "{rotation:?}: worst phase off by {worst} rad");
+        assert!(
+            worst <= bound,
+            "{rotation:?}: worst phase off by {worst} rad"
+        );
     }
 }
 
@@ -78,7 +114,10 @@ fn paper_fitness_has_exact_zeros_away_from_the_truth() {
     let ds = simulate(&SimConfig::new(Fidelity::Ideal, 1, 11), &|| {});
     let truth = ds.truth.as_ref().expect("truth");
     let frames = truth_pixel_frames(&ds);
-    let cfg = CalibrationConfig { fitness: FitnessMode::Paper, ..CalibrationConfig::default() };
+    let cfg = CalibrationConfig {
+        fitness: FitnessMode::Paper,
+        ..CalibrationConfig::default()
+    };
     let phases = solve_phases(&ds, &frames, &cfg, &|| {});
     let far: Vec<(f64, f64)> = phases
         .iter()
@@ -89,9 +128,16 @@ fn paper_fitness_has_exact_zeros_away_from_the_truth() {
             (e > 0.1).then_some((e, s.fitness))
         })
         .collect();
-    eprintln!("{} of {} phases far from the truth: {far:?}", far.len(), phases.len());
+    eprintln!(
+        "{} of {} phases far from the truth: {far:?}",
+        far.len(),
+        phases.len()
+    );
     assert!(!far.is_empty(), "no phase found another zero");
-    assert!(far.iter().all(|&(_, f)| f < 1e-9), "a far phase is a local minimum, not a zero: {far:?}");
+    assert!(
+        far.iter().all(|&(_, f)| f < 1e-9),
+        "a far phase is a local minimum, not a zero: {far:?}"
+    );
 }
 
 /// The same seed gives the same result, run after run; the swarm's random numbers
@@ -99,12 +145,28 @@ fn paper_fitness_has_exact_zeros_away_from_the_truth() {
 #[test]
 fn same_seed_same_result() {
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 3), &|| {});
-    let cfg = CalibrationConfig { refine: false, ..CalibrationConfig::default() };
+    let cfg = CalibrationConfig {
+        refine: false,
+        ..CalibrationConfig::default()
+    };
     let a = calibrate(&ds, &cfg, &Progress::default()).expect("a");
     let b = calibrate(&ds, &cfg, &Progress::default()).expect("b");
-    let c = calibrate(&ds, &CalibrationConfig { seed: 99, ..cfg }, &Progress::default()).expect("c");
+    let c = calibrate(
+        &ds,
+        &CalibrationConfig { seed: 99, ..cfg },
+        &Progress::default(),
+    )
+    .expect("c");
     let params = |x: &sonocal::calibrate::Calibration| -> Vec<Vec<f64>> {
-        x.phases.iter().map(|p| p.solution.as_ref().map(|s| s.params.clone()).unwrap_or_default()).collect()
+        x.phases
+            .iter()
+            .map(|p| {
+                p.solution
+                    .as_ref()
+                    .map(|s| s.params.clone())
+                    .unwrap_or_default()
+            })
+            .collect()
     };
     assert_eq!(params(&a), params(&b));
     assert_ne!(params(&a), params(&c));
@@ -122,9 +184,18 @@ fn simulated_chain_is_consistent_with_truth() {
     let mut worst = 0.0f64;
     for f in &ds.frames {
         let pose = ds.pose_at(f.sequence, f.timestamp_s).expect("pose");
-        let itb = sonocal::geometry::image_to_bracket(g, &pose, ds.meta.bracket_origin_in_tracker_mm);
-        let r = breast_rotation(RotationMode::Unit, &truth.rotation(0, f.frame).expect("rotation"));
-        for (i, px) in truth.markers(f.sequence, f.frame).expect("pixels").iter().enumerate() {
+        let itb =
+            sonocal::geometry::image_to_bracket(g, &pose, ds.meta.bracket_origin_in_tracker_mm);
+        let r = breast_rotation(
+            RotationMode::Unit,
+            &truth.rotation(0, f.frame).expect("rotation"),
+        );
+        for (i, px) in truth
+            .markers(f.sequence, f.frame)
+            .expect("pixels")
+            .iter()
+            .enumerate()
+        {
             let q = sonocal::geometry::bracket_point(&itb, g, px[0], px[1]);
             let p = r * q + t0;
             let want = nalgebra::Vector3::from(ds.meta.markers(f.sequence)[i]);

@@ -9,7 +9,9 @@ use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
-use sonocal::calibrate::{calibrate_detected, detect_frames, Calibration, CalibrationConfig, Progress};
+use sonocal::calibrate::{
+    calibrate_detected, detect_frames, Calibration, CalibrationConfig, Progress,
+};
 use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
 use sonocal::detect::orb;
@@ -22,7 +24,11 @@ use sonocal::sim::{self, Fidelity, SimConfig};
 use sonocal::solve::FitnessMode;
 
 #[derive(Parser)]
-#[command(name = "sonocal", version, about = "Dynamic ultrasound calibration for a breast intervention robot (Guo et al. 2022)")]
+#[command(
+    name = "sonocal",
+    version,
+    about = "Dynamic ultrasound calibration for a breast intervention robot (Guo et al. 2022)"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -142,11 +148,19 @@ fn backend(b: BackendArg) -> anyhow::Result<&'static str> {
             eprintln!("backend: cpu (this build has no GPU path yet)");
             Ok("cpu")
         }
-        BackendArg::Gpu => bail!("--backend gpu: this build has no GPU path yet; use --backend cpu"),
+        BackendArg::Gpu => {
+            bail!("--backend gpu: this build has no GPU path yet; use --backend cpu")
+        }
     }
 }
 
-fn config(detector: DetectorArg, fitness: FitnessArg, rotation: RotationArg, seed: u64, refine: bool) -> CalibrationConfig {
+fn config(
+    detector: DetectorArg,
+    fitness: FitnessArg,
+    rotation: RotationArg,
+    seed: u64,
+    refine: bool,
+) -> CalibrationConfig {
     CalibrationConfig {
         detector: match detector {
             DetectorArg::Markers => Detector::Markers,
@@ -171,7 +185,15 @@ fn run_calibration(ds: &Dataset, cfg: &CalibrationConfig) -> anyhow::Result<Cali
     let detections = detect_frames(ds, cfg, &|| fb.inc(1))?;
     fb.finish_and_clear();
     let pb = bar(ds.frames.len() / 2, "phases");
-    let cal = calibrate_detected(ds, cfg, &detections, &Progress { frame: None, phase: Some(&|| pb.inc(1)) })?;
+    let cal = calibrate_detected(
+        ds,
+        cfg,
+        &detections,
+        &Progress {
+            frame: None,
+            phase: Some(&|| pb.inc(1)),
+        },
+    )?;
     pb.finish_and_clear();
     Ok(cal)
 }
@@ -188,9 +210,21 @@ fn theta_figure(ds: &Dataset, cal: &Calibration) -> plot::Canvas {
                 .phases
                 .iter()
                 .filter(|p| p.cycle == c)
-                .map(|p| (p.phase as f64, nalgebra::Vector3::from(p.rotation_vector).norm().to_degrees()))
+                .map(|p| {
+                    (
+                        p.phase as f64,
+                        nalgebra::Vector3::from(p.rotation_vector)
+                            .norm()
+                            .to_degrees(),
+                    )
+                })
                 .collect();
-            series.push(Series { label: format!("truth, cycle {c}"), points: pts, color, joined: true });
+            series.push(Series {
+                label: format!("truth, cycle {c}"),
+                points: pts,
+                color,
+                joined: true,
+            });
         }
         let pts = cal
             .phases
@@ -199,14 +233,30 @@ fn theta_figure(ds: &Dataset, cal: &Calibration) -> plot::Canvas {
             .filter_map(|p| {
                 let s = p.solution.as_ref()?;
                 let (theta, _, rv) = describe_rotation(cal.config.rotation, &s.params);
-                let deg = if cal.config.rotation == RotationMode::Unit { theta } else { nalgebra::Vector3::from(rv).norm() };
+                let deg = if cal.config.rotation == RotationMode::Unit {
+                    theta
+                } else {
+                    nalgebra::Vector3::from(rv).norm()
+                };
                 Some((p.phase as f64, deg.to_degrees()))
             })
             .collect();
         let dot = if c == 0 { plot::RED } else { [255, 127, 14] };
-        series.push(Series { label: format!("solved, cycle {c}"), points: pts, color: dot, joined: false });
+        series.push(Series {
+            label: format!("solved, cycle {c}"),
+            points: pts,
+            color: dot,
+            joined: false,
+        });
     }
-    plot::chart("breast rotation θ(t) over the breathing cycle", "phase (frame within the cycle)", "θ (deg)", &series, 960, 540)
+    plot::chart(
+        "breast rotation θ(t) over the breathing cycle",
+        "phase (frame within the cycle)",
+        "θ (deg)",
+        &series,
+        960,
+        540,
+    )
 }
 
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
@@ -231,7 +281,13 @@ fn cmd_simulate(out: &Path, fidelity: FidelityArg, cycles: u32, seed: u64) -> an
     let pb = bar(n, "write");
     io::dataset::write_dataset(out, &ds, &|| pb.inc(1))?;
     pb.finish_and_clear();
-    println!("wrote {} ({} frames, {} cycles, {:?}, seed {seed})", out.display(), n, cycles, fidelity);
+    println!(
+        "wrote {} ({} frames, {} cycles, {:?}, seed {seed})",
+        out.display(),
+        n,
+        cycles,
+        fidelity
+    );
     Ok(())
 }
 
@@ -268,20 +324,36 @@ fn cmd_orb(image: &Path, nfeatures: usize, json_out: &Path) -> anyhow::Result<()
         .iter()
         .map(|k| json!({"x": k.x, "y": k.y, "size": k.size, "angle": k.angle, "response": k.response, "octave": k.octave}))
         .collect();
-    let desc: Vec<String> = r.descriptors.iter().map(|d| d.iter().map(|b| format!("{b:02x}")).collect()).collect();
-    write_json(json_out, &json!({ "image": image.display().to_string(), "nfeatures": nfeatures, "keypoints": kps, "descriptors": desc }))?;
+    let desc: Vec<String> = r
+        .descriptors
+        .iter()
+        .map(|d| d.iter().map(|b| format!("{b:02x}")).collect())
+        .collect();
+    write_json(
+        json_out,
+        &json!({ "image": image.display().to_string(), "nfeatures": nfeatures, "keypoints": kps, "descriptors": desc }),
+    )?;
     println!("{} keypoints → {}", r.keypoints.len(), json_out.display());
     Ok(())
 }
 
 fn cmd_paper(seed: u64) -> anyhow::Result<()> {
-    println!("The paper's worked example (Tables 1–2, NDI poses and bracket of §6.1, p = {} mm).", paper::PROBE_THICKNESS_MM);
+    println!(
+        "The paper's worked example (Tables 1–2, NDI poses and bracket of §6.1, p = {} mm).",
+        paper::PROBE_THICKNESS_MM
+    );
     println!("Printed solution B = (7.2°, 0.052, 0.044, 0.011); the paper stops at F ≤ 0.001 (eq. 12, mm²).\n");
-    println!(" {:<44} | {:<8} | {:<7} | {:>12} | {:>12} | {:>12} | solution", "reading", "rotation", "fitness", "F at B", "F swarm", "F refined");
+    println!(
+        " {:<44} | {:<8} | {:<7} | {:>12} | {:>12} | {:>12} | solution",
+        "reading", "rotation", "fitness", "F at B", "F swarm", "F refined"
+    );
     for r in paper::run_all(seed) {
         let s = &r.solution;
         let (theta, axis, _) = describe_rotation(r.rotation, &s.params);
-        let fb = r.fitness_at_printed_b.map(|f| format!("{f:12.4e}")).unwrap_or_else(|| format!("{:>12}", "—"));
+        let fb = r
+            .fitness_at_printed_b
+            .map(|f| format!("{f:12.4e}"))
+            .unwrap_or_else(|| format!("{:>12}", "—"));
         println!(
             " {:<44} | {:<8} | {:<7} | {fb} | {:12.4e} | {:12.4e} | θ {:.3}°, axis ({:.3}, {:.3}, {:.3}), stop {}",
             r.reading.label(),
@@ -314,35 +386,70 @@ fn measured_row(method: &str, cal: &Calibration, protocol: &str) -> Table4Row {
     }
 }
 
-fn cmd_demo(out: &Path, seed: u64, cycles: u32, keep_data: bool, backend_arg: BackendArg) -> anyhow::Result<()> {
+fn cmd_demo(
+    out: &Path,
+    seed: u64,
+    cycles: u32,
+    keep_data: bool,
+    backend_arg: BackendArg,
+) -> anyhow::Result<()> {
     let start = Instant::now();
     let backend = backend(backend_arg)?;
     if cycles < 2 {
         bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
     }
-    std::fs::create_dir_all(out).with_context(|| format!("{}: cannot create the output folder", out.display()))?;
-    let data_dir = if keep_data { out.join("dataset") } else { std::env::temp_dir().join(format!("sonocal-demo-{}", std::process::id())) };
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create the output folder", out.display()))?;
+    let data_dir = if keep_data {
+        out.join("dataset")
+    } else {
+        std::env::temp_dir().join(format!("sonocal-demo-{}", std::process::id()))
+    };
     if keep_data && data_dir.exists() {
-        std::fs::remove_dir_all(&data_dir).with_context(|| format!("{}: cannot replace", data_dir.display()))?;
+        std::fs::remove_dir_all(&data_dir)
+            .with_context(|| format!("{}: cannot replace", data_dir.display()))?;
     }
     println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
     cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
     let result = (|| -> anyhow::Result<()> {
         let ds = read_dataset(&data_dir)?;
-        let base = CalibrationConfig { seed, ..CalibrationConfig::default() };
+        let base = CalibrationConfig {
+            seed,
+            ..CalibrationConfig::default()
+        };
         let fb = bar(ds.frames.len(), "markers");
         let det_markers = detect_frames(&ds, &base, &|| fb.inc(1))?;
         fb.finish_and_clear();
         let variants: [(&str, FitnessMode, RotationMode); 4] = [
-            ("this engine: markers, full fitness, unit rotation (default)", FitnessMode::Full, RotationMode::Unit),
-            ("markers, paper fitness (eq. 12), unit rotation", FitnessMode::Paper, RotationMode::Unit),
-            ("markers, full fitness, paper rotation (eq. 2-3)", FitnessMode::Full, RotationMode::Paper),
-            ("markers, paper fitness, paper rotation", FitnessMode::Paper, RotationMode::Paper),
+            (
+                "this engine: markers, full fitness, unit rotation (default)",
+                FitnessMode::Full,
+                RotationMode::Unit,
+            ),
+            (
+                "markers, paper fitness (eq. 12), unit rotation",
+                FitnessMode::Paper,
+                RotationMode::Unit,
+            ),
+            (
+                "markers, full fitness, paper rotation (eq. 2-3)",
+                FitnessMode::Full,
+                RotationMode::Paper,
+            ),
+            (
+                "markers, paper fitness, paper rotation",
+                FitnessMode::Paper,
+                RotationMode::Paper,
+            ),
         ];
         let mut rows = report::paper_table4();
         let mut default_cal = None;
         for (name, fitness, rotation) in variants {
-            let cfg = CalibrationConfig { fitness, rotation, ..base };
+            let cfg = CalibrationConfig {
+                fitness,
+                rotation,
+                ..base
+            };
             let cal = calibrate_detected(&ds, &cfg, &det_markers, &Progress::default())?;
             rows.push(measured_row(name, &cal, "leave-one-phase-out"));
             rows.push(measured_row(name, &cal, "cross-cycle"));
@@ -350,19 +457,33 @@ fn cmd_demo(out: &Path, seed: u64, cycles: u32, keep_data: bool, backend_arg: Ba
                 default_cal = Some(cal);
             }
         }
-        let paper_cfg = CalibrationConfig { seed, ..CalibrationConfig::paper() };
+        let paper_cfg = CalibrationConfig {
+            seed,
+            ..CalibrationConfig::paper()
+        };
         let fb = bar(ds.frames.len(), "ORB");
         let det_orb = detect_frames(&ds, &paper_cfg, &|| fb.inc(1))?;
         fb.finish_and_clear();
         let paper_cal = calibrate_detected(&ds, &paper_cfg, &det_orb, &Progress::default())?;
-        rows.push(measured_row("the paper's method: ORB, paper fitness, paper rotation", &paper_cal, "leave-one-phase-out"));
-        rows.push(measured_row("the paper's method: ORB, paper fitness, paper rotation", &paper_cal, "cross-cycle"));
+        rows.push(measured_row(
+            "the paper's method: ORB, paper fitness, paper rotation",
+            &paper_cal,
+            "leave-one-phase-out",
+        ));
+        rows.push(measured_row(
+            "the paper's method: ORB, paper fitness, paper rotation",
+            &paper_cal,
+            "cross-cycle",
+        ));
 
         let cal = default_cal.context("no calibration ran")?;
         println!();
         print!("{}", report::summary(&cal));
         println!();
-        print!("{}", report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out));
+        print!(
+            "{}",
+            report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out)
+        );
         println!("(The paper's own Table 3 cannot be re-run: its physical positions are not its Table 1 markers, SPEC E6.)\n");
         print!("{}", report::table4(&rows));
         println!("\nThe paper's method on the same frames:");
@@ -375,10 +496,18 @@ fn cmd_demo(out: &Path, seed: u64, cycles: u32, keep_data: bool, backend_arg: Ba
             "table4": rows.iter().map(|r| json!({"method": r.method, "source": r.source, "cr_mm": r.cr_mm, "tre_mm": r.tre_mm})).collect::<Vec<_>>(),
         });
         write_json(&json_path, &value)?;
-        write_json(&out.join("result_paper_method.json"), &report::result_json(&ds, &paper_cal, backend))?;
+        write_json(
+            &out.join("result_paper_method.json"),
+            &report::result_json(&ds, &paper_cal, backend),
+        )?;
         let fig = out.join("theta.png");
         io::write_atomic(&fig, &theta_figure(&ds, &cal).png()?)?;
-        println!("\nwrote {}, {}, {}", json_path.display(), out.join("result_paper_method.json").display(), fig.display());
+        println!(
+            "\nwrote {}, {}, {}",
+            json_path.display(),
+            out.join("result_paper_method.json").display(),
+            fig.display()
+        );
         Ok(())
     })();
     if !keep_data {
@@ -392,16 +521,41 @@ fn cmd_demo(out: &Path, seed: u64, cycles: u32, keep_data: bool, backend_arg: Ba
 fn main() -> ExitCode {
     let cli = Cli::parse();
     let r = match cli.command {
-        Command::Demo { out, seed, cycles, keep_data, backend } => cmd_demo(&out, seed, cycles, keep_data, backend),
-        Command::Simulate { out, fidelity, cycles, seed } => cmd_simulate(&out, fidelity, cycles, seed),
-        Command::Calibrate { dataset, json, figure, backend, detector, fitness, rotation, seed, no_refine } => cmd_calibrate(
+        Command::Demo {
+            out,
+            seed,
+            cycles,
+            keep_data,
+            backend,
+        } => cmd_demo(&out, seed, cycles, keep_data, backend),
+        Command::Simulate {
+            out,
+            fidelity,
+            cycles,
+            seed,
+        } => cmd_simulate(&out, fidelity, cycles, seed),
+        Command::Calibrate {
+            dataset,
+            json,
+            figure,
+            backend,
+            detector,
+            fitness,
+            rotation,
+            seed,
+            no_refine,
+        } => cmd_calibrate(
             &dataset,
             json.as_deref(),
             figure.as_deref(),
             backend,
             config(detector, fitness, rotation, seed, !no_refine),
         ),
-        Command::Orb { image, nfeatures, json } => cmd_orb(&image, nfeatures, &json),
+        Command::Orb {
+            image,
+            nfeatures,
+            json,
+        } => cmd_orb(&image, nfeatures, &json),
         Command::Paper { seed } => cmd_paper(seed),
     };
     match r {

@@ -37,95 +37,145 @@ pub struct Corner {
     pub score: u8,
 }
 
-/// The 16 circle offsets as flat indices for a row stride.
-fn offsets(stride: usize) -> [isize; 16] {
-    CIRCLE.map(|(dx, dy)| dx as isize + dy as isize * stride as isize)
-}
-
-/// OpenCV's `cornerScore<16>`: the largest `t` for which the pixel is still a corner
-/// (max over the 16 arcs of 9 of `max(min d, −max d)`, minus 1), where `d = I_c − I_k`.
-#[inline]
-pub fn corner_score(img: &[u8], at: usize, ofs: &[isize; 16]) -> i32 {
-    let c = img[at] as i32;
-    let mut d = [0i32; 16];
-    for k in 0..16 {
-        d[k] = c - img[(at as isize + ofs[k]) as usize] as i32;
-    }
-    let mut best = i32::MIN;
-    for start in 0..16 {
-        let mut mn = i32::MAX;
-        let mut mx = i32::MIN;
-        for k in 0..9 {
-            let v = d[(start + k) & 15];
-            mn = mn.min(v);
-            mx = mx.max(v);
-        }
-        best = best.max(mn).max(-mx);
-    }
-    best - 1
-}
-
-/// Segment test: 9 contiguous circle pixels all brighter than `c + t` or all darker
-/// than `c − t`.
-#[inline]
-fn is_corner(img: &[u8], at: usize, ofs: &[isize; 16], t: i32) -> bool {
-    let c = img[at] as i32;
-    let px = |k: usize| img[(at as isize + ofs[k]) as usize] as i32;
-    // Quick rejection as OpenCV: of each opposite pair at least one must pass.
-    let (hi, lo) = (c + t, c - t);
-    let class = |v: i32| -> u8 { (if v > hi { 2 } else { 0 }) | (if v < lo { 1 } else { 0 }) };
-    let mut d = class(px(0)) | class(px(8));
-    if d == 0 {
-        return false;
-    }
-    d &= class(px(2)) | class(px(10));
-    d &= class(px(4)) | class(px(12));
-    d &= class(px(6)) | class(px(14));
-    if d == 0 {
-        return false;
-    }
-    for (bit, test) in [(1u8, true), (2u8, false)] {
-        if d & bit == 0 {
-            continue;
-        }
-        let mut run = 0;
-        for k in 0..25 {
-            let v = px(k & 15);
-            let pass = if test { v < lo } else { v > hi };
-            if pass {
-                run += 1;
-                if run > 8 {
-                    return true;
-                }
-            } else {
-                run = 0;
-            }
-        }
-    }
-    false
-}
+/// Pixels per block of the row scan (fixed-size arrays the compiler vectorises).
+const BLOCK: usize = 32;
 
 /// FAST corners of `img` inside `3 ≤ x < w−3`, `3 ≤ y < h−3`, with non-maximum
 /// suppression (a corner survives when its score is strictly greater than all 8
 /// neighbours', non-corners counting 0). Sorted by (y, x) like OpenCV's scan.
+///
+/// Blocks of [`BLOCK`] pixels of a row, all lanes at once, in 8-bit arithmetic. With
+/// `A` the smallest over the 16 arcs of the arc's brightest ring pixel and `B` the
+/// largest over the arcs of the arc's darkest ring pixel (sliding max/min over 9 by
+/// doubling), a pixel is a dark-ring corner iff `A < I_c − t` and a bright-ring corner
+/// iff `B > I_c + t` (the segment test), and its score is `max(I_c − A, B − I_c) − 1`
+/// (OpenCV's `cornerScore`). A block is skipped outright unless some pixel has two
+/// neighbouring cardinal ring pixels (0, 4, 8, 12) beyond the band: every 9-arc holds two.
 pub fn detect(img: &GrayImage, threshold: i32, nonmax: bool) -> Vec<Corner> {
+    detect_in(img, threshold, nonmax, (0, 0, img.width, img.height))
+}
+
+/// [`detect`] restricted to the rectangle `[x0, x1) × [y0, y1)` (clipped to the
+/// detectable area). Pixels outside count as non-corners for the suppression, so a
+/// corner on the rectangle's edge may survive where [`detect`] would drop it; inside a
+/// one-pixel margin the result equals [`detect`]'s. ORB, which keeps only points 31 px
+/// from the border, scans the rectangle 30 px in.
+pub fn detect_in(
+    img: &GrayImage,
+    threshold: i32,
+    nonmax: bool,
+    rect: (usize, usize, usize, usize),
+) -> Vec<Corner> {
     let (w, h) = (img.width, img.height);
     if w < 7 || h < 7 {
         return Vec::new();
     }
-    let t = threshold.clamp(0, 255);
-    let ofs = offsets(w);
+    let (rx0, ry0) = (rect.0.max(3), rect.1.max(3));
+    let (rx1, ry1) = (rect.2.min(w - 3), rect.3.min(h - 3));
+    if rx0 >= rx1 || ry0 >= ry1 {
+        return Vec::new();
+    }
+    let t = threshold.clamp(0, 255) as u8;
     let data = &img.data;
     let mut scores = vec![0u8; w * h];
     let mut corners = Vec::new();
-    for y in 3..h - 3 {
-        for x in 3..w - 3 {
-            let at = y * w + x;
-            if is_corner(data, at, &ofs, t) {
-                let s = corner_score(data, at, &ofs).clamp(0, 255) as u8;
-                scores[at] = s;
-                corners.push(Corner { x: x as u32, y: y as u32, score: s });
+    let len = rx1 - rx0;
+    // Scratch reused by every block (the ring walked 24 steps, sliding max/min of 2 and 4).
+    let mut ring = [[0u8; BLOCK]; 24];
+    let mut mx2 = [[0u8; BLOCK]; 22];
+    let mut mn2 = [[0u8; BLOCK]; 22];
+    let mut mx4 = [[0u8; BLOCK]; 20];
+    let mut mn4 = [[0u8; BLOCK]; 20];
+    for y in ry0..ry1 {
+        let row0 = y * w + rx0;
+        let starts = CIRCLE.map(|(dx, dy)| {
+            ((y as isize + dy as isize) * w as isize + (rx0 as isize + dx as isize)) as usize
+        });
+        let mut x0 = 0;
+        while x0 < len {
+            let n = BLOCK.min(len - x0);
+            let load = |start: usize| -> [u8; BLOCK] {
+                match data[start + x0..].first_chunk::<BLOCK>() {
+                    Some(a) if n == BLOCK => *a,
+                    _ => {
+                        let mut a = [0u8; BLOCK];
+                        a[..n].copy_from_slice(&data[start + x0..start + x0 + n]);
+                        a
+                    }
+                }
+            };
+            let centre = load(row0);
+            let mut hi = [0u8; BLOCK];
+            let mut lo = [0u8; BLOCK];
+            for i in 0..BLOCK {
+                hi[i] = centre[i].saturating_add(t);
+                lo[i] = centre[i].saturating_sub(t);
             }
+            let card = [
+                load(starts[0]),
+                load(starts[4]),
+                load(starts[8]),
+                load(starts[12]),
+            ];
+            let mut any = 0u8;
+            for i in 0..BLOCK {
+                let b = |k: usize| card[k][i] > hi[i];
+                let d = |k: usize| card[k][i] < lo[i];
+                let pass = (b(0) & b(1))
+                    | (b(1) & b(2))
+                    | (b(2) & b(3))
+                    | (b(3) & b(0))
+                    | (d(0) & d(1))
+                    | (d(1) & d(2))
+                    | (d(2) & d(3))
+                    | (d(3) & d(0));
+                any |= pass as u8;
+            }
+            if any == 0 {
+                x0 += n;
+                continue;
+            }
+            // The ring walked 24 steps: arcs start at 0..16 and span 9.
+            for (k, r) in ring.iter_mut().enumerate() {
+                *r = load(starts[k & 15]);
+            }
+            for k in 0..22 {
+                for i in 0..BLOCK {
+                    mx2[k][i] = ring[k][i].max(ring[k + 1][i]);
+                    mn2[k][i] = ring[k][i].min(ring[k + 1][i]);
+                }
+            }
+            for k in 0..20 {
+                for i in 0..BLOCK {
+                    mx4[k][i] = mx2[k][i].max(mx2[k + 2][i]);
+                    mn4[k][i] = mn2[k][i].min(mn2[k + 2][i]);
+                }
+            }
+            let mut a = [255u8; BLOCK];
+            let mut b = [0u8; BLOCK];
+            for s in 0..16 {
+                for i in 0..BLOCK {
+                    let arc_max = mx4[s][i].max(mx4[s + 4][i]).max(ring[s + 8][i]);
+                    let arc_min = mn4[s][i].min(mn4[s + 4][i]).min(ring[s + 8][i]);
+                    a[i] = a[i].min(arc_max);
+                    b[i] = b[i].max(arc_min);
+                }
+            }
+            for i in 0..n {
+                if a[i] < lo[i] || b[i] > hi[i] {
+                    let c = centre[i] as i32;
+                    let best = (c - a[i] as i32).max(b[i] as i32 - c);
+                    let s = (best - 1).clamp(0, 255) as u8;
+                    let at = row0 + x0 + i;
+                    scores[at] = s;
+                    corners.push(Corner {
+                        x: (rx0 + x0 + i) as u32,
+                        y: y as u32,
+                        score: s,
+                    });
+                }
+            }
+            x0 += n;
         }
     }
     if !nonmax {
@@ -134,9 +184,18 @@ pub fn detect(img: &GrayImage, threshold: i32, nonmax: bool) -> Vec<Corner> {
     corners.retain(|c| {
         let at = c.y as usize * w + c.x as usize;
         let s = scores[at];
-        [at - w - 1, at - w, at - w + 1, at - 1, at + 1, at + w - 1, at + w, at + w + 1]
-            .iter()
-            .all(|&n| s > scores[n])
+        [
+            at - w - 1,
+            at - w,
+            at - w + 1,
+            at - 1,
+            at + 1,
+            at + w - 1,
+            at + w,
+            at + w + 1,
+        ]
+        .iter()
+        .all(|&n| s > scores[n])
     });
     corners
 }
@@ -152,8 +211,13 @@ pub fn detect_reference(img: &GrayImage, threshold: i32) -> Vec<Corner> {
     for y in 3..h - 3 {
         for x in 3..w - 3 {
             let c = img.get(x, y) as i32;
-            let ring: Vec<i32> = CIRCLE.iter().map(|&(dx, dy)| img.get((x as i32 + dx) as usize, (y as i32 + dy) as usize) as i32).collect();
-            let arc = |pred: &dyn Fn(i32) -> bool| (0..16).any(|s| (0..9).all(|k| pred(ring[(s + k) % 16])));
+            let ring: Vec<i32> = CIRCLE
+                .iter()
+                .map(|&(dx, dy)| img.get((x as i32 + dx) as usize, (y as i32 + dy) as usize) as i32)
+                .collect();
+            let arc = |pred: &dyn Fn(i32) -> bool| {
+                (0..16).any(|s| (0..9).all(|k| pred(ring[(s + k) % 16])))
+            };
             if arc(&|v| v > c + threshold) || arc(&|v| v < c - threshold) {
                 let best = (0..16)
                     .map(|s| {
@@ -175,13 +239,19 @@ pub fn detect_reference(img: &GrayImage, threshold: i32) -> Vec<Corner> {
                 let mut keep = true;
                 for dy in -1i32..=1 {
                     for dx in -1i32..=1 {
-                        if (dx, dy) != (0, 0) && score[(y as i32 + dy) as usize * w + (x as i32 + dx) as usize] >= s {
+                        if (dx, dy) != (0, 0)
+                            && score[(y as i32 + dy) as usize * w + (x as i32 + dx) as usize] >= s
+                        {
                             keep = false;
                         }
                     }
                 }
                 if keep {
-                    out.push(Corner { x: x as u32, y: y as u32, score: s as u8 });
+                    out.push(Corner {
+                        x: x as u32,
+                        y: y as u32,
+                        score: s as u8,
+                    });
                 }
             }
         }
@@ -199,19 +269,34 @@ mod tests {
         let mut img = GrayImage::new(7, 7);
         img.data[3 * 7 + 3] = 200;
         let c = detect(&img, 20, true);
-        assert_eq!(c, vec![Corner { x: 3, y: 3, score: 199 }]);
+        assert_eq!(
+            c,
+            vec![Corner {
+                x: 3,
+                y: 3,
+                score: 199
+            }]
+        );
     }
 
     #[test]
     fn flat_image_has_no_corners() {
-        let img = GrayImage { width: 16, height: 16, data: vec![77; 256] };
+        let img = GrayImage {
+            width: 16,
+            height: 16,
+            data: vec![77; 256],
+        };
         assert!(detect(&img, 20, true).is_empty());
     }
 
     #[test]
     fn eight_contiguous_is_not_enough() {
         // Ring pixels 0..8 bright (8 of them), the rest equal to the centre.
-        let mut img = GrayImage { width: 7, height: 7, data: vec![100; 49] };
+        let mut img = GrayImage {
+            width: 7,
+            height: 7,
+            data: vec![100; 49],
+        };
         for &(dx, dy) in &CIRCLE[..8] {
             img.data[((3 + dy) * 7 + 3 + dx) as usize] = 200;
         }

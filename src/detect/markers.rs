@@ -93,7 +93,9 @@ impl Integral {
     #[inline]
     fn sum(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> u32 {
         let w = self.w;
-        self.sums[y1 * w + x1] + self.sums[y0 * w + x0] - self.sums[y0 * w + x1] - self.sums[y1 * w + x0]
+        self.sums[y1 * w + x1] + self.sums[y0 * w + x0]
+            - self.sums[y0 * w + x1]
+            - self.sums[y1 * w + x0]
     }
 }
 
@@ -157,7 +159,9 @@ pub fn detect_markers(img: &GrayImage, p: &MarkerParams) -> Vec<Detection> {
     let sep_y = tall as i64 * 2;
     let mut peaks: Vec<(f32, usize, usize)> = Vec::new();
     for c in cands {
-        if peaks.iter().all(|q| (q.1 as i64 - c.1 as i64).abs() > sep_x || (q.2 as i64 - c.2 as i64).abs() > sep_y) {
+        if peaks.iter().all(|q| {
+            (q.1 as i64 - c.1 as i64).abs() > sep_x || (q.2 as i64 - c.2 as i64).abs() > sep_y
+        }) {
             peaks.push(c);
             if peaks.len() >= 4 * p.max_markers.max(1) {
                 break;
@@ -166,7 +170,13 @@ pub fn detect_markers(img: &GrayImage, p: &MarkerParams) -> Vec<Detection> {
     }
     let mut out: Vec<Detection> = peaks
         .iter()
-        .filter_map(|&(score, x, y)| refine(img, p, x, y).map(|(u, v)| Detection { u, v, score: score as f64 }))
+        .filter_map(|&(score, x, y)| {
+            refine(img, p, x, y).map(|(u, v)| Detection {
+                u,
+                v,
+                score: score as f64,
+            })
+        })
         .collect();
     out.truncate(p.max_markers);
     out
@@ -200,7 +210,10 @@ fn refine(img: &GrayImage, p: &MarkerParams, x: usize, y: usize) -> Option<(f64,
     let mut v_top = y as f64;
     for _ in 0..4 {
         let prof = col_profile(u, y0.max(0), y1.min(h - 1));
-        let (ypk, _) = prof.iter().copied().fold((y as i64, f64::MIN), |a, b| if b.1 > a.1 { b } else { a });
+        let (ypk, _) =
+            prof.iter()
+                .copied()
+                .fold((y as i64, f64::MIN), |a, b| if b.1 > a.1 { b } else { a });
         v_top = ypk as f64;
         let rows = (ypk..=(ypk as f64 + rv).round() as i64).filter(|r| (0..h).contains(r));
         let lo = u - ru;
@@ -212,7 +225,11 @@ fn refine(img: &GrayImage, p: &MarkerParams, x: usize, y: usize) -> Option<(f64,
             let s: f64 = rows.clone().map(|r| px(xx, r)).sum();
             cols.push((xx as f64, s * cover));
         }
-        let base = cols.iter().map(|c| c.1).fold(f64::MAX, f64::min).min(f64::MAX);
+        let base = cols
+            .iter()
+            .map(|c| c.1)
+            .fold(f64::MAX, f64::min)
+            .min(f64::MAX);
         let (mut sw, mut sx) = (0.0, 0.0);
         for (xx, s) in &cols {
             let wgt = (s - base).max(0.0);
@@ -271,7 +288,9 @@ pub fn paper_orb_markers(img: &GrayImage, max_markers: usize, merge_px: f64) -> 
     }
     let mut groups: std::collections::BTreeMap<usize, (f64, f64, f64, usize)> = Default::default();
     for (i, k) in kps.iter().enumerate() {
-        let g = groups.entry(find(&mut label, i)).or_insert((0.0, 0.0, 0.0, 0));
+        let g = groups
+            .entry(find(&mut label, i))
+            .or_insert((0.0, 0.0, 0.0, 0));
         g.0 += k.x as f64;
         g.1 += k.y as f64;
         g.2 += k.response as f64;
@@ -279,7 +298,11 @@ pub fn paper_orb_markers(img: &GrayImage, max_markers: usize, merge_px: f64) -> 
     }
     let mut out: Vec<Detection> = groups
         .values()
-        .map(|&(sx, sy, sr, c)| Detection { u: sx / c as f64, v: sy / c as f64, score: sr })
+        .map(|&(sx, sy, sr, c)| Detection {
+            u: sx / c as f64,
+            v: sy / c as f64,
+            score: sr,
+        })
         .collect();
     out.sort_by(|a, b| b.score.total_cmp(&a.score));
     out.truncate(max_markers);

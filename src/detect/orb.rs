@@ -45,7 +45,8 @@ pub struct OrbResult {
 pub fn level_quotas(nfeatures: usize) -> [usize; pyramid::N_LEVELS] {
     let nlevels = pyramid::N_LEVELS;
     let factor = (1.0f64 / pyramid::SCALE_FACTOR as f64) as f32;
-    let mut per_scale = nfeatures as f32 * (1.0 - factor) / (1.0 - (factor as f64).powi(nlevels as i32) as f32);
+    let mut per_scale =
+        nfeatures as f32 * (1.0 - factor) / (1.0 - (factor as f64).powi(nlevels as i32) as f32);
     let mut out = [0usize; pyramid::N_LEVELS];
     let mut sum = 0usize;
     for q in out.iter_mut().take(nlevels - 1) {
@@ -90,7 +91,9 @@ pub fn harris_response(img: &GrayImage, x: usize, y: usize) -> f32 {
     let (mut a, mut b, mut c) = (0i32, 0i32, 0i32);
     for yy in y - r..=y + r {
         for xx in x - r..=x + r {
-            let p = |dx: isize, dy: isize| d[((yy as isize + dy) as usize) * w + (xx as isize + dx) as usize] as i32;
+            let p = |dx: isize, dy: isize| {
+                d[((yy as isize + dy) as usize) * w + (xx as isize + dx) as usize] as i32
+            };
             let ix = (p(1, 0) - p(-1, 0)) * 2 + (p(1, -1) - p(-1, -1)) + (p(1, 1) - p(-1, 1));
             let iy = (p(0, 1) - p(0, -1)) * 2 + (p(-1, 1) - p(-1, -1)) + (p(1, 1) - p(1, -1));
             a += ix * ix;
@@ -192,15 +195,70 @@ fn blurred_at(img: &GrayImage, taps: &[f32; 7], x: usize, y: usize) -> u8 {
     s.round_ties_even().clamp(0.0, 255.0) as u8
 }
 
+/// The whole level blurred by [`blurred_at`]'s arithmetic (same operations in the same
+/// order, so bit-identical), for levels with many keypoints. The 3-pixel border, which
+/// no descriptor samples, is left 0.
+pub fn blur_level(img: &GrayImage, taps: &[f32; 7]) -> GrayImage {
+    let (w, h) = (img.width, img.height);
+    let mut out = GrayImage::new(w, h);
+    if w < 7 || h < 7 {
+        return out;
+    }
+    let mut rows = vec![0f32; w * h];
+    for y in 0..h {
+        let src = img.row(y);
+        let dst = &mut rows[y * w..(y + 1) * w];
+        for x in 3..w - 3 {
+            let px = &src[x - 3..x + 4];
+            let mut s = 0f32;
+            for i in 0..7 {
+                s += taps[i] * px[i] as f32;
+            }
+            dst[x] = s;
+        }
+    }
+    for y in 3..h - 3 {
+        let r = |k: usize| &rows[(y + k - 3) * w..(y + k - 2) * w];
+        let (m3, m2, m1, c, p1, p2, p3) = (r(0), r(1), r(2), r(3), r(4), r(5), r(6));
+        let dst = &mut out.data[y * w..(y + 1) * w];
+        for x in 3..w - 3 {
+            let mut s = taps[3] * c[x];
+            s += taps[4] * (p1[x] + m1[x]);
+            s += taps[5] * (p2[x] + m2[x]);
+            s += taps[6] * (p3[x] + m3[x]);
+            dst[x] = s.round_ties_even().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
+/// Where a descriptor reads its blurred pixels.
+enum Blurred<'a> {
+    /// Blur each sampled pixel on demand (few keypoints on the level).
+    OnDemand(&'a GrayImage, &'a [f32; 7]),
+    /// Read a level blurred once by [`blur_level`].
+    Level(&'a GrayImage),
+}
+
+impl Blurred<'_> {
+    #[inline]
+    fn at(&self, x: usize, y: usize) -> u8 {
+        match self {
+            Blurred::OnDemand(img, taps) => blurred_at(img, taps, x, y),
+            Blurred::Level(b) => b.get(x, y),
+        }
+    }
+}
+
 /// Rotated BRIEF for a keypoint at integer level position `(cx, cy)`.
-fn describe(img: &GrayImage, taps: &[f32; 7], cx: usize, cy: usize, angle: f32) -> [u8; 32] {
+fn describe(src: &Blurred<'_>, cx: usize, cy: usize, angle: f32) -> [u8; 32] {
     let theta = angle * (std::f64::consts::PI / 180.0) as f32;
     let (a, b) = ((theta as f64).cos() as f32, (theta as f64).sin() as f32);
     let sample = |px: i8, py: i8| -> u8 {
         let (px, py) = (px as f32, py as f32);
         let ix = (px * a - py * b).round_ties_even() as isize;
         let iy = (px * b + py * a).round_ties_even() as isize;
-        blurred_at(img, taps, (cx as isize + ix) as usize, (cy as isize + iy) as usize)
+        src.at((cx as isize + ix) as usize, (cy as isize + iy) as usize)
     };
     let mut desc = [0u8; 32];
     for (i, byte) in desc.iter_mut().enumerate() {
@@ -230,19 +288,37 @@ pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
         if quota == 0 || w <= 2 * EDGE_THRESHOLD || h <= 2 * EDGE_THRESHOLD {
             continue;
         }
-        let mut pts: Vec<LevelPoint> = fast::detect(level, fast::FAST_THRESHOLD, true)
-            .into_iter()
-            .filter(|c| {
-                let (x, y) = (c.x as usize, c.y as usize);
-                x >= EDGE_THRESHOLD && x < w - EDGE_THRESHOLD && y >= EDGE_THRESHOLD && y < h - EDGE_THRESHOLD
-            })
-            .map(|c| LevelPoint { x: c.x, y: c.y, response: c.score as f32 })
-            .collect();
+        let e = EDGE_THRESHOLD - 1;
+        let mut pts: Vec<LevelPoint> =
+            fast::detect_in(level, fast::FAST_THRESHOLD, true, (e, e, w - e, h - e))
+                .into_iter()
+                .filter(|c| {
+                    let (x, y) = (c.x as usize, c.y as usize);
+                    x >= EDGE_THRESHOLD
+                        && x < w - EDGE_THRESHOLD
+                        && y >= EDGE_THRESHOLD
+                        && y < h - EDGE_THRESHOLD
+                })
+                .map(|c| LevelPoint {
+                    x: c.x,
+                    y: c.y,
+                    response: c.score as f32,
+                })
+                .collect();
         retain_best(&mut pts, 2 * quota);
         for p in &mut pts {
             p.response = harris_response(level, p.x as usize, p.y as usize);
         }
         retain_best(&mut pts, quota);
+        // Measured: blurring the whole level (vectorised) costs about 2 cycles a pixel;
+        // blurring one sample on demand (49 dependent multiply-adds) about 200, and a
+        // descriptor takes 512 samples.
+        let whole = pts.len() * 512 * 200 > w * h * 2;
+        let blurred_level = whole.then(|| blur_level(level, &taps));
+        let src = match &blurred_level {
+            Some(b) => Blurred::Level(b),
+            None => Blurred::OnDemand(level, &taps),
+        };
         let s = pyramid::level_scale(l);
         let inv = 1.0f32 / s;
         for p in pts {
@@ -258,16 +334,36 @@ pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
             // OpenCV samples at cvRound(pt · (1/s)), i.e. back in level coordinates.
             let cx = (kp.x * inv).round_ties_even() as usize;
             let cy = (kp.y * inv).round_ties_even() as usize;
-            descriptors.push(describe(level, &taps, cx, cy, angle));
+            descriptors.push(describe(&src, cx, cy, angle));
             keypoints.push(kp);
         }
     }
-    OrbResult { keypoints, descriptors }
+    OrbResult {
+        keypoints,
+        descriptors,
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn level_blur_equals_pointwise_blur() {
+        let mut rng = crate::rng::SplitMix64::new(9);
+        let img = GrayImage {
+            width: 41,
+            height: 23,
+            data: (0..41 * 23).map(|_| (rng.next_u64() >> 56) as u8).collect(),
+        };
+        let taps = blur_taps();
+        let whole = blur_level(&img, &taps);
+        for y in 3..20 {
+            for x in 3..38 {
+                assert_eq!(whole.get(x, y), blurred_at(&img, &taps, x, y), "({x}, {y})");
+            }
+        }
+    }
 
     #[test]
     fn quotas_match_opencv() {
@@ -280,7 +376,11 @@ mod tests {
         let t = blur_taps();
         let spec = [0.0701593, 0.1310749, 0.1907128, 0.2161059];
         for i in 0..4 {
-            assert!((t[i] - spec[i]).abs() < 5e-8 && t[i] == t[6 - i], "{i}: {}", t[i]);
+            assert!(
+                (t[i] - spec[i]).abs() < 5e-8 && t[i] == t[6 - i],
+                "{i}: {}",
+                t[i]
+            );
         }
     }
 

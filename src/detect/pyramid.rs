@@ -48,34 +48,42 @@ fn coefficients(src: usize, dst: usize) -> Vec<(usize, u32, u32)> {
 pub fn resize_linear_exact(src: &GrayImage, dw: usize, dh: usize) -> GrayImage {
     let xc = coefficients(src.width, dw);
     let yc = coefficients(src.height, dh);
-    // Horizontal pass into 16-bit fixed point (value × 256), one row per source row used.
-    let hrow = |y: usize, out: &mut Vec<u32>| {
+    let sw = src.width;
+    // Both taps of every destination column, clamped to the row (the weight of a
+    // clamped second tap is 0).
+    let x0: Vec<usize> = xc.iter().map(|c| c.0).collect();
+    let x1: Vec<usize> = xc.iter().map(|c| (c.0 + 1).min(sw - 1)).collect();
+    let wx0: Vec<u16> = xc.iter().map(|c| c.1 as u16).collect();
+    let wx1: Vec<u16> = xc.iter().map(|c| c.2 as u16).collect();
+    // Horizontal pass into 8.8 fixed point (≤ 255·256, fits u16), one row per source row.
+    let hpass = |y: usize, out: &mut [u16]| {
         let row = src.row(y);
-        out.clear();
-        out.extend(xc.iter().map(|&(x, w0, w1)| {
-            let x1 = (x + 1).min(src.width - 1);
-            row[x] as u32 * w0 + row[x1] as u32 * w1
-        }));
+        for (((o, (&a, &b)), &w0), &w1) in
+            out.iter_mut().zip(x0.iter().zip(&x1)).zip(&wx0).zip(&wx1)
+        {
+            *o = row[a] as u16 * w0 + row[b] as u16 * w1;
+        }
     };
     let mut out = GrayImage::new(dw, dh);
-    let (mut r0, mut r1) = (Vec::with_capacity(dw), Vec::with_capacity(dw));
-    let mut cached: (usize, usize) = (usize::MAX, usize::MAX);
+    let mut r0 = vec![0u16; dw];
+    let mut r1 = vec![0u16; dw];
+    let mut have: (usize, usize) = (usize::MAX, usize::MAX);
     for (dy, &(y, w0, w1)) in yc.iter().enumerate() {
         let y1 = (y + 1).min(src.height - 1);
-        if cached != (y, y1) {
-            if cached.1 == y {
+        if have != (y, y1) {
+            if have.1 == y {
                 std::mem::swap(&mut r0, &mut r1);
             } else {
-                hrow(y, &mut r0);
+                hpass(y, &mut r0);
             }
-            hrow(y1, &mut r1);
-            cached = (y, y1);
+            hpass(y1, &mut r1);
+            have = (y, y1);
         }
         let dst = &mut out.data[dy * dw..(dy + 1) * dw];
-        for (x, d) in dst.iter_mut().enumerate() {
-            // (16 frac bits) rounded to the nearest integer, as ufixedpoint32 → uint8.
-            let v = r0[x] * w0 + r1[x] * w1;
-            *d = ((v + (1 << 15)) >> 16).min(255) as u8;
+        for ((d, &a), &b) in dst.iter_mut().zip(&r0).zip(&r1) {
+            // 16 fractional bits rounded to nearest, as ufixedpoint32 → uint8.
+            let v = a as u32 * w0 + b as u32 * w1;
+            *d = ((v + (1 << 15)) >> 16) as u8;
         }
     }
     out
@@ -102,13 +110,26 @@ mod tests {
         let sizes: Vec<_> = (0..8).map(|l| level_size(640, 480, l)).collect();
         assert_eq!(
             sizes,
-            vec![(640, 480), (533, 400), (444, 333), (370, 278), (309, 231), (257, 193), (214, 161), (179, 134)]
+            vec![
+                (640, 480),
+                (533, 400),
+                (444, 333),
+                (370, 278),
+                (309, 231),
+                (257, 193),
+                (214, 161),
+                (179, 134)
+            ]
         );
     }
 
     #[test]
     fn constant_image_stays_constant() {
-        let img = GrayImage { width: 37, height: 23, data: vec![201; 37 * 23] };
+        let img = GrayImage {
+            width: 37,
+            height: 23,
+            data: vec![201; 37 * 23],
+        };
         let r = resize_linear_exact(&img, 31, 19);
         assert!(r.data.iter().all(|&v| v == 201));
     }

@@ -10,7 +10,9 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::dataset::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_MAX_POSE_GAP_S};
+use crate::dataset::{
+    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_MAX_POSE_GAP_S,
+};
 use crate::error::{Error, Result};
 use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
 use crate::image::GrayImage;
@@ -53,13 +55,18 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
         let msg = e.to_string();
         // serde_json appends " at line L column C"; put the line first, as every other error does.
         match msg.rfind(" at line ") {
-            Some(i) if e.line() > 0 => Error::line(path, e.line(), format!("{} ({})", &msg[..i], &msg[i + 4..])),
+            Some(i) if e.line() > 0 => {
+                Error::line(path, e.line(), format!("{} ({})", &msg[..i], &msg[i + 4..]))
+            }
             _ => Error::file(path, msg),
         }
     })?;
     let bad = |field: &str, why: &str| Error::file(path, format!("field `{field}`: {why}"));
     if m.format != FORMAT {
-        return Err(bad("format", &format!("is {:?}, expected {FORMAT:?}", m.format)));
+        return Err(bad(
+            "format",
+            &format!("is {:?}, expected {FORMAT:?}", m.format),
+        ));
     }
     let finite = |field: &str, xs: &[f64]| -> Result<()> {
         if xs.iter().all(|x| x.is_finite()) {
@@ -68,21 +75,34 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
             Err(bad(field, "must be finite numbers"))
         }
     };
-    if m.image.width == 0 || m.image.height == 0 || m.image.width > 16384 || m.image.height > 16384 {
+    if m.image.width == 0 || m.image.height == 0 || m.image.width > 16384 || m.image.height > 16384
+    {
         return Err(bad("image.width/height", "must be between 1 and 16384"));
     }
     finite("image.mm_per_px", &m.image.mm_per_px)?;
     if m.image.mm_per_px.iter().any(|&k| k <= 0.0) {
-        return Err(bad("image.mm_per_px", "must be positive (millimetres per pixel, never α)"));
+        return Err(bad(
+            "image.mm_per_px",
+            "must be positive (millimetres per pixel, never α)",
+        ));
     }
     finite("image.origin_px", &m.image.origin_px)?;
     finite("image.probe_thickness_mm", &[m.image.probe_thickness_mm])?;
     if m.image.probe_thickness_mm <= 0.0 {
         return Err(bad("image.probe_thickness_mm", "must be positive"));
     }
-    finite("bracket_origin_in_tracker_mm", &m.bracket_origin_in_tracker_mm)?;
-    finite("bracket_to_breast_translation_mm", &m.bracket_to_breast_translation_mm)?;
-    for (name, list) in [("markers_mm.c1", &m.markers_mm.c1), ("markers_mm.c2", &m.markers_mm.c2)] {
+    finite(
+        "bracket_origin_in_tracker_mm",
+        &m.bracket_origin_in_tracker_mm,
+    )?;
+    finite(
+        "bracket_to_breast_translation_mm",
+        &m.bracket_to_breast_translation_mm,
+    )?;
+    for (name, list) in [
+        ("markers_mm.c1", &m.markers_mm.c1),
+        ("markers_mm.c2", &m.markers_mm.c2),
+    ] {
         if list.is_empty() || list.len() > 8 {
             return Err(bad(name, "must list 1 to 8 markers"));
         }
@@ -127,10 +147,14 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
         },
         bracket_origin_in_tracker_mm: meta.bracket_origin_in_tracker_mm,
         bracket_to_breast_translation_mm: meta.bracket_to_breast_translation_mm,
-        markers_mm: MarkersFile { c1: meta.markers_mm[0].clone(), c2: meta.markers_mm[1].clone() },
+        markers_mm: MarkersFile {
+            c1: meta.markers_mm[0].clone(),
+            c2: meta.markers_mm[1].clone(),
+        },
         fps: meta.fps,
         frames_per_cycle: meta.frames_per_cycle,
-        max_pose_gap_s: (meta.max_pose_gap_s != DEFAULT_MAX_POSE_GAP_S).then_some(meta.max_pose_gap_s),
+        max_pose_gap_s: (meta.max_pose_gap_s != DEFAULT_MAX_POSE_GAP_S)
+            .then_some(meta.max_pose_gap_s),
     };
     serde_json::to_string_pretty(&m).unwrap_or_default()
 }
@@ -142,10 +166,21 @@ fn read_text(path: &Path) -> Result<String> {
 /// Non-empty data lines after the header, with their 1-based line numbers.
 fn csv_rows<'a>(path: &Path, text: &'a str, header: &str) -> Result<Vec<(usize, Vec<&'a str>)>> {
     let mut lines = text.lines().enumerate();
-    let first = lines.next().map(|(_, l)| l.trim().trim_start_matches('\u{feff}')).unwrap_or("");
-    let norm: String = first.split(',').map(str::trim).collect::<Vec<_>>().join(",");
+    let first = lines
+        .next()
+        .map(|(_, l)| l.trim().trim_start_matches('\u{feff}'))
+        .unwrap_or("");
+    let norm: String = first
+        .split(',')
+        .map(str::trim)
+        .collect::<Vec<_>>()
+        .join(",");
     if norm != header {
-        return Err(Error::line(path, 1, format!("header is {first:?}, expected {header:?}")));
+        return Err(Error::line(
+            path,
+            1,
+            format!("header is {first:?}, expected {header:?}"),
+        ));
     }
     let n = header.split(',').count();
     let mut rows = Vec::new();
@@ -156,7 +191,11 @@ fn csv_rows<'a>(path: &Path, text: &'a str, header: &str) -> Result<Vec<(usize, 
         }
         let cells: Vec<&str> = line.split(',').map(str::trim).collect();
         if cells.len() != n {
-            return Err(Error::line(path, i + 1, format!("{} fields, expected {n} ({header})", cells.len())));
+            return Err(Error::line(
+                path,
+                i + 1,
+                format!("{} fields, expected {n} ({header})", cells.len()),
+            ));
         }
         rows.push((i + 1, cells));
     }
@@ -164,13 +203,23 @@ fn csv_rows<'a>(path: &Path, text: &'a str, header: &str) -> Result<Vec<(usize, 
 }
 
 fn parse_num<T: std::str::FromStr>(path: &Path, line: usize, field: &str, s: &str) -> Result<T> {
-    s.parse().map_err(|_| Error::line(path, line, format!("field `{field}`: {s:?} is not a valid number")))
+    s.parse().map_err(|_| {
+        Error::line(
+            path,
+            line,
+            format!("field `{field}`: {s:?} is not a valid number"),
+        )
+    })
 }
 
 fn parse_f64(path: &Path, line: usize, field: &str, s: &str) -> Result<f64> {
     let x: f64 = parse_num(path, line, field, s)?;
     if !x.is_finite() {
-        return Err(Error::line(path, line, format!("field `{field}` is {s}, not a finite number")));
+        return Err(Error::line(
+            path,
+            line,
+            format!("field `{field}` is {s}, not a finite number"),
+        ));
     }
     Ok(x)
 }
@@ -179,14 +228,21 @@ fn parse_sequence(path: &Path, line: usize, s: &str) -> Result<u8> {
     match s {
         "1" => Ok(1),
         "2" => Ok(2),
-        _ => Err(Error::line(path, line, format!("field `sequence` is {s:?}; it must be 1 or 2"))),
+        _ => Err(Error::line(
+            path,
+            line,
+            format!("field `sequence` is {s:?}; it must be 1 or 2"),
+        )),
     }
 }
 
 /// Reads a dataset folder. Pixels are not read here (see [`load_frame`]).
 pub fn read_dataset(root: &Path) -> Result<Dataset> {
     if !root.is_dir() {
-        return Err(Error::file(root, "not a dataset folder (no such directory)"));
+        return Err(Error::file(
+            root,
+            "not a dataset folder (no such directory)",
+        ));
     }
     let meta_path = root.join("dataset.json");
     let meta = parse_meta(&meta_path, &read_text(&meta_path)?)?;
@@ -206,7 +262,11 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         let q = [v[0], v[1], v[2], v[3]];
         match check_quaternion(q) {
             QuatCheck::Reject(n) => {
-                return Err(Error::line(&poses_path, line, format!("quaternion norm {n:.4} is more than 0.05 from 1")));
+                return Err(Error::line(
+                    &poses_path,
+                    line,
+                    format!("quaternion norm {n:.4} is more than 0.05 from 1"),
+                ));
             }
             QuatCheck::Warn(n) => warnings.push(format!(
                 "{} line {line}: quaternion norm {n:.5} is more than 1e-3 from 1 (normalised)",
@@ -224,7 +284,11 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
                 ));
             }
         }
-        list.push(PoseSample { timestamp_s: t, pose: Pose::from_ndi(q, [v[4], v[5], v[6]]), line });
+        list.push(PoseSample {
+            timestamp_s: t,
+            pose: Pose::from_ndi(q, [v[4], v[5], v[6]]),
+            line,
+        });
     }
 
     // frames.csv
@@ -240,12 +304,26 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         }
         let file = root.join(c[3]);
         if !file.is_file() {
-            return Err(Error::line(&frames_path, line, format!("frame file {} does not exist", file.display())));
+            return Err(Error::line(
+                &frames_path,
+                line,
+                format!("frame file {} does not exist", file.display()),
+            ));
         }
         if !seen.insert((sequence, frame)) {
-            return Err(Error::line(&frames_path, line, format!("sequence {sequence} frame {frame} is listed twice")));
+            return Err(Error::line(
+                &frames_path,
+                line,
+                format!("sequence {sequence} frame {frame} is listed twice"),
+            ));
         }
-        frames.push(FrameEntry { sequence, frame, timestamp_s, source: FrameSource::File(file), line });
+        frames.push(FrameEntry {
+            sequence,
+            frame,
+            timestamp_s,
+            source: FrameSource::File(file),
+            line,
+        });
     }
     if frames.is_empty() {
         return Err(Error::file(&frames_path, "lists no frames"));
@@ -273,10 +351,22 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         None
     };
 
-    let ds = Dataset { root: Some(root.to_path_buf()), meta, frames, poses, truth, warnings };
+    let ds = Dataset {
+        root: Some(root.to_path_buf()),
+        meta,
+        frames,
+        poses,
+        truth,
+        warnings,
+    };
     for f in &ds.frames {
-        ds.pose_at(f.sequence, f.timestamp_s)
-            .map_err(|msg| Error::line(&frames_path, f.line, format!("sequence {} frame {}: {msg}", f.sequence, f.frame)))?;
+        ds.pose_at(f.sequence, f.timestamp_s).map_err(|msg| {
+            Error::line(
+                &frames_path,
+                f.line,
+                format!("sequence {} frame {}: {msg}", f.sequence, f.frame),
+            )
+        })?;
     }
     Ok(ds)
 }
@@ -285,10 +375,17 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
 pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayImage>> {
     let img = match &f.source {
         FrameSource::Memory(img) => img.clone(),
-        FrameSource::File(path) => std::sync::Arc::new(super::png::read_gray8(path).map_err(|e| match e {
-            Error::File { path, msg } => Error::Frame { path, sequence: f.sequence, frame: f.frame, msg },
-            other => other,
-        })?),
+        FrameSource::File(path) => {
+            std::sync::Arc::new(super::png::read_gray8(path).map_err(|e| match e {
+                Error::File { path, msg } => Error::Frame {
+                    path,
+                    sequence: f.sequence,
+                    frame: f.frame,
+                    msg,
+                },
+                other => other,
+            })?)
+        }
     };
     let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);
     if img.width != w || img.height != h {
@@ -300,7 +397,10 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
             path,
             sequence: f.sequence,
             frame: f.frame,
-            msg: format!("image is {}×{}, dataset.json says {w}×{h}", img.width, img.height),
+            msg: format!(
+                "image is {}×{}, dataset.json says {w}×{h}",
+                img.width, img.height
+            ),
         });
     }
     Ok(img)
@@ -311,9 +411,16 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
 /// or be an empty folder.
 pub fn write_dataset(out: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
     if out.exists() {
-        let empty = out.is_dir() && std::fs::read_dir(out).map_err(|e| Error::io(out, e))?.next().is_none();
+        let empty = out.is_dir()
+            && std::fs::read_dir(out)
+                .map_err(|e| Error::io(out, e))?
+                .next()
+                .is_none();
         if !empty {
-            return Err(Error::file(out, "already exists and is not an empty folder; not overwriting it"));
+            return Err(Error::file(
+                out,
+                "already exists and is not an empty folder; not overwriting it",
+            ));
         }
     }
     let staging = super::temp_sibling(out);
@@ -336,7 +443,8 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
         move |e| Error::io(p, e)
     };
     std::fs::create_dir_all(dir.join("frames")).map_err(io(dir))?;
-    std::fs::write(dir.join("dataset.json"), meta_json(&ds.meta)).map_err(io(&dir.join("dataset.json")))?;
+    std::fs::write(dir.join("dataset.json"), meta_json(&ds.meta))
+        .map_err(io(&dir.join("dataset.json")))?;
 
     let mut poses = String::from(POSES_HEADER);
     poses.push('\n');
@@ -344,14 +452,31 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
         for s in list {
             let q = s.pose.rotation.quaternion();
             let t = s.pose.translation;
-            poses.push_str(&format!("{},{},{},{},{},{},{},{},{}\n", i + 1, s.timestamp_s, q.w, q.i, q.j, q.k, t.x, t.y, t.z));
+            poses.push_str(&format!(
+                "{},{},{},{},{},{},{},{},{}\n",
+                i + 1,
+                s.timestamp_s,
+                q.w,
+                q.i,
+                q.j,
+                q.k,
+                t.x,
+                t.y,
+                t.z
+            ));
         }
     }
     std::fs::write(dir.join("poses.csv"), poses).map_err(io(&dir.join("poses.csv")))?;
 
     // Frames: encode on all cores.
-    let names: Vec<String> = ds.frames.iter().map(|f| format!("frames/s{}_{:05}.png", f.sequence, f.frame)).collect();
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    let names: Vec<String> = ds
+        .frames
+        .iter()
+        .map(|f| format!("frames/s{}_{:05}.png", f.sequence, f.frame))
+        .collect();
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
     let chunk = ds.frames.len().div_ceil(threads).max(1);
     let results: Vec<Result<()>> = std::thread::scope(|s| {
         let handles: Vec<_> = ds
@@ -363,7 +488,8 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
                     for (f, name) in fs.iter().zip(ns) {
                         let img = load_frame(ds, f)?;
                         let path = dir.join(name);
-                        let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+                        let bytes =
+                            super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
                         std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
                         progress();
                     }
@@ -371,14 +497,23 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
                 })
             })
             .collect();
-        handles.into_iter().map(|h| h.join().unwrap_or_else(|_| Err(Error::Invalid("frame writer thread failed".into())))).collect()
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .unwrap_or_else(|_| Err(Error::Invalid("frame writer thread failed".into())))
+            })
+            .collect()
     });
     results.into_iter().collect::<Result<Vec<()>>>()?;
 
     let mut frames = String::from(FRAMES_HEADER);
     frames.push('\n');
     for (f, name) in ds.frames.iter().zip(&names) {
-        frames.push_str(&format!("{},{},{},{}\n", f.sequence, f.frame, f.timestamp_s, name));
+        frames.push_str(&format!(
+            "{},{},{},{}\n",
+            f.sequence, f.frame, f.timestamp_s, name
+        ));
     }
     std::fs::write(dir.join("frames.csv"), frames).map_err(io(&dir.join("frames.csv")))?;
     if let Some(t) = &ds.truth {

@@ -13,7 +13,9 @@ pub fn read_gray8(path: &Path) -> Result<GrayImage> {
 
 pub fn decode_gray8(r: impl std::io::Read) -> Result<GrayImage, String> {
     let decoder = ::png::Decoder::new(r);
-    let mut reader = decoder.read_info().map_err(|e| format!("not a readable PNG: {e}"))?;
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| format!("not a readable PNG: {e}"))?;
     let info = reader.info();
     if info.color_type != ::png::ColorType::Grayscale || info.bit_depth != ::png::BitDepth::Eight {
         return Err(format!(
@@ -23,17 +25,27 @@ pub fn decode_gray8(r: impl std::io::Read) -> Result<GrayImage, String> {
     }
     let (w, h) = (info.width as usize, info.height as usize);
     let mut buf = vec![0u8; reader.output_buffer_size()];
-    let frame = reader.next_frame(&mut buf).map_err(|e| format!("PNG data is damaged: {e}"))?;
+    let frame = reader
+        .next_frame(&mut buf)
+        .map_err(|e| format!("PNG data is damaged: {e}"))?;
     buf.truncate(frame.buffer_size());
     if frame.line_size != w {
-        return Err(format!("unexpected PNG row size {} for width {w}", frame.line_size));
+        return Err(format!(
+            "unexpected PNG row size {} for width {w}",
+            frame.line_size
+        ));
     }
     GrayImage::from_vec(w, h, buf).ok_or_else(|| "PNG size does not match its data".to_string())
 }
 
 /// Encodes an 8-bit grayscale PNG (fast compression: frames are mostly speckle).
 pub fn encode_gray8(img: &GrayImage) -> Result<Vec<u8>, String> {
-    encode(img.width, img.height, ::png::ColorType::Grayscale, &img.data)
+    encode(
+        img.width,
+        img.height,
+        ::png::ColorType::Grayscale,
+        &img.data,
+    )
 }
 
 /// Encodes an RGB PNG (figures).
@@ -41,7 +53,12 @@ pub fn encode_rgb8(width: usize, height: usize, rgb: &[u8]) -> Result<Vec<u8>, S
     encode(width, height, ::png::ColorType::Rgb, rgb)
 }
 
-fn encode(width: usize, height: usize, color: ::png::ColorType, data: &[u8]) -> Result<Vec<u8>, String> {
+fn encode(
+    width: usize,
+    height: usize,
+    color: ::png::ColorType,
+    data: &[u8],
+) -> Result<Vec<u8>, String> {
     let mut out = Vec::new();
     {
         let mut enc = ::png::Encoder::new(&mut out, width as u32, height as u32);

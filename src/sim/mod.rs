@@ -11,7 +11,9 @@ use nalgebra::Vector3;
 pub use phantom::{Fidelity, MotionConfig};
 pub use ultrasound::UltrasoundConfig;
 
-use crate::dataset::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase};
+use crate::dataset::{
+    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
+};
 use crate::geometry::rotation_vector;
 use crate::image::GrayImage;
 use crate::rng::SplitMix64;
@@ -54,7 +56,13 @@ pub struct Plan {
 /// Lays out the acquisition: where every ball is in every frame, what the tracker reports.
 pub fn plan(config: &SimConfig) -> Plan {
     let meta = &config.meta;
-    let motion = Motion::new(meta, &config.motion, config.fidelity, config.cycles, config.seed);
+    let motion = Motion::new(
+        meta,
+        &config.motion,
+        config.fidelity,
+        config.cycles,
+        config.seed,
+    );
     let realistic = config.fidelity == Fidelity::Realistic;
     let fpc = meta.frames_per_cycle;
     let n_frames = fpc * config.cycles;
@@ -65,7 +73,11 @@ pub fn plan(config: &SimConfig) -> Plan {
         let mut per_frame = Vec::new();
         for f in 0..n_frames {
             let nominal = motion.sequence_start_s[seq as usize - 1] + f as f64 / meta.fps;
-            let t = if realistic { nominal + config.motion.frame_jitter_s * jitter_rng.normal() } else { nominal };
+            let t = if realistic {
+                nominal + config.motion.frame_jitter_s * jitter_rng.normal()
+            } else {
+                nominal
+            };
             let scene = scene_at(&motion, seq, t, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
             frames.push((seq, f, t, scene));
@@ -82,7 +94,10 @@ pub fn plan(config: &SimConfig) -> Plan {
             let last = motion.sequence_start_s[i] + n_frames as f64 / meta.fps + 0.05;
             let dt = 1.0 / config.motion.tracker_hz;
             let start = first + noise_rng.uniform() * dt;
-            (0..).map(|k| start + k as f64 * dt).take_while(|&t| t <= last).collect()
+            (0..)
+                .map(|k| start + k as f64 * dt)
+                .take_while(|&t| t <= last)
+                .collect()
         } else {
             // Synchronised with the frame grabber: exact poses at the frame times.
             frames.iter().filter(|f| f.0 == seq).map(|f| f.2).collect()
@@ -95,7 +110,11 @@ pub fn plan(config: &SimConfig) -> Plan {
                 if realistic {
                     pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));
                 }
-                PoseSample { timestamp_s: t, pose, line: k + 2 }
+                PoseSample {
+                    timestamp_s: t,
+                    pose,
+                    line: k + 2,
+                }
             })
             .collect()
     });
@@ -105,10 +124,19 @@ pub fn plan(config: &SimConfig) -> Plan {
         .map(|(cycle, phase)| {
             let r = motion.breast_rotation(cycle, phase as f64 / fpc as f64);
             let rv = rotation_vector(r.matrix());
-            TruthPhase { cycle, phase, rotation_vector: [rv.x, rv.y, rv.z] }
+            TruthPhase {
+                cycle,
+                phase,
+                rotation_vector: [rv.x, rv.y, rv.z],
+            }
         })
         .collect();
-    Plan { motion, frames, poses, truth: Truth { phases, markers_px } }
+    Plan {
+        motion,
+        frames,
+        poses,
+        truth: Truth { phases, markers_px },
+    }
 }
 
 /// Where each ball of the sequence's curve is in the image at clock time `t`.
@@ -123,12 +151,19 @@ fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Sce
         .map(|p| {
             let ps = breast_to_probe.transform_point(&Vector3::from(*p));
             let [u, v] = g.probe_to_pixel(&ps);
-            BallInImage { u, v, out_of_plane_mm: ps.z + g.probe_thickness_mm / 2.0 }
+            BallInImage {
+                u,
+                v,
+                out_of_plane_mm: ps.z + g.probe_thickness_mm / 2.0,
+            }
         })
         .collect();
     // The balls sit on the skin: the skin line runs one radius below their centres.
     let n = balls.len() as f64;
-    let (mu, mv) = (balls.iter().map(|b| b.u).sum::<f64>() / n, balls.iter().map(|b| b.v).sum::<f64>() / n);
+    let (mu, mv) = (
+        balls.iter().map(|b| b.u).sum::<f64>() / n,
+        balls.iter().map(|b| b.v).sum::<f64>() / n,
+    );
     let (mut suv, mut suu) = (0.0, 0.0);
     for b in &balls {
         suv += (b.u - mu) * (b.v - mv);
@@ -148,10 +183,17 @@ fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Sce
 }
 
 /// Renders every frame, on all cores, calling `progress` once per frame.
-pub fn render_frames(config: &SimConfig, plan: &Plan, progress: &(dyn Fn() + Sync)) -> Vec<GrayImage> {
+pub fn render_frames(
+    config: &SimConfig,
+    plan: &Plan,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<GrayImage> {
     let n = plan.frames.len();
     let mut out: Vec<Option<GrayImage>> = vec![None; n];
-    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1).min(n.max(1));
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(n.max(1));
     let chunk = n.div_ceil(threads.max(1)).max(1);
     std::thread::scope(|s| {
         for (ci, slot) in out.chunks_mut(chunk).enumerate() {
@@ -159,14 +201,17 @@ pub fn render_frames(config: &SimConfig, plan: &Plan, progress: &(dyn Fn() + Syn
                 for (k, o) in slot.iter_mut().enumerate() {
                     let i = ci * chunk + k;
                     let (seq, f, _, scene) = &plan.frames[i];
-                    let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
+                    let mut rng =
+                        SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
                     *o = Some(ultrasound::render(scene, &config.ultrasound, &mut rng));
                     progress();
                 }
             });
         }
     });
-    out.into_iter().map(|o| o.unwrap_or_else(|| GrayImage::new(0, 0))).collect()
+    out.into_iter()
+        .map(|o| o.unwrap_or_else(|| GrayImage::new(0, 0)))
+        .collect()
 }
 
 /// Simulates an acquisition into an in-memory [`Dataset`].

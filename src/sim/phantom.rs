@@ -95,14 +95,21 @@ struct Wander {
 impl Wander {
     fn new(rng: &mut SplitMix64, base_hz: f64) -> Self {
         Wander {
-            f: [base_hz * (0.8 + 0.4 * rng.uniform()), base_hz * (2.1 + 0.6 * rng.uniform())],
-            phase: [rng.uniform() * std::f64::consts::TAU, rng.uniform() * std::f64::consts::TAU],
+            f: [
+                base_hz * (0.8 + 0.4 * rng.uniform()),
+                base_hz * (2.1 + 0.6 * rng.uniform()),
+            ],
+            phase: [
+                rng.uniform() * std::f64::consts::TAU,
+                rng.uniform() * std::f64::consts::TAU,
+            ],
         }
     }
 
     fn at(&self, t: f64) -> f64 {
         let tau = std::f64::consts::TAU;
-        0.7 * (tau * self.f[0] * t + self.phase[0]).sin() + 0.3 * (tau * self.f[1] * t + self.phase[1]).sin()
+        0.7 * (tau * self.f[0] * t + self.phase[0]).sin()
+            + 0.3 * (tau * self.f[1] * t + self.phase[1]).sin()
     }
 }
 
@@ -129,15 +136,26 @@ pub struct Motion {
 }
 
 impl Motion {
-    pub fn new(meta: &DatasetMeta, config: &MotionConfig, fidelity: Fidelity, cycles: u32, seed: u64) -> Self {
+    pub fn new(
+        meta: &DatasetMeta,
+        config: &MotionConfig,
+        fidelity: Fidelity,
+        cycles: u32,
+        seed: u64,
+    ) -> Self {
         let mut rng = SplitMix64::derive(seed, 1);
         let k = Vector3::from(config.breath_axis).normalize();
         let breaths = (0..cycles.max(1))
             .map(|_| {
-                let amp = config.breath_amplitude_rad * (1.0 + config.amplitude_variation * rng.normal());
+                let amp =
+                    config.breath_amplitude_rad * (1.0 + config.amplitude_variation * rng.normal());
                 // Tilt the axis by a random small rotation.
-                let tilt = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * (config.axis_variation_rad / 3f64.sqrt());
-                Breath { amplitude: amp, axis: Rotation3::new(tilt) * k }
+                let tilt = Vector3::new(rng.normal(), rng.normal(), rng.normal())
+                    * (config.axis_variation_rad / 3f64.sqrt());
+                Breath {
+                    amplitude: amp,
+                    axis: Rotation3::new(tilt) * k,
+                }
             })
             .collect();
         let placements = [
@@ -189,8 +207,14 @@ impl Motion {
             local_r.x = c.drift_rad * w(4);
             local_r.y = c.drift_rad * w(5);
         }
-        let nominal = Pose { rotation: UnitQuaternion::from_rotation_matrix(&p.axes), translation: p.origin };
-        let wobble = Pose { rotation: UnitQuaternion::from_scaled_axis(local_r), translation: local_t };
+        let nominal = Pose {
+            rotation: UnitQuaternion::from_rotation_matrix(&p.axes),
+            translation: p.origin,
+        };
+        let wobble = Pose {
+            rotation: UnitQuaternion::from_scaled_axis(local_r),
+            translation: local_t,
+        };
         // The wobble acts in the probe's own frame, about the image's centre column top.
         nominal.compose(&wobble)
     }
@@ -205,23 +229,38 @@ impl Motion {
             rotation: UnitQuaternion::from_rotation_matrix(&r.inverse()),
             translation: -(r.inverse() * t0),
         };
-        let bracket_to_tracker =
-            Pose { rotation: UnitQuaternion::identity(), translation: Vector3::from(self.meta.bracket_origin_in_tracker_mm) };
-        bracket_to_tracker.compose(&m_to_bracket).compose(&self.probe_in_breast(sequence, t))
+        let bracket_to_tracker = Pose {
+            rotation: UnitQuaternion::identity(),
+            translation: Vector3::from(self.meta.bracket_origin_in_tracker_mm),
+        };
+        bracket_to_tracker
+            .compose(&m_to_bracket)
+            .compose(&self.probe_in_breast(sequence, t))
     }
 }
 
 /// Probe axes such that the image plane is the curve's plane, marker 1 lands at pixel
 /// `(u1, v1)`, the curve runs towards +u tilted by `tilt`, and depth (+v) points into
 /// the breast (towards the Z axis).
-fn placement(meta: &DatasetMeta, sequence: u8, u1: f64, v1: f64, tilt: f64, rng: &mut SplitMix64) -> Placement {
+fn placement(
+    meta: &DatasetMeta,
+    sequence: u8,
+    u1: f64,
+    v1: f64,
+    tilt: f64,
+    rng: &mut SplitMix64,
+) -> Placement {
     let m = meta.markers(sequence);
     let first = Vector3::from(m[0]);
     let last = Vector3::from(m[m.len() - 1]);
     // −e_x points from marker 1 to marker 4 (x_s = −k_u(u + c_u)).
     let d = (first - last).normalize();
     // The plane normal is the curve plane's: ŷ for C1 (y = 0), x̂ for C2 (x = 0).
-    let plane_normal = if sequence == 1 { -Vector3::y() } else { Vector3::x() };
+    let plane_normal = if sequence == 1 {
+        -Vector3::y()
+    } else {
+        Vector3::x()
+    };
     let n = plane_normal.cross(&d).normalize(); // in-plane, ⟂ d, with e_x × e_y = plane_normal
     let (s, c) = tilt.sin_cos();
     let ex = d * c + n * s;
@@ -233,7 +272,11 @@ fn placement(meta: &DatasetMeta, sequence: u8, u1: f64, v1: f64, tilt: f64, rng:
     let ys = g.mm_per_px[1] * (v1 - g.origin_px[1]);
     let origin = first - ex * xs - ey * ys + ez * (g.probe_thickness_mm / 2.0);
     let wander = std::array::from_fn(|_| Wander::new(rng, 0.11));
-    Placement { axes, origin, wander }
+    Placement {
+        axes,
+        origin,
+        wander,
+    }
 }
 
 /// Tracker noise: a small random rigid motion applied to the true pose.
@@ -241,7 +284,9 @@ pub fn tracker_noise(rng: &mut SplitMix64, config: &MotionConfig) -> Pose {
     let st = config.tracker_noise_mm / 3f64.sqrt();
     let sr = config.tracker_rot_noise_rad / 3f64.sqrt();
     Pose {
-        rotation: UnitQuaternion::from_scaled_axis(Vector3::new(rng.normal(), rng.normal(), rng.normal()) * sr),
+        rotation: UnitQuaternion::from_scaled_axis(
+            Vector3::new(rng.normal(), rng.normal(), rng.normal()) * sr,
+        ),
         translation: Vector3::new(rng.normal(), rng.normal(), rng.normal()) * st,
     }
 }

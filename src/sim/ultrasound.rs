@@ -131,7 +131,8 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
     let beam_sigma = scene.probe_thickness_mm / 4.0;
     let [_, sa] = config.psf_px;
     for b in &scene.balls {
-        let strength = config.ball_echo * (-(b.out_of_plane_mm * b.out_of_plane_mm) / (2.0 * beam_sigma * beam_sigma)).exp();
+        let strength = config.ball_echo
+            * (-(b.out_of_plane_mm * b.out_of_plane_mm) / (2.0 * beam_sigma * beam_sigma)).exp();
         let x0 = (b.u - 1.2 * r_u).floor().max(0.0) as usize;
         let x1 = ((b.u + 1.2 * r_u).ceil() as usize).min(w - 1);
         let top = b.v - r_v;
@@ -178,7 +179,11 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
             (((db - floor_db) / dr * 255.0).round()).clamp(0.0, 255.0) as u8
         })
         .collect();
-    GrayImage { width: w, height: h, data }
+    GrayImage {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
@@ -205,14 +210,20 @@ fn speckle_field(w: usize, h: usize, psf: [f64; 2], rng: &mut SplitMix64) -> Vec
         blur_cols(buf, w, h, &ky);
     }
     // Per component the blurred variance is (1/12)·Σk²; E|z| = s·√(π/2).
-    let var: f32 = kx.iter().map(|k| k * k).sum::<f32>() * ky.iter().map(|k| k * k).sum::<f32>() / 12.0;
+    let var: f32 =
+        kx.iter().map(|k| k * k).sum::<f32>() * ky.iter().map(|k| k * k).sum::<f32>() / 12.0;
     let scale = 1.0 / (var.sqrt() * (std::f32::consts::PI / 2.0).sqrt());
-    re.iter().zip(&im).map(|(a, b)| (a * a + b * b).sqrt() * scale).collect()
+    re.iter()
+        .zip(&im)
+        .map(|(a, b)| (a * a + b * b).sqrt() * scale)
+        .collect()
 }
 
 fn gaussian_taps(sigma: f64) -> Vec<f32> {
     let r = (3.0 * sigma).ceil() as i64;
-    (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32).collect()
+    (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32)
+        .collect()
 }
 
 fn blur_rows(buf: &mut [f32], w: usize, h: usize, k: &[f32]) {

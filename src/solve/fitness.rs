@@ -88,14 +88,30 @@ pub fn rotation_f32(mode: RotationMode, p: &[f32; 4]) -> [[f32; 3]; 3] {
         RotationMode::Unit => {
             let theta = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
             // sin(θ/2)/θ → 1/2 as θ → 0; below 1e-4 the Taylor term is under f32's ulp.
-            let k = if theta > 1e-4 { (0.5 * theta).sin() / theta } else { 0.5 };
+            let k = if theta > 1e-4 {
+                (0.5 * theta).sin() / theta
+            } else {
+                0.5
+            };
             ((0.5 * theta).cos(), p[0] * k, p[1] * k, p[2] * k)
         }
     };
     [
-        [1.0 - 2.0 * (b * b + c * c), 2.0 * (a * b - c * w), 2.0 * (a * c + b * w)],
-        [2.0 * (a * b + c * w), 1.0 - 2.0 * (a * a + c * c), 2.0 * (b * c - a * w)],
-        [2.0 * (a * c - b * w), 2.0 * (b * c + a * w), 1.0 - 2.0 * (a * a + b * b)],
+        [
+            1.0 - 2.0 * (b * b + c * c),
+            2.0 * (a * b - c * w),
+            2.0 * (a * c + b * w),
+        ],
+        [
+            2.0 * (a * b + c * w),
+            1.0 - 2.0 * (a * a + c * c),
+            2.0 * (b * c - a * w),
+        ],
+        [
+            2.0 * (a * c - b * w),
+            2.0 * (b * c + a * w),
+            1.0 - 2.0 * (a * a + b * b),
+        ],
     ]
 }
 
@@ -114,7 +130,13 @@ pub fn fitness_f32(mode: RotationMode, p: &[f32; 4], markers: &[SwarmMarker]) ->
 }
 
 /// Residual vector in f64 (the refinement's and the report's precision).
-pub fn residuals(mode: RotationMode, fitness: FitnessMode, params: &[f64], markers: &[MarkerObservation], out: &mut Vec<f64>) {
+pub fn residuals(
+    mode: RotationMode,
+    fitness: FitnessMode,
+    params: &[f64],
+    markers: &[MarkerObservation],
+    out: &mut Vec<f64>,
+) {
     out.clear();
     let r = breast_rotation(mode, params);
     for m in markers {
@@ -128,7 +150,12 @@ pub fn residuals(mode: RotationMode, fitness: FitnessMode, params: &[f64], marke
 }
 
 /// `F = Σ f²` in f64.
-pub fn fitness_f64(mode: RotationMode, fitness: FitnessMode, params: &[f64], markers: &[MarkerObservation]) -> f64 {
+pub fn fitness_f64(
+    mode: RotationMode,
+    fitness: FitnessMode,
+    params: &[f64],
+    markers: &[MarkerObservation],
+) -> f64 {
     let mut r = Vec::with_capacity(markers.len() * 3);
     residuals(mode, fitness, params, markers, &mut r);
     r.iter().map(|e| e * e).sum()
@@ -152,7 +179,10 @@ mod tests {
             let r64 = breast_rotation(mode, &p64[..mode.dims()]);
             for i in 0..3 {
                 for j in 0..3 {
-                    assert!((r32[i][j] as f64 - r64[(i, j)]).abs() < 1e-6, "{mode:?} {i}{j}");
+                    assert!(
+                        (r32[i][j] as f64 - r64[(i, j)]).abs() < 1e-6,
+                        "{mode:?} {i}{j}"
+                    );
                 }
             }
         }
@@ -160,7 +190,12 @@ mod tests {
 
     #[test]
     fn paper_mask_keeps_plane_coordinate() {
-        let m = MarkerObservation { curve: 1, index: 0, q: Vector3::zeros(), b: Vector3::zeros() };
+        let m = MarkerObservation {
+            curve: 1,
+            index: 0,
+            q: Vector3::zeros(),
+            b: Vector3::zeros(),
+        };
         assert_eq!(m.mask(FitnessMode::Paper), [false, true, false]);
         let m2 = MarkerObservation { curve: 2, ..m };
         assert_eq!(m2.mask(FitnessMode::Paper), [true, false, false]);

@@ -31,7 +31,8 @@ pub struct PhaseSolution {
 pub fn canonical(mode: RotationMode, params: Vec<f64>) -> Vec<f64> {
     match mode {
         RotationMode::Unit => {
-            let r = nalgebra::Rotation3::new(nalgebra::Vector3::new(params[0], params[1], params[2]));
+            let r =
+                nalgebra::Rotation3::new(nalgebra::Vector3::new(params[0], params[1], params[2]));
             let rv = r.scaled_axis();
             vec![rv.x, rv.y, rv.z]
         }
@@ -50,7 +51,11 @@ pub struct SolverConfig {
 }
 
 /// Solves one phase: swarm, then refinement. `None` when the phase has no markers.
-pub fn solve(config: &SolverConfig, phase_key: u32, markers: &[MarkerObservation]) -> Option<PhaseSolution> {
+pub fn solve(
+    config: &SolverConfig,
+    phase_key: u32,
+    markers: &[MarkerObservation],
+) -> Option<PhaseSolution> {
     if markers.is_empty() {
         return None;
     }

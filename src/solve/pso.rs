@@ -186,7 +186,12 @@ pub fn solve_phase(
             }
         }
     };
-    SwarmResult { params: pbest[g], fitness: gfit, iterations, stop }
+    SwarmResult {
+        params: pbest[g],
+        fitness: gfit,
+        iterations,
+        stop,
+    }
 }
 
 /// Index of the smallest value; the lowest index wins ties (and NaN never wins).

@@ -31,7 +31,12 @@ fn project(mode: RotationMode, p: &mut [f64]) {
     }
 }
 
-pub fn refine(mode: RotationMode, fitness: FitnessMode, start: &[f64], markers: &[MarkerObservation]) -> Refined {
+pub fn refine(
+    mode: RotationMode,
+    fitness: FitnessMode,
+    start: &[f64],
+    markers: &[MarkerObservation],
+) -> Refined {
     let dims = mode.dims();
     let mut p = start[..dims].to_vec();
     project(mode, &mut p);
@@ -40,7 +45,11 @@ pub fn refine(mode: RotationMode, fitness: FitnessMode, start: &[f64], markers: 
     let mut cost: f64 = r.iter().map(|e| e * e).sum();
     let m = r.len();
     if m == 0 {
-        return Refined { params: p, fitness: cost, iterations: 0 };
+        return Refined {
+            params: p,
+            fitness: cost,
+            iterations: 0,
+        };
     }
     let mut lambda = 1e-3;
     let mut iterations = 0;
@@ -79,7 +88,12 @@ pub fn refine(mode: RotationMode, fitness: FitnessMode, start: &[f64], markers: 
             residuals(mode, fitness, &trial, markers, &mut rp);
             let trial_cost: f64 = rp.iter().map(|e| e * e).sum();
             if trial_cost.is_finite() && trial_cost <= cost {
-                step_norm = trial.iter().zip(&p).map(|(a, b)| (a - b) * (a - b)).sum::<f64>().sqrt();
+                step_norm = trial
+                    .iter()
+                    .zip(&p)
+                    .map(|(a, b)| (a - b) * (a - b))
+                    .sum::<f64>()
+                    .sqrt();
                 let decrease = cost - trial_cost;
                 p = trial;
                 std::mem::swap(&mut r, &mut rp);
@@ -98,5 +112,9 @@ pub fn refine(mode: RotationMode, fitness: FitnessMode, start: &[f64], markers: 
             break;
         }
     }
-    Refined { params: p, fitness: cost, iterations }
+    Refined {
+        params: p,
+        fitness: cost,
+        iterations,
+    }
 }

@@ -1,0 +1,410 @@
+//! The command line as scripts call it: exit status, one-line errors that name the file
+//! and line or frame, nothing half-written, and results that validate against the schema.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use sonocal::dataset::DatasetMeta;
+use sonocal::io::dataset::{meta_json, FRAMES_HEADER, POSES_HEADER};
+use sonocal::GrayImage;
+
+fn sonocal(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_sonocal"))
+        .args(args)
+        .env("NO_COLOR", "1")
+        .output()
+        .expect("run sonocal")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sonocal-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch dir");
+    d
+}
+
+/// A tiny valid dataset: 64×48 frames, 2 frames per cycle, 1 cycle, tracker at 60 Hz.
+fn tiny_dataset(dir: &Path) {
+    let mut meta = DatasetMeta::paper_default();
+    meta.image.width = 64;
+    meta.image.height = 48;
+    meta.frames_per_cycle = 2;
+    std::fs::write(dir.join("dataset.json"), meta_json(&meta)).expect("dataset.json");
+    std::fs::create_dir_all(dir.join("frames")).expect("frames/");
+    let img = GrayImage {
+        width: 64,
+        height: 48,
+        data: (0..64 * 48).map(|i| (i % 251) as u8).collect(),
+    };
+    let png = sonocal::io::png::encode_gray8(&img).expect("png");
+    let mut frames = format!("{FRAMES_HEADER}\n");
+    for s in 1..=2 {
+        for f in 0..2 {
+            let name = format!("frames/s{s}_{f}.png");
+            std::fs::write(dir.join(&name), &png).expect("frame");
+            frames.push_str(&format!("{s},{f},{},{name}\n", 0.1 + f as f64 / 30.0));
+        }
+    }
+    std::fs::write(dir.join("frames.csv"), frames).expect("frames.csv");
+    let mut poses = format!("{POSES_HEADER}\n");
+    for s in 1..=2 {
+        for k in 0..10 {
+            poses.push_str(&format!(
+                "{s},{},0.5822,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78\n",
+                k as f64 / 60.0
+            ));
+        }
+    }
+    std::fs::write(dir.join("poses.csv"), poses).expect("poses.csv");
+}
+
+fn replace_line(path: &Path, line: usize, text: &str) {
+    let s = std::fs::read_to_string(path).expect("read");
+    let mut lines: Vec<String> = s.lines().map(String::from).collect();
+    lines[line - 1] = text.to_string();
+    std::fs::write(path, lines.join("\n") + "\n").expect("write");
+}
+
+/// Runs `calibrate` on a broken dataset: status 1, one line on stderr containing `needle`,
+/// and the previous result file left as it was.
+fn expect_refused(dir: &Path, needles: &[&str]) {
+    let out = dir.join("previous.json");
+    std::fs::write(&out, "{\"previous\": true}").expect("previous result");
+    let o = sonocal(&[
+        "calibrate",
+        dir.to_str().expect("utf8"),
+        "--json",
+        out.to_str().expect("utf8"),
+    ]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    let lines: Vec<&str> = stderr
+        .lines()
+        .filter(|l| !l.starts_with("backend:"))
+        .collect();
+    assert_eq!(o.status.code(), Some(1), "stderr: {stderr}");
+    assert_eq!(lines.len(), 1, "expected one line, got: {stderr}");
+    for n in needles {
+        assert!(
+            lines[0].contains(n),
+            "{:?} does not mention {n:?}",
+            lines[0]
+        );
+    }
+    assert_eq!(
+        std::fs::read_to_string(&out).expect("previous"),
+        "{\"previous\": true}"
+    );
+    let leftovers: Vec<_> = std::fs::read_dir(dir)
+        .expect("dir")
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().contains(".tmp-"))
+        .collect();
+    assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
+}
+
+#[test]
+fn tiny_dataset_is_accepted() {
+    let d = scratch("ok");
+    tiny_dataset(&d);
+    let out = d.join("r.json");
+    let o = sonocal(&[
+        "calibrate",
+        d.to_str().expect("utf8"),
+        "--json",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json");
+    validate(&v);
+    // No markers in these frames: every frame is reported short, nothing is invented.
+    assert_eq!(
+        v["frames_with_missing_markers"]
+            .as_array()
+            .expect("list")
+            .len(),
+        4
+    );
+    assert!(v["phases"]
+        .as_array()
+        .expect("phases")
+        .iter()
+        .all(|p| p["solved"] == false));
+}
+
+#[test]
+fn missing_dataset_json() {
+    let d = scratch("nojson");
+    tiny_dataset(&d);
+    std::fs::remove_file(d.join("dataset.json")).expect("rm");
+    expect_refused(&d, &["dataset.json"]);
+}
+
+#[test]
+fn malformed_dataset_json() {
+    let d = scratch("badjson");
+    tiny_dataset(&d);
+    std::fs::write(
+        d.join("dataset.json"),
+        "{\n  \"format\": \"sonocal-dataset/1\",\n  \"image\": {\n",
+    )
+    .expect("w");
+    expect_refused(&d, &["dataset.json line"]);
+}
+
+#[test]
+fn dataset_json_missing_key() {
+    let d = scratch("nokey");
+    tiny_dataset(&d);
+    let s = std::fs::read_to_string(d.join("dataset.json"))
+        .expect("r")
+        .replace("\"fps\"", "\"frames_per_second\"");
+    std::fs::write(d.join("dataset.json"), s).expect("w");
+    expect_refused(&d, &["dataset.json", "fps"]);
+}
+
+#[test]
+fn frame_listed_but_absent() {
+    let d = scratch("absent");
+    tiny_dataset(&d);
+    std::fs::remove_file(d.join("frames/s1_1.png")).expect("rm");
+    expect_refused(&d, &["frames.csv line 3", "s1_1.png"]);
+}
+
+#[test]
+fn images_of_mixed_sizes() {
+    let d = scratch("mixed");
+    tiny_dataset(&d);
+    let small = sonocal::io::png::encode_gray8(&GrayImage::new(32, 48)).expect("png");
+    std::fs::write(d.join("frames/s2_0.png"), small).expect("w");
+    expect_refused(&d, &["s2_0.png", "frame 0", "32×48"]);
+}
+
+#[test]
+fn non_8bit_png() {
+    let d = scratch("16bit");
+    tiny_dataset(&d);
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, 64, 48);
+        enc.set_color(png::ColorType::Grayscale);
+        enc.set_depth(png::BitDepth::Sixteen);
+        let mut w = enc.write_header().expect("header");
+        w.write_image_data(&vec![0u8; 64 * 48 * 2]).expect("data");
+    }
+    std::fs::write(d.join("frames/s1_0.png"), bytes).expect("w");
+    expect_refused(&d, &["s1_0.png", "8-bit"]);
+}
+
+#[test]
+fn nan_pose() {
+    let d = scratch("nan");
+    tiny_dataset(&d);
+    replace_line(
+        &d.join("poses.csv"),
+        4,
+        "1,0.05,NaN,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78",
+    );
+    expect_refused(&d, &["poses.csv line 4", "qw"]);
+}
+
+#[test]
+fn pose_that_does_not_parse() {
+    let d = scratch("parse");
+    tiny_dataset(&d);
+    replace_line(
+        &d.join("poses.csv"),
+        5,
+        "1,0.0666,0.5822,-0.3791,0.7014,0.1651,224.74,abc,-2230.78",
+    );
+    expect_refused(&d, &["poses.csv line 5", "ty"]);
+}
+
+#[test]
+fn quaternion_far_from_unit() {
+    let d = scratch("quat");
+    tiny_dataset(&d);
+    replace_line(
+        &d.join("poses.csv"),
+        3,
+        "1,0.0166,0.7,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78",
+    );
+    expect_refused(&d, &["poses.csv line 3", "quaternion norm"]);
+}
+
+#[test]
+fn timestamps_out_of_order() {
+    let d = scratch("order");
+    tiny_dataset(&d);
+    replace_line(&d.join("frames.csv"), 3, "1,1,0.05,frames/s1_1.png");
+    expect_refused(&d, &["frames.csv line 3", "out of order"]);
+    let d = scratch("order2");
+    tiny_dataset(&d);
+    replace_line(
+        &d.join("poses.csv"),
+        6,
+        "1,0.01,0.5822,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78",
+    );
+    expect_refused(&d, &["poses.csv line 6", "not after"]);
+}
+
+#[test]
+fn frame_with_no_pose_within_reach() {
+    let d = scratch("reach");
+    tiny_dataset(&d);
+    replace_line(&d.join("frames.csv"), 5, "2,1,3.5,frames/s2_1.png");
+    expect_refused(&d, &["frames.csv line 5", "no tracker pose within reach"]);
+}
+
+#[test]
+fn bad_usage_exits_2() {
+    assert_eq!(sonocal(&["calibrate"]).status.code(), Some(2));
+    assert_eq!(
+        sonocal(&["calibrate", "x", "--fitness", "best"])
+            .status
+            .code(),
+        Some(2)
+    );
+    assert_eq!(sonocal(&["frobnicate"]).status.code(), Some(2));
+    for cmd in ["demo", "simulate", "calibrate", "orb", "paper"] {
+        let o = sonocal(&[cmd, "--help"]);
+        assert!(
+            o.status.success() && String::from_utf8_lossy(&o.stdout).contains("Usage"),
+            "{cmd} --help"
+        );
+    }
+}
+
+#[test]
+fn gpu_backend_is_refused_clearly() {
+    let d = scratch("gpu");
+    tiny_dataset(&d);
+    let o = sonocal(&["calibrate", d.to_str().expect("utf8"), "--backend", "gpu"]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("no GPU path"));
+}
+
+#[test]
+fn orb_command_matches_library() {
+    let d = scratch("orb");
+    let img = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/orb/speckle_a.png");
+    let out = d.join("orb.json");
+    let o = sonocal(&[
+        "orb",
+        img.to_str().expect("utf8"),
+        "--nfeatures",
+        "10",
+        "--json",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("json")).expect("json");
+    let lib = sonocal::detect::orb::detect_and_compute(
+        &sonocal::io::png::read_gray8(&img).expect("png"),
+        10,
+    );
+    let kps = v["keypoints"].as_array().expect("kps");
+    assert_eq!(kps.len(), lib.keypoints.len());
+    for (k, l) in kps.iter().zip(&lib.keypoints) {
+        assert_eq!(k["x"].as_f64().expect("x") as f32, l.x);
+        assert_eq!(k["angle"].as_f64().expect("angle") as f32, l.angle);
+    }
+    assert_eq!(v["descriptors"].as_array().expect("d").len(), kps.len());
+}
+
+fn validate(v: &serde_json::Value) {
+    let schema: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/result.schema.json"),
+        )
+        .expect("schema"),
+    )
+    .expect("schema json");
+    let validator = jsonschema::validator_for(&schema).expect("valid schema");
+    let errors: Vec<String> = validator
+        .iter_errors(v)
+        .map(|e| format!("{} at {}", e, e.instance_path))
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "result does not match schema/result.schema.json: {errors:?}"
+    );
+}
+
+/// `simulate` then `calibrate` from the folder: the result validates against the schema
+/// and carries truth and both protocols.
+#[test]
+fn simulate_then_calibrate_validates_against_schema() {
+    let d = scratch("sim");
+    let ds = d.join("ds");
+    let o = sonocal(&[
+        "simulate",
+        ds.to_str().expect("utf8"),
+        "--cycles",
+        "2",
+        "--seed",
+        "4",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // Refuses to overwrite a dataset.
+    assert_eq!(
+        sonocal(&["simulate", ds.to_str().expect("utf8")])
+            .status
+            .code(),
+        Some(1)
+    );
+    let out = d.join("result.json");
+    let fig = d.join("theta.png");
+    let o = sonocal(&[
+        "calibrate",
+        ds.to_str().expect("utf8"),
+        "--json",
+        out.to_str().expect("utf8"),
+        "--figure",
+        fig.to_str().expect("utf8"),
+        "--seed",
+        "4",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json");
+    validate(&v);
+    assert_eq!(v["phases"].as_array().expect("phases").len(), 180);
+    assert!(
+        v["evaluation"]["cross_cycle"]["tre_mm"]
+            .as_f64()
+            .expect("cross")
+            < 0.5
+    );
+    assert!(v["truth"]["recall"].as_f64().expect("recall") == 1.0);
+    let png = sonocal::io::png::decode_gray8(std::fs::File::open(&fig).expect("fig"));
+    assert!(png.is_err(), "the figure is RGB, not a grayscale frame");
+    assert!(std::fs::metadata(&fig).expect("fig").len() > 1000);
+    // The paper's choices are one flag away and say so in the result.
+    let out2 = d.join("paper.json");
+    let o = sonocal(&[
+        "calibrate",
+        ds.to_str().expect("utf8"),
+        "--detector",
+        "orb",
+        "--fitness",
+        "paper",
+        "--rotation",
+        "paper",
+        "--json",
+        out2.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let p: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out2).expect("result")).expect("json");
+    validate(&p);
+    assert_eq!(
+        (
+            p["detector"].as_str(),
+            p["fitness_mode"].as_str(),
+            p["rotation_mode"].as_str()
+        ),
+        (Some("orb"), Some("paper"), Some("paper"))
+    );
+}
