@@ -310,7 +310,7 @@ impl Calibration {
 }
 
 /// A phase's solver input: every identified marker of both sequences' frames.
-fn observations(
+pub fn observations(
     ds: &Dataset,
     frames: &[FrameMarkers],
     idx: [Option<usize>; 2],

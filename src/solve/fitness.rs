@@ -77,53 +77,118 @@ pub fn swarm_markers(markers: &[MarkerObservation], mode: FitnessMode) -> Vec<Sw
         .collect()
 }
 
-/// Row-major 3×3 rotation block for swarm parameters, in f32 (the swarm's precision).
-#[inline]
-pub fn rotation_f32(mode: RotationMode, p: &[f32; 4]) -> [[f32; 3]; 3] {
-    let (w, a, b, c) = match mode {
+/// `(sin x, cos x)` in f32 without branches, so that a loop over particles vectorises
+/// and the GPU twin can do the same arithmetic: reduction by the nearest multiple of
+/// π/2 (split in three parts, Cody–Waite), then the minimax polynomials of Cephes'
+/// `sinf`/`cosf` (S. L. Moshier) on `[−π/4, π/4]`; absolute error below 1e-7 for the
+/// swarm's arguments (|x| < 4).
+#[inline(always)]
+pub fn sincos_f32(x: f32) -> (f32, f32) {
+    const TWO_OVER_PI: f32 = std::f32::consts::FRAC_2_PI;
+    const PIO2_1: f32 = 1.570_312_5;
+    const PIO2_2: f32 = 4.837_513e-4;
+    const PIO2_3: f32 = 7.549_79e-8;
+    let k = (x * TWO_OVER_PI).round_ties_even();
+    let r = ((x - k * PIO2_1) - k * PIO2_2) - k * PIO2_3;
+    let z = r * r;
+    let sin_r = ((-1.951_529_6e-4 * z + 8.332_161e-3) * z - 1.666_665_5e-1) * z * r + r;
+    let cos_r =
+        ((2.443_315_7e-5 * z - 1.388_731_6e-3) * z + 4.166_664_6e-2) * z * z - 0.5 * z + 1.0;
+    let q = (k as i32) & 3;
+    let (s, c) = if q & 1 == 0 {
+        (sin_r, cos_r)
+    } else {
+        (cos_r, sin_r)
+    };
+    let s = if q & 2 == 0 { s } else { -s };
+    let c = if (q + 1) & 2 == 0 { c } else { -c };
+    (s, c)
+}
+
+/// The quaternion `(w, a, b, c)` of eq. 3 (`paper`: not normalised) or of the rotation
+/// vector (`unit`), in f32.
+#[inline(always)]
+pub fn quaternion_f32(mode: RotationMode, p: &[f32; 4]) -> [f32; 4] {
+    match mode {
         RotationMode::Paper => {
-            let (s, c) = (0.5 * p[0]).sin_cos();
-            (c, p[1] * s, p[2] * s, p[3] * s)
+            let (s, c) = sincos_f32(0.5 * p[0]);
+            [c, p[1] * s, p[2] * s, p[3] * s]
         }
         RotationMode::Unit => {
             let theta = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
-            // sin(θ/2)/θ → 1/2 as θ → 0; below 1e-4 the Taylor term is under f32's ulp.
-            let k = if theta > 1e-4 {
-                (0.5 * theta).sin() / theta
-            } else {
-                0.5
-            };
-            ((0.5 * theta).cos(), p[0] * k, p[1] * k, p[2] * k)
+            let (s, c) = sincos_f32(0.5 * theta);
+            // sin(θ/2)/θ → 1/2 as θ → 0; below 1e-4 the next term is under f32's ulp.
+            let k = if theta > 1e-4 { s / theta } else { 0.5 };
+            [c, p[0] * k, p[1] * k, p[2] * k]
         }
-    };
+    }
+}
+
+/// Eq. 2's rotation block, row-major, from a quaternion that need not be unit.
+#[inline(always)]
+fn matrix_f32(q: [f32; 4]) -> [f32; 9] {
+    let [w, a, b, c] = q;
     [
-        [
-            1.0 - 2.0 * (b * b + c * c),
-            2.0 * (a * b - c * w),
-            2.0 * (a * c + b * w),
-        ],
-        [
-            2.0 * (a * b + c * w),
-            1.0 - 2.0 * (a * a + c * c),
-            2.0 * (b * c - a * w),
-        ],
-        [
-            2.0 * (a * c - b * w),
-            2.0 * (b * c + a * w),
-            1.0 - 2.0 * (a * a + b * b),
-        ],
+        1.0 - 2.0 * (b * b + c * c),
+        2.0 * (a * b - c * w),
+        2.0 * (a * c + b * w),
+        2.0 * (a * b + c * w),
+        1.0 - 2.0 * (a * a + c * c),
+        2.0 * (b * c - a * w),
+        2.0 * (a * c - b * w),
+        2.0 * (b * c + a * w),
+        1.0 - 2.0 * (a * a + b * b),
     ]
 }
 
+/// Row-major 3×3 rotation block for swarm parameters, in f32 (the swarm's precision).
+pub fn rotation_f32(mode: RotationMode, p: &[f32; 4]) -> [[f32; 3]; 3] {
+    let m = matrix_f32(quaternion_f32(mode, p));
+    [[m[0], m[1], m[2]], [m[3], m[4], m[5]], [m[6], m[7], m[8]]]
+}
+
+/// One marker's contribution `Σ_k w_k e_k²`, added to `f` in the order k = 0, 1, 2.
+#[inline(always)]
+fn accumulate(f: f32, m: &[f32; 9], s: &SwarmMarker) -> f32 {
+    let e0 = m[0] * s.q[0] + m[1] * s.q[1] + m[2] * s.q[2] - s.b[0];
+    let e1 = m[3] * s.q[0] + m[4] * s.q[1] + m[5] * s.q[2] - s.b[1];
+    let e2 = m[6] * s.q[0] + m[7] * s.q[1] + m[8] * s.q[2] - s.b[2];
+    let f = f + s.w[0] * e0 * e0;
+    let f = f + s.w[1] * e1 * e1;
+    f + s.w[2] * e2 * e2
+}
+
 /// The swarm's fitness in f32: `Σ w·e²` over the phase's markers.
-#[inline]
 pub fn fitness_f32(mode: RotationMode, p: &[f32; 4], markers: &[SwarmMarker]) -> f32 {
-    let r = rotation_f32(mode, p);
-    let mut f = 0.0f32;
-    for m in markers {
-        for (k, row) in r.iter().enumerate() {
-            let e = row[0] * m.q[0] + row[1] * m.q[1] + row[2] * m.q[2] - m.b[k];
-            f += m.w[k] * e * e;
+    let m = matrix_f32(quaternion_f32(mode, p));
+    markers.iter().fold(0.0, |f, s| accumulate(f, &m, s))
+}
+
+/// Particles evaluated together by [`fitness_batch`].
+pub const LANES: usize = 8;
+
+/// [`fitness_f32`] of `LANES` particles at once, bit for bit the same arithmetic
+/// (each lane runs the scalar sequence; the loops over lanes vectorise).
+#[inline]
+pub fn fitness_batch(
+    mode: RotationMode,
+    x: &[[f32; LANES]; 4],
+    markers: &[SwarmMarker],
+) -> [f32; LANES] {
+    let mut m = [[0f32; LANES]; 9];
+    for j in 0..LANES {
+        let r = matrix_f32(quaternion_f32(mode, &[x[0][j], x[1][j], x[2][j], x[3][j]]));
+        for e in 0..9 {
+            m[e][j] = r[e];
+        }
+    }
+    let mut f = [0f32; LANES];
+    for s in markers {
+        for j in 0..LANES {
+            let r = [
+                m[0][j], m[1][j], m[2][j], m[3][j], m[4][j], m[5][j], m[6][j], m[7][j], m[8][j],
+            ];
+            f[j] = accumulate(f[j], &r, s);
         }
     }
     f
@@ -184,6 +249,46 @@ mod tests {
                         "{mode:?} {i}{j}"
                     );
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn sincos_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in -40000..=40000 {
+            let x = i as f32 * 1e-4;
+            let (s, c) = sincos_f32(x);
+            let (es, ec) = (x as f64).sin_cos();
+            worst = worst.max((s as f64 - es).abs()).max((c as f64 - ec).abs());
+        }
+        assert!(worst < 2e-7, "worst {worst}");
+    }
+
+    #[test]
+    fn batch_equals_scalar_bit_for_bit() {
+        let markers: Vec<SwarmMarker> = (0..8)
+            .map(|i| SwarmMarker {
+                q: [10.0 + i as f32, -120.0 + 3.0 * i as f32, 20.0],
+                b: [80.0 - i as f32, -100.0, 11.0],
+                w: if i < 4 {
+                    [0.0, 1.0, 0.0]
+                } else {
+                    [1.0, 1.0, 1.0]
+                },
+            })
+            .collect();
+        for mode in [RotationMode::Paper, RotationMode::Unit] {
+            let mut x = [[0f32; LANES]; 4];
+            for j in 0..LANES {
+                for d in 0..4 {
+                    x[d][j] = 0.1 * (j as f32 + 1.0) * (d as f32 + 0.5);
+                }
+            }
+            let batch = fitness_batch(mode, &x, &markers);
+            for j in 0..LANES {
+                let scalar = fitness_f32(mode, &[x[0][j], x[1][j], x[2][j], x[3][j]], &markers);
+                assert_eq!(batch[j].to_bits(), scalar.to_bits(), "{mode:?} lane {j}");
             }
         }
     }

@@ -19,8 +19,8 @@
 use serde::{Deserialize, Serialize};
 
 use crate::geometry::RotationMode;
-use crate::rng::swarm_uniform;
-use crate::solve::fitness::{fitness_f32, SwarmMarker};
+use crate::rng::{pcg_hash, swarm_uniform};
+use crate::solve::fitness::{fitness_batch, SwarmMarker, LANES};
 
 /// Paper §6.4: N = 50.
 pub const PSO_PARTICLES: usize = 50;
@@ -100,7 +100,24 @@ pub struct SwarmResult {
     pub stop: StopRule,
 }
 
+/// The hash of `(seed, phase)`, shared by every draw of a phase.
+#[inline]
+fn phase_key(seed: u32, phase: u32) -> u32 {
+    pcg_hash(pcg_hash(seed) ^ phase)
+}
+
+/// [`swarm_uniform`] with the phase's part of the hash already taken.
+#[inline(always)]
+fn draw(key: u32, particle: u32, iteration: u32, dimension: u32) -> f32 {
+    let h = pcg_hash(pcg_hash(pcg_hash(key ^ particle) ^ iteration) ^ dimension);
+    (h >> 8) as f32 * (1.0 / 16_777_216.0)
+}
+
 /// Runs the swarm for one phase. `markers` must not be empty.
+///
+/// Particles are stored by dimension (`x[d][j]`) in blocks of [`LANES`] so that the
+/// update and the fitness run on all particles of a block at once; the arithmetic of
+/// each particle is the scalar sequence described in the module docs.
 pub fn solve_phase(
     mode: RotationMode,
     markers: &[SwarmMarker],
@@ -110,24 +127,47 @@ pub fn solve_phase(
 ) -> SwarmResult {
     let dims = mode.dims();
     let n = config.particles.max(1);
+    let blocks = n.div_ceil(LANES);
     let (lo, hi) = bounds(mode);
     let mut vmax = [0.0f32; PSO_MAX_DIMS];
     for d in 0..dims {
         vmax[d] = config.vmax_fraction * (hi[d] - lo[d]);
     }
+    let key = phase_key(seed, phase);
+    debug_assert_eq!(draw(key, 3, 4, 5), swarm_uniform(seed, phase, 3, 4, 5));
 
-    let mut x = vec![[0.0f32; PSO_MAX_DIMS]; n];
-    let mut v = vec![[0.0f32; PSO_MAX_DIMS]; n];
-    for (j, xj) in x.iter_mut().enumerate() {
+    // Padding lanes (past particle n − 1) copy particle 0 and are never read back.
+    let mut x = vec![[[0.0f32; LANES]; PSO_MAX_DIMS]; blocks];
+    let mut v = vec![[[0.0f32; LANES]; PSO_MAX_DIMS]; blocks];
+    for (b, xb) in x.iter_mut().enumerate() {
         for d in 0..dims {
-            let u = swarm_uniform(seed, phase, j as u32, 0, d as u32);
-            xj[d] = lo[d] + u * (hi[d] - lo[d]);
+            for l in 0..LANES {
+                let j = (b * LANES + l) as u32;
+                let j = if (j as usize) < n { j } else { 0 };
+                let u = draw(key, j, 0, d as u32);
+                xb[d][l] = lo[d] + u * (hi[d] - lo[d]);
+            }
         }
     }
     let mut pbest = x.clone();
-    let mut pfit: Vec<f32> = x.iter().map(|p| fitness_f32(mode, p, markers)).collect();
-    let mut g = argmin(&pfit);
-    let mut gfit = pfit[g];
+    let mut pfit = vec![[f32::INFINITY; LANES]; blocks];
+    for (b, xb) in x.iter().enumerate() {
+        pfit[b] = fitness_batch(mode, xb, markers);
+    }
+    // Lowest index wins ties, as `argmin`.
+    let best = |pf: &[[f32; LANES]]| -> usize {
+        let mut g = 0;
+        for j in 1..n {
+            let f = pf[j / LANES][j % LANES];
+            let fg = pf[g / LANES][g % LANES];
+            if f < fg || (fg.is_nan() && !f.is_nan()) {
+                g = j;
+            }
+        }
+        g
+    };
+    let mut g = best(&pfit);
+    let mut gfit = pfit[g / LANES][g % LANES];
 
     let mut stall_ref = gfit;
     let mut stall_count = 0u32;
@@ -138,36 +178,41 @@ pub fn solve_phase(
         loop {
             iterations += 1;
             let s = iterations;
-            let gpos = pbest[g];
-            for j in 0..n {
+            let gpos: [f32; PSO_MAX_DIMS] = std::array::from_fn(|d| pbest[g / LANES][d][g % LANES]);
+            for b in 0..blocks {
                 for d in 0..dims {
-                    let r1 = swarm_uniform(seed, phase, j as u32, s, 2 * d as u32);
-                    let r2 = swarm_uniform(seed, phase, j as u32, s, 2 * d as u32 + 1);
-                    let mut vel = config.inertia * v[j][d]
-                        + config.c1 * r1 * (pbest[j][d] - x[j][d])
-                        + config.c2 * r2 * (gpos[d] - x[j][d]);
-                    vel = vel.clamp(-vmax[d], vmax[d]);
-                    let mut pos = x[j][d] + vel;
-                    if pos < lo[d] {
-                        pos = lo[d];
-                        vel = 0.0;
-                    } else if pos > hi[d] {
-                        pos = hi[d];
-                        vel = 0.0;
+                    let mut r1 = [0f32; LANES];
+                    let mut r2 = [0f32; LANES];
+                    for l in 0..LANES {
+                        let j = (b * LANES + l) as u32;
+                        r1[l] = draw(key, j, s, 2 * d as u32);
+                        r2[l] = draw(key, j, s, 2 * d as u32 + 1);
                     }
-                    x[j][d] = pos;
-                    v[j][d] = vel;
+                    let (xb, vb, pb) = (&mut x[b][d], &mut v[b][d], &pbest[b][d]);
+                    let (lo, hi, vmax, gd) = (lo[d], hi[d], vmax[d], gpos[d]);
+                    for l in 0..LANES {
+                        let vel = config.inertia * vb[l]
+                            + config.c1 * r1[l] * (pb[l] - xb[l])
+                            + config.c2 * r2[l] * (gd - xb[l]);
+                        let vel = vel.max(-vmax).min(vmax);
+                        let pos = xb[l] + vel;
+                        let out = pos < lo || pos > hi;
+                        xb[l] = pos.max(lo).min(hi);
+                        vb[l] = if out { 0.0 } else { vel };
+                    }
+                }
+                let f = fitness_batch(mode, &x[b], markers);
+                for l in 0..LANES {
+                    if f[l] < pfit[b][l] {
+                        pfit[b][l] = f[l];
+                        for d in 0..dims {
+                            pbest[b][d][l] = x[b][d][l];
+                        }
+                    }
                 }
             }
-            for j in 0..n {
-                let f = fitness_f32(mode, &x[j], markers);
-                if f < pfit[j] {
-                    pfit[j] = f;
-                    pbest[j] = x[j];
-                }
-            }
-            g = argmin(&pfit);
-            gfit = pfit[g];
+            g = best(&pfit);
+            gfit = pfit[g / LANES][g % LANES];
 
             if gfit <= config.target {
                 break StopRule::Target;
@@ -186,8 +231,9 @@ pub fn solve_phase(
             }
         }
     };
+    let params = std::array::from_fn(|d| pbest[g / LANES][d][g % LANES]);
     SwarmResult {
-        params: pbest[g],
+        params,
         fitness: gfit,
         iterations,
         stop,
