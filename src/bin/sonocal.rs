@@ -347,7 +347,8 @@ fn cmd_paper(seed: u64) -> anyhow::Result<()> {
         " {:<44} | {:<8} | {:<7} | {:>12} | {:>12} | {:>12} | solution",
         "reading", "rotation", "fitness", "F at B", "F swarm", "F refined"
     );
-    for r in paper::run_all(seed) {
+    let runs = paper::run_all(seed);
+    for r in &runs {
         let s = &r.solution;
         let (theta, axis, _) = describe_rotation(r.rotation, &s.params);
         let fb = r
@@ -368,8 +369,22 @@ fn cmd_paper(seed: u64) -> anyhow::Result<()> {
             s.stop.name()
         );
     }
-    println!("\nNeither reading reaches F ≤ 0.001 at B or anywhere the solvers find: the printed inputs do not");
-    println!("reproduce the printed solution (SPEC §3, E4). These are the numbers the example actually yields.");
+    let target = 1e-3; // the paper's stop rule (§5 item 6)
+    let at_b = runs
+        .iter()
+        .filter_map(|r| r.fitness_at_printed_b)
+        .fold(f64::INFINITY, f64::min);
+    let best = runs
+        .iter()
+        .map(|r| r.solution.fitness)
+        .fold(f64::INFINITY, f64::min);
+    println!();
+    if at_b > target && best > target {
+        println!("Under neither reading does F reach {target} at the printed B (lowest {at_b:.4e}) or anywhere the");
+        println!("solvers find (lowest {best:.4e}): the printed inputs do not reproduce the printed solution (SPEC §3, E4).");
+    } else {
+        println!("F reaches {target}: at the printed B {at_b:.4e}, best found {best:.4e}.");
+    }
     Ok(())
 }
 
