@@ -44,9 +44,8 @@ pub fn result_json(ds: &Dataset, cal: &Calibration, backend: &str) -> Value {
                 "markers_px": { "1": markers(0), "2": markers(1) },
                 "solved": p.solution.is_some(),
             });
-            if let Some(s) = &p.solution {
+            if let (Some(s), Some(obj)) = (&p.solution, v.as_object_mut()) {
                 let (theta, axis, rv) = describe_rotation(cfg.rotation, &s.params);
-                let obj = v.as_object_mut().expect("object literal");
                 obj.insert("theta_rad".into(), json!(theta));
                 obj.insert("axis".into(), json!(axis));
                 obj.insert("rotation_vector".into(), json!(rv));

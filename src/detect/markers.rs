@@ -4,9 +4,10 @@
 //! centre, then a vertical comet tail of reverberations and a shadow. The detector:
 //!
 //! 1. **Streak response** from an integral image: the mean of a box one ball radius
-//!    wide and three radii tall hanging below each pixel, minus the mean of the two
-//!    flanking boxes at the same depth. Horizontal structures (the skin line, the gel
-//!    boundary) cancel; speckle averages out; a comet tail stands out.
+//!    wide and three radii tall hanging below each pixel, minus the mean of the brighter
+//!    of the two flanking boxes at the same depth. Horizontal structures (the skin line,
+//!    the gel boundary) cancel, a one-sided edge does not pass, speckle averages out; a
+//!    comet tail stands out.
 //! 2. **Candidates**: local maxima above a robust threshold (median + 8 MAD of the
 //!    response, and at least [`MarkerParams::min_contrast`] grey levels), greedy
 //!    non-maximum suppression over one ball width × three radii.
@@ -113,13 +114,14 @@ fn streak_response(img: &GrayImage, p: &MarkerParams) -> (Vec<f32>, usize, usize
         return (r, half, tall);
     }
     let centre_n = ((2 * half + 1) * tall) as f32;
-    let flank_n = (2 * flank * tall) as f32;
+    let flank_n = (flank * tall) as f32;
     for y in 0..h - tall {
         for x in reach..w - reach {
             let c = ii.sum(x - half, y, x + half + 1, y + tall) as f32 / centre_n;
             let left = ii.sum(x - reach, y, x - gap, y + tall);
             let right = ii.sum(x + gap + 1, y, x + reach + 1, y + tall);
-            r[y * w + x] = c - (left + right) as f32 / flank_n;
+            // Both flanks must be darker: a one-sided edge (a shadow beside tissue) is not a streak.
+            r[y * w + x] = c - left.max(right) as f32 / flank_n;
         }
     }
     (r, half, tall)

@@ -236,34 +236,24 @@ fn parse_sequence(path: &Path, line: usize, s: &str) -> Result<u8> {
     }
 }
 
-/// Reads a dataset folder. Pixels are not read here (see [`load_frame`]).
-pub fn read_dataset(root: &Path) -> Result<Dataset> {
-    if !root.is_dir() {
-        return Err(Error::file(
-            root,
-            "not a dataset folder (no such directory)",
-        ));
-    }
-    let meta_path = root.join("dataset.json");
-    let meta = parse_meta(&meta_path, &read_text(&meta_path)?)?;
+/// Parses `poses.csv` text: samples per sequence, sorted and strictly increasing in
+/// time, and the warnings for quaternion norms slightly off.
+pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2], Vec<String>)> {
     let mut warnings = Vec::new();
-
-    // poses.csv
-    let poses_path = root.join("poses.csv");
     let mut poses: [Vec<PoseSample>; 2] = [Vec::new(), Vec::new()];
-    for (line, c) in csv_rows(&poses_path, &read_text(&poses_path)?, POSES_HEADER)? {
-        let seq = parse_sequence(&poses_path, line, c[0])?;
-        let t = parse_f64(&poses_path, line, "timestamp_s", c[1])?;
+    for (line, c) in csv_rows(poses_path, text, POSES_HEADER)? {
+        let seq = parse_sequence(poses_path, line, c[0])?;
+        let t = parse_f64(poses_path, line, "timestamp_s", c[1])?;
         let names = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"];
         let mut v = [0.0; 7];
         for k in 0..7 {
-            v[k] = parse_f64(&poses_path, line, names[k], c[k + 2])?;
+            v[k] = parse_f64(poses_path, line, names[k], c[k + 2])?;
         }
         let q = [v[0], v[1], v[2], v[3]];
         match check_quaternion(q) {
             QuatCheck::Reject(n) => {
                 return Err(Error::line(
-                    &poses_path,
+                    poses_path,
                     line,
                     format!("quaternion norm {n:.4} is more than 0.05 from 1"),
                 ));
@@ -278,7 +268,7 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         if let Some(prev) = list.last() {
             if t <= prev.timestamp_s {
                 return Err(Error::line(
-                    &poses_path,
+                    poses_path,
                     line,
                     format!("timestamp {t} s is not after the previous sample of sequence {seq} ({} s, line {})", prev.timestamp_s, prev.line),
                 ));
@@ -291,28 +281,32 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         });
     }
 
-    // frames.csv
-    let frames_path = root.join("frames.csv");
+    Ok((poses, warnings))
+}
+
+/// Parses `frames.csv` text: rows sorted by (sequence, frame), timestamps increasing
+/// within a sequence, every file present under `root`.
+pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<FrameEntry>> {
     let mut frames = Vec::new();
     let mut seen = HashSet::new();
-    for (line, c) in csv_rows(&frames_path, &read_text(&frames_path)?, FRAMES_HEADER)? {
-        let sequence = parse_sequence(&frames_path, line, c[0])?;
-        let frame: u32 = parse_num(&frames_path, line, "frame", c[1])?;
-        let timestamp_s = parse_f64(&frames_path, line, "timestamp_s", c[2])?;
+    for (line, c) in csv_rows(frames_path, text, FRAMES_HEADER)? {
+        let sequence = parse_sequence(frames_path, line, c[0])?;
+        let frame: u32 = parse_num(frames_path, line, "frame", c[1])?;
+        let timestamp_s = parse_f64(frames_path, line, "timestamp_s", c[2])?;
         if c[3].is_empty() {
-            return Err(Error::line(&frames_path, line, "field `file` is empty"));
+            return Err(Error::line(frames_path, line, "field `file` is empty"));
         }
         let file = root.join(c[3]);
         if !file.is_file() {
             return Err(Error::line(
-                &frames_path,
+                frames_path,
                 line,
                 format!("frame file {} does not exist", file.display()),
             ));
         }
         if !seen.insert((sequence, frame)) {
             return Err(Error::line(
-                &frames_path,
+                frames_path,
                 line,
                 format!("sequence {sequence} frame {frame} is listed twice"),
             ));
@@ -326,13 +320,13 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         });
     }
     if frames.is_empty() {
-        return Err(Error::file(&frames_path, "lists no frames"));
+        return Err(Error::file(frames_path, "lists no frames"));
     }
     frames.sort_by_key(|f| (f.sequence, f.frame));
     for w in frames.windows(2) {
         if w[0].sequence == w[1].sequence && w[1].timestamp_s <= w[0].timestamp_s {
             return Err(Error::line(
-                &frames_path,
+                frames_path,
                 w[1].line,
                 format!(
                     "timestamps out of order: sequence {} frame {} at {} s is not after frame {} at {} s (line {})",
@@ -341,6 +335,24 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
             ));
         }
     }
+
+    Ok(frames)
+}
+
+/// Reads a dataset folder. Pixels are not read here (see [`load_frame`]).
+pub fn read_dataset(root: &Path) -> Result<Dataset> {
+    if !root.is_dir() {
+        return Err(Error::file(
+            root,
+            "not a dataset folder (no such directory)",
+        ));
+    }
+    let meta_path = root.join("dataset.json");
+    let meta = parse_meta(&meta_path, &read_text(&meta_path)?)?;
+    let poses_path = root.join("poses.csv");
+    let (poses, warnings) = parse_poses(&poses_path, &read_text(&poses_path)?)?;
+    let frames_path = root.join("frames.csv");
+    let frames = parse_frames(root, &frames_path, &read_text(&frames_path)?)?;
 
     let truth_path = root.join("truth.json");
     let truth = if truth_path.exists() {

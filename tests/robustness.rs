@@ -1,0 +1,92 @@
+//! Kernels against their slow references on arbitrary images, and the readers against
+//! mutated input: results agree, nothing panics.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use std::path::Path;
+
+use proptest::prelude::*;
+use sonocal::dataset::DatasetMeta;
+use sonocal::detect::markers::{detect_markers, paper_orb_markers, MarkerParams};
+use sonocal::detect::{fast, orb};
+use sonocal::io::dataset::{meta_json, parse_frames, parse_meta, parse_poses};
+use sonocal::GrayImage;
+
+fn image(w: usize, h: usize, seed: u64, blocky: bool) -> GrayImage {
+    let mut r = sonocal::rng::SplitMix64::new(seed);
+    let data = (0..w * h)
+        .map(|i| {
+            if blocky {
+                // Piecewise-constant 3×3 blocks: plenty of exact ties and clean corners.
+                let (x, y) = (i % w / 3, i / w / 3);
+                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56) as u8
+            } else {
+                (r.next_u64() >> 56) as u8
+            }
+        })
+        .collect();
+    GrayImage { width: w, height: h, data }
+}
+
+fn sorted(mut v: Vec<fast::Corner>) -> Vec<fast::Corner> {
+    v.sort_by_key(|c| (c.y, c.x));
+    v
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(64))]
+
+    #[test]
+    fn fast_equals_reference_on_random_images(w in 7usize..90, h in 7usize..70, seed in any::<u64>(), blocky in any::<bool>(), t in 5i32..60) {
+        let img = image(w, h, seed, blocky);
+        prop_assert_eq!(sorted(fast::detect(&img, t, true)), sorted(fast::detect_reference(&img, t)));
+    }
+
+    #[test]
+    fn detectors_never_panic_on_arbitrary_images(w in 1usize..200, h in 1usize..160, seed in any::<u64>()) {
+        let img = image(w, h, seed, seed % 2 == 0);
+        let o = orb::detect_and_compute(&img, 50);
+        prop_assert_eq!(o.keypoints.len(), o.descriptors.len());
+        let m = detect_markers(&img, &MarkerParams::new(1.0, [0.1148, 0.1148], 4));
+        prop_assert!(m.len() <= 4 && m.iter().all(|d| d.u.is_finite() && d.v.is_finite()));
+        prop_assert!(paper_orb_markers(&img, 4, 20.0).len() <= 4);
+    }
+
+    #[test]
+    fn meta_parser_never_panics(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..6)) {
+        let mut bytes = meta_json(&DatasetMeta::paper_default()).into_bytes();
+        for (at, b) in edits {
+            let i = at.index(bytes.len());
+            bytes[i] = b;
+        }
+        let text = String::from_utf8_lossy(&bytes);
+        let _ = parse_meta(Path::new("dataset.json"), &text);
+    }
+
+    #[test]
+    fn csv_parsers_never_panic(edits in proptest::collection::vec((any::<prop::sample::Index>(), any::<u8>()), 1..6)) {
+        let poses = "sequence,timestamp_s,qw,qx,qy,qz,tx,ty,tz\n1,0.0,1,0,0,0,1,2,3\n1,0.1,1,0,0,0,1,2,3\n2,0.0,0.5822,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78\n";
+        let frames = "sequence,frame,timestamp_s,file\n1,0,0.05,Cargo.toml\n1,1,0.06,Cargo.toml\n2,0,0.01,README.md\n";
+        for text in [poses, frames] {
+            let mut bytes = text.as_bytes().to_vec();
+            for (at, b) in &edits {
+                let i = at.index(bytes.len());
+                bytes[i] = *b;
+            }
+            let t = String::from_utf8_lossy(&bytes);
+            let _ = parse_poses(Path::new("poses.csv"), &t);
+            let _ = parse_frames(Path::new(env!("CARGO_MANIFEST_DIR")), Path::new("frames.csv"), &t);
+        }
+    }
+}
+
+/// The odd sizes the GPU parity tests will use too.
+#[test]
+fn fast_equals_reference_on_odd_sizes() {
+    for (w, h) in [(37, 23), (641, 479)] {
+        for blocky in [false, true] {
+            let img = image(w, h, 17, blocky);
+            assert_eq!(sorted(fast::detect(&img, 20, true)), sorted(fast::detect_reference(&img, 20)), "{w}×{h} blocky {blocky}");
+        }
+    }
+}
