@@ -54,7 +54,7 @@ fn solver(c: &mut Criterion) {
         .collect();
     let swarm_markers: Vec<_> = obs
         .iter()
-        .map(|o| fitness::swarm_markers(o, cfg.fitness))
+        .map(|o| fitness::swarm_problem(o, cfg.fitness))
         .collect();
     let sc = SwarmConfig::default();
     let seed = fold_seed(cfg.seed);

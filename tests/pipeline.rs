@@ -215,10 +215,16 @@ fn a_hidden_marker_is_reported_not_invented() {
     use sonocal::dataset::FrameSource;
     let mut ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 8), &|| {});
     let truth = ds.truth.clone().expect("truth");
-    let target = ds.frames.iter().position(|f| f.sequence == 1 && f.frame == 40).expect("frame");
+    let target = ds
+        .frames
+        .iter()
+        .position(|f| f.sequence == 1 && f.frame == 40)
+        .expect("frame");
     let hidden = 2; // marker 3 of curve C1
     let [u, v] = truth.markers(1, 40).expect("truth")[hidden];
-    let FrameSource::Memory(img) = &ds.frames[target].source else { panic!("in-memory frames") };
+    let FrameSource::Memory(img) = &ds.frames[target].source else {
+        panic!("in-memory frames")
+    };
     let mut img = (**img).clone();
     // Paint the ball and its comet tail over with the dark gel level.
     for y in (v as i64 - 20).max(0)..(v as i64 + 70).min(img.height as i64) {
@@ -228,19 +234,39 @@ fn a_hidden_marker_is_reported_not_invented() {
     }
     ds.frames[target].source = FrameSource::Memory(std::sync::Arc::new(img));
 
-    let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("calibration");
-    let short: Vec<_> = cal.frames_short().map(|f| (f.sequence, f.frame, f.found())).collect();
+    let cal =
+        calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("calibration");
+    let short: Vec<_> = cal
+        .frames_short()
+        .map(|f| (f.sequence, f.frame, f.found()))
+        .collect();
     assert_eq!(short, vec![(1, 40, 3)]);
     let fm = &cal.frames[target];
     assert!(fm.markers[hidden].is_none());
     for (i, m) in fm.markers.iter().enumerate().filter(|(i, _)| *i != hidden) {
         let m = m.expect("tracked");
         let t = truth.markers(1, 40).expect("truth")[i];
-        assert!(((m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2)).sqrt() < 1.0, "marker {i} misidentified");
+        assert!(
+            ((m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2)).sqrt() < 1.0,
+            "marker {i} misidentified"
+        );
     }
-    let phase = cal.phases.iter().find(|p| p.cycle == 0 && p.phase == 40).expect("phase 40");
+    let phase = cal
+        .phases
+        .iter()
+        .find(|p| p.cycle == 0 && p.phase == 40)
+        .expect("phase 40");
     assert!(phase.solution.is_some());
     let json = result_json(&ds, &cal, "cpu");
-    assert_eq!(json["phases"][40]["markers_px"]["1"][hidden], serde_json::Value::Null);
-    assert_eq!(json["frames_with_missing_markers"].as_array().expect("list").len(), 1);
+    assert_eq!(
+        json["phases"][40]["markers_px"]["1"][hidden],
+        serde_json::Value::Null
+    );
+    assert_eq!(
+        json["frames_with_missing_markers"]
+            .as_array()
+            .expect("list")
+            .len(),
+        1
+    );
 }

@@ -19,13 +19,18 @@ fn image(w: usize, h: usize, seed: u64, blocky: bool) -> GrayImage {
             if blocky {
                 // Piecewise-constant 3×3 blocks: plenty of exact ties and clean corners.
                 let (x, y) = (i % w / 3, i / w / 3);
-                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56) as u8
+                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56)
+                    as u8
             } else {
                 (r.next_u64() >> 56) as u8
             }
         })
         .collect();
-    GrayImage { width: w, height: h, data }
+    GrayImage {
+        width: w,
+        height: h,
+        data,
+    }
 }
 
 fn sorted(mut v: Vec<fast::Corner>) -> Vec<fast::Corner> {
@@ -86,7 +91,11 @@ fn fast_equals_reference_on_odd_sizes() {
     for (w, h) in [(37, 23), (641, 479)] {
         for blocky in [false, true] {
             let img = image(w, h, 17, blocky);
-            assert_eq!(sorted(fast::detect(&img, 20, true)), sorted(fast::detect_reference(&img, 20)), "{w}×{h} blocky {blocky}");
+            assert_eq!(
+                sorted(fast::detect(&img, 20, true)),
+                sorted(fast::detect_reference(&img, 20)),
+                "{w}×{h} blocky {blocky}"
+            );
         }
     }
 }

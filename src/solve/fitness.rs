@@ -54,27 +54,65 @@ impl MarkerObservation {
     }
 }
 
-/// A phase's markers in the f32 layout the swarm (CPU and GPU) evaluates.
+/// One residual component's weighted moments over a phase's markers, in the f32
+/// layout the swarm (CPU and GPU) evaluates. With `w_i` the component's weights,
+/// `q̄`, `b̄` their weighted means and `q' = q − q̄`, `b' = b_k − b̄`:
+/// `Σ_i w_i (r·q_i − b_ik)² = r S' rᵀ − 2 r·t' + c' + W (r·q̄ − b̄)²` for any row `r`,
+/// with `S' = Σ w q' q'ᵀ` (stored xx, xy, xz, yy, yz, zz), `t' = Σ w b' q'`,
+/// `c' = Σ w b'²`, `W = Σ w`. Centring keeps the f32 cancellation to ~1e-4 mm².
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
-pub struct SwarmMarker {
-    pub q: [f32; 3],
-    pub b: [f32; 3],
-    /// 1.0 where the residual component counts, else 0.0.
-    pub w: [f32; 3],
+pub struct RowMoments {
+    pub s: [f32; 6],
+    pub t: [f32; 3],
+    pub c: f32,
+    pub qbar: [f32; 3],
+    pub bbar: f32,
+    pub wsum: f32,
 }
 
-pub fn swarm_markers(markers: &[MarkerObservation], mode: FitnessMode) -> Vec<SwarmMarker> {
-    markers
-        .iter()
-        .map(|m| {
-            let mask = m.mask(mode);
-            SwarmMarker {
-                q: [m.q.x as f32, m.q.y as f32, m.q.z as f32],
-                b: [m.b.x as f32, m.b.y as f32, m.b.z as f32],
-                w: mask.map(|k| if k { 1.0 } else { 0.0 }),
-            }
-        })
-        .collect()
+/// A phase's fitness in the swarm's form: the moments of each residual component.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct SwarmProblem {
+    pub rows: [RowMoments; 3],
+}
+
+/// Forms the moments in f64 and stores them in f32.
+pub fn swarm_problem(markers: &[MarkerObservation], mode: FitnessMode) -> SwarmProblem {
+    let mut rows = [RowMoments::default(); 3];
+    for (k, row) in rows.iter_mut().enumerate() {
+        let used: Vec<&MarkerObservation> = markers.iter().filter(|m| m.mask(mode)[k]).collect();
+        let w = used.len() as f64;
+        if used.is_empty() {
+            continue;
+        }
+        let qbar = used.iter().map(|m| m.q).sum::<Vector3<f64>>() / w;
+        let bbar = used.iter().map(|m| m.b[k]).sum::<f64>() / w;
+        let (mut s, mut t, mut c) = (Matrix3::zeros(), Vector3::zeros(), 0.0);
+        for m in &used {
+            let q = m.q - qbar;
+            let bk = m.b[k] - bbar;
+            s += q * q.transpose();
+            t += q * bk;
+            c += bk * bk;
+        }
+        *row = RowMoments {
+            s: [
+                s[(0, 0)],
+                s[(0, 1)],
+                s[(0, 2)],
+                s[(1, 1)],
+                s[(1, 2)],
+                s[(2, 2)],
+            ]
+            .map(|x| x as f32),
+            t: [t.x as f32, t.y as f32, t.z as f32],
+            c: c as f32,
+            qbar: [qbar.x as f32, qbar.y as f32, qbar.z as f32],
+            bbar: bbar as f32,
+            wsum: w as f32,
+        };
+    }
+    SwarmProblem { rows }
 }
 
 /// `(sin x, cos x)` in f32 without branches, so that a loop over particles vectorises
@@ -147,49 +185,48 @@ pub fn rotation_f32(mode: RotationMode, p: &[f32; 4]) -> [[f32; 3]; 3] {
     [[m[0], m[1], m[2]], [m[3], m[4], m[5]], [m[6], m[7], m[8]]]
 }
 
-/// One marker's contribution `Σ_k w_k e_k²`, added to `f` in the order k = 0, 1, 2.
+/// One residual component's `Σ w e²` for rotation row `r` (see [`RowMoments`]); the
+/// centred part, which is a sum of squares, is kept from going below 0 by rounding.
 #[inline(always)]
-fn accumulate(f: f32, m: &[f32; 9], s: &SwarmMarker) -> f32 {
-    let e0 = m[0] * s.q[0] + m[1] * s.q[1] + m[2] * s.q[2] - s.b[0];
-    let e1 = m[3] * s.q[0] + m[4] * s.q[1] + m[5] * s.q[2] - s.b[1];
-    let e2 = m[6] * s.q[0] + m[7] * s.q[1] + m[8] * s.q[2] - s.b[2];
-    let f = f + s.w[0] * e0 * e0;
-    let f = f + s.w[1] * e1 * e1;
-    f + s.w[2] * e2 * e2
+fn row_fitness(r: [f32; 3], m: &RowMoments) -> f32 {
+    let s = &m.s;
+    let quad = r[0] * (r[0] * s[0] + 2.0 * (r[1] * s[1] + r[2] * s[2]))
+        + r[1] * (r[1] * s[3] + 2.0 * r[2] * s[4])
+        + r[2] * r[2] * s[5];
+    let lin = r[0] * m.t[0] + r[1] * m.t[1] + r[2] * m.t[2];
+    let centred = (quad - 2.0 * lin + m.c).max(0.0);
+    let e = r[0] * m.qbar[0] + r[1] * m.qbar[1] + r[2] * m.qbar[2] - m.bbar;
+    centred + m.wsum * e * e
 }
 
-/// The swarm's fitness in f32: `Σ w·e²` over the phase's markers.
-pub fn fitness_f32(mode: RotationMode, p: &[f32; 4], markers: &[SwarmMarker]) -> f32 {
-    let m = matrix_f32(quaternion_f32(mode, p));
-    markers.iter().fold(0.0, |f, s| accumulate(f, &m, s))
+#[inline(always)]
+fn problem_fitness(m: &[f32; 9], p: &SwarmProblem) -> f32 {
+    let f0 = row_fitness([m[0], m[1], m[2]], &p.rows[0]);
+    let f1 = row_fitness([m[3], m[4], m[5]], &p.rows[1]);
+    let f2 = row_fitness([m[6], m[7], m[8]], &p.rows[2]);
+    (f0 + f1) + f2
+}
+
+/// The swarm's fitness in f32: `Σ w·e²` over the phase's markers, from its moments.
+pub fn fitness_f32(mode: RotationMode, p: &[f32; 4], problem: &SwarmProblem) -> f32 {
+    problem_fitness(&matrix_f32(quaternion_f32(mode, p)), problem)
 }
 
 /// Particles evaluated together by [`fitness_batch`].
 pub const LANES: usize = 8;
 
 /// [`fitness_f32`] of `LANES` particles at once, bit for bit the same arithmetic
-/// (each lane runs the scalar sequence; the loops over lanes vectorise).
+/// (each lane runs the scalar sequence; the loop over lanes vectorises).
 #[inline]
 pub fn fitness_batch(
     mode: RotationMode,
     x: &[[f32; LANES]; 4],
-    markers: &[SwarmMarker],
+    problem: &SwarmProblem,
 ) -> [f32; LANES] {
-    let mut m = [[0f32; LANES]; 9];
-    for j in 0..LANES {
-        let r = matrix_f32(quaternion_f32(mode, &[x[0][j], x[1][j], x[2][j], x[3][j]]));
-        for e in 0..9 {
-            m[e][j] = r[e];
-        }
-    }
     let mut f = [0f32; LANES];
-    for s in markers {
-        for j in 0..LANES {
-            let r = [
-                m[0][j], m[1][j], m[2][j], m[3][j], m[4][j], m[5][j], m[6][j], m[7][j], m[8][j],
-            ];
-            f[j] = accumulate(f[j], &r, s);
-        }
+    for j in 0..LANES {
+        let m = matrix_f32(quaternion_f32(mode, &[x[0][j], x[1][j], x[2][j], x[3][j]]));
+        f[j] = problem_fitness(&m, problem);
     }
     f
 }
@@ -265,19 +302,44 @@ mod tests {
         assert!(worst < 2e-7, "worst {worst}");
     }
 
+    fn some_markers() -> Vec<MarkerObservation> {
+        (0..8)
+            .map(|i| MarkerObservation {
+                curve: if i < 4 { 1 } else { 2 },
+                index: (i % 4) as u8,
+                q: Vector3::new(
+                    10.0 + 3.0 * i as f64,
+                    -120.0 + 3.0 * i as f64,
+                    20.0 - i as f64,
+                ),
+                b: Vector3::new(80.0 - i as f64, -100.0 + 0.5 * i as f64, 11.0 + i as f64),
+            })
+            .collect()
+    }
+
+    #[test]
+    fn moment_fitness_matches_direct_sum() {
+        let markers = some_markers();
+        for fmode in [FitnessMode::Full, FitnessMode::Paper] {
+            let problem = swarm_problem(&markers, fmode);
+            for mode in [RotationMode::Paper, RotationMode::Unit] {
+                for k in 0..20 {
+                    let p = [0.3 * k as f64 / 20.0, 0.2, 0.7 - 0.01 * k as f64, 0.4];
+                    let direct = fitness_f64(mode, fmode, &p[..mode.dims()], &markers);
+                    let p32 = p.map(|x| x as f32);
+                    let f = fitness_f32(mode, &p32, &problem) as f64;
+                    assert!(
+                        (f - direct).abs() <= 1e-3 + 1e-5 * direct,
+                        "{fmode:?} {mode:?} {k}: {f} vs {direct}"
+                    );
+                }
+            }
+        }
+    }
+
     #[test]
     fn batch_equals_scalar_bit_for_bit() {
-        let markers: Vec<SwarmMarker> = (0..8)
-            .map(|i| SwarmMarker {
-                q: [10.0 + i as f32, -120.0 + 3.0 * i as f32, 20.0],
-                b: [80.0 - i as f32, -100.0, 11.0],
-                w: if i < 4 {
-                    [0.0, 1.0, 0.0]
-                } else {
-                    [1.0, 1.0, 1.0]
-                },
-            })
-            .collect();
+        let problem = swarm_problem(&some_markers(), FitnessMode::Full);
         for mode in [RotationMode::Paper, RotationMode::Unit] {
             let mut x = [[0f32; LANES]; 4];
             for j in 0..LANES {
@@ -285,9 +347,9 @@ mod tests {
                     x[d][j] = 0.1 * (j as f32 + 1.0) * (d as f32 + 0.5);
                 }
             }
-            let batch = fitness_batch(mode, &x, &markers);
+            let batch = fitness_batch(mode, &x, &problem);
             for j in 0..LANES {
-                let scalar = fitness_f32(mode, &[x[0][j], x[1][j], x[2][j], x[3][j]], &markers);
+                let scalar = fitness_f32(mode, &[x[0][j], x[1][j], x[2][j], x[3][j]], &problem);
                 assert_eq!(batch[j].to_bits(), scalar.to_bits(), "{mode:?} lane {j}");
             }
         }

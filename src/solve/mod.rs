@@ -59,8 +59,14 @@ pub fn solve(
     if markers.is_empty() {
         return None;
     }
-    let sm = fitness::swarm_markers(markers, config.fitness);
-    let swarm = pso::solve_phase(config.rotation, &sm, &config.swarm, config.seed, phase_key);
+    let problem = fitness::swarm_problem(markers, config.fitness);
+    let swarm = pso::solve_phase(
+        config.rotation,
+        &problem,
+        &config.swarm,
+        config.seed,
+        phase_key,
+    );
     let dims = config.rotation.dims();
     let start: Vec<f64> = swarm.params[..dims].iter().map(|&x| x as f64).collect();
     let fitness_swarm = fitness::fitness_f64(config.rotation, config.fitness, &start, markers);

@@ -20,7 +20,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::RotationMode;
 use crate::rng::{pcg_hash, swarm_uniform};
-use crate::solve::fitness::{fitness_batch, SwarmMarker, LANES};
+use crate::solve::fitness::{fitness_batch, SwarmProblem, LANES};
 
 /// Paper §6.4: N = 50.
 pub const PSO_PARTICLES: usize = 50;
@@ -55,7 +55,7 @@ impl Default for SwarmConfig {
             max_iter: 300,
             target: 1e-3,
             stall_iters: 25,
-            stall_rel: 1e-4,
+            stall_rel: 1e-3,
             vmax_fraction: 0.25,
         }
     }
@@ -106,21 +106,28 @@ fn phase_key(seed: u32, phase: u32) -> u32 {
     pcg_hash(pcg_hash(seed) ^ phase)
 }
 
-/// [`swarm_uniform`] with the phase's part of the hash already taken.
+/// `u = (h >> 8)·2⁻²⁴`.
 #[inline(always)]
-fn draw(key: u32, particle: u32, iteration: u32, dimension: u32) -> f32 {
-    let h = pcg_hash(pcg_hash(pcg_hash(key ^ particle) ^ iteration) ^ dimension);
+fn unit(h: u32) -> f32 {
     (h >> 8) as f32 * (1.0 / 16_777_216.0)
 }
 
-/// Runs the swarm for one phase. `markers` must not be empty.
+/// [`swarm_uniform`] with the phase's part of the hash already taken.
+#[inline(always)]
+fn draw(key: u32, particle: u32, iteration: u32, dimension: u32) -> f32 {
+    unit(pcg_hash(
+        pcg_hash(pcg_hash(key ^ particle) ^ iteration) ^ dimension,
+    ))
+}
+
+/// Runs the swarm for one phase.
 ///
 /// Particles are stored by dimension (`x[d][j]`) in blocks of [`LANES`] so that the
 /// update and the fitness run on all particles of a block at once; the arithmetic of
 /// each particle is the scalar sequence described in the module docs.
 pub fn solve_phase(
     mode: RotationMode,
-    markers: &[SwarmMarker],
+    problem: &SwarmProblem,
     config: &SwarmConfig,
     seed: u32,
     phase: u32,
@@ -152,7 +159,7 @@ pub fn solve_phase(
     let mut pbest = x.clone();
     let mut pfit = vec![[f32::INFINITY; LANES]; blocks];
     for (b, xb) in x.iter().enumerate() {
-        pfit[b] = fitness_batch(mode, xb, markers);
+        pfit[b] = fitness_batch(mode, xb, problem);
     }
     // Lowest index wins ties, as `argmin`.
     let best = |pf: &[[f32; LANES]]| -> usize {
@@ -180,13 +187,17 @@ pub fn solve_phase(
             let s = iterations;
             let gpos: [f32; PSO_MAX_DIMS] = std::array::from_fn(|d| pbest[g / LANES][d][g % LANES]);
             for b in 0..blocks {
+                // The (particle, iteration) part of each draw's hash, shared by its dimensions.
+                let mut base = [0u32; LANES];
+                for l in 0..LANES {
+                    base[l] = pcg_hash(pcg_hash(key ^ (b * LANES + l) as u32) ^ s);
+                }
                 for d in 0..dims {
                     let mut r1 = [0f32; LANES];
                     let mut r2 = [0f32; LANES];
                     for l in 0..LANES {
-                        let j = (b * LANES + l) as u32;
-                        r1[l] = draw(key, j, s, 2 * d as u32);
-                        r2[l] = draw(key, j, s, 2 * d as u32 + 1);
+                        r1[l] = unit(pcg_hash(base[l] ^ (2 * d as u32)));
+                        r2[l] = unit(pcg_hash(base[l] ^ (2 * d as u32 + 1)));
                     }
                     let (xb, vb, pb) = (&mut x[b][d], &mut v[b][d], &pbest[b][d]);
                     let (lo, hi, vmax, gd) = (lo[d], hi[d], vmax[d], gpos[d]);
@@ -201,7 +212,7 @@ pub fn solve_phase(
                         vb[l] = if out { 0.0 } else { vel };
                     }
                 }
-                let f = fitness_batch(mode, &x[b], markers);
+                let f = fitness_batch(mode, &x[b], problem);
                 for l in 0..LANES {
                     if f[l] < pfit[b][l] {
                         pfit[b][l] = f[l];
