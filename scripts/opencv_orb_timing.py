@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Times OpenCV's ORB and FAST on one core, side by side with `sonocal bench-orb`.
+"""Times OpenCV's ORB and FAST on one core, to compare with `cargo bench --bench cpu`.
 
 Usage: python3 scripts/opencv_orb_timing.py [IMAGE ...]
 Set up once (never a dependency of the engine):
@@ -14,14 +14,16 @@ import cv2
 cv2.setNumThreads(1)
 
 
-def best_of(fn, repeats=5, inner=20):
-    best = float("inf")
+def timed(fn, repeats=10, inner=20):
+    """(best, median) milliseconds per call over `repeats` runs of `inner` calls."""
+    runs = []
     for _ in range(repeats):
         t = time.perf_counter()
         for _ in range(inner):
             fn()
-        best = min(best, (time.perf_counter() - t) / inner)
-    return best * 1e3
+        runs.append((time.perf_counter() - t) / inner * 1e3)
+    runs.sort()
+    return runs[0], runs[len(runs) // 2]
 
 
 def main():
@@ -33,10 +35,11 @@ def main():
             sys.exit(f"{path}: cannot read")
         for n in (10, 500):
             orb = cv2.ORB_create(nfeatures=n)
-            ms = best_of(lambda: orb.detectAndCompute(img, None))
-            print(f"{path} {img.shape[1]}x{img.shape[0]} ORB nfeatures={n}: {ms:.2f} ms")
+            best, med = timed(lambda: orb.detectAndCompute(img, None))
+            print(f"{path} {img.shape[1]}x{img.shape[0]} ORB nfeatures={n}: best {best:.2f} ms, median {med:.2f} ms")
         fast = cv2.FastFeatureDetector_create(threshold=20, nonmaxSuppression=True)
-        print(f"{path} FAST t=20 nms: {best_of(lambda: fast.detect(img)):.2f} ms")
+        best, med = timed(lambda: fast.detect(img))
+        print(f"{path} FAST t=20 nms: best {best:.2f} ms, median {med:.2f} ms")
 
 
 if __name__ == "__main__":

@@ -168,11 +168,13 @@ pub fn detect_in(
                     let s = (best - 1).clamp(0, 255) as u8;
                     let at = row0 + x0 + i;
                     scores[at] = s;
-                    corners.push(Corner {
-                        x: (rx0 + x0 + i) as u32,
-                        y: y as u32,
-                        score: s,
-                    });
+                    if !nonmax {
+                        corners.push(Corner {
+                            x: (rx0 + x0 + i) as u32,
+                            y: y as u32,
+                            score: s,
+                        });
+                    }
                 }
             }
             x0 += n;
@@ -181,23 +183,43 @@ pub fn detect_in(
     if !nonmax {
         return corners;
     }
-    corners.retain(|c| {
-        let at = c.y as usize * w + c.x as usize;
-        let s = scores[at];
-        [
-            at - w - 1,
-            at - w,
-            at - w + 1,
-            at - 1,
-            at + 1,
-            at + w - 1,
-            at + w,
-            at + w + 1,
-        ]
-        .iter()
-        .all(|&n| s > scores[n])
-    });
-    corners
+    // Suppression row by row over the score map (vectorised compares against the 8
+    // neighbours), then the survivors in scan order.
+    let mut kept = Vec::with_capacity(corners.len() / 3);
+    let mut keep = vec![false; w];
+    for y in ry0..ry1 {
+        let (up, row, down) = (
+            &scores[(y - 1) * w..y * w],
+            &scores[y * w..(y + 1) * w],
+            &scores[(y + 1) * w..(y + 2) * w],
+        );
+        let mut any = false;
+        for x in rx0..rx1 {
+            let c = row[x];
+            let k = (c > row[x - 1])
+                & (c > row[x + 1])
+                & (c > up[x - 1])
+                & (c > up[x])
+                & (c > up[x + 1])
+                & (c > down[x - 1])
+                & (c > down[x])
+                & (c > down[x + 1]);
+            keep[x] = k;
+            any |= k;
+        }
+        if any {
+            for x in rx0..rx1 {
+                if keep[x] {
+                    kept.push(Corner {
+                        x: x as u32,
+                        y: y as u32,
+                        score: row[x],
+                    });
+                }
+            }
+        }
+    }
+    kept
 }
 
 /// The slow obvious reference: the segment test and score straight from the definition.

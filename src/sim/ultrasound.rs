@@ -100,8 +100,11 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
                 .collect()
         })
         .collect();
+    // Gland texture sin(0.021 x + 0.013 y), by the angle-sum identity per row and column.
+    let (sx, cx): (Vec<f64>, Vec<f64>) = (0..w).map(|x| (x as f64 * 0.021).sin_cos()).unzip();
     for y in 0..h {
         let yf = y as f64;
+        let (sy, cy) = (yf * 0.013).sin_cos();
         for x in 0..w {
             let skin_v = scene.skin.0 + scene.skin.1 * x as f64;
             let d = yf - skin_v;
@@ -110,7 +113,7 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
             } else if d < 40.0 {
                 config.fat + (config.gland - config.fat) * smoothstep(25.0, 40.0, d)
             } else {
-                config.gland * (1.0 + 0.15 * ((x as f64) * 0.021 + yf * 0.013).sin())
+                config.gland * (1.0 + 0.15 * (sx[x] * cy + cx[x] * sy))
             };
             if (d - 1.5).abs() < 6.0 {
                 e += config.skin * (-(d - 1.5) * (d - 1.5) / (2.0 * 1.3 * 1.3)).exp();
