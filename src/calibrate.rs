@@ -405,21 +405,23 @@ pub fn evaluate(
     mode: RotationMode,
 ) -> Evaluation {
     let fpc = ds.meta.frames_per_cycle as usize;
-    let cycles = phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0) as usize;
-    // params[cycle][phase]
-    let mut params: Vec<Vec<Option<Vec<f64>>>> = vec![vec![None; fpc]; cycles];
-    let mut index: Vec<Vec<Option<&PhaseResult>>> = vec![vec![None; fpc]; cycles];
+    // Per cycle present: solved parameters and results by phase.
+    type Cycle<'a> = (Vec<Option<Vec<f64>>>, Vec<Option<&'a PhaseResult>>);
+    let mut cycles: std::collections::BTreeMap<u32, Cycle<'_>> = Default::default();
     for p in phases {
-        params[p.cycle as usize][p.phase as usize] = p.solution.as_ref().map(|s| s.params.clone());
-        index[p.cycle as usize][p.phase as usize] = Some(p);
+        let c = cycles
+            .entry(p.cycle)
+            .or_insert_with(|| (vec![None; fpc], vec![None; fpc]));
+        c.0[p.phase as usize] = p.solution.as_ref().map(|s| s.params.clone());
+        c.1[p.phase as usize] = Some(p);
     }
     let mut lopo = Vec::new();
     let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> =
         Default::default();
-    for c in 0..cycles {
+    for (params, index) in cycles.values() {
         for t in 0..fpc {
-            let Some(p) = index[c][t] else { continue };
-            let Some(r) = predict_left_out(mode, &params[c], t) else {
+            let Some(p) = index[t] else { continue };
+            let Some(r) = predict_left_out(mode, params, t) else {
                 continue;
             };
             test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
@@ -431,14 +433,18 @@ pub fn evaluate(
             });
         }
     }
+    // Trained on the first cycle, tested on every later one.
     let mut cross = Vec::new();
-    for c in 1..cycles {
-        for t in 0..fpc {
-            let (Some(p), Some(train)) = (index[c][t], &params[0][t]) else {
-                continue;
-            };
-            let r = breast_rotation(mode, train);
-            test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
+    let mut it = cycles.values();
+    if let Some((train, _)) = it.next() {
+        for (_, index) in it {
+            for t in 0..fpc {
+                let (Some(p), Some(trained)) = (index[t], &train[t]) else {
+                    continue;
+                };
+                let r = breast_rotation(mode, trained);
+                test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
+            }
         }
     }
     let markers = rows

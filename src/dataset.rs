@@ -140,16 +140,6 @@ pub struct Dataset {
 }
 
 impl Dataset {
-    /// Number of complete or partial cycles the frames span.
-    pub fn cycles(&self) -> u32 {
-        let fpc = self.meta.frames_per_cycle.max(1);
-        self.frames
-            .iter()
-            .map(|f| f.frame / fpc + 1)
-            .max()
-            .unwrap_or(0)
-    }
-
     /// The probe pose at time `t` for a sequence: slerp + lerp between the two tracker
     /// samples around `t`, which must be at most `max_pose_gap_s` apart. A sample at
     /// exactly `t` is used as is.

@@ -96,13 +96,6 @@ pub fn check_quaternion(q: [f64; 4]) -> QuatCheck {
 }
 
 impl Pose {
-    pub fn identity() -> Self {
-        Pose {
-            rotation: UnitQuaternion::identity(),
-            translation: Vector3::zeros(),
-        }
-    }
-
     /// From an NDI sample `(w, x, y, z)` + `(tx, ty, tz)`; the quaternion is normalised.
     /// Callers check the norm with [`check_quaternion`] first.
     pub fn from_ndi(q: [f64; 4], t: [f64; 3]) -> Self {

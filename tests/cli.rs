@@ -410,3 +410,16 @@ fn simulate_then_calibrate_validates_against_schema() {
         (Some("orb"), Some("paper"), Some("paper"))
     );
 }
+
+#[test]
+fn absurd_sizes_are_refused_not_allocated() {
+    let d = scratch("huge");
+    tiny_dataset(&d);
+    replace_line(&d.join("frames.csv"), 2, "1,4000000000,0.1,frames/s1_0.png");
+    expect_refused(&d, &["frames.csv line 2", "frame"]);
+    let d = scratch("hugefpc");
+    tiny_dataset(&d);
+    let s = std::fs::read_to_string(d.join("dataset.json")).expect("r").replace("\"frames_per_cycle\": 2", "\"frames_per_cycle\": 4000000000");
+    std::fs::write(d.join("dataset.json"), s).expect("w");
+    expect_refused(&d, &["dataset.json", "frames_per_cycle"]);
+}

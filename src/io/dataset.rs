@@ -18,6 +18,9 @@ use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
 use crate::image::GrayImage;
 
 pub const FORMAT: &str = "sonocal-dataset/1";
+/// Bounds that keep a hostile file from asking for absurd allocations.
+pub const MAX_FRAMES_PER_CYCLE: u32 = 100_000;
+pub const MAX_FRAME_INDEX: u32 = 100_000_000;
 pub const FRAMES_HEADER: &str = "sequence,frame,timestamp_s,file";
 pub const POSES_HEADER: &str = "sequence,timestamp_s,qw,qx,qy,qz,tx,ty,tz";
 
@@ -111,8 +114,11 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
     if !(m.fps.is_finite() && m.fps > 0.0) {
         return Err(bad("fps", "must be a positive number"));
     }
-    if m.frames_per_cycle == 0 {
-        return Err(bad("frames_per_cycle", "must be at least 1"));
+    if m.frames_per_cycle == 0 || m.frames_per_cycle > MAX_FRAMES_PER_CYCLE {
+        return Err(bad(
+            "frames_per_cycle",
+            &format!("must be between 1 and {MAX_FRAMES_PER_CYCLE}"),
+        ));
     }
     let gap = m.max_pose_gap_s.unwrap_or(DEFAULT_MAX_POSE_GAP_S);
     if !(gap.is_finite() && gap > 0.0) {
@@ -292,6 +298,13 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
     for (line, c) in csv_rows(frames_path, text, FRAMES_HEADER)? {
         let sequence = parse_sequence(frames_path, line, c[0])?;
         let frame: u32 = parse_num(frames_path, line, "frame", c[1])?;
+        if frame > MAX_FRAME_INDEX {
+            return Err(Error::line(
+                frames_path,
+                line,
+                format!("field `frame` is {frame}, more than {MAX_FRAME_INDEX}"),
+            ));
+        }
         let timestamp_s = parse_f64(frames_path, line, "timestamp_s", c[2])?;
         if c[3].is_empty() {
             return Err(Error::line(frames_path, line, "field `file` is empty"));
@@ -387,8 +400,12 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
 pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayImage>> {
     let img = match &f.source {
         FrameSource::Memory(img) => img.clone(),
-        FrameSource::File(path) => {
-            std::sync::Arc::new(super::png::read_gray8(path).map_err(|e| match e {
+        FrameSource::File(path) => std::sync::Arc::new(
+            super::png::read_gray8_sized(
+                path,
+                Some((ds.meta.image.width as usize, ds.meta.image.height as usize)),
+            )
+            .map_err(|e| match e {
                 Error::File { path, msg } => Error::Frame {
                     path,
                     sequence: f.sequence,
@@ -396,8 +413,8 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
                     msg,
                 },
                 other => other,
-            })?)
-        }
+            })?,
+        ),
     };
     let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);
     if img.width != w || img.height != h {

@@ -7,11 +7,25 @@ use crate::image::GrayImage;
 
 /// Reads an 8-bit grayscale PNG; any other colour type or depth is refused.
 pub fn read_gray8(path: &Path) -> Result<GrayImage> {
+    read_gray8_sized(path, None)
+}
+
+/// [`read_gray8`], refusing before decoding the pixels a PNG whose header gives another
+/// size than `expected` (width, height): a hostile header cannot make it allocate.
+pub fn read_gray8_sized(path: &Path, expected: Option<(usize, usize)>) -> Result<GrayImage> {
     let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
-    decode_gray8(std::io::BufReader::new(file)).map_err(|msg| Error::file(path, msg))
+    decode_gray8_sized(std::io::BufReader::new(file), expected)
+        .map_err(|msg| Error::file(path, msg))
 }
 
 pub fn decode_gray8(r: impl std::io::Read) -> Result<GrayImage, String> {
+    decode_gray8_sized(r, None)
+}
+
+fn decode_gray8_sized(
+    r: impl std::io::Read,
+    expected: Option<(usize, usize)>,
+) -> Result<GrayImage, String> {
     let decoder = ::png::Decoder::new(r);
     let mut reader = decoder
         .read_info()
@@ -24,6 +38,11 @@ pub fn decode_gray8(r: impl std::io::Read) -> Result<GrayImage, String> {
         ));
     }
     let (w, h) = (info.width as usize, info.height as usize);
+    if let Some((ew, eh)) = expected {
+        if (w, h) != (ew, eh) {
+            return Err(format!("image is {w}×{h}, dataset.json says {ew}×{eh}"));
+        }
+    }
     let mut buf = vec![0u8; reader.output_buffer_size()];
     let frame = reader
         .next_frame(&mut buf)

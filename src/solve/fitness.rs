@@ -263,11 +263,6 @@ pub fn fitness_f64(
     r.iter().map(|e| e * e).sum()
 }
 
-/// Breast-frame position of a bracket-frame point under a rotation block.
-pub fn to_breast(r: &Matrix3<f64>, q: &Vector3<f64>, t0: [f64; 3]) -> Vector3<f64> {
-    r * q + Vector3::new(t0[0], t0[1], t0[2])
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
