@@ -5,7 +5,7 @@ use serde_json::{json, Value};
 use crate::calibrate::{Calibration, MarkerRow};
 use crate::dataset::Dataset;
 use crate::eval::CrTre;
-use crate::geometry::describe_rotation;
+use crate::geometry::{describe_rotation, RotationMode};
 
 /// Format tag of the result file.
 pub const RESULT_FORMAT: &str = "sonocal-result/1";
@@ -264,4 +264,74 @@ pub fn summary(cal: &Calibration) -> String {
         ));
     }
     s
+}
+
+/// θ(t) over the cycle, truth (lines) against solved (dots), one colour per cycle.
+pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::plot::Canvas {
+    let colors = [
+        crate::plot::BLUE,
+        crate::plot::GREEN,
+        [148, 103, 189],
+        [140, 86, 75],
+    ];
+    let mut series = Vec::new();
+    let cycles = cal.phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0);
+    for c in 0..cycles {
+        let color = colors[c as usize % colors.len()];
+        if let Some(t) = &ds.truth {
+            let pts = t
+                .phases
+                .iter()
+                .filter(|p| p.cycle == c)
+                .map(|p| {
+                    (
+                        p.phase as f64,
+                        nalgebra::Vector3::from(p.rotation_vector)
+                            .norm()
+                            .to_degrees(),
+                    )
+                })
+                .collect();
+            series.push(crate::plot::Series {
+                label: format!("truth, cycle {c}"),
+                points: pts,
+                color,
+                joined: true,
+            });
+        }
+        let pts = cal
+            .phases
+            .iter()
+            .filter(|p| p.cycle == c)
+            .filter_map(|p| {
+                let s = p.solution.as_ref()?;
+                let (theta, _, rv) = describe_rotation(cal.config.rotation, &s.params);
+                let deg = if cal.config.rotation == RotationMode::Unit {
+                    theta
+                } else {
+                    nalgebra::Vector3::from(rv).norm()
+                };
+                Some((p.phase as f64, deg.to_degrees()))
+            })
+            .collect();
+        let dot = if c == 0 {
+            crate::plot::RED
+        } else {
+            [255, 127, 14]
+        };
+        series.push(crate::plot::Series {
+            label: format!("solved, cycle {c}"),
+            points: pts,
+            color: dot,
+            joined: false,
+        });
+    }
+    crate::plot::chart(
+        "breast rotation θ(t) over the breathing cycle",
+        "phase (frame within the cycle)",
+        "θ (deg)",
+        &series,
+        960,
+        540,
+    )
 }

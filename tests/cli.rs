@@ -419,7 +419,12 @@ fn absurd_sizes_are_refused_not_allocated() {
     expect_refused(&d, &["frames.csv line 2", "frame"]);
     let d = scratch("hugefpc");
     tiny_dataset(&d);
-    let s = std::fs::read_to_string(d.join("dataset.json")).expect("r").replace("\"frames_per_cycle\": 2", "\"frames_per_cycle\": 4000000000");
+    let s = std::fs::read_to_string(d.join("dataset.json"))
+        .expect("r")
+        .replace(
+            "\"frames_per_cycle\": 2",
+            "\"frames_per_cycle\": 4000000000",
+        );
     std::fs::write(d.join("dataset.json"), s).expect("w");
     expect_refused(&d, &["dataset.json", "frames_per_cycle"]);
 }

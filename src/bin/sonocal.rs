@@ -18,7 +18,6 @@ use sonocal::detect::orb;
 use sonocal::geometry::{describe_rotation, RotationMode};
 use sonocal::io::{self, dataset::read_dataset};
 use sonocal::paper;
-use sonocal::plot::{self, Series};
 use sonocal::report::{self, Table4Row};
 use sonocal::sim::{self, Fidelity, SimConfig};
 use sonocal::solve::FitnessMode;
@@ -198,67 +197,6 @@ fn run_calibration(ds: &Dataset, cfg: &CalibrationConfig) -> anyhow::Result<Cali
     Ok(cal)
 }
 
-/// θ(t) over the cycle, truth (lines) against solved (dots), one colour per cycle.
-fn theta_figure(ds: &Dataset, cal: &Calibration) -> plot::Canvas {
-    let colors = [plot::BLUE, plot::GREEN, [148, 103, 189], [140, 86, 75]];
-    let mut series = Vec::new();
-    let cycles = cal.phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0);
-    for c in 0..cycles {
-        let color = colors[c as usize % colors.len()];
-        if let Some(t) = &ds.truth {
-            let pts = t
-                .phases
-                .iter()
-                .filter(|p| p.cycle == c)
-                .map(|p| {
-                    (
-                        p.phase as f64,
-                        nalgebra::Vector3::from(p.rotation_vector)
-                            .norm()
-                            .to_degrees(),
-                    )
-                })
-                .collect();
-            series.push(Series {
-                label: format!("truth, cycle {c}"),
-                points: pts,
-                color,
-                joined: true,
-            });
-        }
-        let pts = cal
-            .phases
-            .iter()
-            .filter(|p| p.cycle == c)
-            .filter_map(|p| {
-                let s = p.solution.as_ref()?;
-                let (theta, _, rv) = describe_rotation(cal.config.rotation, &s.params);
-                let deg = if cal.config.rotation == RotationMode::Unit {
-                    theta
-                } else {
-                    nalgebra::Vector3::from(rv).norm()
-                };
-                Some((p.phase as f64, deg.to_degrees()))
-            })
-            .collect();
-        let dot = if c == 0 { plot::RED } else { [255, 127, 14] };
-        series.push(Series {
-            label: format!("solved, cycle {c}"),
-            points: pts,
-            color: dot,
-            joined: false,
-        });
-    }
-    plot::chart(
-        "breast rotation θ(t) over the breathing cycle",
-        "phase (frame within the cycle)",
-        "θ (deg)",
-        &series,
-        960,
-        540,
-    )
-}
-
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     io::write_atomic(path, text.as_bytes())?;
@@ -310,7 +248,7 @@ fn cmd_calibrate(
         println!("wrote {}", p.display());
     }
     if let Some(p) = figure {
-        io::write_atomic(p, &theta_figure(&ds, &cal).png()?)?;
+        io::write_atomic(p, &report::theta_figure(&ds, &cal).png()?)?;
         println!("wrote {}", p.display());
     }
     Ok(())
@@ -516,7 +454,7 @@ fn cmd_demo(
             &report::result_json(&ds, &paper_cal, backend),
         )?;
         let fig = out.join("theta.png");
-        io::write_atomic(&fig, &theta_figure(&ds, &cal).png()?)?;
+        io::write_atomic(&fig, &report::theta_figure(&ds, &cal).png()?)?;
         println!(
             "\nwrote {}, {}, {}",
             json_path.display(),
