@@ -1,7 +1,7 @@
 //! CPU kernels and the per-cycle work, on fixed fixtures. Run on one core for the
 //! README's numbers: `taskset -c 0 cargo bench --bench cpu`.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 

@@ -32,6 +32,9 @@ pub enum Error {
     /// A setting or argument that cannot be used.
     #[error("{0}")]
     Invalid(String),
+    /// No GPU adapter, or the GPU failed (device lost, shader rejected, limits exceeded).
+    #[error("GPU: {0}")]
+    Gpu(String),
 }
 
 impl Error {

@@ -12,6 +12,7 @@ pub mod detect;
 pub mod error;
 pub mod eval;
 pub mod geometry;
+pub mod gpu;
 pub mod image;
 pub mod io;
 pub mod paper;

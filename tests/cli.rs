@@ -1,7 +1,7 @@
 //! The command line as scripts call it: exit status, one-line errors that name the file
 //! and line or frame, nothing half-written, and results that validate against the schema.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};

@@ -1,7 +1,7 @@
 //! ORB and FAST against OpenCV 5.1's own output on three images (tests/data/orb,
 //! from ../shared/data/orb/golden): keypoint for keypoint and bit for bit, as sets.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::collections::HashMap;
 use std::path::PathBuf;

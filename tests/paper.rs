@@ -1,6 +1,6 @@
 //! The paper's worked example (SPEC §3 E4): what its printed inputs actually yield.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use sonocal::geometry::RotationMode;
 use sonocal::paper::{run, run_all, AlphaReading, PRINTED_B};

@@ -1,6 +1,6 @@
 //! The whole CPU path on the simulated phantom, against its known truth.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use sonocal::calibrate::{
     calibrate, frames_with_markers, solve_phases, CalibrationConfig, Progress,

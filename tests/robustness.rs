@@ -1,7 +1,7 @@
 //! Kernels against their slow references on arbitrary images, and the readers against
 //! mutated input: results agree, nothing panics.
 
-#![allow(clippy::unwrap_used, clippy::expect_used)]
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
 use std::path::Path;
 

@@ -1,0 +1,131 @@
+//! Every shader parses and validates with naga (no GPU needed), and every Rust struct
+//! that the GPU reads or writes has its WGSL twin's size and field offsets.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::path::Path;
+
+use naga::valid::{Capabilities, ValidationFlags, Validator};
+
+fn shader_files() -> Vec<std::path::PathBuf> {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("shaders");
+    let mut v: Vec<_> = std::fs::read_dir(&dir)
+        .expect("shaders/")
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.extension().is_some_and(|x| x == "wgsl"))
+        .collect();
+    v.sort();
+    v
+}
+
+fn module(name: &str) -> (naga::Module, String) {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("shaders")
+        .join(name);
+    let src = std::fs::read_to_string(&path).expect("shader");
+    let m = naga::front::wgsl::parse_str(&src)
+        .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&src, name)));
+    (m, src)
+}
+
+#[test]
+fn every_shader_validates() {
+    let files = shader_files();
+    assert!(!files.is_empty());
+    for path in files {
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        let (m, src) = module(&name);
+        Validator::new(ValidationFlags::all(), Capabilities::empty())
+            .validate(&m)
+            .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&src, &name)));
+    }
+}
+
+/// (size, [(field, offset)]) of a WGSL struct as naga lays it out.
+fn layout(m: &naga::Module, name: &str) -> (u32, Vec<(String, u32)>) {
+    let mut layouter = naga::proc::Layouter::default();
+    layouter.update(m.to_ctx()).expect("layout");
+    let (h, ty) = m
+        .types
+        .iter()
+        .find(|(_, t)| t.name.as_deref() == Some(name))
+        .unwrap_or_else(|| panic!("no struct {name}"));
+    let naga::TypeInner::Struct { members, .. } = &ty.inner else {
+        panic!("{name} is not a struct")
+    };
+    (
+        layouter[h].size,
+        members
+            .iter()
+            .map(|mb| (mb.name.clone().unwrap_or_default(), mb.offset))
+            .collect(),
+    )
+}
+
+macro_rules! offsets {
+    ($t:ty, $($f:ident),*) => {
+        vec![$(std::mem::offset_of!($t, $f) as u32),*]
+    };
+}
+
+#[test]
+fn pso_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::pso::{GpuParams, GpuProblem, GpuResult, GpuRngProbe, GpuRow};
+    let (m, _) = module("pso.wgsl");
+    let check = |wgsl: &str, size: usize, rust_offsets: Vec<u32>, first_of_each: &[usize]| {
+        let (wsize, fields) = layout(&m, wgsl);
+        assert_eq!(
+            wsize as usize, size,
+            "{wgsl}: WGSL size {wsize}, Rust {size}"
+        );
+        // Rust groups WGSL scalars into arrays: compare the offsets where a Rust field starts.
+        let w: Vec<u32> = first_of_each.iter().map(|&i| fields[i].1).collect();
+        assert_eq!(w, rust_offsets, "{wgsl}: field offsets");
+    };
+    check(
+        "Params",
+        std::mem::size_of::<GpuParams>(),
+        offsets!(
+            GpuParams,
+            seed,
+            particles,
+            mode,
+            max_iter,
+            target_fitness,
+            stall_iters,
+            stall_rel,
+            inertia,
+            c1,
+            c2,
+            vmax_fraction,
+            problems
+        ),
+        &[0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11],
+    );
+    // Row: s0..s5 t0..t2 c q0..q2 bbar wsum pad
+    check(
+        "Row",
+        std::mem::size_of::<GpuRow>(),
+        offsets!(GpuRow, s, t, c, q, bbar, wsum, pad),
+        &[0, 6, 9, 10, 13, 14, 15],
+    );
+    check(
+        "Problem",
+        std::mem::size_of::<GpuProblem>(),
+        offsets!(GpuProblem, rows, phase_key, pad),
+        &[0, 1, 2],
+    );
+    check(
+        "SwarmOut",
+        std::mem::size_of::<GpuResult>(),
+        offsets!(GpuResult, params, fitness, iterations, stop, pad),
+        &[0, 4, 5, 6, 7],
+    );
+    check(
+        "RngProbe",
+        std::mem::size_of::<GpuRngProbe>(),
+        offsets!(GpuRngProbe, seed, phase, count, pad),
+        &[0, 1, 2, 3],
+    );
+}
