@@ -14,6 +14,8 @@ use crate::geometry::{
     bracket_point, bracket_to_breast, breast_rotation, describe_rotation, image_to_bracket,
     rotation_angle_between, RotationMode,
 };
+use crate::gpu::pso::PsoKernel;
+use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
 use crate::rng::fold_seed;
 use crate::solve::{
@@ -282,6 +284,7 @@ pub struct Calibration {
     pub phases: Vec<PhaseResult>,
     pub evaluation: Evaluation,
     pub truth: Option<TruthEvaluation>,
+    pub backend: BackendUsed,
 }
 
 impl Calibration {
@@ -336,6 +339,65 @@ pub fn observations(
 }
 
 /// Groups frames into (cycle, phase) and solves every phase (on all cores).
+/// Where the swarm runs.
+#[derive(Debug, Clone, Copy)]
+pub enum SolverBackend<'a> {
+    Cpu,
+    /// All phases in one submission; the refinement stays on the CPU (f64).
+    Gpu {
+        ctx: &'a GpuContext,
+        kernel: &'a PsoKernel,
+    },
+}
+
+/// Which backend actually solved the phases (a GPU failure falls back to the CPU).
+#[derive(Debug, Clone, PartialEq)]
+pub struct BackendUsed {
+    /// "cpu" or "gpu".
+    pub name: &'static str,
+    pub adapter: Option<String>,
+    /// Why the GPU was not used although asked for.
+    pub fallback: Option<String>,
+}
+
+impl BackendUsed {
+    pub fn cpu() -> Self {
+        BackendUsed {
+            name: "cpu",
+            adapter: None,
+            fallback: None,
+        }
+    }
+}
+
+fn solver_config(config: &CalibrationConfig) -> SolverConfig {
+    SolverConfig {
+        rotation: config.rotation,
+        fitness: config.fitness,
+        swarm: config.swarm,
+        refine: config.refine,
+        seed: fold_seed(config.seed),
+    }
+}
+
+/// Groups frames into (cycle, phase), sorted.
+fn group_phases(ds: &Dataset, frames: &[FrameMarkers]) -> Vec<PhaseResult> {
+    let fpc = ds.meta.frames_per_cycle;
+    let mut map: std::collections::BTreeMap<(u32, u32), [Option<usize>; 2]> = Default::default();
+    for (i, f) in frames.iter().enumerate() {
+        map.entry((f.frame / fpc, f.frame % fpc)).or_default()[f.sequence as usize - 1] = Some(i);
+    }
+    map.into_iter()
+        .map(|((cycle, phase), frames)| PhaseResult {
+            cycle,
+            phase,
+            frames,
+            solution: None,
+        })
+        .collect()
+}
+
+/// Groups frames into (cycle, phase) and solves every phase on the CPU (on all cores).
 pub fn solve_phases(
     ds: &Dataset,
     frames: &[FrameMarkers],
@@ -343,26 +405,8 @@ pub fn solve_phases(
     progress: &(dyn Fn() + Sync),
 ) -> Vec<PhaseResult> {
     let fpc = ds.meta.frames_per_cycle;
-    let mut map: std::collections::BTreeMap<(u32, u32), [Option<usize>; 2]> = Default::default();
-    for (i, f) in frames.iter().enumerate() {
-        map.entry((f.frame / fpc, f.frame % fpc)).or_default()[f.sequence as usize - 1] = Some(i);
-    }
-    let mut phases: Vec<PhaseResult> = map
-        .into_iter()
-        .map(|((cycle, phase), frames)| PhaseResult {
-            cycle,
-            phase,
-            frames,
-            solution: None,
-        })
-        .collect();
-    let solver = SolverConfig {
-        rotation: config.rotation,
-        fitness: config.fitness,
-        swarm: config.swarm,
-        refine: config.refine,
-        seed: fold_seed(config.seed),
-    };
+    let mut phases = group_phases(ds, frames);
+    let solver = solver_config(config);
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -380,6 +424,63 @@ pub fn solve_phases(
         }
     });
     phases
+}
+
+/// [`solve_phases`] with the swarm on the chosen backend. A GPU error falls back to the
+/// CPU for this run, and the returned [`BackendUsed`] says so.
+pub fn solve_phases_on(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    config: &CalibrationConfig,
+    backend: SolverBackend<'_>,
+    progress: &(dyn Fn() + Sync),
+) -> (Vec<PhaseResult>, BackendUsed) {
+    let SolverBackend::Gpu { ctx, kernel } = backend else {
+        return (
+            solve_phases(ds, frames, config, progress),
+            BackendUsed::cpu(),
+        );
+    };
+    let fpc = ds.meta.frames_per_cycle;
+    let mut phases = group_phases(ds, frames);
+    let solver = solver_config(config);
+    let obs: Vec<Vec<MarkerObservation>> = phases
+        .iter()
+        .map(|p| observations(ds, frames, p.frames))
+        .collect();
+    let work: Vec<usize> = (0..phases.len()).filter(|&i| !obs[i].is_empty()).collect();
+    let problems: Vec<(u32, crate::solve::fitness::SwarmProblem)> = work
+        .iter()
+        .map(|&i| {
+            (
+                phases[i].cycle * fpc + phases[i].phase,
+                crate::solve::fitness::swarm_problem(&obs[i], config.fitness),
+            )
+        })
+        .collect();
+    match kernel.run(ctx, config.rotation, &config.swarm, solver.seed, &problems) {
+        Ok(results) => {
+            for (&i, r) in work.iter().zip(&results) {
+                phases[i].solution = Some(solve::finish(&solver, r, &obs[i]));
+                progress();
+            }
+            (
+                phases,
+                BackendUsed {
+                    name: "gpu",
+                    adapter: Some(ctx.describe()),
+                    fallback: None,
+                },
+            )
+        }
+        Err(e) => {
+            let mut used = BackendUsed::cpu();
+            used.fallback = Some(format!(
+                "the GPU swarm failed ({e}); solved on the CPU instead"
+            ));
+            (solve_phases(ds, frames, config, progress), used)
+        }
+    }
 }
 
 /// Marker errors `|T·P_I − P_B|` of one phase's frames under a rotation block.
@@ -545,9 +646,21 @@ pub fn calibrate_detected(
     detections: &[Vec<Detection>],
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
+    calibrate_detected_on(ds, config, detections, SolverBackend::Cpu, progress)
+}
+
+/// [`calibrate_detected`] with the swarm on the chosen backend.
+pub fn calibrate_detected_on(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    detections: &[Vec<Detection>],
+    backend: SolverBackend<'_>,
+    progress: &Progress<'_>,
+) -> Result<Calibration> {
     let nop = || {};
     let frames = assign_identities(ds, detections)?;
-    let phases = solve_phases(ds, &frames, config, progress.phase.unwrap_or(&nop));
+    let (phases, backend) =
+        solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
     let evaluation = evaluate(ds, &frames, &phases, config.rotation);
     let truth = evaluate_truth(ds, &frames, &phases, config.rotation);
     Ok(Calibration {
@@ -556,5 +669,6 @@ pub fn calibrate_detected(
         phases,
         evaluation,
         truth,
+        backend,
     })
 }

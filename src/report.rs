@@ -24,7 +24,7 @@ fn crtre(e: &Option<CrTre>) -> Value {
 }
 
 /// The SPEC §8 result as JSON.
-pub fn result_json(ds: &Dataset, cal: &Calibration, backend: &str) -> Value {
+pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     let cfg = &cal.config;
     let phases: Vec<Value> = cal
         .phases
@@ -73,7 +73,8 @@ pub fn result_json(ds: &Dataset, cal: &Calibration, backend: &str) -> Value {
         "detector": cfg.detector.name(),
         "fitness_mode": cfg.fitness.name(),
         "rotation_mode": cfg.rotation.name(),
-        "backend": backend,
+        "backend": cal.backend.name,
+        "backend_stages": if cal.backend.name == "gpu" { json!(["swarm"]) } else { json!([]) },
         "seed": cfg.seed,
         "refine": cfg.refine,
         "swarm": cfg.swarm,
@@ -91,6 +92,12 @@ pub fn result_json(ds: &Dataset, cal: &Calibration, backend: &str) -> Value {
     }
     if let Some(t) = &cal.truth {
         out["truth"] = json!(t);
+    }
+    if let Some(a) = &cal.backend.adapter {
+        out["adapter"] = json!(a);
+    }
+    if let Some(f) = &cal.backend.fallback {
+        out["backend_fallback"] = json!(f);
     }
     out
 }

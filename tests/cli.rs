@@ -278,12 +278,22 @@ fn bad_usage_exits_2() {
 }
 
 #[test]
-fn gpu_backend_is_refused_clearly() {
+fn gpu_backend_without_adapter_is_a_clear_error() {
     let d = scratch("gpu");
     tiny_dataset(&d);
-    let o = sonocal(&["calibrate", d.to_str().expect("utf8"), "--backend", "gpu"]);
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("no GPU path"));
+    // No Vulkan driver to be found: no adapter.
+    let o = Command::new(env!("CARGO_BIN_EXE_sonocal"))
+        .args(["calibrate", d.to_str().expect("utf8"), "--backend", "gpu"])
+        .env("VK_ICD_FILENAMES", "/nonexistent.json")
+        .env("VK_DRIVER_FILES", "/nonexistent.json")
+        .output()
+        .expect("run");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("--backend gpu") && stderr.contains("no GPU adapter"),
+        "{stderr}"
+    );
 }
 
 #[test]

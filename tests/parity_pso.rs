@@ -121,3 +121,74 @@ fn pso_close_to_cpu_full_paper_rotation() {
 fn pso_close_to_cpu_paper_paper() {
     compare(RotationMode::Paper, FitnessMode::Paper, Some(0.01));
 }
+
+/// `calibrate --backend gpu` runs the swarm on the GPU, says so in the result, and gives
+/// the CPU's per-phase solutions after refinement.
+#[test]
+fn calibrate_on_gpu_matches_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    let kernel = PsoKernel::new(&ctx).expect("kernel");
+    let ds = simulate(&SimConfig::new(Fidelity::Realistic, 2, 6), &|| {});
+    let cfg = CalibrationConfig::default();
+    let dets = detect_frames(&ds, &cfg, &|| {}).expect("detect");
+    let none = sonocal::calibrate::Progress::default();
+    let cpu = sonocal::calibrate::calibrate_detected(&ds, &cfg, &dets, &none).expect("cpu");
+    let gpu = sonocal::calibrate::calibrate_detected_on(
+        &ds,
+        &cfg,
+        &dets,
+        sonocal::calibrate::SolverBackend::Gpu {
+            ctx: &ctx,
+            kernel: &kernel,
+        },
+        &none,
+    )
+    .expect("gpu");
+    assert_eq!(gpu.backend.name, "gpu");
+    assert!(gpu.backend.fallback.is_none());
+    let mut worst = 0.0f64;
+    for (a, b) in cpu.phases.iter().zip(&gpu.phases) {
+        let (ra, rb) = (
+            cpu.rotation(a).expect("cpu solved"),
+            gpu.rotation(b).expect("gpu solved"),
+        );
+        worst = worst.max(rotation_angle_between(&ra, &rb).to_degrees());
+    }
+    eprintln!("180 phases, worst CPU/GPU difference {worst:.2e}°");
+    assert!(worst <= 0.01, "{worst}°");
+    let json = sonocal::report::result_json(&ds, &gpu);
+    assert_eq!(json["backend"], "gpu");
+    assert!(json["adapter"].as_str().is_some());
+}
+
+/// A GPU failure in the middle of a run falls back to the CPU for that run and says so
+/// (provoked here by a swarm larger than one workgroup).
+#[test]
+fn gpu_failure_falls_back_to_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    let kernel = PsoKernel::new(&ctx).expect("kernel");
+    let ds = simulate(&SimConfig::new(Fidelity::Ideal, 1, 2), &|| {});
+    let mut cfg = CalibrationConfig::default();
+    cfg.swarm.particles = 100;
+    let dets = detect_frames(&ds, &cfg, &|| {}).expect("detect");
+    let none = sonocal::calibrate::Progress::default();
+    let cal = sonocal::calibrate::calibrate_detected_on(
+        &ds,
+        &cfg,
+        &dets,
+        sonocal::calibrate::SolverBackend::Gpu {
+            ctx: &ctx,
+            kernel: &kernel,
+        },
+        &none,
+    )
+    .expect("fallback");
+    assert_eq!(cal.backend.name, "cpu");
+    let why = cal.backend.fallback.as_deref().expect("says why");
+    assert!(why.contains("particles") && why.contains("CPU"), "{why}");
+    assert!(cal.phases.iter().all(|p| p.solution.is_some()));
+    assert_eq!(
+        sonocal::report::result_json(&ds, &cal)["backend_fallback"].as_str(),
+        Some(why)
+    );
+}

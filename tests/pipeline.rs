@@ -172,7 +172,7 @@ fn same_seed_same_result() {
     };
     assert_eq!(params(&a), params(&b));
     assert_ne!(params(&a), params(&c));
-    assert_eq!(result_json(&ds, &a, "cpu"), result_json(&ds, &b, "cpu"));
+    assert_eq!(result_json(&ds, &a), result_json(&ds, &b));
 }
 
 /// The simulator's contract with its truth: the image-plane truth pixels, mapped
@@ -257,7 +257,7 @@ fn a_hidden_marker_is_reported_not_invented() {
         .find(|p| p.cycle == 0 && p.phase == 40)
         .expect("phase 40");
     assert!(phase.solution.is_some());
-    let json = result_json(&ds, &cal, "cpu");
+    let json = result_json(&ds, &cal);
     assert_eq!(
         json["phases"][40]["markers_px"]["1"][hidden],
         serde_json::Value::Null

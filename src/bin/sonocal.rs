@@ -10,12 +10,14 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use sonocal::calibrate::{
-    calibrate_detected, detect_frames, Calibration, CalibrationConfig, Progress,
+    calibrate_detected_on, detect_frames, Calibration, CalibrationConfig, Progress, SolverBackend,
 };
 use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
 use sonocal::detect::orb;
 use sonocal::geometry::{describe_rotation, RotationMode};
+use sonocal::gpu::pso::PsoKernel;
+use sonocal::gpu::GpuContext;
 use sonocal::io::{self, dataset::read_dataset};
 use sonocal::paper;
 use sonocal::report::{self, Table4Row};
@@ -139,17 +141,56 @@ fn bar(len: usize, what: &str) -> ProgressBar {
     pb
 }
 
-/// The backend that runs, and why. This build has only the CPU path.
-fn backend(b: BackendArg) -> anyhow::Result<&'static str> {
+/// The GPU, when the swarm runs there.
+struct Gpu {
+    ctx: GpuContext,
+    kernel: PsoKernel,
+}
+
+impl Gpu {
+    fn open() -> sonocal::Result<Gpu> {
+        let ctx = GpuContext::new()?;
+        let kernel = PsoKernel::new(&ctx)?;
+        Ok(Gpu { ctx, kernel })
+    }
+
+    fn solver(gpu: &Option<Gpu>) -> SolverBackend<'_> {
+        match gpu {
+            Some(g) => SolverBackend::Gpu {
+                ctx: &g.ctx,
+                kernel: &g.kernel,
+            },
+            None => SolverBackend::Cpu,
+        }
+    }
+}
+
+/// Opens the backend asked for: `gpu` without an adapter is an error, `auto` takes a
+/// hardware adapter and says which it took. The GPU runs the swarm; detection and the
+/// refinement stay on the CPU.
+fn backend(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
     match b {
-        BackendArg::Cpu => Ok("cpu"),
-        BackendArg::Auto => {
-            eprintln!("backend: cpu (this build has no GPU path yet)");
-            Ok("cpu")
-        }
+        BackendArg::Cpu => Ok(None),
         BackendArg::Gpu => {
-            bail!("--backend gpu: this build has no GPU path yet; use --backend cpu")
+            let g = Gpu::open().map_err(|e| anyhow::anyhow!("--backend gpu: {e}"))?;
+            eprintln!("backend: gpu swarm on {}", g.ctx.describe());
+            Ok(Some(g))
         }
+        BackendArg::Auto => match Gpu::open() {
+            // A software rasteriser (lavapipe) is slower than the CPU path: auto skips it.
+            Ok(g) if g.ctx.adapter_info.device_type == wgpu::DeviceType::Cpu => {
+                eprintln!("backend: cpu (auto: only the software adapter {} was found; --backend gpu uses it)", g.ctx.describe());
+                Ok(None)
+            }
+            Ok(g) => {
+                eprintln!("backend: gpu swarm on {} (auto)", g.ctx.describe());
+                Ok(Some(g))
+            }
+            Err(e) => {
+                eprintln!("backend: cpu (auto: {e})");
+                Ok(None)
+            }
+        },
     }
 }
 
@@ -179,21 +220,29 @@ fn config(
     }
 }
 
-fn run_calibration(ds: &Dataset, cfg: &CalibrationConfig) -> anyhow::Result<Calibration> {
+fn run_calibration(
+    ds: &Dataset,
+    cfg: &CalibrationConfig,
+    gpu: &Option<Gpu>,
+) -> anyhow::Result<Calibration> {
     let fb = bar(ds.frames.len(), "markers");
     let detections = detect_frames(ds, cfg, &|| fb.inc(1))?;
     fb.finish_and_clear();
     let pb = bar(ds.frames.len() / 2, "phases");
-    let cal = calibrate_detected(
+    let cal = calibrate_detected_on(
         ds,
         cfg,
         &detections,
+        Gpu::solver(gpu),
         &Progress {
             frame: None,
             phase: Some(&|| pb.inc(1)),
         },
     )?;
     pb.finish_and_clear();
+    if let Some(f) = &cal.backend.fallback {
+        eprintln!("warning: {f}");
+    }
     Ok(cal)
 }
 
@@ -241,10 +290,10 @@ fn cmd_calibrate(
     for w in &ds.warnings {
         eprintln!("warning: {w}");
     }
-    let cal = run_calibration(&ds, &cfg)?;
+    let cal = run_calibration(&ds, &cfg, &backend)?;
     print!("{}", report::summary(&cal));
     if let Some(p) = json_out {
-        write_json(p, &report::result_json(&ds, &cal, backend))?;
+        write_json(p, &report::result_json(&ds, &cal))?;
         println!("wrote {}", p.display());
     }
     if let Some(p) = figure {
@@ -403,7 +452,13 @@ fn cmd_demo(
                 rotation,
                 ..base
             };
-            let cal = calibrate_detected(&ds, &cfg, &det_markers, &Progress::default())?;
+            let cal = calibrate_detected_on(
+                &ds,
+                &cfg,
+                &det_markers,
+                Gpu::solver(&backend),
+                &Progress::default(),
+            )?;
             rows.push(measured_row(name, &cal, "leave-one-phase-out"));
             rows.push(measured_row(name, &cal, "cross-cycle"));
             if default_cal.is_none() {
@@ -417,7 +472,13 @@ fn cmd_demo(
         let fb = bar(ds.frames.len(), "ORB");
         let det_orb = detect_frames(&ds, &paper_cfg, &|| fb.inc(1))?;
         fb.finish_and_clear();
-        let paper_cal = calibrate_detected(&ds, &paper_cfg, &det_orb, &Progress::default())?;
+        let paper_cal = calibrate_detected_on(
+            &ds,
+            &paper_cfg,
+            &det_orb,
+            Gpu::solver(&backend),
+            &Progress::default(),
+        )?;
         rows.push(measured_row(
             "the paper's method: ORB, paper fitness, paper rotation",
             &paper_cal,
@@ -443,7 +504,7 @@ fn cmd_demo(
         print!("{}", report::summary(&paper_cal));
 
         let json_path = out.join("result.json");
-        let mut value = report::result_json(&ds, &cal, backend);
+        let mut value = report::result_json(&ds, &cal);
         value["demo"] = json!({
             "simulation": { "fidelity": "realistic", "cycles": cycles, "seed": seed },
             "table4": rows.iter().map(|r| json!({"method": r.method, "source": r.source, "cr_mm": r.cr_mm, "tre_mm": r.tre_mm})).collect::<Vec<_>>(),
@@ -451,7 +512,7 @@ fn cmd_demo(
         write_json(&json_path, &value)?;
         write_json(
             &out.join("result_paper_method.json"),
-            &report::result_json(&ds, &paper_cal, backend),
+            &report::result_json(&ds, &paper_cal),
         )?;
         let fig = out.join("theta.png");
         io::write_atomic(&fig, &report::theta_figure(&ds, &cal).png()?)?;

@@ -67,22 +67,32 @@ pub fn solve(
         config.seed,
         phase_key,
     );
+    Some(finish(config, &swarm, markers))
+}
+
+/// Everything after the swarm, wherever it ran: F at its best in f64, the refinement,
+/// and the canonical parameters.
+pub fn finish(
+    config: &SolverConfig,
+    swarm: &pso::SwarmResult,
+    markers: &[MarkerObservation],
+) -> PhaseSolution {
     let dims = config.rotation.dims();
     let start: Vec<f64> = swarm.params[..dims].iter().map(|&x| x as f64).collect();
     let fitness_swarm = fitness::fitness_f64(config.rotation, config.fitness, &start, markers);
     let (params, fit, refine_iterations) = if config.refine {
-        let r = refine::refine(config.rotation, config.fitness, &start, markers);
         // Refinement only ever accepts decreasing steps.
+        let r = refine::refine(config.rotation, config.fitness, &start, markers);
         (r.params, r.fitness, r.iterations)
     } else {
         (start, fitness_swarm, 0)
     };
-    Some(PhaseSolution {
+    PhaseSolution {
         params: canonical(config.rotation, params),
         fitness_swarm,
         fitness: fit,
         iterations: swarm.iterations,
         stop: swarm.stop,
         refine_iterations,
-    })
+    }
 }
