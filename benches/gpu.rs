@@ -1,0 +1,60 @@
+//! The GPU kernels on the same fixtures as `benches/cpu.rs`, on the default adapter
+//! (lavapipe on a machine without a GPU: a CPU, say so when quoting). Skips with a
+//! notice when there is no adapter. `cargo bench --bench gpu`.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
+
+use sonocal::calibrate::{assign_identities, detect_frames, observations, solve_phases, CalibrationConfig};
+use sonocal::gpu::pso::PsoKernel;
+use sonocal::gpu::GpuContext;
+use sonocal::rng::fold_seed;
+use sonocal::sim::{simulate, Fidelity, SimConfig};
+use sonocal::solve::{fitness, SwarmConfig};
+
+fn gpu(c: &mut Criterion) {
+    let ctx = match GpuContext::new() {
+        Ok(ctx) => ctx,
+        Err(e) => {
+            eprintln!("skipping GPU benches: {e}");
+            return;
+        }
+    };
+    eprintln!("adapter: {}", ctx.describe());
+    let kernel = PsoKernel::new(&ctx).expect("kernel");
+    let ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 2), &|| {});
+    let cfg = CalibrationConfig::default();
+    let frames = assign_identities(&ds, &detect_frames(&ds, &cfg, &|| {}).expect("detect")).expect("ids");
+    let phases = solve_phases(&ds, &frames, &cfg, &|| {});
+    let problems: Vec<_> = phases
+        .iter()
+        .enumerate()
+        .map(|(k, p)| (k as u32, fitness::swarm_problem(&observations(&ds, &frames, p.frames), cfg.fitness)))
+        .collect();
+    let sc = SwarmConfig::default();
+    let seed = fold_seed(cfg.seed);
+
+    let mut g = c.benchmark_group("gpu_solve_90_phases");
+    g.throughput(Throughput::Elements(90));
+    g.sample_size(10);
+    g.bench_function("swarm", |b| b.iter(|| black_box(kernel.run(&ctx, cfg.rotation, &sc, seed, &problems).expect("run"))));
+    g.finish();
+
+    let mut g = c.benchmark_group("gpu_overhead");
+    g.bench_function("empty_submission", |b| {
+        b.iter(|| {
+            let enc = ctx.device.create_command_encoder(&Default::default());
+            ctx.queue.submit([enc.finish()]);
+            ctx.wait().expect("wait");
+        })
+    });
+    g.finish();
+}
+
+criterion_group! {
+    name = benches;
+    config = Criterion::default().measurement_time(std::time::Duration::from_secs(5));
+    targets = gpu
+}
+criterion_main!(benches);
