@@ -6,7 +6,9 @@
 
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 
-use sonocal::calibrate::{assign_identities, detect_frames, observations, solve_phases, CalibrationConfig};
+use sonocal::calibrate::{
+    assign_identities, detect_frames, observations, solve_phases, CalibrationConfig,
+};
 use sonocal::gpu::pso::PsoKernel;
 use sonocal::gpu::GpuContext;
 use sonocal::rng::fold_seed;
@@ -25,12 +27,18 @@ fn gpu(c: &mut Criterion) {
     let kernel = PsoKernel::new(&ctx).expect("kernel");
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 2), &|| {});
     let cfg = CalibrationConfig::default();
-    let frames = assign_identities(&ds, &detect_frames(&ds, &cfg, &|| {}).expect("detect")).expect("ids");
+    let frames =
+        assign_identities(&ds, &detect_frames(&ds, &cfg, &|| {}).expect("detect")).expect("ids");
     let phases = solve_phases(&ds, &frames, &cfg, &|| {});
     let problems: Vec<_> = phases
         .iter()
         .enumerate()
-        .map(|(k, p)| (k as u32, fitness::swarm_problem(&observations(&ds, &frames, p.frames), cfg.fitness)))
+        .map(|(k, p)| {
+            (
+                k as u32,
+                fitness::swarm_problem(&observations(&ds, &frames, p.frames), cfg.fitness),
+            )
+        })
         .collect();
     let sc = SwarmConfig::default();
     let seed = fold_seed(cfg.seed);
@@ -38,7 +46,15 @@ fn gpu(c: &mut Criterion) {
     let mut g = c.benchmark_group("gpu_solve_90_phases");
     g.throughput(Throughput::Elements(90));
     g.sample_size(10);
-    g.bench_function("swarm", |b| b.iter(|| black_box(kernel.run(&ctx, cfg.rotation, &sc, seed, &problems).expect("run"))));
+    g.bench_function("swarm", |b| {
+        b.iter(|| {
+            black_box(
+                kernel
+                    .run(&ctx, cfg.rotation, &sc, seed, &problems)
+                    .expect("run"),
+            )
+        })
+    });
     g.finish();
 
     let mut g = c.benchmark_group("gpu_overhead");

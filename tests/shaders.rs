@@ -129,3 +129,26 @@ fn pso_structs_match_their_wgsl_twins() {
         &[0, 1, 2, 3],
     );
 }
+
+#[test]
+fn fast_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::fast::GpuFastParams;
+    let (m, _) = module("fast.wgsl");
+    let (size, fields) = layout(&m, "FastParams");
+    assert_eq!(size as usize, std::mem::size_of::<GpuFastParams>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(
+        w,
+        offsets!(
+            GpuFastParams,
+            width,
+            height,
+            threshold,
+            capacity,
+            x0,
+            y0,
+            x1,
+            y1
+        )
+    );
+}

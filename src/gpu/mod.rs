@@ -2,6 +2,7 @@
 //! benches share it. Device and polling code live here and in `context.rs` only.
 
 pub mod context;
+pub mod fast;
 pub mod pso;
 
 pub use context::GpuContext;
