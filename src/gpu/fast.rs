@@ -75,7 +75,7 @@ impl FastKernel {
             return Ok(Vec::new());
         }
         let bytes = (w * h) as u64;
-        let max_binding = ctx.limits.max_storage_buffer_binding_size as u64;
+        let max_binding = ctx.limits.max_storage_buffer_binding_size;
         if bytes * 4 > max_binding {
             return Err(Error::Gpu(format!("a {w}×{h} frame needs {} B of scores, above the adapter's {max_binding} B storage binding limit", bytes * 4)));
         }
