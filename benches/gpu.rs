@@ -57,12 +57,22 @@ fn gpu(c: &mut Criterion) {
     });
     g.finish();
 
-    let img = sonocal::io::png::read_gray8(&std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/orb/speckle_a.png")).expect("golden");
+    let img = sonocal::io::png::read_gray8(
+        &std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/orb/speckle_a.png"),
+    )
+    .expect("golden");
     let fast = sonocal::gpu::fast::FastKernel::new(&ctx).expect("fast kernel");
     let mut g = c.benchmark_group("gpu_detect_640x480");
     g.throughput(Throughput::Elements(1));
     g.sample_size(10);
-    g.bench_function("fast_t20_nms", |b| b.iter(|| black_box(fast.detect_in(&ctx, &img, 20, (0, 0, 640, 480)).expect("fast"))));
+    g.bench_function("fast_t20_nms", |b| {
+        b.iter(|| {
+            black_box(
+                fast.detect_in(&ctx, &img, 20, (0, 0, 640, 480))
+                    .expect("fast"),
+            )
+        })
+    });
     g.finish();
 
     let mut g = c.benchmark_group("gpu_overhead");

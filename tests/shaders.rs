@@ -152,3 +152,22 @@ fn fast_structs_match_their_wgsl_twins() {
         )
     );
 }
+
+#[test]
+fn pyramid_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::pyramid::GpuResizeParams;
+    let (m, _) = module("pyramid.wgsl");
+    let (size, fields) = layout(&m, "ResizeParams");
+    assert_eq!(size as usize, std::mem::size_of::<GpuResizeParams>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(
+        w,
+        offsets!(
+            GpuResizeParams,
+            src_width,
+            src_height,
+            dst_width,
+            dst_height
+        )
+    );
+}

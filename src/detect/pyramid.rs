@@ -23,7 +23,7 @@ pub fn level_size(width: usize, height: usize, level: usize) -> (usize, usize) {
 /// `w1 = round((f − floor f)·256)`, `w0 = 256 − w1`, with `f = (d + 0.5)·scale − 0.5`
 /// and `scale = 1 / (dst/src)` in f64 as OpenCV computes it. Positions before the
 /// first or past the last source pixel use that pixel alone.
-fn coefficients(src: usize, dst: usize) -> Vec<(usize, u32, u32)> {
+pub fn coefficients(src: usize, dst: usize) -> Vec<(usize, u32, u32)> {
     let inv_scale = dst as f64 / src as f64;
     let scale = 1.0 / inv_scale;
     (0..dst)

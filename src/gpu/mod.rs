@@ -4,5 +4,6 @@
 pub mod context;
 pub mod fast;
 pub mod pso;
+pub mod pyramid;
 
 pub use context::GpuContext;
