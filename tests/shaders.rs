@@ -171,3 +171,13 @@ fn pyramid_structs_match_their_wgsl_twins() {
         )
     );
 }
+
+#[test]
+fn harris_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::harris::GpuHarrisParams;
+    let (m, _) = module("harris.wgsl");
+    let (size, fields) = layout(&m, "HarrisParams");
+    assert_eq!(size as usize, std::mem::size_of::<GpuHarrisParams>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(w, offsets!(GpuHarrisParams, width, height, count, pad));
+}

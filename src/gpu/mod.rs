@@ -3,6 +3,7 @@
 
 pub mod context;
 pub mod fast;
+pub mod harris;
 pub mod pso;
 pub mod pyramid;
 

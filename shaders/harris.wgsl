@@ -1,0 +1,50 @@
+// Harris response over the 7×7 block centred on each keypoint (ORB.md §6), integer
+// gradient sums then OpenCV's f32 formula. CPU twin: src/detect/orb.rs (harris_response);
+// Rust twin of HarrisParams: src/gpu/harris.rs. Pixels packed four to a u32.
+
+struct HarrisParams {
+    width: u32,
+    height: u32,
+    count: u32,
+    pad: u32,
+}
+
+@group(0) @binding(0) var<uniform> hp: HarrisParams;
+@group(0) @binding(1) var<storage, read> pixels: array<u32>;
+// Keypoint positions, x | y << 16, at least 4 px from every edge.
+@group(0) @binding(2) var<storage, read> points: array<u32>;
+@group(0) @binding(3) var<storage, read_write> response: array<f32>;
+
+fn px(x: i32, y: i32) -> i32 {
+    let i = u32(y) * hp.width + u32(x);
+    return i32((pixels[i >> 2u] >> ((i & 3u) * 8u)) & 255u);
+}
+
+@compute @workgroup_size(64)
+fn harris(@builtin(global_invocation_id) id: vec3<u32>) {
+    let k = id.x;
+    if (k >= hp.count) { return; }
+    let p = points[k];
+    let cx = i32(p & 0xffffu);
+    let cy = i32(p >> 16u);
+    var a = 0;
+    var b = 0;
+    var c = 0;
+    for (var y = cy - 3; y <= cy + 3; y++) {
+        for (var x = cx - 3; x <= cx + 3; x++) {
+            let ix = (px(x + 1, y) - px(x - 1, y)) * 2 + (px(x + 1, y - 1) - px(x - 1, y - 1)) + (px(x + 1, y + 1) - px(x - 1, y + 1));
+            let iy = (px(x, y + 1) - px(x, y - 1)) * 2 + (px(x - 1, y + 1) - px(x - 1, y - 1)) + (px(x + 1, y + 1) - px(x + 1, y - 1));
+            a += ix * ix;
+            b += iy * iy;
+            c += ix * iy;
+        }
+    }
+    // scale = 1 / (4 · 7 · 255), scale⁴ = ((s·s)·s)·s, as src/detect/orb.rs.
+    let s = 1.0 / 7140.0;
+    let s4 = s * s * s * s;
+    let fa = f32(a);
+    let fb = f32(b);
+    let fc = f32(c);
+    let sum = fa + fb;
+    response[k] = (fa * fb - fc * fc - 0.04 * sum * sum) * s4;
+}
