@@ -181,3 +181,13 @@ fn harris_structs_match_their_wgsl_twins() {
     let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
     assert_eq!(w, offsets!(GpuHarrisParams, width, height, count, pad));
 }
+
+#[test]
+fn orient_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::orient::GpuOrientParams;
+    let (m, _) = module("orient.wgsl");
+    let (size, fields) = layout(&m, "OrientParams");
+    assert_eq!(size as usize, std::mem::size_of::<GpuOrientParams>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(w, offsets!(GpuOrientParams, width, height, count, pad));
+}

@@ -4,6 +4,7 @@
 pub mod context;
 pub mod fast;
 pub mod harris;
+pub mod orient;
 pub mod pso;
 pub mod pyramid;
 
