@@ -191,3 +191,18 @@ fn orient_structs_match_their_wgsl_twins() {
     let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
     assert_eq!(w, offsets!(GpuOrientParams, width, height, count, pad));
 }
+
+#[test]
+fn brief_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::brief::{GpuBriefParams, GpuBriefPoint};
+    let (m, _) = module("brief.wgsl");
+    let (size, fields) = layout(&m, "BriefParams");
+    assert_eq!(size as usize, std::mem::size_of::<GpuBriefParams>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(w, vec![0, 4, 8, 12, 16, 32]);
+    assert_eq!(std::mem::offset_of!(GpuBriefParams, taps), 16);
+    let (size, fields) = layout(&m, "BriefPoint");
+    assert_eq!(size as usize, std::mem::size_of::<GpuBriefPoint>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(w, offsets!(GpuBriefPoint, x, y, cos_a, sin_a));
+}

@@ -251,9 +251,24 @@ impl Blurred<'_> {
 }
 
 /// Rotated BRIEF for a keypoint at integer level position `(cx, cy)`.
-fn describe(src: &Blurred<'_>, cx: usize, cy: usize, angle: f32) -> [u8; 32] {
+/// `(cos θ, sin θ)` of a keypoint angle in degrees, as OpenCV: `θ = angle·(float)(π/180)`,
+/// then the f64 cosine and sine rounded to f32.
+pub fn angle_cos_sin(angle: f32) -> (f32, f32) {
     let theta = angle * (std::f64::consts::PI / 180.0) as f32;
-    let (a, b) = ((theta as f64).cos() as f32, (theta as f64).sin() as f32);
+    ((theta as f64).cos() as f32, (theta as f64).sin() as f32)
+}
+
+/// A keypoint's integer position on its own level: `round(pt · (1/s_L))` in f32.
+pub fn level_position(kp: &Keypoint) -> (usize, usize) {
+    let inv = 1.0f32 / pyramid::level_scale(kp.octave as usize);
+    (
+        (kp.x * inv).round_ties_even() as usize,
+        (kp.y * inv).round_ties_even() as usize,
+    )
+}
+
+fn describe(src: &Blurred<'_>, cx: usize, cy: usize, angle: f32) -> [u8; 32] {
+    let (a, b) = angle_cos_sin(angle);
     let sample = |px: i8, py: i8| -> u8 {
         let (px, py) = (px as f32, py as f32);
         let ix = (px * a - py * b).round_ties_even() as isize;
@@ -320,7 +335,6 @@ pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
             None => Blurred::OnDemand(level, &taps),
         };
         let s = pyramid::level_scale(l);
-        let inv = 1.0f32 / s;
         for p in pts {
             let angle = ic_angle(level, p.x as usize, p.y as usize);
             let kp = Keypoint {
@@ -332,8 +346,7 @@ pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
                 octave: l as u32,
             };
             // OpenCV samples at cvRound(pt · (1/s)), i.e. back in level coordinates.
-            let cx = (kp.x * inv).round_ties_even() as usize;
-            let cy = (kp.y * inv).round_ties_even() as usize;
+            let (cx, cy) = level_position(&kp);
             descriptors.push(describe(&src, cx, cy, angle));
             keypoints.push(kp);
         }

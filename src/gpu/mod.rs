@@ -1,6 +1,7 @@
 //! The GPU path (wgpu 30): one [`GpuContext`] injected into every kernel, so tests and
 //! benches share it. Device and polling code live here and in `context.rs` only.
 
+pub mod brief;
 pub mod context;
 pub mod fast;
 pub mod harris;
