@@ -323,6 +323,49 @@ fn orb_command_matches_library() {
         assert_eq!(k["angle"].as_f64().expect("angle") as f32, l.angle);
     }
     assert_eq!(v["descriptors"].as_array().expect("d").len(), kps.len());
+    // The GPU path writes the same descriptors (where an adapter exists).
+    let out_gpu = d.join("orb_gpu.json");
+    let o = sonocal(&[
+        "orb",
+        img.to_str().expect("utf8"),
+        "--nfeatures",
+        "10",
+        "--json",
+        out_gpu.to_str().expect("utf8"),
+        "--backend",
+        "gpu",
+    ]);
+    if o.status.success() {
+        let g: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&out_gpu).expect("json")).expect("json");
+        let mut a: Vec<String> = v["descriptors"]
+            .as_array()
+            .expect("d")
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        let mut b: Vec<String> = g["descriptors"]
+            .as_array()
+            .expect("d")
+            .iter()
+            .map(|x| x.to_string())
+            .collect();
+        a.sort();
+        b.sort();
+        assert_eq!(a, b);
+    } else {
+        assert!(
+            std::env::var("SONOCAL_REQUIRE_GPU")
+                .map(|v| v != "1")
+                .unwrap_or(true),
+            "{}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        eprintln!(
+            "skipping the GPU half: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
 }
 
 fn validate(v: &serde_json::Value) {

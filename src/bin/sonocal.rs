@@ -124,6 +124,9 @@ enum Command {
         nfeatures: usize,
         #[arg(long)]
         json: PathBuf,
+        /// `gpu` runs every ORB kernel on the GPU (same output as the CPU).
+        #[arg(long, value_enum, default_value = "cpu")]
+        backend: BackendArg,
     },
     /// The paper's printed worked example under both readings of α.
     Paper {
@@ -173,7 +176,7 @@ fn backend(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
         BackendArg::Cpu => Ok(None),
         BackendArg::Gpu => {
             let g = Gpu::open().map_err(|e| anyhow::anyhow!("--backend gpu: {e}"))?;
-            eprintln!("backend: gpu swarm on {}", g.ctx.describe());
+            eprintln!("backend: gpu on {}", g.ctx.describe());
             Ok(Some(g))
         }
         BackendArg::Auto => match Gpu::open() {
@@ -183,7 +186,7 @@ fn backend(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
                 Ok(None)
             }
             Ok(g) => {
-                eprintln!("backend: gpu swarm on {} (auto)", g.ctx.describe());
+                eprintln!("backend: gpu on {} (auto)", g.ctx.describe());
                 Ok(Some(g))
             }
             Err(e) => {
@@ -303,9 +306,20 @@ fn cmd_calibrate(
     Ok(())
 }
 
-fn cmd_orb(image: &Path, nfeatures: usize, json_out: &Path) -> anyhow::Result<()> {
+fn cmd_orb(
+    image: &Path,
+    nfeatures: usize,
+    json_out: &Path,
+    backend_arg: BackendArg,
+) -> anyhow::Result<()> {
     let img = io::png::read_gray8(image)?;
-    let r = orb::detect_and_compute(&img, nfeatures);
+    let r = match backend(backend_arg)? {
+        Some(g) => {
+            let kernels = sonocal::gpu::orb::OrbKernels::new(&g.ctx)?;
+            kernels.detect_and_compute(&g.ctx, &img, nfeatures)?
+        }
+        None => orb::detect_and_compute(&img, nfeatures),
+    };
     let kps: Vec<_> = r
         .keypoints
         .iter()
@@ -569,7 +583,8 @@ fn main() -> ExitCode {
             image,
             nfeatures,
             json,
-        } => cmd_orb(&image, nfeatures, &json),
+            backend,
+        } => cmd_orb(&image, nfeatures, &json, backend),
         Command::Paper { seed } => cmd_paper(seed),
     };
     match r {

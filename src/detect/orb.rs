@@ -60,15 +60,15 @@ pub fn level_quotas(nfeatures: usize) -> [usize; pyramid::N_LEVELS] {
 
 /// A candidate on one level (integer level coordinates).
 #[derive(Debug, Clone, Copy)]
-struct LevelPoint {
-    x: u32,
-    y: u32,
-    response: f32,
+pub(crate) struct LevelPoint {
+    pub(crate) x: u32,
+    pub(crate) y: u32,
+    pub(crate) response: f32,
 }
 
 /// OpenCV's `KeyPointsFilter::retainBest`: keep every point whose response is at least
 /// the n-th largest (ties at the boundary all survive); `n = 0` keeps none.
-fn retain_best(points: &mut Vec<LevelPoint>, n: usize) {
+pub(crate) fn retain_best(points: &mut Vec<LevelPoint>, n: usize) {
     if points.len() <= n {
         return;
     }
