@@ -90,53 +90,19 @@ pub fn detect_frames(
     config: &CalibrationConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Vec<Vec<Detection>>> {
-    let n = ds.frames.len();
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .min(n.max(1));
-    let chunk = n.div_ceil(threads).max(1);
-    let results: Vec<Result<Vec<Vec<Detection>>>> = std::thread::scope(|s| {
-        let handles: Vec<_> = ds
-            .frames
-            .chunks(chunk)
-            .map(|frames| {
-                s.spawn(move || -> Result<Vec<Vec<Detection>>> {
-                    let mut out = Vec::with_capacity(frames.len());
-                    for f in frames {
-                        let img = load_frame(ds, f)?;
-                        let count = ds.meta.markers(f.sequence).len();
-                        let d = match config.detector {
-                            Detector::Markers => {
-                                let p = MarkerParams::new(
-                                    config.ball_radius_mm,
-                                    ds.meta.image.mm_per_px,
-                                    count,
-                                );
-                                detect_markers(&img, &p)
-                            }
-                            Detector::Orb => paper_orb_markers(&img, count, ORB_MERGE_PX),
-                        };
-                        out.push(d);
-                        progress();
-                    }
-                    Ok(out)
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(crate::Error::Invalid("detector thread failed".into())))
-            })
-            .collect()
-    });
-    let mut all = Vec::with_capacity(n);
-    for r in results {
-        all.extend(r?);
-    }
-    Ok(all)
+    crate::par::try_map(&ds.frames, |f| {
+        let img = load_frame(ds, f)?;
+        let count = ds.meta.markers(f.sequence).len();
+        let d = match config.detector {
+            Detector::Markers => detect_markers(
+                &img,
+                &MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count),
+            ),
+            Detector::Orb => paper_orb_markers(&img, count, ORB_MERGE_PX),
+        };
+        progress();
+        Ok(d)
+    })
 }
 
 /// Assigns marker identities: a frame with every marker found is ordered along its
@@ -407,22 +373,18 @@ pub fn solve_phases(
     let fpc = ds.meta.frames_per_cycle;
     let mut phases = group_phases(ds, frames);
     let solver = solver_config(config);
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    let chunk = phases.len().div_ceil(threads).max(1);
-    std::thread::scope(|s| {
-        for part in phases.chunks_mut(chunk) {
-            let solver = &solver;
-            s.spawn(move || {
-                for p in part {
-                    let obs = observations(ds, frames, p.frames);
-                    p.solution = solve::solve(solver, p.cycle * fpc + p.phase, &obs);
-                    progress();
-                }
-            });
-        }
+    let solutions = crate::par::map(&phases, |p| {
+        let solution = solve::solve(
+            &solver,
+            p.cycle * fpc + p.phase,
+            &observations(ds, frames, p.frames),
+        );
+        progress();
+        solution
     });
+    for (p, s) in phases.iter_mut().zip(solutions) {
+        p.solution = s;
+    }
     phases
 }
 

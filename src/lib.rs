@@ -16,6 +16,7 @@ pub mod gpu;
 pub mod image;
 pub mod io;
 pub mod paper;
+pub mod par;
 pub mod plot;
 pub mod report;
 pub mod rng;

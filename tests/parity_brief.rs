@@ -24,17 +24,7 @@ fn brief_bit_exact_vs_cpu() {
                 .collect();
             let pts: Vec<GpuBriefPoint> = idx
                 .iter()
-                .map(|&i| {
-                    let kp = &cpu.keypoints[i];
-                    let (x, y) = orb::level_position(kp);
-                    let (c, s) = orb::angle_cos_sin(kp.angle);
-                    GpuBriefPoint {
-                        x: x as u32,
-                        y: y as u32,
-                        cos_a: c,
-                        sin_a: s,
-                    }
-                })
+                .map(|&i| GpuBriefPoint::of(&cpu.keypoints[i]))
                 .collect();
             let gpu = k.describe(&ctx, level, &pts).expect("gpu brief");
             for (&i, g) in idx.iter().zip(&gpu) {

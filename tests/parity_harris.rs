@@ -5,23 +5,16 @@
 
 mod common;
 
-use sonocal::detect::{fast, orb};
+use sonocal::detect::orb;
 use sonocal::gpu::harris::HarrisKernel;
 
 #[test]
 fn harris_close_to_cpu() {
     let Some(ctx) = common::gpu() else { return };
     let k = HarrisKernel::new(&ctx).expect("kernel");
-    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/orb");
     for name in ["speckle_a.png", "plus_fcal12_frame100.png"] {
-        let img = sonocal::io::png::read_gray8(&dir.join(name)).expect("golden");
-        // ORB's candidates: FAST corners 31 px inside.
-        let pts: Vec<(u32, u32)> =
-            fast::detect_in(&img, 20, true, (30, 30, img.width - 30, img.height - 30))
-                .iter()
-                .filter(|c| c.x >= 31 && c.y >= 31)
-                .map(|c| (c.x, c.y))
-                .collect();
+        let img = common::golden(name);
+        let pts = common::orb_candidates(&img);
         assert!(pts.len() > 20, "{name}: {} points", pts.len());
         let gpu = k.responses(&ctx, &img, &pts).expect("gpu harris");
         let mut exact = 0;

@@ -122,6 +122,19 @@ fn pso_close_to_cpu_paper_paper() {
     compare(RotationMode::Paper, FitnessMode::Paper, Some(0.01));
 }
 
+/// Detection then calibration with the swarm on the GPU.
+fn calibrate_on_gpu(
+    ctx: &sonocal::gpu::GpuContext,
+    kernel: &PsoKernel,
+    ds: &sonocal::Dataset,
+    cfg: &CalibrationConfig,
+) -> sonocal::calibrate::Calibration {
+    let dets = detect_frames(ds, cfg, &|| {}).expect("detect");
+    let backend = sonocal::calibrate::SolverBackend::Gpu { ctx, kernel };
+    sonocal::calibrate::calibrate_detected_on(ds, cfg, &dets, backend, &Default::default())
+        .expect("calibration")
+}
+
 /// `calibrate --backend gpu` runs the swarm on the GPU, says so in the result, and gives
 /// the CPU's per-phase solutions after refinement.
 #[test]
@@ -130,20 +143,8 @@ fn calibrate_on_gpu_matches_cpu() {
     let kernel = PsoKernel::new(&ctx).expect("kernel");
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 2, 6), &|| {});
     let cfg = CalibrationConfig::default();
-    let dets = detect_frames(&ds, &cfg, &|| {}).expect("detect");
-    let none = sonocal::calibrate::Progress::default();
-    let cpu = sonocal::calibrate::calibrate_detected(&ds, &cfg, &dets, &none).expect("cpu");
-    let gpu = sonocal::calibrate::calibrate_detected_on(
-        &ds,
-        &cfg,
-        &dets,
-        sonocal::calibrate::SolverBackend::Gpu {
-            ctx: &ctx,
-            kernel: &kernel,
-        },
-        &none,
-    )
-    .expect("gpu");
+    let gpu = calibrate_on_gpu(&ctx, &kernel, &ds, &cfg);
+    let cpu = sonocal::calibrate::calibrate(&ds, &cfg, &Default::default()).expect("cpu");
     assert_eq!(gpu.backend.name, "gpu");
     assert!(gpu.backend.fallback.is_none());
     let mut worst = 0.0f64;
@@ -170,19 +171,7 @@ fn gpu_failure_falls_back_to_cpu() {
     let ds = simulate(&SimConfig::new(Fidelity::Ideal, 1, 2), &|| {});
     let mut cfg = CalibrationConfig::default();
     cfg.swarm.particles = 100;
-    let dets = detect_frames(&ds, &cfg, &|| {}).expect("detect");
-    let none = sonocal::calibrate::Progress::default();
-    let cal = sonocal::calibrate::calibrate_detected_on(
-        &ds,
-        &cfg,
-        &dets,
-        sonocal::calibrate::SolverBackend::Gpu {
-            ctx: &ctx,
-            kernel: &kernel,
-        },
-        &none,
-    )
-    .expect("fallback");
+    let cal = calibrate_on_gpu(&ctx, &kernel, &ds, &cfg);
     assert_eq!(cal.backend.name, "cpu");
     let why = cal.backend.fallback.as_deref().expect("says why");
     assert!(why.contains("particles") && why.contains("CPU"), "{why}");

@@ -174,7 +174,7 @@ fn pyramid_structs_match_their_wgsl_twins() {
 
 #[test]
 fn harris_structs_match_their_wgsl_twins() {
-    use sonocal::gpu::harris::GpuHarrisParams;
+    use sonocal::gpu::points::GpuPointParams as GpuHarrisParams;
     let (m, _) = module("harris.wgsl");
     let (size, fields) = layout(&m, "HarrisParams");
     assert_eq!(size as usize, std::mem::size_of::<GpuHarrisParams>());
@@ -184,7 +184,7 @@ fn harris_structs_match_their_wgsl_twins() {
 
 #[test]
 fn orient_structs_match_their_wgsl_twins() {
-    use sonocal::gpu::orient::GpuOrientParams;
+    use sonocal::gpu::points::GpuPointParams as GpuOrientParams;
     let (m, _) = module("orient.wgsl");
     let (size, fields) = layout(&m, "OrientParams");
     assert_eq!(size as usize, std::mem::size_of::<GpuOrientParams>());

@@ -145,16 +145,19 @@ fn bar(len: usize, what: &str) -> ProgressBar {
 }
 
 /// The GPU, when the swarm runs there.
+/// The GPU swarm, when calibration runs it there.
 struct Gpu {
     ctx: GpuContext,
     kernel: PsoKernel,
 }
 
 impl Gpu {
-    fn open() -> sonocal::Result<Gpu> {
-        let ctx = GpuContext::new()?;
+    fn swarm(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
+        let Some(ctx) = gpu_context(b)? else {
+            return Ok(None);
+        };
         let kernel = PsoKernel::new(&ctx)?;
-        Ok(Gpu { ctx, kernel })
+        Ok(Some(Gpu { ctx, kernel }))
     }
 
     fn solver(gpu: &Option<Gpu>) -> SolverBackend<'_> {
@@ -168,26 +171,26 @@ impl Gpu {
     }
 }
 
-/// Opens the backend asked for: `gpu` without an adapter is an error, `auto` takes a
-/// hardware adapter and says which it took. The GPU runs the swarm; detection and the
-/// refinement stay on the CPU.
-fn backend(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
+/// Opens the adapter the backend asks for: `gpu` without an adapter is an error, `auto`
+/// takes a hardware adapter and says which it took. Each command then builds only the
+/// kernels it runs.
+fn gpu_context(b: BackendArg) -> anyhow::Result<Option<GpuContext>> {
     match b {
         BackendArg::Cpu => Ok(None),
         BackendArg::Gpu => {
-            let g = Gpu::open().map_err(|e| anyhow::anyhow!("--backend gpu: {e}"))?;
-            eprintln!("backend: gpu on {}", g.ctx.describe());
-            Ok(Some(g))
+            let ctx = GpuContext::new().map_err(|e| anyhow::anyhow!("--backend gpu: {e}"))?;
+            eprintln!("backend: gpu on {}", ctx.describe());
+            Ok(Some(ctx))
         }
-        BackendArg::Auto => match Gpu::open() {
+        BackendArg::Auto => match GpuContext::new() {
             // A software rasteriser (lavapipe) is slower than the CPU path: auto skips it.
-            Ok(g) if g.ctx.adapter_info.device_type == wgpu::DeviceType::Cpu => {
-                eprintln!("backend: cpu (auto: only the software adapter {} was found; --backend gpu uses it)", g.ctx.describe());
+            Ok(ctx) if ctx.adapter_info.device_type == wgpu::DeviceType::Cpu => {
+                eprintln!("backend: cpu (auto: only the software adapter {} was found; --backend gpu uses it)", ctx.describe());
                 Ok(None)
             }
-            Ok(g) => {
-                eprintln!("backend: gpu on {} (auto)", g.ctx.describe());
-                Ok(Some(g))
+            Ok(ctx) => {
+                eprintln!("backend: gpu on {} (auto)", ctx.describe());
+                Ok(Some(ctx))
             }
             Err(e) => {
                 eprintln!("backend: cpu (auto: {e})");
@@ -288,7 +291,7 @@ fn cmd_calibrate(
     backend_arg: BackendArg,
     cfg: CalibrationConfig,
 ) -> anyhow::Result<()> {
-    let backend = backend(backend_arg)?;
+    let backend = Gpu::swarm(backend_arg)?;
     let ds = read_dataset(dataset)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
@@ -313,10 +316,9 @@ fn cmd_orb(
     backend_arg: BackendArg,
 ) -> anyhow::Result<()> {
     let img = io::png::read_gray8(image)?;
-    let r = match backend(backend_arg)? {
-        Some(g) => {
-            let kernels = sonocal::gpu::orb::OrbKernels::new(&g.ctx)?;
-            kernels.detect_and_compute(&g.ctx, &img, nfeatures)?
+    let r = match gpu_context(backend_arg)? {
+        Some(ctx) => {
+            sonocal::gpu::orb::OrbKernels::new(&ctx)?.detect_and_compute(&ctx, &img, nfeatures)?
         }
         None => orb::detect_and_compute(&img, nfeatures),
     };
@@ -410,7 +412,7 @@ fn cmd_demo(
     backend_arg: BackendArg,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
-    let backend = backend(backend_arg)?;
+    let backend = Gpu::swarm(backend_arg)?;
     if cycles < 2 {
         bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
     }

@@ -289,6 +289,50 @@ fn describe(src: &Blurred<'_>, cx: usize, cy: usize, angle: f32) -> [u8; 32] {
     desc
 }
 
+/// Whether a level takes part: it has a quota and room inside the 31-px border.
+pub(crate) fn level_used(quota: usize, w: usize, h: usize) -> bool {
+    quota > 0 && w > 2 * EDGE_THRESHOLD && h > 2 * EDGE_THRESHOLD
+}
+
+/// FAST's scan rectangle on a level: 30 px in, so that the suppression of the points ORB
+/// keeps (31 px in) sees its neighbours' scores.
+pub(crate) fn fast_rect(w: usize, h: usize) -> (usize, usize, usize, usize) {
+    let e = EDGE_THRESHOLD - 1;
+    (e, e, w - e, h - e)
+}
+
+/// FAST corners inside the border (OpenCV's `runByImageBorder`), ranked by FAST score.
+pub(crate) fn candidates(corners: Vec<fast::Corner>, w: usize, h: usize) -> Vec<LevelPoint> {
+    corners
+        .into_iter()
+        .filter(|c| {
+            let (x, y) = (c.x as usize, c.y as usize);
+            x >= EDGE_THRESHOLD
+                && x < w - EDGE_THRESHOLD
+                && y >= EDGE_THRESHOLD
+                && y < h - EDGE_THRESHOLD
+        })
+        .map(|c| LevelPoint {
+            x: c.x,
+            y: c.y,
+            response: c.score as f32,
+        })
+        .collect()
+}
+
+/// The reported keypoint of a level point: position and size scaled to level 0.
+pub(crate) fn level_keypoint(p: &LevelPoint, angle: f32, level: usize) -> Keypoint {
+    let s = pyramid::level_scale(level);
+    Keypoint {
+        x: p.x as f32 * s,
+        y: p.y as f32 * s,
+        size: PATCH_SIZE as f32 * s,
+        angle,
+        response: p.response,
+        octave: level as u32,
+    }
+}
+
 /// ORB keypoints and descriptors of an 8-bit image with OpenCV's defaults and the
 /// given `nfeatures`.
 pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
@@ -300,26 +344,14 @@ pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
     for (l, level) in levels.iter().enumerate() {
         let quota = quotas[l];
         let (w, h) = (level.width, level.height);
-        if quota == 0 || w <= 2 * EDGE_THRESHOLD || h <= 2 * EDGE_THRESHOLD {
+        if !level_used(quota, w, h) {
             continue;
         }
-        let e = EDGE_THRESHOLD - 1;
-        let mut pts: Vec<LevelPoint> =
-            fast::detect_in(level, fast::FAST_THRESHOLD, true, (e, e, w - e, h - e))
-                .into_iter()
-                .filter(|c| {
-                    let (x, y) = (c.x as usize, c.y as usize);
-                    x >= EDGE_THRESHOLD
-                        && x < w - EDGE_THRESHOLD
-                        && y >= EDGE_THRESHOLD
-                        && y < h - EDGE_THRESHOLD
-                })
-                .map(|c| LevelPoint {
-                    x: c.x,
-                    y: c.y,
-                    response: c.score as f32,
-                })
-                .collect();
+        let mut pts = candidates(
+            fast::detect_in(level, fast::FAST_THRESHOLD, true, fast_rect(w, h)),
+            w,
+            h,
+        );
         retain_best(&mut pts, 2 * quota);
         for p in &mut pts {
             p.response = harris_response(level, p.x as usize, p.y as usize);
@@ -334,17 +366,9 @@ pub fn detect_and_compute(img: &GrayImage, nfeatures: usize) -> OrbResult {
             Some(b) => Blurred::Level(b),
             None => Blurred::OnDemand(level, &taps),
         };
-        let s = pyramid::level_scale(l);
         for p in pts {
             let angle = ic_angle(level, p.x as usize, p.y as usize);
-            let kp = Keypoint {
-                x: p.x as f32 * s,
-                y: p.y as f32 * s,
-                size: PATCH_SIZE as f32 * s,
-                angle,
-                response: p.response,
-                octave: l as u32,
-            };
+            let kp = level_keypoint(&p, angle, l);
             // OpenCV samples at cvRound(pt · (1/s)), i.e. back in level coordinates.
             let (cx, cy) = level_position(&kp);
             descriptors.push(describe(&src, cx, cy, angle));

@@ -6,12 +6,10 @@
 //! a half, which the test would show.)
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt;
 
-use crate::detect::orb::{blur_taps, PATTERN};
+use crate::detect::orb::{angle_cos_sin, blur_taps, level_position, Keypoint, PATTERN};
 use crate::error::{Error, Result};
-use crate::gpu::fast::pack_pixels;
-use crate::gpu::GpuContext;
+use crate::gpu::{pack_pixels, GpuContext, Step};
 use crate::image::GrayImage;
 
 pub const SHADER: &str = include_str!("../../shaders/brief.wgsl");
@@ -35,6 +33,21 @@ pub struct GpuBriefPoint {
     pub y: u32,
     pub cos_a: f32,
     pub sin_a: f32,
+}
+
+impl GpuBriefPoint {
+    /// Where OpenCV samples a keypoint's descriptor: its level position and the cosine
+    /// and sine of its angle, computed as the CPU does.
+    pub fn of(kp: &Keypoint) -> Self {
+        let (x, y) = level_position(kp);
+        let (cos_a, sin_a) = angle_cos_sin(kp.angle);
+        GpuBriefPoint {
+            x: x as u32,
+            y: y as u32,
+            cos_a,
+            sin_a,
+        }
+    }
 }
 
 #[derive(Debug)]
@@ -82,80 +95,30 @@ impl BriefKernel {
             taps: [t[0], t[1], t[2], t[3], t[4], t[5], t[6], 0.0],
         };
         let pattern: Vec<[i32; 4]> = PATTERN.iter().map(|p| p.map(|v| v as i32)).collect();
-        let d = &ctx.device;
-        let init = |label: &str, bytes: &[u8], usage| {
-            d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytes,
-                usage,
-            })
-        };
-        let ub = init(
+        let storage = wgpu::BufferUsages::STORAGE;
+        let ub = ctx.upload(
             "brief params",
             bytemuck::bytes_of(&params),
             wgpu::BufferUsages::UNIFORM,
         );
-        let pb = init(
+        let pb = ctx.upload(
             "brief pixels",
             bytemuck::cast_slice(&pack_pixels(&level.data)),
-            wgpu::BufferUsages::STORAGE,
+            storage,
         );
-        let kb = init(
-            "brief points",
-            bytemuck::cast_slice(points),
-            wgpu::BufferUsages::STORAGE,
-        );
-        let tb = init(
-            "brief pattern",
-            bytemuck::cast_slice(&pattern),
-            wgpu::BufferUsages::STORAGE,
-        );
+        let kb = ctx.upload("brief points", bytemuck::cast_slice(points), storage);
+        let tb = ctx.upload("brief pattern", bytemuck::cast_slice(&pattern), storage);
         let size = points.len() as u64 * 32;
-        let ob = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("brief out"),
-            size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("brief"),
-            layout: &self.pipeline.get_bind_group_layout(0),
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: ub.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: pb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: kb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: tb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: ob.as_entire_binding(),
-                },
-            ],
-        });
-        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("brief"),
-        });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("brief"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.pipeline);
-            pass.set_bind_group(0, &bind, &[]);
-            pass.dispatch_workgroups((points.len() as u32).div_ceil(64), 1, 1);
-        }
-        ctx.queue.submit([enc.finish()]);
+        let ob = ctx.scratch("brief out", size, true);
+        let groups = [(points.len() as u32).div_ceil(64), 1, 1];
+        ctx.dispatch(
+            "brief",
+            &[Step {
+                pipeline: &self.pipeline,
+                bindings: &[(0, &ub), (1, &pb), (2, &kb), (3, &tb), (4, &ob)],
+                groups,
+            }],
+        );
         let raw = ctx.read_back(&ob, size)?;
         Ok(raw
             .chunks_exact(32)

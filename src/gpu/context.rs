@@ -1,6 +1,28 @@
 //! Adapter, device, queue and the little device plumbing every kernel needs.
 
+use wgpu::util::DeviceExt;
+
 use crate::error::{Error, Result};
+
+/// One dispatch of [`GpuContext::dispatch`].
+#[derive(Debug, Clone, Copy)]
+pub struct Step<'a> {
+    pub pipeline: &'a wgpu::ComputePipeline,
+    pub bindings: &'a [(u32, &'a wgpu::Buffer)],
+    pub groups: [u32; 3],
+}
+
+/// Packs 8-bit pixels four to a u32 (little-endian), the tail padded with zeros: the layout
+/// every image shader reads.
+pub fn pack_pixels(data: &[u8]) -> Vec<u32> {
+    data.chunks(4)
+        .map(|c| {
+            c.iter()
+                .enumerate()
+                .fold(0u32, |w, (i, &b)| w | (b as u32) << (8 * i))
+        })
+        .collect()
+}
 
 /// The GPU every kernel runs on.
 #[derive(Debug)]
@@ -99,6 +121,81 @@ impl GpuContext {
             return Err(Error::Gpu(format!("shaders/{name} entry {entry}: {e}")));
         }
         Ok(p)
+    }
+
+    /// A buffer holding `bytes` (`usage`: `UNIFORM` or `STORAGE`).
+    pub fn upload(&self, label: &str, bytes: &[u8], usage: wgpu::BufferUsages) -> wgpu::Buffer {
+        self.device
+            .create_buffer_init(&wgpu::util::BufferInitDescriptor {
+                label: Some(label),
+                contents: bytes,
+                usage,
+            })
+    }
+
+    /// A zero-filled storage buffer of `size` bytes that can be read back (`copy_src`) or not.
+    pub fn scratch(&self, label: &str, size: u64, copy_src: bool) -> wgpu::Buffer {
+        let mut usage = wgpu::BufferUsages::STORAGE;
+        if copy_src {
+            usage |= wgpu::BufferUsages::COPY_SRC;
+        }
+        self.device.create_buffer(&wgpu::BufferDescriptor {
+            label: Some(label),
+            size,
+            usage,
+            mapped_at_creation: false,
+        })
+    }
+
+    /// Encodes the steps — each a pipeline, its `(binding, buffer)` pairs in group 0, and
+    /// its workgroup counts — in one compute pass, in order, and submits them.
+    pub fn dispatch(&self, label: &str, steps: &[Step<'_>]) {
+        let binds: Vec<wgpu::BindGroup> = steps
+            .iter()
+            .map(|st| {
+                let entries: Vec<wgpu::BindGroupEntry> = st
+                    .bindings
+                    .iter()
+                    .map(|&(binding, buf)| wgpu::BindGroupEntry {
+                        binding,
+                        resource: buf.as_entire_binding(),
+                    })
+                    .collect();
+                self.device.create_bind_group(&wgpu::BindGroupDescriptor {
+                    label: Some(label),
+                    layout: &st.pipeline.get_bind_group_layout(0),
+                    entries: &entries,
+                })
+            })
+            .collect();
+        let mut enc = self
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some(label),
+                timestamp_writes: None,
+            });
+            for (st, bind) in steps.iter().zip(&binds) {
+                pass.set_pipeline(st.pipeline);
+                pass.set_bind_group(0, bind, &[]);
+                pass.dispatch_workgroups(st.groups[0], st.groups[1], st.groups[2]);
+            }
+        }
+        self.queue.submit([enc.finish()]);
+    }
+
+    /// [`GpuContext::read_back`] of `count` values of `T`.
+    pub fn read<T: bytemuck::Pod>(
+        &self,
+        label: &str,
+        src: &wgpu::Buffer,
+        count: usize,
+    ) -> Result<Vec<T>> {
+        let raw = self.read_back(src, (count * std::mem::size_of::<T>()) as u64)?;
+        Ok(bytemuck::try_cast_slice::<u8, T>(&raw)
+            .map_err(|e| Error::Gpu(format!("{label}: {e}")))?
+            .to_vec())
     }
 
     /// Copies `size` bytes of `src` back to the host (one submission, one wait).

@@ -6,11 +6,10 @@
 //! appends corners in no fixed order).
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt;
 
 use crate::detect::fast::Corner;
 use crate::error::{Error, Result};
-use crate::gpu::GpuContext;
+use crate::gpu::{pack_pixels, GpuContext, Step};
 use crate::image::GrayImage;
 
 pub const SHADER: &str = include_str!("../../shaders/fast.wgsl");
@@ -35,17 +34,6 @@ pub struct GpuFastParams {
 pub struct FastKernel {
     score: wgpu::ComputePipeline,
     nms: wgpu::ComputePipeline,
-}
-
-/// Packs 8-bit pixels four to a u32 (little-endian), padding the tail with zeros.
-pub fn pack_pixels(data: &[u8]) -> Vec<u32> {
-    data.chunks(4)
-        .map(|c| {
-            c.iter()
-                .enumerate()
-                .fold(0u32, |w, (i, &b)| w | (b as u32) << (8 * i))
-        })
-        .collect()
 }
 
 impl FastKernel {
@@ -91,80 +79,40 @@ impl FastKernel {
             x1: x1 as u32,
             y1: y1 as u32,
         };
-        let d = &ctx.device;
-        let ub = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("fast params"),
-            contents: bytemuck::bytes_of(&params),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let pb = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("fast pixels"),
-            contents: bytemuck::cast_slice(&pack_pixels(&img.data)),
-            usage: wgpu::BufferUsages::STORAGE,
-        });
-        let sb = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("fast scores"),
-            size: bytes * 4,
-            usage: wgpu::BufferUsages::STORAGE,
-            mapped_at_creation: false,
-        });
-        let out_size = (1 + 3 * capacity as u64) * 4;
-        let cb = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("fast corners"),
-            size: out_size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let entries = [
-            wgpu::BindGroupEntry {
-                binding: 0,
-                resource: ub.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 1,
-                resource: pb.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 2,
-                resource: sb.as_entire_binding(),
-            },
-            wgpu::BindGroupEntry {
-                binding: 3,
-                resource: cb.as_entire_binding(),
-            },
+        let ub = ctx.upload(
+            "fast params",
+            bytemuck::bytes_of(&params),
+            wgpu::BufferUsages::UNIFORM,
+        );
+        let pb = ctx.upload(
+            "fast pixels",
+            bytemuck::cast_slice(&pack_pixels(&img.data)),
+            wgpu::BufferUsages::STORAGE,
+        );
+        let sb = ctx.scratch("fast scores", bytes * 4, false);
+        let words_out = 1 + 3 * capacity as usize;
+        let cb = ctx.scratch("fast corners", words_out as u64 * 4, true);
+        let groups = [
+            ((x1 - x0) as u32).div_ceil(FAST_WORKGROUP),
+            ((y1 - y0) as u32).div_ceil(FAST_WORKGROUP),
+            1,
         ];
-        let bind_score = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("fast score"),
-            layout: &self.score.get_bind_group_layout(0),
-            entries: &entries[..3],
-        });
-        let nms_entries = [entries[0].clone(), entries[2].clone(), entries[3].clone()];
-        let bind_nms = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("fast nms"),
-            layout: &self.nms.get_bind_group_layout(0),
-            entries: &nms_entries,
-        });
-        let gx = ((x1 - x0) as u32).div_ceil(FAST_WORKGROUP);
-        let gy = ((y1 - y0) as u32).div_ceil(FAST_WORKGROUP);
-        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("fast"),
-        });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("fast"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.score);
-            pass.set_bind_group(0, &bind_score, &[]);
-            pass.dispatch_workgroups(gx, gy, 1);
-            pass.set_pipeline(&self.nms);
-            pass.set_bind_group(0, &bind_nms, &[]);
-            pass.dispatch_workgroups(gx, gy, 1);
-        }
-        ctx.queue.submit([enc.finish()]);
-        let raw = ctx.read_back(&cb, out_size)?;
-        let words: &[u32] =
-            bytemuck::try_cast_slice(&raw).map_err(|e| Error::Gpu(format!("fast corners: {e}")))?;
+        ctx.dispatch(
+            "fast",
+            &[
+                Step {
+                    pipeline: &self.score,
+                    bindings: &[(0, &ub), (1, &pb), (2, &sb)],
+                    groups,
+                },
+                Step {
+                    pipeline: &self.nms,
+                    bindings: &[(0, &ub), (2, &sb), (3, &cb)],
+                    groups,
+                },
+            ],
+        );
+        let words: Vec<u32> = ctx.read("fast corners", &cb, words_out)?;
         let n = (words[0] as usize).min(capacity as usize);
         Ok((0..n)
             .map(|k| Corner {

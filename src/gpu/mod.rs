@@ -7,7 +7,8 @@ pub mod fast;
 pub mod harris;
 pub mod orb;
 pub mod orient;
+pub mod points;
 pub mod pso;
 pub mod pyramid;
 
-pub use context::GpuContext;
+pub use context::{pack_pixels, GpuContext, Step};

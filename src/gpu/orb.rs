@@ -6,10 +6,9 @@
 //! chaining them into one submission per cycle is issue #3's next step.
 
 use crate::detect::orb::{
-    level_position, level_quotas, retain_best, Keypoint, LevelPoint, OrbResult, EDGE_THRESHOLD,
-    PATCH_SIZE,
+    candidates, fast_rect, level_keypoint, level_quotas, level_used, retain_best, Keypoint,
+    OrbResult,
 };
-use crate::detect::pyramid;
 use crate::error::Result;
 use crate::gpu::brief::{BriefKernel, GpuBriefPoint};
 use crate::gpu::fast::FastKernel;
@@ -56,33 +55,18 @@ impl OrbKernels {
         for (l, level) in levels.iter().enumerate() {
             let quota = quotas[l];
             let (w, h) = (level.width, level.height);
-            if quota == 0 || w <= 2 * EDGE_THRESHOLD || h <= 2 * EDGE_THRESHOLD {
+            if !level_used(quota, w, h) {
                 continue;
             }
-            let e = EDGE_THRESHOLD - 1;
-            let mut pts: Vec<LevelPoint> = self
-                .fast
-                .detect_in(
-                    ctx,
-                    level,
-                    crate::detect::fast::FAST_THRESHOLD,
-                    (e, e, w - e, h - e),
-                )?
-                .into_iter()
-                .filter(|c| {
-                    let (x, y) = (c.x as usize, c.y as usize);
-                    x >= EDGE_THRESHOLD
-                        && x < w - EDGE_THRESHOLD
-                        && y >= EDGE_THRESHOLD
-                        && y < h - EDGE_THRESHOLD
-                })
-                .map(|c| LevelPoint {
-                    x: c.x,
-                    y: c.y,
-                    response: c.score as f32,
-                })
-                .collect();
-            // The GPU appends corners in no fixed order; sort so that ties resolve as the CPU's scan.
+            let corners = self.fast.detect_in(
+                ctx,
+                level,
+                crate::detect::fast::FAST_THRESHOLD,
+                fast_rect(w, h),
+            )?;
+            let mut pts = candidates(corners, w, h);
+            // The GPU appends corners in no fixed order; sort into the CPU's scan order so that
+            // the output order is deterministic (retainBest itself does not depend on it).
             pts.sort_by_key(|p| (p.y, p.x));
             retain_best(&mut pts, 2 * quota);
             let xy: Vec<(u32, u32)> = pts.iter().map(|p| (p.x, p.y)).collect();
@@ -92,32 +76,12 @@ impl OrbKernels {
             retain_best(&mut pts, quota);
             let xy: Vec<(u32, u32)> = pts.iter().map(|p| (p.x, p.y)).collect();
             let angles = self.orient.angles(ctx, level, &xy)?;
-            let s = pyramid::level_scale(l);
             let kps: Vec<Keypoint> = pts
                 .iter()
                 .zip(&angles)
-                .map(|(p, &angle)| Keypoint {
-                    x: p.x as f32 * s,
-                    y: p.y as f32 * s,
-                    size: PATCH_SIZE as f32 * s,
-                    angle,
-                    response: p.response,
-                    octave: l as u32,
-                })
+                .map(|(p, &angle)| level_keypoint(p, angle, l))
                 .collect();
-            let bp: Vec<GpuBriefPoint> = kps
-                .iter()
-                .map(|kp| {
-                    let (x, y) = level_position(kp);
-                    let (c, sn) = crate::detect::orb::angle_cos_sin(kp.angle);
-                    GpuBriefPoint {
-                        x: x as u32,
-                        y: y as u32,
-                        cos_a: c,
-                        sin_a: sn,
-                    }
-                })
-                .collect();
+            let bp: Vec<GpuBriefPoint> = kps.iter().map(GpuBriefPoint::of).collect();
             out.descriptors
                 .extend(self.brief.describe(ctx, level, &bp)?);
             out.keypoints.extend(kps);

@@ -8,11 +8,10 @@
 //! may part after many iterations; the refinement removes the difference.)
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt;
 
 use crate::error::{Error, Result};
 use crate::geometry::RotationMode;
-use crate::gpu::GpuContext;
+use crate::gpu::{GpuContext, Step};
 use crate::solve::fitness::{RowMoments, SwarmProblem};
 use crate::solve::pso::{StopRule, SwarmConfig, SwarmResult};
 
@@ -165,57 +164,31 @@ impl PsoKernel {
                 pad: [0; 3],
             })
             .collect();
-        let d = &ctx.device;
-        let ub = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("pso params"),
-            contents: bytemuck::bytes_of(&params),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let pb = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("pso problems"),
-            contents: bytemuck::cast_slice(&gpu_problems),
-            usage: wgpu::BufferUsages::STORAGE,
-        });
-        let out_size = (problems.len() * std::mem::size_of::<GpuResult>()) as u64;
-        let ob = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("pso results"),
-            size: out_size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("pso"),
-            layout: &self.swarm.get_bind_group_layout(0),
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: ub.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: pb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: ob.as_entire_binding(),
-                },
-            ],
-        });
-        let mut enc =
-            d.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("pso") });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("pso"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.swarm);
-            pass.set_bind_group(0, &bind, &[]);
-            pass.dispatch_workgroups(problems.len() as u32, 1, 1);
-        }
-        ctx.queue.submit([enc.finish()]);
-        let bytes = ctx.read_back(&ob, out_size)?;
-        let out: &[GpuResult] = bytemuck::try_cast_slice(&bytes)
-            .map_err(|e| Error::Gpu(format!("pso results: {e}")))?;
+        let ub = ctx.upload(
+            "pso params",
+            bytemuck::bytes_of(&params),
+            wgpu::BufferUsages::UNIFORM,
+        );
+        let pb = ctx.upload(
+            "pso problems",
+            bytemuck::cast_slice(&gpu_problems),
+            wgpu::BufferUsages::STORAGE,
+        );
+        let ob = ctx.scratch(
+            "pso results",
+            (problems.len() * std::mem::size_of::<GpuResult>()) as u64,
+            true,
+        );
+        let groups = [problems.len() as u32, 1, 1];
+        ctx.dispatch(
+            "pso",
+            &[Step {
+                pipeline: &self.swarm,
+                bindings: &[(0, &ub), (1, &pb), (2, &ob)],
+                groups,
+            }],
+        );
+        let out: Vec<GpuResult> = ctx.read("pso results", &ob, problems.len())?;
         out.iter()
             .map(|r| {
                 let stop = match r.stop {
@@ -243,52 +216,27 @@ impl PsoKernel {
         phase: u32,
         count: u32,
     ) -> Result<Vec<f32>> {
-        let d = &ctx.device;
-        let ub = d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-            label: Some("rng probe"),
-            contents: bytemuck::bytes_of(&GpuRngProbe {
-                seed,
-                phase,
-                count,
-                pad: 0,
-            }),
-            usage: wgpu::BufferUsages::UNIFORM,
-        });
-        let size = count as u64 * 4;
-        let ob = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("rng out"),
-            size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("rng probe"),
-            layout: &self.probe.get_bind_group_layout(0),
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: ub.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: ob.as_entire_binding(),
-                },
-            ],
-        });
-        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("rng probe"),
-        });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("rng probe"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.probe);
-            pass.set_bind_group(0, &bind, &[]);
-            pass.dispatch_workgroups(count.div_ceil(64), 1, 1);
-        }
-        ctx.queue.submit([enc.finish()]);
-        let bytes = ctx.read_back(&ob, size)?;
-        Ok(bytemuck::cast_slice(&bytes).to_vec())
+        let probe = GpuRngProbe {
+            seed,
+            phase,
+            count,
+            pad: 0,
+        };
+        let ub = ctx.upload(
+            "rng probe",
+            bytemuck::bytes_of(&probe),
+            wgpu::BufferUsages::UNIFORM,
+        );
+        let ob = ctx.scratch("rng out", count as u64 * 4, true);
+        let groups = [count.div_ceil(64), 1, 1];
+        ctx.dispatch(
+            "rng probe",
+            &[Step {
+                pipeline: &self.probe,
+                bindings: &[(3, &ub), (4, &ob)],
+                groups,
+            }],
+        );
+        ctx.read("rng probe", &ob, count as usize)
     }
 }

@@ -4,12 +4,10 @@
 //! bit-exact (the coefficient tables are the CPU's; the shader is integer-only).
 
 use bytemuck::{Pod, Zeroable};
-use wgpu::util::DeviceExt;
 
 use crate::detect::pyramid::{coefficients, level_size, N_LEVELS};
 use crate::error::{Error, Result};
-use crate::gpu::fast::pack_pixels;
-use crate::gpu::GpuContext;
+use crate::gpu::{pack_pixels, GpuContext, Step};
 use crate::image::GrayImage;
 
 pub const SHADER: &str = include_str!("../../shaders/pyramid.wgsl");
@@ -57,89 +55,44 @@ impl PyramidKernel {
                 src.width, src.height
             )));
         }
-        let d = &ctx.device;
-        let init = |label: &str, bytes: &[u8], usage| {
-            d.create_buffer_init(&wgpu::util::BufferInitDescriptor {
-                label: Some(label),
-                contents: bytes,
-                usage,
-            })
-        };
         let params = GpuResizeParams {
             src_width: src.width as u32,
             src_height: src.height as u32,
             dst_width: dw as u32,
             dst_height: dh as u32,
         };
-        let ub = init(
+        let storage = wgpu::BufferUsages::STORAGE;
+        let ub = ctx.upload(
             "resize params",
             bytemuck::bytes_of(&params),
             wgpu::BufferUsages::UNIFORM,
         );
-        let sb = init(
+        let sb = ctx.upload(
             "resize src",
             bytemuck::cast_slice(&pack_pixels(&src.data)),
-            wgpu::BufferUsages::STORAGE,
+            storage,
         );
-        let xb = init(
+        let xb = ctx.upload(
             "resize x",
             bytemuck::cast_slice(&table(&coefficients(src.width, dw))),
-            wgpu::BufferUsages::STORAGE,
+            storage,
         );
-        let yb = init(
+        let yb = ctx.upload(
             "resize y",
             bytemuck::cast_slice(&table(&coefficients(src.height, dh))),
-            wgpu::BufferUsages::STORAGE,
+            storage,
         );
-        let size = (dw * dh * 4) as u64;
-        let ob = d.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("resize dst"),
-            size,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let bind = d.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("resize"),
-            layout: &self.resize.get_bind_group_layout(0),
-            entries: &[
-                wgpu::BindGroupEntry {
-                    binding: 0,
-                    resource: ub.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 1,
-                    resource: sb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 2,
-                    resource: xb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 3,
-                    resource: yb.as_entire_binding(),
-                },
-                wgpu::BindGroupEntry {
-                    binding: 4,
-                    resource: ob.as_entire_binding(),
-                },
-            ],
-        });
-        let mut enc = d.create_command_encoder(&wgpu::CommandEncoderDescriptor {
-            label: Some("resize"),
-        });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("resize"),
-                timestamp_writes: None,
-            });
-            pass.set_pipeline(&self.resize);
-            pass.set_bind_group(0, &bind, &[]);
-            pass.dispatch_workgroups((dw as u32).div_ceil(16), (dh as u32).div_ceil(16), 1);
-        }
-        ctx.queue.submit([enc.finish()]);
-        let raw = ctx.read_back(&ob, size)?;
-        let words: &[u32] =
-            bytemuck::try_cast_slice(&raw).map_err(|e| Error::Gpu(format!("resize: {e}")))?;
+        let ob = ctx.scratch("resize dst", (dw * dh * 4) as u64, true);
+        let groups = [(dw as u32).div_ceil(16), (dh as u32).div_ceil(16), 1];
+        ctx.dispatch(
+            "resize",
+            &[Step {
+                pipeline: &self.resize,
+                bindings: &[(0, &ub), (1, &sb), (2, &xb), (3, &yb), (4, &ob)],
+                groups,
+            }],
+        );
+        let words: Vec<u32> = ctx.read("resize", &ob, dw * dh)?;
         GrayImage::from_vec(dw, dh, words.iter().map(|&v| v.min(255) as u8).collect())
             .ok_or_else(|| Error::Gpu("resize: wrong output size".into()))
     }

@@ -503,38 +503,15 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
         .iter()
         .map(|f| format!("frames/s{}_{:05}.png", f.sequence, f.frame))
         .collect();
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    let chunk = ds.frames.len().div_ceil(threads).max(1);
-    let results: Vec<Result<()>> = std::thread::scope(|s| {
-        let handles: Vec<_> = ds
-            .frames
-            .chunks(chunk)
-            .zip(names.chunks(chunk))
-            .map(|(fs, ns)| {
-                s.spawn(move || -> Result<()> {
-                    for (f, name) in fs.iter().zip(ns) {
-                        let img = load_frame(ds, f)?;
-                        let path = dir.join(name);
-                        let bytes =
-                            super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
-                        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
-                        progress();
-                    }
-                    Ok(())
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .map(|h| {
-                h.join()
-                    .unwrap_or_else(|_| Err(Error::Invalid("frame writer thread failed".into())))
-            })
-            .collect()
-    });
-    results.into_iter().collect::<Result<Vec<()>>>()?;
+    let jobs: Vec<(&FrameEntry, &String)> = ds.frames.iter().zip(&names).collect();
+    crate::par::try_map(&jobs, |&(f, name)| -> Result<()> {
+        let img = load_frame(ds, f)?;
+        let path = dir.join(name);
+        let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+        progress();
+        Ok(())
+    })?;
 
     let mut frames = String::from(FRAMES_HEADER);
     frames.push('\n');

@@ -188,30 +188,12 @@ pub fn render_frames(
     plan: &Plan,
     progress: &(dyn Fn() + Sync),
 ) -> Vec<GrayImage> {
-    let n = plan.frames.len();
-    let mut out: Vec<Option<GrayImage>> = vec![None; n];
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1)
-        .min(n.max(1));
-    let chunk = n.div_ceil(threads.max(1)).max(1);
-    std::thread::scope(|s| {
-        for (ci, slot) in out.chunks_mut(chunk).enumerate() {
-            s.spawn(move || {
-                for (k, o) in slot.iter_mut().enumerate() {
-                    let i = ci * chunk + k;
-                    let (seq, f, _, scene) = &plan.frames[i];
-                    let mut rng =
-                        SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
-                    *o = Some(ultrasound::render(scene, &config.ultrasound, &mut rng));
-                    progress();
-                }
-            });
-        }
-    });
-    out.into_iter()
-        .map(|o| o.unwrap_or_else(|| GrayImage::new(0, 0)))
-        .collect()
+    crate::par::map(&plan.frames, |(seq, f, _, scene)| {
+        let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
+        let img = ultrasound::render(scene, &config.ultrasound, &mut rng);
+        progress();
+        img
+    })
 }
 
 /// Simulates an acquisition into an in-memory [`Dataset`].

@@ -1,0 +1,45 @@
+//! The one way the CPU path uses both cores: a map over a slice in contiguous chunks,
+//! one scoped thread per core, results in input order.
+
+/// `items.iter().map(f)`, on all cores.
+pub fn map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let threads = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1);
+    let chunk = items.len().div_ceil(threads).max(1);
+    let f = &f;
+    std::thread::scope(|s| {
+        let handles: Vec<_> = items
+            .chunks(chunk)
+            .map(|part| s.spawn(move || part.iter().map(f).collect::<Vec<R>>()))
+            .collect();
+        // A panic in `f` is a bug, not input: carry it to the caller.
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+            .collect()
+    })
+}
+
+/// [`map`] for fallible work: the first error (in input order) wins.
+pub fn try_map<T: Sync, R: Send, E: Send>(
+    items: &[T],
+    f: impl Fn(&T) -> Result<R, E> + Sync,
+) -> Result<Vec<R>, E> {
+    map(items, f).into_iter().collect()
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn keeps_order_and_first_error() {
+        let v: Vec<u32> = (0..1000).collect();
+        assert_eq!(
+            super::map(&v, |x| x * 2),
+            v.iter().map(|x| x * 2).collect::<Vec<_>>()
+        );
+        let r = super::try_map(&v, |&x| if x % 300 == 299 { Err(x) } else { Ok(x) });
+        assert_eq!(r, Err(299));
+        assert!(super::map(&Vec::<u32>::new(), |x| *x).is_empty());
+    }
+}
