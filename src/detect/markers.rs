@@ -56,8 +56,8 @@ pub struct MarkerParams {
     pub radius_px: [f64; 2],
     /// How many markers to return at most (the strongest).
     pub max_markers: usize,
-    /// Least streak contrast, grey levels.
-    pub min_contrast: f64,
+    /// Least streak contrast, whole grey levels.
+    pub min_contrast: u32,
 }
 
 impl MarkerParams {
@@ -65,118 +65,211 @@ impl MarkerParams {
         MarkerParams {
             radius_px: [ball_radius_mm / mm_per_px[0], ball_radius_mm / mm_per_px[1]],
             max_markers,
-            min_contrast: 25.0,
+            min_contrast: 25,
         }
     }
 }
 
-/// Integral image with a zero first row and column.
-struct Integral {
-    w: usize,
-    sums: Vec<u32>,
+/// Box sizes of the streak response and of the suppression window, in pixels. The CPU
+/// detector and `shaders/markers.wgsl` both take them from here.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StreakBoxes {
+    /// Centre box half-width (the box is `2·half + 1` wide).
+    pub half: usize,
+    /// Offset from the centre column to the inner edge of each flank.
+    pub gap: usize,
+    /// Flank width.
+    pub flank: usize,
+    /// Height of every box.
+    pub tall: usize,
+    /// Two peaks closer than this along u *and* along v are one.
+    pub sep_x: usize,
+    pub sep_y: usize,
 }
 
-impl Integral {
-    fn new(img: &GrayImage) -> Self {
-        let w = img.width + 1;
-        let mut sums = vec![0u32; w * (img.height + 1)];
-        for y in 0..img.height {
-            let mut row = 0u32;
-            for x in 0..img.width {
-                row += img.data[y * img.width + x] as u32;
-                sums[(y + 1) * w + x + 1] = sums[y * w + x + 1] + row;
-            }
+impl StreakBoxes {
+    pub fn of(p: &MarkerParams) -> Self {
+        let tall = (p.radius_px[1] * 3.0).round().max(3.0) as usize;
+        StreakBoxes {
+            half: (p.radius_px[0] * 0.5).round().max(1.0) as usize,
+            gap: (p.radius_px[0] * 1.2).round().max(2.0) as usize,
+            flank: (p.radius_px[0]).round().max(1.0) as usize,
+            tall,
+            sep_x: (2.0 * p.radius_px[0]).ceil().max(0.0) as usize,
+            sep_y: 2 * tall,
         }
-        Integral { w, sums }
     }
 
-    /// Sum over `[x0, x1) × [y0, y1)`.
-    #[inline]
-    fn sum(&self, x0: usize, y0: usize, x1: usize, y1: usize) -> u32 {
-        let w = self.w;
-        self.sums[y1 * w + x1] + self.sums[y0 * w + x0]
-            - self.sums[y0 * w + x1]
-            - self.sums[y1 * w + x0]
+    /// Pixels of the centre box.
+    pub fn centre_n(&self) -> i64 {
+        ((2 * self.half + 1) * self.tall) as i64
+    }
+
+    /// Pixels of one flank.
+    pub fn flank_n(&self) -> i64 {
+        (self.flank * self.tall) as i64
+    }
+
+    /// The response is kept as the integer `centre_sum · flank_n − flank_sum · centre_n`;
+    /// dividing by this gives grey levels.
+    pub fn denominator(&self) -> i64 {
+        self.centre_n() * self.flank_n()
+    }
+
+    /// Columns from the centre to the outer edge of a flank.
+    pub fn reach(&self) -> usize {
+        self.gap + self.flank
+    }
+
+    /// Whether the boxes fit in a `w × h` frame at all.
+    pub fn fits(&self, w: usize, h: usize) -> bool {
+        w > 2 * self.reach() + 1 && h > self.tall
     }
 }
 
-/// The streak response map (see the module docs); zero where the boxes leave the image.
-fn streak_response(img: &GrayImage, p: &MarkerParams) -> (Vec<f32>, usize, usize) {
+/// Every `SAMPLE_STRIDE`-th pixel (row-major index) enters the robust statistics.
+pub const SAMPLE_STRIDE: usize = 7;
+/// Histogram bins of the response in whole grey levels, `[-256, 256)`.
+pub const RESPONSE_BINS: usize = 512;
+/// The threshold is the median plus `MAD_SCALE_E4 / 10⁴` MADs (8 × 1.4826: eight
+/// standard deviations of a Gaussian).
+pub const MAD_SCALE_E4: i64 = 118_608;
+
+/// The streak response numerators (see [`StreakBoxes::denominator`]); zero where the
+/// boxes leave the image. Integer sums only, so the GPU twin is exact.
+pub fn streak_response(img: &GrayImage, b: &StreakBoxes) -> Vec<i64> {
     let (w, h) = (img.width, img.height);
-    let half = (p.radius_px[0] * 0.5).round().max(1.0) as usize; // centre box half-width
-    let gap = (p.radius_px[0] * 1.2).round().max(2.0) as usize; // flank offset
-    let flank = (p.radius_px[0]).round().max(1.0) as usize; // flank width
-    let tall = (p.radius_px[1] * 3.0).round().max(3.0) as usize;
-    let ii = Integral::new(img);
-    let mut r = vec![0f32; w * h];
-    let reach = gap + flank;
-    if w <= 2 * reach + 1 || h <= tall {
-        return (r, half, tall);
+    let mut r = vec![0i64; w * h];
+    if !b.fits(w, h) {
+        return r;
     }
-    let centre_n = ((2 * half + 1) * tall) as f32;
-    let flank_n = (flank * tall) as f32;
-    for y in 0..h - tall {
-        for x in reach..w - reach {
-            let c = ii.sum(x - half, y, x + half + 1, y + tall) as f32 / centre_n;
-            let left = ii.sum(x - reach, y, x - gap, y + tall);
-            let right = ii.sum(x + gap + 1, y, x + reach + 1, y + tall);
-            // Both flanks must be darker: a one-sided edge (a shadow beside tissue) is not a streak.
-            r[y * w + x] = c - left.max(right) as f32 / flank_n;
+    // Column sums over `tall` rows starting at each row.
+    let mut col = vec![0i64; w * (h - b.tall + 1)];
+    for x in 0..w {
+        let mut s: i64 = (0..b.tall).map(|y| img.data[y * w + x] as i64).sum();
+        col[x] = s;
+        for y in 1..=h - b.tall {
+            s += img.data[(y + b.tall - 1) * w + x] as i64 - img.data[(y - 1) * w + x] as i64;
+            col[y * w + x] = s;
         }
     }
-    (r, half, tall)
+    let (cn, fn_) = (b.centre_n(), b.flank_n());
+    let reach = b.reach();
+    for y in 0..h - b.tall {
+        let row = &col[y * w..(y + 1) * w];
+        for x in reach..w - reach {
+            let c: i64 = row[x - b.half..=x + b.half].iter().sum();
+            let left: i64 = row[x - reach..x - b.gap].iter().sum();
+            let right: i64 = row[x + b.gap + 1..=x + reach].iter().sum();
+            // Both flanks must be darker: a one-sided edge (a shadow beside tissue) is not a streak.
+            r[y * w + x] = c * fn_ - left.max(right) * cn;
+        }
+    }
+    r
 }
 
-fn median(v: &mut [f32]) -> f32 {
-    if v.is_empty() {
-        return 0.0;
+/// The response's grey-level bin (floor), clamped into the histogram.
+pub fn response_bin(num: i64, denominator: i64) -> usize {
+    (num.div_euclid(denominator) + 256).clamp(0, RESPONSE_BINS as i64 - 1) as usize
+}
+
+/// The candidate threshold in whole grey levels from the sampled histogram: median `m`
+/// (the sample at sorted index n/2), MAD `d` (same rank of |bin − m|), and
+/// `m + max(⌈11.8608·d⌉, min_contrast)`. A candidate's response must exceed it.
+pub fn threshold_from_histogram(hist: &[u32], min_contrast: u32) -> i64 {
+    let n: u64 = hist.iter().map(|&c| c as u64).sum();
+    let rank = n / 2;
+    let mut cum = 0u64;
+    let mut med = 0usize;
+    for (b, &c) in hist.iter().enumerate() {
+        cum += c as u64;
+        if cum > rank {
+            med = b;
+            break;
+        }
     }
-    let m = v.len() / 2;
-    v.select_nth_unstable_by(m, |a, b| a.total_cmp(b));
-    v[m]
+    let mut cum = 0u64;
+    let mut mad = 0usize;
+    for d in 0..hist.len() {
+        let lo = if d > 0 && d <= med { hist[med - d] } else { 0 };
+        let hi = hist.get(med + d).copied().unwrap_or(0);
+        cum += if d == 0 { hi as u64 } else { (lo + hi) as u64 };
+        if cum > rank {
+            mad = d;
+            break;
+        }
+    }
+    let spread = (mad as i64 * MAD_SCALE_E4 + 9_999) / 10_000;
+    // Responses never reach 256 grey levels: clamping keeps `threshold · denominator` small.
+    (med as i64 - 256 + spread.max(min_contrast as i64)).min(256)
+}
+
+/// The sampled histogram of a response map.
+pub fn response_histogram(resp: &[i64], denominator: i64) -> Vec<u32> {
+    let mut hist = vec![0u32; RESPONSE_BINS];
+    for &r in resp.iter().step_by(SAMPLE_STRIDE) {
+        hist[response_bin(r, denominator)] += 1;
+    }
+    hist
+}
+
+/// A streak candidate: response numerator and the pixel of its box top.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Peak {
+    pub response: i64,
+    pub x: usize,
+    pub y: usize,
+}
+
+/// Candidates above the threshold, strongest first (ties: lower row, then lower column),
+/// greedily suppressed over the separation window; at most `limit`.
+pub fn streak_peaks(img: &GrayImage, p: &MarkerParams, limit: usize) -> Vec<Peak> {
+    let b = StreakBoxes::of(p);
+    let w = img.width;
+    let resp = streak_response(img, &b);
+    let den = b.denominator();
+    let thr = threshold_from_histogram(&response_histogram(&resp, den), p.min_contrast) * den;
+    let mut cands: Vec<Peak> = resp
+        .iter()
+        .enumerate()
+        .filter(|(_, &r)| r > thr)
+        .map(|(i, &r)| Peak {
+            response: r,
+            x: i % w,
+            y: i / w,
+        })
+        .collect();
+    cands.sort_by(|a, b| b.response.cmp(&a.response).then((a.y, a.x).cmp(&(b.y, b.x))));
+    let mut peaks: Vec<Peak> = Vec::new();
+    for c in cands {
+        if peaks.len() >= limit {
+            break;
+        }
+        if peaks
+            .iter()
+            .all(|q| q.x.abs_diff(c.x) > b.sep_x || q.y.abs_diff(c.y) > b.sep_y)
+        {
+            peaks.push(c);
+        }
+    }
+    peaks
+}
+
+/// How many streak peaks are refined for `max_markers` markers.
+pub fn peak_limit(max_markers: usize) -> usize {
+    4 * max_markers.max(1)
 }
 
 /// Bright-sphere markers in one frame, strongest first, at most `max_markers`.
 pub fn detect_markers(img: &GrayImage, p: &MarkerParams) -> Vec<Detection> {
-    let (w, h) = (img.width, img.height);
-    let (resp, _, tall) = streak_response(img, p);
-    // Robust statistics on a subsample.
-    let mut sample: Vec<f32> = resp.iter().step_by(7).copied().collect();
-    let med = median(&mut sample);
-    let mut dev: Vec<f32> = sample.iter().map(|x| (x - med).abs()).collect();
-    let mad = median(&mut dev) * 1.4826;
-    let threshold = (med + 8.0 * mad).max(med + p.min_contrast as f32);
-
-    let mut cands: Vec<(f32, usize, usize)> = Vec::new();
-    for y in 0..h {
-        for x in 0..w {
-            let v = resp[y * w + x];
-            if v > threshold {
-                cands.push((v, x, y));
-            }
-        }
-    }
-    cands.sort_by(|a, b| b.0.total_cmp(&a.0).then(a.2.cmp(&b.2)).then(a.1.cmp(&b.1)));
-    let sep_x = (2.0 * p.radius_px[0]).ceil() as i64;
-    let sep_y = tall as i64 * 2;
-    let mut peaks: Vec<(f32, usize, usize)> = Vec::new();
-    for c in cands {
-        if peaks.iter().all(|q| {
-            (q.1 as i64 - c.1 as i64).abs() > sep_x || (q.2 as i64 - c.2 as i64).abs() > sep_y
-        }) {
-            peaks.push(c);
-            if peaks.len() >= 4 * p.max_markers.max(1) {
-                break;
-            }
-        }
-    }
-    let mut out: Vec<Detection> = peaks
+    let den = StreakBoxes::of(p).denominator() as f64;
+    let mut out: Vec<Detection> = streak_peaks(img, p, peak_limit(p.max_markers))
         .iter()
-        .filter_map(|&(score, x, y)| {
-            refine(img, p, x, y).map(|(u, v)| Detection {
+        .filter_map(|pk| {
+            refine(img, p, pk.x, pk.y).map(|(u, v)| Detection {
                 u,
                 v,
-                score: score as f64,
+                score: pk.response as f64 / den,
             })
         })
         .collect();
