@@ -14,6 +14,7 @@ use crate::geometry::{
     bracket_point, bracket_to_breast, breast_rotation, describe_rotation, image_to_bracket,
     rotation_angle_between, RotationMode,
 };
+use crate::gpu::markers::MarkerKernel;
 use crate::gpu::pso::PsoKernel;
 use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
@@ -102,6 +103,91 @@ pub fn detect_frames(
         };
         progress();
         Ok(d)
+    })
+}
+
+/// Every frame's detections and where they were made.
+#[derive(Debug, Clone)]
+pub struct Detections {
+    /// Per frame of the dataset, in its order.
+    pub frames: Vec<Vec<Detection>>,
+    pub backend: BackendUsed,
+}
+
+/// Frames per GPU detection batch: both sequences of one 90-phase cycle.
+pub const GPU_BATCH_FRAMES: usize = 180;
+
+/// [`detect_frames`] on the chosen backend. On the GPU the bright-sphere detector runs
+/// in batches of [`GPU_BATCH_FRAMES`] (frames decoded on all cores, uploaded once, one
+/// submission per batch); the paper's ORB extraction stays on the CPU. A GPU error
+/// detects the whole dataset on the CPU instead and says so.
+pub fn detect_frames_on(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    backend: Backend<'_>,
+    progress: &(dyn Fn() + Sync),
+) -> Result<Detections> {
+    let cpu = |fallback: Option<String>| -> Result<Detections> {
+        Ok(Detections {
+            frames: detect_frames(ds, config, progress)?,
+            backend: BackendUsed {
+                fallback,
+                ..BackendUsed::cpu()
+            },
+        })
+    };
+    let Backend::Gpu { ctx, kernels } = backend else {
+        return cpu(None);
+    };
+    if config.detector != Detector::Markers {
+        return cpu(None);
+    }
+    let mut out: Vec<Vec<Detection>> = Vec::with_capacity(ds.frames.len());
+    let mut on_cpu = 0usize;
+    for batch in ds.frames.chunks(GPU_BATCH_FRAMES) {
+        let imgs = crate::par::try_map(batch, |f| load_frame(ds, f))?;
+        let mut found: Vec<Vec<Detection>> = vec![Vec::new(); batch.len()];
+        // One submission per marker count (the two curves normally have the same).
+        let counts: std::collections::BTreeSet<usize> = batch
+            .iter()
+            .map(|f| ds.meta.markers(f.sequence).len())
+            .collect();
+        for count in counts {
+            let idx: Vec<usize> = (0..batch.len())
+                .filter(|&i| ds.meta.markers(batch[i].sequence).len() == count)
+                .collect();
+            let refs: Vec<&crate::image::GrayImage> =
+                idx.iter().map(|&i| imgs[i].as_ref()).collect();
+            let p = MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count);
+            match kernels.markers.detect(ctx, &refs, &p) {
+                Ok(b) => {
+                    on_cpu += b.on_cpu.len();
+                    for (&i, d) in idx.iter().zip(b.detections) {
+                        found[i] = d;
+                    }
+                }
+                Err(e) => {
+                    return cpu(Some(format!(
+                        "GPU marker detection failed ({e}); detected on the CPU instead"
+                    )))
+                }
+            }
+        }
+        for d in found {
+            out.push(d);
+            progress();
+        }
+    }
+    Ok(Detections {
+        frames: out,
+        backend: BackendUsed {
+            name: "gpu",
+            adapter: Some(ctx.describe()),
+            fallback: (on_cpu > 0).then(|| {
+                format!("{on_cpu} frames had too many streak candidates for the GPU and were detected on the CPU")
+            }),
+            stages: vec!["markers"],
+        },
     })
 }
 
@@ -304,26 +390,44 @@ pub fn observations(
     obs
 }
 
-/// Groups frames into (cycle, phase) and solves every phase (on all cores).
-/// Where the swarm runs.
+/// The GPU kernels a calibration runs, compiled once.
+#[derive(Debug)]
+pub struct GpuKernels {
+    pub swarm: PsoKernel,
+    pub markers: MarkerKernel,
+}
+
+impl GpuKernels {
+    pub fn new(ctx: &GpuContext) -> Result<Self> {
+        Ok(GpuKernels {
+            swarm: PsoKernel::new(ctx)?,
+            markers: MarkerKernel::new(ctx)?,
+        })
+    }
+}
+
+/// Where detection and the swarm run.
 #[derive(Debug, Clone, Copy)]
-pub enum SolverBackend<'a> {
+pub enum Backend<'a> {
     Cpu,
-    /// All phases in one submission; the refinement stays on the CPU (f64).
+    /// Marker detection in batches of a cycle's frames, all phases' swarms in one
+    /// submission; identities, the chain and the refinement stay on the CPU (f64).
     Gpu {
         ctx: &'a GpuContext,
-        kernel: &'a PsoKernel,
+        kernels: &'a GpuKernels,
     },
 }
 
-/// Which backend actually solved the phases (a GPU failure falls back to the CPU).
+/// Which backend actually ran each stage (a GPU failure falls back to the CPU).
 #[derive(Debug, Clone, PartialEq)]
 pub struct BackendUsed {
-    /// "cpu" or "gpu".
+    /// "gpu" when any stage ran there, else "cpu".
     pub name: &'static str,
     pub adapter: Option<String>,
-    /// Why the GPU was not used although asked for.
+    /// Why (part of) the work was not done on the GPU although asked for.
     pub fallback: Option<String>,
+    /// The stages that ran on the GPU: "markers", "swarm".
+    pub stages: Vec<&'static str>,
 }
 
 impl BackendUsed {
@@ -332,6 +436,23 @@ impl BackendUsed {
             name: "cpu",
             adapter: None,
             fallback: None,
+            stages: Vec::new(),
+        }
+    }
+
+    /// Both stages' record in one.
+    pub fn then(&self, next: &BackendUsed) -> BackendUsed {
+        let stages: Vec<&'static str> = self.stages.iter().chain(&next.stages).copied().collect();
+        let fallback: Vec<&str> = [&self.fallback, &next.fallback]
+            .into_iter()
+            .flatten()
+            .map(String::as_str)
+            .collect();
+        BackendUsed {
+            name: if stages.is_empty() { "cpu" } else { "gpu" },
+            adapter: self.adapter.clone().or_else(|| next.adapter.clone()),
+            fallback: (!fallback.is_empty()).then(|| fallback.join("; ")),
+            stages,
         }
     }
 }
@@ -394,10 +515,10 @@ pub fn solve_phases_on(
     ds: &Dataset,
     frames: &[FrameMarkers],
     config: &CalibrationConfig,
-    backend: SolverBackend<'_>,
+    backend: Backend<'_>,
     progress: &(dyn Fn() + Sync),
 ) -> (Vec<PhaseResult>, BackendUsed) {
-    let SolverBackend::Gpu { ctx, kernel } = backend else {
+    let Backend::Gpu { ctx, kernels } = backend else {
         return (
             solve_phases(ds, frames, config, progress),
             BackendUsed::cpu(),
@@ -420,7 +541,10 @@ pub fn solve_phases_on(
             )
         })
         .collect();
-    match kernel.run(ctx, config.rotation, &config.swarm, solver.seed, &problems) {
+    match kernels
+        .swarm
+        .run(ctx, config.rotation, &config.swarm, solver.seed, &problems)
+    {
         Ok(results) => {
             for (&i, r) in work.iter().zip(&results) {
                 phases[i].solution = Some(solve::finish(&solver, r, &obs[i]));
@@ -432,6 +556,7 @@ pub fn solve_phases_on(
                     name: "gpu",
                     adapter: Some(ctx.describe()),
                     fallback: None,
+                    stages: vec!["swarm"],
                 },
             )
         }
@@ -595,34 +720,35 @@ pub fn calibrate(
     config: &CalibrationConfig,
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
+    calibrate_on(ds, config, Backend::Cpu, progress)
+}
+
+/// [`calibrate`] on the chosen backend.
+pub fn calibrate_on(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    backend: Backend<'_>,
+    progress: &Progress<'_>,
+) -> Result<Calibration> {
     let nop = || {};
-    let detections = detect_frames(ds, config, progress.frame.unwrap_or(&nop))?;
-    calibrate_detected(ds, config, &detections, progress)
+    let detections = detect_frames_on(ds, config, backend, progress.frame.unwrap_or(&nop))?;
+    calibrate_detected_on(ds, config, &detections, backend, progress)
 }
 
 /// The calibration from detections already made (several solver settings can share one
-/// detection pass).
-pub fn calibrate_detected(
-    ds: &Dataset,
-    config: &CalibrationConfig,
-    detections: &[Vec<Detection>],
-    progress: &Progress<'_>,
-) -> Result<Calibration> {
-    calibrate_detected_on(ds, config, detections, SolverBackend::Cpu, progress)
-}
-
-/// [`calibrate_detected`] with the swarm on the chosen backend.
+/// detection pass), with the swarm on the chosen backend.
 pub fn calibrate_detected_on(
     ds: &Dataset,
     config: &CalibrationConfig,
-    detections: &[Vec<Detection>],
-    backend: SolverBackend<'_>,
+    detections: &Detections,
+    backend: Backend<'_>,
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
     let nop = || {};
-    let frames = assign_identities(ds, detections)?;
-    let (phases, backend) =
+    let frames = assign_identities(ds, &detections.frames)?;
+    let (phases, solved_by) =
         solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
+    let backend = detections.backend.then(&solved_by);
     let evaluation = evaluate(ds, &frames, &phases, config.rotation);
     let truth = evaluate_truth(ds, &frames, &phases, config.rotation);
     Ok(Calibration {

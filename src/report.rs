@@ -74,7 +74,7 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
         "fitness_mode": cfg.fitness.name(),
         "rotation_mode": cfg.rotation.name(),
         "backend": cal.backend.name,
-        "backend_stages": if cal.backend.name == "gpu" { json!(["swarm"]) } else { json!([]) },
+        "backend_stages": cal.backend.stages,
         "seed": cfg.seed,
         "refine": cfg.refine,
         "swarm": cfg.swarm,

@@ -5,7 +5,8 @@
 mod common;
 
 use sonocal::calibrate::{
-    assign_identities, detect_frames, observations, solve_phases, CalibrationConfig,
+    assign_identities, detect_frames, observations, solve_phases, Backend, CalibrationConfig,
+    GpuKernels,
 };
 use sonocal::geometry::{breast_rotation, describe_rotation, rotation_angle_between, RotationMode};
 use sonocal::gpu::pso::PsoKernel;
@@ -122,30 +123,29 @@ fn pso_close_to_cpu_paper_paper() {
     compare(RotationMode::Paper, FitnessMode::Paper, Some(0.01));
 }
 
-/// Detection then calibration with the swarm on the GPU.
+/// The whole calibration with detection and the swarm on the GPU.
 fn calibrate_on_gpu(
     ctx: &sonocal::gpu::GpuContext,
-    kernel: &PsoKernel,
+    kernels: &GpuKernels,
     ds: &sonocal::Dataset,
     cfg: &CalibrationConfig,
 ) -> sonocal::calibrate::Calibration {
-    let dets = detect_frames(ds, cfg, &|| {}).expect("detect");
-    let backend = sonocal::calibrate::SolverBackend::Gpu { ctx, kernel };
-    sonocal::calibrate::calibrate_detected_on(ds, cfg, &dets, backend, &Default::default())
-        .expect("calibration")
+    let backend = Backend::Gpu { ctx, kernels };
+    sonocal::calibrate::calibrate_on(ds, cfg, backend, &Default::default()).expect("calibration")
 }
 
-/// `calibrate --backend gpu` runs the swarm on the GPU, says so in the result, and gives
-/// the CPU's per-phase solutions after refinement.
+/// `calibrate --backend gpu` detects the markers and runs the swarm on the GPU, says so
+/// in the result, and gives the CPU's per-phase solutions after refinement.
 #[test]
 fn calibrate_on_gpu_matches_cpu() {
     let Some(ctx) = common::gpu() else { return };
-    let kernel = PsoKernel::new(&ctx).expect("kernel");
+    let kernels = GpuKernels::new(&ctx).expect("kernels");
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 2, 6), &|| {});
     let cfg = CalibrationConfig::default();
-    let gpu = calibrate_on_gpu(&ctx, &kernel, &ds, &cfg);
+    let gpu = calibrate_on_gpu(&ctx, &kernels, &ds, &cfg);
     let cpu = sonocal::calibrate::calibrate(&ds, &cfg, &Default::default()).expect("cpu");
     assert_eq!(gpu.backend.name, "gpu");
+    assert_eq!(gpu.backend.stages, vec!["markers", "swarm"]);
     assert!(gpu.backend.fallback.is_none());
     let mut worst = 0.0f64;
     for (a, b) in cpu.phases.iter().zip(&gpu.phases) {
@@ -159,20 +159,29 @@ fn calibrate_on_gpu_matches_cpu() {
     assert!(worst <= 0.01, "{worst}°");
     let json = sonocal::report::result_json(&ds, &gpu);
     assert_eq!(json["backend"], "gpu");
+    assert_eq!(
+        json["backend_stages"],
+        serde_json::json!(["markers", "swarm"])
+    );
     assert!(json["adapter"].as_str().is_some());
 }
 
-/// A GPU failure in the middle of a run falls back to the CPU for that run and says so
-/// (provoked here by a swarm larger than one workgroup).
+/// A GPU failure in the middle of a run falls back to the CPU for that stage of the run
+/// and says so (provoked here by a swarm larger than one workgroup, after the markers
+/// were detected on the GPU).
 #[test]
 fn gpu_failure_falls_back_to_cpu() {
     let Some(ctx) = common::gpu() else { return };
-    let kernel = PsoKernel::new(&ctx).expect("kernel");
+    let kernels = GpuKernels::new(&ctx).expect("kernels");
     let ds = simulate(&SimConfig::new(Fidelity::Ideal, 1, 2), &|| {});
     let mut cfg = CalibrationConfig::default();
     cfg.swarm.particles = 100;
-    let cal = calibrate_on_gpu(&ctx, &kernel, &ds, &cfg);
-    assert_eq!(cal.backend.name, "cpu");
+    let cal = calibrate_on_gpu(&ctx, &kernels, &ds, &cfg);
+    assert_eq!(
+        cal.backend.stages,
+        vec!["markers"],
+        "detection stayed on the GPU"
+    );
     let why = cal.backend.fallback.as_deref().expect("says why");
     assert!(why.contains("particles") && why.contains("CPU"), "{why}");
     assert!(cal.phases.iter().all(|p| p.solution.is_some()));

@@ -10,13 +10,13 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use sonocal::calibrate::{
-    calibrate_detected_on, detect_frames, Calibration, CalibrationConfig, Progress, SolverBackend,
+    calibrate_detected_on, detect_frames_on, Backend, Calibration, CalibrationConfig, GpuKernels,
+    Progress,
 };
 use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
 use sonocal::detect::orb;
 use sonocal::geometry::{describe_rotation, RotationMode};
-use sonocal::gpu::pso::PsoKernel;
 use sonocal::gpu::GpuContext;
 use sonocal::io::{self, dataset::read_dataset};
 use sonocal::paper;
@@ -144,29 +144,28 @@ fn bar(len: usize, what: &str) -> ProgressBar {
     pb
 }
 
-/// The GPU, when the swarm runs there.
-/// The GPU swarm, when calibration runs it there.
+/// The GPU and the calibration's kernels, when calibration runs there.
 struct Gpu {
     ctx: GpuContext,
-    kernel: PsoKernel,
+    kernels: GpuKernels,
 }
 
 impl Gpu {
-    fn swarm(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
+    fn calibration(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
         let Some(ctx) = gpu_context(b)? else {
             return Ok(None);
         };
-        let kernel = PsoKernel::new(&ctx)?;
-        Ok(Some(Gpu { ctx, kernel }))
+        let kernels = GpuKernels::new(&ctx)?;
+        Ok(Some(Gpu { ctx, kernels }))
     }
 
-    fn solver(gpu: &Option<Gpu>) -> SolverBackend<'_> {
+    fn backend(gpu: &Option<Gpu>) -> Backend<'_> {
         match gpu {
-            Some(g) => SolverBackend::Gpu {
+            Some(g) => Backend::Gpu {
                 ctx: &g.ctx,
-                kernel: &g.kernel,
+                kernels: &g.kernels,
             },
-            None => SolverBackend::Cpu,
+            None => Backend::Cpu,
         }
     }
 }
@@ -232,14 +231,14 @@ fn run_calibration(
     gpu: &Option<Gpu>,
 ) -> anyhow::Result<Calibration> {
     let fb = bar(ds.frames.len(), "markers");
-    let detections = detect_frames(ds, cfg, &|| fb.inc(1))?;
+    let detections = detect_frames_on(ds, cfg, Gpu::backend(gpu), &|| fb.inc(1))?;
     fb.finish_and_clear();
     let pb = bar(ds.frames.len() / 2, "phases");
     let cal = calibrate_detected_on(
         ds,
         cfg,
         &detections,
-        Gpu::solver(gpu),
+        Gpu::backend(gpu),
         &Progress {
             frame: None,
             phase: Some(&|| pb.inc(1)),
@@ -291,7 +290,7 @@ fn cmd_calibrate(
     backend_arg: BackendArg,
     cfg: CalibrationConfig,
 ) -> anyhow::Result<()> {
-    let backend = Gpu::swarm(backend_arg)?;
+    let backend = Gpu::calibration(backend_arg)?;
     let ds = read_dataset(dataset)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
@@ -412,7 +411,7 @@ fn cmd_demo(
     backend_arg: BackendArg,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
-    let backend = Gpu::swarm(backend_arg)?;
+    let backend = Gpu::calibration(backend_arg)?;
     if cycles < 2 {
         bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
     }
@@ -436,7 +435,7 @@ fn cmd_demo(
             ..CalibrationConfig::default()
         };
         let fb = bar(ds.frames.len(), "markers");
-        let det_markers = detect_frames(&ds, &base, &|| fb.inc(1))?;
+        let det_markers = detect_frames_on(&ds, &base, Gpu::backend(&backend), &|| fb.inc(1))?;
         fb.finish_and_clear();
         let variants: [(&str, FitnessMode, RotationMode); 4] = [
             (
@@ -472,7 +471,7 @@ fn cmd_demo(
                 &ds,
                 &cfg,
                 &det_markers,
-                Gpu::solver(&backend),
+                Gpu::backend(&backend),
                 &Progress::default(),
             )?;
             rows.push(measured_row(name, &cal, "leave-one-phase-out"));
@@ -486,13 +485,13 @@ fn cmd_demo(
             ..CalibrationConfig::paper()
         };
         let fb = bar(ds.frames.len(), "ORB");
-        let det_orb = detect_frames(&ds, &paper_cfg, &|| fb.inc(1))?;
+        let det_orb = detect_frames_on(&ds, &paper_cfg, Gpu::backend(&backend), &|| fb.inc(1))?;
         fb.finish_and_clear();
         let paper_cal = calibrate_detected_on(
             &ds,
             &paper_cfg,
             &det_orb,
-            Gpu::solver(&backend),
+            Gpu::backend(&backend),
             &Progress::default(),
         )?;
         rows.push(measured_row(

@@ -239,7 +239,11 @@ pub fn streak_peaks(img: &GrayImage, p: &MarkerParams, limit: usize) -> Vec<Peak
             y: i / w,
         })
         .collect();
-    cands.sort_by(|a, b| b.response.cmp(&a.response).then((a.y, a.x).cmp(&(b.y, b.x))));
+    cands.sort_by(|a, b| {
+        b.response
+            .cmp(&a.response)
+            .then((a.y, a.x).cmp(&(b.y, b.x)))
+    });
     let mut peaks: Vec<Peak> = Vec::new();
     for c in cands {
         if peaks.len() >= limit {

@@ -147,9 +147,9 @@ impl GpuContext {
         })
     }
 
-    /// Encodes the steps — each a pipeline, its `(binding, buffer)` pairs in group 0, and
-    /// its workgroup counts — in one compute pass, in order, and submits them.
-    pub fn dispatch(&self, label: &str, steps: &[Step<'_>]) {
+    /// Records the steps — each a pipeline, its `(binding, buffer)` pairs in group 0, and
+    /// its workgroup counts — in one compute pass, in order, on `enc`.
+    pub fn encode(&self, enc: &mut wgpu::CommandEncoder, label: &str, steps: &[Step<'_>]) {
         let binds: Vec<wgpu::BindGroup> = steps
             .iter()
             .map(|st| {
@@ -168,20 +168,27 @@ impl GpuContext {
                 })
             })
             .collect();
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) });
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some(label),
-                timestamp_writes: None,
-            });
-            for (st, bind) in steps.iter().zip(&binds) {
-                pass.set_pipeline(st.pipeline);
-                pass.set_bind_group(0, bind, &[]);
-                pass.dispatch_workgroups(st.groups[0], st.groups[1], st.groups[2]);
-            }
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(label),
+            timestamp_writes: None,
+        });
+        for (st, bind) in steps.iter().zip(&binds) {
+            pass.set_pipeline(st.pipeline);
+            pass.set_bind_group(0, bind, &[]);
+            pass.dispatch_workgroups(st.groups[0], st.groups[1], st.groups[2]);
         }
+    }
+
+    /// A command encoder.
+    pub fn encoder(&self, label: &str) -> wgpu::CommandEncoder {
+        self.device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some(label) })
+    }
+
+    /// [`GpuContext::encode`]s the steps and submits them.
+    pub fn dispatch(&self, label: &str, steps: &[Step<'_>]) {
+        let mut enc = self.encoder(label);
+        self.encode(&mut enc, label, steps);
         self.queue.submit([enc.finish()]);
     }
 
@@ -198,22 +205,34 @@ impl GpuContext {
             .to_vec())
     }
 
-    /// Copies `size` bytes of `src` back to the host (one submission, one wait).
-    pub fn read_back(&self, src: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+    /// A buffer the host can map to read what a submission copied into it.
+    pub fn staging(&self, size: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
-        });
-        let mut enc = self
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor {
-                label: Some("readback"),
-            });
-        enc.copy_buffer_to_buffer(src, 0, &staging, 0, size);
+        })
+    }
+
+    /// Copies `size` bytes of `src` back to the host (one submission, one wait).
+    pub fn read_back(&self, src: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
+        let staging = self.staging(size);
+        self.submit_and_read(self.encoder("readback"), src, &staging, size)
+    }
+
+    /// Appends a copy of `size` bytes of `src` into `staging` to `enc`, submits it,
+    /// waits, and returns the bytes: the whole recorded work in one submission.
+    pub fn submit_and_read(
+        &self,
+        mut enc: wgpu::CommandEncoder,
+        src: &wgpu::Buffer,
+        staging: &wgpu::Buffer,
+        size: u64,
+    ) -> Result<Vec<u8>> {
+        enc.copy_buffer_to_buffer(src, 0, staging, 0, size);
         self.queue.submit([enc.finish()]);
-        let slice = staging.slice(..);
+        let slice = staging.slice(..size);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {
             let _ = tx.send(r);

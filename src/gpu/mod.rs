@@ -5,6 +5,7 @@ pub mod brief;
 pub mod context;
 pub mod fast;
 pub mod harris;
+pub mod markers;
 pub mod orb;
 pub mod orient;
 pub mod points;

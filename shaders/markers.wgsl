@@ -1,0 +1,346 @@
+// Steel-ball marker detection for a batch of frames (SPEC §4), three passes:
+// markers_columns (column sums), markers_response (the streak response), markers_select
+// (one workgroup per frame: threshold, candidates, greedy suppression, sub-pixel centres).
+// CPU twin: src/detect/markers.rs (streak_response, threshold_from_histogram,
+// streak_peaks, refine); Rust twin of MarkerParams: src/gpu/markers.rs.
+// Pixels are 8-bit, packed four to a u32 (little-endian); frame f starts at word
+// f · words_per_frame. Integer arithmetic up to the peaks; the refinement is f32.
+
+struct MarkerParams {
+    width: u32,
+    height: u32,
+    // Frames in this dispatch, and the index of the first in the whole batch.
+    frames: u32,
+    base: u32,
+    words_per_frame: u32,
+    // Candidate slots per frame (more candidates: the frame is flagged for the CPU).
+    capacity: u32,
+    half: u32,
+    gap: u32,
+    flank: u32,
+    tall: u32,
+    sep_x: u32,
+    sep_y: u32,
+    centre_n: i32,
+    flank_n: i32,
+    denominator: i32,
+    min_contrast: u32,
+    peak_limit: u32,
+    max_markers: u32,
+    // ⌈2·radius_v⌉ and round(radius_v): the refinement's search and echo extents, rows.
+    search_rows: u32,
+    echo_rows: u32,
+    radius_u: f32,
+    radius_v: f32,
+    pad0: u32,
+    pad1: u32,
+}
+
+@group(0) @binding(0) var<uniform> mp: MarkerParams;
+@group(0) @binding(1) var<storage, read> pixels: array<u32>;
+// Per frame of the dispatch, width × height words: column sums, then responses.
+@group(0) @binding(2) var<storage, read_write> columns: array<u32>;
+@group(0) @binding(3) var<storage, read_write> response: array<i32>;
+@group(0) @binding(4) var<storage, read_write> candidates: array<u32>;
+// Per frame of the whole batch, OUT_WORDS words: status, detections, candidates,
+// threshold (grey levels); then MAX_OUT × (u, v, response, pixel index).
+@group(0) @binding(5) var<storage, read_write> results: array<u32>;
+
+const MAX_OUT: u32 = 16u;
+const OUT_WORDS: u32 = 68u; // 4 + 4 · MAX_OUT
+const MAX_PEAKS: u32 = 64u;
+const BINS: u32 = 512u;
+const SAMPLE_STRIDE: u32 = 7u;
+const MAD_SCALE_E4: i32 = 118608;
+// 0: not written (the host clears the buffer first).
+const STATUS_OK: u32 = 1u;
+const STATUS_OVERFLOW: u32 = 2u;
+const NONE: u32 = 0xffffffffu;
+const WG: u32 = 256u;
+
+fn frame_px(f: u32, x: i32, y: i32) -> u32 {
+    let i = u32(y) * mp.width + u32(x);
+    return (pixels[f * mp.words_per_frame + (i >> 2u)] >> ((i & 3u) * 8u)) & 255u;
+}
+
+// Column sums over `tall` rows from each row y ≤ height − tall: one invocation per column.
+@compute @workgroup_size(64)
+fn markers_columns(@builtin(global_invocation_id) id: vec3<u32>) {
+    let x = id.x;
+    let f = id.y;
+    if (x >= mp.width || f >= mp.frames) { return; }
+    let base = f * mp.width * mp.height;
+    var s = 0u;
+    for (var y = 0u; y < mp.tall; y++) {
+        s += frame_px(f, i32(x), i32(y));
+    }
+    columns[base + x] = s;
+    for (var y = 1u; y <= mp.height - mp.tall; y++) {
+        s = s + frame_px(f, i32(x), i32(y + mp.tall - 1u)) - frame_px(f, i32(x), i32(y - 1u));
+        columns[base + y * mp.width + x] = s;
+    }
+}
+
+fn box_sum(row: u32, x0: u32, x1: u32) -> i32 {
+    var s = 0u;
+    for (var x = x0; x <= x1; x++) {
+        s += columns[row + x];
+    }
+    return i32(s);
+}
+
+// centre_sum · flank_n − max(left, right) · centre_n, zero where the boxes leave the frame.
+@compute @workgroup_size(16, 16)
+fn markers_response(@builtin(global_invocation_id) id: vec3<u32>) {
+    let x = id.x;
+    let y = id.y;
+    let f = id.z;
+    if (x >= mp.width || y >= mp.height || f >= mp.frames) { return; }
+    let reach = mp.gap + mp.flank;
+    let plane = f * mp.width * mp.height;
+    var r = 0i;
+    if (y < mp.height - mp.tall && x >= reach && x < mp.width - reach) {
+        let row = plane + y * mp.width;
+        let c = box_sum(row, x - mp.half, x + mp.half);
+        let left = box_sum(row, x - reach, x - mp.gap - 1u);
+        let right = box_sum(row, x + mp.gap + 1u, x + reach);
+        r = c * mp.flank_n - max(left, right) * mp.centre_n;
+    }
+    response[plane + y * mp.width + x] = r;
+}
+
+var<workgroup> hist: array<atomic<u32>, BINS>;
+var<workgroup> found: atomic<u32>;
+var<workgroup> found_total: u32;
+var<workgroup> threshold_gl: i32;
+var<workgroup> best_r: array<i32, WG>;
+var<workgroup> best_i: array<u32, WG>;
+var<workgroup> winner: u32;
+var<workgroup> peak_i: array<u32, MAX_PEAKS>;
+var<workgroup> peak_count: u32;
+var<workgroup> fine: array<vec3<f32>, MAX_PEAKS>;
+
+fn bin_of(r: i32) -> u32 {
+    // Floor division by a positive denominator, clamped into [-256, 256).
+    var q = r / mp.denominator;
+    if (q * mp.denominator > r) { q -= 1; }
+    return u32(clamp(q + 256, 0, i32(BINS) - 1));
+}
+
+// Rank n/2 of the sampled histogram (median) and of |bin − median| (MAD); the threshold
+// median + max(⌈11.8608 · MAD⌉, min_contrast), at most 256 grey levels.
+fn threshold_of_histogram() -> i32 {
+    var n = 0u;
+    for (var b = 0u; b < BINS; b++) { n += atomicLoad(&hist[b]); }
+    let rank = n / 2u;
+    var cum = 0u;
+    var med = 0u;
+    for (var b = 0u; b < BINS; b++) {
+        cum += atomicLoad(&hist[b]);
+        if (cum > rank) { med = b; break; }
+    }
+    cum = 0u;
+    var mad = 0u;
+    for (var d = 0u; d < BINS; d++) {
+        var c = 0u;
+        if (med + d < BINS) { c += atomicLoad(&hist[med + d]); }
+        if (d > 0u && d <= med) { c += atomicLoad(&hist[med - d]); }
+        cum += c;
+        if (cum > rank) { mad = d; break; }
+    }
+    let spread = (i32(mad) * MAD_SCALE_E4 + 9999) / 10000;
+    return min(i32(med) - 256 + max(spread, i32(mp.min_contrast)), 256);
+}
+
+// Is (r, i) ahead of (rb, ib): stronger, or as strong and earlier in row-major order.
+fn ahead(r: i32, i: u32, rb: i32, ib: u32) -> bool {
+    if (i == NONE) { return false; }
+    if (ib == NONE) { return true; }
+    return r > rb || (r == rb && i < ib);
+}
+
+fn pxc(f: u32, x: i32, y: i32) -> f32 {
+    let xc = clamp(x, 0, i32(mp.width) - 1);
+    let yc = clamp(y, 0, i32(mp.height) - 1);
+    return f32(frame_px(f, xc, yc));
+}
+
+// Mean over three columns around u (linear in u) of row yy.
+fn profile(f: u32, u: f32, yy: i32) -> f32 {
+    let x0 = floor(u);
+    let fr = u - x0;
+    let xi = i32(x0);
+    var s = 0.0;
+    for (var dx = -1; dx <= 1; dx++) {
+        s += (1.0 - fr) * pxc(f, xi + dx, yy) + fr * pxc(f, xi + dx + 1, yy);
+    }
+    return s / 3.0;
+}
+
+// Column xx's sum over rows [top, bottom] inside the frame, times its window coverage.
+fn covered_column(f: u32, xx: i32, top: i32, bottom: i32, lo: f32, hi: f32) -> f32 {
+    let xf = f32(xx);
+    let cover = clamp(min(xf + 0.5, hi) - max(xf - 0.5, lo), 0.0, 1.0);
+    var s = 0.0;
+    for (var r = max(top, 0); r <= min(bottom, i32(mp.height) - 1); r++) {
+        s += pxc(f, xx, r);
+    }
+    return s * cover;
+}
+
+// src/detect/markers.rs `refine` in f32: (u, v, 1) or (0, 0, 0) when it finds no centre.
+fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
+    let h = i32(mp.height);
+    let ru = mp.radius_u;
+    let y0 = max(i32(y) - i32(mp.search_rows), 0);
+    let y1 = min(i32(y) + i32(mp.search_rows), h - 1);
+    var u = f32(x);
+    var v_top = i32(y);
+    for (var it = 0; it < 4; it++) {
+        var ypk = i32(y);
+        var best = -1.0;
+        for (var yy = y0; yy <= y1; yy++) {
+            let s = profile(f, u, yy);
+            if (s > best) { best = s; ypk = yy; }
+        }
+        v_top = ypk;
+        let bottom = ypk + i32(mp.echo_rows);
+        let lo = u - ru;
+        let hi = u + ru;
+        let c0 = i32(floor(lo));
+        let c1 = i32(ceil(hi));
+        var base = 3.4e38;
+        for (var xx = c0; xx <= c1; xx++) {
+            base = min(base, covered_column(f, xx, ypk, bottom, lo, hi));
+        }
+        var sw = 0.0;
+        var sx = 0.0;
+        for (var xx = c0; xx <= c1; xx++) {
+            let wgt = max(covered_column(f, xx, ypk, bottom, lo, hi) - base, 0.0);
+            sw += wgt;
+            sx += wgt * f32(xx);
+        }
+        if (sw <= 0.0) { return vec3<f32>(0.0); }
+        let nu = sx / sw;
+        let moved = abs(nu - u);
+        u = nu;
+        if (moved < 0.01) { break; }
+    }
+    var vt = f32(v_top);
+    if (v_top >= 1 && v_top + 1 <= h - 1) {
+        let a = profile(f, u, v_top - 1);
+        let b = profile(f, u, v_top);
+        let c = profile(f, u, v_top + 1);
+        let den = a - 2.0 * b + c;
+        if (den < 0.0) {
+            vt += clamp(0.5 * (a - c) / den, -0.5, 0.5);
+        }
+    }
+    return vec3<f32>(u, vt + mp.radius_v, 1.0);
+}
+
+@compute @workgroup_size(256)
+fn markers_select(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let f = wid.x;
+    let n = mp.width * mp.height;
+    let plane = f * n;
+    for (var b = lid; b < BINS; b += WG) { atomicStore(&hist[b], 0u); }
+    if (lid == 0u) { atomicStore(&found, 0u); peak_count = 0u; }
+    workgroupBarrier();
+
+    for (var i = lid * SAMPLE_STRIDE; i < n; i += WG * SAMPLE_STRIDE) {
+        atomicAdd(&hist[bin_of(response[plane + i])], 1u);
+    }
+    workgroupBarrier();
+    if (lid == 0u) { threshold_gl = threshold_of_histogram(); }
+    let thr = workgroupUniformLoad(&threshold_gl) * mp.denominator;
+
+    let slots = f * mp.capacity;
+    for (var i = lid; i < n; i += WG) {
+        if (response[plane + i] > thr) {
+            let k = atomicAdd(&found, 1u);
+            if (k < mp.capacity) { candidates[slots + k] = i; }
+        }
+    }
+    storageBarrier();
+    workgroupBarrier();
+    if (lid == 0u) { found_total = atomicLoad(&found); }
+    let total = workgroupUniformLoad(&found_total);
+    let out = (mp.base + f) * OUT_WORDS;
+    if (total > mp.capacity) {
+        if (lid == 0u) {
+            results[out] = STATUS_OVERFLOW;
+            results[out + 1u] = 0u;
+            results[out + 2u] = total;
+            results[out + 3u] = bitcast<u32>(threshold_gl);
+        }
+        return;
+    }
+
+    // Greedy suppression, strongest first: each round takes the best candidate not
+    // within the window of an earlier pick (as the CPU's sorted scan does).
+    let limit = min(mp.peak_limit, MAX_PEAKS);
+    for (var k = 0u; k < limit; k++) {
+        var r_best = 0i;
+        var i_best = NONE;
+        for (var j = lid; j < total; j += WG) {
+            let i = candidates[slots + j];
+            if (i == NONE) { continue; }
+            if (k > 0u) {
+                let last = peak_i[k - 1u];
+                let dx = abs(i32(i % mp.width) - i32(last % mp.width));
+                let dy = abs(i32(i / mp.width) - i32(last / mp.width));
+                if (u32(dx) <= mp.sep_x && u32(dy) <= mp.sep_y) {
+                    candidates[slots + j] = NONE;
+                    continue;
+                }
+            }
+            let r = response[plane + i];
+            if (ahead(r, i, r_best, i_best)) { r_best = r; i_best = i; }
+        }
+        best_r[lid] = r_best;
+        best_i[lid] = i_best;
+        workgroupBarrier();
+        for (var s = WG / 2u; s > 0u; s >>= 1u) {
+            if (lid < s && ahead(best_r[lid + s], best_i[lid + s], best_r[lid], best_i[lid])) {
+                best_r[lid] = best_r[lid + s];
+                best_i[lid] = best_i[lid + s];
+            }
+            workgroupBarrier();
+        }
+        if (lid == 0u) {
+            winner = best_i[0];
+            if (winner != NONE) {
+                peak_i[k] = winner;
+                peak_count = k + 1u;
+            }
+        }
+        if (workgroupUniformLoad(&winner) == NONE) { break; }
+    }
+    workgroupBarrier();
+
+    let peaks = workgroupUniformLoad(&peak_count);
+    if (lid < peaks) {
+        let i = peak_i[lid];
+        fine[lid] = refine(f, i % mp.width, i / mp.width);
+    }
+    workgroupBarrier();
+    if (lid == 0u) {
+        var m = 0u;
+        for (var k = 0u; k < peaks && m < min(mp.max_markers, MAX_OUT); k++) {
+            if (fine[k].z > 0.0) {
+                let o = out + 4u + 4u * m;
+                let i = peak_i[k];
+                results[o] = bitcast<u32>(fine[k].x);
+                results[o + 1u] = bitcast<u32>(fine[k].y);
+                results[o + 2u] = bitcast<u32>(response[plane + i]);
+                results[o + 3u] = i;
+                m++;
+            }
+        }
+        results[out] = STATUS_OK;
+        results[out + 1u] = m;
+        results[out + 2u] = total;
+        results[out + 3u] = bitcast<u32>(threshold_gl);
+    }
+}

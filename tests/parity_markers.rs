@@ -1,0 +1,196 @@
+//! Marker detection on the GPU against the CPU twin (contract in `src/gpu/markers.rs`):
+//! the same detections in the same order, scores bit-identical, centres within
+//! `CENTRE_TOLERANCE_PX`; on simulated cycles, real ultrasound, random images, odd sizes
+//! and a frame that overflows the candidate slots.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod common;
+
+use sonocal::detect::markers::{detect_markers, peak_limit, streak_peaks, MarkerParams};
+use sonocal::gpu::markers::{MarkerBatch, MarkerKernel, CENTRE_TOLERANCE_PX};
+use sonocal::gpu::GpuContext;
+use sonocal::GrayImage;
+
+fn random(w: usize, h: usize, seed: u64) -> GrayImage {
+    let mut r = sonocal::rng::SplitMix64::new(seed);
+    GrayImage {
+        width: w,
+        height: h,
+        data: (0..w * h).map(|_| (r.next_u64() >> 56) as u8).collect(),
+    }
+}
+
+/// Random speckle with bright vertical streaks dropped in: many candidates, some ties.
+fn streaky(w: usize, h: usize, seed: u64, streaks: usize) -> GrayImage {
+    let mut img = random(w, h, seed);
+    let mut r = sonocal::rng::SplitMix64::new(seed ^ 0x5eed);
+    for _ in 0..streaks {
+        let x0 = (r.next_u64() % w as u64) as usize;
+        let y0 = (r.next_u64() % h as u64) as usize;
+        for y in y0..(y0 + 40).min(h) {
+            for x in x0.saturating_sub(3)..(x0 + 4).min(w) {
+                img.data[y * w + x] = 255;
+            }
+        }
+    }
+    img
+}
+
+/// Returns the largest centre difference seen.
+fn check(name: &str, frames: &[&GrayImage], p: &MarkerParams, gpu: &MarkerBatch) -> f64 {
+    assert_eq!(
+        gpu.detections.len(),
+        frames.len(),
+        "{name}: one result per frame"
+    );
+    let mut worst = 0f64;
+    for (f, img) in frames.iter().enumerate() {
+        let cpu = detect_markers(img, p);
+        let g = &gpu.detections[f];
+        assert_eq!(
+            g.len(),
+            cpu.len(),
+            "{name} frame {f}: GPU {g:?}\nCPU {cpu:?}"
+        );
+        if !gpu.on_cpu.contains(&f) {
+            let peaks: Vec<(u32, u32)> = streak_peaks(img, p, peak_limit(p.max_markers))
+                .iter()
+                .map(|q| (q.x as u32, q.y as u32))
+                .collect();
+            for pk in &gpu.peaks[f] {
+                assert!(
+                    peaks.contains(pk),
+                    "{name} frame {f}: GPU peak {pk:?} not among the CPU's {peaks:?}"
+                );
+            }
+        }
+        for (k, (a, b)) in g.iter().zip(&cpu).enumerate() {
+            assert_eq!(
+                a.score.to_bits(),
+                b.score.to_bits(),
+                "{name} frame {f} marker {k}: score"
+            );
+            let d = (a.u - b.u).abs().max((a.v - b.v).abs());
+            assert!(
+                d <= CENTRE_TOLERANCE_PX,
+                "{name} frame {f} marker {k}: GPU ({}, {}) CPU ({}, {}), {d} px apart",
+                a.u,
+                a.v,
+                b.u,
+                b.v
+            );
+            worst = worst.max(d);
+        }
+    }
+    worst
+}
+
+fn run(k: &MarkerKernel, ctx: &GpuContext, frames: &[&GrayImage], p: &MarkerParams) -> MarkerBatch {
+    k.detect(ctx, frames, p).expect("gpu markers")
+}
+
+#[test]
+fn markers_equal_cpu_on_a_simulated_cycle() {
+    let Some(ctx) = common::gpu() else { return };
+    let k = MarkerKernel::new(&ctx).expect("kernel");
+    let ds = sonocal::sim::simulate(
+        &sonocal::sim::SimConfig::new(sonocal::sim::Fidelity::Realistic, 1, 4),
+        &|| {},
+    );
+    let imgs: Vec<std::sync::Arc<GrayImage>> = ds
+        .frames
+        .iter()
+        .map(|f| sonocal::io::dataset::load_frame(&ds, f).expect("frame"))
+        .collect();
+    let frames: Vec<&GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
+    let p = MarkerParams::new(1.0, ds.meta.image.mm_per_px, 4);
+    let batch = run(&k, &ctx, &frames, &p);
+    assert!(
+        batch.on_cpu.is_empty(),
+        "no simulated frame overflows: {:?}",
+        batch.on_cpu
+    );
+    let worst = check("simulated", &frames, &p, &batch);
+    let found: usize = batch.detections.iter().map(Vec::len).sum();
+    eprintln!(
+        "{} frames, {found} markers, largest centre difference {worst:.2e} px",
+        frames.len()
+    );
+    assert!(
+        found >= 3 * frames.len(),
+        "the simulated frames show their markers"
+    );
+    // The pool is reused: a second run gives the same answer.
+    let again = run(&k, &ctx, &frames, &p);
+    assert_eq!(
+        format!("{:?}", again.detections),
+        format!("{:?}", batch.detections)
+    );
+}
+
+#[test]
+fn markers_equal_cpu_on_real_random_and_odd_frames() {
+    let Some(ctx) = common::gpu() else { return };
+    let k = MarkerKernel::new(&ctx).expect("kernel");
+    let p = MarkerParams::new(1.0, [0.1148, 0.1148], 8);
+    // Real ultrasound (PLUS fCal recording, 820×616) and the speckle goldens.
+    for name in ["plus_fcal12_frame100.png", "speckle_a.png", "speckle_b.png"] {
+        let img = common::golden(name);
+        check(name, &[&img], &p, &run(&k, &ctx, &[&img], &p));
+    }
+    // Odd sizes (37×23 is too small for the boxes: no detections on either side).
+    for (w, h, seed) in [(37, 23, 1), (641, 479, 2), (83, 61, 3), (200, 97, 4)] {
+        let imgs: Vec<GrayImage> = (0..3).map(|i| streaky(w, h, seed * 10 + i, 6)).collect();
+        let frames: Vec<&GrayImage> = imgs.iter().collect();
+        check(
+            &format!("{w}×{h}"),
+            &frames,
+            &p,
+            &run(&k, &ctx, &frames, &p),
+        );
+    }
+    // A batch with more frames than one chunk holds is not needed for correctness here,
+    // but different batch shapes must rebuild the pool.
+    let a = streaky(120, 90, 9, 4);
+    check("after resize", &[&a], &p, &run(&k, &ctx, &[&a], &p));
+}
+
+#[test]
+fn a_frame_with_too_many_candidates_runs_on_the_cpu() {
+    let Some(ctx) = common::gpu() else { return };
+    let k = MarkerKernel::new(&ctx).expect("kernel");
+    let p = MarkerParams::new(1.0, [0.1148, 0.1148], 4);
+    // Four full-height bars 9 px wide on a flat background: the median and MAD come from
+    // the background (zero response), and ~7 700 pixels per bar pass the threshold.
+    let (w, h) = (640usize, 480usize);
+    let bars = GrayImage {
+        width: w,
+        height: h,
+        data: (0..w * h)
+            .map(|i| if (i % w) % 160 < 9 { 250 } else { 5 })
+            .collect(),
+    };
+    let normal = streaky(w, h, 5, 5);
+    let frames = [&normal, &bars, &normal];
+    let batch = run(&k, &ctx, &frames, &p);
+    assert_eq!(
+        batch.on_cpu,
+        vec![1],
+        "the barred frame overflows, the others do not"
+    );
+    check("overflow", &frames, &p, &batch);
+}
+
+#[test]
+fn a_batch_of_mixed_sizes_is_refused() {
+    let Some(ctx) = common::gpu() else { return };
+    let k = MarkerKernel::new(&ctx).expect("kernel");
+    let p = MarkerParams::new(1.0, [0.1148, 0.1148], 4);
+    let (a, b) = (random(100, 80, 1), random(101, 80, 2));
+    let e = k.detect(&ctx, &[&a, &b], &p).unwrap_err().to_string();
+    assert!(e.contains("frame 1 is 101×80"), "{e}");
+    let p16 = MarkerParams::new(1.0, [0.1148, 0.1148], 17);
+    let e = k.detect(&ctx, &[&a], &p16).unwrap_err().to_string();
+    assert!(e.contains("at most 16 markers"), "{e}");
+}
