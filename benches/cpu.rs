@@ -6,7 +6,8 @@
 use criterion::{black_box, criterion_group, criterion_main, BenchmarkId, Criterion, Throughput};
 
 use sonocal::calibrate::{
-    assign_identities, detect_frames, observations, solve_phases, CalibrationConfig, PhaseResult,
+    assign_identities, detect_frames, observations, recalibrate, solve_phases, Backend,
+    CalibrationConfig, PhaseResult,
 };
 use sonocal::detect::markers::{detect_markers, MarkerParams};
 use sonocal::detect::{fast, orb, pyramid};
@@ -84,9 +85,22 @@ fn solver(c: &mut Criterion) {
     g.finish();
 }
 
+/// One whole recalibration: a cycle's 180 frames detected, 90 phases solved and refined.
+fn cycle(c: &mut Criterion) {
+    let ds = sonocal::bench::fixture(1);
+    let cfg = CalibrationConfig::default();
+    let mut g = c.benchmark_group("cycle");
+    g.throughput(Throughput::Elements(ds.frames.len() as u64));
+    g.sample_size(10);
+    g.bench_function("cpu", |b| {
+        b.iter(|| black_box(recalibrate(&ds, &cfg, Backend::Cpu).expect("cycle")))
+    });
+    g.finish();
+}
+
 criterion_group! {
     name = benches;
     config = Criterion::default().sample_size(20).measurement_time(std::time::Duration::from_secs(3));
-    targets = detection, solver
+    targets = detection, solver, cycle
 }
 criterion_main!(benches);

@@ -7,8 +7,10 @@
 use criterion::{black_box, criterion_group, criterion_main, Criterion, Throughput};
 
 use sonocal::calibrate::{
-    assign_identities, detect_frames, observations, solve_phases, CalibrationConfig,
+    assign_identities, detect_frames, observations, recalibrate, solve_phases, Backend,
+    CalibrationConfig, GpuKernels,
 };
+use sonocal::detect::markers::MarkerParams;
 use sonocal::gpu::pso::PsoKernel;
 use sonocal::gpu::GpuContext;
 use sonocal::rng::fold_seed;
@@ -72,6 +74,31 @@ fn gpu(c: &mut Criterion) {
                     .expect("fast"),
             )
         })
+    });
+    g.finish();
+
+    // A cycle's 180 frames through the marker kernel, and the whole recalibration.
+    let kernels = GpuKernels::new(&ctx).expect("kernels");
+    let cycle_ds = sonocal::bench::fixture(1);
+    let imgs: Vec<_> = cycle_ds
+        .frames
+        .iter()
+        .map(|f| sonocal::io::dataset::load_frame(&cycle_ds, f).expect("frame"))
+        .collect();
+    let refs: Vec<&sonocal::GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
+    let mp = MarkerParams::new(1.0, cycle_ds.meta.image.mm_per_px, 4);
+    let mut g = c.benchmark_group("gpu_cycle");
+    g.throughput(Throughput::Elements(refs.len() as u64));
+    g.sample_size(10);
+    g.bench_function("markers", |b| {
+        b.iter(|| black_box(kernels.markers.detect(&ctx, &refs, &mp).expect("markers")))
+    });
+    let backend = Backend::Gpu {
+        ctx: &ctx,
+        kernels: &kernels,
+    };
+    g.bench_function("recalibrate", |b| {
+        b.iter(|| black_box(recalibrate(&cycle_ds, &cfg, backend).expect("cycle")))
     });
     g.finish();
 

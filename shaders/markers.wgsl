@@ -1,6 +1,7 @@
-// Steel-ball marker detection for a batch of frames (SPEC §4), three passes:
-// markers_columns (column sums), markers_response (the streak response), markers_select
-// (one workgroup per frame: threshold, candidates, greedy suppression, sub-pixel centres).
+// Steel-ball marker detection for a batch of frames (SPEC §4), four passes:
+// markers_columns (column sums), markers_rows (their running sums along each row),
+// markers_response (the streak response, six reads a pixel), markers_select (one
+// workgroup per frame: threshold, candidates, greedy suppression, sub-pixel centres).
 // CPU twin: src/detect/markers.rs (streak_response, threshold_from_histogram,
 // streak_peaks, refine); Rust twin of MarkerParams: src/gpu/markers.rs.
 // Pixels are 8-bit, packed four to a u32 (little-endian); frame f starts at word
@@ -38,7 +39,8 @@ struct MarkerParams {
 
 @group(0) @binding(0) var<uniform> mp: MarkerParams;
 @group(0) @binding(1) var<storage, read> pixels: array<u32>;
-// Per frame of the dispatch, width × height words: column sums, then responses.
+// Per frame of the dispatch, width × height words: column sums (then, in place, their
+// running sums along each row), and responses.
 @group(0) @binding(2) var<storage, read_write> columns: array<u32>;
 @group(0) @binding(3) var<storage, read_write> response: array<i32>;
 @group(0) @binding(4) var<storage, read_write> candidates: array<u32>;
@@ -81,12 +83,25 @@ fn markers_columns(@builtin(global_invocation_id) id: vec3<u32>) {
     }
 }
 
-fn box_sum(row: u32, x0: u32, x1: u32) -> i32 {
+// Running sums along each row of column sums, in place: one invocation per row.
+@compute @workgroup_size(64)
+fn markers_rows(@builtin(global_invocation_id) id: vec3<u32>) {
+    let y = id.x;
+    let f = id.y;
+    if (y > mp.height - mp.tall || f >= mp.frames) { return; }
+    let row = f * mp.width * mp.height + y * mp.width;
     var s = 0u;
-    for (var x = x0; x <= x1; x++) {
+    for (var x = 0u; x < mp.width; x++) {
         s += columns[row + x];
+        columns[row + x] = s;
     }
-    return i32(s);
+}
+
+// Sum of the column sums over [x0, x1] from the row's running sums.
+fn box_sum(row: u32, x0: u32, x1: u32) -> i32 {
+    var below = 0u;
+    if (x0 > 0u) { below = columns[row + x0 - 1u]; }
+    return i32(columns[row + x1] - below);
 }
 
 // centre_sum · flank_n − max(left, right) · centre_n, zero where the boxes leave the frame.

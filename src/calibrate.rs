@@ -735,6 +735,20 @@ pub fn calibrate_on(
     calibrate_detected_on(ds, config, &detections, backend, progress)
 }
 
+/// One recalibration without the evaluation — detection, identities, the chain, every
+/// phase solved and refined — as a live engine runs it per breath.
+pub fn recalibrate(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    backend: Backend<'_>,
+) -> Result<(Vec<PhaseResult>, BackendUsed)> {
+    let nop = || {};
+    let d = detect_frames_on(ds, config, backend, &nop)?;
+    let frames = assign_identities(ds, &d.frames)?;
+    let (phases, solved_by) = solve_phases_on(ds, &frames, config, backend, &nop);
+    Ok((phases, d.backend.then(&solved_by)))
+}
+
 /// The calibration from detections already made (several solver settings can share one
 /// detection pass), with the swarm on the chosen backend.
 pub fn calibrate_detected_on(

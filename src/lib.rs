@@ -5,7 +5,10 @@
 //! The CPU reference path: simulate or read a dataset ([`sim`], [`io`]), find the
 //! markers in every frame ([`detect`]), solve the breast rotation of every breathing
 //! phase ([`solve`]), and evaluate CR and TRE ([`eval`]). [`calibrate`] runs it all.
+//! The GPU path ([`gpu`], `shaders/`) runs marker detection, ORB and the swarm; the CPU
+//! path is its oracle and fallback. [`bench`] times both on one fixture.
 
+pub mod bench;
 pub mod calibrate;
 pub mod dataset;
 pub mod detect;

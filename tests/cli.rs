@@ -268,13 +268,65 @@ fn bad_usage_exits_2() {
         Some(2)
     );
     assert_eq!(sonocal(&["frobnicate"]).status.code(), Some(2));
-    for cmd in ["demo", "simulate", "calibrate", "orb", "paper"] {
+    for cmd in ["demo", "simulate", "calibrate", "orb", "paper", "bench"] {
         let o = sonocal(&[cmd, "--help"]);
         assert!(
             o.status.success() && String::from_utf8_lossy(&o.stdout).contains("Usage"),
             "{cmd} --help"
         );
     }
+}
+
+/// `sonocal bench` prints the table and writes it as JSON: every stage timed on the CPU,
+/// and on the GPU when an adapter exists (with its ratio to the CPU).
+#[test]
+fn bench_writes_its_table_as_json() {
+    let d = scratch("bench");
+    let out = d.join("bench.json");
+    let gpu = sonocal::gpu::GpuContext::new().is_ok();
+    let backend = if gpu { "gpu" } else { "cpu" };
+    let o = sonocal(&[
+        "bench",
+        "--repeat",
+        "1",
+        "--orb-frames",
+        "2",
+        "--backend",
+        backend,
+        "--json",
+        out.to_str().expect("utf8"),
+    ]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(
+        stdout.contains("ms/cycle") && stdout.contains("frames/s"),
+        "{stdout}"
+    );
+    let json: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("bench.json")).expect("json");
+    assert_eq!(json["format"], "sonocal-bench-1");
+    let rows = json["rows"].as_array().expect("rows");
+    for stage in ["markers", "swarm", "cycle", "orb10"] {
+        let on: Vec<&str> = rows
+            .iter()
+            .filter(|r| r["stage"] == stage)
+            .map(|r| r["backend"].as_str().expect("backend"))
+            .collect();
+        let want: &[&str] = if gpu { &["cpu", "gpu"] } else { &["cpu"] };
+        assert_eq!(on, want, "{stage}");
+    }
+    for r in rows {
+        assert!(r["ms_per_run"].as_f64().expect("ms") > 0.0, "{r}");
+        if r["backend"] == "gpu" && r["stage"] != "submission" {
+            assert!(r["gpu_over_cpu"].as_f64().expect("ratio") > 0.0, "{r}");
+            assert!(r["frames_per_s"].as_f64().expect("fps") > 0.0, "{r}");
+        }
+    }
+    assert_eq!(json["machine"]["gpu_adapter"].is_string(), gpu);
 }
 
 #[test]

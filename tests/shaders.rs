@@ -206,3 +206,67 @@ fn brief_structs_match_their_wgsl_twins() {
     let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
     assert_eq!(w, offsets!(GpuBriefPoint, x, y, cos_a, sin_a));
 }
+
+#[test]
+fn markers_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::markers::GpuMarkerParams;
+    let (m, src) = module("markers.wgsl");
+    let (size, fields) = layout(&m, "MarkerParams");
+    assert_eq!(size as usize, std::mem::size_of::<GpuMarkerParams>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(
+        w,
+        offsets!(
+            GpuMarkerParams,
+            width,
+            height,
+            frames,
+            base,
+            words_per_frame,
+            capacity,
+            half,
+            gap,
+            flank,
+            tall,
+            sep_x,
+            sep_y,
+            centre_n,
+            flank_n,
+            denominator,
+            min_contrast,
+            peak_limit,
+            max_markers,
+            search_rows,
+            echo_rows,
+            radius_u,
+            radius_v,
+            pad0,
+            pad1
+        )
+    );
+    // The constants the host reads the results with.
+    use sonocal::gpu::markers::{MAX_OUT, MAX_PEAKS, OUT_WORDS};
+    for (name, value) in [
+        ("MAX_OUT", MAX_OUT),
+        ("OUT_WORDS", OUT_WORDS),
+        ("MAX_PEAKS", MAX_PEAKS),
+    ] {
+        assert!(
+            src.contains(&format!("const {name}: u32 = {value}u;")),
+            "markers.wgsl {name} is not {value}"
+        );
+    }
+    let stride = format!(
+        "const SAMPLE_STRIDE: u32 = {}u;",
+        sonocal::detect::markers::SAMPLE_STRIDE
+    );
+    assert!(
+        src.contains(&stride),
+        "SAMPLE_STRIDE differs from the CPU's"
+    );
+    let scale = format!(
+        "const MAD_SCALE_E4: i32 = {};",
+        sonocal::detect::markers::MAD_SCALE_E4
+    );
+    assert!(src.contains(&scale), "MAD_SCALE_E4 differs from the CPU's");
+}

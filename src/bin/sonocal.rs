@@ -128,6 +128,25 @@ enum Command {
         #[arg(long, value_enum, default_value = "cpu")]
         backend: BackendArg,
     },
+    /// CPU against GPU on the same fixture (one simulated cycle in memory): markers,
+    /// swarm, the whole recalibration, ORB and an empty submission; a table and JSON.
+    Bench {
+        /// Where the table goes as JSON.
+        #[arg(long, default_value = "sonocal-bench.json")]
+        json: PathBuf,
+        /// `auto` (default) adds the GPU when any adapter exists, a software one included
+        /// (the table says so); `gpu` requires one; `cpu` times the CPU only.
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
+        /// Timed runs per stage after a warm-up (the median is reported).
+        #[arg(long, default_value_t = 5)]
+        repeat: usize,
+        /// Frames the ORB rows run on (of the cycle's 180).
+        #[arg(long, default_value_t = 180)]
+        orb_frames: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+    },
     /// The paper's printed worked example under both readings of α.
     Paper {
         #[arg(long, default_value_t = 1)]
@@ -305,6 +324,57 @@ fn cmd_calibrate(
         io::write_atomic(p, &report::theta_figure(&ds, &cal).png()?)?;
         println!("wrote {}", p.display());
     }
+    Ok(())
+}
+
+fn cmd_bench(
+    json_out: &Path,
+    backend: BackendArg,
+    repeat: usize,
+    orb_frames: usize,
+    seed: u64,
+) -> anyhow::Result<()> {
+    if repeat == 0 {
+        bail!("--repeat must be at least 1");
+    }
+    // Unlike `auto` elsewhere, the bench takes a software adapter too: comparing is its job.
+    let ctx = match backend {
+        BackendArg::Cpu => None,
+        BackendArg::Gpu => {
+            Some(GpuContext::new().map_err(|e| anyhow::anyhow!("--backend gpu: {e}"))?)
+        }
+        BackendArg::Auto => match GpuContext::new() {
+            Ok(ctx) => Some(ctx),
+            Err(e) => {
+                eprintln!("bench: CPU only ({e})");
+                None
+            }
+        },
+    };
+    let kernels = match &ctx {
+        Some(ctx) => Some((
+            GpuKernels::new(ctx)?,
+            sonocal::gpu::orb::OrbKernels::new(ctx)?,
+        )),
+        None => None,
+    };
+    let gpu = ctx
+        .as_ref()
+        .zip(kernels.as_ref())
+        .map(|(ctx, (k, o))| sonocal::bench::BenchGpu {
+            ctx,
+            kernels: k,
+            orb: o,
+        });
+    let cfg = sonocal::bench::BenchConfig {
+        seed,
+        repeat,
+        orb_frames,
+    };
+    let report = sonocal::bench::run(&cfg, gpu, &|stage| eprintln!("bench: {stage}"))?;
+    print!("{}", sonocal::bench::table(&report));
+    write_json(json_out, &serde_json::to_value(&report)?)?;
+    println!("→ {}", json_out.display());
     Ok(())
 }
 
@@ -587,6 +657,13 @@ fn main() -> ExitCode {
             backend,
         } => cmd_orb(&image, nfeatures, &json, backend),
         Command::Paper { seed } => cmd_paper(seed),
+        Command::Bench {
+            json,
+            backend,
+            repeat,
+            orb_frames,
+            seed,
+        } => cmd_bench(&json, backend, repeat, orb_frames, seed),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

@@ -1,5 +1,5 @@
 //! Marker detection for a batch of frames on the GPU (`shaders/markers.wgsl`): every
-//! frame uploaded once, three passes per chunk of frames, all chunks in one submission,
+//! frame uploaded once, four passes per chunk of frames, all chunks in one submission,
 //! and only the detections come back.
 //!
 //! Parity contract with `src/detect/markers.rs` (`tests/parity_markers.rs`): the streak
@@ -33,7 +33,8 @@ pub const MAX_PEAKS: usize = 64;
 pub const CANDIDATE_SLOTS: u32 = 16_384;
 /// Stated tolerance between the f32 (GPU) and f64 (CPU) sub-pixel centres.
 pub const CENTRE_TOLERANCE_PX: f64 = 1e-3;
-/// `markers_columns` workgroup width; `markers_response` is 16 × 16; `markers_select` 256.
+/// `markers_columns` and `markers_rows` workgroup width; `markers_response` is 16 × 16;
+/// `markers_select` 256.
 pub const COLUMNS_WORKGROUP: u32 = 64;
 pub const RESPONSE_WORKGROUP: u32 = 16;
 
@@ -106,6 +107,7 @@ struct Pool {
 #[derive(Debug)]
 pub struct MarkerKernel {
     columns: wgpu::ComputePipeline,
+    rows: wgpu::ComputePipeline,
     response: wgpu::ComputePipeline,
     select: wgpu::ComputePipeline,
     pool: Mutex<Option<Pool>>,
@@ -116,6 +118,7 @@ impl MarkerKernel {
         let m = ctx.shader("markers.wgsl", SHADER)?;
         Ok(MarkerKernel {
             columns: ctx.pipeline(&m, "markers.wgsl", "markers_columns")?,
+            rows: ctx.pipeline(&m, "markers.wgsl", "markers_rows")?,
             response: ctx.pipeline(&m, "markers.wgsl", "markers_response")?,
             select: ctx.pipeline(&m, "markers.wgsl", "markers_select")?,
             pool: Mutex::new(None),
@@ -159,6 +162,12 @@ impl MarkerKernel {
             return Err(Error::Gpu(format!(
                 "a {:.1}×{:.1} px marker radius needs response sums beyond the shader's 32-bit integers",
                 p.radius_px[0], p.radius_px[1]
+            )));
+        }
+        if 255 * (b.tall as u64) * (w as u64) > u32::MAX as u64 {
+            return Err(Error::Gpu(format!(
+                "a {w} px wide frame with {}-row boxes overflows the shader's 32-bit row sums",
+                b.tall
             )));
         }
         let plane = (w * h * 4) as u64;
@@ -257,6 +266,11 @@ impl MarkerKernel {
                         pipeline: &self.columns,
                         bindings: &[bind[0], bind[1], bind[2]],
                         groups: [(w as u32).div_ceil(COLUMNS_WORKGROUP), n, 1],
+                    },
+                    Step {
+                        pipeline: &self.rows,
+                        bindings: &[bind[0], bind[2]],
+                        groups: [((h - b.tall + 1) as u32).div_ceil(COLUMNS_WORKGROUP), n, 1],
                     },
                     Step {
                         pipeline: &self.response,

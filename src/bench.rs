@@ -1,0 +1,361 @@
+//! `sonocal bench`: the CPU and GPU paths on the same fixture (one simulated breathing
+//! cycle, 2 × 90 frames held in memory), each stage timed as the median of repeated runs
+//! after a warm-up, in one table. The per-kernel criterion benches are in `benches/`.
+
+use std::time::Instant;
+
+use serde::Serialize;
+
+use crate::calibrate::{
+    assign_identities, detect_frames_on, observations, recalibrate, solve_phases_on, Backend,
+    CalibrationConfig, GpuKernels,
+};
+use crate::dataset::Dataset;
+use crate::error::{Error, Result};
+use crate::gpu::orb::OrbKernels;
+use crate::gpu::GpuContext;
+use crate::io::dataset::load_frame;
+use crate::rng::fold_seed;
+use crate::sim::{simulate, Fidelity, SimConfig};
+use crate::solve::{fitness, pso};
+
+/// One row of the table.
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchRow {
+    pub stage: &'static str,
+    pub backend: &'static str,
+    pub adapter: String,
+    /// What one run of the stage does.
+    pub work: String,
+    /// Median wall time of one run, ms.
+    pub ms_per_run: f64,
+    /// A cycle's 180 frames over the run time.
+    pub ms_per_frame: Option<f64>,
+    /// The run time scaled to one cycle (180 frames, 90 phases).
+    pub ms_per_cycle: Option<f64>,
+    pub frames_per_s: Option<f64>,
+    /// GPU time ÷ CPU time for the same stage (< 1: the GPU is faster).
+    pub gpu_over_cpu: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct BenchReport {
+    pub format: &'static str,
+    pub machine: Machine,
+    pub seed: u64,
+    pub repeat: usize,
+    pub frames_per_cycle: usize,
+    pub rows: Vec<BenchRow>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Machine {
+    pub cpu: String,
+    pub cores: usize,
+    pub gpu_adapter: Option<String>,
+    /// True when the adapter is a CPU renderer (lavapipe): its times are a CPU's.
+    pub gpu_is_software: bool,
+}
+
+/// What to run.
+#[derive(Debug, Clone, Copy)]
+pub struct BenchConfig {
+    pub seed: u64,
+    /// Timed runs per stage (after one warm-up); the median is reported.
+    pub repeat: usize,
+    /// Frames ORB runs on (ORB on the GPU is one round trip per kernel and level).
+    pub orb_frames: usize,
+}
+
+impl Default for BenchConfig {
+    fn default() -> Self {
+        BenchConfig {
+            seed: 1,
+            repeat: 5,
+            orb_frames: 180,
+        }
+    }
+}
+
+/// The GPU side of a bench run.
+#[derive(Debug, Clone, Copy)]
+pub struct BenchGpu<'a> {
+    pub ctx: &'a GpuContext,
+    pub kernels: &'a GpuKernels,
+    pub orb: &'a OrbKernels,
+}
+
+/// Median wall time of `repeat` runs after one warm-up, in ms.
+fn time_ms(repeat: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
+    run()?;
+    let mut t: Vec<f64> = Vec::with_capacity(repeat.max(1));
+    for _ in 0..repeat.max(1) {
+        let start = Instant::now();
+        run()?;
+        t.push(start.elapsed().as_secs_f64() * 1e3);
+    }
+    t.sort_by(f64::total_cmp);
+    Ok(t[t.len() / 2])
+}
+
+fn cpu_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split(':').nth(1))
+                .map(|v| v.trim().to_string())
+        })
+        .unwrap_or_else(|| std::env::consts::ARCH.to_string())
+}
+
+/// The fixture: one realistic simulated cycle, frames in memory.
+pub fn fixture(seed: u64) -> Dataset {
+    simulate(&SimConfig::new(Fidelity::Realistic, 1, seed), &|| {})
+}
+
+fn gpu_only(stage: &str, backend: &crate::calibrate::BackendUsed, want: &[&str]) -> Result<()> {
+    if want.iter().all(|w| backend.stages.contains(w)) {
+        return Ok(());
+    }
+    Err(Error::Gpu(format!(
+        "bench {stage}: the GPU did not run it ({}); refusing to time the CPU fallback as GPU",
+        backend.fallback.as_deref().unwrap_or("no reason given")
+    )))
+}
+
+/// Runs every stage on the CPU and, when given, on the GPU. `progress` gets each stage's
+/// name as it starts.
+pub fn run(
+    cfg: &BenchConfig,
+    gpu: Option<BenchGpu<'_>>,
+    progress: &dyn Fn(&str),
+) -> Result<BenchReport> {
+    let ds = fixture(cfg.seed);
+    let frames = ds.frames.len();
+    let config = CalibrationConfig {
+        seed: cfg.seed,
+        ..CalibrationConfig::default()
+    };
+    let nop = || {};
+    let cycle_frames = 2 * ds.meta.frames_per_cycle as usize;
+    let per_cycle = cycle_frames as f64 / frames as f64;
+    let adapter = gpu.map(|g| g.ctx.describe());
+    let mut rows: Vec<BenchRow> = Vec::new();
+    let mut push =
+        |stage: &'static str, backend: &'static str, work: String, ms: f64, scale: Option<f64>| {
+            let cpu_ms = rows
+                .iter()
+                .find(|r| r.stage == stage && r.backend == "cpu")
+                .map(|r| r.ms_per_run);
+            let cycle = scale.map(|s| ms * s);
+            rows.push(BenchRow {
+                stage,
+                backend,
+                adapter: if backend == "gpu" {
+                    adapter.clone().unwrap_or_default()
+                } else {
+                    format!(
+                        "{} ({} cores)",
+                        cpu_name(),
+                        std::thread::available_parallelism()
+                            .map(|n| n.get())
+                            .unwrap_or(1)
+                    )
+                },
+                work,
+                ms_per_run: ms,
+                ms_per_frame: cycle.map(|c| c / cycle_frames as f64),
+                ms_per_cycle: cycle,
+                frames_per_s: cycle.map(|c| cycle_frames as f64 / (c / 1e3)),
+                gpu_over_cpu: (backend == "gpu")
+                    .then_some(cpu_ms.map(|c| ms / c))
+                    .flatten(),
+            });
+        };
+
+    // Markers: detection of every frame.
+    progress("markers");
+    let work = format!("{frames} frames 640×480, bright-sphere markers");
+    let ms = time_ms(cfg.repeat, || {
+        detect_frames_on(&ds, &config, Backend::Cpu, &nop).map(|_| ())
+    })?;
+    push("markers", "cpu", work.clone(), ms, Some(per_cycle));
+    if let Some(g) = gpu {
+        let backend = Backend::Gpu {
+            ctx: g.ctx,
+            kernels: g.kernels,
+        };
+        let ms = time_ms(cfg.repeat, || {
+            let d = detect_frames_on(&ds, &config, backend, &nop)?;
+            gpu_only("markers", &d.backend, &["markers"])
+        })?;
+        push("markers", "gpu", work, ms, Some(per_cycle));
+    }
+
+    // The swarm alone, every phase.
+    progress("swarm");
+    let detected = detect_frames_on(&ds, &config, Backend::Cpu, &nop)?;
+    let fm = assign_identities(&ds, &detected.frames)?;
+    let (phases, _) = solve_phases_on(&ds, &fm, &config, Backend::Cpu, &nop);
+    let problems: Vec<(u32, fitness::SwarmProblem)> = phases
+        .iter()
+        .map(|p| {
+            (
+                p.cycle * ds.meta.frames_per_cycle + p.phase,
+                fitness::swarm_problem(&observations(&ds, &fm, p.frames), config.fitness),
+            )
+        })
+        .collect();
+    let seed = fold_seed(config.seed);
+    let phase_scale = ds.meta.frames_per_cycle as f64 / problems.len().max(1) as f64;
+    let work = format!(
+        "{} phases, {} particles",
+        problems.len(),
+        config.swarm.particles
+    );
+    let ms = time_ms(cfg.repeat, || {
+        crate::par::map(&problems, |(k, m)| {
+            pso::solve_phase(config.rotation, m, &config.swarm, seed, *k)
+        });
+        Ok(())
+    })?;
+    push("swarm", "cpu", work.clone(), ms, Some(phase_scale));
+    if let Some(g) = gpu {
+        let ms = time_ms(cfg.repeat, || {
+            g.kernels
+                .swarm
+                .run(g.ctx, config.rotation, &config.swarm, seed, &problems)
+                .map(|_| ())
+        })?;
+        push("swarm", "gpu", work, ms, Some(phase_scale));
+    }
+
+    // A whole recalibration: detection, identities, chain, swarm and refinement.
+    progress("cycle");
+    let work = format!(
+        "{frames} frames detected + {} phases solved and refined",
+        phases.len()
+    );
+    let ms = time_ms(cfg.repeat, || {
+        recalibrate(&ds, &config, Backend::Cpu).map(|_| ())
+    })?;
+    push("cycle", "cpu", work.clone(), ms, Some(per_cycle));
+    if let Some(g) = gpu {
+        let backend = Backend::Gpu {
+            ctx: g.ctx,
+            kernels: g.kernels,
+        };
+        let ms = time_ms(cfg.repeat, || {
+            gpu_only(
+                "cycle",
+                &recalibrate(&ds, &config, backend)?.1,
+                &["markers", "swarm"],
+            )
+        })?;
+        push("cycle", "gpu", work, ms, Some(per_cycle));
+    }
+
+    // The paper's detector: ORB with 10 features per frame.
+    progress("orb");
+    let n = cfg.orb_frames.clamp(1, frames);
+    let imgs = crate::par::try_map(&ds.frames[..n], |f| load_frame(&ds, f))?;
+    let work = format!("{n} frames, ORB nfeatures 10");
+    let orb_scale = cycle_frames as f64 / n as f64;
+    let ms = time_ms(cfg.repeat, || {
+        crate::par::map(&imgs, |img| crate::detect::orb::detect_and_compute(img, 10));
+        Ok(())
+    })?;
+    push("orb10", "cpu", work.clone(), ms, Some(orb_scale));
+    if let Some(g) = gpu {
+        let ms = time_ms(cfg.repeat, || {
+            for img in &imgs {
+                g.orb.detect_and_compute(g.ctx, img, 10)?;
+            }
+            Ok(())
+        })?;
+        push("orb10", "gpu", work, ms, Some(orb_scale));
+    }
+
+    // What one submission costs with nothing in it.
+    if let Some(g) = gpu {
+        progress("submission");
+        let ms = time_ms(cfg.repeat.max(20), || {
+            let enc = g.ctx.encoder("empty");
+            g.ctx.queue.submit([enc.finish()]);
+            g.ctx.wait()
+        })?;
+        push(
+            "submission",
+            "gpu",
+            "one empty submission and wait".into(),
+            ms,
+            None,
+        );
+    }
+
+    Ok(BenchReport {
+        format: "sonocal-bench-1",
+        machine: Machine {
+            cpu: cpu_name(),
+            cores: std::thread::available_parallelism()
+                .map(|n| n.get())
+                .unwrap_or(1),
+            gpu_adapter: gpu.map(|g| g.ctx.describe()),
+            gpu_is_software: gpu
+                .is_some_and(|g| g.ctx.adapter_info.device_type == wgpu::DeviceType::Cpu),
+        },
+        seed: cfg.seed,
+        repeat: cfg.repeat,
+        frames_per_cycle: cycle_frames,
+        rows,
+    })
+}
+
+/// The report as a text table.
+pub fn table(r: &BenchReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let _ = writeln!(s, "CPU: {} ({} cores)", r.machine.cpu, r.machine.cores);
+    match &r.machine.gpu_adapter {
+        Some(a) if r.machine.gpu_is_software => {
+            let _ = writeln!(
+                s,
+                "GPU: {a} — a software renderer: its times are this machine's CPU"
+            );
+        }
+        Some(a) => {
+            let _ = writeln!(s, "GPU: {a}");
+        }
+        None => {
+            let _ = writeln!(s, "GPU: none");
+        }
+    }
+    let _ = writeln!(
+        s,
+        "median of {} runs after a warm-up; a cycle = {} frames + 90 phases; GPU/CPU = GPU time ÷ CPU time\n",
+        r.repeat, r.frames_per_cycle
+    );
+    let _ = writeln!(
+        s,
+        "{:<10} {:<4} {:>10} {:>10} {:>11} {:>10} {:>8}  work",
+        "stage", "on", "ms/run", "ms/frame", "ms/cycle", "frames/s", "GPU/CPU"
+    );
+    let opt = |v: Option<f64>, prec: usize| v.map_or("-".to_string(), |x| format!("{x:.prec$}"));
+    for row in &r.rows {
+        let _ = writeln!(
+            s,
+            "{:<10} {:<4} {:>10.3} {:>10} {:>11} {:>10} {:>8}  {}",
+            row.stage,
+            row.backend,
+            row.ms_per_run,
+            opt(row.ms_per_frame, 4),
+            opt(row.ms_per_cycle, 2),
+            opt(row.frames_per_s, 0),
+            opt(row.gpu_over_cpu, 2),
+            row.work
+        );
+    }
+    s
+}
