@@ -53,8 +53,7 @@ fn phase_observations(seed: u64) -> Vec<Vec<MarkerObservation>> {
     .collect()
 }
 
-/// `max_deg`: the bar on the refined solutions' difference; `None` where the CPU's own
-/// refinement does not settle on one solution (see `pso_close_to_cpu_full_paper_rotation`).
+/// `max_deg`: the bar on the refined solutions' difference.
 fn compare(rotation: RotationMode, fitness_mode: FitnessMode, max_deg: Option<f64>) {
     let Some(ctx) = common::gpu() else { return };
     let kernel = PsoKernel::new(&ctx).expect("kernel");
@@ -109,13 +108,13 @@ fn pso_close_to_cpu_paper_unit() {
     compare(RotationMode::Unit, FitnessMode::Paper, Some(0.01));
 }
 
-/// Not yet held to 0.01°: with the paper's rotation (eq. 2–3, not normalised) and the full
-/// fitness the minimum is a nearly flat valley, and the f64 refinement stops at different
-/// points of it from nearly equal starts (measured on lavapipe: 0.35°, fitness 3% apart).
-/// The stop rules agree; the refinement in this mode is issue #3's open item.
+/// The paper's rotation (eq. 2–3, not normalised) with the full fitness: the minimum lies
+/// in a nearly flat valley of `(θ, axis)`, often on the axis bound; the refinement runs in
+/// `(cos θ/2, axis·sin θ/2)` with bound components pinned (src/solve/refine.rs), so nearby
+/// starts end on one solution (before: 0.35° apart after 100 crawling iterations).
 #[test]
 fn pso_close_to_cpu_full_paper_rotation() {
-    compare(RotationMode::Paper, FitnessMode::Full, None);
+    compare(RotationMode::Paper, FitnessMode::Full, Some(0.01));
 }
 
 #[test]

@@ -4,12 +4,13 @@
 //! Central-difference Jacobian (step 1e-6 rad or unit), damping `λ·diag(JᵀJ)`
 //! (Marquardt's scaling), λ divided by 10 on an accepted step and multiplied by 10
 //! on a rejected one. In `paper` mode each step is projected back into the paper's
-//! bounds. Stops when the step or the relative decrease falls below 1e-14, or after
+//! bounds. In `paper` mode the search runs over `(cos θ/2, axis·sin θ/2)` (see
+//! [`refine`]). Stops when the step or the relative decrease falls below 1e-14, or after
 //! [`LM_MAX_ITER`] iterations.
 
 use nalgebra::{DMatrix, DVector};
 
-use crate::geometry::RotationMode;
+use crate::geometry::{paper_matrix, RotationMode};
 use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
 use crate::solve::pso::bounds;
 
@@ -31,6 +32,123 @@ fn project(mode: RotationMode, p: &mut [f64]) {
     }
 }
 
+/// An axis component pinned at one of the paper's bounds (0 or 1) during refinement.
+type Pinned = [Option<f64>; 3];
+
+/// `q = (w, v)` from the search vector `x = (w, the free v_i…)`: a pinned component is
+/// `v_i = a_i·√(1 − w²)` (axis component `a_i`).
+fn q_of(x: &[f64], pinned: &Pinned) -> [f64; 4] {
+    let w = x[0];
+    let s = (1.0 - w * w).max(0.0).sqrt();
+    let mut q = [w, 0.0, 0.0, 0.0];
+    let mut k = 1;
+    for i in 0..3 {
+        q[i + 1] = match pinned[i] {
+            Some(a) => a * s,
+            None => {
+                k += 1;
+                x[k - 1]
+            }
+        };
+    }
+    q
+}
+
+/// The paper's bounds in `x`: `w ∈ [0, 1]` (θ ∈ [0, π]), each free `v_i ∈ [0, √(1 − w²)]`
+/// (its axis component in [0, 1]).
+fn project_x(x: &mut [f64]) {
+    x[0] = x[0].clamp(0.0, 1.0);
+    let s = (1.0 - x[0] * x[0]).max(0.0).sqrt();
+    for v in &mut x[1..] {
+        *v = v.clamp(0.0, s);
+    }
+}
+
+/// The paper's `(θ, x, y, z)` of `q`; at θ = 0 the axis of `fallback`.
+fn paper_of(q: &[f64; 4], fallback: &[f64]) -> Vec<f64> {
+    let w = q[0].clamp(0.0, 1.0);
+    let s = (1.0 - w * w).max(0.0).sqrt();
+    if s <= 1e-300 {
+        return vec![0.0, fallback[1], fallback[2], fallback[3]];
+    }
+    let mut p = vec![2.0 * w.acos()];
+    p.extend(q[1..].iter().map(|v| (v / s).clamp(0.0, 1.0)));
+    p
+}
+
+/// `paper` mode: LM over `q = (cos θ/2, axis·sin θ/2)`, where eq. 2 is quadratic. In
+/// `(θ, axis)` the scale of θ against |axis| is nearly free for small θ and LM crawls
+/// along that valley without converging (measured: 100 iterations, 0.35° between
+/// neighbouring starts); in `q` it converges in a few. The bound `axis_i ≤ 1` is curved
+/// in `q` (`v_i ≤ √(1 − w²)`), so an axis component that ends on a bound is pinned
+/// there (eliminated from the search) and the rest re-solved, and a pinned component
+/// whose gradient points back inside is released: an active-set loop, a few rounds.
+fn refine_paper(fitness: FitnessMode, p: &[f64], markers: &[MarkerObservation]) -> Refined {
+    let residual_q = |q: &[f64; 4], out: &mut Vec<f64>| {
+        out.clear();
+        let m = paper_matrix(q[0], q[1], q[2], q[3]);
+        for mk in markers {
+            let e = m * mk.q - mk.b;
+            for (k, keep) in mk.mask(fitness).iter().enumerate() {
+                if *keep {
+                    out.push(e[k]);
+                }
+            }
+        }
+    };
+    let cost_q = |q: &[f64; 4]| {
+        let mut r = Vec::new();
+        residual_q(q, &mut r);
+        r.iter().map(|e| e * e).sum::<f64>()
+    };
+    let mut params = p.to_vec();
+    let mut pinned: Pinned = [None; 3];
+    let mut iterations = 0;
+    for _round in 0..6 {
+        let q0 = {
+            let (s, c) = (params[0] / 2.0).sin_cos();
+            [c, params[1] * s, params[2] * s, params[3] * s]
+        };
+        let mut x = vec![q0[0]];
+        x.extend((0..3).filter(|&i| pinned[i].is_none()).map(|i| q0[i + 1]));
+        let r = lm(x, |x, out| residual_q(&q_of(x, &pinned), out), project_x);
+        iterations += r.iterations;
+        let q = q_of(&r.params, &pinned);
+        params = paper_of(&q, &params);
+        // Pin free components that ended on a bound; release pinned ones whose cost
+        // falls when moved inside.
+        let mut next = pinned;
+        for i in 0..3 {
+            let a = params[i + 1];
+            match pinned[i] {
+                None if a >= 1.0 - 1e-9 => next[i] = Some(1.0),
+                None if a <= 1e-9 => next[i] = Some(0.0),
+                Some(bound) => {
+                    let s = (1.0 - q[0] * q[0]).max(0.0).sqrt();
+                    let mut inside = q;
+                    let step = 1e-6 * s.max(1e-9);
+                    inside[i + 1] += if bound > 0.5 { -step } else { step };
+                    if cost_q(&inside) < cost_q(&q) {
+                        next[i] = None;
+                    }
+                }
+                None => {}
+            }
+        }
+        if next == pinned {
+            break;
+        }
+        pinned = next;
+    }
+    Refined {
+        fitness: crate::solve::fitness::fitness_f64(RotationMode::Paper, fitness, &params, markers),
+        params,
+        iterations,
+    }
+}
+
+/// Refines a swarm solution: in `unit` mode over the rotation vector, in `paper` mode
+/// as [`refine_paper`] describes.
 pub fn refine(
     mode: RotationMode,
     fitness: FitnessMode,
@@ -40,8 +158,26 @@ pub fn refine(
     let dims = mode.dims();
     let mut p = start[..dims].to_vec();
     project(mode, &mut p);
+    match mode {
+        RotationMode::Unit => lm(
+            p,
+            |x, out| residuals(mode, fitness, x, markers, out),
+            |_| {},
+        ),
+        RotationMode::Paper => refine_paper(fitness, &p, markers),
+    }
+}
+
+/// Levenberg–Marquardt on `residual(x)` with every trial projected by `project`.
+fn lm(
+    start: Vec<f64>,
+    residual: impl Fn(&[f64], &mut Vec<f64>),
+    project: impl Fn(&mut [f64]),
+) -> Refined {
+    let dims = start.len();
+    let mut p = start;
     let mut r = Vec::new();
-    residuals(mode, fitness, &p, markers, &mut r);
+    residual(&p, &mut r);
     let mut cost: f64 = r.iter().map(|e| e * e).sum();
     let m = r.len();
     if m == 0 {
@@ -63,8 +199,8 @@ pub fn refine(
             let mut pm = p.clone();
             pp[d] += h;
             pm[d] -= h;
-            residuals(mode, fitness, &pp, markers, &mut rp);
-            residuals(mode, fitness, &pm, markers, &mut rm);
+            residual(&pp, &mut rp);
+            residual(&pm, &mut rm);
             for i in 0..m {
                 jac[(i, d)] = (rp[i] - rm[i]) / (2.0 * h);
             }
@@ -84,8 +220,8 @@ pub fn refine(
                 continue;
             };
             let mut trial: Vec<f64> = p.iter().zip(delta.iter()).map(|(x, dx)| x + dx).collect();
-            project(mode, &mut trial);
-            residuals(mode, fitness, &trial, markers, &mut rp);
+            project(&mut trial);
+            residual(&trial, &mut rp);
             let trial_cost: f64 = rp.iter().map(|e| e * e).sum();
             if trial_cost.is_finite() && trial_cost <= cost {
                 step_norm = trial
@@ -116,5 +252,80 @@ pub fn refine(
         params: p,
         fitness: cost,
         iterations,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geometry::{breast_rotation, describe_rotation, rotation_angle_between};
+    use nalgebra::Vector3;
+
+    /// Sixteen markers ~100 mm from the rotation centre, seen under a 7° rotation about an
+    /// axis in the paper's octant, with ±0.3 mm of deterministic noise.
+    fn markers() -> Vec<MarkerObservation> {
+        let truth = breast_rotation(RotationMode::Unit, &[0.09, 0.07, 0.02]);
+        let mut rng = crate::rng::SplitMix64::new(7);
+        let mut u = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 - 0.5;
+        (0..16)
+            .map(|i| {
+                let q = Vector3::new(100.0 * u(), 100.0 * u(), 30.0 + 20.0 * u());
+                let b = truth * q + Vector3::new(0.6 * u(), 0.6 * u(), 0.6 * u());
+                MarkerObservation {
+                    curve: 1 + (i % 2) as u8,
+                    index: (i / 2) as u8,
+                    q,
+                    b,
+                }
+            })
+            .collect()
+    }
+
+    /// Neighbouring starts end on one solution in the paper's rotation mode (the valley
+    /// of `(θ, axis)` used to stop them 0.35° apart), and the refinement never worsens
+    /// the start.
+    #[test]
+    fn paper_mode_refinement_settles_from_neighbouring_starts() {
+        let obs = markers();
+        for fitness in [FitnessMode::Full, FitnessMode::Paper] {
+            let starts = [
+                [0.20, 0.55, 0.45, 0.12],
+                [0.13, 0.85, 0.66, 0.17],
+                [0.125, 0.95, 0.70, 0.20],
+            ];
+            let solved: Vec<Refined> = starts
+                .iter()
+                .map(|s| refine(RotationMode::Paper, fitness, s, &obs))
+                .collect();
+            for (s, r) in starts.iter().zip(&solved) {
+                let f0 = crate::solve::fitness::fitness_f64(RotationMode::Paper, fitness, s, &obs);
+                assert!(
+                    r.fitness <= f0,
+                    "{fitness:?}: refined {} above start {f0}",
+                    r.fitness
+                );
+            }
+            let rot = |p: &[f64]| {
+                let (_, _, rv) = describe_rotation(RotationMode::Paper, p);
+                breast_rotation(RotationMode::Unit, &rv)
+            };
+            for r in &solved[1..] {
+                let d =
+                    rotation_angle_between(&rot(&solved[0].params), &rot(&r.params)).to_degrees();
+                assert!(
+                    d < 1e-4,
+                    "{fitness:?}: {d}° between refined solutions {:?} {:?}",
+                    solved[0].params,
+                    r.params
+                );
+                let rel = (r.fitness - solved[0].fitness).abs() / solved[0].fitness;
+                assert!(
+                    rel < 1e-8,
+                    "{fitness:?}: fitness {} vs {}",
+                    r.fitness,
+                    solved[0].fitness
+                );
+            }
+        }
     }
 }
