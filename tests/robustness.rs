@@ -7,7 +7,9 @@ use std::path::Path;
 
 use proptest::prelude::*;
 use sonocal::dataset::DatasetMeta;
-use sonocal::detect::markers::{detect_markers, paper_orb_markers, MarkerParams};
+use sonocal::detect::markers::{
+    detect_markers, paper_orb_markers, streak_response, MarkerParams, StreakBoxes,
+};
 use sonocal::detect::{fast, orb};
 use sonocal::io::dataset::{meta_json, parse_frames, parse_meta, parse_poses};
 use sonocal::GrayImage;
@@ -55,6 +57,32 @@ proptest! {
         let m = detect_markers(&img, &MarkerParams::new(1.0, [0.1148, 0.1148], 4));
         prop_assert!(m.len() <= 4 && m.iter().all(|d| d.u.is_finite() && d.v.is_finite()));
         prop_assert!(paper_orb_markers(&img, 4, 20.0).len() <= 4);
+    }
+
+    /// The streak response (running sums) against its definition: box sums pixel by pixel.
+    #[test]
+    fn streak_response_equals_brute_force_box_sums(w in 40usize..110, h in 28usize..80, seed in any::<u64>(), r in 2.0f64..9.0) {
+        let img = image(w, h, seed, seed % 3 == 0);
+        let p = MarkerParams::new(r * 0.1148, [0.1148, 0.1148], 4);
+        let b = StreakBoxes::of(&p);
+        let got = streak_response(&img, &b);
+        let px = |x: usize, y: usize| img.data[y * w + x] as i64;
+        let area = |x0: usize, x1: usize, y: usize| -> i64 {
+            (y..y + b.tall).map(|yy| (x0..=x1).map(|xx| px(xx, yy)).sum::<i64>()).sum()
+        };
+        for y in 0..h {
+            for x in 0..w {
+                let want = if b.fits(w, h) && y < h - b.tall && x >= b.reach() && x < w - b.reach() {
+                    let c = area(x - b.half, x + b.half, y);
+                    let l = area(x - b.reach(), x - b.gap - 1, y);
+                    let rr = area(x + b.gap + 1, x + b.reach(), y);
+                    c * b.flank_n() - l.max(rr) * b.centre_n()
+                } else {
+                    0
+                };
+                prop_assert_eq!(got[y * w + x], want, "({}, {})", x, y);
+            }
+        }
     }
 
     #[test]

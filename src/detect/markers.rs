@@ -143,26 +143,35 @@ pub fn streak_response(img: &GrayImage, b: &StreakBoxes) -> Vec<i64> {
     if !b.fits(w, h) {
         return r;
     }
-    // Column sums over `tall` rows starting at each row.
-    let mut col = vec![0i64; w * (h - b.tall + 1)];
-    for x in 0..w {
-        let mut s: i64 = (0..b.tall).map(|y| img.data[y * w + x] as i64).sum();
-        col[x] = s;
-        for y in 1..=h - b.tall {
-            s += img.data[(y + b.tall - 1) * w + x] as i64 - img.data[(y - 1) * w + x] as i64;
-            col[y * w + x] = s;
-        }
-    }
+    // Row by row: the column sums over `tall` rows from this row (updated incrementally),
+    // their running sums along the row, then every box sum from two of those.
+    let mut col: Vec<i64> = (0..w)
+        .map(|x| (0..b.tall).map(|y| img.data[y * w + x] as i64).sum())
+        .collect();
+    let mut run = vec![0i64; w + 1];
     let (cn, fn_) = (b.centre_n(), b.flank_n());
     let reach = b.reach();
     for y in 0..h - b.tall {
-        let row = &col[y * w..(y + 1) * w];
+        if y > 0 {
+            let (add, sub) = (
+                &img.data[(y + b.tall - 1) * w..][..w],
+                &img.data[(y - 1) * w..][..w],
+            );
+            for x in 0..w {
+                col[x] += add[x] as i64 - sub[x] as i64;
+            }
+        }
+        for x in 0..w {
+            run[x + 1] = run[x] + col[x];
+        }
+        let boxed = |x0: usize, x1: usize| run[x1 + 1] - run[x0];
+        let row = &mut r[y * w..(y + 1) * w];
         for x in reach..w - reach {
-            let c: i64 = row[x - b.half..=x + b.half].iter().sum();
-            let left: i64 = row[x - reach..x - b.gap].iter().sum();
-            let right: i64 = row[x + b.gap + 1..=x + reach].iter().sum();
+            let c = boxed(x - b.half, x + b.half);
+            let left = boxed(x - reach, x - b.gap - 1);
+            let right = boxed(x + b.gap + 1, x + reach);
             // Both flanks must be darker: a one-sided edge (a shadow beside tissue) is not a streak.
-            r[y * w + x] = c * fn_ - left.max(right) * cn;
+            row[x] = c * fn_ - left.max(right) * cn;
         }
     }
     r
