@@ -1,0 +1,122 @@
+//! The GPU kernels against their CPU twins on random images of random sizes (proptest),
+//! under each kernel's contract: FAST and the pyramid bit-exact, markers as
+//! `src/gpu/markers.rs` states. One adapter and one set of kernels serve every case.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod common;
+
+use std::sync::OnceLock;
+
+use proptest::prelude::*;
+use sonocal::detect::markers::{detect_markers, MarkerParams};
+use sonocal::detect::{fast, pyramid};
+use sonocal::gpu::fast::FastKernel;
+use sonocal::gpu::markers::{MarkerKernel, CENTRE_TOLERANCE_PX};
+use sonocal::gpu::pyramid::PyramidKernel;
+use sonocal::gpu::GpuContext;
+use sonocal::GrayImage;
+
+struct Kernels {
+    ctx: GpuContext,
+    fast: FastKernel,
+    pyramid: PyramidKernel,
+    markers: MarkerKernel,
+}
+
+fn kernels() -> Option<&'static Kernels> {
+    static K: OnceLock<Option<Kernels>> = OnceLock::new();
+    K.get_or_init(|| {
+        let ctx = common::gpu()?;
+        Some(Kernels {
+            fast: FastKernel::new(&ctx).expect("fast"),
+            pyramid: PyramidKernel::new(&ctx).expect("pyramid"),
+            markers: MarkerKernel::new(&ctx).expect("markers"),
+            ctx,
+        })
+    })
+    .as_ref()
+}
+
+/// Speckle, or 3×3 blocks (ties and clean corners), with `streaks` bright vertical bars
+/// (then the background is dimmed to a quarter so that the bars pass the threshold).
+fn image(w: usize, h: usize, seed: u64, blocky: bool, streaks: usize) -> GrayImage {
+    let mut r = sonocal::rng::SplitMix64::new(seed);
+    let mut data: Vec<u8> = (0..w * h)
+        .map(|i| {
+            if blocky {
+                let (x, y) = (i % w / 3, i / w / 3);
+                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56)
+                    as u8
+            } else {
+                (r.next_u64() >> 56) as u8
+            }
+        })
+        .map(|v: u8| if streaks > 0 { v / 4 } else { v })
+        .collect();
+    for _ in 0..streaks {
+        let x0 = (r.next_u64() % w as u64) as usize;
+        let y0 = (r.next_u64() % h as u64) as usize;
+        let level = 180 + (r.next_u64() % 76) as u8;
+        for y in y0..(y0 + 30).min(h) {
+            for x in x0.saturating_sub(4)..(x0 + 5).min(w) {
+                data[y * w + x] = level;
+            }
+        }
+    }
+    GrayImage {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+fn sorted(mut v: Vec<fast::Corner>) -> Vec<fast::Corner> {
+    v.sort_by_key(|c| (c.y, c.x));
+    v
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    #[test]
+    fn fast_bit_exact_on_random_images(w in 7usize..120, h in 7usize..90, seed in any::<u64>(), blocky in any::<bool>(), t in 5i32..60) {
+        let Some(k) = kernels() else { return Ok(()) };
+        let img = image(w, h, seed, blocky, 0);
+        let gpu = sorted(k.fast.detect_in(&k.ctx, &img, t, (0, 0, w, h)).expect("gpu fast"));
+        prop_assert_eq!(gpu, sorted(fast::detect(&img, t, true)));
+    }
+
+    #[test]
+    fn pyramid_bit_exact_on_random_images(w in 16usize..260, h in 16usize..200, seed in any::<u64>(), blocky in any::<bool>()) {
+        let Some(k) = kernels() else { return Ok(()) };
+        let img = image(w, h, seed, blocky, 0);
+        let gpu = k.pyramid.build(&k.ctx, &img).expect("gpu pyramid");
+        let cpu = pyramid::build(&img);
+        prop_assert_eq!(gpu.len(), cpu.len());
+        for (l, (g, c)) in gpu.iter().zip(&cpu).enumerate() {
+            prop_assert_eq!((g.width, g.height), (c.width, c.height), "level {}", l);
+            prop_assert!(g.data == c.data, "level {} differs", l);
+        }
+    }
+
+    #[test]
+    fn markers_match_cpu_on_random_images(w in 40usize..200, h in 30usize..150, seed in any::<u64>(), blocky in any::<bool>(), streaks in 0usize..8, frames in 1usize..4) {
+        let Some(k) = kernels() else { return Ok(()) };
+        let imgs: Vec<GrayImage> = (0..frames).map(|i| image(w, h, seed.wrapping_add(i as u64), blocky, streaks)).collect();
+        let refs: Vec<&GrayImage> = imgs.iter().collect();
+        let p = MarkerParams::new(1.0, [0.1148, 0.1148], 4);
+        let batch = k.markers.detect(&k.ctx, &refs, &p).expect("gpu markers");
+
+        for (f, img) in imgs.iter().enumerate() {
+            let cpu = detect_markers(img, &p);
+            let gpu = &batch.detections[f];
+            prop_assert_eq!(gpu.len(), cpu.len(), "frame {}", f);
+            for (a, b) in gpu.iter().zip(&cpu) {
+                prop_assert_eq!(a.score.to_bits(), b.score.to_bits());
+                prop_assert!((a.u - b.u).abs() <= CENTRE_TOLERANCE_PX && (a.v - b.v).abs() <= CENTRE_TOLERANCE_PX,
+                    "frame {}: GPU ({}, {}) CPU ({}, {})", f, a.u, a.v, b.u, b.v);
+            }
+        }
+    }
+}
