@@ -28,9 +28,15 @@ struct BriefPoint {
 // 8 words (32 bytes, little-endian) per keypoint.
 @group(0) @binding(4) var<storage, read_write> desc: array<u32>;
 
-fn px(x: i32, y: i32) -> f32 {
-    let i = u32(y) * bp.width + u32(x);
-    return f32((pixels[i >> 2u] >> ((i & 3u) * 8u)) & 255u);
+// Where one image's pixels are: its first word and its row width.
+struct Image {
+    base: u32,
+    width: u32,
+}
+
+fn px(im: Image, x: i32, y: i32) -> f32 {
+    let i = u32(y) * im.width + u32(x);
+    return f32((pixels[im.base + (i >> 2u)] >> ((i & 3u) * 8u)) & 255u);
 }
 
 fn tap(i: i32) -> f32 {
@@ -39,12 +45,12 @@ fn tap(i: i32) -> f32 {
 }
 
 // Row filter Σ k_i·I in tap order, then the symmetric column filter, rounded half to even.
-fn blurred(x: i32, y: i32) -> i32 {
+fn blurred(im: Image, x: i32, y: i32) -> i32 {
     var rows: array<f32, 7>;
     for (var j = 0; j < 7; j++) {
         var s = 0.0;
         for (var i = 0; i < 7; i++) {
-            s += tap(i) * px(x + i - 3, y + j - 3);
+            s += tap(i) * px(im, x + i - 3, y + j - 3);
         }
         rows[j] = s;
     }
@@ -55,31 +61,46 @@ fn blurred(x: i32, y: i32) -> i32 {
     return i32(clamp(round(s), 0.0, 255.0));
 }
 
-fn sample(p: BriefPoint, qx: i32, qy: i32) -> i32 {
+fn sample(im: Image, p: BriefPoint, qx: i32, qy: i32) -> i32 {
     let fx = f32(qx);
     let fy = f32(qy);
     let ix = i32(round(fx * p.cos_a - fy * p.sin_a));
     let iy = i32(round(fx * p.sin_a + fy * p.cos_a));
-    return blurred(i32(p.x) + ix, i32(p.y) + iy);
+    return blurred(im, i32(p.x) + ix, i32(p.y) + iy);
 }
 
-@compute @workgroup_size(64)
-fn brief(@builtin(global_invocation_id) id: vec3<u32>) {
-    let k = id.x;
-    if (k >= bp.count) { return; }
-    let p = points[k];
+// The 32-byte descriptor of `p` as 8 little-endian words into desc[8·slot…].
+fn describe(im: Image, p: BriefPoint, slot: u32) {
     for (var w = 0u; w < 8u; w++) {
         var word = 0u;
         for (var byte = 0u; byte < 4u; byte++) {
             var val = 0u;
             for (var j = 0u; j < 8u; j++) {
                 let q = pattern[(4u * w + byte) * 8u + j];
-                if (sample(p, q.x, q.y) < sample(p, q.z, q.w)) {
+                if (sample(im, p, q.x, q.y) < sample(im, p, q.z, q.w)) {
                     val |= 1u << j;
                 }
             }
             word |= val << (8u * byte);
         }
-        desc[8u * k + w] = word;
+        desc[8u * slot + w] = word;
     }
+}
+
+@compute @workgroup_size(64)
+fn brief(@builtin(global_invocation_id) id: vec3<u32>) {
+    let k = id.x;
+    if (k >= bp.count) { return; }
+    describe(Image(0u, bp.width), points[k], k);
+}
+
+// ---- Batched: keypoints of any frame and level of the frames' level buffer
+// (src/gpu/orb.rs); each names its image.
+@group(0) @binding(5) var<storage, read> images: array<Image>;
+
+@compute @workgroup_size(64)
+fn brief_batch(@builtin(global_invocation_id) id: vec3<u32>) {
+    let k = id.x;
+    if (k >= bp.count) { return; }
+    describe(images[k], points[k], k);
 }

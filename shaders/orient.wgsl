@@ -18,9 +18,9 @@ struct OrientParams {
 // Row half-widths of the circular patch (src/detect/orb.rs UMAX).
 const UMAX = array<i32, 16>(15, 15, 15, 15, 14, 14, 14, 13, 13, 12, 11, 10, 9, 8, 6, 3);
 
-fn px(x: i32, y: i32) -> i32 {
-    let i = u32(y) * op.width + u32(x);
-    return i32((pixels[i >> 2u] >> ((i & 3u) * 8u)) & 255u);
+fn px(base: u32, width: u32, x: i32, y: i32) -> i32 {
+    let i = u32(y) * width + u32(x);
+    return i32((pixels[base + (i >> 2u)] >> ((i & 3u) * 8u)) & 255u);
 }
 
 // OpenCV's fastAtan2 (degrees, [0, 360)); coefficients as (float)c · (float)(180/π).
@@ -48,28 +48,50 @@ fn fast_atan2(y: f32, x: f32) -> f32 {
     return a;
 }
 
-@compute @workgroup_size(64)
-fn orient(@builtin(global_invocation_id) id: vec3<u32>) {
-    let k = id.x;
-    if (k >= op.count) { return; }
-    let p = points[k];
-    let cx = i32(p & 0xffffu);
-    let cy = i32(p >> 16u);
+// The intensity-centroid angle at (cx, cy) of the image from word `base`.
+fn angle_at(base: u32, width: u32, cx: i32, cy: i32) -> f32 {
     var m01 = 0;
     var m10 = 0;
     for (var u = -15; u <= 15; u++) {
-        m10 += u * px(cx + u, cy);
+        m10 += u * px(base, width, cx + u, cy);
     }
     for (var v = 1; v <= 15; v++) {
         let d = UMAX[v];
         var v_sum = 0;
         for (var u = -d; u <= d; u++) {
-            let plus = px(cx + u, cy + v);
-            let minus = px(cx + u, cy - v);
+            let plus = px(base, width, cx + u, cy + v);
+            let minus = px(base, width, cx + u, cy - v);
             v_sum += plus - minus;
             m10 += u * (plus + minus);
         }
         m01 += v * v_sum;
     }
-    angle[k] = fast_atan2(f32(m01), f32(m10));
+    return fast_atan2(f32(m01), f32(m10));
+}
+
+@compute @workgroup_size(64)
+fn orient(@builtin(global_invocation_id) id: vec3<u32>) {
+    let k = id.x;
+    if (k >= op.count) { return; }
+    let p = points[k];
+    angle[k] = angle_at(0u, op.width, i32(p & 0xffffu), i32(p >> 16u));
+}
+
+// ---- Batched: every kept keypoint of one level of every frame (src/gpu/orb.rs).
+@group(0) @binding(4) var<uniform> ol: OrbLevel;
+@group(0) @binding(5) var<storage, read> counts: array<u32>;
+// Per kept keypoint: x | y << 16, response bits, then the angle (f32 bits) written here.
+@group(0) @binding(6) var<storage, read_write> kept: array<u32>;
+
+@compute @workgroup_size(64)
+fn orient_batch(@builtin(global_invocation_id) id: vec3<u32>) {
+    let f = id.y;
+    if (f >= ol.frames) { return; }
+    let n = min(counts[counter(STAGE_KEPT, f, ol.level, ol.frames)], ol.kept_capacity);
+    let base = f * ol.frame_words + ol.offset;
+    for (var k = id.x; k < n; k += 256u) {
+        let e = 3u * (f * ol.kept_per_frame + ol.kept_base + k);
+        let p = kept[e];
+        kept[e + 2u] = bitcast<u32>(angle_at(base, ol.width, i32(p & 0xffffu), i32(p >> 16u)));
+    }
 }

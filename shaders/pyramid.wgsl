@@ -41,3 +41,42 @@ fn resize(@builtin(global_invocation_id) id: vec3<u32>) {
     let v = hval(dx, y0) * ytab[3u * dy + 1u] + hval(dx, y1) * ytab[3u * dy + 2u];
     dst[dy * rp.dst_width + dx] = min((v + 32768u) >> 16u, 255u);
 }
+
+// ---- Batched: level `ol.level` of every frame from the level before it, in place in the
+// frames' level buffer (src/gpu/orb.rs); one invocation per destination word.
+@group(0) @binding(5) var<uniform> ol: OrbLevel;
+@group(0) @binding(6) var<storage, read_write> levels: array<u32>;
+
+fn level_px(base: u32, x: u32, y: u32) -> u32 {
+    let i = y * ol.src_width + x;
+    return (levels[base + (i >> 2u)] >> ((i & 3u) * 8u)) & 255u;
+}
+
+fn level_hval(base: u32, dx: u32, y: u32) -> u32 {
+    let t = 3u * (ol.xtab_base + dx);
+    let x0 = xtab[t];
+    let x1 = min(x0 + 1u, ol.src_width - 1u);
+    return level_px(base, x0, y) * xtab[t + 1u] + level_px(base, x1, y) * xtab[t + 2u];
+}
+
+@compute @workgroup_size(64)
+fn resize_batch(@builtin(global_invocation_id) id: vec3<u32>) {
+    let word = id.x;
+    let f = id.y;
+    let n = ol.width * ol.height;
+    if (4u * word >= n || f >= ol.frames) { return; }
+    let src = f * ol.frame_words + ol.src_offset;
+    var packed = 0u;
+    for (var j = 0u; j < 4u; j++) {
+        let i = 4u * word + j;
+        if (i >= n) { break; }
+        let dx = i % ol.width;
+        let dy = i / ol.width;
+        let t = 3u * (ol.ytab_base + dy);
+        let y0 = ytab[t];
+        let y1 = min(y0 + 1u, ol.src_height - 1u);
+        let v = level_hval(src, dx, y0) * ytab[t + 1u] + level_hval(src, dx, y1) * ytab[t + 2u];
+        packed |= min((v + 32768u) >> 16u, 255u) << (8u * j);
+    }
+    levels[f * ol.frame_words + ol.offset + word] = packed;
+}

@@ -12,7 +12,6 @@ use crate::calibrate::{
 };
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
-use crate::gpu::orb::OrbKernels;
 use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
 use crate::rng::fold_seed;
@@ -63,7 +62,7 @@ pub struct BenchConfig {
     pub seed: u64,
     /// Timed runs per stage (after one warm-up); the median is reported.
     pub repeat: usize,
-    /// Frames ORB runs on (ORB on the GPU is one round trip per kernel and level).
+    /// Frames the ORB rows run on (all in one batch on the GPU).
     pub orb_frames: usize,
 }
 
@@ -82,7 +81,6 @@ impl Default for BenchConfig {
 pub struct BenchGpu<'a> {
     pub ctx: &'a GpuContext,
     pub kernels: &'a GpuKernels,
-    pub orb: &'a OrbKernels,
 }
 
 /// Median wall time of `repeat` runs after one warm-up, in ms.
@@ -269,11 +267,17 @@ pub fn run(
     })?;
     push("orb10", "cpu", work.clone(), ms, Some(orb_scale));
     if let Some(g) = gpu {
+        let refs: Vec<&crate::image::GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
         let ms = time_ms(cfg.repeat, || {
-            for img in &imgs {
-                g.orb.detect_and_compute(g.ctx, img, 10)?;
+            let b = g.kernels.orb.detect_and_compute(g.ctx, &refs, 10)?;
+            if b.on_cpu.is_empty() {
+                Ok(())
+            } else {
+                Err(Error::Gpu(format!(
+                    "bench orb10: {} frames fell back to the CPU",
+                    b.on_cpu.len()
+                )))
             }
-            Ok(())
         })?;
         push("orb10", "gpu", work, ms, Some(orb_scale));
     }

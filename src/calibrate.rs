@@ -6,7 +6,8 @@ use serde::Serialize;
 
 use crate::dataset::Dataset;
 use crate::detect::markers::{
-    detect_markers, paper_orb_markers, Detection, Detector, MarkerParams,
+    detect_markers, orb_markers, paper_orb_markers, Detection, Detector, MarkerParams,
+    PAPER_ORB_FEATURES,
 };
 use crate::error::Result;
 use crate::eval::{median, predict_left_out, CrTre};
@@ -15,6 +16,7 @@ use crate::geometry::{
     rotation_angle_between, RotationMode,
 };
 use crate::gpu::markers::MarkerKernel;
+use crate::gpu::orb::OrbKernel;
 use crate::gpu::pso::PsoKernel;
 use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
@@ -117,10 +119,11 @@ pub struct Detections {
 /// Frames per GPU detection batch: both sequences of one 90-phase cycle.
 pub const GPU_BATCH_FRAMES: usize = 180;
 
-/// [`detect_frames`] on the chosen backend. On the GPU the bright-sphere detector runs
-/// in batches of [`GPU_BATCH_FRAMES`] (frames decoded on all cores, uploaded once, one
-/// submission per batch); the paper's ORB extraction stays on the CPU. A GPU error
-/// detects the whole dataset on the CPU instead and says so.
+/// [`detect_frames`] on the chosen backend. On the GPU either detector runs in batches
+/// of [`GPU_BATCH_FRAMES`] (frames decoded on all cores, uploaded once): the bright-sphere
+/// detector in one submission per batch, the paper's ORB extraction in two (its
+/// highlights are then merged on the CPU). A GPU error detects the whole dataset on the
+/// CPU instead and says so.
 pub fn detect_frames_on(
     ds: &Dataset,
     config: &CalibrationConfig,
@@ -139,9 +142,6 @@ pub fn detect_frames_on(
     let Backend::Gpu { ctx, kernels } = backend else {
         return cpu(None);
     };
-    if config.detector != Detector::Markers {
-        return cpu(None);
-    }
     let mut out: Vec<Vec<Detection>> = Vec::with_capacity(ds.frames.len());
     let mut on_cpu = 0usize;
     for batch in ds.frames.chunks(GPU_BATCH_FRAMES) {
@@ -158,17 +158,34 @@ pub fn detect_frames_on(
                 .collect();
             let refs: Vec<&crate::image::GrayImage> =
                 idx.iter().map(|&i| imgs[i].as_ref()).collect();
-            let p = MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count);
-            match kernels.markers.detect(ctx, &refs, &p) {
-                Ok(b) => {
-                    on_cpu += b.on_cpu.len();
-                    for (&i, d) in idx.iter().zip(b.detections) {
+            let detected = match config.detector {
+                Detector::Markers => {
+                    let p =
+                        MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count);
+                    (kernels.markers.detect(ctx, &refs, &p)).map(|b| (b.detections, b.on_cpu))
+                }
+                Detector::Orb => (kernels
+                    .orb
+                    .detect_and_compute(ctx, &refs, PAPER_ORB_FEATURES))
+                .map(|b| {
+                    let d = b
+                        .results
+                        .iter()
+                        .map(|r| orb_markers(&r.keypoints, count, ORB_MERGE_PX));
+                    (d.collect(), b.on_cpu)
+                }),
+            };
+            match detected {
+                Ok((dets, cpu_frames)) => {
+                    on_cpu += cpu_frames.len();
+                    for (&i, d) in idx.iter().zip(dets) {
                         found[i] = d;
                     }
                 }
                 Err(e) => {
                     return cpu(Some(format!(
-                        "GPU marker detection failed ({e}); detected on the CPU instead"
+                        "GPU {} detection failed ({e}); detected on the CPU instead",
+                        config.detector.name()
                     )))
                 }
             }
@@ -184,9 +201,12 @@ pub fn detect_frames_on(
             name: "gpu",
             adapter: Some(ctx.describe()),
             fallback: (on_cpu > 0).then(|| {
-                format!("{on_cpu} frames had too many streak candidates for the GPU and were detected on the CPU")
+                format!("{on_cpu} frames overflowed the GPU detector's slots and were detected on the CPU")
             }),
-            stages: vec!["markers"],
+            stages: vec![match config.detector {
+                Detector::Markers => "markers",
+                Detector::Orb => "orb",
+            }],
         },
     })
 }
@@ -395,6 +415,7 @@ pub fn observations(
 pub struct GpuKernels {
     pub swarm: PsoKernel,
     pub markers: MarkerKernel,
+    pub orb: OrbKernel,
 }
 
 impl GpuKernels {
@@ -402,6 +423,7 @@ impl GpuKernels {
         Ok(GpuKernels {
             swarm: PsoKernel::new(ctx)?,
             markers: MarkerKernel::new(ctx)?,
+            orb: OrbKernel::new(ctx)?,
         })
     }
 }

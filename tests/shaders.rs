@@ -23,7 +23,13 @@ fn module(name: &str) -> (naga::Module, String) {
     let path = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("shaders")
         .join(name);
-    let src = std::fs::read_to_string(&path).expect("shader");
+    let mut src = std::fs::read_to_string(&path).expect("shader");
+    // The ORB kernels' batched entry points share orb_level.wgsl, appended as the host does.
+    if name != "orb_level.wgsl" && src.contains("OrbLevel") {
+        src.push_str(
+            &std::fs::read_to_string(path.with_file_name("orb_level.wgsl")).expect("orb_level"),
+        );
+    }
     let m = naga::front::wgsl::parse_str(&src)
         .unwrap_or_else(|e| panic!("{}", e.emit_to_string_with_path(&src, name)));
     (m, src)
@@ -269,4 +275,48 @@ fn markers_structs_match_their_wgsl_twins() {
         sonocal::detect::markers::MAD_SCALE_E4
     );
     assert!(src.contains(&scale), "MAD_SCALE_E4 differs from the CPU's");
+}
+
+#[test]
+fn orb_batch_structs_match_their_wgsl_twins() {
+    use sonocal::gpu::orb::{GpuImage, GpuOrbLevel};
+    let (m, _) = module("orb_level.wgsl");
+    let (size, fields) = layout(&m, "OrbLevel");
+    assert_eq!(size as usize, std::mem::size_of::<GpuOrbLevel>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(
+        w,
+        offsets!(
+            GpuOrbLevel,
+            frames,
+            frame_words,
+            level,
+            threshold,
+            width,
+            height,
+            offset,
+            src_offset,
+            src_width,
+            src_height,
+            quota,
+            list_per_frame,
+            list_base,
+            capacity,
+            kept_per_frame,
+            kept_base,
+            kept_capacity,
+            x0,
+            y0,
+            x1,
+            y1,
+            xtab_base,
+            ytab_base,
+            score_stride
+        )
+    );
+    let (m, _) = module("brief.wgsl");
+    let (size, fields) = layout(&m, "Image");
+    assert_eq!(size as usize, std::mem::size_of::<GpuImage>());
+    let w: Vec<u32> = fields.iter().map(|f| f.1).collect();
+    assert_eq!(w, offsets!(GpuImage, base, width));
 }

@@ -352,20 +352,13 @@ fn cmd_bench(
         },
     };
     let kernels = match &ctx {
-        Some(ctx) => Some((
-            GpuKernels::new(ctx)?,
-            sonocal::gpu::orb::OrbKernels::new(ctx)?,
-        )),
+        Some(ctx) => Some(GpuKernels::new(ctx)?),
         None => None,
     };
     let gpu = ctx
         .as_ref()
         .zip(kernels.as_ref())
-        .map(|(ctx, (k, o))| sonocal::bench::BenchGpu {
-            ctx,
-            kernels: k,
-            orb: o,
-        });
+        .map(|(ctx, kernels)| sonocal::bench::BenchGpu { ctx, kernels });
     let cfg = sonocal::bench::BenchConfig {
         seed,
         repeat,
@@ -387,7 +380,12 @@ fn cmd_orb(
     let img = io::png::read_gray8(image)?;
     let r = match gpu_context(backend_arg)? {
         Some(ctx) => {
-            sonocal::gpu::orb::OrbKernels::new(&ctx)?.detect_and_compute(&ctx, &img, nfeatures)?
+            let mut b = sonocal::gpu::orb::OrbKernel::new(&ctx)?.detect_and_compute(
+                &ctx,
+                &[&img],
+                nfeatures,
+            )?;
+            b.results.pop().context("the GPU returned no result")?
         }
         None => orb::detect_and_compute(&img, nfeatures),
     };

@@ -368,12 +368,22 @@ fn refine(img: &GrayImage, p: &MarkerParams, x: usize, y: usize) -> Option<(f64,
     (u.is_finite() && v.is_finite()).then_some((u, v))
 }
 
-/// The paper's extraction (§6.3): ORB with 10 features; keypoints closer than
-/// `merge_px` are one highlight and averaged; the `max_markers` highlights with the
-/// largest summed response are kept. Positions are the averaged keypoints, as printed
-/// (no correction from the near-surface echo to the ball centre).
+/// ORB features the paper's extraction asks for (§6.3).
+pub const PAPER_ORB_FEATURES: usize = 10;
+
+/// The paper's extraction (§6.3): ORB with 10 features, then [`orb_markers`].
 pub fn paper_orb_markers(img: &GrayImage, max_markers: usize, merge_px: f64) -> Vec<Detection> {
-    let kps = orb::detect_and_compute(img, 10).keypoints;
+    orb_markers(
+        &orb::detect_and_compute(img, PAPER_ORB_FEATURES).keypoints,
+        max_markers,
+        merge_px,
+    )
+}
+
+/// Keypoints closer than `merge_px` are one highlight and averaged; the `max_markers`
+/// highlights with the largest summed response are kept. Positions are the averaged
+/// keypoints, as printed (no correction from the near-surface echo to the ball centre).
+pub fn orb_markers(kps: &[orb::Keypoint], max_markers: usize, merge_px: f64) -> Vec<Detection> {
     // Single-linkage clusters.
     let n = kps.len();
     let mut label: Vec<usize> = (0..n).collect();

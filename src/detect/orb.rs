@@ -320,6 +320,11 @@ pub(crate) fn candidates(corners: Vec<fast::Corner>, w: usize, h: usize) -> Vec<
         .collect()
 }
 
+/// FAST's scan order (row, then column): the order ORB's level points keep.
+pub(crate) fn candidates_order(a: &LevelPoint, b: &LevelPoint) -> std::cmp::Ordering {
+    (a.y, a.x).cmp(&(b.y, b.x))
+}
+
 /// The reported keypoint of a level point: position and size scaled to level 0.
 pub(crate) fn level_keypoint(p: &LevelPoint, angle: f32, level: usize) -> Keypoint {
     let s = pyramid::level_scale(level);

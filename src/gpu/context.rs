@@ -232,6 +232,11 @@ impl GpuContext {
     ) -> Result<Vec<u8>> {
         enc.copy_buffer_to_buffer(src, 0, staging, 0, size);
         self.queue.submit([enc.finish()]);
+        self.map_read(staging, size)
+    }
+
+    /// Waits for the submitted work and returns the first `size` bytes of `staging`.
+    pub fn map_read(&self, staging: &wgpu::Buffer, size: u64) -> Result<Vec<u8>> {
         let slice = staging.slice(..size);
         let (tx, rx) = std::sync::mpsc::channel();
         slice.map_async(wgpu::MapMode::Read, move |r| {

@@ -12,7 +12,11 @@ use crate::error::{Error, Result};
 use crate::gpu::{pack_pixels, GpuContext, Step};
 use crate::image::GrayImage;
 
-pub const SHADER: &str = include_str!("../../shaders/fast.wgsl");
+/// The kernel's WGSL with `shaders/orb_level.wgsl` appended (its batched entry points use it).
+pub const SHADER: &str = concat!(
+    include_str!("../../shaders/fast.wgsl"),
+    include_str!("../../shaders/orb_level.wgsl")
+);
 /// Workgroup edge of both entry points (shaders/fast.wgsl `@workgroup_size(16, 16)`).
 pub const FAST_WORKGROUP: u32 = 16;
 

@@ -9,7 +9,11 @@ use crate::gpu::points::PointKernel;
 use crate::gpu::GpuContext;
 use crate::image::GrayImage;
 
-pub const SHADER: &str = include_str!("../../shaders/harris.wgsl");
+/// The kernel's WGSL with `shaders/orb_level.wgsl` appended (its batched entry points use it).
+pub const SHADER: &str = concat!(
+    include_str!("../../shaders/harris.wgsl"),
+    include_str!("../../shaders/orb_level.wgsl")
+);
 
 #[derive(Debug)]
 pub struct HarrisKernel(PointKernel);
