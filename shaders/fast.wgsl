@@ -34,6 +34,19 @@ const CY = array<i32, 16>(3, 3, 2, 1, 0, -1, -2, -3, -3, -3, -2, -1, 0, 1, 2, 3)
 // largest of the arc's darkest: a corner iff A < c − t or B > c + t, score max(c − A, B − c) − 1.
 fn score_at(base: u32, width: u32, x: u32, y: u32, threshold: u32) -> u32 {
     let c = px(base, width, i32(x), i32(y));
+    let t = i32(threshold);
+    let hi = min(c + t, 255);
+    let lo = max(c - t, 0);
+    // Any 9 contiguous ring pixels hold two of the four compass ones (0, 4, 8, 12): with
+    // fewer than two beyond the threshold on one side there is no corner (exact, cheap).
+    var bright = 0;
+    var dark = 0;
+    for (var k = 0; k < 16; k += 4) {
+        let v = px(base, width, i32(x) + CX[k], i32(y) + CY[k]);
+        bright += i32(v > hi);
+        dark += i32(v < lo);
+    }
+    if (bright < 2 && dark < 2) { return 0u; }
     var ring: array<i32, 16>;
     for (var k = 0; k < 16; k++) {
         ring[k] = px(base, width, i32(x) + CX[k], i32(y) + CY[k]);
@@ -51,9 +64,6 @@ fn score_at(base: u32, width: u32, x: u32, y: u32, threshold: u32) -> u32 {
         a = min(a, mx);
         b = max(b, mn);
     }
-    let t = i32(threshold);
-    let hi = min(c + t, 255);
-    let lo = max(c - t, 0);
     var score = 0u;
     if (a < lo || b > hi) {
         score = u32(clamp(max(c - a, b - c) - 1, 0, 255));
