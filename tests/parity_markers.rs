@@ -194,3 +194,33 @@ fn a_batch_of_mixed_sizes_is_refused() {
     let e = k.detect(&ctx, &[&a], &p16).unwrap_err().to_string();
     assert!(e.contains("at most 16 markers"), "{e}");
 }
+
+/// A frame beyond the adapter's storage binding limit is refused with a message naming the
+/// limit (the calibration then detects it on the CPU). Runs where the limit is small enough
+/// to build such a frame in memory (lavapipe: 128 MiB).
+#[test]
+fn a_frame_beyond_the_binding_limit_is_refused() {
+    let Some(ctx) = common::gpu() else { return };
+    let limit = ctx
+        .limits
+        .max_storage_buffer_binding_size
+        .min(ctx.limits.max_buffer_size);
+    if limit > 256 << 20 {
+        eprintln!("skipping: the adapter's {limit} B binding limit needs a frame too large to build here");
+        return;
+    }
+    // Square, with 4 B of response per pixel just over the limit.
+    let side = (((limit / 4) as f64).sqrt().ceil() as usize) + 1;
+    let big = GrayImage {
+        width: side,
+        height: side,
+        data: vec![0; side * side],
+    };
+    let k = MarkerKernel::new(&ctx).expect("kernel");
+    let p = MarkerParams::new(1.0, [0.1148, 0.1148], 4);
+    let e = k.detect(&ctx, &[&big], &p).unwrap_err().to_string();
+    assert!(e.contains("storage binding limit") && e.contains(&limit.to_string()), "{e}");
+    let orb = sonocal::gpu::orb::OrbKernel::new(&ctx).expect("orb");
+    let e = orb.detect_and_compute(&ctx, &[&big], 10).unwrap_err().to_string();
+    assert!(e.contains("storage binding limit") && e.contains(&limit.to_string()), "{e}");
+}
