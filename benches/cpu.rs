@@ -38,7 +38,7 @@ fn detection(c: &mut Criterion) {
     let frame = load_frame(&ds, &ds.frames[0]).expect("frame");
     let p = MarkerParams::new(1.0, ds.meta.image.mm_per_px, 4);
     g.bench_function("markers", |b| {
-        b.iter(|| detect_markers(black_box(&frame), &p))
+        b.iter(|| detect_markers(black_box(frame.as_ref()), &p))
     });
     g.finish();
 }

@@ -98,7 +98,7 @@ pub fn detect_frames(
         let count = ds.meta.markers(f.sequence).len();
         let d = match config.detector {
             Detector::Markers => detect_markers(
-                &img,
+                img.as_ref(),
                 &MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count),
             ),
             Detector::Orb => paper_orb_markers(&img, count, ORB_MERGE_PX),
@@ -216,56 +216,82 @@ pub fn detect_frames_on(
 /// 1 to the last marker); a frame with fewer follows the previous frame's identified
 /// markers within [`TRACK_GATE_PX`]. Nothing is invented: unmatched markers stay `None`.
 pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<Vec<FrameMarkers>> {
-    let g = &ds.meta.image;
     let mut out: Vec<FrameMarkers> = Vec::with_capacity(ds.frames.len());
     for (i, dets) in detections.iter().enumerate() {
         let mut fm = frame_geometry(ds, i)?;
-        let truth = ds.meta.markers(fm.sequence);
-        let n = truth.len();
-        let prev = out
-            .last()
-            .filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
-        if dets.len() == n {
-            let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
-            let mut order: Vec<(f64, [f64; 2])> = dets
-                .iter()
-                .map(|d| {
-                    (
-                        bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir),
-                        [d.u, d.v],
-                    )
-                })
-                .collect();
-            order.sort_by(|a, b| a.0.total_cmp(&b.0));
-            for (k, (_, p)) in order.into_iter().enumerate() {
-                fm.markers[k] = Some(p);
-            }
-        } else if let Some(prev) = prev {
-            // Greedy nearest pairs, closest first.
-            let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
-            for (di, d) in dets.iter().enumerate() {
-                for (mi, m) in prev.markers.iter().enumerate() {
-                    if let Some(m) = m {
-                        let dist = ((d.u - m[0]).powi(2) + (d.v - m[1]).powi(2)).sqrt();
-                        if dist <= TRACK_GATE_PX {
-                            pairs.push((dist, di, mi));
-                        }
-                    }
-                }
-            }
-            pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
-            let mut used = vec![false; dets.len()];
-            for (_, di, mi) in pairs {
-                if !used[di] && fm.markers[mi].is_none() {
-                    used[di] = true;
-                    fm.markers[mi] = Some([dets[di].u, dets[di].v]);
-                }
-            }
-        }
-        fm.detected = dets.len();
+        let prev = out.last();
+        assign_frame(&ds.meta, &mut fm, dets, prev);
         out.push(fm);
     }
     Ok(out)
+}
+
+/// [`assign_identities`] for one frame: `prev` is the frame processed before it (used
+/// only when it is the same sequence's previous frame).
+pub fn assign_frame(
+    meta: &crate::dataset::DatasetMeta,
+    fm: &mut FrameMarkers,
+    dets: &[Detection],
+    prev: Option<&FrameMarkers>,
+) {
+    let g = &meta.image;
+    let truth = meta.markers(fm.sequence);
+    let n = truth.len();
+    let prev = prev.filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
+    if dets.len() == n && n > 0 {
+        let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
+        let mut order: Vec<(f64, [f64; 2])> = dets
+            .iter()
+            .map(|d| {
+                (
+                    bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir),
+                    [d.u, d.v],
+                )
+            })
+            .collect();
+        order.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for (k, (_, p)) in order.into_iter().enumerate() {
+            fm.markers[k] = Some(p);
+        }
+    } else if let Some(prev) = prev {
+        // Greedy nearest pairs, closest first.
+        let mut pairs: Vec<(f64, usize, usize)> = Vec::new();
+        for (di, d) in dets.iter().enumerate() {
+            for (mi, m) in prev.markers.iter().enumerate() {
+                if let Some(m) = m {
+                    let dist = ((d.u - m[0]).powi(2) + (d.v - m[1]).powi(2)).sqrt();
+                    if dist <= TRACK_GATE_PX {
+                        pairs.push((dist, di, mi));
+                    }
+                }
+            }
+        }
+        pairs.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut used = vec![false; dets.len()];
+        for (_, di, mi) in pairs {
+            if !used[di] && fm.markers.get(mi).is_some_and(|m| m.is_none()) {
+                used[di] = true;
+                fm.markers[mi] = Some([dets[di].u, dets[di].v]);
+            }
+        }
+    }
+    fm.detected = dets.len();
+}
+
+/// A frame's chain from its pose, no markers yet.
+pub fn frame_chain(
+    meta: &crate::dataset::DatasetMeta,
+    sequence: u8,
+    frame: u32,
+    pose: &crate::geometry::Pose,
+) -> FrameMarkers {
+    FrameMarkers {
+        sequence,
+        frame,
+        image_to_bracket: image_to_bracket(&meta.image, pose, meta.bracket_origin_in_tracker_mm),
+        markers: vec![None; meta.markers(sequence).len()],
+        detected: 0,
+    }
 }
 
 /// Frame `i` of the dataset with its pose-dependent chain and no markers yet.
@@ -279,17 +305,7 @@ fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
             frame: f.frame,
             msg,
         })?;
-    Ok(FrameMarkers {
-        sequence: f.sequence,
-        frame: f.frame,
-        image_to_bracket: image_to_bracket(
-            &ds.meta.image,
-            &pose,
-            ds.meta.bracket_origin_in_tracker_mm,
-        ),
-        markers: vec![None; ds.meta.markers(f.sequence).len()],
-        detected: 0,
-    })
+    Ok(frame_chain(&ds.meta, f.sequence, f.frame, &pose))
 }
 
 /// Frames whose marker positions (identities already known) come from elsewhere: the
@@ -390,19 +406,25 @@ pub fn observations(
     frames: &[FrameMarkers],
     idx: [Option<usize>; 2],
 ) -> Vec<MarkerObservation> {
-    let t0 = Vector3::from(ds.meta.bracket_to_breast_translation_mm);
+    phase_observations(&ds.meta, idx.map(|i| i.map(|i| &frames[i])))
+}
+
+/// [`observations`] from the phase's two frames themselves.
+pub fn phase_observations(
+    meta: &crate::dataset::DatasetMeta,
+    frames: [Option<&FrameMarkers>; 2],
+) -> Vec<MarkerObservation> {
+    let t0 = Vector3::from(meta.bracket_to_breast_translation_mm);
     let mut obs = Vec::new();
-    for (s, fi) in idx.iter().enumerate() {
-        let Some(fi) = fi else { continue };
-        let fm = &frames[*fi];
-        let truth = ds.meta.markers(s as u8 + 1);
+    for fm in frames.iter().flatten() {
+        let truth = meta.markers(fm.sequence);
         for (i, m) in fm.markers.iter().enumerate() {
-            if let Some([u, v]) = m {
+            if let (Some([u, v]), Some(p)) = (m, truth.get(i)) {
                 obs.push(MarkerObservation {
-                    curve: s as u8 + 1,
+                    curve: fm.sequence,
                     index: i as u8,
-                    q: bracket_point(&fm.image_to_bracket, &ds.meta.image, *u, *v),
-                    b: Vector3::from(truth[i]) - t0,
+                    q: bracket_point(&fm.image_to_bracket, &meta.image, *u, *v),
+                    b: Vector3::from(*p) - t0,
                 });
             }
         }

@@ -42,3 +42,33 @@ impl GrayImage {
         &self.data[y * self.width..(y + 1) * self.width]
     }
 }
+
+/// A borrowed 8-bit grayscale image (for instance a frame in shared memory), row-major,
+/// no padding: the detectors read pixels through this, so no frame is copied to be seen.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct GrayView<'a> {
+    pub width: usize,
+    pub height: usize,
+    pub data: &'a [u8],
+}
+
+impl<'a> GrayView<'a> {
+    /// `None` when `data` does not hold exactly `width × height` bytes.
+    pub fn new(width: usize, height: usize, data: &'a [u8]) -> Option<Self> {
+        (width.checked_mul(height)? == data.len()).then_some(GrayView {
+            width,
+            height,
+            data,
+        })
+    }
+}
+
+impl<'a> From<&'a GrayImage> for GrayView<'a> {
+    fn from(img: &'a GrayImage) -> Self {
+        GrayView {
+            width: img.width,
+            height: img.height,
+            data: &img.data,
+        }
+    }
+}

@@ -18,6 +18,7 @@ pub mod geometry;
 pub mod gpu;
 pub mod image;
 pub mod io;
+pub mod live;
 pub mod paper;
 pub mod par;
 pub mod plot;
@@ -28,4 +29,4 @@ pub mod solve;
 
 pub use dataset::{Dataset, DatasetMeta};
 pub use error::{Error, Result};
-pub use image::GrayImage;
+pub use image::{GrayImage, GrayView};

@@ -46,7 +46,7 @@ fn check(name: &str, frames: &[&GrayImage], p: &MarkerParams, gpu: &MarkerBatch)
     );
     let mut worst = 0f64;
     for (f, img) in frames.iter().enumerate() {
-        let cpu = detect_markers(img, p);
+        let cpu = detect_markers(*img, p);
         let g = &gpu.detections[f];
         assert_eq!(
             g.len(),
@@ -54,7 +54,7 @@ fn check(name: &str, frames: &[&GrayImage], p: &MarkerParams, gpu: &MarkerBatch)
             "{name} frame {f}: GPU {g:?}\nCPU {cpu:?}"
         );
         if !gpu.on_cpu.contains(&f) {
-            let peaks: Vec<(u32, u32)> = streak_peaks(img, p, peak_limit(p.max_markers))
+            let peaks: Vec<(u32, u32)> = streak_peaks(*img, p, peak_limit(p.max_markers))
                 .iter()
                 .map(|q| (q.x as u32, q.y as u32))
                 .collect();
@@ -206,7 +206,9 @@ fn a_frame_beyond_the_binding_limit_is_refused() {
         .max_storage_buffer_binding_size
         .min(ctx.limits.max_buffer_size);
     if limit > 256 << 20 {
-        eprintln!("skipping: the adapter's {limit} B binding limit needs a frame too large to build here");
+        eprintln!(
+            "skipping: the adapter's {limit} B binding limit needs a frame too large to build here"
+        );
         return;
     }
     // Square, with 4 B of response per pixel just over the limit.
@@ -219,8 +221,17 @@ fn a_frame_beyond_the_binding_limit_is_refused() {
     let k = MarkerKernel::new(&ctx).expect("kernel");
     let p = MarkerParams::new(1.0, [0.1148, 0.1148], 4);
     let e = k.detect(&ctx, &[&big], &p).unwrap_err().to_string();
-    assert!(e.contains("storage binding limit") && e.contains(&limit.to_string()), "{e}");
+    assert!(
+        e.contains("storage binding limit") && e.contains(&limit.to_string()),
+        "{e}"
+    );
     let orb = sonocal::gpu::orb::OrbKernel::new(&ctx).expect("orb");
-    let e = orb.detect_and_compute(&ctx, &[&big], 10).unwrap_err().to_string();
-    assert!(e.contains("storage binding limit") && e.contains(&limit.to_string()), "{e}");
+    let e = orb
+        .detect_and_compute(&ctx, &[&big], 10)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("storage binding limit") && e.contains(&limit.to_string()),
+        "{e}"
+    );
 }

@@ -148,7 +148,10 @@ fn paper_extraction_on_gpu_equals_cpu() {
         assert_eq!(g.len(), c.len(), "frame {f}");
         for (a, b) in g.iter().zip(&c) {
             assert_eq!(key(a), key(b), "frame {f}: {a:?} vs {b:?}");
-            assert!((a.score - b.score).abs() <= 1e-4 * b.score.abs(), "frame {f}: {a:?} vs {b:?}");
+            assert!(
+                (a.score - b.score).abs() <= 1e-4 * b.score.abs(),
+                "frame {f}: {a:?} vs {b:?}"
+            );
         }
         found += g.len();
     }

@@ -21,7 +21,7 @@
 //! averaging) is [`paper_orb_markers`].
 
 use crate::detect::orb;
-use crate::image::GrayImage;
+use crate::image::{GrayImage, GrayView};
 
 /// Which marker detector runs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, serde::Serialize, serde::Deserialize)]
@@ -137,7 +137,8 @@ pub const MAD_SCALE_E4: i64 = 118_608;
 
 /// The streak response numerators (see [`StreakBoxes::denominator`]); zero where the
 /// boxes leave the image. Integer sums only, so the GPU twin is exact.
-pub fn streak_response(img: &GrayImage, b: &StreakBoxes) -> Vec<i64> {
+pub fn streak_response<'a>(img: impl Into<GrayView<'a>>, b: &StreakBoxes) -> Vec<i64> {
+    let img: GrayView<'_> = img.into();
     let (w, h) = (img.width, img.height);
     let mut r = vec![0i64; w * h];
     if !b.fits(w, h) {
@@ -232,7 +233,8 @@ pub struct Peak {
 
 /// Candidates above the threshold, strongest first (ties: lower row, then lower column),
 /// greedily suppressed over the separation window; at most `limit`.
-pub fn streak_peaks(img: &GrayImage, p: &MarkerParams, limit: usize) -> Vec<Peak> {
+pub fn streak_peaks<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams, limit: usize) -> Vec<Peak> {
+    let img: GrayView<'_> = img.into();
     let b = StreakBoxes::of(p);
     let w = img.width;
     let resp = streak_response(img, &b);
@@ -274,7 +276,9 @@ pub fn peak_limit(max_markers: usize) -> usize {
 }
 
 /// Bright-sphere markers in one frame, strongest first, at most `max_markers`.
-pub fn detect_markers(img: &GrayImage, p: &MarkerParams) -> Vec<Detection> {
+/// Takes a `&GrayImage` or a [`GrayView`] (pixels in place, e.g. in shared memory).
+pub fn detect_markers<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams) -> Vec<Detection> {
+    let img: GrayView<'_> = img.into();
     let den = StreakBoxes::of(p).denominator() as f64;
     let mut out: Vec<Detection> = streak_peaks(img, p, peak_limit(p.max_markers))
         .iter()
@@ -291,7 +295,7 @@ pub fn detect_markers(img: &GrayImage, p: &MarkerParams) -> Vec<Detection> {
 }
 
 /// Sub-pixel ball centre near a streak candidate whose box top is at `(x, y)`.
-fn refine(img: &GrayImage, p: &MarkerParams, x: usize, y: usize) -> Option<(f64, f64)> {
+fn refine(img: GrayView<'_>, p: &MarkerParams, x: usize, y: usize) -> Option<(f64, f64)> {
     let (w, h) = (img.width as i64, img.height as i64);
     let [ru, rv] = p.radius_px;
     let px = |x: i64, y: i64| img.data[(y.clamp(0, h - 1) * w + x.clamp(0, w - 1)) as usize] as f64;

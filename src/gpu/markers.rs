@@ -302,7 +302,7 @@ impl MarkerKernel {
                 STATUS_OK => {}
                 STATUS_OVERFLOW => {
                     out.on_cpu.push(f);
-                    out.detections.push(detect_markers(img, p));
+                    out.detections.push(detect_markers(*img, p));
                     out.peaks.push(Vec::new());
                     continue;
                 }

@@ -1,0 +1,440 @@
+//! The live engine's core, free of any transport: tracker samples and frames go in as
+//! they arrive, each breathing phase is recalibrated as soon as both sequences have its
+//! frame, and each completed cycle's CR/TRE comes out. `sonocal serve` feeds it from
+//! iceoryx2 shared memory; the tests feed it directly.
+//!
+//! Same answers as offline: a frame waits until a tracker sample at or after its
+//! timestamp has arrived, so its pose is interpolated between the same two samples
+//! `calibrate` uses; identities follow the same sequence's previous frame as
+//! [`assign_identities`](crate::calibrate::assign_identities) does; each phase is solved
+//! by the same [`solve::solve`] with the same phase key. Bad input — an unknown
+//! sequence, impossible dimensions, a non-finite or non-unit pose, timestamps going
+//! backwards, a frame index not after the previous one — is rejected with a reason and
+//! counted; nothing panics and the engine keeps its state.
+
+use std::collections::{BTreeMap, VecDeque};
+
+use crate::calibrate::{
+    assign_frame, frame_chain, phase_observations, CalibrationConfig, FrameMarkers, PhaseResult,
+    ORB_MERGE_PX,
+};
+use crate::dataset::{pose_at, Dataset, DatasetMeta, PoseSample};
+use crate::detect::markers::{
+    detect_markers, paper_orb_markers, Detection, Detector, MarkerParams,
+};
+use crate::eval::CrTre;
+use crate::geometry::{check_quaternion, Pose, QuatCheck};
+use crate::image::{GrayImage, GrayView};
+use crate::rng::fold_seed;
+use crate::solve::{self, PhaseSolution, SolverConfig};
+
+/// Why an input was refused (the engine goes on).
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum Reject {
+    #[error("unknown sequence {0} (1 or 2)")]
+    Sequence(u32),
+    #[error("sequence {sequence} frame {frame}: {width}×{height} frame, the dataset's frames are {want_w}×{want_h}")]
+    Size {
+        sequence: u8,
+        frame: u32,
+        width: usize,
+        height: usize,
+        want_w: usize,
+        want_h: usize,
+    },
+    #[error("sequence {sequence}: pose at t = {t} s is not finite or its quaternion norm {norm} is not 1")]
+    Pose { sequence: u8, t: f64, norm: f64 },
+    #[error("sequence {sequence}: timestamp {t} s is before the previous {previous} s")]
+    Backwards { sequence: u8, t: f64, previous: f64 },
+    #[error("sequence {sequence}: frame {frame} does not follow frame {previous}")]
+    Order {
+        sequence: u8,
+        frame: u32,
+        previous: u32,
+    },
+    #[error("sequence {sequence} frame {frame}: {msg}")]
+    NoPose {
+        sequence: u8,
+        frame: u32,
+        msg: String,
+    },
+}
+
+/// What the engine has seen.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct LiveCounts {
+    pub frames: u64,
+    pub poses: u64,
+    pub rejected: u64,
+    pub phases: u64,
+    pub cycles: u64,
+}
+
+/// One recalibrated phase.
+#[derive(Debug, Clone)]
+pub struct LivePhase {
+    pub cycle: u32,
+    pub phase: u32,
+    pub frames: [Option<FrameMarkers>; 2],
+    pub solution: Option<PhaseSolution>,
+}
+
+/// A completed cycle's evaluation (SPEC §6): leave-one-phase-out within the cycle, and
+/// cross-cycle against the first cycle the engine saw.
+#[derive(Debug, Clone)]
+pub struct LiveCycle {
+    pub cycle: u32,
+    pub solved: usize,
+    pub leave_one_phase_out: Option<CrTre>,
+    pub cross_cycle: Option<CrTre>,
+}
+
+#[derive(Debug, Clone)]
+pub enum LiveOutput {
+    Phase(LivePhase),
+    Cycle(LiveCycle),
+    /// A frame accepted earlier that could not be used after all (no tracker pose within
+    /// reach of its timestamp): counted in `rejected`.
+    Rejected(Reject),
+}
+
+#[derive(Debug)]
+struct Waiting {
+    frame: u32,
+    t: f64,
+    detections: Vec<Detection>,
+}
+
+#[derive(Debug, Default)]
+struct CycleState {
+    frames: Vec<FrameMarkers>,
+    phases: Vec<PhaseResult>,
+    reported: bool,
+}
+
+/// The live engine (see the module docs).
+#[derive(Debug)]
+pub struct LiveEngine {
+    /// A dataset holding only the metadata, for the shared evaluation code.
+    ds: Dataset,
+    config: CalibrationConfig,
+    solver: SolverConfig,
+    poses: [Vec<PoseSample>; 2],
+    last_frame: [Option<u32>; 2],
+    /// Timestamp of each sequence's last frame given its pose.
+    last_t: [f64; 2],
+    waiting: [VecDeque<Waiting>; 2],
+    last: [Option<FrameMarkers>; 2],
+    pending: BTreeMap<(u32, u32), [Option<FrameMarkers>; 2]>,
+    cycles: BTreeMap<u32, CycleState>,
+    first_cycle: Option<u32>,
+    pub counts: LiveCounts,
+}
+
+fn sequence_index(sequence: u32) -> Result<usize, Reject> {
+    match sequence {
+        1 | 2 => Ok(sequence as usize - 1),
+        s => Err(Reject::Sequence(s)),
+    }
+}
+
+impl LiveEngine {
+    pub fn new(meta: DatasetMeta, config: CalibrationConfig) -> Self {
+        LiveEngine {
+            ds: Dataset {
+                root: None,
+                meta,
+                frames: Vec::new(),
+                poses: [Vec::new(), Vec::new()],
+                truth: None,
+                warnings: Vec::new(),
+            },
+            solver: SolverConfig {
+                rotation: config.rotation,
+                fitness: config.fitness,
+                swarm: config.swarm,
+                refine: config.refine,
+                seed: fold_seed(config.seed),
+            },
+            config,
+            poses: [Vec::new(), Vec::new()],
+            last_frame: [None; 2],
+            last_t: [f64::NEG_INFINITY; 2],
+            waiting: [VecDeque::new(), VecDeque::new()],
+            last: [None, None],
+            pending: BTreeMap::new(),
+            cycles: BTreeMap::new(),
+            first_cycle: None,
+            counts: LiveCounts::default(),
+        }
+    }
+
+    pub fn meta(&self) -> &DatasetMeta {
+        &self.ds.meta
+    }
+
+    fn rejected<T>(&mut self, r: Reject) -> Result<T, Reject> {
+        self.counts.rejected += 1;
+        Err(r)
+    }
+
+    /// A tracker sample: NDI quaternion `(w, x, y, z)` and translation in mm.
+    pub fn on_pose(
+        &mut self,
+        sequence: u32,
+        t: f64,
+        q: [f64; 4],
+        translation: [f64; 3],
+    ) -> Result<Vec<LiveOutput>, Reject> {
+        let s = match sequence_index(sequence) {
+            Ok(s) => s,
+            Err(r) => return self.rejected(r),
+        };
+        let seq = s as u8 + 1;
+        let finite = t.is_finite() && translation.iter().all(|v| v.is_finite());
+        if let (false, _) | (_, QuatCheck::Reject(_)) = (finite, check_quaternion(q)) {
+            let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+            return self.rejected(Reject::Pose {
+                sequence: seq,
+                t,
+                norm,
+            });
+        }
+        if let Some(prev) = self.poses[s].last() {
+            if t < prev.timestamp_s {
+                let previous = prev.timestamp_s;
+                return self.rejected(Reject::Backwards {
+                    sequence: seq,
+                    t,
+                    previous,
+                });
+            }
+        }
+        self.poses[s].push(PoseSample {
+            timestamp_s: t,
+            pose: Pose::from_ndi(q, translation),
+            line: 0,
+        });
+        self.counts.poses += 1;
+        Ok(self.drain(s))
+    }
+
+    /// A frame, its pixels read in place. Detection runs now; the phase is solved as soon
+    /// as the frame's pose can be interpolated and the other sequence's frame is there.
+    pub fn on_frame(
+        &mut self,
+        sequence: u32,
+        frame: u32,
+        t: f64,
+        img: GrayView<'_>,
+    ) -> Result<Vec<LiveOutput>, Reject> {
+        let s = match sequence_index(sequence) {
+            Ok(s) => s,
+            Err(r) => return self.rejected(r),
+        };
+        let seq = s as u8 + 1;
+        let g = &self.ds.meta.image;
+        let (want_w, want_h) = (g.width as usize, g.height as usize);
+        if img.width != want_w || img.height != want_h || img.data.len() != want_w * want_h {
+            let (width, height) = (img.width, img.height);
+            return self.rejected(Reject::Size {
+                sequence: seq,
+                frame,
+                width,
+                height,
+                want_w,
+                want_h,
+            });
+        }
+        if !t.is_finite() {
+            return self.rejected(Reject::NoPose {
+                sequence: seq,
+                frame,
+                msg: "timestamp is not finite".into(),
+            });
+        }
+        if let Some(previous) = self.last_frame[s] {
+            if frame <= previous {
+                return self.rejected(Reject::Order {
+                    sequence: seq,
+                    frame,
+                    previous,
+                });
+            }
+        }
+        self.last_frame[s] = Some(frame);
+        let count = self.ds.meta.markers(seq).len();
+        let detections = match self.config.detector {
+            Detector::Markers => detect_markers(
+                img,
+                &MarkerParams::new(
+                    self.config.ball_radius_mm,
+                    self.ds.meta.image.mm_per_px,
+                    count,
+                ),
+            ),
+            // ORB builds its pyramid from an owned level 0: this detector copies the frame.
+            Detector::Orb => {
+                let owned = GrayImage {
+                    width: img.width,
+                    height: img.height,
+                    data: img.data.to_vec(),
+                };
+                paper_orb_markers(&owned, count, ORB_MERGE_PX)
+            }
+        };
+        self.counts.frames += 1;
+        self.waiting[s].push_back(Waiting {
+            frame,
+            t,
+            detections,
+        });
+        Ok(self.drain(s))
+    }
+
+    /// Frames of sequence `s` whose pose is now known, in order.
+    fn drain(&mut self, s: usize) -> Vec<LiveOutput> {
+        let mut out = Vec::new();
+        let latest = self.poses[s].last().map(|p| p.timestamp_s);
+        while let Some(w) = self.waiting[s].front() {
+            if latest.is_none_or(|l| l < w.t) {
+                break;
+            }
+            let Some(w) = self.waiting[s].pop_front() else {
+                break;
+            };
+            let seq = s as u8 + 1;
+            let pose = match pose_at(&self.poses[s], w.t, self.ds.meta.max_pose_gap_s) {
+                Ok(p) => p,
+                Err(msg) => {
+                    self.counts.rejected += 1;
+                    out.push(LiveOutput::Rejected(Reject::NoPose {
+                        sequence: seq,
+                        frame: w.frame,
+                        msg,
+                    }));
+                    continue;
+                }
+            };
+            self.last_t[s] = w.t;
+            let mut fm = frame_chain(&self.ds.meta, seq, w.frame, &pose);
+            assign_frame(&self.ds.meta, &mut fm, &w.detections, self.last[s].as_ref());
+            self.last[s] = Some(fm.clone());
+            out.extend(self.place(fm));
+        }
+        // Frames come in order, so a later frame's bracket starts at or after the last
+        // sample before the last placed frame: older samples are dropped.
+        let last_t = self.last_t[s];
+        let cut = self.poses[s].partition_point(|p| p.timestamp_s < last_t);
+        if cut > 1 {
+            self.poses[s].drain(..cut - 1);
+        }
+        out
+    }
+
+    /// Files a frame under its phase; solves the phase when both frames are there.
+    fn place(&mut self, fm: FrameMarkers) -> Vec<LiveOutput> {
+        let fpc = self.ds.meta.frames_per_cycle.max(1);
+        let key = (fm.frame / fpc, fm.frame % fpc);
+        let s = fm.sequence as usize - 1;
+        let slot = self.pending.entry(key).or_default();
+        slot[s] = Some(fm);
+        if slot.iter().any(Option::is_none) {
+            return Vec::new();
+        }
+        let Some(frames) = self.pending.remove(&key) else {
+            return Vec::new();
+        };
+        // A phase of a later cycle: earlier cycles still open will not get more phases.
+        let mut out: Vec<LiveOutput> = Vec::new();
+        let open: Vec<u32> = self
+            .cycles
+            .iter()
+            .filter(|(&c, st)| c < key.0 && !st.reported)
+            .map(|(&c, _)| c)
+            .collect();
+        for c in open {
+            out.push(LiveOutput::Cycle(self.finish_cycle(c)));
+        }
+        out.extend(self.solve_phase(key, frames));
+        out
+    }
+
+    fn solve_phase(
+        &mut self,
+        (cycle, phase): (u32, u32),
+        frames: [Option<FrameMarkers>; 2],
+    ) -> Vec<LiveOutput> {
+        let fpc = self.ds.meta.frames_per_cycle.max(1);
+        let obs = phase_observations(&self.ds.meta, [frames[0].as_ref(), frames[1].as_ref()]);
+        let solution = solve::solve(&self.solver, cycle * fpc + phase, &obs);
+        self.counts.phases += 1;
+        let mut out = vec![LiveOutput::Phase(LivePhase {
+            cycle,
+            phase,
+            frames: frames.clone(),
+            solution: solution.clone(),
+        })];
+        let st = self.cycles.entry(cycle).or_default();
+        let mut idx = [None, None];
+        for (s, f) in frames.into_iter().enumerate() {
+            if let Some(f) = f {
+                idx[s] = Some(st.frames.len());
+                st.frames.push(f);
+            }
+        }
+        st.phases.push(PhaseResult {
+            cycle,
+            phase,
+            frames: idx,
+            solution,
+        });
+        if st.phases.len() as u32 == fpc {
+            out.push(LiveOutput::Cycle(self.finish_cycle(cycle)));
+        }
+        out
+    }
+
+    /// The cycle's CR/TRE; the first complete cycle is kept as the cross-cycle reference,
+    /// every other is dropped once reported.
+    fn finish_cycle(&mut self, cycle: u32) -> LiveCycle {
+        self.counts.cycles += 1;
+        let mode = self.config.rotation;
+        let first = *self.first_cycle.get_or_insert(cycle);
+        let own = self.cycles.get(&cycle);
+        let solved = own.map_or(0, |c| {
+            c.phases.iter().filter(|p| p.solution.is_some()).count()
+        });
+        let lopo = own.and_then(|c| {
+            crate::calibrate::evaluate(&self.ds, &c.frames, &c.phases, mode).leave_one_phase_out
+        });
+        let cross = match (self.cycles.get(&first), own) {
+            (Some(a), Some(b)) if first != cycle => {
+                // Both cycles' frames in one list, the later cycle's indices shifted.
+                let mut frames = a.frames.clone();
+                let shift = frames.len();
+                frames.extend(b.frames.iter().cloned());
+                let mut phases = a.phases.clone();
+                phases.extend(b.phases.iter().map(|p| PhaseResult {
+                    frames: p.frames.map(|i| i.map(|i| i + shift)),
+                    ..p.clone()
+                }));
+                crate::calibrate::evaluate(&self.ds, &frames, &phases, mode).cross_cycle
+            }
+            _ => None,
+        };
+        if let Some(st) = self.cycles.get_mut(&cycle) {
+            st.reported = true;
+        }
+        // Only the reference cycle is kept once reported; half-filled phases of finished
+        // cycles will not fill now.
+        self.cycles.retain(|&c, st| c == first || !st.reported);
+        self.pending.retain(|&(c, _), _| c > cycle);
+        LiveCycle {
+            cycle,
+            solved,
+            leave_one_phase_out: lopo,
+            cross_cycle: cross,
+        }
+    }
+}

@@ -1,0 +1,192 @@
+//! The live engine's core fed directly (no transport): replaying a dataset in arrival
+//! order gives `calibrate`'s per-phase results exactly, and bad input is rejected,
+//! counted and survived.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use sonocal::calibrate::{calibrate, CalibrationConfig};
+use sonocal::dataset::Dataset;
+use sonocal::io::dataset::load_frame;
+use sonocal::live::{LiveEngine, LiveOutput, Reject};
+use sonocal::sim::{simulate, Fidelity, SimConfig};
+use sonocal::GrayView;
+
+enum Event {
+    /// Sequence, timestamp, the tracker's raw quaternion and translation.
+    Pose(u8, f64, [f64; 4], [f64; 3]),
+    Frame(usize),
+}
+
+/// The raw tracker rows of a dataset folder's poses.csv, as an acquisition process
+/// would publish them.
+fn raw_poses(dir: &std::path::Path) -> Vec<(u8, f64, [f64; 4], [f64; 3])> {
+    std::fs::read_to_string(dir.join("poses.csv"))
+        .expect("poses.csv")
+        .lines()
+        .skip(1)
+        .map(|l| {
+            let v: Vec<f64> = l
+                .split(',')
+                .map(|x| x.trim().parse().expect("number"))
+                .collect();
+            (
+                v[0] as u8,
+                v[1],
+                [v[2], v[3], v[4], v[5]],
+                [v[6], v[7], v[8]],
+            )
+        })
+        .collect()
+}
+
+/// A simulated dataset written as a folder and read back, and its raw tracker rows.
+fn dataset_folder(
+    cycles: u32,
+    seed: u64,
+    fidelity: Fidelity,
+    name: &str,
+) -> (Dataset, Vec<(u8, f64, [f64; 4], [f64; 3])>) {
+    let dir = std::env::temp_dir().join(format!("sonocal-live-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let ds = simulate(&SimConfig::new(fidelity, cycles, seed), &|| {});
+    sonocal::io::dataset::write_dataset(&dir, &ds, &|| {}).expect("write");
+    let back = sonocal::io::dataset::read_dataset(&dir).expect("read");
+    let raw = raw_poses(&dir);
+    (back, raw)
+}
+
+/// Every tracker sample and frame of the dataset in time order (a frame after the samples
+/// at or before its timestamp, as a live stack delivers them).
+fn arrival_order(ds: &Dataset, raw: &[(u8, f64, [f64; 4], [f64; 3])]) -> Vec<(f64, Event)> {
+    let mut ev: Vec<(f64, Event)> = Vec::new();
+    for &(s, t, q, tr) in raw {
+        ev.push((t, Event::Pose(s, t, q, tr)));
+    }
+    for (i, f) in ds.frames.iter().enumerate() {
+        ev.push((f.timestamp_s, Event::Frame(i)));
+    }
+    ev.sort_by(|a, b| {
+        a.0.total_cmp(&b.0)
+            .then((matches!(a.1, Event::Frame(_))).cmp(&matches!(b.1, Event::Frame(_))))
+    });
+    ev
+}
+
+fn feed(engine: &mut LiveEngine, ds: &Dataset, e: &Event) -> Result<Vec<LiveOutput>, Reject> {
+    match *e {
+        Event::Pose(s, t, q, tr) => engine.on_pose(s as u32, t, q, tr),
+        Event::Frame(i) => {
+            let f = &ds.frames[i];
+            let img = load_frame(ds, f).expect("frame");
+            let view = GrayView::new(img.width, img.height, &img.data).expect("view");
+            engine.on_frame(f.sequence as u32, f.frame, f.timestamp_s, view)
+        }
+    }
+}
+
+#[test]
+fn replay_gives_the_offline_answers() {
+    let (ds, raw) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
+    let cfg = CalibrationConfig::default();
+    let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
+    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
+    let mut phases = Vec::new();
+    let mut cycles = Vec::new();
+    for (_, e) in arrival_order(&ds, &raw) {
+        for out in feed(&mut engine, &ds, &e).expect("accepted") {
+            match out {
+                LiveOutput::Phase(p) => phases.push(p),
+                LiveOutput::Cycle(c) => cycles.push(c),
+                LiveOutput::Rejected(r) => panic!("rejected {r}"),
+            }
+        }
+    }
+    assert_eq!(
+        phases.len(),
+        offline.phases.len(),
+        "every phase recalibrated"
+    );
+    for p in &phases {
+        let o = offline
+            .phases
+            .iter()
+            .find(|o| o.cycle == p.cycle && o.phase == p.phase)
+            .expect("phase offline");
+        let (a, b) = (
+            p.solution.as_ref().expect("live"),
+            o.solution.as_ref().expect("offline"),
+        );
+        assert_eq!(a.params, b.params, "cycle {} phase {}", p.cycle, p.phase);
+        assert_eq!(a.fitness.to_bits(), b.fitness.to_bits());
+        for s in 0..2 {
+            let fo = &offline.frames[o.frames[s].expect("frame")];
+            assert_eq!(p.frames[s].as_ref().expect("frame").markers, fo.markers);
+        }
+    }
+    assert_eq!(cycles.len(), 2);
+    assert!(cycles[0].cross_cycle.is_none() && cycles[1].cross_cycle.is_some());
+    let cc = cycles[1].cross_cycle.expect("cross");
+    let oc = offline.evaluation.cross_cycle.expect("offline cross");
+    assert!(
+        (cc.tre_mm - oc.tre_mm).abs() < 1e-12 && (cc.cr_mm - oc.cr_mm).abs() < 1e-12,
+        "{cc:?} vs {oc:?}"
+    );
+    assert_eq!(engine.counts.rejected, 0);
+    assert_eq!(engine.counts.phases, 180);
+}
+
+#[test]
+fn bad_input_is_rejected_counted_and_survived() {
+    let (ds, raw) = dataset_folder(1, 5, Fidelity::Ideal, "bad");
+    let cfg = CalibrationConfig::default();
+    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
+    let order = arrival_order(&ds, &raw);
+    let half = order.len() / 2;
+    let mut solved = 0;
+    for (k, (_, e)) in order.iter().enumerate() {
+        if k == half {
+            let img = vec![0u8; 64 * 48];
+            let small = GrayView::new(64, 48, &img).expect("view");
+            assert!(matches!(
+                engine.on_frame(1, 10_000, 1.0, small),
+                Err(Reject::Size { .. })
+            ));
+            assert!(matches!(
+                engine.on_frame(3, 0, 1.0, small),
+                Err(Reject::Sequence(3))
+            ));
+            assert!(matches!(
+                engine.on_pose(1, f64::NAN, [1.0, 0.0, 0.0, 0.0], [0.0; 3]),
+                Err(Reject::Pose { .. })
+            ));
+            assert!(matches!(
+                engine.on_pose(2, 0.5, [1.0, 0.0, 0.0, f64::NAN], [0.0; 3]),
+                Err(Reject::Pose { .. })
+            ));
+            assert!(matches!(
+                engine.on_pose(2, 1.0, [2.0, 0.0, 0.0, 0.0], [0.0; 3]),
+                Err(Reject::Pose { .. })
+            ));
+            assert!(matches!(
+                engine.on_pose(1, -5.0, [1.0, 0.0, 0.0, 0.0], [0.0; 3]),
+                Err(Reject::Backwards { .. })
+            ));
+            let frame = vec![0u8; ds.meta.image.width as usize * ds.meta.image.height as usize];
+            let full = GrayView::new(
+                ds.meta.image.width as usize,
+                ds.meta.image.height as usize,
+                &frame,
+            )
+            .expect("view");
+            assert!(matches!(
+                engine.on_frame(1, 0, 0.0, full),
+                Err(Reject::Order { .. })
+            ));
+            assert_eq!(engine.counts.rejected, 7);
+        }
+        for out in feed(&mut engine, &ds, e).expect("accepted") {
+            solved += matches!(out, LiveOutput::Phase(_)) as usize;
+        }
+    }
+    assert_eq!(solved, 90, "every phase still recalibrated");
+}
