@@ -91,7 +91,7 @@ pub struct LiveCycle {
 
 #[derive(Debug, Clone)]
 pub enum LiveOutput {
-    Phase(LivePhase),
+    Phase(Box<LivePhase>),
     Cycle(LiveCycle),
     /// A frame accepted earlier that could not be used after all (no tracker pose within
     /// reach of its timestamp): counted in `rejected`.
@@ -369,12 +369,12 @@ impl LiveEngine {
         let obs = phase_observations(&self.ds.meta, [frames[0].as_ref(), frames[1].as_ref()]);
         let solution = solve::solve(&self.solver, cycle * fpc + phase, &obs);
         self.counts.phases += 1;
-        let mut out = vec![LiveOutput::Phase(LivePhase {
+        let mut out = vec![LiveOutput::Phase(Box::new(LivePhase {
             cycle,
             phase,
             frames: frames.clone(),
             solution: solution.clone(),
-        })];
+        }))];
         let st = self.cycles.entry(cycle).or_default();
         let mut idx = [None, None];
         for (s, f) in frames.into_iter().enumerate() {

@@ -17,9 +17,12 @@ enum Event {
     Frame(usize),
 }
 
+/// A tracker row: sequence, timestamp, raw quaternion, translation.
+type RawPose = (u8, f64, [f64; 4], [f64; 3]);
+
 /// The raw tracker rows of a dataset folder's poses.csv, as an acquisition process
 /// would publish them.
-fn raw_poses(dir: &std::path::Path) -> Vec<(u8, f64, [f64; 4], [f64; 3])> {
+fn raw_poses(dir: &std::path::Path) -> Vec<RawPose> {
     std::fs::read_to_string(dir.join("poses.csv"))
         .expect("poses.csv")
         .lines()
@@ -45,7 +48,7 @@ fn dataset_folder(
     seed: u64,
     fidelity: Fidelity,
     name: &str,
-) -> (Dataset, Vec<(u8, f64, [f64; 4], [f64; 3])>) {
+) -> (Dataset, Vec<RawPose>) {
     let dir = std::env::temp_dir().join(format!("sonocal-live-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let ds = simulate(&SimConfig::new(fidelity, cycles, seed), &|| {});
@@ -57,7 +60,7 @@ fn dataset_folder(
 
 /// Every tracker sample and frame of the dataset in time order (a frame after the samples
 /// at or before its timestamp, as a live stack delivers them).
-fn arrival_order(ds: &Dataset, raw: &[(u8, f64, [f64; 4], [f64; 3])]) -> Vec<(f64, Event)> {
+fn arrival_order(ds: &Dataset, raw: &[RawPose]) -> Vec<(f64, Event)> {
     let mut ev: Vec<(f64, Event)> = Vec::new();
     for &(s, t, q, tr) in raw {
         ev.push((t, Event::Pose(s, t, q, tr)));
