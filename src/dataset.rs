@@ -89,7 +89,11 @@ pub struct FrameEntry {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PoseSample {
     pub timestamp_s: f64,
+    /// `Pose::from_ndi(ndi_quaternion, translation)`.
     pub pose: Pose,
+    /// The quaternion `(w, x, y, z)` as the tracker gave it, before normalising: what is
+    /// written back and published live, so that every reader normalises the same numbers.
+    pub ndi_quaternion: [f64; 4],
     pub line: usize,
 }
 

@@ -213,6 +213,7 @@ impl LiveEngine {
         self.poses[s].push(PoseSample {
             timestamp_s: t,
             pose: Pose::from_ndi(q, translation),
+            ndi_quaternion: q,
             line: 0,
         });
         self.counts.poses += 1;

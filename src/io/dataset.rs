@@ -283,6 +283,7 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
         list.push(PoseSample {
             timestamp_s: t,
             pose: Pose::from_ndi(q, [v[4], v[5], v[6]]),
+            ndi_quaternion: q,
             line,
         });
     }
@@ -479,16 +480,16 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
     poses.push('\n');
     for (i, list) in ds.poses.iter().enumerate() {
         for s in list {
-            let q = s.pose.rotation.quaternion();
+            let q = s.ndi_quaternion;
             let t = s.pose.translation;
             poses.push_str(&format!(
                 "{},{},{},{},{},{},{},{},{}\n",
                 i + 1,
                 s.timestamp_s,
-                q.w,
-                q.i,
-                q.j,
-                q.k,
+                q[0],
+                q[1],
+                q[2],
+                q[3],
                 t.x,
                 t.y,
                 t.z

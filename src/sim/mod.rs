@@ -110,9 +110,14 @@ pub fn plan(config: &SimConfig) -> Plan {
                 if realistic {
                     pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));
                 }
+                // As a tracker reports it: the numbers, normalised by whoever reads them.
+                let q = pose.rotation.quaternion();
+                let ndi = [q.w, q.i, q.j, q.k];
+                let tr = [pose.translation.x, pose.translation.y, pose.translation.z];
                 PoseSample {
                     timestamp_s: t,
-                    pose,
+                    pose: crate::geometry::Pose::from_ndi(ndi, tr),
+                    ndi_quaternion: ndi,
                     line: k + 2,
                 }
             })
