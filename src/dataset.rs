@@ -153,6 +153,14 @@ impl Dataset {
     }
 }
 
+/// A time in seconds on the nanosecond grid: `round(t·10⁹) / 10⁹`. Every timestamp the
+/// engine uses — read from a dataset folder, simulated, or received live as integer
+/// nanoseconds (`ns as f64 / 1e9`) — is on this grid, so the same instant is the same
+/// f64 whichever way it came (and the grid is idempotent).
+pub fn whole_ns(t: f64) -> f64 {
+    (t * 1e9).round() / 1e9
+}
+
 /// See [`Dataset::pose_at`]. `samples` must be sorted by time.
 pub fn pose_at(samples: &[PoseSample], t: f64, max_gap: f64) -> Result<Pose, String> {
     if samples.is_empty() {

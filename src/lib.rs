@@ -26,7 +26,13 @@ pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod solve;
+pub mod stream;
 
 pub use dataset::{Dataset, DatasetMeta};
 pub use error::{Error, Result};
 pub use image::{GrayImage, GrayView};
+
+/// The live services' names under a prefix (`sonocal` by default).
+pub fn stream_names(prefix: &str) -> sonocal_ipc::Names {
+    sonocal_ipc::Names::new(prefix)
+}

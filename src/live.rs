@@ -15,8 +15,8 @@
 use std::collections::{BTreeMap, VecDeque};
 
 use crate::calibrate::{
-    assign_frame, frame_chain, phase_observations, CalibrationConfig, FrameMarkers, PhaseResult,
-    ORB_MERGE_PX,
+    assign_frame, frame_chain, phase_observations, Calibration, CalibrationConfig, FrameMarkers,
+    PhaseResult, ORB_MERGE_PX,
 };
 use crate::dataset::{pose_at, Dataset, DatasetMeta, PoseSample};
 use crate::detect::markers::{
@@ -128,6 +128,8 @@ pub struct LiveEngine {
     pending: BTreeMap<(u32, u32), [Option<FrameMarkers>; 2]>,
     cycles: BTreeMap<u32, CycleState>,
     first_cycle: Option<u32>,
+    /// Every phase and its frames, when kept ([`LiveEngine::keep_history`]).
+    history: Option<(Vec<FrameMarkers>, Vec<PhaseResult>)>,
     pub counts: LiveCounts,
 }
 
@@ -165,12 +167,47 @@ impl LiveEngine {
             pending: BTreeMap::new(),
             cycles: BTreeMap::new(),
             first_cycle: None,
+            history: None,
             counts: LiveCounts::default(),
         }
     }
 
     pub fn meta(&self) -> &DatasetMeta {
         &self.ds.meta
+    }
+
+    pub fn config(&self) -> &CalibrationConfig {
+        &self.config
+    }
+
+    /// Keep every phase and its frames (for a result file or the demo's tables at the
+    /// end; memory grows with the run, ~40 kB a cycle).
+    pub fn keep_history(&mut self) {
+        self.history.get_or_insert_with(Default::default);
+    }
+
+    /// Everything recalibrated so far as a [`Calibration`], phases in (cycle, phase)
+    /// order, evaluated as offline; `None` unless [`LiveEngine::keep_history`] was called.
+    pub fn calibration(&self, truth: Option<&Dataset>) -> Option<Calibration> {
+        let (frames, phases) = self.history.as_ref()?;
+        let mut phases = phases.clone();
+        phases.sort_by_key(|p| (p.cycle, p.phase));
+        let mode = self.config.rotation;
+        let evaluation = crate::calibrate::evaluate(&self.ds, frames, &phases, mode);
+        let truth = truth.and_then(|t| crate::calibrate::evaluate_truth(t, frames, &phases, mode));
+        Some(Calibration {
+            config: self.config,
+            frames: frames.clone(),
+            phases,
+            evaluation,
+            truth,
+            backend: crate::calibrate::BackendUsed::cpu(),
+        })
+    }
+
+    /// The metadata-only dataset the engine evaluates with.
+    pub fn dataset(&self) -> &Dataset {
+        &self.ds
     }
 
     fn rejected<T>(&mut self, r: Reject) -> Result<T, Reject> {
@@ -191,6 +228,7 @@ impl LiveEngine {
             Err(r) => return self.rejected(r),
         };
         let seq = s as u8 + 1;
+        let t = crate::dataset::whole_ns(t);
         let finite = t.is_finite() && translation.iter().all(|v| v.is_finite());
         if let (false, _) | (_, QuatCheck::Reject(_)) = (finite, check_quaternion(q)) {
             let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
@@ -376,6 +414,21 @@ impl LiveEngine {
             frames: frames.clone(),
             solution: solution.clone(),
         }))];
+        if let Some((hf, hp)) = &mut self.history {
+            let mut hidx = [None, None];
+            for (s, f) in frames.iter().enumerate() {
+                if let Some(f) = f {
+                    hidx[s] = Some(hf.len());
+                    hf.push(f.clone());
+                }
+            }
+            hp.push(PhaseResult {
+                cycle,
+                phase,
+                frames: hidx,
+                solution: solution.clone(),
+            });
+        }
         let st = self.cycles.entry(cycle).or_default();
         let mut idx = [None, None];
         for (s, f) in frames.into_iter().enumerate() {

@@ -13,6 +13,9 @@
 
 use core::time::Duration;
 
+/// The iceoryx2 this contract is built on, for the processes that use it.
+pub use iceoryx2;
+
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -189,6 +192,9 @@ impl Names {
 /// A node named after its role, with iceoryx2's handling of SIGINT/SIGTERM (the waits
 /// return a termination request). Creating a node also removes what dead nodes left.
 pub fn node(role: &str) -> Result<Node<Svc>> {
+    // iceoryx2 warns that it runs on its default configuration; say only errors unless
+    // IOX2_LOG_LEVEL asks for more.
+    set_log_level_from_env_or(LogLevel::Error);
     let name = NodeName::new(role).map_err(ctx("node name"))?;
     NodeBuilder::new()
         .name(&name)
@@ -199,9 +205,12 @@ pub fn node(role: &str) -> Result<Node<Svc>> {
 
 pub type FramesService =
     iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, [u8], FrameHeader>;
-pub type PosesService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, PoseMsg, ()>;
-pub type PhasesService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, PhaseMsg, ()>;
-pub type CyclesService = iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, CycleMsg, ()>;
+pub type PosesService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, PoseMsg, ()>;
+pub type PhasesService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, PhaseMsg, ()>;
+pub type CyclesService =
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, CycleMsg, ()>;
 pub type EventService = iceoryx2::service::port_factory::event::PortFactory<Svc>;
 
 pub fn frames_service(node: &Node<Svc>, names: &Names) -> Result<FramesService> {
@@ -363,9 +372,7 @@ mod tests {
             .map_err(ctx("subscriber"))?;
         let publisher = frame_publisher(&frames, 64 * 48)?;
         for k in 0..(FRAME_QUEUE as u64 + 5) {
-            let mut s = publisher
-                .loan_slice_uninit(64 * 48)
-                .map_err(ctx("loan"))?;
+            let mut s = publisher.loan_slice_uninit(64 * 48).map_err(ctx("loan"))?;
             *s.user_header_mut() = FrameHeader {
                 sequence: 1,
                 frame: k as u32,

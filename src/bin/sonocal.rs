@@ -147,6 +147,63 @@ enum Command {
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
+    /// Publish a dataset folder (or a freshly simulated phantom) on the live services, at
+    /// its timestamps or as fast as possible: the frames (`--frames`) or the tracker
+    /// samples (`--poses`), each as its own process as a real stack has them (both flags,
+    /// or neither: both, from two threads).
+    Acquire {
+        /// A SPEC §7 dataset folder (omit with --simulate).
+        dataset: Option<PathBuf>,
+        #[arg(long)]
+        simulate: bool,
+        #[arg(long, default_value_t = 2)]
+        cycles: u32,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        frames: bool,
+        #[arg(long)]
+        poses: bool,
+        /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
+        #[arg(long, default_value = "real")]
+        rate: String,
+        /// Service name prefix (several stacks can run side by side).
+        #[arg(long, default_value = "sonocal")]
+        service: String,
+    },
+    /// The live engine: subscribe to frames and poses, recalibrate each phase as soon as
+    /// both sequences have its frame, publish each phase and each cycle's CR/TRE.
+    Serve {
+        /// The stack's dataset.json (image geometry, markers, bracket), or its folder.
+        meta: PathBuf,
+        #[arg(long, default_value = "sonocal")]
+        service: String,
+        /// Stop after this many completed cycles (default: run until SIGINT/SIGTERM).
+        #[arg(long)]
+        cycles: Option<u64>,
+        /// Stop after this many seconds without input, once input has arrived.
+        #[arg(long)]
+        idle_exit: Option<f64>,
+        #[arg(long, value_enum, default_value = "markers")]
+        detector: DetectorArg,
+        #[arg(long, value_enum, default_value = "full")]
+        fitness: FitnessArg,
+        #[arg(long, value_enum, default_value = "unit")]
+        rotation: RotationArg,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// At the end, write every phase recalibrated as a SPEC §8 result.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
+    /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
+    Watch {
+        #[arg(long, default_value = "sonocal")]
+        service: String,
+        /// Stop after this many phases (default: until SIGINT/SIGTERM).
+        #[arg(long)]
+        phases: Option<u64>,
+    },
     /// The paper's printed worked example under both readings of α.
     Paper {
         #[arg(long, default_value_t = 1)]
@@ -323,6 +380,137 @@ fn cmd_calibrate(
     if let Some(p) = figure {
         io::write_atomic(p, &report::theta_figure(&ds, &cal).png()?)?;
         println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn parse_rate(rate: &str) -> anyhow::Result<sonocal::stream::Rate> {
+    use sonocal::stream::Rate;
+    match rate {
+        "real" => Ok(Rate::Real(1.0)),
+        "max" => Ok(Rate::Max),
+        x => match x.parse::<f64>() {
+            Ok(v) if v.is_finite() && v > 0.0 => Ok(Rate::Real(v)),
+            _ => bail!("--rate {x}: expected real, max or a positive speed-up factor"),
+        },
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn cmd_acquire(
+    dataset: Option<&Path>,
+    simulate: bool,
+    cycles: u32,
+    seed: u64,
+    frames: bool,
+    poses: bool,
+    rate: &str,
+    service: &str,
+) -> anyhow::Result<()> {
+    use sonocal::stream::{acquire, Stream};
+    let rate = parse_rate(rate)?;
+    let ds = match (dataset, simulate) {
+        (Some(p), false) => read_dataset(p)?,
+        (None, true) => sim::simulate(&SimConfig::new(Fidelity::Realistic, cycles, seed), &|| {}),
+        (Some(_), true) => bail!("give a dataset folder or --simulate, not both"),
+        (None, false) => bail!("give a dataset folder or --simulate"),
+    };
+    let names = sonocal::stream_names(service);
+    let streams: Vec<Stream> = match (frames, poses) {
+        (true, false) => vec![Stream::Frames],
+        (false, true) => vec![Stream::Poses],
+        _ => vec![Stream::Frames, Stream::Poses],
+    };
+    let reports = std::thread::scope(|sc| {
+        let handles: Vec<_> = streams
+            .iter()
+            .map(|&st| {
+                let (ds, names) = (&ds, &names);
+                sc.spawn(move || (st, acquire(ds, names, st, rate)))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("an acquisition thread panicked"))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+    for (st, r) in reports {
+        let r = r?;
+        eprintln!(
+            "acquire {st:?}: {} samples in {:.2} s ({:.0}/s){}",
+            r.sent,
+            r.seconds,
+            r.sent as f64 / r.seconds.max(1e-9),
+            if r.interrupted { ", interrupted" } else { "" }
+        );
+    }
+    Ok(())
+}
+
+fn cmd_serve(
+    meta: &Path,
+    service: &str,
+    cycles: Option<u64>,
+    idle_exit: Option<f64>,
+    cfg: CalibrationConfig,
+    json_out: Option<&Path>,
+) -> anyhow::Result<()> {
+    use sonocal::stream::{serve, ServeEvent, ServeStop};
+    let path = if meta.is_dir() {
+        meta.join("dataset.json")
+    } else {
+        meta.to_path_buf()
+    };
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let meta = io::dataset::parse_meta(&path, &text)?;
+    let stop = ServeStop {
+        cycles,
+        idle: idle_exit.map(std::time::Duration::from_secs_f64),
+    };
+    eprintln!("serve: waiting on {service}/frames and {service}/poses");
+    let (counts, engine) = serve(
+        meta,
+        cfg,
+        &sonocal::stream_names(service),
+        stop,
+        json_out.is_some(),
+        &mut |e| match e {
+            ServeEvent::Cycle(c) => eprintln!(
+                "cycle {}: {} phases solved; LOPO {}; cross-cycle {}",
+                c.cycle,
+                c.solved,
+                c.leave_one_phase_out.map_or("-".into(), |v| format!(
+                    "CR {:.3} TRE {:.3} mm",
+                    v.cr_mm, v.tre_mm
+                )),
+                c.cross_cycle.map_or("-".into(), |v| format!(
+                    "CR {:.3} TRE {:.3} mm",
+                    v.cr_mm, v.tre_mm
+                )),
+            ),
+            ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
+            ServeEvent::DeadNodes(n) => eprintln!("serve: {n} dead publisher node(s) cleaned up"),
+            ServeEvent::Phase(..) => {}
+        },
+    )?;
+    eprintln!(
+        "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} rejected, {} publisher restarts",
+        counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.rejected, counts.restarts
+    );
+    if let Some(out) = json_out {
+        let cal = engine.calibration(None).context("no history kept")?;
+        let mut v = report::result_json(engine.dataset(), &cal);
+        v["live"] = json!({
+            "frames": counts.frames, "poses": counts.poses, "dropped": counts.dropped,
+            "rejected": counts.rejected, "publisher_restarts": counts.restarts,
+            "dead_nodes_cleaned": counts.dead_nodes,
+        });
+        write_json(out, &v)?;
+        eprintln!("serve: {} phases → {}", cal.phases.len(), out.display());
     }
     Ok(())
 }
@@ -655,6 +843,50 @@ fn main() -> ExitCode {
             backend,
         } => cmd_orb(&image, nfeatures, &json, backend),
         Command::Paper { seed } => cmd_paper(seed),
+        Command::Acquire {
+            dataset,
+            simulate,
+            cycles,
+            seed,
+            frames,
+            poses,
+            rate,
+            service,
+        } => cmd_acquire(
+            dataset.as_deref(),
+            simulate,
+            cycles,
+            seed,
+            frames,
+            poses,
+            &rate,
+            &service,
+        ),
+        Command::Serve {
+            meta,
+            service,
+            cycles,
+            idle_exit,
+            detector,
+            fitness,
+            rotation,
+            seed,
+            json,
+        } => cmd_serve(
+            &meta,
+            &service,
+            cycles,
+            idle_exit,
+            config(detector, fitness, rotation, seed, true),
+            json.as_deref(),
+        ),
+        Command::Watch { service, phases } => {
+            sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
+                println!("{l}")
+            })
+            .map(|_| ())
+            .map_err(Into::into)
+        }
         Command::Bench {
             json,
             backend,

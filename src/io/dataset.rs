@@ -249,7 +249,7 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
     let mut poses: [Vec<PoseSample>; 2] = [Vec::new(), Vec::new()];
     for (line, c) in csv_rows(poses_path, text, POSES_HEADER)? {
         let seq = parse_sequence(poses_path, line, c[0])?;
-        let t = parse_f64(poses_path, line, "timestamp_s", c[1])?;
+        let t = crate::dataset::whole_ns(parse_f64(poses_path, line, "timestamp_s", c[1])?);
         let names = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"];
         let mut v = [0.0; 7];
         for k in 0..7 {
@@ -306,7 +306,8 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
                 format!("field `frame` is {frame}, more than {MAX_FRAME_INDEX}"),
             ));
         }
-        let timestamp_s = parse_f64(frames_path, line, "timestamp_s", c[2])?;
+        let timestamp_s =
+            crate::dataset::whole_ns(parse_f64(frames_path, line, "timestamp_s", c[2])?);
         if c[3].is_empty() {
             return Err(Error::line(frames_path, line, "field `file` is empty"));
         }

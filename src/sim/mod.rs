@@ -80,7 +80,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             };
             let scene = scene_at(&motion, seq, t, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
-            frames.push((seq, f, t, scene));
+            frames.push((seq, f, crate::dataset::whole_ns(t), scene));
         }
         markers_px.insert(seq.to_string(), per_frame);
     }
@@ -106,6 +106,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             .into_iter()
             .enumerate()
             .map(|(k, t)| {
+                let t = crate::dataset::whole_ns(t);
                 let mut pose = motion.probe_in_tracker(seq, t);
                 if realistic {
                     pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));

@@ -1,0 +1,493 @@
+//! The live stack's processes over iceoryx2 (`sonocal-ipc`): `acquire` publishes a
+//! dataset's frames or tracker samples on their own clocks, `serve` runs the
+//! [`LiveEngine`] on what arrives and publishes each phase and cycle, `watch` prints
+//! the results. Every wait is on iceoryx2 events; SIGINT and SIGTERM end each loop
+//! cleanly, its ports dropped and their shared memory removed.
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use sonocal_ipc::iceoryx2::prelude::*;
+use sonocal_ipc::iceoryx2::waitset::WaitSetRunResult;
+use sonocal_ipc::{self as ipc, CycleMsg, FrameHeader, Names, PhaseMsg, PoseMsg, MAX_MARKERS};
+
+use crate::calibrate::CalibrationConfig;
+use crate::dataset::{Dataset, DatasetMeta};
+use crate::error::{Error, Result};
+use crate::geometry::{bracket_to_breast, breast_rotation, describe_rotation};
+use crate::image::GrayView;
+use crate::io::dataset::load_frame;
+use crate::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase};
+
+fn ipc_err(e: ipc::IpcError) -> Error {
+    Error::Invalid(format!("iceoryx2: {e}"))
+}
+
+fn io2<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> Error {
+    move |e| Error::Invalid(format!("iceoryx2: {what}: {e:?}"))
+}
+
+/// How fast `acquire` publishes.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Rate {
+    /// At the dataset's timestamps, `speed` times real time (1.0: real time).
+    Real(f64),
+    /// As fast as it can.
+    Max,
+}
+
+/// Which stream an acquisition process publishes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stream {
+    Frames,
+    Poses,
+}
+
+/// What an acquisition process did.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct AcquireReport {
+    pub sent: u64,
+    pub seconds: f64,
+    /// Stopped by SIGINT/SIGTERM before the end.
+    pub interrupted: bool,
+}
+
+/// Publishes one stream of a dataset in time order; never blocks on a slow subscriber.
+pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Result<AcquireReport> {
+    let role = match stream {
+        Stream::Frames => "sonocal-acquire-frames",
+        Stream::Poses => "sonocal-acquire-poses",
+    };
+    let node = ipc::node(role).map_err(ipc_err)?;
+    let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
+    let notifier = ipc::notifier(&wake).map_err(ipc_err)?;
+    // (time, what): frames of both sequences, or samples of both, interleaved by time.
+    let mut items: Vec<(f64, usize, usize)> = match stream {
+        Stream::Frames => ds
+            .frames
+            .iter()
+            .enumerate()
+            .map(|(i, f)| (f.timestamp_s, 0, i))
+            .collect(),
+        Stream::Poses => (0..2)
+            .flat_map(|s| (0..ds.poses[s].len()).map(move |i| (s, i)))
+            .map(|(s, i)| (ds.poses[s][i].timestamp_s, s, i))
+            .collect(),
+    };
+    items.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let bytes = ds.meta.image.width as usize * ds.meta.image.height as usize;
+    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
+    let poses = ipc::poses_service(&node, names).map_err(ipc_err)?;
+    let frame_pub = match stream {
+        Stream::Frames => Some(ipc::frame_publisher(&frames, bytes).map_err(ipc_err)?),
+        Stream::Poses => None,
+    };
+    let pose_pub = match stream {
+        Stream::Poses => Some(ipc::pose_publisher(&poses).map_err(ipc_err)?),
+        Stream::Frames => None,
+    };
+    let start = Instant::now();
+    let t0 = items.first().map_or(0.0, |i| i.0);
+    let mut report = AcquireReport::default();
+    for (k, &(t, s, i)) in items.iter().enumerate() {
+        if let Rate::Real(speed) = rate {
+            let due = Duration::from_secs_f64(((t - t0) / speed.max(1e-6)).max(0.0));
+            let now = start.elapsed();
+            if due > now && node.wait(due - now).is_err() {
+                report.interrupted = true;
+                break;
+            }
+        } else if node.wait(Duration::ZERO).is_err() {
+            report.interrupted = true;
+            break;
+        }
+        if let Some(p) = &frame_pub {
+            let f = &ds.frames[i];
+            let img = load_frame(ds, f)?;
+            let mut sample = p
+                .loan_slice_uninit(img.data.len())
+                .map_err(io2("loaning a frame"))?;
+            *sample.user_header_mut() = FrameHeader {
+                sequence: f.sequence as u32,
+                frame: f.frame,
+                width: img.width as u32,
+                height: img.height as u32,
+                timestamp_ns: (f.timestamp_s * 1e9).round() as u64,
+                sample: k as u64,
+                published_ns: ipc::wall_ns(),
+            };
+            let sample = sample.write_from_slice(&img.data);
+            sample.send().map_err(io2("sending a frame"))?;
+        }
+        if let Some(p) = &pose_pub {
+            let ps = &ds.poses[s][i];
+            let tr = ps.pose.translation;
+            let msg = PoseMsg {
+                sequence: s as u32 + 1,
+                status: 0,
+                timestamp_ns: (ps.timestamp_s * 1e9).round() as u64,
+                sample: k as u64,
+                published_ns: ipc::wall_ns(),
+                quaternion: ps.ndi_quaternion,
+                translation: [tr.x, tr.y, tr.z],
+            };
+            p.send_copy(msg).map_err(io2("sending a pose"))?;
+        }
+        let _ = notifier.notify();
+        report.sent += 1;
+    }
+    report.seconds = start.elapsed().as_secs_f64();
+    Ok(report)
+}
+
+/// What `serve` counts.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct ServeCounts {
+    pub frames: u64,
+    pub poses: u64,
+    /// Frames lost in the subscriber's queue (gaps in the publisher's sample numbers).
+    pub dropped: u64,
+    /// Samples refused: bad header, bad size, bad pose, order, …
+    pub rejected: u64,
+    /// A publisher's sample numbers started again (it was restarted).
+    pub restarts: u64,
+    /// Dead nodes whose resources were removed.
+    pub dead_nodes: u64,
+    pub phases: u64,
+    pub cycles: u64,
+}
+
+/// When `serve` stops on its own.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ServeStop {
+    /// After this many completed cycles.
+    pub cycles: Option<u64>,
+    /// After this long without any input once something has arrived.
+    pub idle: Option<Duration>,
+}
+
+/// Everything `serve` reports as it goes.
+#[derive(Debug)]
+pub enum ServeEvent<'a> {
+    Phase(&'a LivePhase, &'a PhaseMsg),
+    Cycle(&'a LiveCycle),
+    Rejected(String),
+    DeadNodes(usize),
+}
+
+/// Runs the engine on the live streams until `stop` or SIGINT/SIGTERM.
+/// `keep_history`: keep every phase for a result at the end ([`LiveEngine::calibration`]).
+pub fn serve(
+    meta: DatasetMeta,
+    config: CalibrationConfig,
+    names: &Names,
+    stop: ServeStop,
+    keep_history: bool,
+    on_event: &mut dyn FnMut(ServeEvent<'_>),
+) -> Result<(ServeCounts, LiveEngine)> {
+    let node = ipc::node("sonocal-serve").map_err(ipc_err)?;
+    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
+    let poses = ipc::poses_service(&node, names).map_err(ipc_err)?;
+    let phases = ipc::phases_service(&node, names).map_err(ipc_err)?;
+    let cycles = ipc::cycles_service(&node, names).map_err(ipc_err)?;
+    let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
+    let results_wake = ipc::results_wake(&node, names).map_err(ipc_err)?;
+    let frame_sub = frames
+        .subscriber_builder()
+        .create()
+        .map_err(io2("frames subscriber"))?;
+    let pose_sub = poses
+        .subscriber_builder()
+        .create()
+        .map_err(io2("poses subscriber"))?;
+    let phase_pub = phases
+        .publisher_builder()
+        .create()
+        .map_err(io2("phases publisher"))?;
+    let cycle_pub = cycles
+        .publisher_builder()
+        .create()
+        .map_err(io2("cycles publisher"))?;
+    let listener = ipc::listener(&wake).map_err(ipc_err)?;
+    let notifier = ipc::notifier(&results_wake).map_err(ipc_err)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Svc>()
+        .map_err(io2("waitset"))?;
+    let guard = waitset
+        .attach_notification(&listener)
+        .map_err(io2("attaching the listener"))?;
+
+    let fpc = meta.frames_per_cycle.max(1);
+    let mut engine = LiveEngine::new(meta, config);
+    if keep_history {
+        engine.keep_history();
+    }
+    let mut counts = ServeCounts::default();
+    let mut last_sample: HashMap<&'static str, u64> = HashMap::new();
+    let mut published: HashMap<(u8, u32), u64> = HashMap::new();
+    let mut last_input: Option<Instant> = None;
+    let mut last_cleanup = Instant::now();
+    let mut done = false;
+    while !done {
+        let mut woke = false;
+        let r = waitset
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&guard) {
+                        woke = true;
+                    }
+                    CallbackProgression::Continue
+                },
+                Duration::from_millis(200),
+            )
+            .map_err(io2("waiting"))?;
+        if matches!(
+            r,
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+        ) {
+            break;
+        }
+        if woke {
+            let _ = listener.try_wait(|_| {});
+        }
+        // Tracker samples first, so that the frames that follow find their poses.
+        let mut outputs: Vec<LiveOutput> = Vec::new();
+        let mut gap = |key: &'static str, sample: u64, counts: &mut ServeCounts| {
+            if let Some(&prev) = last_sample.get(key) {
+                if sample > prev + 1 {
+                    counts.dropped += sample - prev - 1;
+                } else if sample <= prev {
+                    counts.restarts += 1;
+                }
+            }
+            last_sample.insert(key, sample);
+        };
+        while let Some(s) = pose_sub.receive().map_err(io2("receiving a pose"))? {
+            let m = *s.payload();
+            counts.poses += 1;
+            last_input = Some(Instant::now());
+            gap("poses", m.sample, &mut counts);
+            if m.status != 0 {
+                counts.rejected += 1;
+                on_event(ServeEvent::Rejected(format!(
+                    "pose sample {}: tracker status {}",
+                    m.sample, m.status
+                )));
+                continue;
+            }
+            match engine.on_pose(
+                m.sequence,
+                m.timestamp_ns as f64 / 1e9,
+                m.quaternion,
+                m.translation,
+            ) {
+                Ok(o) => outputs.extend(o),
+                Err(e) => {
+                    counts.rejected += 1;
+                    on_event(ServeEvent::Rejected(e.to_string()));
+                }
+            }
+        }
+        while let Some(s) = frame_sub.receive().map_err(io2("receiving a frame"))? {
+            let h = *s.user_header();
+            counts.frames += 1;
+            last_input = Some(Instant::now());
+            gap("frames", h.sample, &mut counts);
+            let (w, hh) = (h.width as usize, h.height as usize);
+            // The pixels are read where they lie, in shared memory.
+            let Some(view) = GrayView::new(w, hh, s.payload()) else {
+                counts.rejected += 1;
+                on_event(ServeEvent::Rejected(format!(
+                    "frame sample {}: header says {w}×{hh}, payload has {} bytes",
+                    h.sample,
+                    s.payload().len()
+                )));
+                continue;
+            };
+            published.insert((h.sequence.min(255) as u8, h.frame), h.published_ns);
+            match engine.on_frame(h.sequence, h.frame, h.timestamp_ns as f64 / 1e9, view) {
+                Ok(o) => outputs.extend(o),
+                Err(e) => {
+                    counts.rejected += 1;
+                    on_event(ServeEvent::Rejected(e.to_string()));
+                }
+            }
+        }
+        for out in outputs {
+            match out {
+                LiveOutput::Phase(p) => {
+                    let key = p.cycle * fpc + p.phase;
+                    let sent = [1u8, 2]
+                        .iter()
+                        .filter_map(|&s| published.remove(&(s, key)))
+                        .max()
+                        .unwrap_or(0);
+                    let mut msg = phase_msg(&engine, &p);
+                    msg.published_ns = ipc::wall_ns();
+                    msg.latency_ns = msg.published_ns.saturating_sub(sent);
+                    msg.frames_dropped = counts.dropped;
+                    msg.rejected = counts.rejected;
+                    let _ = phase_pub.send_copy(msg);
+                    let _ = notifier.notify();
+                    counts.phases += 1;
+                    on_event(ServeEvent::Phase(&p, &msg));
+                }
+                LiveOutput::Cycle(c) => {
+                    let nan = f64::NAN;
+                    let lopo = c.leave_one_phase_out;
+                    let cross = c.cross_cycle;
+                    let _ = cycle_pub.send_copy(CycleMsg {
+                        cycle: c.cycle,
+                        solved: c.solved as u32,
+                        lopo_cr_mm: lopo.map_or(nan, |v| v.cr_mm),
+                        lopo_tre_mm: lopo.map_or(nan, |v| v.tre_mm),
+                        cross_cr_mm: cross.map_or(nan, |v| v.cr_mm),
+                        cross_tre_mm: cross.map_or(nan, |v| v.tre_mm),
+                        frames: counts.frames,
+                        frames_dropped: counts.dropped,
+                        rejected: counts.rejected,
+                    });
+                    let _ = notifier.notify();
+                    counts.cycles += 1;
+                    on_event(ServeEvent::Cycle(&c));
+                    if stop.cycles.is_some_and(|n| counts.cycles >= n) {
+                        done = true;
+                    }
+                }
+                LiveOutput::Rejected(r) => {
+                    counts.rejected += 1;
+                    on_event(ServeEvent::Rejected(r.to_string()));
+                }
+            }
+        }
+        if last_cleanup.elapsed() > Duration::from_secs(1) {
+            last_cleanup = Instant::now();
+            let dead = ipc::cleanup_dead_nodes();
+            if dead > 0 {
+                counts.dead_nodes += dead as u64;
+                on_event(ServeEvent::DeadNodes(dead));
+            }
+        }
+        if let (Some(idle), Some(last)) = (stop.idle, last_input) {
+            if last.elapsed() > idle {
+                done = true;
+            }
+        }
+    }
+    Ok((counts, engine))
+}
+
+/// A phase as SPEC §8 gives it, in a fixed message.
+fn phase_msg(engine: &LiveEngine, p: &LivePhase) -> PhaseMsg {
+    let meta = engine.meta();
+    let mut m = PhaseMsg {
+        cycle: p.cycle,
+        phase: p.phase,
+        ..PhaseMsg::default()
+    };
+    for (s, f) in p.frames.iter().enumerate() {
+        let Some(f) = f else { continue };
+        m.marker_count[s] = f.markers.len().min(MAX_MARKERS) as u32;
+        for (i, mk) in f.markers.iter().take(MAX_MARKERS).enumerate() {
+            if let Some(px) = mk {
+                m.markers_px[s][i] = *px;
+                m.found_mask[s] |= 1 << i;
+            }
+        }
+    }
+    let Some(sol) = &p.solution else { return m };
+    let mode = engine.config().rotation;
+    let (theta, axis, rv) = describe_rotation(mode, &sol.params);
+    m.solved = 1;
+    m.stop = match sol.stop {
+        crate::solve::pso::StopRule::Target => 1,
+        crate::solve::pso::StopRule::Stagnation => 2,
+        crate::solve::pso::StopRule::MaxIter => 3,
+    };
+    m.iterations = sol.iterations;
+    m.theta_rad = theta;
+    m.axis = axis;
+    m.rotation_vector = rv;
+    m.fitness = sol.fitness;
+    let r = breast_rotation(mode, &sol.params);
+    let t = bracket_to_breast(&r, meta.bracket_to_breast_translation_mm);
+    for (s, f) in p.frames.iter().enumerate() {
+        if let Some(f) = f {
+            let itb = t * f.image_to_bracket;
+            for row in 0..4 {
+                for col in 0..4 {
+                    m.image_to_breast[s][row * 4 + col] = itb[(row, col)];
+                }
+            }
+        }
+    }
+    m
+}
+
+/// Prints what the engine publishes until SIGINT/SIGTERM or `limit` phases.
+pub fn watch(names: &Names, limit: Option<u64>, print: &mut dyn FnMut(&str)) -> Result<u64> {
+    let node = ipc::node("sonocal-watch").map_err(ipc_err)?;
+    let phases = ipc::phases_service(&node, names).map_err(ipc_err)?;
+    let cycles = ipc::cycles_service(&node, names).map_err(ipc_err)?;
+    let wake = ipc::results_wake(&node, names).map_err(ipc_err)?;
+    let phase_sub = phases
+        .subscriber_builder()
+        .create()
+        .map_err(io2("phases subscriber"))?;
+    let cycle_sub = cycles
+        .subscriber_builder()
+        .create()
+        .map_err(io2("cycles subscriber"))?;
+    let listener = ipc::listener(&wake).map_err(ipc_err)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Svc>()
+        .map_err(io2("waitset"))?;
+    let _guard = waitset
+        .attach_notification(&listener)
+        .map_err(io2("attaching the listener"))?;
+    print("cycle phase     θ (°)      fitness  stop        latency (ms)  dropped  rejected");
+    let mut seen = 0u64;
+    loop {
+        let r = waitset
+            .wait_and_process_once_with_timeout(
+                |_| CallbackProgression::Continue,
+                Duration::from_millis(500),
+            )
+            .map_err(io2("waiting"))?;
+        if matches!(
+            r,
+            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
+        ) {
+            break;
+        }
+        let _ = listener.try_wait(|_| {});
+        while let Some(s) = phase_sub.receive().map_err(io2("receiving a phase"))? {
+            let m = *s.payload();
+            print(&format!(
+                "{:>5} {:>5} {:>9.4} {:>12.4e}  {:<10} {:>13.2} {:>8} {:>9}",
+                m.cycle,
+                m.phase,
+                m.theta_rad.to_degrees(),
+                m.fitness,
+                ipc::STOP_NAMES.get(m.stop as usize).copied().unwrap_or("?"),
+                m.latency_ns as f64 * 1e-6,
+                m.frames_dropped,
+                m.rejected
+            ));
+            seen += 1;
+        }
+        while let Some(s) = cycle_sub.receive().map_err(io2("receiving a cycle"))? {
+            let c = *s.payload();
+            print(&format!(
+                "cycle {} done: {} phases solved; LOPO CR {:.3} TRE {:.3} mm; cross-cycle CR {:.3} TRE {:.3} mm; {} frames, {} dropped, {} rejected",
+                c.cycle, c.solved, c.lopo_cr_mm, c.lopo_tre_mm, c.cross_cr_mm, c.cross_tre_mm, c.frames, c.frames_dropped, c.rejected
+            ));
+        }
+        if limit.is_some_and(|n| seen >= n) {
+            break;
+        }
+    }
+    Ok(seen)
+}
