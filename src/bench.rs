@@ -45,6 +45,17 @@ pub struct BenchReport {
     pub repeat: usize,
     pub frames_per_cycle: usize,
     pub rows: Vec<BenchRow>,
+    /// iceoryx2 alone: a 640×480 frame from `send` to the subscriber holding it.
+    pub transport: Option<Transport>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Transport {
+    pub samples: usize,
+    pub rate_hz: f64,
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -64,6 +75,8 @@ pub struct BenchConfig {
     pub repeat: usize,
     /// Frames the ORB rows run on (all in one batch on the GPU).
     pub orb_frames: usize,
+    /// Frames of the transport measurement (0: skip it).
+    pub transport_samples: usize,
 }
 
 impl Default for BenchConfig {
@@ -72,6 +85,7 @@ impl Default for BenchConfig {
             seed: 1,
             repeat: 5,
             orb_frames: 180,
+            transport_samples: 1000,
         }
     }
 }
@@ -299,6 +313,26 @@ pub fn run(
         );
     }
 
+    let transport = if cfg.transport_samples > 0 {
+        progress("transport");
+        let rate_hz = 500.0;
+        let names = sonocal_ipc::Names::new(&format!("sonocal-bench-{}", std::process::id()));
+        let lat = crate::stream::transport_latency(&names, cfg.transport_samples, rate_hz)?;
+        let q = |f: f64| {
+            lat.get(((lat.len() as f64 - 1.0) * f).round() as usize)
+                .map_or(f64::NAN, |&v| v as f64 / 1e3)
+        };
+        Some(Transport {
+            samples: lat.len(),
+            rate_hz,
+            p50_us: q(0.5),
+            p99_us: q(0.99),
+            max_us: lat.last().map_or(f64::NAN, |&v| v as f64 / 1e3),
+        })
+    } else {
+        None
+    };
+
     Ok(BenchReport {
         format: "sonocal-bench-1",
         machine: Machine {
@@ -314,6 +348,7 @@ pub fn run(
         repeat: cfg.repeat,
         frames_per_cycle: cycle_frames,
         rows,
+        transport,
     })
 }
 
@@ -359,6 +394,13 @@ pub fn table(r: &BenchReport) -> String {
             opt(row.frames_per_s, 0),
             opt(row.gpu_over_cpu, 2),
             row.work
+        );
+    }
+    if let Some(t) = &r.transport {
+        let _ = writeln!(
+            s,
+            "\ntransport (iceoryx2, 640×480 frame, send → subscriber holds it, {} frames at {} Hz): p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs",
+            t.samples, t.rate_hz, t.p50_us, t.p99_us, t.max_us
         );
     }
     s

@@ -87,7 +87,16 @@ pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Resul
         Stream::Frames => None,
     };
     let start = Instant::now();
-    let t0 = items.first().map_or(0.0, |i| i.0);
+    // Both acquisition processes anchor on the dataset's first instant (frames or
+    // tracker), so that a frame and the tracker samples around it go out together, as
+    // they would from one clock.
+    let t0 = ds
+        .frames
+        .iter()
+        .map(|f| f.timestamp_s)
+        .chain(ds.poses.iter().flatten().map(|p| p.timestamp_s))
+        .fold(f64::INFINITY, f64::min);
+    let t0 = if t0.is_finite() { t0 } else { 0.0 };
     let mut report = AcquireReport::default();
     for (k, &(t, s, i)) in items.iter().enumerate() {
         if let Rate::Real(speed) = rate {
@@ -177,12 +186,14 @@ pub enum ServeEvent<'a> {
 
 /// Runs the engine on the live streams until `stop` or SIGINT/SIGTERM.
 /// `keep_history`: keep every phase for a result at the end ([`LiveEngine::calibration`]).
+/// `ready` runs once the subscribers exist (what is published before is not kept).
 pub fn serve(
     meta: DatasetMeta,
     config: CalibrationConfig,
     names: &Names,
     stop: ServeStop,
     keep_history: bool,
+    ready: &mut dyn FnMut(),
     on_event: &mut dyn FnMut(ServeEvent<'_>),
 ) -> Result<(ServeCounts, LiveEngine)> {
     let node = ipc::node("sonocal-serve").map_err(ipc_err)?;
@@ -229,6 +240,7 @@ pub fn serve(
     let mut last_input: Option<Instant> = None;
     let mut last_cleanup = Instant::now();
     let mut done = false;
+    ready();
     while !done {
         let mut woke = false;
         let r = waitset
@@ -490,4 +502,63 @@ pub fn watch(names: &Names, limit: Option<u64>, print: &mut dyn FnMut(&str)) -> 
         }
     }
     Ok(seen)
+}
+
+/// Transport alone: `samples` 640×480 frames published at `rate_hz` from one thread,
+/// received by another that waits on the wake-up event; each latency (ns) from just
+/// before `send` to the subscriber holding the sample, sorted.
+pub fn transport_latency(names: &Names, samples: usize, rate_hz: f64) -> Result<Vec<u64>> {
+    const W: usize = 640;
+    const H: usize = 480;
+    let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
+    let sub_names = names.clone();
+    let receiver = std::thread::spawn(move || -> Result<Vec<u64>> {
+        let node = ipc::node("sonocal-bench-sub").map_err(ipc_err)?;
+        let frames = ipc::frames_service(&node, &sub_names).map_err(ipc_err)?;
+        let wake = ipc::engine_wake(&node, &sub_names).map_err(ipc_err)?;
+        let sub = frames
+            .subscriber_builder()
+            .create()
+            .map_err(io2("subscriber"))?;
+        let listener = ipc::listener(&wake).map_err(ipc_err)?;
+        let _ = ready_tx.send(());
+        let mut out = Vec::with_capacity(samples);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while out.len() < samples && Instant::now() < deadline {
+            let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+            while let Some(s) = sub.receive().map_err(io2("receive"))? {
+                let now = ipc::wall_ns();
+                out.push(now.saturating_sub(s.user_header().published_ns));
+            }
+        }
+        Ok(out)
+    });
+    let _ = ready_rx.recv_timeout(Duration::from_secs(10));
+    let node = ipc::node("sonocal-bench-pub").map_err(ipc_err)?;
+    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
+    let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
+    let publisher = ipc::frame_publisher(&frames, W * H).map_err(ipc_err)?;
+    let notifier = ipc::notifier(&wake).map_err(ipc_err)?;
+    let period = Duration::from_secs_f64(1.0 / rate_hz.max(1.0));
+    for k in 0..samples {
+        let sample = publisher.loan_slice_uninit(W * H).map_err(io2("loan"))?;
+        let mut sample = sample.write_from_fn(|i| (i + k) as u8);
+        *sample.user_header_mut() = FrameHeader {
+            sequence: 1,
+            frame: k as u32,
+            width: W as u32,
+            height: H as u32,
+            timestamp_ns: 0,
+            sample: k as u64,
+            published_ns: ipc::wall_ns(),
+        };
+        sample.send().map_err(io2("send"))?;
+        let _ = notifier.notify();
+        std::thread::sleep(period);
+    }
+    let mut lat = receiver
+        .join()
+        .map_err(|_| Error::Invalid("the transport bench's receiver panicked".into()))??;
+    lat.sort_unstable();
+    Ok(lat)
 }

@@ -151,3 +151,51 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
     assert_eq!(ca["cr_mm"], cb["cr_mm"]);
     assert_eq!(ca["tre_mm"], cb["tre_mm"]);
 }
+
+/// `sonocal demo --live`: one command starts the acquisition processes and the engine,
+/// runs two cycles in real time, prints the tables, and leaves nothing running.
+#[test]
+fn demo_live_runs_two_cycles_and_stops_everything() {
+    let dir = scratch("demo");
+    let dog = Watchdog::new(Duration::from_secs(180));
+    let child = dog.spawn(
+        bin()
+            .args(["demo", "--live", "--out", dir.to_str().unwrap()])
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped()),
+    );
+    let pid = child.id();
+    let o = child.wait_with_output().expect("demo --live");
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "{stdout}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    for needle in [
+        "cycle 1 published",
+        "0 frames dropped",
+        "Table 3",
+        "Table 4",
+        "live over iceoryx2",
+    ] {
+        assert!(stdout.contains(needle), "{needle} missing from:\n{stdout}");
+    }
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("result_live.json")).expect("result_live.json"),
+    )
+    .expect("json");
+    assert_eq!(v["phases"].as_array().expect("phases").len(), 180);
+    assert!(v["truth"]["recall"].as_f64().expect("recall") > 0.99);
+    // No acquisition process of this demo survives it.
+    let ps = Command::new("ps")
+        .args(["-eo", "ppid,args"])
+        .output()
+        .expect("ps");
+    let left: Vec<String> = String::from_utf8_lossy(&ps.stdout)
+        .lines()
+        .filter(|l| l.contains(&format!("sonocal-demo-{pid}")))
+        .map(str::to_string)
+        .collect();
+    assert!(left.is_empty(), "still running: {left:?}");
+}

@@ -204,7 +204,9 @@ fn simulated_chain_is_consistent_with_truth() {
             worst = worst.max((p - want).norm());
         }
     }
-    assert!(worst < 1e-9, "worst marker misplaced by {worst} mm");
+    // Frame times sit on the nanosecond grid (dataset::whole_ns) while the breathing
+    // truth is per nominal phase: up to 0.5 ns of motion, ~1.5e-9 mm here.
+    assert!(worst < 1e-8, "worst marker misplaced by {worst} mm");
 }
 
 /// A ball hidden in one frame: that frame is reported with 3 of 4 markers, the other

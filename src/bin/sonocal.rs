@@ -83,6 +83,11 @@ enum Command {
         keep_data: bool,
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
+        /// The live stack instead: start the frame and tracker acquisition processes and
+        /// the engine over iceoryx2, run the cycles in real time, stop them all, print the
+        /// tables from what the engine published.
+        #[arg(long)]
+        live: bool,
     },
     /// Write a simulated dataset folder (SPEC §7) with its ground truth.
     Simulate {
@@ -471,13 +476,13 @@ fn cmd_serve(
         cycles,
         idle: idle_exit.map(std::time::Duration::from_secs_f64),
     };
-    eprintln!("serve: waiting on {service}/frames and {service}/poses");
     let (counts, engine) = serve(
         meta,
         cfg,
         &sonocal::stream_names(service),
         stop,
         json_out.is_some(),
+        &mut || eprintln!("serve: waiting on {service}/frames and {service}/poses"),
         &mut |e| match e {
             ServeEvent::Cycle(c) => eprintln!(
                 "cycle {}: {} phases solved; LOPO {}; cross-cycle {}",
@@ -551,6 +556,7 @@ fn cmd_bench(
         seed,
         repeat,
         orb_frames,
+        ..Default::default()
     };
     let report = sonocal::bench::run(&cfg, gpu, &|stage| eprintln!("bench: {stage}"))?;
     print!("{}", sonocal::bench::table(&report));
@@ -657,6 +663,141 @@ fn measured_row(method: &str, cal: &Calibration, protocol: &str) -> Table4Row {
         cr_mm: e.map(|e| e.cr_mm),
         tre_mm: e.map(|e| e.tre_mm),
     }
+}
+
+/// `demo --live`: the acquisition processes (frames, tracker) as children, the engine in
+/// this process, real time; every child is stopped and waited for before returning.
+fn cmd_demo_live(out: &Path, seed: u64, cycles: u32, keep_data: bool) -> anyhow::Result<()> {
+    use sonocal::stream::{serve, ServeEvent, ServeStop};
+    let start = Instant::now();
+    if cycles < 2 {
+        bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
+    }
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create the output folder", out.display()))?;
+    let data_dir = if keep_data {
+        out.join("dataset")
+    } else {
+        std::env::temp_dir().join(format!("sonocal-demo-live-{}", std::process::id()))
+    };
+    if data_dir.exists() {
+        std::fs::remove_dir_all(&data_dir)
+            .with_context(|| format!("{}: cannot replace", data_dir.display()))?;
+    }
+    println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
+    cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
+    let exe = std::env::current_exe().context("locating the sonocal executable")?;
+    let service = format!("sonocal-demo-{}", std::process::id());
+    let mut children: Vec<std::process::Child> = Vec::new();
+    let mut spawn_error: Option<anyhow::Error> = None;
+    let mut latencies: Vec<f64> = Vec::new();
+    let result = (|| -> anyhow::Result<()> {
+        let ds = read_dataset(&data_dir)?;
+        let cfg = CalibrationConfig {
+            seed,
+            ..CalibrationConfig::default()
+        };
+        let stop = ServeStop {
+            cycles: Some(cycles as u64),
+            idle: Some(std::time::Duration::from_secs(10)),
+        };
+        let (counts, engine) = serve(
+            ds.meta.clone(),
+            cfg,
+            &sonocal::stream_names(&service),
+            stop,
+            true,
+            &mut || {
+                for what in ["--frames", "--poses"] {
+                    let c = std::process::Command::new(&exe)
+                        .arg("acquire")
+                        .arg(&data_dir)
+                        .args([what, "--rate", "real", "--service", &service])
+                        .stderr(std::process::Stdio::null())
+                        .spawn();
+                    match c {
+                        Ok(c) => children.push(c),
+                        Err(e) => {
+                            spawn_error =
+                                Some(anyhow::anyhow!("starting the acquisition process: {e}"))
+                        }
+                    }
+                }
+            },
+            &mut |e| match e {
+                ServeEvent::Phase(_, m) => latencies.push(m.latency_ns as f64 * 1e-6),
+                ServeEvent::Cycle(c) => println!(
+                    "  cycle {} published: {} phases solved, LOPO {}, cross-cycle {}",
+                    c.cycle,
+                    c.solved,
+                    c.leave_one_phase_out.map_or("-".into(), |v| format!(
+                        "CR {:.3} / TRE {:.3} mm",
+                        v.cr_mm, v.tre_mm
+                    )),
+                    c.cross_cycle.map_or("-".into(), |v| format!(
+                        "CR {:.3} / TRE {:.3} mm",
+                        v.cr_mm, v.tre_mm
+                    )),
+                ),
+                ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
+                ServeEvent::DeadNodes(_) => {}
+            },
+        )?;
+        if let Some(e) = spawn_error.take() {
+            return Err(e);
+        }
+        let cal = engine.calibration(Some(&ds)).context("no history kept")?;
+        latencies.sort_by(f64::total_cmp);
+        let pct = |q: f64| {
+            latencies
+                .get(((latencies.len() as f64 - 1.0) * q).round() as usize)
+                .copied()
+                .unwrap_or(f64::NAN)
+        };
+        println!(
+            "\nlive: {} frames, {} tracker samples, {} phases, {} cycles; {} frames dropped, {} rejected; latency frame → result p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.rejected,
+            pct(0.5), pct(0.99), latencies.last().copied().unwrap_or(f64::NAN)
+        );
+        println!();
+        print!("{}", report::summary(&cal));
+        println!();
+        print!(
+            "{}",
+            report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out)
+        );
+        let mut rows = report::paper_table4();
+        let name = "this engine, live over iceoryx2: markers, full fitness, unit rotation";
+        rows.push(measured_row(name, &cal, "leave-one-phase-out"));
+        rows.push(measured_row(name, &cal, "cross-cycle"));
+        println!();
+        print!("{}", report::table4(&rows));
+        let json_path = out.join("result_live.json");
+        let mut value = report::result_json(&ds, &cal);
+        value["live"] = json!({
+            "frames": counts.frames, "poses": counts.poses, "dropped": counts.dropped,
+            "rejected": counts.rejected, "latency_ms_p50": pct(0.5), "latency_ms_p99": pct(0.99),
+        });
+        write_json(&json_path, &value)?;
+        println!("\nwrote {}", json_path.display());
+        Ok(())
+    })();
+    // Nothing is left running: the acquisition processes have finished or are stopped.
+    for c in &mut children {
+        if matches!(c.try_wait(), Ok(None)) {
+            let _ = c.kill();
+        }
+        let _ = c.wait();
+    }
+    if !keep_data {
+        let _ = std::fs::remove_dir_all(&data_dir);
+    }
+    result?;
+    println!(
+        "demo --live finished in {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn cmd_demo(
@@ -812,7 +953,14 @@ fn main() -> ExitCode {
             cycles,
             keep_data,
             backend,
-        } => cmd_demo(&out, seed, cycles, keep_data, backend),
+            live,
+        } => {
+            if live {
+                cmd_demo_live(&out, seed, cycles, keep_data)
+            } else {
+                cmd_demo(&out, seed, cycles, keep_data, backend)
+            }
+        }
         Command::Simulate {
             out,
             fidelity,

@@ -78,9 +78,11 @@ pub fn plan(config: &SimConfig) -> Plan {
             } else {
                 nominal
             };
+            // The frame grabber stamps whole nanoseconds; the scene is at that instant.
+            let t = crate::dataset::whole_ns(t);
             let scene = scene_at(&motion, seq, t, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
-            frames.push((seq, f, crate::dataset::whole_ns(t), scene));
+            frames.push((seq, f, t, scene));
         }
         markers_px.insert(seq.to_string(), per_frame);
     }
@@ -111,14 +113,13 @@ pub fn plan(config: &SimConfig) -> Plan {
                 if realistic {
                     pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));
                 }
-                // As a tracker reports it: the numbers, normalised by whoever reads them.
+                // What a tracker would report; a reader of these numbers normalises them
+                // again (a last-bit difference from `pose`, ~1e-12 relative).
                 let q = pose.rotation.quaternion();
-                let ndi = [q.w, q.i, q.j, q.k];
-                let tr = [pose.translation.x, pose.translation.y, pose.translation.z];
                 PoseSample {
                     timestamp_s: t,
-                    pose: crate::geometry::Pose::from_ndi(ndi, tr),
-                    ndi_quaternion: ndi,
+                    pose,
+                    ndi_quaternion: [q.w, q.i, q.j, q.k],
                     line: k + 2,
                 }
             })
