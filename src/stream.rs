@@ -27,6 +27,9 @@ fn io2<E: std::fmt::Debug>(what: &'static str) -> impl Fn(E) -> Error {
     move |e| Error::Invalid(format!("iceoryx2: {what}: {e:?}"))
 }
 
+/// How long `acquire` keeps its ports after the last sample.
+pub const LINGER: Duration = Duration::from_millis(500);
+
 /// How fast `acquire` publishes.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub enum Rate {
@@ -146,6 +149,11 @@ pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Resul
         report.sent += 1;
     }
     report.seconds = start.elapsed().as_secs_f64();
+    // A sample lives in its publisher's memory until received: stay a moment so that the
+    // subscribers take the last ones before this process's ports go.
+    if !report.interrupted {
+        let _ = node.wait(LINGER);
+    }
     Ok(report)
 }
 

@@ -199,3 +199,187 @@ fn demo_live_runs_two_cycles_and_stops_everything() {
         .collect();
     assert!(left.is_empty(), "still running: {left:?}");
 }
+
+/// Starts `sonocal serve` on `dir`'s dataset.json and returns once its subscribers exist.
+fn start_serve(
+    dog: &Watchdog,
+    dir: &Path,
+    service: &str,
+    extra: &[&str],
+) -> (Child, std::thread::JoinHandle<String>) {
+    let mut serve = dog.spawn(
+        bin()
+            .arg("serve")
+            .arg(dir)
+            .args(["--service", service])
+            .args(extra)
+            .stderr(Stdio::piped()),
+    );
+    let mut err = BufReader::new(serve.stderr.take().expect("stderr"));
+    let mut line = String::new();
+    err.read_line(&mut line).expect("serve starts");
+    assert!(line.contains("waiting on"), "{line}");
+    let log = std::thread::spawn(move || {
+        let mut rest = String::new();
+        for l in err.lines().map_while(Result::ok) {
+            rest.push_str(&l);
+            rest.push('\n');
+        }
+        rest
+    });
+    (serve, log)
+}
+
+/// Samples that lie (a header that disagrees with its payload, impossible dimensions, an
+/// unknown sequence, a NaN pose, time going backwards, a tracker error) are rejected and
+/// counted over the wire, and the engine then calibrates a whole cycle as usual.
+#[test]
+fn malformed_samples_are_rejected_and_the_engine_keeps_running() {
+    use sonocal_ipc::{self as ipc, FrameHeader, PoseMsg};
+    let dir = scratch("malformed");
+    let data = dir.join("dataset");
+    assert!(bin()
+        .args([
+            "simulate",
+            data.to_str().unwrap(),
+            "--cycles",
+            "1",
+            "--fidelity",
+            "ideal",
+            "--seed",
+            "3"
+        ])
+        .output()
+        .expect("simulate")
+        .status
+        .success());
+    let service = format!("sonocal-test-bad-{}", std::process::id());
+    let out = dir.join("live.json");
+    let dog = Watchdog::new(Duration::from_secs(120));
+    let (mut serve, log) = start_serve(
+        &dog,
+        &data,
+        &service,
+        &["--idle-exit", "2", "--json", out.to_str().unwrap()],
+    );
+
+    let names = ipc::Names::new(&service);
+    let node = ipc::node("sonocal-test-liar").expect("node");
+    let frames = ipc::frames_service(&node, &names).expect("frames");
+    let poses = ipc::poses_service(&node, &names).expect("poses");
+    let wake = ipc::notifier(&ipc::engine_wake(&node, &names).expect("wake")).expect("notifier");
+    let fp = ipc::frame_publisher(&frames, 640 * 480).expect("frame publisher");
+    let pp = ipc::pose_publisher(&poses).expect("pose publisher");
+    let send_frame = |sequence: u32, width: u32, height: u32, bytes: usize, sample: u64| {
+        let s = fp.loan_slice_uninit(bytes).expect("loan");
+        let mut s = s.write_from_fn(|_| 0u8);
+        *s.user_header_mut() = FrameHeader {
+            sequence,
+            frame: 0,
+            width,
+            height,
+            timestamp_ns: 1_000_000_000,
+            sample,
+            published_ns: ipc::wall_ns(),
+        };
+        s.send().expect("send");
+        wake.notify().expect("notify");
+    };
+    send_frame(1, 640, 480, 100, 0); // header disagrees with the payload
+    send_frame(1, 100_000, 1, 100_000, 1); // impossible for this dataset
+    send_frame(7, 640, 480, 640 * 480, 2); // unknown sequence
+    let pose = |timestamp_ns: u64, q: [f64; 4], status: u32, sample: u64| PoseMsg {
+        sequence: 1,
+        status,
+        timestamp_ns,
+        sample,
+        published_ns: ipc::wall_ns(),
+        quaternion: q,
+        translation: [0.0; 3],
+    };
+    pp.send_copy(pose(5_000_000_000, [f64::NAN, 0.0, 0.0, 0.0], 0, 0))
+        .expect("send"); // NaN
+    pp.send_copy(pose(1, [1.0, 0.0, 0.0, 0.0], 0, 1))
+        .expect("send"); // accepted (t = 1 ns)
+    pp.send_copy(pose(0, [1.0, 0.0, 0.0, 0.0], 0, 2))
+        .expect("send"); // backwards
+    pp.send_copy(pose(2, [1.0, 0.0, 0.0, 0.0], 3, 3))
+        .expect("send"); // tracker error
+    wake.notify().expect("notify");
+
+    // Then the dataset as usual (a sample of sequence 1 at t = 0, before the accepted 1 ns
+    // one, is refused as going backwards; the rest goes through).
+    let ds = sonocal::io::dataset::read_dataset(&data).expect("dataset");
+    std::thread::scope(|sc| {
+        for st in [
+            sonocal::stream::Stream::Poses,
+            sonocal::stream::Stream::Frames,
+        ] {
+            let (ds, names) = (&ds, &names);
+            sc.spawn(move || {
+                sonocal::stream::acquire(ds, names, st, sonocal::stream::Rate::Real(4.0))
+                    .expect("acquire")
+            });
+        }
+    });
+    let status = serve.wait().expect("serve");
+    // The liar's samples live in its publishers' memory: they go only now.
+    drop((fp, pp, wake, frames, poses, node));
+    let log = log.join().expect("log");
+    assert!(status.success(), "{log}");
+    for needle in [
+        "payload has 100 bytes",
+        "100000×1 frame",
+        "unknown sequence 7",
+        "quaternion norm",
+        "is before the previous",
+        "tracker status 3",
+    ] {
+        assert!(log.contains(needle), "{needle} not reported:\n{log}");
+    }
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("live.json")).expect("json");
+    assert!(
+        v["live"]["rejected"].as_u64().expect("rejected") >= 6,
+        "{}",
+        v["live"]
+    );
+    assert!(
+        !v["phases"].as_array().expect("phases").is_empty(),
+        "the engine went on recalibrating"
+    );
+}
+
+/// SIGTERM ends `serve` cleanly: exit 0, its summary printed (the loop was left and its
+/// ports dropped), no dead node left behind.
+#[test]
+fn sigterm_ends_serve_cleanly() {
+    let dir = scratch("sigterm");
+    let data = dir.join("dataset");
+    assert!(bin()
+        .args([
+            "simulate",
+            data.to_str().unwrap(),
+            "--cycles",
+            "1",
+            "--fidelity",
+            "ideal"
+        ])
+        .output()
+        .expect("simulate")
+        .status
+        .success());
+    let service = format!("sonocal-test-term-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(60));
+    let (mut serve, log) = start_serve(&dog, &data, &service, &[]);
+    std::thread::sleep(Duration::from_millis(300));
+    assert!(Command::new("kill")
+        .args(["-TERM", &serve.id().to_string()])
+        .status()
+        .expect("kill")
+        .success());
+    let status = serve.wait().expect("serve");
+    let log = log.join().expect("log");
+    assert!(status.success(), "{status:?}\n{log}");
+    assert!(log.contains("serve: 0 frames"), "{log}");
+}
