@@ -383,3 +383,172 @@ fn sigterm_ends_serve_cleanly() {
     assert!(status.success(), "{status:?}\n{log}");
     assert!(log.contains("serve: 0 frames"), "{log}");
 }
+
+fn dataset(dir: &Path, cycles: &str) -> PathBuf {
+    let data = dir.join("dataset");
+    assert!(bin()
+        .args([
+            "simulate",
+            data.to_str().unwrap(),
+            "--cycles",
+            cycles,
+            "--seed",
+            "11"
+        ])
+        .output()
+        .expect("simulate")
+        .status
+        .success());
+    data
+}
+
+fn acquire(dog: &Watchdog, data: &Path, what: &str, rate: &str, service: &str) -> Child {
+    dog.spawn(
+        bin()
+            .arg("acquire")
+            .arg(data)
+            .args([what, "--rate", rate, "--service", service])
+            .stderr(Stdio::piped()),
+    )
+}
+
+/// A subscriber slower than the publisher loses the oldest frames (the sample numbers
+/// show the gap) and the publisher never waits for it.
+#[test]
+fn a_slow_subscriber_loses_the_oldest_frames_and_never_stalls_acquisition() {
+    use sonocal_ipc as ipc;
+    let dir = scratch("slow");
+    let data = dataset(&dir, "2");
+    let service = format!("sonocal-test-slow-{}", std::process::id());
+    let names = ipc::Names::new(&service);
+    let node = ipc::node("sonocal-test-slow").expect("node");
+    let frames = ipc::frames_service(&node, &names).expect("frames");
+    let sub = frames.subscriber_builder().create().expect("subscriber");
+    let dog = Watchdog::new(Duration::from_secs(120));
+    let mut publisher = acquire(&dog, &data, "--frames", "max", &service);
+    // Take one frame every 20 ms while the publisher runs flat out.
+    let mut seen: Vec<u64> = Vec::new();
+    while publisher.try_wait().expect("wait").is_none() {
+        std::thread::sleep(Duration::from_millis(20));
+        if let Some(s) = sub.receive().expect("receive") {
+            seen.push(s.user_header().sample);
+        }
+    }
+    let taken_while_running = seen.len();
+    assert!(publisher.wait().expect("publisher").success());
+    // The publisher finished all 360 frames while this subscriber had taken only a few: it
+    // never waited for it.
+    assert!(taken_while_running < 360, "{taken_while_running}");
+    while let Some(s) = sub.receive().expect("receive") {
+        seen.push(s.user_header().sample);
+    }
+    assert!(seen.len() < 360, "some frames were lost: {}", seen.len());
+    assert!(seen.windows(2).all(|w| w[1] > w[0]), "in order");
+    assert!(
+        seen.windows(2).any(|w| w[1] > w[0] + 1),
+        "a gap shows the lost frames"
+    );
+    assert_eq!(
+        *seen.last().expect("frames"),
+        359,
+        "the newest frame is kept"
+    );
+}
+
+/// The engine killed with SIGKILL and started again: acquisition neither blocks nor
+/// notices, and the new engine recalibrates what comes after. Acquisition started before
+/// any engine: its first samples are simply not kept.
+#[test]
+fn the_engine_can_die_and_come_back_and_start_after_acquisition() {
+    let dir = scratch("engine-restart");
+    let data = dataset(&dir, "2");
+    let service = format!("sonocal-test-restart-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(150));
+    // Acquisition first, no engine yet.
+    let mut frames = acquire(&dog, &data, "--frames", "2", &service);
+    let mut poses = acquire(&dog, &data, "--poses", "2", &service);
+    std::thread::sleep(Duration::from_millis(800));
+    let (mut first, _log1) = start_serve(&dog, &data, &service, &[]);
+    std::thread::sleep(Duration::from_millis(1200));
+    assert!(Command::new("kill")
+        .args(["-9", &first.id().to_string()])
+        .status()
+        .expect("kill")
+        .success());
+    let _ = first.wait();
+    // A new engine; it finishes once the input stops.
+    let out = dir.join("live.json");
+    let (mut second, log2) = start_serve(
+        &dog,
+        &data,
+        &service,
+        &["--idle-exit", "2", "--json", out.to_str().unwrap()],
+    );
+    for (what, child) in [("frames", &mut frames), ("poses", &mut poses)] {
+        let st = child.wait().expect("acquire");
+        assert!(
+            st.success(),
+            "acquire {what} noticed the engine dying: {st:?}"
+        );
+    }
+    let st = second.wait().expect("second serve");
+    let log2 = log2.join().expect("log");
+    assert!(st.success(), "{log2}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("live.json")).expect("json");
+    let solved = v["phases"].as_array().expect("phases").len();
+    assert!(
+        solved > 20,
+        "the second engine recalibrated what came after it started: {solved} phases\n{log2}"
+    );
+}
+
+/// The frame publisher killed with SIGKILL and started again: the engine notices the
+/// restart (its sample numbers begin again), refuses the frames it already had, and goes
+/// on recalibrating with the new ones.
+#[test]
+fn a_killed_publisher_is_noticed_and_its_restart_picked_up() {
+    let dir = scratch("publisher-restart");
+    let data = dataset(&dir, "2");
+    let service = format!("sonocal-test-pubkill-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(150));
+    let out = dir.join("live.json");
+    let (mut serve, log) = start_serve(
+        &dog,
+        &data,
+        &service,
+        &["--idle-exit", "2", "--json", out.to_str().unwrap()],
+    );
+    let mut poses = acquire(&dog, &data, "--poses", "2", &service);
+    let mut frames = acquire(&dog, &data, "--frames", "2", &service);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert!(Command::new("kill")
+        .args(["-9", &frames.id().to_string()])
+        .status()
+        .expect("kill")
+        .success());
+    let _ = frames.wait();
+    std::thread::sleep(Duration::from_millis(300));
+    let mut again = acquire(&dog, &data, "--frames", "2", &service);
+    assert!(again.wait().expect("restarted frames").success());
+    assert!(poses.wait().expect("poses").success());
+    let st = serve.wait().expect("serve");
+    let log = log.join().expect("log");
+    assert!(st.success(), "{log}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("live.json")).expect("json");
+    assert!(
+        v["live"]["publisher_restarts"].as_u64().expect("restarts") >= 1,
+        "{}\n{log}",
+        v["live"]
+    );
+    assert!(
+        v["live"]["rejected"].as_u64().expect("rejected") > 0,
+        "frames it already had are refused"
+    );
+    let solved = v["phases"].as_array().expect("phases").len();
+    assert!(
+        solved > 90,
+        "recalibration went on after the restart: {solved} phases\n{log}"
+    );
+}
