@@ -56,7 +56,15 @@ pub struct AcquireReport {
 }
 
 /// Publishes one stream of a dataset in time order; never blocks on a slow subscriber.
-pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Result<AcquireReport> {
+/// `repeat` plays the dataset that many times back to back, frame indices and timestamps
+/// continuing (a long run from a short recording: the soak).
+pub fn acquire(
+    ds: &Dataset,
+    names: &Names,
+    stream: Stream,
+    rate: Rate,
+    repeat: u32,
+) -> Result<AcquireReport> {
     let role = match stream {
         Stream::Frames => "sonocal-acquire-frames",
         Stream::Poses => "sonocal-acquire-poses",
@@ -101,7 +109,21 @@ pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Resul
         .fold(f64::INFINITY, f64::min);
     let t0 = if t0.is_finite() { t0 } else { 0.0 };
     let mut report = AcquireReport::default();
-    for (k, &(t, s, i)) in items.iter().enumerate() {
+    // One pass lasts from the dataset's first instant to one frame period after its last
+    // (frames or tracker: both processes shift each pass by the same amount).
+    let last = ds
+        .frames
+        .iter()
+        .map(|f| f.timestamp_s)
+        .chain(ds.poses.iter().flatten().map(|p| p.timestamp_s))
+        .fold(t0, f64::max);
+    let span = last - t0 + 1.0 / ds.meta.fps.max(1e-3);
+    let frames_per_pass = ds.frames.iter().map(|f| f.frame + 1).max().unwrap_or(0);
+    let n = items.len();
+    for k in 0..n * repeat.max(1) as usize {
+        let pass = (k / n.max(1)) as u32;
+        let (t, s, i) = items[k % n];
+        let t = crate::dataset::whole_ns(t + pass as f64 * span);
         if let Rate::Real(speed) = rate {
             let due = Duration::from_secs_f64(((t - t0) / speed.max(1e-6)).max(0.0));
             let now = start.elapsed();
@@ -121,10 +143,10 @@ pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Resul
                 .map_err(io2("loaning a frame"))?;
             *sample.user_header_mut() = FrameHeader {
                 sequence: f.sequence as u32,
-                frame: f.frame,
+                frame: f.frame + pass * frames_per_pass,
                 width: img.width as u32,
                 height: img.height as u32,
-                timestamp_ns: (f.timestamp_s * 1e9).round() as u64,
+                timestamp_ns: (t * 1e9).round() as u64,
                 sample: k as u64,
                 published_ns: ipc::wall_ns(),
             };
@@ -137,7 +159,7 @@ pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Resul
             let msg = PoseMsg {
                 sequence: s as u32 + 1,
                 status: 0,
-                timestamp_ns: (ps.timestamp_s * 1e9).round() as u64,
+                timestamp_ns: (t * 1e9).round() as u64,
                 sample: k as u64,
                 published_ns: ipc::wall_ns(),
                 quaternion: ps.ndi_quaternion,
@@ -158,12 +180,14 @@ pub fn acquire(ds: &Dataset, names: &Names, stream: Stream, rate: Rate) -> Resul
 }
 
 /// What `serve` counts.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ServeCounts {
     pub frames: u64,
     pub poses: u64,
     /// Frames lost in the subscriber's queue (gaps in the publisher's sample numbers).
     pub dropped: u64,
+    /// Tracker samples lost the same way.
+    pub poses_dropped: u64,
     /// Samples refused: bad header, bad size, bad pose, order, …
     pub rejected: u64,
     /// A publisher's sample numbers started again (it was restarted).
@@ -172,6 +196,8 @@ pub struct ServeCounts {
     pub dead_nodes: u64,
     pub phases: u64,
     pub cycles: u64,
+    /// From the first input to the last, s.
+    pub active_s: f64,
 }
 
 /// When `serve` stops on its own.
@@ -246,6 +272,7 @@ pub fn serve(
     let mut last_sample: HashMap<&'static str, u64> = HashMap::new();
     let mut published: HashMap<(u8, u32), u64> = HashMap::new();
     let mut last_input: Option<Instant> = None;
+    let mut first_input: Option<Instant> = None;
     let mut last_cleanup = Instant::now();
     let mut done = false;
     ready();
@@ -276,7 +303,12 @@ pub fn serve(
         let mut gap = |key: &'static str, sample: u64, counts: &mut ServeCounts| {
             if let Some(&prev) = last_sample.get(key) {
                 if sample > prev + 1 {
-                    counts.dropped += sample - prev - 1;
+                    let lost = sample - prev - 1;
+                    if key == "frames" {
+                        counts.dropped += lost;
+                    } else {
+                        counts.poses_dropped += lost;
+                    }
                 } else if sample <= prev {
                     counts.restarts += 1;
                 }
@@ -389,11 +421,17 @@ pub fn serve(
                 on_event(ServeEvent::DeadNodes(dead));
             }
         }
+        if first_input.is_none() {
+            first_input = last_input;
+        }
         if let (Some(idle), Some(last)) = (stop.idle, last_input) {
             if last.elapsed() > idle {
                 done = true;
             }
         }
+    }
+    if let (Some(a), Some(b)) = (first_input, last_input) {
+        counts.active_s = b.duration_since(a).as_secs_f64();
     }
     Ok((counts, engine))
 }

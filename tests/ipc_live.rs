@@ -139,7 +139,10 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
     let status = serve.wait().expect("serve");
     let log = log.join().expect("log");
     assert!(status.success(), "serve failed:\n{log}");
-    assert!(log.contains("0 dropped, 0 rejected"), "{log}");
+    assert!(
+        log.contains("0 dropped, 0 tracker samples dropped, 0 rejected"),
+        "{log}"
+    );
 
     let (a, ca) = phases(&live);
     let (b, cb) = phases(&offline);
@@ -317,7 +320,7 @@ fn malformed_samples_are_rejected_and_the_engine_keeps_running() {
         ] {
             let (ds, names) = (&ds, &names);
             sc.spawn(move || {
-                sonocal::stream::acquire(ds, names, st, sonocal::stream::Rate::Real(4.0))
+                sonocal::stream::acquire(ds, names, st, sonocal::stream::Rate::Real(4.0), 1)
                     .expect("acquire")
             });
         }

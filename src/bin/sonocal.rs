@@ -172,6 +172,10 @@ enum Command {
         /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
         #[arg(long, default_value = "real")]
         rate: String,
+        /// Play the dataset this many times back to back, frame indices and timestamps
+        /// continuing (a long run, e.g. the soak, from a short recording).
+        #[arg(long, default_value_t = 1)]
+        repeat: u32,
         /// Service name prefix (several stacks can run side by side).
         #[arg(long, default_value = "sonocal")]
         service: String,
@@ -410,6 +414,7 @@ fn cmd_acquire(
     frames: bool,
     poses: bool,
     rate: &str,
+    repeat: u32,
     service: &str,
 ) -> anyhow::Result<()> {
     use sonocal::stream::{acquire, Stream};
@@ -431,7 +436,7 @@ fn cmd_acquire(
             .iter()
             .map(|&st| {
                 let (ds, names) = (&ds, &names);
-                sc.spawn(move || (st, acquire(ds, names, st, rate)))
+                sc.spawn(move || (st, acquire(ds, names, st, rate, repeat)))
             })
             .collect();
         handles
@@ -503,14 +508,16 @@ fn cmd_serve(
         },
     )?;
     eprintln!(
-        "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} rejected, {} publisher restarts",
-        counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.rejected, counts.restarts
+        "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} tracker samples dropped, {} rejected, {} publisher restarts; {:.0} frames/s over {:.1} s of input",
+        counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.poses_dropped, counts.rejected, counts.restarts,
+        counts.frames as f64 / counts.active_s.max(1e-9), counts.active_s
     );
     if let Some(out) = json_out {
         let cal = engine.calibration(None).context("no history kept")?;
         let mut v = report::result_json(engine.dataset(), &cal);
         v["live"] = json!({
             "frames": counts.frames, "poses": counts.poses, "dropped": counts.dropped,
+            "poses_dropped": counts.poses_dropped,
             "rejected": counts.rejected, "publisher_restarts": counts.restarts,
             "dead_nodes_cleaned": counts.dead_nodes,
         });
@@ -999,6 +1006,7 @@ fn main() -> ExitCode {
             frames,
             poses,
             rate,
+            repeat,
             service,
         } => cmd_acquire(
             dataset.as_deref(),
@@ -1008,6 +1016,7 @@ fn main() -> ExitCode {
             frames,
             poses,
             &rate,
+            repeat,
             &service,
         ),
         Command::Serve {
