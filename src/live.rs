@@ -28,6 +28,9 @@ use crate::image::{GrayImage, GrayView};
 use crate::rng::fold_seed;
 use crate::solve::{self, PhaseSolution, SolverConfig};
 
+/// Frames of one sequence that may wait for their tracker sample (20 s at 30 fps).
+pub const MAX_WAITING: usize = 600;
+
 /// Why an input was refused (the engine goes on).
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
 pub enum Reject {
@@ -328,7 +331,22 @@ impl LiveEngine {
             t,
             detections,
         });
-        Ok(self.drain(s))
+        let mut out = Vec::new();
+        // No tracker for this long: the oldest frames cannot wait any more.
+        while self.waiting[s].len() > MAX_WAITING {
+            if let Some(w) = self.waiting[s].pop_front() {
+                self.counts.rejected += 1;
+                out.push(LiveOutput::Rejected(Reject::NoPose {
+                    sequence: seq,
+                    frame: w.frame,
+                    msg: format!(
+                        "no tracker sample at or after it while {MAX_WAITING} later frames arrived"
+                    ),
+                }));
+            }
+        }
+        out.extend(self.drain(s));
+        Ok(out)
     }
 
     /// Frames of sequence `s` whose pose is now known, in order.

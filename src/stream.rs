@@ -413,6 +413,12 @@ pub fn serve(
                 }
             }
         }
+        // Publish times of frames whose phase never completed go after two cycles.
+        if published.len() > 4 * fpc as usize {
+            if let Some(&newest) = published.keys().map(|(_, f)| f).max() {
+                published.retain(|&(_, f), _| f + 2 * fpc > newest);
+            }
+        }
         if last_cleanup.elapsed() > Duration::from_secs(1) {
             last_cleanup = Instant::now();
             let dead = ipc::cleanup_dead_nodes();

@@ -193,3 +193,32 @@ fn bad_input_is_rejected_counted_and_survived() {
     }
     assert_eq!(solved, 90, "every phase still recalibrated");
 }
+
+/// Frames whose tracker never comes do not pile up without bound: past
+/// `MAX_WAITING` the oldest is rejected and said so.
+#[test]
+fn frames_without_a_tracker_are_not_kept_forever() {
+    let meta = sonocal::DatasetMeta::paper_default();
+    let (w, h) = (meta.image.width as usize, meta.image.height as usize);
+    let mut engine = LiveEngine::new(meta, CalibrationConfig::default());
+    let black = vec![0u8; w * h];
+    let view = GrayView::new(w, h, &black).expect("view");
+    let mut rejected = Vec::new();
+    for k in 0..=sonocal::live::MAX_WAITING as u32 {
+        for out in engine
+            .on_frame(1, k, k as f64 / 30.0, view)
+            .expect("accepted")
+        {
+            if let LiveOutput::Rejected(r) = out {
+                rejected.push(r);
+            }
+        }
+    }
+    assert_eq!(rejected.len(), 1, "{rejected:?}");
+    assert!(
+        matches!(rejected[0], Reject::NoPose { frame: 0, .. }),
+        "{:?}",
+        rejected[0]
+    );
+    assert_eq!(engine.counts.rejected, 1);
+}
