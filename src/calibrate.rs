@@ -591,7 +591,10 @@ pub fn solve_phases_on(
     {
         Ok(results) => {
             for (&i, r) in work.iter().zip(&results) {
-                phases[i].solution = Some(solve::finish(&solver, r, &obs[i]));
+                let key = phases[i].cycle * fpc + phases[i].phase;
+                let first = solve::finish(&solver, r, &obs[i]);
+                phases[i].solution =
+                    Some(solve::restart_if_implausible(&solver, key, &obs[i], first));
                 progress();
             }
             (

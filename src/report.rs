@@ -54,6 +54,7 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
                 obj.insert("fitness_swarm".into(), json!(s.fitness_swarm));
                 obj.insert("iterations".into(), json!(s.iterations));
                 obj.insert("refine_iterations".into(), json!(s.refine_iterations));
+                obj.insert("swarm_restarts".into(), json!(s.restarts));
                 obj.insert("stop".into(), json!(s.stop.name()));
                 let itb = |seq: u8| cal.image_to_breast(ds, p, seq).map(|m| matrix16(&m));
                 obj.insert(

@@ -555,3 +555,54 @@ fn a_killed_publisher_is_noticed_and_its_restart_picked_up() {
         "recalibration went on after the restart: {solved} phases\n{log}"
     );
 }
+
+/// SIGINT ends `serve` and `acquire` mid-run with exit 0, and their ports are gone from the
+/// services (removed by them, not left for dead-node cleanup).
+#[test]
+fn sigint_ends_every_process_and_removes_its_ports() {
+    use sonocal_ipc::iceoryx2::prelude::PortFactory;
+    use sonocal_ipc::{self as ipc};
+    let dir = scratch("sigint");
+    let data = dataset(&dir, "2");
+    let service = format!("sonocal-test-int-{}", std::process::id());
+    let names = ipc::Names::new(&service);
+    let node = ipc::node("sonocal-test-observer").expect("node");
+    let frames = ipc::frames_service(&node, &names).expect("frames");
+    let dog = Watchdog::new(Duration::from_secs(90));
+    let (mut serve, log) = start_serve(&dog, &data, &service, &[]);
+    let publisher = acquire(&dog, &data, "--frames", "real", &service);
+    std::thread::sleep(Duration::from_millis(1500));
+    assert_eq!(
+        frames.dynamic_config().number_of_subscribers(),
+        1,
+        "the engine subscribes"
+    );
+    assert_eq!(
+        frames.dynamic_config().number_of_publishers(),
+        1,
+        "acquisition publishes"
+    );
+    for pid in [publisher.id(), serve.id()] {
+        assert!(Command::new("kill")
+            .args(["-INT", &pid.to_string()])
+            .status()
+            .expect("kill")
+            .success());
+    }
+    let p = publisher.wait_with_output().expect("acquire");
+    assert!(p.status.success(), "{}", String::from_utf8_lossy(&p.stderr));
+    assert!(String::from_utf8_lossy(&p.stderr).contains("interrupted"));
+    let st = serve.wait().expect("serve");
+    let log = log.join().expect("log");
+    assert!(st.success(), "{log}");
+    assert_eq!(
+        frames.dynamic_config().number_of_subscribers(),
+        0,
+        "the engine's port is gone"
+    );
+    assert_eq!(
+        frames.dynamic_config().number_of_publishers(),
+        0,
+        "acquisition's port is gone"
+    );
+}

@@ -272,3 +272,45 @@ fn a_hidden_marker_is_reported_not_invented() {
         1
     );
 }
+
+/// The swarm now and then stops in a local minimum (about once in 1 700 runs on a phase
+/// of this rig, F ≈ 744 mm² instead of 0.5): such an answer is implausible and the swarm
+/// runs again on other draws. Over many phase keys of one phase, some need a restart and
+/// none is left implausible.
+#[test]
+fn implausible_swarm_answers_are_restarted() {
+    use sonocal::solve::{residual_rms, solve, SolverConfig, RESTART_RMS_MM};
+    let ds = simulate(&SimConfig::new(Fidelity::Realistic, 2, 3), &|| {});
+    let cfg = CalibrationConfig::default();
+    let dets = sonocal::calibrate::detect_frames(&ds, &cfg, &|| {}).expect("detect");
+    let frames = sonocal::calibrate::assign_identities(&ds, &dets).expect("ids");
+    let phases = solve_phases(&ds, &frames, &cfg, &|| {});
+    let p = phases
+        .iter()
+        .find(|p| p.cycle == 1 && p.phase == 53)
+        .expect("phase");
+    let obs = sonocal::calibrate::observations(&ds, &frames, p.frames);
+    let solver = SolverConfig {
+        rotation: cfg.rotation,
+        fitness: cfg.fitness,
+        swarm: cfg.swarm,
+        refine: cfg.refine,
+        seed: sonocal::rng::fold_seed(cfg.seed),
+    };
+    let mut restarted = 0;
+    for key in 0..12_000u32 {
+        let s = solve(&solver, key, &obs).expect("solved");
+        restarted += (s.restarts > 0) as usize;
+        let rms = residual_rms(&solver, &s, &obs);
+        assert!(
+            rms <= RESTART_RMS_MM,
+            "key {key}: RMS {rms} mm after {} restarts",
+            s.restarts
+        );
+    }
+    assert!(
+        restarted > 0,
+        "no key needed a restart: the test no longer exercises it"
+    );
+    eprintln!("{restarted} of 12000 phase keys needed a restart");
+}

@@ -24,7 +24,17 @@ pub struct PhaseSolution {
     pub iterations: u32,
     pub stop: StopRule,
     pub refine_iterations: u32,
+    /// Extra swarm runs because the first answer was implausible ([`RESTART_RMS_MM`]).
+    pub restarts: u32,
 }
+
+/// An answer whose residuals' RMS exceeds this is implausible for tracked skin markers
+/// (they sit at 0.1–0.3 mm RMS on this rig's data): the swarm has stopped in a local
+/// minimum. Seen once in 9 360 phases of a 10-minute live run (F = 744 mm², θ 5.5°
+/// instead of 7.3°).
+pub const RESTART_RMS_MM: f64 = 1.0;
+/// Swarm runs after the first, at most; the lowest refined F wins.
+pub const MAX_RESTARTS: u32 = 3;
 
 /// In `unit` mode the rotation vector with angle in `[0, π]` (the swarm's cube reaches
 /// angles up to π√3, which name the same rotations); `paper` parameters are left as solved.
@@ -67,7 +77,51 @@ pub fn solve(
         config.seed,
         phase_key,
     );
-    Some(finish(config, &swarm, markers))
+    Some(restart_if_implausible(
+        config,
+        phase_key,
+        markers,
+        finish(config, &swarm, markers),
+    ))
+}
+
+/// RMS of the fitness's residual components, mm.
+pub fn residual_rms(
+    config: &SolverConfig,
+    solution: &PhaseSolution,
+    markers: &[MarkerObservation],
+) -> f64 {
+    let n: usize = markers
+        .iter()
+        .map(|m| m.mask(config.fitness).iter().filter(|k| **k).count())
+        .sum();
+    (solution.fitness / n.max(1) as f64).sqrt()
+}
+
+/// Runs the swarm again on other random draws (the seed varied per restart, the phase
+/// key kept) while the answer is implausible, up to [`MAX_RESTARTS`] times, and keeps
+/// the lowest refined F. Deterministic; the same on every backend (the GPU's first
+/// answer is restarted here, on the CPU).
+pub fn restart_if_implausible(
+    config: &SolverConfig,
+    phase_key: u32,
+    markers: &[MarkerObservation],
+    first: PhaseSolution,
+) -> PhaseSolution {
+    let mut best = first;
+    let mut runs = 0;
+    while runs < MAX_RESTARTS && residual_rms(config, &best, markers) > RESTART_RMS_MM {
+        runs += 1;
+        let problem = fitness::swarm_problem(markers, config.fitness);
+        let seed = config.seed ^ runs.wrapping_mul(0x9E37_79B9);
+        let swarm = pso::solve_phase(config.rotation, &problem, &config.swarm, seed, phase_key);
+        let s = finish(config, &swarm, markers);
+        if s.fitness < best.fitness {
+            best = s;
+        }
+    }
+    best.restarts = runs;
+    best
 }
 
 /// Everything after the swarm, wherever it ran: F at its best in f64, the refinement,
@@ -94,5 +148,6 @@ pub fn finish(
         iterations: swarm.iterations,
         stop: swarm.stop,
         refine_iterations,
+        restarts: 0,
     }
 }
