@@ -2,7 +2,6 @@
 //! swarm + refinement → CR/TRE under both protocols → errors against truth.
 
 use nalgebra::{Matrix4, Vector3};
-use serde::Serialize;
 
 use crate::dataset::Dataset;
 use crate::detect::markers::{
@@ -10,10 +9,9 @@ use crate::detect::markers::{
     PAPER_ORB_FEATURES,
 };
 use crate::error::Result;
-use crate::eval::{median, predict_left_out, CrTre};
+pub use crate::eval::{evaluate, evaluate_truth, Evaluation, MarkerRow, TruthEvaluation};
 use crate::geometry::{
-    bracket_point, bracket_to_breast, breast_rotation, describe_rotation, image_to_bracket,
-    rotation_angle_between, RotationMode,
+    bracket_point, bracket_to_breast, breast_rotation, image_to_bracket, RotationMode,
 };
 use crate::gpu::markers::MarkerKernel;
 use crate::gpu::orb::OrbKernel;
@@ -59,6 +57,17 @@ impl Default for CalibrationConfig {
 }
 
 impl CalibrationConfig {
+    /// The per-phase solver's settings (the seed folded to the swarm's 32 bits).
+    pub fn solver(&self) -> SolverConfig {
+        SolverConfig {
+            rotation: self.rotation,
+            fitness: self.fitness,
+            swarm: self.swarm,
+            refine: self.refine,
+            seed: fold_seed(self.seed),
+        }
+    }
+
     /// The paper's own choices: ORB extraction, eq. 12, eq. 2–3 as printed.
     pub fn paper() -> Self {
         CalibrationConfig {
@@ -95,17 +104,28 @@ pub fn detect_frames(
 ) -> Result<Vec<Vec<Detection>>> {
     crate::par::try_map(&ds.frames, |f| {
         let img = load_frame(ds, f)?;
-        let count = ds.meta.markers(f.sequence).len();
-        let d = match config.detector {
-            Detector::Markers => detect_markers(
-                img.as_ref(),
-                &MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count),
-            ),
-            Detector::Orb => paper_orb_markers(&img, count, ORB_MERGE_PX),
-        };
+        let d = detect_frame(config, &ds.meta, f.sequence, img.as_ref().into());
         progress();
         Ok(d)
     })
+}
+
+/// One frame's detections with `config`'s detector, the pixels read where they lie (the
+/// ORB extraction copies them: its pyramid owns level 0).
+pub fn detect_frame(
+    config: &CalibrationConfig,
+    meta: &crate::dataset::DatasetMeta,
+    sequence: u8,
+    img: crate::image::GrayView<'_>,
+) -> Vec<Detection> {
+    let count = meta.markers(sequence).len();
+    match config.detector {
+        Detector::Markers => detect_markers(
+            img,
+            &MarkerParams::new(config.ball_radius_mm, meta.image.mm_per_px, count),
+        ),
+        Detector::Orb => paper_orb_markers(&img.to_owned(), count, ORB_MERGE_PX),
+    }
 }
 
 /// Every frame's detections and where they were made.
@@ -336,35 +356,6 @@ pub struct PhaseResult {
     pub solution: Option<PhaseSolution>,
 }
 
-/// Per-marker statistics of the leave-one-phase-out test (the paper's Table 3).
-#[derive(Debug, Clone, Serialize)]
-pub struct MarkerRow {
-    pub curve: u8,
-    pub index: u8,
-    pub calibrated_mm: [f64; 3],
-    pub physical_mm: [f64; 3],
-    pub mean_error_mm: f64,
-    pub tests: usize,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct Evaluation {
-    pub leave_one_phase_out: Option<CrTre>,
-    pub cross_cycle: Option<CrTre>,
-    pub markers: Vec<MarkerRow>,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct TruthEvaluation {
-    pub rotation_error_deg_median: Option<f64>,
-    pub rotation_error_deg_max: Option<f64>,
-    pub rotation_error_deg: Vec<f64>,
-    pub detection_error_px_rms: Option<f64>,
-    pub recall: f64,
-    pub markers_truth: usize,
-    pub markers_recalled: usize,
-}
-
 #[derive(Debug, Clone)]
 pub struct Calibration {
     pub config: CalibrationConfig,
@@ -501,16 +492,6 @@ impl BackendUsed {
     }
 }
 
-fn solver_config(config: &CalibrationConfig) -> SolverConfig {
-    SolverConfig {
-        rotation: config.rotation,
-        fitness: config.fitness,
-        swarm: config.swarm,
-        refine: config.refine,
-        seed: fold_seed(config.seed),
-    }
-}
-
 /// Groups frames into (cycle, phase), sorted.
 fn group_phases(ds: &Dataset, frames: &[FrameMarkers]) -> Vec<PhaseResult> {
     let fpc = ds.meta.frames_per_cycle;
@@ -537,7 +518,7 @@ pub fn solve_phases(
 ) -> Vec<PhaseResult> {
     let fpc = ds.meta.frames_per_cycle;
     let mut phases = group_phases(ds, frames);
-    let solver = solver_config(config);
+    let solver = config.solver();
     let solutions = crate::par::map(&phases, |p| {
         let solution = solve::solve(
             &solver,
@@ -570,7 +551,7 @@ pub fn solve_phases_on(
     };
     let fpc = ds.meta.frames_per_cycle;
     let mut phases = group_phases(ds, frames);
-    let solver = solver_config(config);
+    let solver = config.solver();
     let obs: Vec<Vec<MarkerObservation>> = phases
         .iter()
         .map(|p| observations(ds, frames, p.frames))
@@ -615,137 +596,6 @@ pub fn solve_phases_on(
             (solve_phases(ds, frames, config, progress), used)
         }
     }
-}
-
-/// Marker errors `|T·P_I − P_B|` of one phase's frames under a rotation block.
-fn test_errors(
-    ds: &Dataset,
-    frames: &[FrameMarkers],
-    idx: [Option<usize>; 2],
-    r: &nalgebra::Matrix3<f64>,
-    mut each: impl FnMut(u8, u8, Vector3<f64>, f64),
-) {
-    for obs in observations(ds, frames, idx) {
-        let t0 = Vector3::from(ds.meta.bracket_to_breast_translation_mm);
-        let p = r * obs.q + t0;
-        let err = (p - (obs.b + t0)).norm();
-        each(obs.curve, obs.index, p, err);
-    }
-}
-
-pub fn evaluate(
-    ds: &Dataset,
-    frames: &[FrameMarkers],
-    phases: &[PhaseResult],
-    mode: RotationMode,
-) -> Evaluation {
-    let fpc = ds.meta.frames_per_cycle as usize;
-    // Per cycle present: solved parameters and results by phase.
-    type Cycle<'a> = (Vec<Option<Vec<f64>>>, Vec<Option<&'a PhaseResult>>);
-    let mut cycles: std::collections::BTreeMap<u32, Cycle<'_>> = Default::default();
-    for p in phases {
-        let c = cycles
-            .entry(p.cycle)
-            .or_insert_with(|| (vec![None; fpc], vec![None; fpc]));
-        c.0[p.phase as usize] = p.solution.as_ref().map(|s| s.params.clone());
-        c.1[p.phase as usize] = Some(p);
-    }
-    let mut lopo = Vec::new();
-    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> =
-        Default::default();
-    for (params, index) in cycles.values() {
-        for t in 0..fpc {
-            let Some(p) = index[t] else { continue };
-            let Some(r) = predict_left_out(mode, params, t) else {
-                continue;
-            };
-            test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
-                lopo.push(e);
-                let row = rows.entry((curve, i)).or_insert((Vector3::zeros(), 0.0, 0));
-                row.0 += pos;
-                row.1 += e;
-                row.2 += 1;
-            });
-        }
-    }
-    // Trained on the first cycle, tested on every later one.
-    let mut cross = Vec::new();
-    let mut it = cycles.values();
-    if let Some((train, _)) = it.next() {
-        for (_, index) in it {
-            for t in 0..fpc {
-                let (Some(p), Some(trained)) = (index[t], &train[t]) else {
-                    continue;
-                };
-                let r = breast_rotation(mode, trained);
-                test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
-            }
-        }
-    }
-    let markers = rows
-        .into_iter()
-        .map(|((curve, index), (sum, err, n))| MarkerRow {
-            curve,
-            index,
-            calibrated_mm: (sum / n as f64).into(),
-            physical_mm: ds.meta.markers(curve)[index as usize],
-            mean_error_mm: err / n as f64,
-            tests: n,
-        })
-        .collect();
-    Evaluation {
-        leave_one_phase_out: CrTre::from_errors(&lopo),
-        cross_cycle: CrTre::from_errors(&cross),
-        markers,
-    }
-}
-
-pub fn evaluate_truth(
-    ds: &Dataset,
-    frames: &[FrameMarkers],
-    phases: &[PhaseResult],
-    mode: RotationMode,
-) -> Option<TruthEvaluation> {
-    let truth = ds.truth.as_ref()?;
-    let mut rot = Vec::new();
-    for p in phases {
-        let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else {
-            continue;
-        };
-        let (_, _, solved_rv) = describe_rotation(mode, &s.params);
-        let solved = breast_rotation(RotationMode::Unit, &solved_rv);
-        let t = breast_rotation(RotationMode::Unit, &rv);
-        rot.push(rotation_angle_between(&solved, &t).to_degrees());
-    }
-    let (mut n_truth, mut n_found, mut sq) = (0usize, 0usize, 0.0f64);
-    for f in frames {
-        let Some(tm) = truth.markers(f.sequence, f.frame) else {
-            continue;
-        };
-        for (i, t) in tm.iter().enumerate() {
-            n_truth += 1;
-            if let Some(Some(m)) = f.markers.get(i) {
-                let d2 = (m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2);
-                if d2.sqrt() <= RECALL_GATE_PX {
-                    n_found += 1;
-                    sq += d2;
-                }
-            }
-        }
-    }
-    Some(TruthEvaluation {
-        rotation_error_deg_median: median(&rot),
-        rotation_error_deg_max: rot.iter().copied().reduce(f64::max),
-        rotation_error_deg: rot,
-        detection_error_px_rms: (n_found > 0).then(|| (sq / n_found as f64).sqrt()),
-        recall: if n_truth > 0 {
-            n_found as f64 / n_truth as f64
-        } else {
-            0.0
-        },
-        markers_truth: n_truth,
-        markers_recalled: n_found,
-    })
 }
 
 /// Progress callbacks for the three long stages.

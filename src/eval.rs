@@ -7,6 +7,9 @@
 //! * **cross-cycle**: the rotations solved on cycle 0 are applied to the same phases of
 //!   every later cycle, whose markers are the test.
 //!
+//! [`evaluate`] runs both over a calibration's phases (with Table 3's per-marker rows);
+//! [`evaluate_truth`] compares with a simulated dataset's ground truth.
+//!
 //! CR is the mean and TRE the root-mean-square of `|T·P_I − P_B|` over all test markers
 //! of the protocol, pooled (per phase this is eq. 13 and eq. 14 exactly).
 
@@ -14,6 +17,10 @@ use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use crate::geometry::{breast_rotation, RotationMode};
+
+use crate::calibrate::{observations, FrameMarkers, PhaseResult, RECALL_GATE_PX};
+use crate::dataset::Dataset;
+use crate::geometry::{describe_rotation, rotation_angle_between};
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct CrTre {
@@ -104,6 +111,166 @@ pub fn median(values: &[f64]) -> Option<f64> {
         v[m]
     } else {
         0.5 * (v[m - 1] + v[m])
+    })
+}
+
+/// Per-marker statistics of the leave-one-phase-out test (the paper's Table 3).
+#[derive(Debug, Clone, Serialize)]
+pub struct MarkerRow {
+    pub curve: u8,
+    pub index: u8,
+    pub calibrated_mm: [f64; 3],
+    pub physical_mm: [f64; 3],
+    pub mean_error_mm: f64,
+    pub tests: usize,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Evaluation {
+    pub leave_one_phase_out: Option<CrTre>,
+    pub cross_cycle: Option<CrTre>,
+    pub markers: Vec<MarkerRow>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TruthEvaluation {
+    pub rotation_error_deg_median: Option<f64>,
+    pub rotation_error_deg_max: Option<f64>,
+    pub rotation_error_deg: Vec<f64>,
+    pub detection_error_px_rms: Option<f64>,
+    pub recall: f64,
+    pub markers_truth: usize,
+    pub markers_recalled: usize,
+}
+
+/// Marker errors `|T·P_I − P_B|` of one phase's frames under a rotation block.
+fn test_errors(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    idx: [Option<usize>; 2],
+    r: &nalgebra::Matrix3<f64>,
+    mut each: impl FnMut(u8, u8, Vector3<f64>, f64),
+) {
+    for obs in observations(ds, frames, idx) {
+        let t0 = Vector3::from(ds.meta.bracket_to_breast_translation_mm);
+        let p = r * obs.q + t0;
+        let err = (p - (obs.b + t0)).norm();
+        each(obs.curve, obs.index, p, err);
+    }
+}
+
+pub fn evaluate(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+    mode: RotationMode,
+) -> Evaluation {
+    let fpc = ds.meta.frames_per_cycle as usize;
+    // Per cycle present: solved parameters and results by phase.
+    type Cycle<'a> = (Vec<Option<Vec<f64>>>, Vec<Option<&'a PhaseResult>>);
+    let mut cycles: std::collections::BTreeMap<u32, Cycle<'_>> = Default::default();
+    for p in phases {
+        let c = cycles
+            .entry(p.cycle)
+            .or_insert_with(|| (vec![None; fpc], vec![None; fpc]));
+        c.0[p.phase as usize] = p.solution.as_ref().map(|s| s.params.clone());
+        c.1[p.phase as usize] = Some(p);
+    }
+    let mut lopo = Vec::new();
+    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> =
+        Default::default();
+    for (params, index) in cycles.values() {
+        for t in 0..fpc {
+            let Some(p) = index[t] else { continue };
+            let Some(r) = predict_left_out(mode, params, t) else {
+                continue;
+            };
+            test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
+                lopo.push(e);
+                let row = rows.entry((curve, i)).or_insert((Vector3::zeros(), 0.0, 0));
+                row.0 += pos;
+                row.1 += e;
+                row.2 += 1;
+            });
+        }
+    }
+    // Trained on the first cycle, tested on every later one.
+    let mut cross = Vec::new();
+    let mut it = cycles.values();
+    if let Some((train, _)) = it.next() {
+        for (_, index) in it {
+            for t in 0..fpc {
+                let (Some(p), Some(trained)) = (index[t], &train[t]) else {
+                    continue;
+                };
+                let r = breast_rotation(mode, trained);
+                test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
+            }
+        }
+    }
+    let markers = rows
+        .into_iter()
+        .map(|((curve, index), (sum, err, n))| MarkerRow {
+            curve,
+            index,
+            calibrated_mm: (sum / n as f64).into(),
+            physical_mm: ds.meta.markers(curve)[index as usize],
+            mean_error_mm: err / n as f64,
+            tests: n,
+        })
+        .collect();
+    Evaluation {
+        leave_one_phase_out: CrTre::from_errors(&lopo),
+        cross_cycle: CrTre::from_errors(&cross),
+        markers,
+    }
+}
+
+pub fn evaluate_truth(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+    mode: RotationMode,
+) -> Option<TruthEvaluation> {
+    let truth = ds.truth.as_ref()?;
+    let mut rot = Vec::new();
+    for p in phases {
+        let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else {
+            continue;
+        };
+        let (_, _, solved_rv) = describe_rotation(mode, &s.params);
+        let solved = breast_rotation(RotationMode::Unit, &solved_rv);
+        let t = breast_rotation(RotationMode::Unit, &rv);
+        rot.push(rotation_angle_between(&solved, &t).to_degrees());
+    }
+    let (mut n_truth, mut n_found, mut sq) = (0usize, 0usize, 0.0f64);
+    for f in frames {
+        let Some(tm) = truth.markers(f.sequence, f.frame) else {
+            continue;
+        };
+        for (i, t) in tm.iter().enumerate() {
+            n_truth += 1;
+            if let Some(Some(m)) = f.markers.get(i) {
+                let d2 = (m[0] - t[0]).powi(2) + (m[1] - t[1]).powi(2);
+                if d2.sqrt() <= RECALL_GATE_PX {
+                    n_found += 1;
+                    sq += d2;
+                }
+            }
+        }
+    }
+    Some(TruthEvaluation {
+        rotation_error_deg_median: median(&rot),
+        rotation_error_deg_max: rot.iter().copied().reduce(f64::max),
+        rotation_error_deg: rot,
+        detection_error_px_rms: (n_found > 0).then(|| (sq / n_found as f64).sqrt()),
+        recall: if n_truth > 0 {
+            n_found as f64 / n_truth as f64
+        } else {
+            0.0
+        },
+        markers_truth: n_truth,
+        markers_recalled: n_found,
     })
 }
 

@@ -63,6 +63,17 @@ impl<'a> GrayView<'a> {
     }
 }
 
+impl GrayView<'_> {
+    /// An owned copy of the pixels.
+    pub fn to_owned(&self) -> GrayImage {
+        GrayImage {
+            width: self.width,
+            height: self.height,
+            data: self.data.to_vec(),
+        }
+    }
+}
+
 impl<'a> From<&'a GrayImage> for GrayView<'a> {
     fn from(img: &'a GrayImage) -> Self {
         GrayView {

@@ -15,17 +15,14 @@
 use std::collections::{BTreeMap, VecDeque};
 
 use crate::calibrate::{
-    assign_frame, frame_chain, phase_observations, Calibration, CalibrationConfig, FrameMarkers,
-    PhaseResult, ORB_MERGE_PX,
+    assign_frame, detect_frame, frame_chain, phase_observations, Calibration, CalibrationConfig,
+    FrameMarkers, PhaseResult,
 };
 use crate::dataset::{pose_at, Dataset, DatasetMeta, PoseSample};
-use crate::detect::markers::{
-    detect_markers, paper_orb_markers, Detection, Detector, MarkerParams,
-};
+use crate::detect::markers::Detection;
 use crate::eval::CrTre;
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
-use crate::image::{GrayImage, GrayView};
-use crate::rng::fold_seed;
+use crate::image::GrayView;
 use crate::solve::{self, PhaseSolution, SolverConfig};
 
 /// Frames of one sequence that may wait for their tracker sample (20 s at 30 fps).
@@ -92,6 +89,25 @@ pub struct LiveCycle {
     pub cross_cycle: Option<CrTre>,
 }
 
+impl std::fmt::Display for LiveCycle {
+    /// "cycle C: N phases solved; LOPO CR … TRE … mm; cross-cycle …".
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let show = |e: Option<CrTre>| {
+            e.map_or("-".to_string(), |v| {
+                format!("CR {:.3} TRE {:.3} mm", v.cr_mm, v.tre_mm)
+            })
+        };
+        write!(
+            f,
+            "cycle {}: {} phases solved; LOPO {}; cross-cycle {}",
+            self.cycle,
+            self.solved,
+            show(self.leave_one_phase_out),
+            show(self.cross_cycle)
+        )
+    }
+}
+
 #[derive(Debug, Clone)]
 pub enum LiveOutput {
     Phase(Box<LivePhase>),
@@ -154,13 +170,7 @@ impl LiveEngine {
                 truth: None,
                 warnings: Vec::new(),
             },
-            solver: SolverConfig {
-                rotation: config.rotation,
-                fitness: config.fitness,
-                swarm: config.swarm,
-                refine: config.refine,
-                seed: fold_seed(config.seed),
-            },
+            solver: config.solver(),
             config,
             poses: [Vec::new(), Vec::new()],
             last_frame: [None; 2],
@@ -305,26 +315,7 @@ impl LiveEngine {
             }
         }
         self.last_frame[s] = Some(frame);
-        let count = self.ds.meta.markers(seq).len();
-        let detections = match self.config.detector {
-            Detector::Markers => detect_markers(
-                img,
-                &MarkerParams::new(
-                    self.config.ball_radius_mm,
-                    self.ds.meta.image.mm_per_px,
-                    count,
-                ),
-            ),
-            // ORB builds its pyramid from an owned level 0: this detector copies the frame.
-            Detector::Orb => {
-                let owned = GrayImage {
-                    width: img.width,
-                    height: img.height,
-                    data: img.data.to_vec(),
-                };
-                paper_orb_markers(&owned, count, ORB_MERGE_PX)
-            }
-        };
+        let detections = detect_frame(&self.config, &self.ds.meta, seq, img);
         self.counts.frames += 1;
         self.waiting[s].push_back(Waiting {
             frame,

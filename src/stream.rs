@@ -87,15 +87,18 @@ pub fn acquire(
     };
     items.sort_by(|a, b| a.0.total_cmp(&b.0));
     let bytes = ds.meta.image.width as usize * ds.meta.image.height as usize;
-    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
-    let poses = ipc::poses_service(&node, names).map_err(ipc_err)?;
-    let frame_pub = match stream {
-        Stream::Frames => Some(ipc::frame_publisher(&frames, bytes).map_err(ipc_err)?),
-        Stream::Poses => None,
-    };
-    let pose_pub = match stream {
-        Stream::Poses => Some(ipc::pose_publisher(&poses).map_err(ipc_err)?),
-        Stream::Frames => None,
+    let (frame_pub, pose_pub) = match stream {
+        Stream::Frames => {
+            let service = ipc::frames_service(&node, names).map_err(ipc_err)?;
+            (
+                Some(ipc::frame_publisher(&service, bytes).map_err(ipc_err)?),
+                None,
+            )
+        }
+        Stream::Poses => {
+            let service = ipc::poses_service(&node, names).map_err(ipc_err)?;
+            (None, Some(ipc::pose_publisher(&service).map_err(ipc_err)?))
+        }
     };
     let start = Instant::now();
     // Both acquisition processes anchor on the dataset's first instant (frames or
@@ -179,8 +182,8 @@ pub fn acquire(
     Ok(report)
 }
 
-/// What `serve` counts.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
+/// What `serve` counts (the `live` object of its result file).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
 pub struct ServeCounts {
     pub frames: u64,
     pub poses: u64,
@@ -191,8 +194,10 @@ pub struct ServeCounts {
     /// Samples refused: bad header, bad size, bad pose, order, …
     pub rejected: u64,
     /// A publisher's sample numbers started again (it was restarted).
+    #[serde(rename = "publisher_restarts")]
     pub restarts: u64,
     /// Dead nodes whose resources were removed.
+    #[serde(rename = "dead_nodes_cleaned")]
     pub dead_nodes: u64,
     pub phases: u64,
     pub cycles: u64,

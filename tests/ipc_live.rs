@@ -94,44 +94,14 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
     let service = format!("sonocal-test-{}", std::process::id());
     let live = dir.join("live.json");
     let dog = Watchdog::new(Duration::from_secs(120));
-    let mut serve = dog.spawn(
-        bin()
-            .args([
-                "serve",
-                data.to_str().unwrap(),
-                "--service",
-                &service,
-                "--cycles",
-                "2",
-                "--json",
-                live.to_str().unwrap(),
-            ])
-            .stderr(Stdio::piped()),
+    // Returns once the engine's subscribers exist (samples sent before are not kept).
+    let (mut serve, log) = start_serve(
+        &dog,
+        &data,
+        &service,
+        &["--cycles", "2", "--json", live.to_str().unwrap()],
     );
-    // Wait until the engine's subscribers exist (samples sent before are not kept).
-    let mut err = BufReader::new(serve.stderr.take().expect("stderr"));
-    let mut line = String::new();
-    err.read_line(&mut line).expect("serve starts");
-    assert!(line.contains("waiting on"), "{line}");
-    let log = std::thread::spawn(move || {
-        let mut rest = String::new();
-        for l in err.lines().map_while(Result::ok) {
-            rest.push_str(&l);
-            rest.push('\n');
-        }
-        rest
-    });
-    let acquire = |what: &str| {
-        dog.spawn(bin().args([
-            "acquire",
-            data.to_str().unwrap(),
-            what,
-            "--rate",
-            "4",
-            "--service",
-            &service,
-        ]))
-    };
+    let acquire = |what: &str| acquire(&dog, &data, what, "4", &service);
     let mut frames = acquire("--frames");
     let mut poses = acquire("--poses");
     assert!(frames.wait().expect("frames").success());
@@ -176,7 +146,7 @@ fn demo_live_runs_two_cycles_and_stops_everything() {
         String::from_utf8_lossy(&o.stderr)
     );
     for needle in [
-        "cycle 1 published",
+        "published cycle 1: 90 phases solved",
         "0 frames dropped",
         "Table 3",
         "Table 4",

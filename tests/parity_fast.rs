@@ -6,6 +6,8 @@
 
 mod common;
 
+use common::random;
+
 use sonocal::detect::fast::{detect, detect_in, Corner};
 use sonocal::gpu::fast::FastKernel;
 use sonocal::GrayImage;
@@ -13,15 +15,6 @@ use sonocal::GrayImage;
 fn sorted(mut v: Vec<Corner>) -> Vec<Corner> {
     v.sort_by_key(|c| (c.y, c.x));
     v
-}
-
-fn random(w: usize, h: usize, seed: u64) -> GrayImage {
-    let mut r = sonocal::rng::SplitMix64::new(seed);
-    GrayImage {
-        width: w,
-        height: h,
-        data: (0..w * h).map(|_| (r.next_u64() >> 56) as u8).collect(),
-    }
 }
 
 fn check(k: &FastKernel, ctx: &sonocal::gpu::GpuContext, name: &str, img: &GrayImage, t: i32) {

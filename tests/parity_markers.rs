@@ -7,33 +7,17 @@
 
 mod common;
 
+use common::random;
+
 use sonocal::detect::markers::{detect_markers, peak_limit, streak_peaks, MarkerParams};
 use sonocal::gpu::markers::{MarkerBatch, MarkerKernel, CENTRE_TOLERANCE_PX};
 use sonocal::gpu::GpuContext;
 use sonocal::GrayImage;
 
-fn random(w: usize, h: usize, seed: u64) -> GrayImage {
-    let mut r = sonocal::rng::SplitMix64::new(seed);
-    GrayImage {
-        width: w,
-        height: h,
-        data: (0..w * h).map(|_| (r.next_u64() >> 56) as u8).collect(),
-    }
-}
-
 /// Random speckle with bright vertical streaks dropped in: many candidates, some ties.
 fn streaky(w: usize, h: usize, seed: u64, streaks: usize) -> GrayImage {
     let mut img = random(w, h, seed);
-    let mut r = sonocal::rng::SplitMix64::new(seed ^ 0x5eed);
-    for _ in 0..streaks {
-        let x0 = (r.next_u64() % w as u64) as usize;
-        let y0 = (r.next_u64() % h as u64) as usize;
-        for y in y0..(y0 + 40).min(h) {
-            for x in x0.saturating_sub(3)..(x0 + 4).min(w) {
-                img.data[y * w + x] = 255;
-            }
-        }
-    }
+    common::add_streaks(&mut img, seed, streaks, 40, 255..=255);
     img
 }
 

@@ -41,34 +41,12 @@ fn kernels() -> Option<&'static Kernels> {
 /// Speckle, or 3×3 blocks (ties and clean corners), with `streaks` bright vertical bars
 /// (then the background is dimmed to a quarter so that the bars pass the threshold).
 fn image(w: usize, h: usize, seed: u64, blocky: bool, streaks: usize) -> GrayImage {
-    let mut r = sonocal::rng::SplitMix64::new(seed);
-    let mut data: Vec<u8> = (0..w * h)
-        .map(|i| {
-            if blocky {
-                let (x, y) = (i % w / 3, i / w / 3);
-                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56)
-                    as u8
-            } else {
-                (r.next_u64() >> 56) as u8
-            }
-        })
-        .map(|v: u8| if streaks > 0 { v / 4 } else { v })
-        .collect();
-    for _ in 0..streaks {
-        let x0 = (r.next_u64() % w as u64) as usize;
-        let y0 = (r.next_u64() % h as u64) as usize;
-        let level = 180 + (r.next_u64() % 76) as u8;
-        for y in y0..(y0 + 30).min(h) {
-            for x in x0.saturating_sub(4)..(x0 + 5).min(w) {
-                data[y * w + x] = level;
-            }
-        }
+    let mut img = common::image(w, h, seed, blocky);
+    if streaks > 0 {
+        img.data.iter_mut().for_each(|v| *v /= 4);
+        common::add_streaks(&mut img, seed, streaks, 30, 180..=255);
     }
-    GrayImage {
-        width: w,
-        height: h,
-        data,
-    }
+    img
 }
 
 fn sorted(mut v: Vec<fast::Corner>) -> Vec<fast::Corner> {

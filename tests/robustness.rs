@@ -5,6 +5,9 @@
 
 use std::path::Path;
 
+mod common;
+
+use common::image;
 use proptest::prelude::*;
 use sonocal::dataset::DatasetMeta;
 use sonocal::detect::markers::{
@@ -12,28 +15,6 @@ use sonocal::detect::markers::{
 };
 use sonocal::detect::{fast, orb};
 use sonocal::io::dataset::{meta_json, parse_frames, parse_meta, parse_poses};
-use sonocal::GrayImage;
-
-fn image(w: usize, h: usize, seed: u64, blocky: bool) -> GrayImage {
-    let mut r = sonocal::rng::SplitMix64::new(seed);
-    let data = (0..w * h)
-        .map(|i| {
-            if blocky {
-                // Piecewise-constant 3×3 blocks: plenty of exact ties and clean corners.
-                let (x, y) = (i % w / 3, i / w / 3);
-                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56)
-                    as u8
-            } else {
-                (r.next_u64() >> 56) as u8
-            }
-        })
-        .collect();
-    GrayImage {
-        width: w,
-        height: h,
-        data,
-    }
-}
 
 fn sorted(mut v: Vec<fast::Corner>) -> Vec<fast::Corner> {
     v.sort_by_key(|c| (c.y, c.x));

@@ -226,60 +226,60 @@ pub fn frames_service(node: &Node<Svc>, names: &Names) -> Result<FramesService> 
         .map_err(ctx("opening the frames service"))
 }
 
-pub fn poses_service(node: &Node<Svc>, names: &Names) -> Result<PosesService> {
-    node.service_builder(&names.name("poses")?)
-        .publish_subscribe::<PoseMsg>()
+/// A service of fixed-size messages with a subscriber queue of `queue` that overflows
+/// safely: the settings every service but the frames one shares.
+fn fixed_service<T: core::fmt::Debug + ZeroCopySend>(
+    node: &Node<Svc>,
+    names: &Names,
+    leaf: &str,
+    queue: usize,
+) -> Result<iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>> {
+    node.service_builder(&names.name(leaf)?)
+        .publish_subscribe::<T>()
         .enable_safe_overflow(true)
-        .subscriber_max_buffer_size(POSE_QUEUE)
+        .subscriber_max_buffer_size(queue)
         .history_size(0)
         .max_publishers(MAX_PUBLISHERS)
         .max_subscribers(MAX_SUBSCRIBERS)
         .open_or_create()
-        .map_err(ctx("opening the poses service"))
+        .map_err(ctx(&format!("opening the {leaf} service")))
+}
+
+pub fn poses_service(node: &Node<Svc>, names: &Names) -> Result<PosesService> {
+    fixed_service(node, names, "poses", POSE_QUEUE)
 }
 
 pub fn phases_service(node: &Node<Svc>, names: &Names) -> Result<PhasesService> {
-    node.service_builder(&names.name("phases")?)
-        .publish_subscribe::<PhaseMsg>()
-        .enable_safe_overflow(true)
-        .subscriber_max_buffer_size(RESULT_QUEUE)
-        .history_size(0)
-        .max_publishers(MAX_PUBLISHERS)
-        .max_subscribers(MAX_SUBSCRIBERS)
-        .open_or_create()
-        .map_err(ctx("opening the phases service"))
+    fixed_service(node, names, "phases", RESULT_QUEUE)
 }
 
 pub fn cycles_service(node: &Node<Svc>, names: &Names) -> Result<CyclesService> {
-    node.service_builder(&names.name("cycles")?)
-        .publish_subscribe::<CycleMsg>()
-        .enable_safe_overflow(true)
-        .subscriber_max_buffer_size(RESULT_QUEUE)
-        .history_size(0)
-        .max_publishers(MAX_PUBLISHERS)
-        .max_subscribers(MAX_SUBSCRIBERS)
+    fixed_service(node, names, "cycles", RESULT_QUEUE)
+}
+
+/// An event service for wake-ups.
+fn wake_service(
+    node: &Node<Svc>,
+    names: &Names,
+    leaf: &str,
+    notifiers: usize,
+) -> Result<EventService> {
+    node.service_builder(&names.name(leaf)?)
+        .event()
+        .max_notifiers(notifiers)
+        .max_listeners(MAX_SUBSCRIBERS)
         .open_or_create()
-        .map_err(ctx("opening the cycles service"))
+        .map_err(ctx(&format!("opening the {leaf} service")))
 }
 
 /// The engine's wake-up: acquisition notifies after each frame or pose.
 pub fn engine_wake(node: &Node<Svc>, names: &Names) -> Result<EventService> {
-    node.service_builder(&names.name("wake/engine")?)
-        .event()
-        .max_notifiers(2 * MAX_PUBLISHERS)
-        .max_listeners(MAX_SUBSCRIBERS)
-        .open_or_create()
-        .map_err(ctx("opening the engine wake-up service"))
+    wake_service(node, names, "wake/engine", 2 * MAX_PUBLISHERS)
 }
 
 /// The watchers' wake-up: the engine notifies after each result.
 pub fn results_wake(node: &Node<Svc>, names: &Names) -> Result<EventService> {
-    node.service_builder(&names.name("wake/results")?)
-        .event()
-        .max_notifiers(MAX_PUBLISHERS)
-        .max_listeners(MAX_SUBSCRIBERS)
-        .open_or_create()
-        .map_err(ctx("opening the results wake-up service"))
+    wake_service(node, names, "wake/results", MAX_PUBLISHERS)
 }
 
 pub type FramePublisher = Publisher<Svc, [u8], FrameHeader>;

@@ -231,6 +231,17 @@ impl GpuContext {
         size: u64,
     ) -> Result<Vec<u8>> {
         enc.copy_buffer_to_buffer(src, 0, staging, 0, size);
+        self.submit_and_map(enc, staging, size)
+    }
+
+    /// Submits `enc` (which has copied its results into `staging`) and returns the first
+    /// `size` bytes of `staging` once the work is done.
+    pub fn submit_and_map(
+        &self,
+        enc: wgpu::CommandEncoder,
+        staging: &wgpu::Buffer,
+        size: u64,
+    ) -> Result<Vec<u8>> {
         self.queue.submit([enc.finish()]);
         self.map_read(staging, size)
     }

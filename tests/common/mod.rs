@@ -5,6 +5,7 @@
 
 use sonocal::gpu::GpuContext;
 
+#[allow(dead_code)]
 pub fn gpu() -> Option<GpuContext> {
     match GpuContext::new() {
         Ok(ctx) => {
@@ -37,4 +38,58 @@ pub fn orb_candidates(img: &sonocal::GrayImage) -> Vec<(u32, u32)> {
         .filter(|c| c.x >= 31 && c.y >= 31 && c.x < w - 31 && c.y < h - 31)
         .map(|c| (c.x, c.y))
         .collect()
+}
+
+/// A `w × h` test image: uniform random speckle, or piecewise-constant 3×3 blocks (plenty
+/// of exact ties and clean corners).
+#[allow(dead_code)]
+pub fn image(w: usize, h: usize, seed: u64, blocky: bool) -> sonocal::GrayImage {
+    let mut r = sonocal::rng::SplitMix64::new(seed);
+    let data = (0..w * h)
+        .map(|i| {
+            if blocky {
+                let (x, y) = (i % w / 3, i / w / 3);
+                (sonocal::rng::SplitMix64::derive(seed, (x * 7919 + y) as u64).next_u64() >> 56)
+                    as u8
+            } else {
+                (r.next_u64() >> 56) as u8
+            }
+        })
+        .collect();
+    sonocal::GrayImage {
+        width: w,
+        height: h,
+        data,
+    }
+}
+
+/// Uniform random speckle.
+#[allow(dead_code)]
+pub fn random(w: usize, h: usize, seed: u64) -> sonocal::GrayImage {
+    image(w, h, seed, false)
+}
+
+/// Drops `count` bright vertical bars (9 px wide, `tall` rows, a level drawn from
+/// `levels`) at random places: streaks for the marker detector.
+#[allow(dead_code)]
+pub fn add_streaks(
+    img: &mut sonocal::GrayImage,
+    seed: u64,
+    count: usize,
+    tall: usize,
+    levels: std::ops::RangeInclusive<u8>,
+) {
+    let (w, h) = (img.width, img.height);
+    let mut r = sonocal::rng::SplitMix64::new(seed ^ 0x5eed);
+    let span = (*levels.end() - *levels.start()) as u64 + 1;
+    for _ in 0..count {
+        let x0 = (r.next_u64() % w as u64) as usize;
+        let y0 = (r.next_u64() % h as u64) as usize;
+        let level = *levels.start() + (r.next_u64() % span) as u8;
+        for y in y0..(y0 + tall).min(h) {
+            for x in x0.saturating_sub(4)..(x0 + 5).min(w) {
+                img.data[y * w + x] = level;
+            }
+        }
+    }
 }

@@ -16,13 +16,15 @@
 
 use std::sync::Mutex;
 
-use bytemuck::{Pod, Zeroable};
+mod layout;
+
+pub use layout::{GpuImage, GpuOrbLevel};
+use layout::{Layout, Pool, PoolKey, POINT_GROUPS, STAGE_KEPT};
 
 use crate::detect::orb::{
-    candidates_order, detect_and_compute, fast_rect, level_keypoint, level_quotas, level_used,
-    LevelPoint, OrbResult, PATTERN,
+    candidates_order, detect_and_compute, level_keypoint, LevelPoint, OrbResult,
 };
-use crate::detect::pyramid::{coefficients, level_size, N_LEVELS};
+use crate::detect::pyramid::N_LEVELS;
 use crate::error::{Error, Result};
 use crate::gpu::brief::{GpuBriefParams, GpuBriefPoint};
 use crate::gpu::{GpuContext, Step};
@@ -30,53 +32,9 @@ use crate::image::GrayImage;
 
 /// `shaders/retain.wgsl` with the shared `orb_level.wgsl`.
 pub const RETAIN_SHADER: &str = concat!(
-    include_str!("../../shaders/retain.wgsl"),
-    include_str!("../../shaders/orb_level.wgsl")
+    include_str!("../../../shaders/retain.wgsl"),
+    include_str!("../../../shaders/orb_level.wgsl")
 );
-
-/// Counter stages (`STAGE_*` in orb_level.wgsl).
-const STAGES: usize = 3;
-const STAGE_KEPT: usize = 2;
-/// Invocations per frame of the strided per-point passes (4 workgroups of 64).
-const POINT_GROUPS: u32 = 4;
-
-/// WGSL twin: `OrbLevel` (shaders/orb_level.wgsl).
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, Pod, Zeroable)]
-pub struct GpuOrbLevel {
-    pub frames: u32,
-    pub frame_words: u32,
-    pub level: u32,
-    pub threshold: u32,
-    pub width: u32,
-    pub height: u32,
-    pub offset: u32,
-    pub src_offset: u32,
-    pub src_width: u32,
-    pub src_height: u32,
-    pub quota: u32,
-    pub list_per_frame: u32,
-    pub list_base: u32,
-    pub capacity: u32,
-    pub kept_per_frame: u32,
-    pub kept_base: u32,
-    pub kept_capacity: u32,
-    pub x0: u32,
-    pub y0: u32,
-    pub x1: u32,
-    pub y1: u32,
-    pub xtab_base: u32,
-    pub ytab_base: u32,
-    pub score_stride: u32,
-}
-
-/// WGSL twin: `Image` (shaders/brief.wgsl).
-#[repr(C)]
-#[derive(Debug, Clone, Copy, Default, Pod, Zeroable)]
-pub struct GpuImage {
-    pub base: u32,
-    pub width: u32,
-}
 
 /// One batch's results.
 #[derive(Debug, Clone, Default)]
@@ -85,144 +43,6 @@ pub struct OrbBatch {
     pub results: Vec<OrbResult>,
     /// Frames whose kept keypoints overflowed their slots and ran on the CPU.
     pub on_cpu: Vec<usize>,
-}
-
-/// Where every level of a frame, and its lists, sit.
-#[derive(Debug, Clone)]
-struct Layout {
-    levels: Vec<GpuOrbLevel>,
-    used: Vec<bool>,
-    frame_words: usize,
-    list_per_frame: usize,
-    kept_per_frame: usize,
-    score_stride: usize,
-    xtab: Vec<u32>,
-    ytab: Vec<u32>,
-}
-
-impl Layout {
-    fn new(w: usize, h: usize, nfeatures: usize) -> Self {
-        let quotas = level_quotas(nfeatures);
-        let mut levels = Vec::with_capacity(N_LEVELS);
-        let mut used = Vec::with_capacity(N_LEVELS);
-        let (mut offset, mut list, mut kept) = (0usize, 0usize, 0usize);
-        let (mut xtab, mut ytab) = (Vec::new(), Vec::new());
-        let (mut pw, mut ph, mut poff) = (w, h, 0usize);
-        for (l, &quota) in quotas.iter().enumerate() {
-            let (lw, lh) = if l == 0 {
-                (w, h)
-            } else {
-                let (a, b) = level_size(w, h, l);
-                (a.max(1), b.max(1))
-            };
-            let on = level_used(quota, lw, lh);
-            let (x0, y0, x1, y1) = if on { fast_rect(lw, lh) } else { (0, 0, 0, 0) };
-            let capacity = if on { lw * lh / 4 + 1 } else { 0 };
-            let kept_capacity = if on { 2 * quota + 16 } else { 0 };
-            let (xb, yb) = (xtab.len() / 3, ytab.len() / 3);
-            if l > 0 {
-                for (i, a, b) in coefficients(pw, lw) {
-                    xtab.extend([i as u32, a, b]);
-                }
-                for (i, a, b) in coefficients(ph, lh) {
-                    ytab.extend([i as u32, a, b]);
-                }
-            }
-            levels.push(GpuOrbLevel {
-                level: l as u32,
-                threshold: crate::detect::fast::FAST_THRESHOLD as u32,
-                width: lw as u32,
-                height: lh as u32,
-                offset: offset as u32,
-                src_offset: poff as u32,
-                src_width: pw as u32,
-                src_height: ph as u32,
-                quota: quota as u32,
-                list_base: list as u32,
-                capacity: capacity as u32,
-                kept_base: kept as u32,
-                kept_capacity: kept_capacity as u32,
-                x0: x0.max(3) as u32,
-                y0: y0.max(3) as u32,
-                x1: x1.min(lw.saturating_sub(3)) as u32,
-                y1: y1.min(lh.saturating_sub(3)) as u32,
-                xtab_base: xb as u32,
-                ytab_base: yb as u32,
-                ..Default::default()
-            });
-            used.push(on);
-            (pw, ph, poff) = (lw, lh, offset);
-            offset += (lw * lh).div_ceil(4);
-            list += capacity;
-            kept += kept_capacity;
-        }
-        for lv in &mut levels {
-            lv.frame_words = offset as u32;
-            lv.list_per_frame = list as u32;
-            lv.kept_per_frame = kept as u32;
-            lv.score_stride = (w * h) as u32;
-        }
-        Layout {
-            levels,
-            used,
-            frame_words: offset,
-            list_per_frame: list,
-            kept_per_frame: kept,
-            score_stride: w * h,
-            xtab,
-            ytab,
-        }
-    }
-
-    /// The most bytes one frame needs in any one buffer.
-    fn largest_per_frame(&self) -> u64 {
-        [
-            self.frame_words * 4,
-            self.score_stride * 4,
-            self.list_per_frame * 8,
-            self.kept_per_frame * 12,
-        ]
-        .into_iter()
-        .max()
-        .unwrap_or(0) as u64
-    }
-}
-
-#[derive(Debug, Clone, PartialEq)]
-struct PoolKey {
-    width: usize,
-    height: usize,
-    nfeatures: usize,
-    frames: usize,
-    chunk: usize,
-}
-
-#[derive(Debug)]
-struct Chunk {
-    frames: usize,
-    uniforms: Vec<wgpu::Buffer>,
-    levels: wgpu::Buffer,
-    counts: wgpu::Buffer,
-    kept: wgpu::Buffer,
-    brief_params: wgpu::Buffer,
-    points: wgpu::Buffer,
-    images: wgpu::Buffer,
-    desc: wgpu::Buffer,
-}
-
-#[derive(Debug)]
-struct Pool {
-    key: PoolKey,
-    layout: Layout,
-    chunks: Vec<Chunk>,
-    scores: wgpu::Buffer,
-    corners: wgpu::Buffer,
-    scored: wgpu::Buffer,
-    xtab: wgpu::Buffer,
-    ytab: wgpu::Buffer,
-    pattern: wgpu::Buffer,
-    staging_kept: wgpu::Buffer,
-    staging_desc: wgpu::Buffer,
 }
 
 /// The batched ORB pipelines.
@@ -473,12 +293,12 @@ impl OrbKernel {
             spans.push((at, counts_len, kept_len));
             at += counts_len + kept_len;
         }
-        let raw = submit_and_map(ctx, enc, &pool.staging_kept, at)?;
+        let raw = ctx.submit_and_map(enc, &pool.staging_kept, at)?;
         let words: &[u32] =
             bytemuck::try_cast_slice(&raw).map_err(|e| Error::Gpu(format!("ORB results: {e}")))?;
 
         // The kept keypoints in the CPU's order (scan order per level), their BRIEF points.
-        let mut out: Vec<Option<OrbResult>> = Vec::with_capacity(frames.len());
+        let mut out: Vec<OrbResult> = Vec::with_capacity(frames.len());
         let mut brief: Vec<(Vec<GpuBriefPoint>, Vec<GpuImage>)> = Vec::new();
         let mut on_cpu = Vec::new();
         for (c, ch) in pool.chunks.iter().enumerate() {
@@ -524,14 +344,14 @@ impl OrbKernel {
                 if overflow {
                     on_cpu.push(f);
                     ims.truncate(pts.len());
-                    out.push(Some(detect_and_compute(frames[f], nfeatures)));
+                    out.push(detect_and_compute(frames[f], nfeatures));
                     continue;
                 }
                 pts.extend(kps.iter().map(GpuBriefPoint::of));
-                out.push(Some(OrbResult {
+                out.push(OrbResult {
                     keypoints: kps,
                     descriptors: Vec::new(),
-                }));
+                });
             }
             brief.push((pts, ims));
         }
@@ -584,7 +404,7 @@ impl OrbKernel {
                 spans.push((at, len));
                 at += len;
             }
-            let raw = submit_and_map(ctx, enc, &pool.staging_desc, at)?;
+            let raw = ctx.submit_and_map(enc, &pool.staging_desc, at)?;
             let mut descs = raw.chunks_exact(32).map(|c| {
                 let mut d = [0u8; 32];
                 d.copy_from_slice(c);
@@ -594,129 +414,20 @@ impl OrbKernel {
                 if on_cpu.contains(&f) {
                     continue;
                 }
-                if let Some(r) = r {
-                    r.descriptors = descs.by_ref().take(r.keypoints.len()).collect();
-                    if r.descriptors.len() != r.keypoints.len() {
-                        return Err(Error::Gpu(format!(
-                            "ORB batch: frame {f} got {} descriptors for {} keypoints",
-                            r.descriptors.len(),
-                            r.keypoints.len()
-                        )));
-                    }
+                r.descriptors = descs.by_ref().take(r.keypoints.len()).collect();
+                if r.descriptors.len() != r.keypoints.len() {
+                    return Err(Error::Gpu(format!(
+                        "ORB batch: frame {f} got {} descriptors for {} keypoints",
+                        r.descriptors.len(),
+                        r.keypoints.len()
+                    )));
                 }
             }
         }
         drop(guard);
         Ok(OrbBatch {
-            results: out.into_iter().flatten().collect(),
+            results: out,
             on_cpu,
         })
-    }
-}
-
-/// Submits `enc` and maps the first `size` bytes of `staging` (already copied into by
-/// `enc`).
-fn submit_and_map(
-    ctx: &GpuContext,
-    enc: wgpu::CommandEncoder,
-    staging: &wgpu::Buffer,
-    size: u64,
-) -> Result<Vec<u8>> {
-    ctx.queue.submit([enc.finish()]);
-    ctx.map_read(staging, size)
-}
-
-impl Pool {
-    fn new(ctx: &GpuContext, key: PoolKey, layout: Layout) -> Self {
-        let storage = wgpu::BufferUsages::STORAGE;
-        let dst = wgpu::BufferUsages::COPY_DST;
-        let src = wgpu::BufferUsages::COPY_SRC;
-        let buffer = |label: &str, size: u64, usage: wgpu::BufferUsages| {
-            ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some(label),
-                size: size.max(16),
-                usage,
-                mapped_at_creation: false,
-            })
-        };
-        let lay = &layout;
-        let mut chunks = Vec::new();
-        let mut left = key.frames;
-        let (mut kept_total, mut desc_total) = (0u64, 0u64);
-        while left > 0 {
-            let n = left.min(key.chunk);
-            left -= n;
-            let kept_len = (n * lay.kept_per_frame * 12) as u64;
-            kept_total += (STAGES * n * N_LEVELS * 4) as u64 + kept_len;
-            let points = (n * lay.kept_per_frame) as u64;
-            desc_total += points * 32;
-            chunks.push(Chunk {
-                frames: n,
-                uniforms: (0..N_LEVELS)
-                    .map(|_| {
-                        buffer(
-                            "orb level",
-                            std::mem::size_of::<GpuOrbLevel>() as u64,
-                            wgpu::BufferUsages::UNIFORM | dst,
-                        )
-                    })
-                    .collect(),
-                levels: buffer(
-                    "orb levels",
-                    (n * lay.frame_words * 4) as u64,
-                    storage | dst,
-                ),
-                counts: buffer(
-                    "orb counts",
-                    (STAGES * n * N_LEVELS * 4) as u64,
-                    storage | dst | src,
-                ),
-                kept: buffer("orb kept", kept_len, storage | src),
-                brief_params: buffer(
-                    "brief params",
-                    std::mem::size_of::<GpuBriefParams>() as u64,
-                    wgpu::BufferUsages::UNIFORM | dst,
-                ),
-                points: buffer(
-                    "brief points",
-                    points * std::mem::size_of::<GpuBriefPoint>() as u64,
-                    storage | dst,
-                ),
-                images: buffer(
-                    "brief images",
-                    points * std::mem::size_of::<GpuImage>() as u64,
-                    storage | dst,
-                ),
-                desc: buffer("brief descriptors", points * 32, storage | src),
-            });
-        }
-        let pattern: Vec<[i32; 4]> = PATTERN.iter().map(|p| p.map(|v| v as i32)).collect();
-        let chunk = key.chunk as u64;
-        Pool {
-            scores: buffer("orb scores", chunk * lay.score_stride as u64 * 4, storage),
-            corners: buffer(
-                "orb corners",
-                chunk * lay.list_per_frame as u64 * 8,
-                storage,
-            ),
-            scored: buffer("orb scored", chunk * lay.list_per_frame as u64 * 8, storage),
-            xtab: ctx.upload("orb xtab", bytemuck::cast_slice(&pad(&lay.xtab)), storage),
-            ytab: ctx.upload("orb ytab", bytemuck::cast_slice(&pad(&lay.ytab)), storage),
-            pattern: ctx.upload("orb pattern", bytemuck::cast_slice(&pattern), storage),
-            staging_kept: ctx.staging(kept_total.max(16)),
-            staging_desc: ctx.staging(desc_total.max(16)),
-            chunks,
-            key,
-            layout,
-        }
-    }
-}
-
-/// A table with at least one entry (an empty storage binding is invalid).
-fn pad(v: &[u32]) -> Vec<u32> {
-    if v.is_empty() {
-        vec![0; 4]
-    } else {
-        v.to_vec()
     }
 }

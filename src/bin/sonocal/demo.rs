@@ -1,0 +1,182 @@
+//! `sonocal demo`: the main job on the simulated phantom.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use serde_json::json;
+
+use sonocal::calibrate::{
+    calibrate_detected_on, detect_frames_on, Calibration, CalibrationConfig, Progress,
+};
+use sonocal::geometry::RotationMode;
+use sonocal::io::dataset::read_dataset;
+use sonocal::report::{self, Table4Row};
+use sonocal::solve::FitnessMode;
+
+use super::{bar, cmd_simulate, write_json, BackendArg, FidelityArg, Gpu};
+use sonocal::io;
+
+/// Creates `out` and returns the folder the demo simulates into: `out/dataset` kept, or a
+/// temporary one named after `tag`; whatever was there is removed first.
+pub(super) fn demo_folder(out: &Path, keep_data: bool, tag: &str) -> anyhow::Result<PathBuf> {
+    std::fs::create_dir_all(out)
+        .with_context(|| format!("{}: cannot create the output folder", out.display()))?;
+    let data_dir = if keep_data {
+        out.join("dataset")
+    } else {
+        std::env::temp_dir().join(format!("{tag}-{}", std::process::id()))
+    };
+    if data_dir.exists() {
+        std::fs::remove_dir_all(&data_dir)
+            .with_context(|| format!("{}: cannot replace", data_dir.display()))?;
+    }
+    Ok(data_dir)
+}
+
+pub(super) fn measured_row(method: &str, cal: &Calibration, protocol: &str) -> Table4Row {
+    let e = match protocol {
+        "cross-cycle" => cal.evaluation.cross_cycle,
+        _ => cal.evaluation.leave_one_phase_out,
+    };
+    Table4Row {
+        method: format!("{method} [{protocol}]"),
+        source: "measured: this run, simulated phantom".into(),
+        cr_mm: e.map(|e| e.cr_mm),
+        tre_mm: e.map(|e| e.tre_mm),
+    }
+}
+
+pub(super) fn cmd_demo(
+    out: &Path,
+    seed: u64,
+    cycles: u32,
+    keep_data: bool,
+    backend_arg: BackendArg,
+) -> anyhow::Result<()> {
+    let start = Instant::now();
+    let backend = Gpu::calibration(backend_arg)?;
+    if cycles < 2 {
+        bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
+    }
+    let data_dir = demo_folder(out, keep_data, "sonocal-demo")?;
+    println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
+    cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
+    let result = (|| -> anyhow::Result<()> {
+        let ds = read_dataset(&data_dir)?;
+        let base = CalibrationConfig {
+            seed,
+            ..CalibrationConfig::default()
+        };
+        let fb = bar(ds.frames.len(), "markers");
+        let det_markers = detect_frames_on(&ds, &base, Gpu::backend(&backend), &|| fb.inc(1))?;
+        fb.finish_and_clear();
+        let variants: [(&str, FitnessMode, RotationMode); 4] = [
+            (
+                "this engine: markers, full fitness, unit rotation (default)",
+                FitnessMode::Full,
+                RotationMode::Unit,
+            ),
+            (
+                "markers, paper fitness (eq. 12), unit rotation",
+                FitnessMode::Paper,
+                RotationMode::Unit,
+            ),
+            (
+                "markers, full fitness, paper rotation (eq. 2-3)",
+                FitnessMode::Full,
+                RotationMode::Paper,
+            ),
+            (
+                "markers, paper fitness, paper rotation",
+                FitnessMode::Paper,
+                RotationMode::Paper,
+            ),
+        ];
+        let mut rows = report::paper_table4();
+        let mut default_cal = None;
+        for (name, fitness, rotation) in variants {
+            let cfg = CalibrationConfig {
+                fitness,
+                rotation,
+                ..base
+            };
+            let cal = calibrate_detected_on(
+                &ds,
+                &cfg,
+                &det_markers,
+                Gpu::backend(&backend),
+                &Progress::default(),
+            )?;
+            rows.push(measured_row(name, &cal, "leave-one-phase-out"));
+            rows.push(measured_row(name, &cal, "cross-cycle"));
+            if default_cal.is_none() {
+                default_cal = Some(cal);
+            }
+        }
+        let paper_cfg = CalibrationConfig {
+            seed,
+            ..CalibrationConfig::paper()
+        };
+        let fb = bar(ds.frames.len(), "ORB");
+        let det_orb = detect_frames_on(&ds, &paper_cfg, Gpu::backend(&backend), &|| fb.inc(1))?;
+        fb.finish_and_clear();
+        let paper_cal = calibrate_detected_on(
+            &ds,
+            &paper_cfg,
+            &det_orb,
+            Gpu::backend(&backend),
+            &Progress::default(),
+        )?;
+        rows.push(measured_row(
+            "the paper's method: ORB, paper fitness, paper rotation",
+            &paper_cal,
+            "leave-one-phase-out",
+        ));
+        rows.push(measured_row(
+            "the paper's method: ORB, paper fitness, paper rotation",
+            &paper_cal,
+            "cross-cycle",
+        ));
+
+        let cal = default_cal.context("no calibration ran")?;
+        println!();
+        print!("{}", report::summary(&cal));
+        println!();
+        print!(
+            "{}",
+            report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out)
+        );
+        println!("(The paper's own Table 3 cannot be re-run: its physical positions are not its Table 1 markers, SPEC E6.)\n");
+        print!("{}", report::table4(&rows));
+        println!("\nThe paper's method on the same frames:");
+        print!("{}", report::summary(&paper_cal));
+
+        let json_path = out.join("result.json");
+        let mut value = report::result_json(&ds, &cal);
+        value["demo"] = json!({
+            "simulation": { "fidelity": "realistic", "cycles": cycles, "seed": seed },
+            "table4": rows.iter().map(|r| json!({"method": r.method, "source": r.source, "cr_mm": r.cr_mm, "tre_mm": r.tre_mm})).collect::<Vec<_>>(),
+        });
+        write_json(&json_path, &value)?;
+        write_json(
+            &out.join("result_paper_method.json"),
+            &report::result_json(&ds, &paper_cal),
+        )?;
+        let fig = out.join("theta.png");
+        io::write_atomic(&fig, &report::theta_figure(&ds, &cal).png()?)?;
+        println!(
+            "\nwrote {}, {}, {}",
+            json_path.display(),
+            out.join("result_paper_method.json").display(),
+            fig.display()
+        );
+        Ok(())
+    })();
+    if !keep_data {
+        let _ = std::fs::remove_dir_all(&data_dir);
+    }
+    result?;
+    println!("demo finished in {:.1} s", start.elapsed().as_secs_f64());
+    Ok(())
+}

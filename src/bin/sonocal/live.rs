@@ -1,0 +1,249 @@
+//! The live-stack commands: `acquire`, `serve`, `demo --live`.
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use serde_json::json;
+
+use sonocal::calibrate::CalibrationConfig;
+use sonocal::io::{self, dataset::read_dataset};
+use sonocal::report;
+use sonocal::sim::{self, Fidelity, SimConfig};
+
+use super::demo::{demo_folder, measured_row};
+use super::{cmd_simulate, write_json, FidelityArg};
+
+fn parse_rate(rate: &str) -> anyhow::Result<sonocal::stream::Rate> {
+    use sonocal::stream::Rate;
+    match rate {
+        "real" => Ok(Rate::Real(1.0)),
+        "max" => Ok(Rate::Max),
+        x => match x.parse::<f64>() {
+            Ok(v) if v.is_finite() && v > 0.0 => Ok(Rate::Real(v)),
+            _ => bail!("--rate {x}: expected real, max or a positive speed-up factor"),
+        },
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+pub(super) fn cmd_acquire(
+    dataset: Option<&Path>,
+    simulate: bool,
+    cycles: u32,
+    seed: u64,
+    frames: bool,
+    poses: bool,
+    rate: &str,
+    repeat: u32,
+    service: &str,
+) -> anyhow::Result<()> {
+    use sonocal::stream::{acquire, Stream};
+    let rate = parse_rate(rate)?;
+    let ds = match (dataset, simulate) {
+        (Some(p), false) => read_dataset(p)?,
+        (None, true) => sim::simulate(&SimConfig::new(Fidelity::Realistic, cycles, seed), &|| {}),
+        (Some(_), true) => bail!("give a dataset folder or --simulate, not both"),
+        (None, false) => bail!("give a dataset folder or --simulate"),
+    };
+    let names = sonocal::stream_names(service);
+    let streams: Vec<Stream> = match (frames, poses) {
+        (true, false) => vec![Stream::Frames],
+        (false, true) => vec![Stream::Poses],
+        _ => vec![Stream::Frames, Stream::Poses],
+    };
+    let reports = std::thread::scope(|sc| {
+        let handles: Vec<_> = streams
+            .iter()
+            .map(|&st| {
+                let (ds, names) = (&ds, &names);
+                sc.spawn(move || (st, acquire(ds, names, st, rate, repeat)))
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| {
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("an acquisition thread panicked"))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()
+    })?;
+    for (st, r) in reports {
+        let r = r?;
+        eprintln!(
+            "acquire {st:?}: {} samples in {:.2} s ({:.0}/s){}",
+            r.sent,
+            r.seconds,
+            r.sent as f64 / r.seconds.max(1e-9),
+            if r.interrupted { ", interrupted" } else { "" }
+        );
+    }
+    Ok(())
+}
+
+pub(super) fn cmd_serve(
+    meta: &Path,
+    service: &str,
+    cycles: Option<u64>,
+    idle_exit: Option<f64>,
+    cfg: CalibrationConfig,
+    json_out: Option<&Path>,
+) -> anyhow::Result<()> {
+    use sonocal::stream::{serve, ServeEvent, ServeStop};
+    let path = if meta.is_dir() {
+        meta.join("dataset.json")
+    } else {
+        meta.to_path_buf()
+    };
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: cannot read", path.display()))?;
+    let meta = io::dataset::parse_meta(&path, &text)?;
+    let stop = ServeStop {
+        cycles,
+        idle: idle_exit.map(std::time::Duration::from_secs_f64),
+    };
+    let (counts, engine) = serve(
+        meta,
+        cfg,
+        &sonocal::stream_names(service),
+        stop,
+        json_out.is_some(),
+        &mut || eprintln!("serve: waiting on {service}/frames and {service}/poses"),
+        &mut |e| match e {
+            ServeEvent::Cycle(c) => eprintln!("{c}"),
+            ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
+            ServeEvent::DeadNodes(n) => eprintln!("serve: {n} dead publisher node(s) cleaned up"),
+            ServeEvent::Phase(..) => {}
+        },
+    )?;
+    eprintln!(
+        "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} tracker samples dropped, {} rejected, {} publisher restarts; {:.0} frames/s over {:.1} s of input",
+        counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.poses_dropped, counts.rejected, counts.restarts,
+        counts.frames as f64 / counts.active_s.max(1e-9), counts.active_s
+    );
+    if let Some(out) = json_out {
+        let cal = engine.calibration(None).context("no history kept")?;
+        let mut v = report::result_json(engine.dataset(), &cal);
+        v["live"] = json!(counts);
+        write_json(out, &v)?;
+        eprintln!("serve: {} phases → {}", cal.phases.len(), out.display());
+    }
+    Ok(())
+}
+
+/// `demo --live`: the acquisition processes (frames, tracker) as children, the engine in
+/// this process, real time; every child is stopped and waited for before returning.
+pub(super) fn cmd_demo_live(
+    out: &Path,
+    seed: u64,
+    cycles: u32,
+    keep_data: bool,
+) -> anyhow::Result<()> {
+    use sonocal::stream::{serve, ServeEvent, ServeStop};
+    let start = Instant::now();
+    if cycles < 2 {
+        bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
+    }
+    let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
+    println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
+    cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
+    let exe = std::env::current_exe().context("locating the sonocal executable")?;
+    let service = format!("sonocal-demo-{}", std::process::id());
+    let mut children: Vec<std::process::Child> = Vec::new();
+    let mut spawn_error: Option<anyhow::Error> = None;
+    let mut latencies: Vec<f64> = Vec::new();
+    let result = (|| -> anyhow::Result<()> {
+        let ds = read_dataset(&data_dir)?;
+        let cfg = CalibrationConfig {
+            seed,
+            ..CalibrationConfig::default()
+        };
+        let stop = ServeStop {
+            cycles: Some(cycles as u64),
+            idle: Some(std::time::Duration::from_secs(10)),
+        };
+        let (counts, engine) = serve(
+            ds.meta.clone(),
+            cfg,
+            &sonocal::stream_names(&service),
+            stop,
+            true,
+            &mut || {
+                for what in ["--frames", "--poses"] {
+                    let c = std::process::Command::new(&exe)
+                        .arg("acquire")
+                        .arg(&data_dir)
+                        .args([what, "--rate", "real", "--service", &service])
+                        .stderr(std::process::Stdio::null())
+                        .spawn();
+                    match c {
+                        Ok(c) => children.push(c),
+                        Err(e) => {
+                            spawn_error =
+                                Some(anyhow::anyhow!("starting the acquisition process: {e}"))
+                        }
+                    }
+                }
+            },
+            &mut |e| match e {
+                ServeEvent::Phase(_, m) => latencies.push(m.latency_ns as f64 * 1e-6),
+                ServeEvent::Cycle(c) => println!("  published {c}"),
+                ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
+                ServeEvent::DeadNodes(_) => {}
+            },
+        )?;
+        if let Some(e) = spawn_error.take() {
+            return Err(e);
+        }
+        let cal = engine.calibration(Some(&ds)).context("no history kept")?;
+        latencies.sort_by(f64::total_cmp);
+        let pct = |q: f64| {
+            latencies
+                .get(((latencies.len() as f64 - 1.0) * q).round() as usize)
+                .copied()
+                .unwrap_or(f64::NAN)
+        };
+        println!(
+            "\nlive: {} frames, {} tracker samples, {} phases, {} cycles; {} frames dropped, {} rejected; latency frame → result p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.rejected,
+            pct(0.5), pct(0.99), latencies.last().copied().unwrap_or(f64::NAN)
+        );
+        println!();
+        print!("{}", report::summary(&cal));
+        println!();
+        print!(
+            "{}",
+            report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out)
+        );
+        let mut rows = report::paper_table4();
+        let name = "this engine, live over iceoryx2: markers, full fitness, unit rotation";
+        rows.push(measured_row(name, &cal, "leave-one-phase-out"));
+        rows.push(measured_row(name, &cal, "cross-cycle"));
+        println!();
+        print!("{}", report::table4(&rows));
+        let json_path = out.join("result_live.json");
+        let mut value = report::result_json(&ds, &cal);
+        value["live"] = json!(counts);
+        value["live"]["latency_ms_p50"] = json!(pct(0.5));
+        value["live"]["latency_ms_p99"] = json!(pct(0.99));
+        write_json(&json_path, &value)?;
+        println!("\nwrote {}", json_path.display());
+        Ok(())
+    })();
+    // Nothing is left running: the acquisition processes have finished or are stopped.
+    for c in &mut children {
+        if matches!(c.try_wait(), Ok(None)) {
+            let _ = c.kill();
+        }
+        let _ = c.wait();
+    }
+    if !keep_data {
+        let _ = std::fs::remove_dir_all(&data_dir);
+    }
+    result?;
+    println!(
+        "demo --live finished in {:.1} s",
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
