@@ -56,6 +56,34 @@ pub struct Transport {
     pub p50_us: f64,
     pub p99_us: f64,
     pub max_us: f64,
+    /// The machine's floor under it: waking a sleeping thread through a futex
+    /// (park/unpark) and through a unix datagram socket, no iceoryx2.
+    pub floor_futex: Latency,
+    pub floor_unix_datagram: Latency,
+}
+
+/// Percentiles of a latency sample, µs.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Latency {
+    pub p50_us: f64,
+    pub p99_us: f64,
+    pub max_us: f64,
+}
+
+impl Latency {
+    /// Of sorted latencies in ns.
+    fn of(sorted_ns: &[u64]) -> Self {
+        let q = |f: f64| {
+            sorted_ns
+                .get(((sorted_ns.len() as f64 - 1.0) * f).round() as usize)
+                .map_or(f64::NAN, |&v| v as f64 / 1e3)
+        };
+        Latency {
+            p50_us: q(0.5),
+            p99_us: q(0.99),
+            max_us: q(1.0),
+        }
+    }
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -318,16 +346,16 @@ pub fn run(
         let rate_hz = 500.0;
         let names = sonocal_ipc::Names::new(&format!("sonocal-bench-{}", std::process::id()));
         let lat = crate::stream::transport_latency(&names, cfg.transport_samples, rate_hz)?;
-        let q = |f: f64| {
-            lat.get(((lat.len() as f64 - 1.0) * f).round() as usize)
-                .map_or(f64::NAN, |&v| v as f64 / 1e3)
-        };
+        let (futex, datagram) = crate::stream::wake_floor(cfg.transport_samples, rate_hz)?;
+        let l = Latency::of(&lat);
         Some(Transport {
             samples: lat.len(),
             rate_hz,
-            p50_us: q(0.5),
-            p99_us: q(0.99),
-            max_us: lat.last().map_or(f64::NAN, |&v| v as f64 / 1e3),
+            p50_us: l.p50_us,
+            p99_us: l.p99_us,
+            max_us: l.max_us,
+            floor_futex: Latency::of(&futex),
+            floor_unix_datagram: Latency::of(&datagram),
         })
     } else {
         None
@@ -402,6 +430,16 @@ pub fn table(r: &BenchReport) -> String {
             "\ntransport (iceoryx2, 640×480 frame, send → subscriber holds it, {} frames at {} Hz): p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs",
             t.samples, t.rate_hz, t.p50_us, t.p99_us, t.max_us
         );
+        for (what, l) in [
+            ("futex (park/unpark)", t.floor_futex),
+            ("unix datagram socket", t.floor_unix_datagram),
+        ] {
+            let _ = writeln!(
+                s,
+                "  floor, waking a sleeping thread through a {what}, no iceoryx2: p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs",
+                l.p50_us, l.p99_us, l.max_us
+            );
+        }
     }
     s
 }

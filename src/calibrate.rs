@@ -3,6 +3,7 @@
 
 use nalgebra::{Matrix4, Vector3};
 
+pub use crate::backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
 use crate::dataset::Dataset;
 use crate::detect::markers::{
     detect_markers, orb_markers, paper_orb_markers, Detection, Detector, MarkerParams,
@@ -13,10 +14,6 @@ pub use crate::eval::{evaluate, evaluate_truth, Evaluation, MarkerRow, TruthEval
 use crate::geometry::{
     bracket_point, bracket_to_breast, breast_rotation, image_to_bracket, RotationMode,
 };
-use crate::gpu::markers::MarkerKernel;
-use crate::gpu::orb::OrbKernel;
-use crate::gpu::pso::PsoKernel;
-use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
 use crate::rng::fold_seed;
 use crate::solve::{
@@ -423,75 +420,6 @@ pub fn phase_observations(
     obs
 }
 
-/// The GPU kernels a calibration runs, compiled once.
-#[derive(Debug)]
-pub struct GpuKernels {
-    pub swarm: PsoKernel,
-    pub markers: MarkerKernel,
-    pub orb: OrbKernel,
-}
-
-impl GpuKernels {
-    pub fn new(ctx: &GpuContext) -> Result<Self> {
-        Ok(GpuKernels {
-            swarm: PsoKernel::new(ctx)?,
-            markers: MarkerKernel::new(ctx)?,
-            orb: OrbKernel::new(ctx)?,
-        })
-    }
-}
-
-/// Where detection and the swarm run.
-#[derive(Debug, Clone, Copy)]
-pub enum Backend<'a> {
-    Cpu,
-    /// Marker detection in batches of a cycle's frames, all phases' swarms in one
-    /// submission; identities, the chain and the refinement stay on the CPU (f64).
-    Gpu {
-        ctx: &'a GpuContext,
-        kernels: &'a GpuKernels,
-    },
-}
-
-/// Which backend actually ran each stage (a GPU failure falls back to the CPU).
-#[derive(Debug, Clone, PartialEq)]
-pub struct BackendUsed {
-    /// "gpu" when any stage ran there, else "cpu".
-    pub name: &'static str,
-    pub adapter: Option<String>,
-    /// Why (part of) the work was not done on the GPU although asked for.
-    pub fallback: Option<String>,
-    /// The stages that ran on the GPU: "markers", "swarm".
-    pub stages: Vec<&'static str>,
-}
-
-impl BackendUsed {
-    pub fn cpu() -> Self {
-        BackendUsed {
-            name: "cpu",
-            adapter: None,
-            fallback: None,
-            stages: Vec::new(),
-        }
-    }
-
-    /// Both stages' record in one.
-    pub fn then(&self, next: &BackendUsed) -> BackendUsed {
-        let stages: Vec<&'static str> = self.stages.iter().chain(&next.stages).copied().collect();
-        let fallback: Vec<&str> = [&self.fallback, &next.fallback]
-            .into_iter()
-            .flatten()
-            .map(String::as_str)
-            .collect();
-        BackendUsed {
-            name: if stages.is_empty() { "cpu" } else { "gpu" },
-            adapter: self.adapter.clone().or_else(|| next.adapter.clone()),
-            fallback: (!fallback.is_empty()).then(|| fallback.join("; ")),
-            stages,
-        }
-    }
-}
-
 /// Groups frames into (cycle, phase), sorted.
 fn group_phases(ds: &Dataset, frames: &[FrameMarkers]) -> Vec<PhaseResult> {
     let fpc = ds.meta.frames_per_cycle;
@@ -573,9 +501,7 @@ pub fn solve_phases_on(
         Ok(results) => {
             for (&i, r) in work.iter().zip(&results) {
                 let key = phases[i].cycle * fpc + phases[i].phase;
-                let first = solve::finish(&solver, r, &obs[i]);
-                phases[i].solution =
-                    Some(solve::restart_if_implausible(&solver, key, &obs[i], first));
+                phases[i].solution = Some(crate::backend::finish_swarm(&solver, key, &obs[i], r));
                 progress();
             }
             (

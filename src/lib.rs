@@ -8,6 +8,7 @@
 //! The GPU path ([`gpu`], `shaders/`) runs marker detection, ORB and the swarm; the CPU
 //! path is its oracle and fallback. [`bench`] times both on one fixture.
 
+pub mod backend;
 pub mod bench;
 pub mod calibrate;
 pub mod dataset;

@@ -14,16 +14,17 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
+use crate::backend::{detect_frame_on, solve_phase_on, Backend, BackendUsed, GpuBackend};
 use crate::calibrate::{
-    assign_frame, detect_frame, frame_chain, phase_observations, Calibration, CalibrationConfig,
-    FrameMarkers, PhaseResult,
+    assign_frame, frame_chain, phase_observations, Calibration, CalibrationConfig, FrameMarkers,
+    PhaseResult,
 };
 use crate::dataset::{pose_at, Dataset, DatasetMeta, PoseSample};
 use crate::detect::markers::Detection;
 use crate::eval::CrTre;
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
 use crate::image::GrayView;
-use crate::solve::{self, PhaseSolution, SolverConfig};
+use crate::solve::{PhaseSolution, SolverConfig};
 
 /// Frames of one sequence that may wait for their tracker sample (20 s at 30 fps).
 pub const MAX_WAITING: usize = 600;
@@ -115,6 +116,8 @@ pub enum LiveOutput {
     /// A frame accepted earlier that could not be used after all (no tracker pose within
     /// reach of its timestamp): counted in `rejected`.
     Rejected(Reject),
+    /// The GPU failed; the work was done on the CPU and the engine stays there.
+    Fallback(String),
 }
 
 #[derive(Debug)]
@@ -149,6 +152,9 @@ pub struct LiveEngine {
     first_cycle: Option<u32>,
     /// Every phase and its frames, when kept ([`LiveEngine::keep_history`]).
     history: Option<(Vec<FrameMarkers>, Vec<PhaseResult>)>,
+    /// Detection and the swarm run here when set ([`LiveEngine::use_gpu`]).
+    gpu: Option<GpuBackend>,
+    used: BackendUsed,
     pub counts: LiveCounts,
 }
 
@@ -181,8 +187,41 @@ impl LiveEngine {
             cycles: BTreeMap::new(),
             first_cycle: None,
             history: None,
+            gpu: None,
+            used: BackendUsed::cpu(),
             counts: LiveCounts::default(),
         }
+    }
+
+    /// Detect each frame and solve each phase's swarm on `gpu` (the identities, the chain
+    /// and the refinement stay on the CPU in f64, as offline). A GPU error does that
+    /// frame's or phase's work on the CPU, reports a [`LiveOutput::Fallback`], and the
+    /// engine continues on the CPU.
+    pub fn use_gpu(&mut self, gpu: GpuBackend) {
+        let stage = match self.config.detector {
+            crate::detect::markers::Detector::Markers => "markers",
+            crate::detect::markers::Detector::Orb => "orb",
+        };
+        self.used = BackendUsed {
+            name: "gpu",
+            adapter: Some(gpu.ctx.describe()),
+            fallback: None,
+            stages: vec![stage, "swarm"],
+        };
+        self.gpu = Some(gpu);
+    }
+
+    /// Where the work ran (and, after a GPU failure, why it no longer runs there).
+    pub fn backend(&self) -> &BackendUsed {
+        &self.used
+    }
+
+    /// Records a GPU failure: the engine goes on on the CPU.
+    fn gpu_failed(&mut self, why: String) -> LiveOutput {
+        self.gpu = None;
+        let why = format!("{why}; the engine continues on the CPU");
+        self.used.fallback = Some(why.clone());
+        LiveOutput::Fallback(why)
     }
 
     pub fn meta(&self) -> &DatasetMeta {
@@ -214,7 +253,7 @@ impl LiveEngine {
             phases,
             evaluation,
             truth,
-            backend: crate::calibrate::BackendUsed::cpu(),
+            backend: self.used.clone(),
         })
     }
 
@@ -315,14 +354,18 @@ impl LiveEngine {
             }
         }
         self.last_frame[s] = Some(frame);
-        let detections = detect_frame(&self.config, &self.ds.meta, seq, img);
+        let backend = Backend::from(self.gpu.as_ref());
+        let (detections, failed) = detect_frame_on(&self.config, &self.ds.meta, seq, img, backend);
+        let mut out = Vec::new();
+        if let Some(why) = failed {
+            out.push(self.gpu_failed(format!("sequence {seq} frame {frame}: {why}")));
+        }
         self.counts.frames += 1;
         self.waiting[s].push_back(Waiting {
             frame,
             t,
             detections,
         });
-        let mut out = Vec::new();
         // No tracker for this long: the oldest frames cannot wait any more.
         while self.waiting[s].len() > MAX_WAITING {
             if let Some(w) = self.waiting[s].pop_front() {
@@ -415,14 +458,20 @@ impl LiveEngine {
     ) -> Vec<LiveOutput> {
         let fpc = self.ds.meta.frames_per_cycle.max(1);
         let obs = phase_observations(&self.ds.meta, [frames[0].as_ref(), frames[1].as_ref()]);
-        let solution = solve::solve(&self.solver, cycle * fpc + phase, &obs);
+        let key = cycle * fpc + phase;
+        let backend = Backend::from(self.gpu.as_ref());
+        let (solution, failed) = solve_phase_on(&self.solver, key, &obs, backend);
+        let mut out = Vec::new();
+        if let Some(why) = failed {
+            out.push(self.gpu_failed(format!("cycle {cycle} phase {phase}: {why}")));
+        }
         self.counts.phases += 1;
-        let mut out = vec![LiveOutput::Phase(Box::new(LivePhase {
+        out.push(LiveOutput::Phase(Box::new(LivePhase {
             cycle,
             phase,
             frames: frames.clone(),
             solution: solution.clone(),
-        }))];
+        })));
         if let Some((hf, hp)) = &mut self.history {
             let mut hidx = [None, None];
             for (s, f) in frames.iter().enumerate() {

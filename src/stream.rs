@@ -11,8 +11,7 @@ use sonocal_ipc::iceoryx2::prelude::*;
 use sonocal_ipc::iceoryx2::waitset::WaitSetRunResult;
 use sonocal_ipc::{self as ipc, CycleMsg, FrameHeader, Names, PhaseMsg, PoseMsg, MAX_MARKERS};
 
-use crate::calibrate::CalibrationConfig;
-use crate::dataset::{Dataset, DatasetMeta};
+use crate::dataset::Dataset;
 use crate::error::{Error, Result};
 use crate::geometry::{bracket_to_breast, breast_rotation, describe_rotation};
 use crate::image::GrayView;
@@ -221,17 +220,17 @@ pub enum ServeEvent<'a> {
     Cycle(&'a LiveCycle),
     Rejected(String),
     DeadNodes(usize),
+    /// The GPU failed; the engine continues on the CPU.
+    Fallback(String),
 }
 
-/// Runs the engine on the live streams until `stop` or SIGINT/SIGTERM.
-/// `keep_history`: keep every phase for a result at the end ([`LiveEngine::calibration`]).
+/// Runs `engine` (made for the dataset's metadata, on the CPU or a GPU, keeping its
+/// history or not) on the live streams until `stop` or SIGINT/SIGTERM, and returns it.
 /// `ready` runs once the subscribers exist (what is published before is not kept).
 pub fn serve(
-    meta: DatasetMeta,
-    config: CalibrationConfig,
+    mut engine: LiveEngine,
     names: &Names,
     stop: ServeStop,
-    keep_history: bool,
     ready: &mut dyn FnMut(),
     on_event: &mut dyn FnMut(ServeEvent<'_>),
 ) -> Result<(ServeCounts, LiveEngine)> {
@@ -268,11 +267,7 @@ pub fn serve(
         .attach_notification(&listener)
         .map_err(io2("attaching the listener"))?;
 
-    let fpc = meta.frames_per_cycle.max(1);
-    let mut engine = LiveEngine::new(meta, config);
-    if keep_history {
-        engine.keep_history();
-    }
+    let fpc = engine.meta().frames_per_cycle.max(1);
     let mut counts = ServeCounts::default();
     let mut last_sample: HashMap<&'static str, u64> = HashMap::new();
     let mut published: HashMap<(u8, u32), u64> = HashMap::new();
@@ -416,6 +411,7 @@ pub fn serve(
                     counts.rejected += 1;
                     on_event(ServeEvent::Rejected(r.to_string()));
                 }
+                LiveOutput::Fallback(why) => on_event(ServeEvent::Fallback(why)),
             }
         }
         // Publish times of frames whose phase never completed go after two cycles.
@@ -618,4 +614,69 @@ pub fn transport_latency(names: &Names, samples: usize, rate_hz: f64) -> Result<
         .map_err(|_| Error::Invalid("the transport bench's receiver panicked".into()))??;
     lat.sort_unstable();
     Ok(lat)
+}
+
+/// What waking a sleeping thread costs on this machine, without iceoryx2: the floor
+/// under [`transport_latency`]. `samples` wake-ups at `rate_hz` from one thread to
+/// another, each latency (ns) sorted; first through a futex (park/unpark, the cheapest
+/// wake-up there is), then through a unix datagram socket (what an iceoryx2 event is).
+pub fn wake_floor(samples: usize, rate_hz: f64) -> Result<(Vec<u64>, Vec<u64>)> {
+    use std::os::unix::net::UnixDatagram;
+    use std::sync::atomic::{AtomicU64, Ordering};
+    let period = Duration::from_secs_f64(1.0 / rate_hz.max(1.0));
+    let t0 = Instant::now();
+    let now = move || t0.elapsed().as_nanos() as u64;
+    let join = |h: std::thread::JoinHandle<Vec<u64>>| {
+        h.join()
+            .map_err(|_| Error::Invalid("the wake-up bench's receiver panicked".into()))
+    };
+
+    let stamp = std::sync::Arc::new(AtomicU64::new(0));
+    let seen = stamp.clone();
+    let receiver = std::thread::spawn(move || {
+        let mut out = Vec::with_capacity(samples);
+        let deadline = Instant::now() + Duration::from_secs(30);
+        while out.len() < samples && Instant::now() < deadline {
+            std::thread::park_timeout(Duration::from_millis(100));
+            let s = seen.swap(0, Ordering::AcqRel);
+            if s != 0 {
+                out.push(now().saturating_sub(s));
+            }
+        }
+        out
+    });
+    std::thread::sleep(Duration::from_millis(20));
+    for _ in 0..samples {
+        stamp.store(now().max(1), Ordering::Release);
+        receiver.thread().unpark();
+        std::thread::sleep(period);
+    }
+    let mut futex = join(receiver)?;
+
+    let (tx, rx) = UnixDatagram::pair().map_err(|e| Error::Io {
+        path: "unix datagram pair".into(),
+        source: e,
+    })?;
+    let _ = rx.set_read_timeout(Some(Duration::from_secs(1)));
+    let receiver = std::thread::spawn(move || {
+        let mut out = Vec::with_capacity(samples);
+        let mut buf = [0u8; 8];
+        while out.len() < samples {
+            match rx.recv(&mut buf) {
+                Ok(8) => out.push(now().saturating_sub(u64::from_le_bytes(buf))),
+                Ok(_) => {}
+                Err(_) => break,
+            }
+        }
+        out
+    });
+    std::thread::sleep(Duration::from_millis(20));
+    for _ in 0..samples {
+        let _ = tx.send(&now().to_le_bytes());
+        std::thread::sleep(period);
+    }
+    let mut datagram = join(receiver)?;
+    futex.sort_unstable();
+    datagram.sort_unstable();
+    Ok((futex, datagram))
 }

@@ -327,6 +327,20 @@ fn bench_writes_its_table_as_json() {
         }
     }
     assert_eq!(json["machine"]["gpu_adapter"].is_string(), gpu);
+    // The transport and the machine's wake-up floor under it, each measured.
+    let t = &json["transport"];
+    assert!(t["samples"].as_u64().expect("samples") > 0, "{t}");
+    for l in [t, &t["floor_futex"], &t["floor_unix_datagram"]] {
+        let (p50, p99) = (
+            l["p50_us"].as_f64().expect("p50"),
+            l["p99_us"].as_f64().expect("p99"),
+        );
+        assert!(p50 > 0.0 && p99 >= p50, "{l}");
+    }
+    assert!(
+        stdout.contains("floor, waking a sleeping thread"),
+        "{stdout}"
+    );
 }
 
 #[test]

@@ -4,6 +4,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+mod common;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -48,6 +50,20 @@ impl Watchdog {
     }
 }
 
+impl Drop for Watchdog {
+    /// A test that fails (panics) leaves none of its processes behind: every child that
+    /// still runs a sonocal command is killed.
+    fn drop(&mut self) {
+        for pid in self.children.lock().map(|v| v.clone()).unwrap_or_default() {
+            let ours = std::fs::read(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|c| String::from_utf8_lossy(&c).contains("sonocal"));
+            if ours {
+                let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+            }
+        }
+    }
+}
+
 fn phases(path: &Path) -> (Vec<serde_json::Value>, serde_json::Value) {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(path).expect("result")).expect("json");
@@ -59,7 +75,24 @@ fn phases(path: &Path) -> (Vec<serde_json::Value>, serde_json::Value) {
 
 #[test]
 fn replay_through_the_live_stack_gives_the_offline_answers() {
-    let dir = scratch("replay");
+    replay_through_the_live_stack("cpu", "4");
+}
+
+/// `serve --backend gpu`: each frame detected and each phase's swarm run on the GPU as it
+/// arrives gives `calibrate --backend gpu`'s answers (real time: lavapipe detects a frame
+/// in a few milliseconds on these two cores, so faster replays would drop frames).
+#[test]
+fn replay_through_the_live_stack_on_the_gpu_gives_the_offline_gpu_answers() {
+    if common::gpu().is_none() {
+        return;
+    }
+    replay_through_the_live_stack("gpu", "1");
+}
+
+/// Replays a simulated two-cycle dataset through acquire ×2 + serve on `backend` at
+/// `rate` × real time and compares every phase with `calibrate` on the same backend.
+fn replay_through_the_live_stack(backend: &str, rate: &str) {
+    let dir = scratch(&format!("replay-{backend}"));
     let data = dir.join("dataset");
     let st = bin()
         .args([
@@ -79,7 +112,7 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
             "calibrate",
             data.to_str().unwrap(),
             "--backend",
-            "cpu",
+            backend,
             "--json",
             offline.to_str().unwrap(),
         ])
@@ -91,7 +124,7 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
         String::from_utf8_lossy(&st.stderr)
     );
 
-    let service = format!("sonocal-test-{}", std::process::id());
+    let service = format!("sonocal-test-{backend}-{}", std::process::id());
     let live = dir.join("live.json");
     let dog = Watchdog::new(Duration::from_secs(120));
     // Returns once the engine's subscribers exist (samples sent before are not kept).
@@ -99,9 +132,16 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
         &dog,
         &data,
         &service,
-        &["--cycles", "2", "--json", live.to_str().unwrap()],
+        &[
+            "--cycles",
+            "2",
+            "--backend",
+            backend,
+            "--json",
+            live.to_str().unwrap(),
+        ],
     );
-    let acquire = |what: &str| acquire(&dog, &data, what, "4", &service);
+    let acquire = |what: &str| acquire(&dog, &data, what, rate, &service);
     let mut frames = acquire("--frames");
     let mut poses = acquire("--poses");
     assert!(frames.wait().expect("frames").success());
@@ -123,6 +163,18 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
     }
     assert_eq!(ca["cr_mm"], cb["cr_mm"]);
     assert_eq!(ca["tre_mm"], cb["tre_mm"]);
+    let stages = |p: &Path| -> serde_json::Value {
+        let v: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(p).expect("result")).expect("json");
+        v["backend_stages"].clone()
+    };
+    let want: &[&str] = if backend == "gpu" {
+        &["markers", "swarm"]
+    } else {
+        &[]
+    };
+    assert_eq!(stages(&live), serde_json::json!(want), "{log}");
+    assert_eq!(stages(&live), stages(&offline));
 }
 
 /// `sonocal demo --live`: one command starts the acquisition processes and the engine,
@@ -189,11 +241,19 @@ fn start_serve(
             .stderr(Stdio::piped()),
     );
     let mut err = BufReader::new(serve.stderr.take().expect("stderr"));
-    let mut line = String::new();
-    err.read_line(&mut line).expect("serve starts");
-    assert!(line.contains("waiting on"), "{line}");
+    // Lines before (the backend chosen) go to the log.
+    let mut head = String::new();
+    loop {
+        let mut line = String::new();
+        let n = err.read_line(&mut line).expect("serve starts");
+        assert!(n > 0, "serve ended before subscribing:\n{head}");
+        if line.contains("waiting on") {
+            break;
+        }
+        head.push_str(&line);
+    }
     let log = std::thread::spawn(move || {
-        let mut rest = String::new();
+        let mut rest = head;
         for l in err.lines().map_while(Result::ok) {
             rest.push_str(&l);
             rest.push('\n');

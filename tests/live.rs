@@ -4,10 +4,12 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use sonocal::calibrate::{calibrate, CalibrationConfig};
+mod common;
+
+use sonocal::calibrate::{calibrate, calibrate_on, Calibration, CalibrationConfig, GpuBackend};
 use sonocal::dataset::Dataset;
 use sonocal::io::dataset::load_frame;
-use sonocal::live::{LiveEngine, LiveOutput, Reject};
+use sonocal::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase, Reject};
 use sonocal::sim::{simulate, Fidelity, SimConfig};
 use sonocal::GrayView;
 
@@ -87,29 +89,35 @@ fn feed(engine: &mut LiveEngine, ds: &Dataset, e: &Event) -> Result<Vec<LiveOutp
     }
 }
 
-#[test]
-fn replay_gives_the_offline_answers() {
-    let (ds, raw) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
-    let cfg = CalibrationConfig::default();
-    let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
-    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
+/// Every output of replaying the dataset in arrival order.
+fn replay(
+    engine: &mut LiveEngine,
+    ds: &Dataset,
+    raw: &[RawPose],
+) -> (Vec<LivePhase>, Vec<LiveCycle>) {
     let mut phases = Vec::new();
     let mut cycles = Vec::new();
-    for (_, e) in arrival_order(&ds, &raw) {
-        for out in feed(&mut engine, &ds, &e).expect("accepted") {
+    for (_, e) in arrival_order(ds, raw) {
+        for out in feed(engine, ds, &e).expect("accepted") {
             match out {
-                LiveOutput::Phase(p) => phases.push(p),
+                LiveOutput::Phase(p) => phases.push(*p),
                 LiveOutput::Cycle(c) => cycles.push(c),
                 LiveOutput::Rejected(r) => panic!("rejected {r}"),
+                LiveOutput::Fallback(why) => panic!("GPU fallback: {why}"),
             }
         }
     }
+    (phases, cycles)
+}
+
+/// The live phases and cycles equal the offline calibration bit for bit.
+fn assert_same(phases: &[LivePhase], cycles: &[LiveCycle], offline: &Calibration) {
     assert_eq!(
         phases.len(),
         offline.phases.len(),
         "every phase recalibrated"
     );
-    for p in &phases {
+    for p in phases {
         let o = offline
             .phases
             .iter()
@@ -134,8 +142,80 @@ fn replay_gives_the_offline_answers() {
         (cc.tre_mm - oc.tre_mm).abs() < 1e-12 && (cc.cr_mm - oc.cr_mm).abs() < 1e-12,
         "{cc:?} vs {oc:?}"
     );
+}
+
+#[test]
+fn replay_gives_the_offline_answers() {
+    let (ds, raw) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
+    let cfg = CalibrationConfig::default();
+    let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
+    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
+    let (phases, cycles) = replay(&mut engine, &ds, &raw);
+    assert_same(&phases, &cycles, &offline);
     assert_eq!(engine.counts.rejected, 0);
     assert_eq!(engine.counts.phases, 180);
+    assert_eq!(engine.backend().name, "cpu");
+}
+
+/// On the GPU, frame by frame and phase by phase, the live engine gives what the
+/// offline GPU calibration (batches of 180 frames, 90 phases) gives, bit for bit.
+#[test]
+fn replay_on_the_gpu_gives_the_offline_gpu_answers() {
+    let Some(ctx) = common::gpu() else { return };
+    let gpu = GpuBackend::new(ctx).expect("kernels");
+    let (ds, raw) = dataset_folder(2, 5, Fidelity::Realistic, "replay-gpu");
+    let cfg = CalibrationConfig::default();
+    let offline = calibrate_on(&ds, &cfg, gpu.backend(), &Default::default()).expect("offline");
+    assert_eq!(
+        offline.backend.stages,
+        ["markers", "swarm"],
+        "{:?}",
+        offline.backend
+    );
+    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
+    engine.use_gpu(gpu);
+    let (phases, cycles) = replay(&mut engine, &ds, &raw);
+    assert_same(&phases, &cycles, &offline);
+    assert_eq!(engine.backend().stages, ["markers", "swarm"]);
+    assert_eq!(engine.backend().fallback, None);
+}
+
+/// A GPU stage that refuses the work (more markers than the GPU detector returns) is
+/// done on the CPU, reported once, and the engine continues on the CPU.
+#[test]
+fn a_failing_gpu_stage_falls_back_to_the_cpu_and_says_so() {
+    let Some(ctx) = common::gpu() else { return };
+    let gpu = GpuBackend::new(ctx).expect("kernels");
+    let mut meta = sonocal::DatasetMeta::paper_default();
+    meta.markers_mm[0] = (0..sonocal::gpu::markers::MAX_OUT + 1)
+        .map(|i| [9.0 * i as f64, 0.0, 0.0])
+        .collect();
+    let (w, h) = (meta.image.width as usize, meta.image.height as usize);
+    let mut engine = LiveEngine::new(meta, CalibrationConfig::default());
+    engine.use_gpu(gpu);
+    let img = vec![0u8; w * h];
+    let view = GrayView::new(w, h, &img).expect("view");
+    let out = engine.on_frame(1, 0, 0.0, view).expect("accepted");
+    let why: Vec<&String> = out
+        .iter()
+        .filter_map(|o| match o {
+            LiveOutput::Fallback(w) => Some(w),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(why.len(), 1, "{out:?}");
+    assert!(
+        why[0].contains("sequence 1 frame 0") && why[0].contains("continues on the CPU"),
+        "{}",
+        why[0]
+    );
+    assert_eq!(engine.counts.frames, 1, "the frame was detected on the CPU");
+    let again = engine.on_frame(1, 1, 0.1, view).expect("accepted");
+    assert!(
+        !again.iter().any(|o| matches!(o, LiveOutput::Fallback(_))),
+        "reported once: {again:?}"
+    );
+    assert!(engine.backend().fallback.is_some());
 }
 
 #[test]

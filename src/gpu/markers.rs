@@ -20,7 +20,7 @@ use bytemuck::{Pod, Zeroable};
 use crate::detect::markers::{detect_markers, peak_limit, Detection, MarkerParams, StreakBoxes};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step};
-use crate::image::GrayImage;
+use crate::image::GrayView;
 
 pub const SHADER: &str = include_str!("../../shaders/markers.wgsl");
 /// Most markers per frame the shader returns (`MAX_OUT`).
@@ -126,12 +126,16 @@ impl MarkerKernel {
     }
 
     /// [`detect_markers`] on every frame (all the same size), in one submission.
-    pub fn detect(
+    ///
+    /// The frames are owned images or borrowed views (a frame in shared memory): each is
+    /// uploaded from where it lies.
+    pub fn detect<'a, F: Copy + Into<GrayView<'a>>>(
         &self,
         ctx: &GpuContext,
-        frames: &[&GrayImage],
+        frames: &[F],
         p: &MarkerParams,
     ) -> Result<MarkerBatch> {
+        let frames: Vec<GrayView<'a>> = frames.iter().map(|&f| f.into()).collect();
         let Some(first) = frames.first() else {
             return Ok(MarkerBatch::default());
         };
@@ -241,10 +245,10 @@ impl MarkerKernel {
             for (k, img) in group.iter().enumerate() {
                 let at = (k * words_per_frame * 4) as u64;
                 if img.data.len() % 4 == 0 {
-                    ctx.queue.write_buffer(&pool.pixels[c], at, &img.data);
+                    ctx.queue.write_buffer(&pool.pixels[c], at, img.data);
                 } else {
                     padded.clear();
-                    padded.extend_from_slice(&img.data);
+                    padded.extend_from_slice(img.data);
                     padded.resize(words_per_frame * 4, 0);
                     ctx.queue.write_buffer(&pool.pixels[c], at, &padded);
                 }

@@ -7,14 +7,14 @@ use anyhow::{bail, Context};
 use serde_json::json;
 
 use sonocal::calibrate::{
-    calibrate_detected_on, detect_frames_on, Calibration, CalibrationConfig, Progress,
+    calibrate_detected_on, detect_frames_on, Backend, Calibration, CalibrationConfig, Progress,
 };
 use sonocal::geometry::RotationMode;
 use sonocal::io::dataset::read_dataset;
 use sonocal::report::{self, Table4Row};
 use sonocal::solve::FitnessMode;
 
-use super::{bar, cmd_simulate, write_json, BackendArg, FidelityArg, Gpu};
+use super::{bar, cmd_simulate, gpu_backend, write_json, BackendArg, FidelityArg};
 use sonocal::io;
 
 /// Creates `out` and returns the folder the demo simulates into: `out/dataset` kept, or a
@@ -55,7 +55,7 @@ pub(super) fn cmd_demo(
     backend_arg: BackendArg,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
-    let backend = Gpu::calibration(backend_arg)?;
+    let backend = gpu_backend(backend_arg)?;
     if cycles < 2 {
         bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
     }
@@ -69,7 +69,8 @@ pub(super) fn cmd_demo(
             ..CalibrationConfig::default()
         };
         let fb = bar(ds.frames.len(), "markers");
-        let det_markers = detect_frames_on(&ds, &base, Gpu::backend(&backend), &|| fb.inc(1))?;
+        let det_markers =
+            detect_frames_on(&ds, &base, Backend::from(backend.as_ref()), &|| fb.inc(1))?;
         fb.finish_and_clear();
         let variants: [(&str, FitnessMode, RotationMode); 4] = [
             (
@@ -105,7 +106,7 @@ pub(super) fn cmd_demo(
                 &ds,
                 &cfg,
                 &det_markers,
-                Gpu::backend(&backend),
+                Backend::from(backend.as_ref()),
                 &Progress::default(),
             )?;
             rows.push(measured_row(name, &cal, "leave-one-phase-out"));
@@ -119,13 +120,15 @@ pub(super) fn cmd_demo(
             ..CalibrationConfig::paper()
         };
         let fb = bar(ds.frames.len(), "ORB");
-        let det_orb = detect_frames_on(&ds, &paper_cfg, Gpu::backend(&backend), &|| fb.inc(1))?;
+        let det_orb = detect_frames_on(&ds, &paper_cfg, Backend::from(backend.as_ref()), &|| {
+            fb.inc(1)
+        })?;
         fb.finish_and_clear();
         let paper_cal = calibrate_detected_on(
             &ds,
             &paper_cfg,
             &det_orb,
-            Gpu::backend(&backend),
+            Backend::from(backend.as_ref()),
             &Progress::default(),
         )?;
         rows.push(measured_row(

@@ -8,11 +8,12 @@ use serde_json::json;
 
 use sonocal::calibrate::CalibrationConfig;
 use sonocal::io::{self, dataset::read_dataset};
+use sonocal::live::LiveEngine;
 use sonocal::report;
 use sonocal::sim::{self, Fidelity, SimConfig};
 
 use super::demo::{demo_folder, measured_row};
-use super::{cmd_simulate, write_json, FidelityArg};
+use super::{cmd_simulate, gpu_backend, write_json, BackendArg, FidelityArg};
 
 fn parse_rate(rate: &str) -> anyhow::Result<sonocal::stream::Rate> {
     use sonocal::stream::Rate;
@@ -88,6 +89,7 @@ pub(super) fn cmd_serve(
     idle_exit: Option<f64>,
     cfg: CalibrationConfig,
     json_out: Option<&Path>,
+    backend: BackendArg,
 ) -> anyhow::Result<()> {
     use sonocal::stream::{serve, ServeEvent, ServeStop};
     let path = if meta.is_dir() {
@@ -102,17 +104,20 @@ pub(super) fn cmd_serve(
         cycles,
         idle: idle_exit.map(std::time::Duration::from_secs_f64),
     };
+    let mut engine = live_engine(meta, cfg, backend)?;
+    if json_out.is_some() {
+        engine.keep_history();
+    }
     let (counts, engine) = serve(
-        meta,
-        cfg,
+        engine,
         &sonocal::stream_names(service),
         stop,
-        json_out.is_some(),
         &mut || eprintln!("serve: waiting on {service}/frames and {service}/poses"),
         &mut |e| match e {
             ServeEvent::Cycle(c) => eprintln!("{c}"),
             ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
             ServeEvent::DeadNodes(n) => eprintln!("serve: {n} dead publisher node(s) cleaned up"),
+            ServeEvent::Fallback(why) => eprintln!("serve: {why}"),
             ServeEvent::Phase(..) => {}
         },
     )?;
@@ -138,6 +143,7 @@ pub(super) fn cmd_demo_live(
     seed: u64,
     cycles: u32,
     keep_data: bool,
+    backend: BackendArg,
 ) -> anyhow::Result<()> {
     use sonocal::stream::{serve, ServeEvent, ServeStop};
     let start = Instant::now();
@@ -162,12 +168,12 @@ pub(super) fn cmd_demo_live(
             cycles: Some(cycles as u64),
             idle: Some(std::time::Duration::from_secs(10)),
         };
+        let mut engine = live_engine(ds.meta.clone(), cfg, backend)?;
+        engine.keep_history();
         let (counts, engine) = serve(
-            ds.meta.clone(),
-            cfg,
+            engine,
             &sonocal::stream_names(&service),
             stop,
-            true,
             &mut || {
                 for what in ["--frames", "--poses"] {
                     let c = std::process::Command::new(&exe)
@@ -189,6 +195,7 @@ pub(super) fn cmd_demo_live(
                 ServeEvent::Phase(_, m) => latencies.push(m.latency_ns as f64 * 1e-6),
                 ServeEvent::Cycle(c) => println!("  published {c}"),
                 ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
+                ServeEvent::Fallback(why) => eprintln!("{why}"),
                 ServeEvent::DeadNodes(_) => {}
             },
         )?;
@@ -246,4 +253,17 @@ pub(super) fn cmd_demo_live(
         start.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// The live engine for `meta`, on the GPU when `backend` asks for one.
+fn live_engine(
+    meta: sonocal::DatasetMeta,
+    cfg: CalibrationConfig,
+    backend: BackendArg,
+) -> anyhow::Result<LiveEngine> {
+    let mut engine = LiveEngine::new(meta, cfg);
+    if let Some(gpu) = gpu_backend(backend)? {
+        engine.use_gpu(gpu);
+    }
+    Ok(engine)
 }

@@ -9,8 +9,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use sonocal::calibrate::{
-    calibrate_detected_on, detect_frames_on, Backend, Calibration, CalibrationConfig, GpuKernels,
-    Progress,
+    calibrate_detected_on, detect_frames_on, Backend, Calibration, CalibrationConfig, GpuBackend,
+    GpuKernels, Progress,
 };
 use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
@@ -209,6 +209,10 @@ enum Command {
         /// At the end, write every phase recalibrated as a SPEC §8 result.
         #[arg(long)]
         json: Option<PathBuf>,
+        /// Where each frame is detected and each phase's swarm runs: `auto` (default)
+        /// takes a hardware GPU when there is one, `gpu` any adapter (lavapipe included).
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: BackendArg,
     },
     /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
     Watch {
@@ -234,30 +238,12 @@ fn bar(len: usize, what: &str) -> ProgressBar {
     pb
 }
 
-/// The GPU and the calibration's kernels, when calibration runs there.
-struct Gpu {
-    ctx: GpuContext,
-    kernels: GpuKernels,
-}
-
-impl Gpu {
-    fn calibration(b: BackendArg) -> anyhow::Result<Option<Gpu>> {
-        let Some(ctx) = gpu_context(b)? else {
-            return Ok(None);
-        };
-        let kernels = GpuKernels::new(&ctx)?;
-        Ok(Some(Gpu { ctx, kernels }))
-    }
-
-    fn backend(gpu: &Option<Gpu>) -> Backend<'_> {
-        match gpu {
-            Some(g) => Backend::Gpu {
-                ctx: &g.ctx,
-                kernels: &g.kernels,
-            },
-            None => Backend::Cpu,
-        }
-    }
+/// The GPU and the calibration's kernels, when the backend asks for one.
+fn gpu_backend(b: BackendArg) -> anyhow::Result<Option<GpuBackend>> {
+    let Some(ctx) = gpu_context(b)? else {
+        return Ok(None);
+    };
+    Ok(Some(GpuBackend::new(ctx)?))
 }
 
 /// Opens the adapter the backend asks for: `gpu` without an adapter is an error, `auto`
@@ -318,17 +304,17 @@ fn config(
 fn run_calibration(
     ds: &Dataset,
     cfg: &CalibrationConfig,
-    gpu: &Option<Gpu>,
+    gpu: &Option<GpuBackend>,
 ) -> anyhow::Result<Calibration> {
     let fb = bar(ds.frames.len(), "markers");
-    let detections = detect_frames_on(ds, cfg, Gpu::backend(gpu), &|| fb.inc(1))?;
+    let detections = detect_frames_on(ds, cfg, Backend::from(gpu.as_ref()), &|| fb.inc(1))?;
     fb.finish_and_clear();
     let pb = bar(ds.frames.len() / 2, "phases");
     let cal = calibrate_detected_on(
         ds,
         cfg,
         &detections,
-        Gpu::backend(gpu),
+        Backend::from(gpu.as_ref()),
         &Progress {
             frame: None,
             phase: Some(&|| pb.inc(1)),
@@ -380,7 +366,7 @@ fn cmd_calibrate(
     backend_arg: BackendArg,
     cfg: CalibrationConfig,
 ) -> anyhow::Result<()> {
-    let backend = Gpu::calibration(backend_arg)?;
+    let backend = gpu_backend(backend_arg)?;
     let ds = read_dataset(dataset)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
@@ -542,7 +528,7 @@ fn main() -> ExitCode {
             live,
         } => {
             if live {
-                cmd_demo_live(&out, seed, cycles, keep_data)
+                cmd_demo_live(&out, seed, cycles, keep_data, backend)
             } else {
                 cmd_demo(&out, seed, cycles, keep_data, backend)
             }
@@ -608,6 +594,7 @@ fn main() -> ExitCode {
             rotation,
             seed,
             json,
+            backend,
         } => cmd_serve(
             &meta,
             &service,
@@ -615,6 +602,7 @@ fn main() -> ExitCode {
             idle_exit,
             config(detector, fitness, rotation, seed, true),
             json.as_deref(),
+            backend,
         ),
         Command::Watch { service, phases } => {
             sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
