@@ -2,6 +2,7 @@
 //! half-written file behind.
 
 pub mod dataset;
+pub mod mha;
 pub mod png;
 
 use std::io::Write;
