@@ -346,6 +346,14 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
         (DataLocation::External(p), len)
     };
     if compressed {
+        // zlib inflates at most ~1032:1: a header asking for more is lying (and must not
+        // make the reader reserve per-frame records for it).
+        if total > available.saturating_mul(1100).saturating_add(1 << 16) {
+            return Err(Error::file(
+                path,
+                format!("DimSize {width}×{height}×{frames} needs {total} bytes of pixels; {available} compressed bytes cannot hold them (the header disagrees with its data)"),
+            ));
+        }
         if let Some(c) = compressed_size {
             if c != available {
                 return Err(Error::file(
