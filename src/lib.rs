@@ -20,6 +20,7 @@ pub mod gpu;
 pub mod image;
 pub mod io;
 pub mod live;
+pub mod nwire;
 pub mod paper;
 pub mod par;
 pub mod plot;

@@ -3,6 +3,7 @@
 
 pub mod dataset;
 pub mod mha;
+pub mod plus;
 pub mod png;
 
 use std::io::Write;

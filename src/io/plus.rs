@@ -1,0 +1,272 @@
+//! PLUS toolkit XML: the device-set configuration (the N-wire phantom's wires,
+//! `Phantom → Reference`, the segmentation settings) and a freehand-calibration results
+//! file (PLUS's `ImageToProbe`, its PRE3D statistics and its segmented dot positions per
+//! frame). Element and attribute names are PLUS's (PlusLib configuration files); the
+//! reading is this project's.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use nalgebra::{Matrix4, Vector3};
+
+use crate::error::{Error, Result};
+
+/// One wire of an N: its name (`"2:I2_f2"`) and end points in the phantom frame, mm.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Wire {
+    pub name: String,
+    pub front: Vector3<f64>,
+    pub back: Vector3<f64>,
+}
+
+/// PLUS's `Segmentation` element (the settings this engine uses).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segmentation {
+    pub mm_per_px: f64,
+    pub opening_radius_mm: f64,
+    pub threshold_percent: f64,
+    pub clip: Option<([usize; 2], [usize; 2])>,
+    pub collinear_max_mm: f64,
+    pub max_angle_difference_deg: f64,
+    pub min_theta_deg: f64,
+    pub max_theta_deg: f64,
+    pub max_candidates: usize,
+}
+
+/// What a PLUS device-set configuration says about an N-wire calibration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlusConfig {
+    /// Each N's three wires: first, diagonal (middle), last.
+    pub patterns: Vec<[Wire; 3]>,
+    pub phantom_to_reference: Matrix4<f64>,
+    pub segmentation: Segmentation,
+}
+
+fn xml_err(path: &Path, msg: impl Into<String>) -> Error {
+    Error::file(path, msg)
+}
+
+fn numbers(path: &Path, what: &str, text: &str, n: usize) -> Result<Vec<f64>> {
+    let v: Vec<f64> = text
+        .split_whitespace()
+        .map(|x| x.parse::<f64>().ok().filter(|v| v.is_finite()))
+        .collect::<Option<_>>()
+        .ok_or_else(|| xml_err(path, format!("{what} = {text:?}: numbers expected")))?;
+    if v.len() != n {
+        return Err(xml_err(
+            path,
+            format!("{what}: {} numbers, {n} expected", v.len()),
+        ));
+    }
+    Ok(v)
+}
+
+fn matrix(path: &Path, what: &str, text: &str) -> Result<Matrix4<f64>> {
+    Ok(Matrix4::from_row_slice(&numbers(path, what, text, 16)?))
+}
+
+fn parse_doc<'a>(path: &Path, text: &'a str) -> Result<roxmltree::Document<'a>> {
+    roxmltree::Document::parse(text).map_err(|e| xml_err(path, format!("not XML: {e}")))
+}
+
+fn read_text(path: &Path) -> Result<String> {
+    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+}
+
+/// A transform element `<Transform From="A" To="B" Matrix="…"/>`, anywhere.
+fn transform(
+    doc: &roxmltree::Document<'_>,
+    path: &Path,
+    from: &str,
+    to: &str,
+) -> Result<Option<Matrix4<f64>>> {
+    for n in doc.descendants().filter(|n| n.has_tag_name("Transform")) {
+        if n.attribute("From") == Some(from) && n.attribute("To") == Some(to) {
+            let m = n
+                .attribute("Matrix")
+                .ok_or_else(|| xml_err(path, format!("Transform {from} → {to} has no Matrix")))?;
+            return matrix(path, &format!("Transform {from} → {to}"), m).map(Some);
+        }
+    }
+    Ok(None)
+}
+
+/// Reads a PLUS device-set configuration.
+pub fn read_config(path: &Path) -> Result<PlusConfig> {
+    let text = read_text(path)?;
+    let doc = parse_doc(path, &text)?;
+    let mut patterns = Vec::new();
+    for p in doc.descendants().filter(|n| n.has_tag_name("Pattern")) {
+        if p.attribute("Type") != Some("NWire") {
+            return Err(xml_err(
+                path,
+                format!(
+                    "Pattern Type = {:?}: only NWire patterns are calibrated",
+                    p.attribute("Type").unwrap_or("")
+                ),
+            ));
+        }
+        let mut wires = Vec::new();
+        for w in p.children().filter(|n| n.has_tag_name("Wire")) {
+            let name = w.attribute("Name").unwrap_or("").to_string();
+            let end = |a: &str| -> Result<Vector3<f64>> {
+                let t = w
+                    .attribute(a)
+                    .ok_or_else(|| xml_err(path, format!("wire {name:?} has no {a}")))?;
+                let v = numbers(path, &format!("wire {name:?} {a}"), t, 3)?;
+                Ok(Vector3::new(v[0], v[1], v[2]))
+            };
+            wires.push(Wire {
+                front: end("EndPointFront")?,
+                back: end("EndPointBack")?,
+                name,
+            });
+        }
+        let n = wires.len();
+        let w: [Wire; 3] = wires.try_into().map_err(|_| {
+            xml_err(
+                path,
+                format!(
+                    "NWire pattern {}: {n} wires, 3 expected",
+                    patterns.len() + 1
+                ),
+            )
+        })?;
+        patterns.push(w);
+    }
+    if patterns.is_empty() {
+        return Err(xml_err(path, "no NWire Pattern in PhantomDefinition"));
+    }
+    let phantom_to_reference = transform(&doc, path, "Phantom", "Reference")?
+        .ok_or_else(|| xml_err(path, "no Transform From=\"Phantom\" To=\"Reference\""))?;
+    let seg = doc
+        .descendants()
+        .find(|n| n.has_tag_name("Segmentation"))
+        .ok_or_else(|| xml_err(path, "no Segmentation element"))?;
+    let num = |a: &str, default: f64| -> Result<f64> {
+        match seg.attribute(a) {
+            None => Ok(default),
+            Some(t) => Ok(numbers(path, &format!("Segmentation {a}"), t, 1)?[0]),
+        }
+    };
+    let pair = |a: &str| -> Result<Option<[usize; 2]>> {
+        seg.attribute(a)
+            .map(|t| {
+                let v = numbers(path, &format!("Segmentation {a}"), t, 2)?;
+                if v.iter().any(|x| *x < 0.0 || x.fract() != 0.0) {
+                    return Err(xml_err(
+                        path,
+                        format!("Segmentation {a} = {t}: whole pixels expected"),
+                    ));
+                }
+                Ok([v[0] as usize, v[1] as usize])
+            })
+            .transpose()
+    };
+    let clip = match (pair("ClipRectangleOrigin")?, pair("ClipRectangleSize")?) {
+        (Some(o), Some(s)) => Some((o, s)),
+        _ => None,
+    };
+    let segmentation = Segmentation {
+        mm_per_px: num("ApproximateSpacingMmPerPixel", 0.078)?,
+        opening_radius_mm: num("MorphologicalOpeningCircleRadiusMm", 0.27)?,
+        threshold_percent: num("ThresholdImagePercent", 10.0)?,
+        clip,
+        collinear_max_mm: num("CollinearPointsMaxDistanceFromLineMm", 0.6)?,
+        max_angle_difference_deg: num("MaxAngleDifferenceDegrees", 10.0)?,
+        min_theta_deg: num("MinThetaDegrees", -70.0)?,
+        max_theta_deg: num("MaxThetaDegrees", 70.0)?,
+        max_candidates: num("NumberOfMaximumFiducialPointCandidates", 20.0)?.clamp(3.0, 200.0)
+            as usize,
+    };
+    if !(segmentation.mm_per_px > 0.0) {
+        return Err(xml_err(
+            path,
+            "Segmentation ApproximateSpacingMmPerPixel must be positive",
+        ));
+    }
+    Ok(PlusConfig {
+        patterns,
+        phantom_to_reference,
+        segmentation,
+    })
+}
+
+/// Mean and standard deviation, mm.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct MeanStd {
+    pub mean: f64,
+    pub std: f64,
+}
+
+/// A PLUS freehand-calibration results file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct PlusResults {
+    pub image_to_probe: Matrix4<f64>,
+    pub pre3d_validation: Option<MeanStd>,
+    pub pre3d_calibration: Option<MeanStd>,
+    /// Segmented dots per frame index of the calibration recording: (wire name, u, v).
+    pub calibration_points: BTreeMap<usize, Vec<(String, [f64; 2])>>,
+    pub validation_points: BTreeMap<usize, Vec<(String, [f64; 2])>>,
+}
+
+fn points(
+    path: &Path,
+    doc: &roxmltree::Document<'_>,
+    section: &str,
+) -> Result<BTreeMap<usize, Vec<(String, [f64; 2])>>> {
+    let mut out = BTreeMap::new();
+    let Some(sec) = doc.descendants().find(|n| n.has_tag_name(section)) else {
+        return Ok(out);
+    };
+    for f in sec.children().filter(|n| n.has_tag_name("Frame")) {
+        let idx: usize = f
+            .attribute("Index")
+            .and_then(|i| i.parse().ok())
+            .ok_or_else(|| xml_err(path, format!("{section}: a Frame without a whole Index")))?;
+        let Some(seg) = f.children().find(|n| n.has_tag_name("SegmentedPoints")) else {
+            continue;
+        };
+        let mut pts = Vec::new();
+        for p in seg.children().filter(|n| n.has_tag_name("Point")) {
+            let pos = p.attribute("Position").unwrap_or("");
+            let v = numbers(
+                path,
+                &format!("{section} frame {idx} Point Position"),
+                pos,
+                3,
+            )?;
+            pts.push((
+                p.attribute("WireName").unwrap_or("").to_string(),
+                [v[0], v[1]],
+            ));
+        }
+        out.insert(idx, pts);
+    }
+    Ok(out)
+}
+
+/// Reads a PLUS `ProbeCalibrationResult` file.
+pub fn read_results(path: &Path) -> Result<PlusResults> {
+    let text = read_text(path)?;
+    let doc = parse_doc(path, &text)?;
+    let image_to_probe = transform(&doc, path, "Image", "Probe")?
+        .ok_or_else(|| xml_err(path, "no Transform From=\"Image\" To=\"Probe\""))?;
+    let stats = doc
+        .descendants()
+        .find(|n| n.has_tag_name("ReprojectionError3DStatistics"));
+    let ms = |m: &str, s: &str| -> Option<MeanStd> {
+        let n = stats?;
+        Some(MeanStd {
+            mean: n.attribute(m)?.parse().ok()?,
+            std: n.attribute(s)?.parse().ok()?,
+        })
+    };
+    Ok(PlusResults {
+        image_to_probe,
+        pre3d_validation: ms("ValidationMeanMm", "ValidationStdDevMm"),
+        pre3d_calibration: ms("CalibrationMeanMm", "CalibrationStdDevMm"),
+        calibration_points: points(path, &doc, "CalibrationData")?,
+        validation_points: points(path, &doc, "ValidationData")?,
+    })
+}
