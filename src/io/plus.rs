@@ -205,16 +205,41 @@ pub struct PlusResults {
     pub image_to_probe: Matrix4<f64>,
     pub pre3d_validation: Option<MeanStd>,
     pub pre3d_calibration: Option<MeanStd>,
-    /// Segmented dots per frame index of the calibration recording: (wire name, u, v).
-    pub calibration_points: BTreeMap<usize, Vec<(String, [f64; 2])>>,
-    pub validation_points: BTreeMap<usize, Vec<(String, [f64; 2])>>,
+    /// PLUS's segmentation of the calibration recording, by frame index.
+    pub calibration_points: BTreeMap<usize, SegmentedFrame>,
+    pub validation_points: BTreeMap<usize, SegmentedFrame>,
+}
+
+/// One frame of PLUS's segmentation: its timestamp (s, as PLUS printed it) and the dots
+/// (wire name, u, v in px).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct SegmentedFrame {
+    pub timestamp_s: Option<f64>,
+    pub points: Vec<(String, [f64; 2])>,
+}
+
+impl PlusResults {
+    /// The section (calibration or validation) whose first frame has `timestamp_s`
+    /// (within 5 ms, PLUS prints milliseconds): which recording a file is.
+    pub fn section_at(&self, timestamp_s: f64) -> Option<(&'static str, &BTreeMap<usize, SegmentedFrame>)> {
+        [
+            ("calibration", &self.calibration_points),
+            ("validation", &self.validation_points),
+        ]
+        .into_iter()
+        .find(|(_, m)| {
+            m.get(&0)
+                .and_then(|f| f.timestamp_s)
+                .is_some_and(|t| (t - timestamp_s).abs() <= 5e-3)
+        })
+    }
 }
 
 fn points(
     path: &Path,
     doc: &roxmltree::Document<'_>,
     section: &str,
-) -> Result<BTreeMap<usize, Vec<(String, [f64; 2])>>> {
+) -> Result<BTreeMap<usize, SegmentedFrame>> {
     let mut out = BTreeMap::new();
     let Some(sec) = doc.descendants().find(|n| n.has_tag_name(section)) else {
         return Ok(out);
@@ -241,7 +266,18 @@ fn points(
                 [v[0], v[1]],
             ));
         }
-        out.insert(idx, pts);
+        let timestamp_s = f
+            .children()
+            .find(|n| n.has_tag_name("TrackedFrame"))
+            .and_then(|t| t.attribute("Timestamp"))
+            .and_then(|t| t.parse::<f64>().ok());
+        out.insert(
+            idx,
+            SegmentedFrame {
+                timestamp_s,
+                points: pts,
+            },
+        );
     }
     Ok(out)
 }

@@ -25,6 +25,7 @@ use sonocal::solve::FitnessMode;
 
 mod demo;
 mod live;
+mod plus;
 
 use demo::cmd_demo;
 use live::{cmd_acquire, cmd_demo_live, cmd_serve};
@@ -213,6 +214,38 @@ enum Command {
         /// takes a hardware GPU when there is one, `gpu` any adapter (lavapipe included).
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
+    },
+    /// Bright dots (wire cross-sections, balls) in every frame of a PLUS / MetaImage
+    /// sequence file or a dataset folder, sub-pixel; with --config the N-wire patterns.
+    Detect {
+        /// A .mha / .igs.mha / .mhd sequence file or a SPEC §7 dataset folder.
+        input: PathBuf,
+        #[arg(long)]
+        json: PathBuf,
+        /// A PLUS device-set configuration: its segmentation settings and N-wire phantom
+        /// (each frame's dots identified by wire).
+        #[arg(long)]
+        config: Option<PathBuf>,
+        /// A PLUS freehand-calibration results file: compare with its segmented points.
+        #[arg(long)]
+        reference: Option<PathBuf>,
+    },
+    /// N-wire phantom calibration (PLUS fCal's method): image → probe and PRE3D.
+    Nwire {
+        /// The PLUS device-set configuration (phantom wires, Phantom → Reference).
+        #[arg(long)]
+        config: PathBuf,
+        /// The calibration recording (sequence file).
+        #[arg(long)]
+        calibration: PathBuf,
+        /// The validation recording (sequence file).
+        #[arg(long)]
+        validation: PathBuf,
+        #[arg(long)]
+        json: PathBuf,
+        /// PLUS's results file for the same recordings: report how far apart they are.
+        #[arg(long)]
+        baseline: Option<PathBuf>,
     },
     /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
     Watch {
@@ -604,6 +637,19 @@ fn main() -> ExitCode {
             json.as_deref(),
             backend,
         ),
+        Command::Detect {
+            input,
+            json,
+            config,
+            reference,
+        } => plus::cmd_detect(&input, &json, config.as_deref(), reference.as_deref()),
+        Command::Nwire {
+            config,
+            calibration,
+            validation,
+            json,
+            baseline,
+        } => plus::cmd_nwire(&config, &calibration, &validation, &json, baseline.as_deref()),
         Command::Watch { service, phases } => {
             sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
                 println!("{l}")

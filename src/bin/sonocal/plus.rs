@@ -1,0 +1,236 @@
+//! Real recordings: `detect` (bright dots per frame, optionally the N-wire patterns and
+//! a comparison with PLUS's own segmentation) and `nwire` (N-wire calibration and PRE3D).
+
+use std::path::Path;
+
+use anyhow::Context;
+use serde_json::json;
+
+use sonocal::detect::dots::{detect_dots, DotParams};
+use sonocal::io::mha::{self, SequenceReader};
+use sonocal::io::plus::{read_config, read_results, PlusConfig};
+use sonocal::nwire::{self, agreement, find_patterns};
+use sonocal::GrayView;
+
+use super::write_json;
+
+/// One frame to detect in, from either kind of input.
+struct Input {
+    index: usize,
+    label: serde_json::Value,
+    timestamp_s: Option<f64>,
+    ok: bool,
+    image: sonocal::GrayImage,
+}
+
+/// Calls `each` on every frame of a sequence file (streamed) or a dataset folder.
+fn for_each_frame(
+    input: &Path,
+    mut each: impl FnMut(Input) -> anyhow::Result<()>,
+) -> anyhow::Result<Option<String>> {
+    if mha::is_sequence_file(input) {
+        let mut r = SequenceReader::open(input)?;
+        let orientation = r.header().orientation.clone();
+        while let Some(f) = r.next_frame() {
+            let f = f?;
+            each(Input {
+                index: f.info.index,
+                label: json!(f.info.index),
+                timestamp_s: f.info.timestamp_s,
+                ok: f.info.image_ok,
+                image: f.image,
+            })?;
+        }
+        Ok(orientation)
+    } else {
+        let ds = sonocal::io::dataset::read_dataset(input)?;
+        for (i, f) in ds.frames.iter().enumerate() {
+            let img = sonocal::io::dataset::load_frame(&ds, f)?;
+            each(Input {
+                index: i,
+                label: json!({"sequence": f.sequence, "frame": f.frame}),
+                timestamp_s: Some(f.timestamp_s),
+                ok: true,
+                image: (*img).clone(),
+            })?;
+        }
+        Ok(None)
+    }
+}
+
+pub(super) fn cmd_detect(
+    input: &Path,
+    json_out: &Path,
+    config: Option<&Path>,
+    reference: Option<&Path>,
+) -> anyhow::Result<()> {
+    let cfg: Option<PlusConfig> = config.map(read_config).transpose()?;
+    let params = cfg.as_ref().map_or_else(DotParams::default, nwire::dot_params);
+    let orientation = if mha::is_sequence_file(input) {
+        mha::read_header(input)?.orientation
+    } else {
+        None
+    };
+    let mut frames = Vec::new();
+    let mut found: Vec<Vec<[f64; 2]>> = Vec::new();
+    let mut first_t: Option<f64> = None;
+    let (mut invalid, mut unrecognised) = (Vec::new(), Vec::new());
+    for_each_frame(input, |f| {
+        first_t = first_t.or(f.timestamp_s);
+        if !f.ok {
+            invalid.push(f.index);
+            frames.push(json!({"index": f.index, "frame": f.label, "timestamp_s": f.timestamp_s, "status": "invalid"}));
+            found.push(Vec::new());
+            return Ok(());
+        }
+        let dots = detect_dots(GrayView::from(&f.image), &params);
+        let dots_json: Vec<_> = dots
+            .iter()
+            .map(|d| json!({"u": d.u, "v": d.v, "score": d.score, "area": d.area}))
+            .collect();
+        let mut entry = json!({"index": f.index, "frame": f.label, "timestamp_s": f.timestamp_s, "status": "ok", "dots": dots_json});
+        match &cfg {
+            Some(c) => match find_patterns(&dots, c, orientation.as_deref()) {
+                Some(w) => {
+                    entry["wires"] = json!(w
+                        .iter()
+                        .map(|d| json!({"wire": c.patterns[d.pattern][d.wire].name, "pattern": d.pattern + 1, "u": d.u, "v": d.v}))
+                        .collect::<Vec<_>>());
+                    found.push(w.iter().map(|d| [d.u, d.v]).collect());
+                }
+                None => {
+                    entry["status"] = json!("unrecognised");
+                    unrecognised.push(f.index);
+                    found.push(Vec::new());
+                }
+            },
+            None => found.push(dots.iter().map(|d| [d.u, d.v]).collect()),
+        }
+        frames.push(entry);
+        Ok(())
+    })?;
+    let mut out = json!({
+        "format": "sonocal-detect/1",
+        "input": input.display().to_string(),
+        "detector": {
+            "opening_radius_px": params.opening_radius_px,
+            "threshold_fraction": params.threshold_fraction,
+            "clip": params.clip.map(|(o, s)| json!({"origin": o, "size": s})),
+            "patterns": cfg.is_some(),
+        },
+        "frames": frames,
+        "invalid_frames": invalid,
+        "unrecognised_frames": unrecognised,
+    });
+    println!(
+        "{}: {} frames, {} dots{}; {} invalid (skipped), {} without the N patterns",
+        input.display(),
+        found.len(),
+        found.iter().map(Vec::len).sum::<usize>(),
+        if cfg.is_some() { " on the N-wire patterns" } else { "" },
+        invalid.len(),
+        unrecognised.len()
+    );
+    if let Some(r) = reference {
+        let res = read_results(r)?;
+        let t0 = first_t.context("the input's first frame has no timestamp to match PLUS's results by")?;
+        let (section, seg) = res.section_at(t0).with_context(|| {
+            format!("{}: neither its calibration nor its validation data starts at t = {t0} s, the input's first frame", r.display())
+        })?;
+        let refs: Vec<Vec<[f64; 2]>> = (0..found.len())
+            .map(|i| seg.get(&i).map(|f| f.points.iter().map(|p| p.1).collect()).unwrap_or_default())
+            .collect();
+        let a = agreement(&found, &refs, 1.5);
+        println!(
+            "against PLUS's {section} segmentation ({}): {}/{} points found within 1.5 px ({:.2} %), {} extra detections ({:.2} %), median offset {:.4} px, largest {:.3} px",
+            r.display(), a.found, a.reference_points, 100.0 * a.found_fraction, a.extra, 100.0 * a.extra_fraction, a.median_offset_px, a.max_offset_px
+        );
+        out["reference"] = json!({"file": r.display().to_string(), "section": section, "gate_px": 1.5, "agreement": a});
+    }
+    write_json(json_out, &out)?;
+    println!("→ {}", json_out.display());
+    Ok(())
+}
+
+fn rows(m: &nalgebra::Matrix4<f64>) -> Vec<f64> {
+    (0..4).flat_map(|r| (0..4).map(move |c| m[(r, c)])).collect()
+}
+
+pub(super) fn cmd_nwire(
+    config: &Path,
+    calibration: &Path,
+    validation: &Path,
+    json_out: &Path,
+    baseline: Option<&Path>,
+) -> anyhow::Result<()> {
+    let cfg = read_config(config)?;
+    let cal = nwire::observe(calibration, &cfg)?;
+    let val = nwire::observe(validation, &cfg)?;
+    let fit = nwire::calibrate(&cal.observations).with_context(|| {
+        format!(
+            "{}: too few middle-wire points ({}) for a calibration",
+            calibration.display(),
+            cal.observations.len()
+        )
+    })?;
+    let m = fit.image_to_probe;
+    let pv = nwire::pre3d(&m, &val.observations);
+    let pc = nwire::pre3d(&m, &cal.observations);
+    let frames = |r: &nwire::Recording| {
+        json!({"total": r.frames, "invalid": r.invalid, "unrecognised": r.unrecognised,
+               "middle_wire_points": r.observations.len()})
+    };
+    let mut out = json!({
+        "format": "sonocal-nwire/1",
+        "config": config.display().to_string(),
+        "calibration": calibration.display().to_string(),
+        "validation": validation.display().to_string(),
+        "image_to_probe": rows(&m),
+        "pre3d_validation_mm": pv,
+        "pre3d_calibration_mm": pc,
+        "fit": {"points": cal.observations.len(), "used": fit.used, "outliers": fit.outliers, "iterations": fit.iterations},
+        "frames": {"calibration": frames(&cal), "validation": frames(&val)},
+    });
+    println!("N-wire calibration: {} middle-wire points from {} frames ({} invalid, {} without the Ns), {} used, {} outliers",
+        cal.observations.len(), cal.frames, cal.invalid.len(), cal.unrecognised.len(), fit.used, fit.outliers);
+    println!("image → probe (mm per px, mm):");
+    for r in 0..4 {
+        println!(
+            "  {:>11.6} {:>11.6} {:>11.6} {:>11.4}",
+            m[(r, 0)],
+            m[(r, 1)],
+            m[(r, 2)],
+            m[(r, 3)]
+        );
+    }
+    println!(
+        "PRE3D validation {:.3} ± {:.3} mm ({} frames), calibration {:.3} ± {:.3} mm (lowest 95 %)",
+        pv.mean, pv.std, val.frames, pc.mean, pc.std
+    );
+    if let Some(b) = baseline {
+        let res = read_results(b)?;
+        let (dt, da) = nwire::difference(&m, &res.image_to_probe);
+        let rel = |ours: f64, theirs: Option<f64>| theirs.map(|t| (ours - t) / t);
+        println!(
+            "against PLUS's result ({}): image → probe {:.3} mm and {:.3}° apart; PLUS's PRE3D validation {}, calibration {}",
+            b.display(),
+            dt,
+            da,
+            res.pre3d_validation.map_or("-".into(), |v| format!("{:.3} ± {:.3} mm", v.mean, v.std)),
+            res.pre3d_calibration.map_or("-".into(), |v| format!("{:.3} ± {:.3} mm", v.mean, v.std)),
+        );
+        out["baseline"] = json!({
+            "file": b.display().to_string(),
+            "image_to_probe": rows(&res.image_to_probe),
+            "translation_difference_mm": dt,
+            "rotation_difference_deg": da,
+            "pre3d_validation_mm": res.pre3d_validation,
+            "pre3d_calibration_mm": res.pre3d_calibration,
+            "pre3d_validation_relative_difference": rel(pv.mean, res.pre3d_validation.map(|v| v.mean)),
+            "pre3d_validation_with_baseline_matrix_mm": nwire::pre3d(&res.image_to_probe, &val.observations),
+        });
+    }
+    write_json(json_out, &out)?;
+    println!("→ {}", json_out.display());
+    Ok(())
+}

@@ -1,0 +1,271 @@
+//! The PLUS recordings for real: `sonocal detect` against PLUS's own segmentation, and
+//! `sonocal nwire` against PLUS's own calibration of the same two recordings (PLUS's
+//! test accepts 1 mm / 0.5° from its baseline; the issue asks PRE3D within 8 % of
+//! 1.247 ± 0.494 mm). Plus the N geometry on a synthetic phantom and bad input.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use nalgebra::Vector3;
+use sonocal::io::plus::Wire;
+
+fn data(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/plus")
+        .join(name)
+}
+
+const CONFIG: &str = "PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml";
+const RESULTS: &str = "FreehandCalibration3NWires.results.xml";
+const CAL: &str = "fCal_Test_Calibration_3NWires.igs.mha";
+const VAL: &str = "fCal_Test_Validation_3NWires.igs.mha";
+
+fn scratch(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("sonocal-plus-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn sonocal(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_sonocal"))
+        .args(args)
+        .output()
+        .expect("run sonocal")
+}
+
+fn ok(o: &std::process::Output) -> String {
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
+fn json(p: &Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
+}
+
+fn p(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+#[test]
+fn detect_finds_plus_points_on_both_recordings() {
+    let d = scratch("detect");
+    for (rec, frames) in [(CAL, 188), (VAL, 94)] {
+        let out = d.join(format!("{rec}.json"));
+        let stdout = ok(&sonocal(&[
+            "detect",
+            p(&data(rec)),
+            "--json",
+            p(&out),
+            "--config",
+            p(&data(CONFIG)),
+            "--reference",
+            p(&data(RESULTS)),
+        ]));
+        let v = json(&out);
+        assert_eq!(v["frames"].as_array().unwrap().len(), frames);
+        let a = &v["reference"]["agreement"];
+        let found = a["found_fraction"].as_f64().unwrap();
+        let extra = a["extra_fraction"].as_f64().unwrap();
+        let median = a["median_offset_px"].as_f64().unwrap();
+        assert!(found >= 0.98, "{rec}: {a}");
+        assert!(extra <= 0.02, "{rec}: {a}");
+        assert!(median < 0.5, "{rec}: {a}");
+        assert_eq!(
+            a["reference_points"].as_u64().unwrap(),
+            9 * frames as u64
+        );
+        assert!(stdout.contains("median offset"), "{stdout}");
+        // Every frame names its nine wires in the phantom's order.
+        let f0 = &v["frames"][0]["wires"];
+        assert_eq!(f0.as_array().unwrap().len(), 9);
+        assert_eq!(f0[0]["wire"], "1:E2_e2");
+        assert_eq!(f0[8]["wire"], "9:K4_k4");
+    }
+}
+
+#[test]
+fn nwire_reproduces_plus_calibration() {
+    let d = scratch("nwire");
+    let out = d.join("nwire.json");
+    let stdout = ok(&sonocal(&[
+        "nwire",
+        "--config",
+        p(&data(CONFIG)),
+        "--calibration",
+        p(&data(CAL)),
+        "--validation",
+        p(&data(VAL)),
+        "--json",
+        p(&out),
+        "--baseline",
+        p(&data(RESULTS)),
+    ]));
+    let v = json(&out);
+    let m: Vec<f64> = v["image_to_probe"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_f64().unwrap())
+        .collect();
+    assert_eq!(m.len(), 16);
+    assert_eq!(&m[12..], &[0.0, 0.0, 0.0, 1.0]);
+    let b = &v["baseline"];
+    assert!(b["translation_difference_mm"].as_f64().unwrap() <= 1.0, "{b}");
+    assert!(b["rotation_difference_deg"].as_f64().unwrap() <= 0.5, "{b}");
+    let pv = &v["pre3d_validation_mm"];
+    let (mean, std) = (pv["mean"].as_f64().unwrap(), pv["std"].as_f64().unwrap());
+    assert!((mean - 1.247).abs() <= 0.08 * 1.247, "PRE3D validation {pv}");
+    assert!((std - 0.494).abs() <= 0.08 * 0.494, "PRE3D validation {pv}");
+    let pc = &v["pre3d_calibration_mm"];
+    assert!((pc["mean"].as_f64().unwrap() - 1.155).abs() <= 0.08 * 1.155, "{pc}");
+    assert_eq!(v["frames"]["calibration"]["middle_wire_points"], 564);
+    assert!(stdout.contains("PRE3D validation"), "{stdout}");
+}
+
+/// A frame marked INVALID is skipped and counted, not used; the calibration goes on.
+#[test]
+fn invalid_frames_are_skipped_and_counted() {
+    let d = scratch("invalid");
+    let src = std::fs::read(data(VAL)).unwrap();
+    let end = src
+        .windows(24)
+        .position(|w| w == b"ElementDataFile = LOCAL\n")
+        .unwrap();
+    let header = std::str::from_utf8(&src[..end])
+        .unwrap()
+        .replace(
+            "Seq_Frame0005_ImageStatus = OK",
+            "Seq_Frame0005_ImageStatus = INVALID",
+        )
+        .replace(
+            "Seq_Frame0007_ProbeToTrackerTransformStatus = OK",
+            "Seq_Frame0007_ProbeToTrackerTransformStatus = INVALID",
+        );
+    let mut bytes = header.into_bytes();
+    bytes.extend_from_slice(&src[end..]);
+    let val = d.join("val.igs.mha");
+    std::fs::write(&val, bytes).unwrap();
+    let out = d.join("nwire.json");
+    ok(&sonocal(&[
+        "nwire",
+        "--config",
+        p(&data(CONFIG)),
+        "--calibration",
+        p(&data(CAL)),
+        "--validation",
+        p(&val),
+        "--json",
+        p(&out),
+    ]));
+    let v = json(&out);
+    assert_eq!(v["frames"]["validation"]["invalid"], serde_json::json!([5, 7]));
+    assert_eq!(v["frames"]["validation"]["middle_wire_points"], 3 * 92);
+    let det = d.join("det.json");
+    let stdout = ok(&sonocal(&["detect", p(&val), "--json", p(&det)]));
+    assert!(stdout.contains("1 invalid (skipped)"), "{stdout}");
+    assert_eq!(json(&det)["invalid_frames"], serde_json::json!([5]));
+}
+
+#[test]
+fn bad_configuration_and_inputs_are_clear_errors() {
+    let d = scratch("bad");
+    let cfg = std::fs::read_to_string(data(CONFIG)).unwrap();
+    let cases = [
+        (
+            "noref.xml",
+            cfg.replace("From=\"Phantom\" To=\"Reference\"", "From=\"Phantom\" To=\"Elsewhere\""),
+            "Phantom",
+        ),
+        (
+            "twowires.xml",
+            cfg.replace(
+                "<Wire Name=\"3:J2_j2\" EndPointFront=\"45.0 0.0 10.0\" EndPointBack=\"45.0 40.0 10.0\" />",
+                "",
+            ),
+            "2 wires, 3 expected",
+        ),
+        (
+            "notparallel.xml",
+            cfg.replace("EndPointBack=\"45.0 40.0 10.0\"", "EndPointBack=\"55.0 40.0 10.0\""),
+            "not parallel",
+        ),
+        ("broken.xml", cfg[..cfg.len() / 2].to_string(), "not XML"),
+    ];
+    for (name, text, want) in cases {
+        let path = d.join(name);
+        std::fs::write(&path, text).unwrap();
+        let o = sonocal(&[
+            "nwire",
+            "--config",
+            p(&path),
+            "--calibration",
+            p(&data(CAL)),
+            "--validation",
+            p(&data(VAL)),
+            "--json",
+            p(&d.join("out.json")),
+        ]);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{name}: {err}");
+        assert!(err.contains(want), "{name}: {err}");
+        assert!(!d.join("out.json").exists(), "{name}: nothing written");
+    }
+    // A results file for other recordings: no section starts at the input's first frame.
+    let o = sonocal(&[
+        "detect",
+        p(&data(VAL)),
+        "--json",
+        p(&d.join("det.json")),
+        "--reference",
+        p(&data(CONFIG)),
+    ]);
+    assert_eq!(o.status.code(), Some(1));
+    assert!(!d.join("det.json").exists());
+}
+
+fn wire(name: &str, f: [f64; 3], b: [f64; 3]) -> Wire {
+    Wire {
+        name: name.into(),
+        front: Vector3::from(f),
+        back: Vector3::from(b),
+    }
+}
+
+/// On a synthetic N cut by a line in its plane, the middle point from the image ratio is
+/// the true crossing, whatever the line's slant (an image is a similarity of the plane).
+#[test]
+fn middle_point_is_the_true_crossing() {
+    let n = [
+        wire("1", [20.0, 0.0, 10.0], [20.0, 40.0, 10.0]),
+        wire("2", [40.0, 0.0, 10.0], [25.0, 40.0, 10.0]),
+        wire("3", [45.0, 0.0, 10.0], [45.0, 40.0, 10.0]),
+    ];
+    for (ya, yc) in [(10.0, 10.0), (5.0, 30.0), (33.0, 2.0)] {
+        let a = Vector3::new(20.0, ya, 10.0);
+        let c = Vector3::new(45.0, yc, 10.0);
+        // The crossing of line a→c with wire 2 (2-D line intersection in z = 10).
+        let (p, r) = (n[1].front, n[1].back - n[1].front);
+        let q = c - a;
+        let den = q.x * r.y - q.y * r.x;
+        let t = ((p.x - a.x) * r.y - (p.y - a.y) * r.x) / den;
+        let truth = a + q * t;
+        // Image: a rotation by 30°, a scale of 12.8 px/mm and a shift.
+        let img = |v: Vector3<f64>| {
+            let (s, co) = (30f64.to_radians().sin(), 30f64.to_radians().cos());
+            [
+                100.0 + 12.8 * (co * v.x - s * v.y),
+                50.0 + 12.8 * (s * v.x + co * v.y),
+            ]
+        };
+        let got = sonocal::nwire::middle_point(&n, img(a), img(truth), img(c)).unwrap();
+        assert!((got - truth).norm() < 1e-9, "{got} vs {truth}");
+    }
+}
