@@ -78,10 +78,7 @@ fn detect_finds_plus_points_on_both_recordings() {
         assert!(found >= 0.98, "{rec}: {a}");
         assert!(extra <= 0.02, "{rec}: {a}");
         assert!(median < 0.5, "{rec}: {a}");
-        assert_eq!(
-            a["reference_points"].as_u64().unwrap(),
-            9 * frames as u64
-        );
+        assert_eq!(a["reference_points"].as_u64().unwrap(), 9 * frames as u64);
         assert!(stdout.contains("median offset"), "{stdout}");
         // Every frame names its nine wires in the phantom's order.
         let f0 = &v["frames"][0]["wires"];
@@ -118,14 +115,23 @@ fn nwire_reproduces_plus_calibration() {
     assert_eq!(m.len(), 16);
     assert_eq!(&m[12..], &[0.0, 0.0, 0.0, 1.0]);
     let b = &v["baseline"];
-    assert!(b["translation_difference_mm"].as_f64().unwrap() <= 1.0, "{b}");
+    assert!(
+        b["translation_difference_mm"].as_f64().unwrap() <= 1.0,
+        "{b}"
+    );
     assert!(b["rotation_difference_deg"].as_f64().unwrap() <= 0.5, "{b}");
     let pv = &v["pre3d_validation_mm"];
     let (mean, std) = (pv["mean"].as_f64().unwrap(), pv["std"].as_f64().unwrap());
-    assert!((mean - 1.247).abs() <= 0.08 * 1.247, "PRE3D validation {pv}");
+    assert!(
+        (mean - 1.247).abs() <= 0.08 * 1.247,
+        "PRE3D validation {pv}"
+    );
     assert!((std - 0.494).abs() <= 0.08 * 0.494, "PRE3D validation {pv}");
     let pc = &v["pre3d_calibration_mm"];
-    assert!((pc["mean"].as_f64().unwrap() - 1.155).abs() <= 0.08 * 1.155, "{pc}");
+    assert!(
+        (pc["mean"].as_f64().unwrap() - 1.155).abs() <= 0.08 * 1.155,
+        "{pc}"
+    );
     assert_eq!(v["frames"]["calibration"]["middle_wire_points"], 564);
     assert!(stdout.contains("PRE3D validation"), "{stdout}");
 }
@@ -166,7 +172,10 @@ fn invalid_frames_are_skipped_and_counted() {
         p(&out),
     ]));
     let v = json(&out);
-    assert_eq!(v["frames"]["validation"]["invalid"], serde_json::json!([5, 7]));
+    assert_eq!(
+        v["frames"]["validation"]["invalid"],
+        serde_json::json!([5, 7])
+    );
     assert_eq!(v["frames"]["validation"]["middle_wire_points"], 3 * 92);
     let det = d.join("det.json");
     let stdout = ok(&sonocal(&["detect", p(&val), "--json", p(&det)]));

@@ -1,6 +1,7 @@
 //! Files: the dataset folder (SPEC §7), PNG frames, and writes that never leave a
 //! half-written file behind.
 
+pub mod convert;
 pub mod dataset;
 pub mod mha;
 pub mod plus;

@@ -221,7 +221,10 @@ pub struct SegmentedFrame {
 impl PlusResults {
     /// The section (calibration or validation) whose first frame has `timestamp_s`
     /// (within 5 ms, PLUS prints milliseconds): which recording a file is.
-    pub fn section_at(&self, timestamp_s: f64) -> Option<(&'static str, &BTreeMap<usize, SegmentedFrame>)> {
+    pub fn section_at(
+        &self,
+        timestamp_s: f64,
+    ) -> Option<(&'static str, &BTreeMap<usize, SegmentedFrame>)> {
         [
             ("calibration", &self.calibration_points),
             ("validation", &self.validation_points),

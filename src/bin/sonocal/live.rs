@@ -42,7 +42,7 @@ pub(super) fn cmd_acquire(
     use sonocal::stream::{acquire, Stream};
     let rate = parse_rate(rate)?;
     let ds = match (dataset, simulate) {
-        (Some(p), false) => read_dataset(p)?,
+        (Some(p), false) => io::convert::read_any(p, None)?,
         (None, true) => sim::simulate(&SimConfig::new(Fidelity::Realistic, cycles, seed), &|| {}),
         (Some(_), true) => bail!("give a dataset folder or --simulate, not both"),
         (None, false) => bail!("give a dataset folder or --simulate"),

@@ -17,7 +17,7 @@ use sonocal::detect::markers::Detector;
 use sonocal::detect::orb;
 use sonocal::geometry::{describe_rotation, RotationMode};
 use sonocal::gpu::GpuContext;
-use sonocal::io::{self, dataset::read_dataset};
+use sonocal::io;
 use sonocal::paper;
 use sonocal::report;
 use sonocal::sim::{self, Fidelity, SimConfig};
@@ -29,6 +29,7 @@ mod plus;
 
 use demo::cmd_demo;
 use live::{cmd_acquire, cmd_demo_live, cmd_serve};
+use plus::read_meta;
 
 #[derive(Parser)]
 #[command(
@@ -107,7 +108,12 @@ enum Command {
     },
     /// Calibrate a dataset folder and report CR/TRE (and errors against truth if present).
     Calibrate {
+        /// A SPEC §7 dataset folder, or a sequence file (.mha / .igs.mha / .mhd).
         dataset: PathBuf,
+        /// For a sequence file without sonocal's geometry (a PLUS recording): the
+        /// dataset.json giving the markers and bracket.
+        #[arg(long)]
+        meta: Option<PathBuf>,
         /// Write the SPEC §8 result here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -163,7 +169,7 @@ enum Command {
     /// samples (`--poses`), each as its own process as a real stack has them (both flags,
     /// or neither: both, from two threads).
     Acquire {
-        /// A SPEC §7 dataset folder (omit with --simulate).
+        /// A SPEC §7 dataset folder or a sequence file written by `sonocal convert` (omit with --simulate).
         dataset: Option<PathBuf>,
         #[arg(long)]
         simulate: bool,
@@ -246,6 +252,18 @@ enum Command {
         /// PLUS's results file for the same recordings: report how far apart they are.
         #[arg(long)]
         baseline: Option<PathBuf>,
+    },
+    /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a SPEC §7 dataset
+    /// folder, either way.
+    Convert {
+        input: PathBuf,
+        output: PathBuf,
+        /// Reading a PLUS recording: the dataset.json with the markers and bracket.
+        #[arg(long)]
+        meta: Option<PathBuf>,
+        /// Writing a sequence file: store the pixels uncompressed.
+        #[arg(long)]
+        uncompressed: bool,
     },
     /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
     Watch {
@@ -398,9 +416,10 @@ fn cmd_calibrate(
     figure: Option<&Path>,
     backend_arg: BackendArg,
     cfg: CalibrationConfig,
+    meta: Option<&Path>,
 ) -> anyhow::Result<()> {
     let backend = gpu_backend(backend_arg)?;
-    let ds = read_dataset(dataset)?;
+    let ds = io::convert::read_any(dataset, meta.map(read_meta).transpose()?)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
     }
@@ -582,13 +601,21 @@ fn main() -> ExitCode {
             rotation,
             seed,
             no_refine,
+            meta,
         } => cmd_calibrate(
             &dataset,
             json.as_deref(),
             figure.as_deref(),
             backend,
             config(detector, fitness, rotation, seed, !no_refine),
+            meta.as_deref(),
         ),
+        Command::Convert {
+            input,
+            output,
+            meta,
+            uncompressed,
+        } => plus::cmd_convert(&input, &output, meta.as_deref(), !uncompressed),
         Command::Orb {
             image,
             nfeatures,
@@ -649,7 +676,13 @@ fn main() -> ExitCode {
             validation,
             json,
             baseline,
-        } => plus::cmd_nwire(&config, &calibration, &validation, &json, baseline.as_deref()),
+        } => plus::cmd_nwire(
+            &config,
+            &calibration,
+            &validation,
+            &json,
+            baseline.as_deref(),
+        ),
         Command::Watch { service, phases } => {
             sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
                 println!("{l}")

@@ -65,7 +65,9 @@ pub(super) fn cmd_detect(
     reference: Option<&Path>,
 ) -> anyhow::Result<()> {
     let cfg: Option<PlusConfig> = config.map(read_config).transpose()?;
-    let params = cfg.as_ref().map_or_else(DotParams::default, nwire::dot_params);
+    let params = cfg
+        .as_ref()
+        .map_or_else(DotParams::default, nwire::dot_params);
     let orientation = if mha::is_sequence_file(input) {
         mha::read_header(input)?.orientation
     } else {
@@ -127,18 +129,27 @@ pub(super) fn cmd_detect(
         input.display(),
         found.len(),
         found.iter().map(Vec::len).sum::<usize>(),
-        if cfg.is_some() { " on the N-wire patterns" } else { "" },
+        if cfg.is_some() {
+            " on the N-wire patterns"
+        } else {
+            ""
+        },
         invalid.len(),
         unrecognised.len()
     );
     if let Some(r) = reference {
         let res = read_results(r)?;
-        let t0 = first_t.context("the input's first frame has no timestamp to match PLUS's results by")?;
+        let t0 = first_t
+            .context("the input's first frame has no timestamp to match PLUS's results by")?;
         let (section, seg) = res.section_at(t0).with_context(|| {
             format!("{}: neither its calibration nor its validation data starts at t = {t0} s, the input's first frame", r.display())
         })?;
         let refs: Vec<Vec<[f64; 2]>> = (0..found.len())
-            .map(|i| seg.get(&i).map(|f| f.points.iter().map(|p| p.1).collect()).unwrap_or_default())
+            .map(|i| {
+                seg.get(&i)
+                    .map(|f| f.points.iter().map(|p| p.1).collect())
+                    .unwrap_or_default()
+            })
             .collect();
         let a = agreement(&found, &refs, 1.5);
         println!(
@@ -153,7 +164,9 @@ pub(super) fn cmd_detect(
 }
 
 fn rows(m: &nalgebra::Matrix4<f64>) -> Vec<f64> {
-    (0..4).flat_map(|r| (0..4).map(move |c| m[(r, c)])).collect()
+    (0..4)
+        .flat_map(|r| (0..4).map(move |c| m[(r, c)]))
+        .collect()
 }
 
 pub(super) fn cmd_nwire(
@@ -232,5 +245,56 @@ pub(super) fn cmd_nwire(
     }
     write_json(json_out, &out)?;
     println!("→ {}", json_out.display());
+    Ok(())
+}
+
+/// `dataset.json` (or its folder) read as geometry.
+pub(super) fn read_meta(path: &Path) -> anyhow::Result<sonocal::DatasetMeta> {
+    let file = if path.is_dir() {
+        path.join("dataset.json")
+    } else {
+        path.to_path_buf()
+    };
+    let text = std::fs::read_to_string(&file)
+        .with_context(|| format!("{}: cannot read", file.display()))?;
+    Ok(sonocal::io::dataset::parse_meta(&file, &text)?)
+}
+
+pub(super) fn cmd_convert(
+    input: &Path,
+    output: &Path,
+    meta: Option<&Path>,
+    compressed: bool,
+) -> anyhow::Result<()> {
+    use sonocal::io::convert;
+    match (mha::is_sequence_file(input), mha::is_sequence_file(output)) {
+        (true, false) => {
+            let ds = convert::read_sequence_dataset(input, meta.map(read_meta).transpose()?)?;
+            for w in &ds.warnings {
+                eprintln!("warning: {w}");
+            }
+            sonocal::io::dataset::write_dataset(output, &ds, &|| {})?;
+            println!(
+                "{} → {}: {} frames ({} in sequence 1, {} in sequence 2)",
+                input.display(),
+                output.display(),
+                ds.frames.len(),
+                ds.frames.iter().filter(|f| f.sequence == 1).count(),
+                ds.frames.iter().filter(|f| f.sequence == 2).count()
+            );
+        }
+        (false, true) => {
+            anyhow::ensure!(meta.is_none(), "--meta is for reading sequence files");
+            let ds = sonocal::io::dataset::read_dataset(input)?;
+            let n = convert::write_sequence(&ds, output, compressed, &|| {})?;
+            println!("{} → {}: {n} frames", input.display(), output.display());
+        }
+        (true, true) => anyhow::bail!(
+            "both are sequence files: convert goes between a sequence file and a dataset folder"
+        ),
+        (false, false) => {
+            anyhow::bail!("one of the two must be a sequence file (.mha, .igs.mha or .mhd)")
+        }
+    }
     Ok(())
 }

@@ -1,0 +1,294 @@
+//! Between a PLUS / MetaImage sequence file and a SPEC §7 dataset (folder or in memory).
+//!
+//! A dataset written as a sequence file keeps everything it needs: frames of both
+//! sequences in the dataset's order, each with its probe pose at the frame's time
+//! (`ProbeToTrackerTransform`, as PLUS writes it, and `SonocalProbeToTrackerPose` —
+//! the quaternion and translation the engine uses, so that reading back is exact),
+//! `Timestamp`, `ImageStatus`, `SonocalSequence` and `SonocalFrame`; the geometry
+//! (`dataset.json`) and any truth as one-line JSON header keys `SonocalDataset` and
+//! `SonocalTruth`. A sequence file from elsewhere (PLUS) has no marker or bracket
+//! geometry: reading it as a dataset takes that from a given `dataset.json`, puts every
+//! frame in sequence 1, and takes the pose from `ProbeToTrackerTransform`. Frames marked
+//! INVALID, or whose probe transform is, are skipped and counted in the warnings.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use nalgebra::{Matrix3, UnitQuaternion, Vector3};
+
+use crate::dataset::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth};
+use crate::error::{Error, Result};
+use crate::geometry::Pose;
+use crate::image::GrayView;
+use crate::io::dataset::{load_frame, meta_json, parse_meta};
+use crate::io::mha::{format_transform, FrameInfo, SequenceReader, SequenceWriter};
+
+const KEY_DATASET: &str = "SonocalDataset";
+const KEY_TRUTH: &str = "SonocalTruth";
+const FIELD_POSE: &str = "SonocalProbeToTrackerPose";
+const FIELD_SEQUENCE: &str = "SonocalSequence";
+const FIELD_FRAME: &str = "SonocalFrame";
+/// The transform a frame's probe pose comes from.
+pub const PROBE_TRANSFORM: &str = "ProbeToTracker";
+
+/// Writes `ds` as one sequence file; returns the frames written.
+pub fn write_sequence(
+    ds: &Dataset,
+    out: &Path,
+    compressed: bool,
+    progress: &dyn Fn(),
+) -> Result<usize> {
+    let one_line = |s: String| s.split_whitespace().collect::<Vec<_>>().join(" ");
+    let mut global = vec![
+        ("UltrasoundImageOrientation".to_string(), "MF".to_string()),
+        (
+            "ElementSpacing".to_string(),
+            format!(
+                "{} {} 1",
+                ds.meta.image.mm_per_px[0], ds.meta.image.mm_per_px[1]
+            ),
+        ),
+        (KEY_DATASET.to_string(), one_line(meta_json(&ds.meta))),
+    ];
+    if let Some(t) = &ds.truth {
+        let json = serde_json::to_string(t)
+            .map_err(|e| Error::Invalid(format!("truth cannot be written: {e}")))?;
+        global.push((KEY_TRUTH.to_string(), json));
+    }
+    let g = &ds.meta.image;
+    let mut w =
+        SequenceWriter::create(out, g.width as usize, g.height as usize, compressed, global)?;
+    for f in &ds.frames {
+        let img = load_frame(ds, f)?;
+        let pose = ds
+            .pose_at(f.sequence, f.timestamp_s)
+            .map_err(|msg| Error::Frame {
+                path: ds.root.clone().unwrap_or_default(),
+                sequence: f.sequence,
+                frame: f.frame,
+                msg,
+            })?;
+        let q = pose.rotation.quaternion();
+        let t = pose.translation;
+        w.write_frame(
+            GrayView::from(img.as_ref()),
+            vec![
+                (
+                    format!("{PROBE_TRANSFORM}Transform"),
+                    format_transform(&pose.matrix()),
+                ),
+                (format!("{PROBE_TRANSFORM}TransformStatus"), "OK".into()),
+                (
+                    FIELD_POSE.into(),
+                    format!("{} {} {} {} {} {} {}", q.w, q.i, q.j, q.k, t.x, t.y, t.z),
+                ),
+                ("Timestamp".into(), format!("{}", f.timestamp_s)),
+                ("ImageStatus".into(), "OK".into()),
+                (FIELD_SEQUENCE.into(), f.sequence.to_string()),
+                (FIELD_FRAME.into(), f.frame.to_string()),
+            ],
+        )?;
+        progress();
+    }
+    let n = ds.frames.len();
+    w.finish()?;
+    Ok(n)
+}
+
+fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Error {
+    Error::file(path, format!("frame {}: {msg}", info.index))
+}
+
+/// The probe pose of a frame: `SonocalProbeToTrackerPose` when present, else the
+/// rigid `ProbeToTrackerTransform` (refused when scaled or sheared).
+fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3])>> {
+    if let Some(v) = info.fields.get(FIELD_POSE) {
+        let n: Vec<f64> = v
+            .split_whitespace()
+            .map(|x| x.parse::<f64>().ok().filter(|x| x.is_finite()))
+            .collect::<Option<_>>()
+            .ok_or_else(|| {
+                frame_err(path, info, format!("{FIELD_POSE} = {v}: numbers expected"))
+            })?;
+        if n.len() != 7 {
+            return Err(frame_err(
+                path,
+                info,
+                format!("{FIELD_POSE}: {} numbers, 7 expected", n.len()),
+            ));
+        }
+        return Ok(Some(([n[0], n[1], n[2], n[3]], [n[4], n[5], n[6]])));
+    }
+    let Some(t) = info.transform(PROBE_TRANSFORM) else {
+        return Err(frame_err(
+            path,
+            info,
+            format!("no {PROBE_TRANSFORM}Transform"),
+        ));
+    };
+    if !t.ok {
+        return Ok(None);
+    }
+    let m = t.to_matrix();
+    let r: Matrix3<f64> = m.fixed_view::<3, 3>(0, 0).into_owned();
+    if (r.transpose() * r - Matrix3::identity()).norm() > 1e-3 || r.determinant() < 0.0 {
+        return Err(frame_err(
+            path,
+            info,
+            format!(
+                "{PROBE_TRANSFORM}Transform is not a rigid transform (scaled, sheared or mirrored)"
+            ),
+        ));
+    }
+    let q = UnitQuaternion::from_matrix(&r);
+    let tr = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+    Ok(Some(([q.w, q.i, q.j, q.k], [tr.x, tr.y, tr.z])))
+}
+
+/// Reads a sequence file as an in-memory dataset (its frames held in memory, as a
+/// calibration needs them). `meta`: the geometry for a file that does not carry it
+/// (required then, and it overrides the file's own when given).
+pub fn read_sequence_dataset(path: &Path, meta: Option<DatasetMeta>) -> Result<Dataset> {
+    let mut reader = SequenceReader::open(path)?;
+    let h = reader.header().clone();
+    let meta = match (meta, h.get(KEY_DATASET)) {
+        (Some(m), _) => m,
+        (None, Some(text)) => parse_meta(path, text)?,
+        (None, None) => {
+            return Err(Error::file(
+                path,
+                "a sequence file without sonocal's geometry (a PLUS recording) needs a dataset.json for the markers and bracket (--meta)",
+            ))
+        }
+    };
+    let truth: Option<Truth> = match h.get(KEY_TRUTH) {
+        Some(t) => Some(
+            serde_json::from_str(t).map_err(|e| Error::file(path, format!("{KEY_TRUTH}: {e}")))?,
+        ),
+        None => None,
+    };
+    let (w, hgt) = (meta.image.width as usize, meta.image.height as usize);
+    if (h.width, h.height) != (w, hgt) {
+        return Err(Error::file(
+            path,
+            format!(
+                "frames are {}×{}, the geometry says {w}×{hgt}",
+                h.width, h.height
+            ),
+        ));
+    }
+    let mut ds = Dataset {
+        root: None,
+        meta,
+        frames: Vec::new(),
+        poses: [Vec::new(), Vec::new()],
+        truth,
+        warnings: Vec::new(),
+    };
+    let mut next_frame = [0u32; 2];
+    let (mut skipped_image, mut skipped_pose) = (Vec::new(), Vec::new());
+    while let Some(f) = reader.next_frame() {
+        let f = f?;
+        let info = &f.info;
+        if !info.image_ok {
+            skipped_image.push(info.index);
+            continue;
+        }
+        let Some((q, t)) = frame_pose(path, info)? else {
+            skipped_pose.push(info.index);
+            continue;
+        };
+        let sequence: u8 = match info.fields.get(FIELD_SEQUENCE) {
+            Some(s) => match s.as_str() {
+                "1" => 1,
+                "2" => 2,
+                _ => {
+                    return Err(frame_err(
+                        path,
+                        info,
+                        format!("{FIELD_SEQUENCE} = {s}: 1 or 2 expected"),
+                    ))
+                }
+            },
+            None => 1,
+        };
+        let s = sequence as usize - 1;
+        let frame = match info.fields.get(FIELD_FRAME) {
+            Some(v) => v.parse::<u32>().map_err(|_| {
+                frame_err(
+                    path,
+                    info,
+                    format!("{FIELD_FRAME} = {v}: a whole number expected"),
+                )
+            })?,
+            None => next_frame[s],
+        };
+        next_frame[s] = frame + 1;
+        let timestamp_s = info
+            .timestamp_s
+            .ok_or_else(|| frame_err(path, info, "no Timestamp"))?;
+        let timestamp_s = crate::dataset::whole_ns(timestamp_s);
+        if let Some(prev) = ds.poses[s].last() {
+            if timestamp_s <= prev.timestamp_s {
+                return Err(frame_err(
+                    path,
+                    info,
+                    format!(
+                        "Timestamp {timestamp_s} s is not after the previous frame's {} s",
+                        prev.timestamp_s
+                    ),
+                ));
+            }
+        }
+        ds.poses[s].push(PoseSample {
+            timestamp_s,
+            pose: Pose::from_ndi(q, t),
+            ndi_quaternion: q,
+            line: info.index,
+        });
+        ds.frames.push(FrameEntry {
+            sequence,
+            frame,
+            timestamp_s,
+            source: FrameSource::Memory(Arc::new(f.image)),
+            line: info.index,
+        });
+    }
+    if !skipped_image.is_empty() {
+        ds.warnings.push(format!(
+            "{}: {} frames marked INVALID skipped: {:?}",
+            path.display(),
+            skipped_image.len(),
+            skipped_image
+        ));
+    }
+    if !skipped_pose.is_empty() {
+        ds.warnings.push(format!(
+            "{}: {} frames with an INVALID {PROBE_TRANSFORM}Transform skipped: {:?}",
+            path.display(),
+            skipped_pose.len(),
+            skipped_pose
+        ));
+    }
+    ds.frames.sort_by_key(|f| (f.sequence, f.frame));
+    if ds.frames.is_empty() {
+        return Err(Error::file(path, "no usable frame"));
+    }
+    Ok(ds)
+}
+
+/// Reads either kind of input: a sequence file (see [`read_sequence_dataset`]) or a
+/// dataset folder (`meta` must then be `None`).
+pub fn read_any(path: &Path, meta: Option<DatasetMeta>) -> Result<Dataset> {
+    if crate::io::mha::is_sequence_file(path) {
+        read_sequence_dataset(path, meta)
+    } else {
+        if meta.is_some() {
+            return Err(Error::file(
+                path,
+                "a dataset folder has its own dataset.json: --meta is for sequence files",
+            ));
+        }
+        crate::io::dataset::read_dataset(path)
+    }
+}

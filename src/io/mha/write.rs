@@ -1,0 +1,239 @@
+//! Writing sequence files (see the parent module).
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+use crate::error::{Error, Result};
+use crate::image::GrayView;
+use crate::io::{temp_sibling, write_atomic};
+
+/// Writes a sequence file frame by frame (see the module docs). `.mhd` writes the
+/// pixels beside it as `.raw` (or `.zraw` when compressed); any other name one `.mha`.
+pub struct SequenceWriter {
+    path: PathBuf,
+    width: usize,
+    height: usize,
+    compressed: bool,
+    global: Vec<(String, String)>,
+    frames: Vec<Vec<(String, String)>>,
+    data_tmp: PathBuf,
+    sink: Option<Sink>,
+}
+
+enum Sink {
+    Raw(BufWriter<File>),
+    Zlib(flate2::write::ZlibEncoder<BufWriter<File>>),
+}
+
+impl std::fmt::Debug for SequenceWriter {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "SequenceWriter({}, {} frames)",
+            self.path.display(),
+            self.frames.len()
+        )
+    }
+}
+
+impl SequenceWriter {
+    /// `global`: extra header keys (after the image keys PLUS writes).
+    pub fn create(
+        path: &Path,
+        width: usize,
+        height: usize,
+        compressed: bool,
+        global: Vec<(String, String)>,
+    ) -> Result<Self> {
+        if width == 0 || height == 0 {
+            return Err(Error::file(path, "a sequence file needs non-empty frames"));
+        }
+        let data_tmp = temp_sibling(&path.with_extension("pixels"));
+        let f = File::create(&data_tmp).map_err(|e| Error::io(&data_tmp, e))?;
+        let w = BufWriter::with_capacity(1 << 16, f);
+        let sink = if compressed {
+            Sink::Zlib(flate2::write::ZlibEncoder::new(
+                w,
+                flate2::Compression::fast(),
+            ))
+        } else {
+            Sink::Raw(w)
+        };
+        Ok(SequenceWriter {
+            path: path.to_path_buf(),
+            width,
+            height,
+            compressed,
+            global,
+            frames: Vec::new(),
+            data_tmp,
+            sink: Some(sink),
+        })
+    }
+
+    /// Appends a frame and its fields (`("ProbeToTrackerTransform", "…16 numbers…")`,
+    /// `("Timestamp", "1.5")`, …).
+    pub fn write_frame(&mut self, img: GrayView<'_>, fields: Vec<(String, String)>) -> Result<()> {
+        if img.width != self.width || img.height != self.height {
+            return Err(Error::file(
+                &self.path,
+                format!(
+                    "frame {}: {}×{}, the sequence's frames are {}×{}",
+                    self.frames.len(),
+                    img.width,
+                    img.height,
+                    self.width,
+                    self.height
+                ),
+            ));
+        }
+        for (k, v) in &fields {
+            if k.contains(['=', '\n', '\r']) || v.contains(['\n', '\r']) || k.trim().is_empty() {
+                return Err(Error::file(
+                    &self.path,
+                    format!(
+                        "frame {}: field {k:?} cannot be written in a header",
+                        self.frames.len()
+                    ),
+                ));
+            }
+        }
+        let r = match self.sink.as_mut() {
+            Some(Sink::Raw(w)) => w.write_all(img.data),
+            Some(Sink::Zlib(z)) => z.write_all(img.data),
+            None => Ok(()),
+        };
+        r.map_err(|e| Error::io(&self.data_tmp, e))?;
+        self.frames.push(fields);
+        Ok(())
+    }
+
+    /// Writes the header and moves everything in place.
+    pub fn finish(mut self) -> Result<()> {
+        self.finish_inner()
+    }
+
+    fn finish_inner(&mut self) -> Result<()> {
+        let tmp = self.data_tmp.clone();
+        let io = |e| Error::io(&tmp, e);
+        let file = match self.sink.take() {
+            Some(Sink::Raw(w)) => w.into_inner().map_err(|e| io(e.into_error()))?,
+            Some(Sink::Zlib(z)) => {
+                let w = z.finish().map_err(io)?;
+                w.into_inner().map_err(|e| io(e.into_error()))?
+            }
+            None => return Err(Error::file(&self.path, "already finished")),
+        };
+        file.sync_all().map_err(io)?;
+        let data_len = file.metadata().map_err(io)?.len();
+        drop(file);
+        let mhd = self
+            .path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("mhd"));
+        let data_name = mhd.then(|| {
+            self.path
+                .with_extension(if self.compressed { "zraw" } else { "raw" })
+        });
+        let header = self.header_text(data_len, data_name.as_deref());
+        match data_name {
+            Some(raw) => {
+                std::fs::rename(&self.data_tmp, &raw).map_err(|e| Error::io(&raw, e))?;
+                write_atomic(&self.path, header.as_bytes())
+            }
+            None => {
+                let out = temp_sibling(&self.path);
+                let r = (|| -> std::io::Result<()> {
+                    let mut w = BufWriter::new(File::create(&out)?);
+                    w.write_all(header.as_bytes())?;
+                    std::io::copy(&mut File::open(&self.data_tmp)?, &mut w)?;
+                    let f = w.into_inner().map_err(|e| e.into_error())?;
+                    f.sync_all()?;
+                    std::fs::rename(&out, &self.path)
+                })();
+                if let Err(e) = r {
+                    let _ = std::fs::remove_file(&out);
+                    return Err(Error::io(&self.path, e));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn header_text(&self, data_len: u64, data_file: Option<&Path>) -> String {
+        use std::fmt::Write as _;
+        let mut h = String::new();
+        let n = self.frames.len();
+        let _ = writeln!(h, "ObjectType = Image");
+        let _ = writeln!(h, "NDims = 3");
+        let _ = writeln!(h, "AnatomicalOrientation = RAI");
+        let _ = writeln!(h, "BinaryData = True");
+        let _ = writeln!(h, "BinaryDataByteOrderMSB = False");
+        let _ = writeln!(h, "CenterOfRotation = 0 0 0");
+        let _ = writeln!(
+            h,
+            "CompressedData = {}",
+            if self.compressed { "True" } else { "False" }
+        );
+        if self.compressed {
+            let _ = writeln!(h, "CompressedDataSize = {data_len}");
+        }
+        let _ = writeln!(h, "DimSize = {} {} {n}", self.width, self.height);
+        let _ = writeln!(h, "ElementType = MET_UCHAR");
+        let _ = writeln!(h, "Offset = 0 0 0");
+        let _ = writeln!(h, "TransformMatrix = 1 0 0 0 1 0 0 0 1");
+        let fixed = [
+            "ObjectType",
+            "NDims",
+            "AnatomicalOrientation",
+            "BinaryData",
+            "BinaryDataByteOrderMSB",
+            "CenterOfRotation",
+            "CompressedData",
+            "CompressedDataSize",
+            "DimSize",
+            "ElementType",
+            "Offset",
+            "TransformMatrix",
+            "ElementDataFile",
+        ];
+        for (k, v) in &self.global {
+            if !fixed.contains(&k.as_str()) {
+                let _ = writeln!(h, "{k} = {v}");
+            }
+        }
+        for (i, fields) in self.frames.iter().enumerate() {
+            for (k, v) in fields {
+                let _ = writeln!(h, "Seq_Frame{i:04}_{k} = {v}");
+            }
+        }
+        let name = data_file
+            .and_then(|p| p.file_name())
+            .map_or("LOCAL".to_string(), |n| n.to_string_lossy().into_owned());
+        let _ = writeln!(h, "ElementDataFile = {name}");
+        h
+    }
+}
+
+impl Drop for SequenceWriter {
+    /// Finished or abandoned, no temporary pixel file stays behind.
+    fn drop(&mut self) {
+        self.sink = None;
+        let _ = std::fs::remove_file(&self.data_tmp);
+    }
+}
+
+/// A transform as PLUS writes it: 16 numbers, row-major.
+pub fn format_transform(m: &nalgebra::Matrix4<f64>) -> String {
+    let mut s = String::new();
+    for r in 0..4 {
+        for c in 0..4 {
+            if !s.is_empty() {
+                s.push(' ');
+            }
+            s.push_str(&format!("{}", m[(r, c)]));
+        }
+    }
+    s
+}
