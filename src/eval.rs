@@ -122,6 +122,8 @@ pub struct MarkerRow {
     pub calibrated_mm: [f64; 3],
     pub physical_mm: [f64; 3],
     pub mean_error_mm: f64,
+    /// Standard deviation of the errors (sample; 0 for a single test).
+    pub std_error_mm: f64,
     pub tests: usize,
 }
 
@@ -177,7 +179,7 @@ pub fn evaluate(
         c.1[p.phase as usize] = Some(p);
     }
     let mut lopo = Vec::new();
-    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, usize)> =
+    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, f64, usize)> =
         Default::default();
     for (params, index) in cycles.values() {
         for t in 0..fpc {
@@ -187,10 +189,13 @@ pub fn evaluate(
             };
             test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
                 lopo.push(e);
-                let row = rows.entry((curve, i)).or_insert((Vector3::zeros(), 0.0, 0));
+                let row = rows
+                    .entry((curve, i))
+                    .or_insert((Vector3::zeros(), 0.0, 0.0, 0));
                 row.0 += pos;
                 row.1 += e;
-                row.2 += 1;
+                row.2 += e * e;
+                row.3 += 1;
             });
         }
     }
@@ -210,13 +215,22 @@ pub fn evaluate(
     }
     let markers = rows
         .into_iter()
-        .map(|((curve, index), (sum, err, n))| MarkerRow {
-            curve,
-            index,
-            calibrated_mm: (sum / n as f64).into(),
-            physical_mm: ds.meta.markers(curve)[index as usize],
-            mean_error_mm: err / n as f64,
-            tests: n,
+        .map(|((curve, index), (sum, err, err2, n))| {
+            let mean = err / n as f64;
+            let var = if n > 1 {
+                ((err2 - n as f64 * mean * mean) / (n as f64 - 1.0)).max(0.0)
+            } else {
+                0.0
+            };
+            MarkerRow {
+                curve,
+                index,
+                calibrated_mm: (sum / n as f64).into(),
+                physical_mm: ds.meta.markers(curve)[index as usize],
+                mean_error_mm: mean,
+                std_error_mm: var.sqrt(),
+                tests: n,
+            }
         })
         .collect();
     Evaluation {

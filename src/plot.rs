@@ -49,6 +49,7 @@ fn glyph(c: char) -> [u8; 7] {
         'n' => [0, 0, 0x16, 0x19, 0x11, 0x11, 0x11],
         'o' => [0, 0, 0x0E, 0x11, 0x11, 0x11, 0x0E],
         'p' => [0, 0, 0x1E, 0x11, 0x1E, 0x10, 0x10],
+        'q' => [0, 0, 0x0F, 0x11, 0x0F, 0x01, 0x01],
         'r' => [0, 0, 0x16, 0x19, 0x10, 0x10, 0x10],
         's' => [0, 0, 0x0E, 0x10, 0x0E, 0x01, 0x1E],
         't' => [0x08, 0x08, 0x1C, 0x08, 0x08, 0x09, 0x06],
@@ -153,6 +154,7 @@ impl Canvas {
 
 /// A series to draw: points, colour, and whether they are joined or dotted.
 #[derive(Debug, Clone)]
+/// A series to chart; one with an empty label stays out of the legend.
 pub struct Series {
     pub label: String,
     pub points: Vec<(f64, f64)>,
@@ -270,7 +272,7 @@ pub fn chart(
     c.text(8, 14 + 22, y_label, BLACK, 2);
     // Legend, top right.
     let mut ly = top as i64 + 10;
-    for s in series {
+    for s in series.iter().filter(|s| !s.label.is_empty()) {
         let lw = Canvas::text_width(&s.label, 2);
         let lx = (left + pw) as i64 - lw - 40;
         if s.joined {

@@ -343,3 +343,183 @@ pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::plot::Canvas {
         540,
     )
 }
+
+/// One row of `sonocal compare`: a method, what was measured, the value (mean, and the
+/// standard deviation where the measure has one), and where the numbers come from.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct CompareRow {
+    pub method: String,
+    pub metric: String,
+    pub value_mm: Option<f64>,
+    pub std_mm: Option<f64>,
+    pub source: String,
+}
+
+/// The paper's Table 4 with measured rows beside the quoted ones.
+pub fn compare_table(rows: &[CompareRow]) -> String {
+    let w = |f: &dyn Fn(&CompareRow) -> usize| rows.iter().map(f).max().unwrap_or(6).max(6);
+    let (wm, wk) = (
+        w(&|r| r.method.chars().count()),
+        w(&|r| r.metric.chars().count()),
+    );
+    let mut s = String::from("Table 4, measured — calibration methods side by side\n");
+    s.push_str(&format!(
+        " {:<wm$} | {:<wk$} |        mm       | where the numbers come from\n",
+        "method", "measure"
+    ));
+    for r in rows {
+        let v = match (r.value_mm, r.std_mm) {
+            (Some(v), Some(sd)) => format!("{v:6.3} ± {sd:6.3}"),
+            (Some(v), None) => format!("{v:6.3}         "),
+            _ => "    n/a        ".to_string(),
+        };
+        s.push_str(&format!(
+            " {:<wm$} | {:<wk$} | {v} | {}\n",
+            r.method, r.metric, r.source
+        ));
+    }
+    s
+}
+
+/// A 4×4 transform as an ITK transform file (`#Insight Transform File V1.0`, an
+/// `AffineTransform_double_3_3`), which 3D Slicer and ITK read. ITK files hold the
+/// resampling direction (from the fixed space to the moving one) in LPS, and Slicer
+/// shows a loaded file as its inverse in RAS; so the file holds `F·T⁻¹·F` with
+/// `F = diag(−1, −1, 1)`, and Slicer's linear transform ("to parent") is `T` itself, read
+/// in the frames' own axes. `None` when `T` is not invertible.
+pub fn itk_transform(t: &nalgebra::Matrix4<f64>) -> Option<String> {
+    let f = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0));
+    let m = f * t.try_inverse()? * f;
+    let mut p: Vec<String> = Vec::with_capacity(12);
+    for r in 0..3 {
+        for c in 0..3 {
+            p.push(format!("{}", m[(r, c)]));
+        }
+    }
+    for r in 0..3 {
+        p.push(format!("{}", m[(r, 3)]));
+    }
+    Some(format!(
+        "#Insight Transform File V1.0\n#Transform 0\nTransform: AffineTransform_double_3_3\nParameters: {}\nFixedParameters: 0 0 0\n",
+        p.join(" ")
+    ))
+}
+
+/// Reads back what [`itk_transform`] wrote: the transform `T`.
+pub fn read_itk_transform(text: &str) -> Option<nalgebra::Matrix4<f64>> {
+    if !text.starts_with("#Insight Transform File V1.0") {
+        return None;
+    }
+    let line = text.lines().find_map(|l| l.strip_prefix("Parameters:"))?;
+    let p: Vec<f64> = line
+        .split_whitespace()
+        .map(|x| x.parse().ok())
+        .collect::<Option<_>>()?;
+    if p.len() != 12 {
+        return None;
+    }
+    let mut m = nalgebra::Matrix4::identity();
+    for r in 0..3 {
+        for c in 0..3 {
+            m[(r, c)] = p[3 * r + c];
+        }
+        m[(r, 3)] = p[9 + r];
+    }
+    let f = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0));
+    (f * m * f).try_inverse()
+}
+
+/// Per-marker test errors (leave-one-phase-out): mean with a bar of ± one standard
+/// deviation, curve C1's markers then C2's.
+pub fn marker_error_figure(cal: &Calibration) -> crate::plot::Canvas {
+    let rows = &cal.evaluation.markers;
+    let mut series = vec![crate::plot::Series {
+        label: "mean error, bar: +/- 1 std".into(),
+        points: rows
+            .iter()
+            .enumerate()
+            .map(|(k, r)| (k as f64 + 1.0, r.mean_error_mm))
+            .collect(),
+        color: crate::plot::BLUE,
+        joined: false,
+    }];
+    // Half a marker of room on either side (unlabelled, in the background's colour).
+    let y = rows.first().map_or(0.0, |r| r.mean_error_mm);
+    series.push(crate::plot::Series {
+        label: String::new(),
+        points: vec![(0.5, y), (rows.len() as f64 + 0.5, y)],
+        color: [255, 255, 255],
+        joined: false,
+    });
+    for (k, r) in rows.iter().enumerate() {
+        let x = k as f64 + 1.0;
+        series.push(crate::plot::Series {
+            label: String::new(),
+            points: vec![
+                (x, (r.mean_error_mm - r.std_error_mm).max(0.0)),
+                (x, r.mean_error_mm + r.std_error_mm),
+            ],
+            color: crate::plot::BLUE,
+            joined: true,
+        });
+    }
+    crate::plot::chart(
+        "per-marker error, leave-one-phase-out (markers 1-4: curve C1, 5-8: C2)",
+        "marker",
+        "error (mm)",
+        &series,
+        960,
+        540,
+    )
+}
+
+/// A frame with its identified markers drawn (green rings, numbered) and, when known,
+/// the true ball centres (red dots).
+pub fn detections_figure(
+    img: &crate::image::GrayImage,
+    fm: &crate::calibrate::FrameMarkers,
+    truth: Option<&[[f64; 2]]>,
+) -> crate::plot::Canvas {
+    let mut c = crate::plot::Canvas::new(img.width, img.height);
+    for (px, &g) in c.rgb.chunks_exact_mut(3).zip(&img.data) {
+        px.copy_from_slice(&[g, g, g]);
+    }
+    for (k, m) in fm.markers.iter().enumerate() {
+        let Some([u, v]) = *m else { continue };
+        for a in 0..48 {
+            let (t0, t1) = (
+                a as f64 / 48.0 * std::f64::consts::TAU,
+                (a + 1) as f64 / 48.0 * std::f64::consts::TAU,
+            );
+            c.line(
+                u + 12.0 * t0.cos(),
+                v + 12.0 * t0.sin(),
+                u + 12.0 * t1.cos(),
+                v + 12.0 * t1.sin(),
+                crate::plot::GREEN,
+                2,
+            );
+        }
+        c.text(
+            u as i64 + 14,
+            v as i64 - 20,
+            &format!("{}", k + 1),
+            crate::plot::GREEN,
+            2,
+        );
+    }
+    for &[u, v] in truth.unwrap_or(&[]) {
+        c.dot(u, v, 2.5, crate::plot::RED);
+    }
+    c.text(
+        8,
+        8,
+        &format!(
+            "sequence {} frame {}: detections (green), truth (red)",
+            fm.sequence, fm.frame
+        ),
+        [255, 255, 0],
+        2,
+    );
+    c
+}

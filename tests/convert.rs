@@ -181,3 +181,109 @@ fn plus_recording_reads_as_a_dataset_with_a_geometry() {
         assert_eq!(o.status.code(), Some(1));
     }
 }
+
+/// `calibrate --export DIR`: an ITK transform file per phase and curve holding that
+/// phase's image → breast (as the result JSON gives it), and the three figures.
+#[test]
+fn calibrate_exports_itk_transforms_and_figures() {
+    let d = scratch("export");
+    let ds = d.join("ds");
+    ok(sonocal(&[
+        "simulate",
+        p(&ds),
+        "--cycles",
+        "1",
+        "--fidelity",
+        "ideal",
+        "--seed",
+        "5",
+    ]));
+    let json = d.join("r.json");
+    let ex = d.join("export");
+    ok(sonocal(&[
+        "calibrate",
+        p(&ds),
+        "--backend",
+        "cpu",
+        "--json",
+        p(&json),
+        "--export",
+        p(&ex),
+    ]));
+    let ph = phases(&json);
+    assert_eq!(ph.len(), 90);
+    let mut n = 0;
+    for x in &ph {
+        for s in ["1", "2"] {
+            let want: Vec<f64> = x["image_to_breast"][s]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            let name = format!(
+                "cycle{}_phase{:02}_curve{s}.tfm",
+                x["cycle"],
+                x["phase"].as_u64().unwrap()
+            );
+            let text = std::fs::read_to_string(ex.join(&name)).unwrap();
+            assert!(text.starts_with("#Insight Transform File V1.0\n#Transform 0\nTransform: AffineTransform_double_3_3\n"));
+            let m = sonocal::report::read_itk_transform(&text).expect("parses");
+            let want = nalgebra::Matrix4::from_row_slice(&want);
+            assert!(
+                (m - want).norm() < 1e-9 * want.norm(),
+                "{name}: {m} vs {want}"
+            );
+            n += 1;
+        }
+    }
+    assert_eq!(n, 180);
+    for f in [
+        "theta.png",
+        "marker_errors.png",
+        "detections_seq1_frame0.png",
+    ] {
+        let img = sonocal::io::png::decode_gray8(std::fs::File::open(ex.join(f)).unwrap());
+        // RGB figures: the 8-bit grey reader refuses them, but they are PNGs.
+        let bytes = std::fs::read(ex.join(f)).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG", "{f}");
+        assert!(img.is_err(), "{f} is a colour figure");
+    }
+}
+
+#[test]
+fn compare_prints_measured_rows_beside_the_quoted() {
+    let d = scratch("compare");
+    let json = d.join("cmp.json");
+    let out = ok(sonocal(&["compare", "--json", p(&json)]));
+    assert!(out.contains("Table 4, measured"), "{out}");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = v["rows"].as_array().unwrap();
+    let find = |m: &str, k: &str| {
+        rows.iter()
+            .find(|r| r["method"].as_str().unwrap().contains(m) && r["metric"] == k)
+            .unwrap_or_else(|| panic!("{m} {k} missing: {v}"))
+    };
+    for k in [
+        "CR, leave-one-phase-out",
+        "TRE, leave-one-phase-out",
+        "CR, cross-cycle",
+        "TRE, cross-cycle",
+    ] {
+        let r = find("this engine (markers", k);
+        assert!(r["value_mm"].as_f64().unwrap() > 0.0);
+        assert!(r["source"].as_str().unwrap().starts_with("measured"));
+    }
+    let pre = find("N-wire, this engine", "PRE3D, validation");
+    assert!(
+        (pre["value_mm"].as_f64().unwrap() - 1.247).abs() < 0.1,
+        "{pre}"
+    );
+    assert!(pre["source"].as_str().unwrap().contains("PLUS recordings"));
+    assert_eq!(find("Carbajal", "CR")["value_mm"], 1.97);
+    assert!(find("Carbajal", "CR")["source"]
+        .as_str()
+        .unwrap()
+        .starts_with("quoted"));
+}

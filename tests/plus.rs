@@ -104,8 +104,12 @@ fn nwire_reproduces_plus_calibration() {
         p(&out),
         "--baseline",
         p(&data(RESULTS)),
+        "--itk",
+        p(&d.join("image_to_probe.tfm")),
     ]));
     let v = json(&out);
+    let itk = std::fs::read_to_string(d.join("image_to_probe.tfm")).unwrap();
+    let back = sonocal::report::read_itk_transform(&itk).expect("ITK file");
     let m: Vec<f64> = v["image_to_probe"]
         .as_array()
         .unwrap()
@@ -114,6 +118,8 @@ fn nwire_reproduces_plus_calibration() {
         .collect();
     assert_eq!(m.len(), 16);
     assert_eq!(&m[12..], &[0.0, 0.0, 0.0, 1.0]);
+    let mm = nalgebra::Matrix4::from_row_slice(&m);
+    assert!((back - mm).norm() < 1e-9 * mm.norm(), "{back} vs {mm}");
     let b = &v["baseline"];
     assert!(
         b["translation_difference_mm"].as_f64().unwrap() <= 1.0,

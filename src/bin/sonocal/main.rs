@@ -120,6 +120,11 @@ enum Command {
         /// Write the θ(t) figure here (PNG).
         #[arg(long)]
         figure: Option<PathBuf>,
+        /// Write each phase's image → breast transform per curve into this folder as ITK
+        /// transform files (3D Slicer reads them), and PNG figures: per-marker errors, the
+        /// detections drawn on a frame.
+        #[arg(long)]
+        export: Option<PathBuf>,
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
         #[arg(long, value_enum, default_value = "markers")]
@@ -252,6 +257,22 @@ enum Command {
         /// PLUS's results file for the same recordings: report how far apart they are.
         #[arg(long)]
         baseline: Option<PathBuf>,
+        /// Write image → probe as an ITK transform file (3D Slicer reads it).
+        #[arg(long)]
+        itk: Option<PathBuf>,
+    },
+    /// The paper's Table 4 with measured rows: this engine's dynamic method on the
+    /// simulated phantom (CR/TRE, both protocols) and N-wire calibration on the real PLUS
+    /// recordings (PRE3D), next to the paper's quoted figures.
+    Compare {
+        /// Folder with the PLUS recordings, configuration and results (default: the
+        /// copy in this source tree's tests/data/plus).
+        #[arg(long)]
+        plus: Option<PathBuf>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long, default_value = "sonocal-compare.json")]
+        json: PathBuf,
     },
     /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a SPEC §7 dataset
     /// folder, either way.
@@ -417,6 +438,7 @@ fn cmd_calibrate(
     backend_arg: BackendArg,
     cfg: CalibrationConfig,
     meta: Option<&Path>,
+    export: Option<&Path>,
 ) -> anyhow::Result<()> {
     let backend = gpu_backend(backend_arg)?;
     let ds = io::convert::read_any(dataset, meta.map(read_meta).transpose()?)?;
@@ -432,6 +454,9 @@ fn cmd_calibrate(
     if let Some(p) = figure {
         io::write_atomic(p, &report::theta_figure(&ds, &cal).png()?)?;
         println!("wrote {}", p.display());
+    }
+    if let Some(dir) = export {
+        plus::export_calibration(dir, &ds, &cal)?;
     }
     Ok(())
 }
@@ -602,6 +627,7 @@ fn main() -> ExitCode {
             seed,
             no_refine,
             meta,
+            export,
         } => cmd_calibrate(
             &dataset,
             json.as_deref(),
@@ -609,6 +635,7 @@ fn main() -> ExitCode {
             backend,
             config(detector, fitness, rotation, seed, !no_refine),
             meta.as_deref(),
+            export.as_deref(),
         ),
         Command::Convert {
             input,
@@ -676,13 +703,16 @@ fn main() -> ExitCode {
             validation,
             json,
             baseline,
+            itk,
         } => plus::cmd_nwire(
             &config,
             &calibration,
             &validation,
             &json,
             baseline.as_deref(),
+            itk.as_deref(),
         ),
+        Command::Compare { plus, seed, json } => plus::cmd_compare(plus.as_deref(), seed, &json),
         Command::Watch { service, phases } => {
             sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
                 println!("{l}")

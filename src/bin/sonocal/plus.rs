@@ -12,6 +12,8 @@ use sonocal::io::plus::{read_config, read_results, PlusConfig};
 use sonocal::nwire::{self, agreement, find_patterns};
 use sonocal::GrayView;
 
+use sonocal::report;
+
 use super::write_json;
 
 /// One frame to detect in, from either kind of input.
@@ -175,6 +177,7 @@ pub(super) fn cmd_nwire(
     validation: &Path,
     json_out: &Path,
     baseline: Option<&Path>,
+    itk: Option<&Path>,
 ) -> anyhow::Result<()> {
     let cfg = read_config(config)?;
     let cal = nwire::observe(calibration, &cfg)?;
@@ -244,6 +247,217 @@ pub(super) fn cmd_nwire(
         });
     }
     write_json(json_out, &out)?;
+    println!("→ {}", json_out.display());
+    if let Some(p) = itk {
+        let text = report::itk_transform(&m).context("image → probe is singular")?;
+        sonocal::io::write_atomic(p, text.as_bytes())?;
+        println!("→ {} (ITK transform)", p.display());
+    }
+    Ok(())
+}
+
+/// `calibrate --export DIR`: per phase and curve the image → breast transform as an ITK
+/// file (`cycleC_phasePP_curveS.tfm`), the θ(t) figure, per-marker errors with bars
+/// (mean ± std over the leave-one-phase-out tests), and a frame with its detections.
+pub(super) fn export_calibration(
+    dir: &Path,
+    ds: &sonocal::Dataset,
+    cal: &sonocal::calibrate::Calibration,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut n = 0;
+    for p in &cal.phases {
+        for s in [1u8, 2] {
+            let Some(t) = cal.image_to_breast(ds, p, s) else {
+                continue;
+            };
+            let Some(text) = report::itk_transform(&t) else {
+                continue;
+            };
+            let name = format!("cycle{}_phase{:02}_curve{s}.tfm", p.cycle, p.phase);
+            sonocal::io::write_atomic(&dir.join(name), text.as_bytes())?;
+            n += 1;
+        }
+    }
+    let theta = dir.join("theta.png");
+    sonocal::io::write_atomic(&theta, &report::theta_figure(ds, cal).png()?)?;
+    let markers = dir.join("marker_errors.png");
+    sonocal::io::write_atomic(&markers, &report::marker_error_figure(cal).png()?)?;
+    let mut drawn = None;
+    if let Some(i) = cal.frames.iter().position(|f| f.found() == f.markers.len()) {
+        let fm = &cal.frames[i];
+        if let Some(entry) = ds
+            .frames
+            .iter()
+            .find(|e| e.sequence == fm.sequence && e.frame == fm.frame)
+        {
+            let img = sonocal::io::dataset::load_frame(ds, entry)?;
+            let truth = ds
+                .truth
+                .as_ref()
+                .and_then(|t| t.markers(fm.sequence, fm.frame));
+            let path = dir.join(format!(
+                "detections_seq{}_frame{}.png",
+                fm.sequence, fm.frame
+            ));
+            sonocal::io::write_atomic(&path, &report::detections_figure(&img, fm, truth).png()?)?;
+            drawn = Some(path);
+        }
+    }
+    println!(
+        "exported {n} ITK transforms, {}, {}{} → {}",
+        theta.display(),
+        markers.display(),
+        drawn.map_or(String::new(), |p| format!(", {}", p.display())),
+        dir.display()
+    );
+    Ok(())
+}
+
+/// `sonocal compare`.
+pub(super) fn cmd_compare(plus: Option<&Path>, seed: u64, json_out: &Path) -> anyhow::Result<()> {
+    use sonocal::report::CompareRow;
+    let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/plus");
+    let dir = plus.unwrap_or(&default);
+    let file = |n: &str| dir.join(n);
+    let (config, cal_seq, val_seq, results) = (
+        file("PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml"),
+        file("fCal_Test_Calibration_3NWires.igs.mha"),
+        file("fCal_Test_Validation_3NWires.igs.mha"),
+        file("FreehandCalibration3NWires.results.xml"),
+    );
+    for f in [&config, &cal_seq, &val_seq, &results] {
+        anyhow::ensure!(
+            f.exists(),
+            "{}: missing (give the PLUS folder with --plus)",
+            f.display()
+        );
+    }
+    println!("sonocal compare: the dynamic method on the simulated phantom (seed {seed}), N-wire on the PLUS recordings in {}", dir.display());
+    let ds = sonocal::sim::simulate(
+        &sonocal::sim::SimConfig::new(sonocal::sim::Fidelity::Realistic, 2, seed),
+        &|| {},
+    );
+    let cfg = sonocal::calibrate::CalibrationConfig {
+        seed,
+        ..Default::default()
+    };
+    let cal = sonocal::calibrate::calibrate(&ds, &cfg, &Default::default())?;
+    let pcfg = read_config(&config)?;
+    let c_obs = nwire::observe(&cal_seq, &pcfg)?;
+    let v_obs = nwire::observe(&val_seq, &pcfg)?;
+    let fit = nwire::calibrate(&c_obs.observations).context("too few middle-wire points")?;
+    let plus_res = read_results(&results)?;
+    let row =
+        |method: &str, metric: &str, v: Option<f64>, sd: Option<f64>, source: &str| CompareRow {
+            method: method.into(),
+            metric: metric.into(),
+            value_mm: v,
+            std_mm: sd,
+            source: source.into(),
+        };
+    let quoted = "quoted: Guo et al. 2022, Table 4";
+    let sim = format!("measured: this run, simulated phantom, 2 cycles, seed {seed}");
+    let real = "measured: this run, PLUS recordings (820×616, 188 + 94 frames)";
+    let mut rows = vec![
+        row(
+            "N-wire phantom (Carbajal et al. 2013)",
+            "CR",
+            Some(1.97),
+            None,
+            quoted,
+        ),
+        row(
+            "N-wire phantom (Carbajal et al. 2013)",
+            "TRE",
+            Some(2.06),
+            None,
+            quoted,
+        ),
+        row(
+            "Multi-wedge phantom (Najafi et al. 2014)",
+            "CR",
+            Some(1.58),
+            None,
+            quoted,
+        ),
+        row(
+            "Multi-wedge phantom (Najafi et al. 2014)",
+            "TRE",
+            Some(1.80),
+            None,
+            quoted,
+        ),
+        row(
+            "4-D dynamic phantom (Guo et al.)",
+            "CR",
+            Some(0.83),
+            None,
+            quoted,
+        ),
+        row(
+            "4-D dynamic phantom (Guo et al.)",
+            "TRE",
+            Some(0.89),
+            None,
+            quoted,
+        ),
+    ];
+    let me = "dynamic method, this engine (markers, full, unit)";
+    for (protocol, e) in [
+        ("leave-one-phase-out", cal.evaluation.leave_one_phase_out),
+        ("cross-cycle", cal.evaluation.cross_cycle),
+    ] {
+        rows.push(row(
+            me,
+            &format!("CR, {protocol}"),
+            e.map(|e| e.cr_mm),
+            None,
+            &sim,
+        ));
+        rows.push(row(
+            me,
+            &format!("TRE, {protocol}"),
+            e.map(|e| e.tre_mm),
+            None,
+            &sim,
+        ));
+    }
+    let nw = "N-wire, this engine";
+    for (set, obs) in [("validation", &v_obs), ("calibration", &c_obs)] {
+        let p = nwire::pre3d(&fit.image_to_probe, &obs.observations);
+        rows.push(row(
+            nw,
+            &format!("PRE3D, {set}"),
+            Some(p.mean),
+            Some(p.std),
+            real,
+        ));
+    }
+    let theirs = "quoted: PLUS's results file for the same recordings";
+    for (set, v) in [
+        ("validation", plus_res.pre3d_validation),
+        ("calibration", plus_res.pre3d_calibration),
+    ] {
+        rows.push(row(
+            "N-wire, PLUS fCal",
+            &format!("PRE3D, {set}"),
+            v.map(|v| v.mean),
+            v.map(|v| v.std),
+            theirs,
+        ));
+    }
+    println!();
+    print!("{}", report::compare_table(&rows));
+    println!(
+        "
+CR/TRE (SPEC §6) and PRE3D (reprojection of the N-wire middle points) are different measures;"
+    );
+    println!("the paper quotes N-wire CR/TRE from Carbajal et al., the PRE3D rows are measured on real recordings.");
+    write_json(
+        json_out,
+        &json!({"format": "sonocal-compare/1", "rows": rows}),
+    )?;
     println!("→ {}", json_out.display());
     Ok(())
 }
