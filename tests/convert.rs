@@ -243,11 +243,11 @@ fn calibrate_exports_itk_transforms_and_figures() {
         "marker_errors.png",
         "detections_seq1_frame0.png",
     ] {
-        let img = sonocal::io::png::decode_gray8(std::fs::File::open(ex.join(f)).unwrap());
-        // RGB figures: the 8-bit grey reader refuses them, but they are PNGs.
         let bytes = std::fs::read(ex.join(f)).unwrap();
-        assert_eq!(&bytes[1..4], b"PNG", "{f}");
-        assert!(img.is_err(), "{f} is a colour figure");
+        assert!(
+            bytes.starts_with(b"\x89PNG\r\n\x1a\n") && bytes.len() > 2000,
+            "{f}"
+        );
     }
 }
 
