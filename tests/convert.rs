@@ -88,6 +88,18 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
         assert!(pa.rotation.angle_to(&pb.rotation) < 1e-12);
         assert!((pa.translation - pb.translation).norm() < 1e-9);
     }
+    // acquire publishes a sequence file as it does a folder.
+    let service = format!("sonocal-convert-{}", std::process::id());
+    let out = ok(sonocal(&[
+        "acquire",
+        p(&seq),
+        "--frames",
+        "--rate",
+        "max",
+        "--service",
+        &service,
+    ]));
+    assert!(out.contains("360 samples"), "{out}");
     // calibrate on the folder, on the sequence file and on the folder written back.
     let mut results = Vec::new();
     for (name, input) in [("a", &ds), ("b", &seq), ("c", &back)] {

@@ -149,6 +149,42 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
 /// calibration needs them). `meta`: the geometry for a file that does not carry it
 /// (required then, and it overrides the file's own when given).
 pub fn read_sequence_dataset(path: &Path, meta: Option<DatasetMeta>) -> Result<Dataset> {
+    read_sequence_with(path, meta, &mut |_, img| {
+        Ok(FrameSource::Memory(Arc::new(img)))
+    })
+}
+
+/// Converts a sequence file into a dataset folder frame by frame (one frame in memory at
+/// a time; the folder appears whole at the end or not at all). Returns the dataset read
+/// (its frames pointing at files that were renamed into `out`).
+pub fn sequence_to_folder(path: &Path, meta: Option<DatasetMeta>, out: &Path) -> Result<Dataset> {
+    let mut read = None;
+    crate::io::dataset::write_staged(out, |staging| {
+        let frames = staging.join("frames");
+        std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
+        let ds = read_sequence_with(path, meta, &mut |f, img| {
+            let file = staging.join(crate::io::dataset::frame_file_name(f));
+            let bytes = crate::io::png::encode_gray8(&img).map_err(|m| Error::file(&file, m))?;
+            std::fs::write(&file, bytes).map_err(|e| Error::io(&file, e))?;
+            Ok(FrameSource::File(
+                out.join(crate::io::dataset::frame_file_name(f)),
+            ))
+        })?;
+        crate::io::dataset::write_tables(staging, &ds)?;
+        read = Some(ds);
+        Ok(())
+    })?;
+    read.ok_or_else(|| Error::file(out, "nothing converted"))
+}
+
+/// Where each frame's pixels go as the file is read.
+type FrameStore<'a> = dyn FnMut(&FrameEntry, crate::image::GrayImage) -> Result<FrameSource> + 'a;
+
+fn read_sequence_with(
+    path: &Path,
+    meta: Option<DatasetMeta>,
+    store: &mut FrameStore<'_>,
+) -> Result<Dataset> {
     let mut reader = SequenceReader::open(path)?;
     let h = reader.header().clone();
     let meta = match (meta, h.get(KEY_DATASET)) {
@@ -223,6 +259,16 @@ pub fn read_sequence_dataset(path: &Path, meta: Option<DatasetMeta>) -> Result<D
             })?,
             None => next_frame[s],
         };
+        if frame < next_frame[s] {
+            return Err(frame_err(
+                path,
+                info,
+                format!(
+                    "{FIELD_FRAME} = {frame} in sequence {sequence} does not follow frame {}",
+                    next_frame[s] - 1
+                ),
+            ));
+        }
         next_frame[s] = frame + 1;
         let timestamp_s = info
             .timestamp_s
@@ -246,13 +292,15 @@ pub fn read_sequence_dataset(path: &Path, meta: Option<DatasetMeta>) -> Result<D
             ndi_quaternion: q,
             line: info.index,
         });
-        ds.frames.push(FrameEntry {
+        let mut entry = FrameEntry {
             sequence,
             frame,
             timestamp_s,
-            source: FrameSource::Memory(Arc::new(f.image)),
+            source: FrameSource::Memory(Arc::new(crate::image::GrayImage::new(0, 0))),
             line: info.index,
-        });
+        };
+        entry.source = store(&entry, f.image)?;
+        ds.frames.push(entry);
     }
     if !skipped_image.is_empty() {
         ds.warnings.push(format!(

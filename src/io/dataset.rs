@@ -441,6 +441,12 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
 /// hidden sibling folder that is renamed into place at the end. `out` must not exist
 /// or be an empty folder.
 pub fn write_dataset(out: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
+    write_staged(out, |staging| write_into(staging, ds, progress))
+}
+
+/// Runs `fill` on a hidden sibling folder of `out` and renames it into place when it
+/// succeeds (removing it when not): `out` must not exist or be an empty folder.
+pub fn write_staged(out: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     if out.exists() {
         let empty = out.is_dir()
             && std::fs::read_dir(out)
@@ -456,7 +462,7 @@ pub fn write_dataset(out: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> 
     }
     let staging = super::temp_sibling(out);
     let _ = std::fs::remove_dir_all(&staging);
-    let result = write_into(&staging, ds, progress).and_then(|_| {
+    let result = fill(&staging).and_then(|_| {
         if out.exists() {
             std::fs::remove_dir(out).map_err(|e| Error::io(out, e))?;
         }
@@ -468,12 +474,34 @@ pub fn write_dataset(out: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> 
     result
 }
 
+/// A frame's PNG inside a dataset folder.
+pub fn frame_file_name(f: &FrameEntry) -> String {
+    format!("frames/s{}_{:05}.png", f.sequence, f.frame)
+}
+
 fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
+    std::fs::create_dir_all(dir.join("frames")).map_err(|e| Error::io(dir, e))?;
+    // Frames: encode on all cores.
+    let names: Vec<String> = ds.frames.iter().map(frame_file_name).collect();
+    let jobs: Vec<(&FrameEntry, &String)> = ds.frames.iter().zip(&names).collect();
+    crate::par::try_map(&jobs, |&(f, name)| -> Result<()> {
+        let img = load_frame(ds, f)?;
+        let path = dir.join(name);
+        let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+        progress();
+        Ok(())
+    })?;
+    write_tables(dir, ds)
+}
+
+/// Everything of a dataset folder but the frames' PNGs (already in `dir/frames` under
+/// [`frame_file_name`]): dataset.json, poses.csv, frames.csv, truth.json.
+pub fn write_tables(dir: &Path, ds: &Dataset) -> Result<()> {
     let io = |p: &Path| {
         let p = p.to_path_buf();
         move |e| Error::io(p, e)
     };
-    std::fs::create_dir_all(dir.join("frames")).map_err(io(dir))?;
     std::fs::write(dir.join("dataset.json"), meta_json(&ds.meta))
         .map_err(io(&dir.join("dataset.json")))?;
 
@@ -499,25 +527,10 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
     }
     std::fs::write(dir.join("poses.csv"), poses).map_err(io(&dir.join("poses.csv")))?;
 
-    // Frames: encode on all cores.
-    let names: Vec<String> = ds
-        .frames
-        .iter()
-        .map(|f| format!("frames/s{}_{:05}.png", f.sequence, f.frame))
-        .collect();
-    let jobs: Vec<(&FrameEntry, &String)> = ds.frames.iter().zip(&names).collect();
-    crate::par::try_map(&jobs, |&(f, name)| -> Result<()> {
-        let img = load_frame(ds, f)?;
-        let path = dir.join(name);
-        let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
-        std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
-        progress();
-        Ok(())
-    })?;
-
     let mut frames = String::from(FRAMES_HEADER);
     frames.push('\n');
-    for (f, name) in ds.frames.iter().zip(&names) {
+    for f in &ds.frames {
+        let name = frame_file_name(f);
         frames.push_str(&format!(
             "{},{},{},{}\n",
             f.sequence, f.frame, f.timestamp_s, name

@@ -483,11 +483,10 @@ pub(super) fn cmd_convert(
     use sonocal::io::convert;
     match (mha::is_sequence_file(input), mha::is_sequence_file(output)) {
         (true, false) => {
-            let ds = convert::read_sequence_dataset(input, meta.map(read_meta).transpose()?)?;
+            let ds = convert::sequence_to_folder(input, meta.map(read_meta).transpose()?, output)?;
             for w in &ds.warnings {
                 eprintln!("warning: {w}");
             }
-            sonocal::io::dataset::write_dataset(output, &ds, &|| {})?;
             println!(
                 "{} → {}: {} frames ({} in sequence 1, {} in sequence 2)",
                 input.display(),
