@@ -90,7 +90,7 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
     }
     // acquire publishes a sequence file as it does a folder.
     let service = format!("sonocal-convert-{}", std::process::id());
-    let out = ok(sonocal(&[
+    let o = sonocal(&[
         "acquire",
         p(&seq),
         "--frames",
@@ -98,8 +98,9 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
         "max",
         "--service",
         &service,
-    ]));
-    assert!(out.contains("360 samples"), "{out}");
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success() && err.contains("360 samples"), "{err}");
     // calibrate on the folder, on the sequence file and on the folder written back.
     let mut results = Vec::new();
     for (name, input) in [("a", &ds), ("b", &seq), ("c", &back)] {
