@@ -179,8 +179,9 @@ pub fn evaluate(
         c.1[p.phase as usize] = Some(p);
     }
     let mut lopo = Vec::new();
-    let mut rows: std::collections::BTreeMap<(u8, u8), (Vector3<f64>, f64, f64, usize)> =
-        Default::default();
+    // Per marker: summed calibrated position, error, squared error, count.
+    type Acc = (Vector3<f64>, f64, f64, usize);
+    let mut rows: std::collections::BTreeMap<(u8, u8), Acc> = Default::default();
     for (params, index) in cycles.values() {
         for t in 0..fpc {
             let Some(p) = index[t] else { continue };

@@ -179,7 +179,7 @@ pub fn read_config(path: &Path) -> Result<PlusConfig> {
         max_candidates: num("NumberOfMaximumFiducialPointCandidates", 20.0)?.clamp(3.0, 200.0)
             as usize,
     };
-    if !(segmentation.mm_per_px > 0.0) {
+    if segmentation.mm_per_px <= 0.0 {
         return Err(xml_err(
             path,
             "Segmentation ApproximateSpacingMmPerPixel must be positive",
