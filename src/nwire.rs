@@ -120,7 +120,17 @@ pub fn find_patterns(
     let max_diff = cfg.segmentation.max_angle_difference_deg;
     let mut best: Option<(f64, Vec<usize>)> = None;
     let mut chosen: Vec<usize> = Vec::with_capacity(n);
-    search(&ls, n, max_diff, 0, 0.0, &mut chosen, &mut best);
+    let mut budget = SEARCH_BUDGET;
+    search(
+        &ls,
+        n,
+        max_diff,
+        0,
+        0.0,
+        &mut chosen,
+        &mut best,
+        &mut budget,
+    );
     let (_, sel) = best?;
     let mut sel: Vec<Line> = sel.into_iter().map(|i| ls[i]).collect();
     sel.sort_by(|a, b| a.mean_v.total_cmp(&b.mean_v));
@@ -144,8 +154,13 @@ pub fn find_patterns(
     Some(out)
 }
 
+/// Lines the pattern search may look at in one frame: a frame full of collinear
+/// speckle cannot stall the reader (the best set found by then is taken).
+const SEARCH_BUDGET: usize = 1 << 21;
+
 /// Depth-first choice of `n` disjoint, mutually parallel lines; lines are sorted by
 /// score, so a branch stops once it cannot beat the best found.
+#[allow(clippy::too_many_arguments)]
 fn search(
     ls: &[Line],
     n: usize,
@@ -154,6 +169,7 @@ fn search(
     score: f64,
     chosen: &mut Vec<usize>,
     best: &mut Option<(f64, Vec<usize>)>,
+    budget: &mut usize,
 ) {
     if chosen.len() == n {
         if best.as_ref().is_none_or(|(s, _)| score > *s) {
@@ -162,6 +178,10 @@ fn search(
         return;
     }
     for i in from..ls.len() {
+        if *budget == 0 {
+            return;
+        }
+        *budget -= 1;
         let left = (n - chosen.len()) as f64;
         if best
             .as_ref()
@@ -177,7 +197,16 @@ fn search(
         });
         if fits {
             chosen.push(i);
-            search(ls, n, max_diff, i + 1, score + l.score, chosen, best);
+            search(
+                ls,
+                n,
+                max_diff,
+                i + 1,
+                score + l.score,
+                chosen,
+                best,
+                budget,
+            );
             chosen.pop();
         }
     }

@@ -30,6 +30,8 @@ pub struct Segmentation {
     pub max_angle_difference_deg: f64,
     pub min_theta_deg: f64,
     pub max_theta_deg: f64,
+    /// The brightest dots the N search considers (PLUS: 20; held to 3–60 so that the
+    /// search over triples stays bounded).
     pub max_candidates: usize,
 }
 
@@ -176,7 +178,7 @@ pub fn read_config(path: &Path) -> Result<PlusConfig> {
         max_angle_difference_deg: num("MaxAngleDifferenceDegrees", 10.0)?,
         min_theta_deg: num("MinThetaDegrees", -70.0)?,
         max_theta_deg: num("MaxThetaDegrees", 70.0)?,
-        max_candidates: num("NumberOfMaximumFiducialPointCandidates", 20.0)?.clamp(3.0, 200.0)
+        max_candidates: num("NumberOfMaximumFiducialPointCandidates", 20.0)?.clamp(3.0, 60.0)
             as usize,
     };
     if segmentation.mm_per_px <= 0.0 {
