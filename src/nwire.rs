@@ -298,53 +298,87 @@ pub fn observe(path: &std::path::Path, cfg: &PlusConfig) -> Result<Recording> {
         frames: reader.header().frames,
         ..Recording::default()
     };
-    while let Some(f) = reader.next_frame() {
-        let f = f?;
-        let i = f.info.index;
-        let (probe, reference) = (
-            transform_of(&f.info, "ProbeToTracker"),
-            transform_of(&f.info, "ReferenceToTracker"),
-        );
-        let (Some(probe), Some(reference), true) = (probe, reference, f.info.image_ok) else {
-            rec.invalid.push(i);
-            rec.dots.push(Vec::new());
-            continue;
-        };
-        let Some(tracker_to_probe) = probe.try_inverse() else {
-            return Err(Error::file(
-                path,
-                format!("frame {i}: ProbeToTrackerTransform is singular"),
-            ));
-        };
-        let dots = detect_dots(GrayView::from(&f.image), &params);
-        let Some(wd) = find_patterns(&dots, cfg, orientation.as_deref()) else {
-            rec.unrecognised.push(i);
-            rec.dots.push(Vec::new());
-            continue;
-        };
-        let phantom_to_probe = tracker_to_probe * reference * cfg.phantom_to_reference;
-        for (p, n) in cfg.patterns.iter().enumerate() {
-            let at = |w: usize| {
-                wd.iter()
-                    .find(|d| d.pattern == p && d.wire == w)
-                    .map(|d| [d.u, d.v])
-            };
-            let (Some(a), Some(b), Some(c)) = (at(0), at(1), at(2)) else {
-                continue;
-            };
-            if let Some(m) = middle_point(n, a, b, c) {
-                let q = phantom_to_probe * m.push(1.0);
-                rec.observations.push(MiddleObs {
-                    frame: i,
-                    pattern: p,
-                    image: b,
-                    probe: Vector3::new(q[0], q[1], q[2]),
-                });
+    // Frames are read in order and detected a batch at a time on all cores.
+    let mut batch: Vec<crate::io::mha::SequenceFrame> = Vec::with_capacity(OBSERVE_BATCH);
+    loop {
+        batch.clear();
+        while batch.len() < OBSERVE_BATCH {
+            match reader.next_frame() {
+                Some(f) => batch.push(f?),
+                None => break,
             }
         }
-        rec.dots.push(wd);
+        if batch.is_empty() {
+            break;
+        }
+        let found = crate::par::map(&batch, |f| {
+            f.info.image_ok.then(|| {
+                let dots = detect_dots(GrayView::from(&f.image), &params);
+                find_patterns(&dots, cfg, orientation.as_deref())
+            })
+        });
+        for (f, wd) in batch.iter().zip(found) {
+            place(path, cfg, &f.info, wd, &mut rec)?;
+        }
     }
     Ok(rec)
+}
+
+/// Frames detected together in [`observe`] (about 8 MB of 820×616 frames).
+const OBSERVE_BATCH: usize = 16;
+
+/// Files one frame's identified dots (`None`: image INVALID; `Some(None)`: no Ns) and
+/// its middle-wire observations.
+fn place(
+    path: &std::path::Path,
+    cfg: &PlusConfig,
+    info: &FrameInfo,
+    wd: Option<Option<Vec<WireDot>>>,
+    rec: &mut Recording,
+) -> Result<()> {
+    let i = info.index;
+    let (probe, reference) = (
+        transform_of(info, "ProbeToTracker"),
+        transform_of(info, "ReferenceToTracker"),
+    );
+    let (Some(probe), Some(reference), Some(wd)) = (probe, reference, wd) else {
+        rec.invalid.push(i);
+        rec.dots.push(Vec::new());
+        return Ok(());
+    };
+    let Some(tracker_to_probe) = probe.try_inverse() else {
+        return Err(Error::file(
+            path,
+            format!("frame {i}: ProbeToTrackerTransform is singular"),
+        ));
+    };
+    let Some(wd) = wd else {
+        rec.unrecognised.push(i);
+        rec.dots.push(Vec::new());
+        return Ok(());
+    };
+    let phantom_to_probe = tracker_to_probe * reference * cfg.phantom_to_reference;
+    for (p, n) in cfg.patterns.iter().enumerate() {
+        let at = |w: usize| {
+            wd.iter()
+                .find(|d| d.pattern == p && d.wire == w)
+                .map(|d| [d.u, d.v])
+        };
+        let (Some(a), Some(b), Some(c)) = (at(0), at(1), at(2)) else {
+            continue;
+        };
+        if let Some(m) = middle_point(n, a, b, c) {
+            let q = phantom_to_probe * m.push(1.0);
+            rec.observations.push(MiddleObs {
+                frame: i,
+                pattern: p,
+                image: b,
+                probe: Vector3::new(q[0], q[1], q[2]),
+            });
+        }
+    }
+    rec.dots.push(wd);
+    Ok(())
 }
 
 fn apply(m: &Matrix4<f64>, uv: [f64; 2]) -> Vector3<f64> {
