@@ -35,8 +35,9 @@ impl GpuKernels {
 #[derive(Debug, Clone, Copy)]
 pub enum Backend<'a> {
     Cpu,
-    /// Marker detection in batches of a cycle's frames, all phases' swarms in one
-    /// submission; identities, the chain and the refinement stay on the CPU (f64).
+    /// Detection and the swarm on the GPU: offline in batches (a cycle's frames, all
+    /// phases' swarms in one submission), live one frame / one phase at a time;
+    /// identities, the chain and the refinement stay on the CPU (f64).
     Gpu {
         ctx: &'a GpuContext,
         kernels: &'a GpuKernels,
