@@ -211,6 +211,7 @@ fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
     let y1 = min(i32(y) + i32(mp.search_rows), h - 1);
     var u = f32(x);
     var v_top = i32(y);
+    // CENTRING_ROUNDS (src/detect/markers.rs): a fixed count, no early stop.
     for (var it = 0; it < 4; it++) {
         var ypk = i32(y);
         var best = -1.0;
@@ -236,10 +237,7 @@ fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
             sx += wgt * f32(xx);
         }
         if (sw <= 0.0) { return vec3<f32>(0.0); }
-        let nu = sx / sw;
-        let moved = abs(nu - u);
-        u = nu;
-        if (moved < 0.01) { break; }
+        u = sx / sw;
     }
     var vt = f32(v_top);
     if (v_top >= 1 && v_top + 1 <= h - 1) {

@@ -294,6 +294,9 @@ pub fn detect_markers<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams) -> Vec
     out
 }
 
+/// Re-centring rounds of the lateral centroid (shaders/markers.wgsl uses the same).
+pub const CENTRING_ROUNDS: usize = 4;
+
 /// Sub-pixel ball centre near a streak candidate whose box top is at `(x, y)`.
 fn refine(img: GrayView<'_>, p: &MarkerParams, x: usize, y: usize) -> Option<(f64, f64)> {
     let (w, h) = (img.width as i64, img.height as i64);
@@ -317,10 +320,12 @@ fn refine(img: GrayView<'_>, p: &MarkerParams, x: usize, y: usize) -> Option<(f6
     let y0 = y as i64 - (2.0 * rv).ceil() as i64;
     let y1 = y as i64 + (2.0 * rv).ceil() as i64;
 
-    // Lateral centre: centroid of the top of the streak, window ±ru, re-centred.
+    // Lateral centre: centroid of the top of the streak, window ±ru, re-centred a fixed
+    // number of times (no early stop: a stop rule at a threshold would let the f32 GPU
+    // twin stop a round earlier or later than this on the same frame).
     let mut u = x as f64;
     let mut v_top = y as f64;
-    for _ in 0..4 {
+    for _ in 0..CENTRING_ROUNDS {
         let prof = col_profile(u, y0.max(0), y1.min(h - 1));
         let (ypk, _) =
             prof.iter()
@@ -351,12 +356,7 @@ fn refine(img: GrayView<'_>, p: &MarkerParams, x: usize, y: usize) -> Option<(f6
         if sw <= 0.0 {
             return None;
         }
-        let nu = sx / sw;
-        let moved = (nu - u).abs();
-        u = nu;
-        if moved < 0.01 {
-            break;
-        }
+        u = sx / sw;
     }
 
     // Parabola through the peak row and its neighbours.

@@ -71,8 +71,9 @@ impl FastKernel {
         if bytes * 4 > max_binding {
             return Err(Error::Gpu(format!("a {w}×{h} frame needs {} B of scores, above the adapter's {max_binding} B storage binding limit", bytes * 4)));
         }
-        // Every pixel of the rectangle could be a corner, though NMS keeps at most a quarter.
-        let capacity = (((x1 - x0) * (y1 - y0)).div_ceil(4) + 1) as u32;
+        // Strict 3×3 maxima are never 8-adjacent: at most one in each 2×2 block of the
+        // rectangle (a quarter of a large one, half of a one-row one).
+        let capacity = ((x1 - x0).div_ceil(2) * (y1 - y0).div_ceil(2)) as u32;
         let params = GpuFastParams {
             width: w as u32,
             height: h as u32,
@@ -117,7 +118,14 @@ impl FastKernel {
             ],
         );
         let words: Vec<u32> = ctx.read("fast corners", &cb, words_out)?;
-        let n = (words[0] as usize).min(capacity as usize);
+        let n = words[0] as usize;
+        if n > capacity as usize {
+            return Err(Error::Gpu(format!(
+                "FAST found {n} corners, more than the {capacity} a {}×{} rectangle can hold",
+                x1 - x0,
+                y1 - y0
+            )));
+        }
         Ok((0..n)
             .map(|k| Corner {
                 x: words[1 + 3 * k],

@@ -82,7 +82,12 @@ impl Layout {
             };
             let on = level_used(quota, lw, lh);
             let (x0, y0, x1, y1) = if on { fast_rect(lw, lh) } else { (0, 0, 0, 0) };
-            let capacity = if on { lw * lh / 4 + 1 } else { 0 };
+            // Strict 3×3 maxima are never 8-adjacent: at most one in each 2×2 block.
+            let capacity = if on {
+                (x1 - x0).div_ceil(2) * (y1 - y0).div_ceil(2)
+            } else {
+                0
+            };
             let kept_capacity = if on { 2 * quota + 16 } else { 0 };
             let (xb, yb) = (xtab.len() / 3, ytab.len() / 3);
             if l > 0 {
