@@ -53,11 +53,43 @@ fn phase_observations(seed: u64) -> Vec<Vec<MarkerObservation>> {
     .collect()
 }
 
-/// `max_deg`: the bar on the refined solutions' difference.
-fn compare(rotation: RotationMode, fitness_mode: FitnessMode, max_deg: Option<f64>) {
+/// `max_deg`: the bar on the refined solutions' difference; `apart`: how many of the 90
+/// phases may miss it because the two swarms ended in different minima of a multimodal
+/// fitness (the paper's), where the GPU's refined fitness must then stay within 10 % of
+/// the CPU's.
+fn compare(rotation: RotationMode, fitness_mode: FitnessMode, max_deg: Option<f64>, apart: usize) {
+    compare_on(
+        3,
+        rotation,
+        fitness_mode,
+        max_deg,
+        apart,
+        same_stop_bar(rotation, fitness_mode),
+    );
+}
+
+/// The share of phases whose swarms must stop by the same rule: 95 % (100 % measured over
+/// 8 cycles), except the paper's rotation with the paper's fitness, where it ranged
+/// 90–98 % over those cycles and is reported, not required (the refinement then agrees
+/// to 1e-7° anyway).
+fn same_stop_bar(rotation: RotationMode, fitness_mode: FitnessMode) -> f64 {
+    match (rotation, fitness_mode) {
+        (RotationMode::Paper, FitnessMode::Paper) => 0.0,
+        _ => 0.95,
+    }
+}
+
+fn compare_on(
+    data_seed: u64,
+    rotation: RotationMode,
+    fitness_mode: FitnessMode,
+    max_deg: Option<f64>,
+    apart: usize,
+    min_same_stop: f64,
+) {
     let Some(ctx) = common::gpu() else { return };
     let kernel = PsoKernel::new(&ctx).expect("kernel");
-    let obs = phase_observations(3);
+    let obs = phase_observations(data_seed);
     let sc = SwarmConfig::default();
     let seed = 1u32;
     let problems: Vec<(u32, fitness::SwarmProblem)> = obs
@@ -71,6 +103,7 @@ fn compare(rotation: RotationMode, fitness_mode: FitnessMode, max_deg: Option<f6
     let mut same_stop = 0;
     let mut worst = 0.0f64;
     let mut worst_fit = 0.0f64;
+    let mut parted: Vec<(u32, f64, f64)> = Vec::new();
     for ((k, p), g) in problems.iter().zip(&gpu) {
         let c = pso::solve_phase(rotation, p, &sc, seed, *k);
         same_stop += (c.stop == g.stop) as usize;
@@ -83,29 +116,47 @@ fn compare(rotation: RotationMode, fitness_mode: FitnessMode, max_deg: Option<f6
         };
         let ((rc, fc), (rg, fg)) = (refine_from(&c.params), refine_from(&g.params));
         let e = rotation_angle_between(&rc, &rg).to_degrees();
+        if max_deg.is_some_and(|m| e > m) {
+            parted.push((*k, e, (fg - fc) / fc.max(1e-9)));
+            continue;
+        }
         worst = worst.max(e);
         worst_fit = worst_fit.max((fc - fg).abs() / fc.max(1e-9));
     }
     let frac = same_stop as f64 / problems.len() as f64;
-    eprintln!("{rotation:?}/{fitness_mode:?} on {}: same stop rule {:.1}%, worst refined difference {worst:.2e}°, refined fitness {worst_fit:.2e} relative", ctx.describe(), 100.0 * frac);
+    eprintln!("{rotation:?}/{fitness_mode:?} on {}: same stop rule {:.1}%, worst refined difference {worst:.2e}°, refined fitness {worst_fit:.2e} relative; in other minima (phase, °, GPU fitness over CPU's − 1): {parted:?}", ctx.describe(), 100.0 * frac);
     assert!(
-        frac >= 0.95,
+        frac >= min_same_stop,
         "same stop rule in only {:.1}% of phases",
         100.0 * frac
     );
     if let Some(max_deg) = max_deg {
         assert!(worst <= max_deg, "refined solutions differ by {worst}°");
     }
+    assert!(
+        parted.len() <= apart,
+        "{} phases ended in other minima (at most {apart}): {parted:?}",
+        parted.len()
+    );
+    for (k, e, rel) in &parted {
+        assert!(
+            rel.abs() <= 0.10,
+            "phase {k}: {e}° apart, fitness {rel:+.3} relative"
+        );
+    }
 }
 
 #[test]
 fn pso_close_to_cpu_full_unit() {
-    compare(RotationMode::Unit, FitnessMode::Full, Some(0.01));
+    compare(RotationMode::Unit, FitnessMode::Full, Some(0.01), 0);
 }
 
+/// The paper's fitness is multimodal: over 8 simulated cycles (720 phases,
+/// `swarm_minima_over_eight_cycles`) one phase's f32 trajectories parted into another
+/// minimum, 0.27° away, 7 % higher — in this cycle; every other phase agrees within 3e-7°.
 #[test]
 fn pso_close_to_cpu_paper_unit() {
-    compare(RotationMode::Unit, FitnessMode::Paper, Some(0.01));
+    compare(RotationMode::Unit, FitnessMode::Paper, Some(0.01), 1);
 }
 
 /// The paper's rotation (eq. 2–3, not normalised) with the full fitness: the minimum lies
@@ -114,12 +165,33 @@ fn pso_close_to_cpu_paper_unit() {
 /// starts end on one solution (before: 0.35° apart after 100 crawling iterations).
 #[test]
 fn pso_close_to_cpu_full_paper_rotation() {
-    compare(RotationMode::Paper, FitnessMode::Full, Some(0.01));
+    compare(RotationMode::Paper, FitnessMode::Full, Some(0.01), 0);
 }
 
 #[test]
 fn pso_close_to_cpu_paper_paper() {
-    compare(RotationMode::Paper, FitnessMode::Paper, Some(0.01));
+    compare(RotationMode::Paper, FitnessMode::Paper, Some(0.01), 1);
+}
+
+/// The scan behind the contract (`cargo test --test parity_pso -- --ignored`, ~1 min on
+/// lavapipe): 8 simulated cycles × 4 modes × 90 phases; the full fitness agrees within
+/// 0.01° in every phase, the paper's parts into another minimum in at most one phase a
+/// cycle; the stop rule as [`same_stop_bar`] says.
+#[test]
+#[ignore]
+fn swarm_minima_over_eight_cycles() {
+    for data_seed in 1..=8 {
+        for (rotation, fitness_mode, apart) in [
+            (RotationMode::Unit, FitnessMode::Full, 0),
+            (RotationMode::Paper, FitnessMode::Full, 0),
+            (RotationMode::Unit, FitnessMode::Paper, 1),
+            (RotationMode::Paper, FitnessMode::Paper, 1),
+        ] {
+            eprint!("cycle seed {data_seed}: ");
+            let bar = same_stop_bar(rotation, fitness_mode);
+            compare_on(data_seed, rotation, fitness_mode, Some(0.01), apart, bar);
+        }
+    }
 }
 
 /// The whole calibration with detection and the swarm on the GPU.

@@ -3,9 +3,14 @@
 //!
 //! Parity contract with the CPU twin (`src/solve/pso.rs`), tested in
 //! `tests/parity_pso.rs`: the same random numbers bit for bit (integer hash); the same
-//! stop rule in at least 95% of phases; after the f64 refinement, solutions within
+//! stop rule in at least 95% of phases (100% measured over 8 cycles; with the paper's
+//! rotation and fitness 90–98%, reported, not required); after the f64 refinement, solutions within
 //! 0.01° of the CPU's. (WGSL lets the compiler fuse multiply-adds, so f32 trajectories
-//! may part after many iterations; the refinement removes the difference.)
+//! may part after many iterations; the refinement removes the difference.) With the
+//! paper's fitness, which is multimodal, parted trajectories can settle in different
+//! minima: measured in 1 of 720 phases (0.27° apart, fitness 7 % higher on the GPU), so
+//! there one phase in 90 may miss the 0.01° with its fitness within 10 %; with the full
+//! fitness no phase of 1 440 did.
 
 use bytemuck::{Pod, Zeroable};
 
