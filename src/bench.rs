@@ -53,9 +53,9 @@ pub struct BenchReport {
 pub struct Transport {
     pub samples: usize,
     pub rate_hz: f64,
-    pub p50_us: f64,
-    pub p99_us: f64,
-    pub max_us: f64,
+    /// iceoryx2, send → the subscriber holds the sample (`p50_us`, `p99_us`, `max_us`).
+    #[serde(flatten)]
+    pub latency: Latency,
     /// The machine's floor under it: waking a sleeping thread through a futex
     /// (park/unpark) and through a unix datagram socket, no iceoryx2.
     pub floor_futex: Latency,
@@ -347,13 +347,10 @@ pub fn run(
         let names = sonocal_ipc::Names::new(&format!("sonocal-bench-{}", std::process::id()));
         let lat = crate::stream::transport_latency(&names, cfg.transport_samples, rate_hz)?;
         let (futex, datagram) = crate::stream::wake_floor(cfg.transport_samples, rate_hz)?;
-        let l = Latency::of(&lat);
         Some(Transport {
             samples: lat.len(),
             rate_hz,
-            p50_us: l.p50_us,
-            p99_us: l.p99_us,
-            max_us: l.max_us,
+            latency: Latency::of(&lat),
             floor_futex: Latency::of(&futex),
             floor_unix_datagram: Latency::of(&datagram),
         })
@@ -428,7 +425,7 @@ pub fn table(r: &BenchReport) -> String {
         let _ = writeln!(
             s,
             "\ntransport (iceoryx2, 640×480 frame, send → subscriber holds it, {} frames at {} Hz): p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs",
-            t.samples, t.rate_hz, t.p50_us, t.p99_us, t.max_us
+            t.samples, t.rate_hz, t.latency.p50_us, t.latency.p99_us, t.latency.max_us
         );
         for (what, l) in [
             ("futex (park/unpark)", t.floor_futex),

@@ -220,10 +220,7 @@ pub fn detect_frames_on(
             fallback: (on_cpu > 0).then(|| {
                 format!("{on_cpu} frames overflowed the GPU detector's slots and were detected on the CPU")
             }),
-            stages: vec![match config.detector {
-                Detector::Markers => "markers",
-                Detector::Orb => "orb",
-            }],
+            stages: vec![config.detector.name()],
         },
     })
 }

@@ -198,15 +198,11 @@ impl LiveEngine {
     /// frame's or phase's work on the CPU, reports a [`LiveOutput::Fallback`], and the
     /// engine continues on the CPU.
     pub fn use_gpu(&mut self, gpu: GpuBackend) {
-        let stage = match self.config.detector {
-            crate::detect::markers::Detector::Markers => "markers",
-            crate::detect::markers::Detector::Orb => "orb",
-        };
         self.used = BackendUsed {
             name: "gpu",
             adapter: Some(gpu.ctx.describe()),
             fallback: None,
-            stages: vec![stage, "swarm"],
+            stages: vec![self.config.detector.name(), "swarm"],
         };
         self.gpu = Some(gpu);
     }

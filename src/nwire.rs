@@ -338,7 +338,7 @@ fn place(
 ) -> Result<()> {
     let i = info.index;
     let (probe, reference) = (
-        transform_of(info, "ProbeToTracker"),
+        transform_of(info, crate::io::convert::PROBE_TRANSFORM),
         transform_of(info, "ReferenceToTracker"),
     );
     let (Some(probe), Some(reference), Some(wd)) = (probe, reference, wd) else {

@@ -388,7 +388,7 @@ pub fn compare_table(rows: &[CompareRow]) -> String {
 /// `F = diag(−1, −1, 1)`, and Slicer's linear transform ("to parent") is `T` itself, read
 /// in the frames' own axes. `None` when `T` is not invertible.
 pub fn itk_transform(t: &nalgebra::Matrix4<f64>) -> Option<String> {
-    let f = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0));
+    let f = lps_flip();
     let m = f * t.try_inverse()? * f;
     let mut p: Vec<String> = Vec::with_capacity(12);
     for r in 0..3 {
@@ -425,8 +425,13 @@ pub fn read_itk_transform(text: &str) -> Option<nalgebra::Matrix4<f64>> {
         }
         m[(r, 3)] = p[9 + r];
     }
-    let f = nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0));
+    let f = lps_flip();
     (f * m * f).try_inverse()
+}
+
+/// `F = diag(−1, −1, 1)`: between ITK's LPS and Slicer's RAS (its own inverse).
+fn lps_flip() -> nalgebra::Matrix4<f64> {
+    nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0))
 }
 
 /// Per-marker test errors (leave-one-phase-out): mean with a bar of ± one standard

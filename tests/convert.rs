@@ -4,48 +4,21 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sonocal-convert-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
+use std::path::Path;
 
-fn sonocal(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_sonocal"))
-        .args(args)
-        .output()
-        .expect("run sonocal")
-}
-
-fn ok(o: std::process::Output) -> String {
-    let out = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    out
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
-}
+use common::{json, ok, p, scratch, sonocal};
 
 fn phases(path: &Path) -> Vec<serde_json::Value> {
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
-    v["phases"].as_array().unwrap().clone()
+    json(path)["phases"].as_array().unwrap().clone()
 }
 
 #[test]
 fn folder_to_sequence_and_back_calibrates_the_same() {
     let d = scratch("roundtrip");
     let ds = d.join("ds");
-    ok(sonocal(&[
+    ok(&sonocal(&[
         "simulate",
         p(&ds),
         "--cycles",
@@ -54,10 +27,10 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
         "11",
     ]));
     let seq = d.join("ds.igs.mha");
-    let out = ok(sonocal(&["convert", p(&ds), p(&seq)]));
+    let out = ok(&sonocal(&["convert", p(&ds), p(&seq)]));
     assert!(out.contains("360 frames"), "{out}");
     let back = d.join("back");
-    let out = ok(sonocal(&["convert", p(&seq), p(&back)]));
+    let out = ok(&sonocal(&["convert", p(&seq), p(&back)]));
     assert!(
         out.contains("180 in sequence 1, 180 in sequence 2"),
         "{out}"
@@ -105,7 +78,7 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
     let mut results = Vec::new();
     for (name, input) in [("a", &ds), ("b", &seq), ("c", &back)] {
         let json = d.join(format!("{name}.json"));
-        ok(sonocal(&[
+        ok(&sonocal(&[
             "calibrate",
             p(input),
             "--backend",
@@ -133,8 +106,7 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
 #[test]
 fn plus_recording_reads_as_a_dataset_with_a_geometry() {
     let d = scratch("plus");
-    let rec = Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data/plus/fCal_Test_Validation_3NWires.igs.mha");
+    let rec = common::plus_data("fCal_Test_Validation_3NWires.igs.mha");
     // Without a geometry: refused, saying what is missing.
     let o = sonocal(&["convert", p(&rec), p(&d.join("nometa"))]);
     assert_eq!(o.status.code(), Some(1));
@@ -151,7 +123,7 @@ fn plus_recording_reads_as_a_dataset_with_a_geometry() {
     let mp = d.join("dataset.json");
     std::fs::write(&mp, sonocal::io::dataset::meta_json(&meta)).unwrap();
     let out = d.join("folder");
-    let text = ok(sonocal(&["convert", p(&rec), p(&out), "--meta", p(&mp)]));
+    let text = ok(&sonocal(&["convert", p(&rec), p(&out), "--meta", p(&mp)]));
     assert!(
         text.contains("94 frames (94 in sequence 1, 0 in sequence 2)"),
         "{text}"
@@ -201,7 +173,7 @@ fn plus_recording_reads_as_a_dataset_with_a_geometry() {
 fn calibrate_exports_itk_transforms_and_figures() {
     let d = scratch("export");
     let ds = d.join("ds");
-    ok(sonocal(&[
+    ok(&sonocal(&[
         "simulate",
         p(&ds),
         "--cycles",
@@ -213,7 +185,7 @@ fn calibrate_exports_itk_transforms_and_figures() {
     ]));
     let json = d.join("r.json");
     let ex = d.join("export");
-    ok(sonocal(&[
+    ok(&sonocal(&[
         "calibrate",
         p(&ds),
         "--backend",
@@ -268,7 +240,7 @@ fn calibrate_exports_itk_transforms_and_figures() {
 fn compare_prints_measured_rows_beside_the_quoted() {
     let d = scratch("compare");
     let json = d.join("cmp.json");
-    let out = ok(sonocal(&["compare", "--json", p(&json)]));
+    let out = ok(&sonocal(&["compare", "--json", p(&json)]));
     assert!(out.contains("Table 4, measured"), "{out}");
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();

@@ -7,24 +7,15 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
+
+use common::{plus_data, scratch};
 
 use proptest::prelude::*;
 use sonocal::io::mha::{read_header, SequenceReader, SequenceWriter};
 use sonocal::{GrayImage, GrayView};
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sonocal-mha-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn plus(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data/plus")
-        .join(name)
-}
 
 fn frame(w: usize, h: usize, k: usize) -> GrayImage {
     let data = (0..w * h).map(|i| ((i * 7 + k * 13) % 251) as u8).collect();
@@ -93,7 +84,7 @@ fn plus_recordings_are_read_whole() {
         ("fCal_Test_Calibration_3NWires.igs.mha", 188),
         ("fCal_Test_Validation_3NWires.igs.mha", 94),
     ] {
-        let path = plus(name);
+        let path = plus_data(name);
         let h = read_header(&path).unwrap();
         assert_eq!((h.width, h.height, h.frames), (820, 616, frames), "{name}");
         assert!(h.compressed);
@@ -117,7 +108,7 @@ fn plus_recordings_are_read_whole() {
             .all(|w| w[1].info.timestamp_s > w[0].info.timestamp_s));
     }
     // The first frame's transform as printed in the header.
-    let h = read_header(&plus("fCal_Test_Calibration_3NWires.igs.mha")).unwrap();
+    let h = read_header(&plus_data("fCal_Test_Calibration_3NWires.igs.mha")).unwrap();
     let t = h.frame_info[0].transform("ProbeToTracker").unwrap();
     assert_eq!(t.matrix[3], 264.765);
     assert_eq!(t.matrix[15], 1.0);

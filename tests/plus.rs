@@ -5,53 +5,36 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+mod common;
+
+use std::path::Path;
+
+use common::{json, ok, p, plus_data, scratch, sonocal};
 
 use nalgebra::Vector3;
 use sonocal::io::plus::Wire;
-
-fn data(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .join("tests/data/plus")
-        .join(name)
-}
 
 const CONFIG: &str = "PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml";
 const RESULTS: &str = "FreehandCalibration3NWires.results.xml";
 const CAL: &str = "fCal_Test_Calibration_3NWires.igs.mha";
 const VAL: &str = "fCal_Test_Validation_3NWires.igs.mha";
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sonocal-plus-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
-}
-
-fn sonocal(args: &[&str]) -> std::process::Output {
-    Command::new(env!("CARGO_BIN_EXE_sonocal"))
-        .args(args)
-        .output()
-        .expect("run sonocal")
-}
-
-fn ok(o: &std::process::Output) -> String {
-    let out = String::from_utf8_lossy(&o.stdout).into_owned();
-    assert!(
-        o.status.success(),
-        "{out}{}",
-        String::from_utf8_lossy(&o.stderr)
-    );
-    out
-}
-
-fn json(p: &Path) -> serde_json::Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap()).unwrap()
-}
-
-fn p(path: &Path) -> &str {
-    path.to_str().unwrap()
+/// `sonocal nwire` on `config`, PLUS's calibration recording and `validation`.
+fn nwire(config: &Path, validation: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let cal = plus_data(CAL);
+    let mut args = vec![
+        "nwire",
+        "--config",
+        p(config),
+        "--calibration",
+        p(&cal),
+        "--validation",
+        p(validation),
+        "--json",
+        p(out),
+    ];
+    args.extend_from_slice(extra);
+    sonocal(&args)
 }
 
 #[test]
@@ -61,13 +44,13 @@ fn detect_finds_plus_points_on_both_recordings() {
         let out = d.join(format!("{rec}.json"));
         let stdout = ok(&sonocal(&[
             "detect",
-            p(&data(rec)),
+            p(&plus_data(rec)),
             "--json",
             p(&out),
             "--config",
-            p(&data(CONFIG)),
+            p(&plus_data(CONFIG)),
             "--reference",
-            p(&data(RESULTS)),
+            p(&plus_data(RESULTS)),
         ]));
         let v = json(&out);
         assert_eq!(v["frames"].as_array().unwrap().len(), frames);
@@ -92,21 +75,17 @@ fn detect_finds_plus_points_on_both_recordings() {
 fn nwire_reproduces_plus_calibration() {
     let d = scratch("nwire");
     let out = d.join("nwire.json");
-    let stdout = ok(&sonocal(&[
-        "nwire",
-        "--config",
-        p(&data(CONFIG)),
-        "--calibration",
-        p(&data(CAL)),
-        "--validation",
-        p(&data(VAL)),
-        "--json",
-        p(&out),
-        "--baseline",
-        p(&data(RESULTS)),
-        "--itk",
-        p(&d.join("image_to_probe.tfm")),
-    ]));
+    let stdout = ok(&nwire(
+        &plus_data(CONFIG),
+        &plus_data(VAL),
+        &out,
+        &[
+            "--baseline",
+            p(&plus_data(RESULTS)),
+            "--itk",
+            p(&d.join("image_to_probe.tfm")),
+        ],
+    ));
     let v = json(&out);
     let itk = std::fs::read_to_string(d.join("image_to_probe.tfm")).unwrap();
     let back = sonocal::report::read_itk_transform(&itk).expect("ITK file");
@@ -146,7 +125,7 @@ fn nwire_reproduces_plus_calibration() {
 #[test]
 fn invalid_frames_are_skipped_and_counted() {
     let d = scratch("invalid");
-    let src = std::fs::read(data(VAL)).unwrap();
+    let src = std::fs::read(plus_data(VAL)).unwrap();
     let end = src
         .windows(24)
         .position(|w| w == b"ElementDataFile = LOCAL\n")
@@ -166,17 +145,7 @@ fn invalid_frames_are_skipped_and_counted() {
     let val = d.join("val.igs.mha");
     std::fs::write(&val, bytes).unwrap();
     let out = d.join("nwire.json");
-    ok(&sonocal(&[
-        "nwire",
-        "--config",
-        p(&data(CONFIG)),
-        "--calibration",
-        p(&data(CAL)),
-        "--validation",
-        p(&val),
-        "--json",
-        p(&out),
-    ]));
+    ok(&nwire(&plus_data(CONFIG), &val, &out, &[]));
     let v = json(&out);
     assert_eq!(
         v["frames"]["validation"]["invalid"],
@@ -192,7 +161,7 @@ fn invalid_frames_are_skipped_and_counted() {
 #[test]
 fn bad_configuration_and_inputs_are_clear_errors() {
     let d = scratch("bad");
-    let cfg = std::fs::read_to_string(data(CONFIG)).unwrap();
+    let cfg = std::fs::read_to_string(plus_data(CONFIG)).unwrap();
     let cases = [
         (
             "noref.xml",
@@ -217,17 +186,7 @@ fn bad_configuration_and_inputs_are_clear_errors() {
     for (name, text, want) in cases {
         let path = d.join(name);
         std::fs::write(&path, text).unwrap();
-        let o = sonocal(&[
-            "nwire",
-            "--config",
-            p(&path),
-            "--calibration",
-            p(&data(CAL)),
-            "--validation",
-            p(&data(VAL)),
-            "--json",
-            p(&d.join("out.json")),
-        ]);
+        let o = nwire(&path, &plus_data(VAL), &d.join("out.json"), &[]);
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "{name}: {err}");
         assert!(err.contains(want), "{name}: {err}");
@@ -236,11 +195,11 @@ fn bad_configuration_and_inputs_are_clear_errors() {
     // A results file for other recordings: no section starts at the input's first frame.
     let o = sonocal(&[
         "detect",
-        p(&data(VAL)),
+        p(&plus_data(VAL)),
         "--json",
         p(&d.join("det.json")),
         "--reference",
-        p(&data(CONFIG)),
+        p(&plus_data(CONFIG)),
     ]);
     assert_eq!(o.status.code(), Some(1));
     assert!(!d.join("det.json").exists());

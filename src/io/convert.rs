@@ -149,7 +149,7 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
 /// calibration needs them). `meta`: the geometry for a file that does not carry it
 /// (required then, and it overrides the file's own when given).
 pub fn read_sequence_dataset(path: &Path, meta: Option<DatasetMeta>) -> Result<Dataset> {
-    read_sequence_with(path, meta, &mut |_, img| {
+    read_sequence_with(path, meta, &mut |_, _, img| {
         Ok(FrameSource::Memory(Arc::new(img)))
     })
 }
@@ -162,13 +162,12 @@ pub fn sequence_to_folder(path: &Path, meta: Option<DatasetMeta>, out: &Path) ->
     crate::io::dataset::write_staged(out, |staging| {
         let frames = staging.join("frames");
         std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
-        let ds = read_sequence_with(path, meta, &mut |f, img| {
-            let file = staging.join(crate::io::dataset::frame_file_name(f));
+        let ds = read_sequence_with(path, meta, &mut |sequence, frame, img| {
+            let name = crate::io::dataset::frame_file_name(sequence, frame);
+            let file = staging.join(&name);
             let bytes = crate::io::png::encode_gray8(&img).map_err(|m| Error::file(&file, m))?;
             std::fs::write(&file, bytes).map_err(|e| Error::io(&file, e))?;
-            Ok(FrameSource::File(
-                out.join(crate::io::dataset::frame_file_name(f)),
-            ))
+            Ok(FrameSource::File(out.join(name)))
         })?;
         crate::io::dataset::write_tables(staging, &ds)?;
         read = Some(ds);
@@ -177,8 +176,8 @@ pub fn sequence_to_folder(path: &Path, meta: Option<DatasetMeta>, out: &Path) ->
     read.ok_or_else(|| Error::file(out, "nothing converted"))
 }
 
-/// Where each frame's pixels go as the file is read.
-type FrameStore<'a> = dyn FnMut(&FrameEntry, crate::image::GrayImage) -> Result<FrameSource> + 'a;
+/// Where each frame's pixels go as the file is read (given its sequence and frame).
+type FrameStore<'a> = dyn FnMut(u8, u32, crate::image::GrayImage) -> Result<FrameSource> + 'a;
 
 fn read_sequence_with(
     path: &Path,
@@ -186,7 +185,7 @@ fn read_sequence_with(
     store: &mut FrameStore<'_>,
 ) -> Result<Dataset> {
     let mut reader = SequenceReader::open(path)?;
-    let h = reader.header().clone();
+    let h = reader.header();
     let meta = match (meta, h.get(KEY_DATASET)) {
         (Some(m), _) => m,
         (None, Some(text)) => parse_meta(path, text)?,
@@ -292,31 +291,29 @@ fn read_sequence_with(
             ndi_quaternion: q,
             line: info.index,
         });
-        let mut entry = FrameEntry {
+        let line = info.index;
+        ds.frames.push(FrameEntry {
             sequence,
             frame,
             timestamp_s,
-            source: FrameSource::Memory(Arc::new(crate::image::GrayImage::new(0, 0))),
-            line: info.index,
-        };
-        entry.source = store(&entry, f.image)?;
-        ds.frames.push(entry);
+            source: store(sequence, frame, f.image)?,
+            line,
+        });
     }
-    if !skipped_image.is_empty() {
-        ds.warnings.push(format!(
-            "{}: {} frames marked INVALID skipped: {:?}",
-            path.display(),
-            skipped_image.len(),
-            skipped_image
-        ));
-    }
-    if !skipped_pose.is_empty() {
-        ds.warnings.push(format!(
-            "{}: {} frames with an INVALID {PROBE_TRANSFORM}Transform skipped: {:?}",
-            path.display(),
-            skipped_pose.len(),
-            skipped_pose
-        ));
+    for (skipped, why) in [
+        (skipped_image, "marked INVALID".to_string()),
+        (
+            skipped_pose,
+            format!("with an INVALID {PROBE_TRANSFORM}Transform"),
+        ),
+    ] {
+        if !skipped.is_empty() {
+            ds.warnings.push(format!(
+                "{}: {} frames {why} skipped: {skipped:?}",
+                path.display(),
+                skipped.len()
+            ));
+        }
     }
     ds.frames.sort_by_key(|f| (f.sequence, f.frame));
     if ds.frames.is_empty() {

@@ -475,14 +475,18 @@ pub fn write_staged(out: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Resul
 }
 
 /// A frame's PNG inside a dataset folder.
-pub fn frame_file_name(f: &FrameEntry) -> String {
-    format!("frames/s{}_{:05}.png", f.sequence, f.frame)
+pub fn frame_file_name(sequence: u8, frame: u32) -> String {
+    format!("frames/s{sequence}_{frame:05}.png")
 }
 
 fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
     std::fs::create_dir_all(dir.join("frames")).map_err(|e| Error::io(dir, e))?;
     // Frames: encode on all cores.
-    let names: Vec<String> = ds.frames.iter().map(frame_file_name).collect();
+    let names: Vec<String> = ds
+        .frames
+        .iter()
+        .map(|f| frame_file_name(f.sequence, f.frame))
+        .collect();
     let jobs: Vec<(&FrameEntry, &String)> = ds.frames.iter().zip(&names).collect();
     crate::par::try_map(&jobs, |&(f, name)| -> Result<()> {
         let img = load_frame(ds, f)?;
@@ -530,7 +534,7 @@ pub fn write_tables(dir: &Path, ds: &Dataset) -> Result<()> {
     let mut frames = String::from(FRAMES_HEADER);
     frames.push('\n');
     for f in &ds.frames {
-        let name = frame_file_name(f);
+        let name = frame_file_name(f.sequence, f.frame);
         frames.push_str(&format!(
             "{},{},{},{}\n",
             f.sequence, f.frame, f.timestamp_s, name

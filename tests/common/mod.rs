@@ -93,3 +93,53 @@ pub fn add_streaks(
         }
     }
 }
+
+/// A fresh scratch folder for this test binary's `name`.
+#[allow(dead_code)]
+pub fn scratch(name: &str) -> std::path::PathBuf {
+    let d = std::env::temp_dir().join(format!("sonocal-test-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).expect("scratch folder");
+    d
+}
+
+/// A file of the PLUS recordings in tests/data/plus.
+#[allow(dead_code)]
+pub fn plus_data(name: &str) -> std::path::PathBuf {
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/plus")
+        .join(name)
+}
+
+/// Runs the `sonocal` binary.
+#[allow(dead_code)]
+pub fn sonocal(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_sonocal"))
+        .args(args)
+        .output()
+        .expect("run sonocal")
+}
+
+/// Its stdout, after checking that it succeeded (else both streams in the failure).
+#[allow(dead_code)]
+pub fn ok(o: &std::process::Output) -> String {
+    let out = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(
+        o.status.success(),
+        "{out}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    out
+}
+
+/// A path as a command-line argument.
+#[allow(dead_code)]
+pub fn p(path: &std::path::Path) -> &str {
+    path.to_str().expect("utf-8 path")
+}
+
+/// A JSON file, parsed.
+#[allow(dead_code)]
+pub fn json(path: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(path).expect("json file")).expect("json")
+}

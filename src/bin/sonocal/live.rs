@@ -92,14 +92,7 @@ pub(super) fn cmd_serve(
     backend: BackendArg,
 ) -> anyhow::Result<()> {
     use sonocal::stream::{serve, ServeEvent, ServeStop};
-    let path = if meta.is_dir() {
-        meta.join("dataset.json")
-    } else {
-        meta.to_path_buf()
-    };
-    let text = std::fs::read_to_string(&path)
-        .with_context(|| format!("{}: cannot read", path.display()))?;
-    let meta = io::dataset::parse_meta(&path, &text)?;
+    let meta = super::read_meta(meta)?;
     let stop = ServeStop {
         cycles,
         idle: idle_exit.map(std::time::Duration::from_secs_f64),

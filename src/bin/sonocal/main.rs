@@ -127,14 +127,8 @@ enum Command {
         export: Option<PathBuf>,
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
-        #[arg(long, value_enum, default_value = "markers")]
-        detector: DetectorArg,
-        #[arg(long, value_enum, default_value = "full")]
-        fitness: FitnessArg,
-        #[arg(long, value_enum, default_value = "unit")]
-        rotation: RotationArg,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        #[command(flatten)]
+        method: MethodArgs,
         /// Skip the Levenberg–Marquardt refinement after the swarm.
         #[arg(long)]
         no_refine: bool,
@@ -210,14 +204,8 @@ enum Command {
         /// Stop after this many seconds without input, once input has arrived.
         #[arg(long)]
         idle_exit: Option<f64>,
-        #[arg(long, value_enum, default_value = "markers")]
-        detector: DetectorArg,
-        #[arg(long, value_enum, default_value = "full")]
-        fitness: FitnessArg,
-        #[arg(long, value_enum, default_value = "unit")]
-        rotation: RotationArg,
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
+        #[command(flatten)]
+        method: MethodArgs,
         /// At the end, write every phase recalibrated as a SPEC §8 result.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -347,27 +335,34 @@ fn gpu_context(b: BackendArg) -> anyhow::Result<Option<GpuContext>> {
     }
 }
 
-fn config(
+/// The calibration method's choices, shared by `calibrate` and `serve`.
+#[derive(clap::Args, Clone, Copy)]
+struct MethodArgs {
+    #[arg(long, value_enum, default_value = "markers")]
     detector: DetectorArg,
+    #[arg(long, value_enum, default_value = "full")]
     fitness: FitnessArg,
+    #[arg(long, value_enum, default_value = "unit")]
     rotation: RotationArg,
+    #[arg(long, default_value_t = 1)]
     seed: u64,
-    refine: bool,
-) -> CalibrationConfig {
+}
+
+fn config(m: MethodArgs, refine: bool) -> CalibrationConfig {
     CalibrationConfig {
-        detector: match detector {
+        detector: match m.detector {
             DetectorArg::Markers => Detector::Markers,
             DetectorArg::Orb => Detector::Orb,
         },
-        fitness: match fitness {
+        fitness: match m.fitness {
             FitnessArg::Paper => FitnessMode::Paper,
             FitnessArg::Full => FitnessMode::Full,
         },
-        rotation: match rotation {
+        rotation: match m.rotation {
             RotationArg::Paper => RotationMode::Paper,
             RotationArg::Unit => RotationMode::Unit,
         },
-        seed,
+        seed: m.seed,
         refine,
         ..CalibrationConfig::default()
     }
@@ -489,10 +484,7 @@ fn main() -> ExitCode {
             json,
             figure,
             backend,
-            detector,
-            fitness,
-            rotation,
-            seed,
+            method,
             no_refine,
             meta,
             export,
@@ -501,7 +493,7 @@ fn main() -> ExitCode {
             json.as_deref(),
             figure.as_deref(),
             backend,
-            config(detector, fitness, rotation, seed, !no_refine),
+            config(method, !no_refine),
             meta.as_deref(),
             export.as_deref(),
         ),
@@ -544,10 +536,7 @@ fn main() -> ExitCode {
             service,
             cycles,
             idle_exit,
-            detector,
-            fitness,
-            rotation,
-            seed,
+            method,
             json,
             backend,
         } => cmd_serve(
@@ -555,7 +544,7 @@ fn main() -> ExitCode {
             &service,
             cycles,
             idle_exit,
-            config(detector, fitness, rotation, seed, true),
+            config(method, true),
             json.as_deref(),
             backend,
         ),

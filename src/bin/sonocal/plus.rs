@@ -22,41 +22,44 @@ struct Input {
     label: serde_json::Value,
     timestamp_s: Option<f64>,
     ok: bool,
-    image: sonocal::GrayImage,
+    image: std::sync::Arc<sonocal::GrayImage>,
 }
 
-/// Calls `each` on every frame of a sequence file (streamed) or a dataset folder.
+/// Calls `each` on every frame of a sequence file (streamed) or a dataset folder, with
+/// the file's image orientation (a folder has none).
 fn for_each_frame(
     input: &Path,
-    mut each: impl FnMut(Input) -> anyhow::Result<()>,
-) -> anyhow::Result<Option<String>> {
+    mut each: impl FnMut(Input, Option<&str>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
     if mha::is_sequence_file(input) {
         let mut r = SequenceReader::open(input)?;
         let orientation = r.header().orientation.clone();
         while let Some(f) = r.next_frame() {
             let f = f?;
-            each(Input {
+            let frame = Input {
                 index: f.info.index,
                 label: json!(f.info.index),
                 timestamp_s: f.info.timestamp_s,
                 ok: f.info.image_ok,
-                image: f.image,
-            })?;
+                image: std::sync::Arc::new(f.image),
+            };
+            each(frame, orientation.as_deref())?;
         }
-        Ok(orientation)
+        Ok(())
     } else {
         let ds = sonocal::io::dataset::read_dataset(input)?;
         for (i, f) in ds.frames.iter().enumerate() {
             let img = sonocal::io::dataset::load_frame(&ds, f)?;
-            each(Input {
+            let frame = Input {
                 index: i,
                 label: json!({"sequence": f.sequence, "frame": f.frame}),
                 timestamp_s: Some(f.timestamp_s),
                 ok: true,
-                image: (*img).clone(),
-            })?;
+                image: img,
+            };
+            each(frame, None)?;
         }
-        Ok(None)
+        Ok(())
     }
 }
 
@@ -70,16 +73,11 @@ pub(super) fn cmd_detect(
     let params = cfg
         .as_ref()
         .map_or_else(DotParams::default, nwire::dot_params);
-    let orientation = if mha::is_sequence_file(input) {
-        mha::read_header(input)?.orientation
-    } else {
-        None
-    };
     let mut frames = Vec::new();
     let mut found: Vec<Vec<[f64; 2]>> = Vec::new();
     let mut first_t: Option<f64> = None;
     let (mut invalid, mut unrecognised) = (Vec::new(), Vec::new());
-    for_each_frame(input, |f| {
+    for_each_frame(input, |f, orientation| {
         first_t = first_t.or(f.timestamp_s);
         if !f.ok {
             invalid.push(f.index);
@@ -87,14 +85,14 @@ pub(super) fn cmd_detect(
             found.push(Vec::new());
             return Ok(());
         }
-        let dots = detect_dots(GrayView::from(&f.image), &params);
+        let dots = detect_dots(GrayView::from(f.image.as_ref()), &params);
         let dots_json: Vec<_> = dots
             .iter()
             .map(|d| json!({"u": d.u, "v": d.v, "score": d.score, "area": d.area}))
             .collect();
         let mut entry = json!({"index": f.index, "frame": f.label, "timestamp_s": f.timestamp_s, "status": "ok", "dots": dots_json});
         match &cfg {
-            Some(c) => match find_patterns(&dots, c, orientation.as_deref()) {
+            Some(c) => match find_patterns(&dots, c, orientation) {
                 Some(w) => {
                     entry["wires"] = json!(w
                         .iter()
@@ -356,53 +354,15 @@ pub(super) fn cmd_compare(plus: Option<&Path>, seed: u64, json_out: &Path) -> an
             std_mm: sd,
             source: source.into(),
         };
-    let quoted = "quoted: Guo et al. 2022, Table 4";
     let sim = format!("measured: this run, simulated phantom, 2 cycles, seed {seed}");
     let real = "measured: this run, PLUS recordings (820×616, 188 + 94 frames)";
-    let mut rows = vec![
-        row(
-            "N-wire phantom (Carbajal et al. 2013)",
-            "CR",
-            Some(1.97),
-            None,
-            quoted,
-        ),
-        row(
-            "N-wire phantom (Carbajal et al. 2013)",
-            "TRE",
-            Some(2.06),
-            None,
-            quoted,
-        ),
-        row(
-            "Multi-wedge phantom (Najafi et al. 2014)",
-            "CR",
-            Some(1.58),
-            None,
-            quoted,
-        ),
-        row(
-            "Multi-wedge phantom (Najafi et al. 2014)",
-            "TRE",
-            Some(1.80),
-            None,
-            quoted,
-        ),
-        row(
-            "4-D dynamic phantom (Guo et al.)",
-            "CR",
-            Some(0.83),
-            None,
-            quoted,
-        ),
-        row(
-            "4-D dynamic phantom (Guo et al.)",
-            "TRE",
-            Some(0.89),
-            None,
-            quoted,
-        ),
-    ];
+    // The paper's quoted figures, one row per measure.
+    let mut rows: Vec<CompareRow> = report::paper_table4()
+        .into_iter()
+        .flat_map(|q| {
+            [("CR", q.cr_mm), ("TRE", q.tre_mm)].map(|(k, v)| row(&q.method, k, v, None, &q.source))
+        })
+        .collect();
     let me = "dynamic method, this engine (markers, full, unit)";
     for (protocol, e) in [
         ("leave-one-phase-out", cal.evaluation.leave_one_phase_out),
