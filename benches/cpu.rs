@@ -47,7 +47,8 @@ fn solver(c: &mut Criterion) {
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 2), &|| {});
     let cfg = CalibrationConfig::default();
     let dets = detect_frames(&ds, &cfg, &|| {}).expect("detections");
-    let frames = assign_identities(&ds, &dets).expect("frames");
+    let frames =
+        assign_identities(&ds, &dets, sonocal::detect::markers::Detector::Markers).expect("frames");
     let phases: Vec<PhaseResult> = solve_phases(&ds, &frames, &cfg, &|| {});
     let obs: Vec<_> = phases
         .iter()

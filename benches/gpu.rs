@@ -29,8 +29,12 @@ fn gpu(c: &mut Criterion) {
     let kernel = PsoKernel::new(&ctx).expect("kernel");
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 2), &|| {});
     let cfg = CalibrationConfig::default();
-    let frames =
-        assign_identities(&ds, &detect_frames(&ds, &cfg, &|| {}).expect("detect")).expect("ids");
+    let frames = assign_identities(
+        &ds,
+        &detect_frames(&ds, &cfg, &|| {}).expect("detect"),
+        cfg.detector,
+    )
+    .expect("ids");
     let phases = solve_phases(&ds, &frames, &cfg, &|| {});
     let problems: Vec<_> = phases
         .iter()

@@ -1,4 +1,4 @@
-// Steel-ball marker detection for a batch of frames (SPEC §4), four passes:
+// Steel-ball marker detection for a batch of frames (docs/model.md), four passes:
 // markers_columns (column sums), markers_rows (their running sums along each row),
 // markers_response (the streak response, six reads a pixel), markers_select (one
 // workgroup per frame: threshold, candidates, greedy suppression, sub-pixel centres).
@@ -20,6 +20,8 @@ struct MarkerParams {
     gap: u32,
     flank: u32,
     tall: u32,
+    // Rows from the box above's top down to the centre box's top.
+    lift: u32,
     sep_x: u32,
     sep_y: u32,
     centre_n: i32,
@@ -28,13 +30,17 @@ struct MarkerParams {
     min_contrast: u32,
     peak_limit: u32,
     max_markers: u32,
-    // ⌈2·radius_v⌉ and round(radius_v): the refinement's search and echo extents, rows.
-    search_rows: u32,
-    echo_rows: u32,
+    // The refinement's window: rows above and below the box top, the most rows between
+    // runs of one echo, and the columns either side of the candidate it looks at.
+    up_rows: u32,
+    down_rows: u32,
+    gap_rows: u32,
+    reach: u32,
     radius_u: f32,
     radius_v: f32,
+    // The comet tail's period, rows.
+    period: f32,
     pad0: u32,
-    pad1: u32,
 }
 
 @group(0) @binding(0) var<uniform> mp: MarkerParams;
@@ -49,11 +55,16 @@ struct MarkerParams {
 @group(0) @binding(5) var<storage, read_write> results: array<u32>;
 
 const MAX_OUT: u32 = 16u;
+// Rows of a refinement window (the host refuses larger radii).
+const MAX_PROFILE: u32 = 256u;
+const FLAT_LEVELS: i32 = 3;
+const EDGE_LEVELS: i32 = 6;
+const CENTRING_ROUNDS: i32 = 4;
 const OUT_WORDS: u32 = 68u; // 4 + 4 · MAX_OUT
 const MAX_PEAKS: u32 = 64u;
 const BINS: u32 = 512u;
 const SAMPLE_STRIDE: u32 = 7u;
-const MAD_SCALE_E4: i32 = 118608;
+const MAD_SCALE_E4: i32 = 59304;
 // 0: not written (the host clears the buffer first).
 const STATUS_OK: u32 = 1u;
 const STATUS_OVERFLOW: u32 = 2u;
@@ -104,7 +115,8 @@ fn box_sum(row: u32, x0: u32, x1: u32) -> i32 {
     return i32(columns[row + x1] - below);
 }
 
-// centre_sum · flank_n − max(left, right) · centre_n, zero where the boxes leave the frame.
+// centre_sum · flank_n − max(max(left, right) · centre_n, above · flank_n), zero where the
+// boxes leave the frame.
 @compute @workgroup_size(16, 16)
 fn markers_response(@builtin(global_invocation_id) id: vec3<u32>) {
     let x = id.x;
@@ -114,12 +126,14 @@ fn markers_response(@builtin(global_invocation_id) id: vec3<u32>) {
     let reach = mp.gap + mp.flank;
     let plane = f * mp.width * mp.height;
     var r = 0i;
-    if (y < mp.height - mp.tall && x >= reach && x < mp.width - reach) {
+    if (y >= mp.lift && y < mp.height - mp.tall && x >= reach && x < mp.width - reach) {
         let row = plane + y * mp.width;
+        let over = plane + (y - mp.lift) * mp.width;
         let c = box_sum(row, x - mp.half, x + mp.half);
         let left = box_sum(row, x - reach, x - mp.gap - 1u);
         let right = box_sum(row, x + mp.gap + 1u, x + reach);
-        r = c * mp.flank_n - max(left, right) * mp.centre_n;
+        let above = box_sum(over, x - mp.half, x + mp.half);
+        r = c * mp.flank_n - max(max(left, right) * mp.centre_n, above * mp.flank_n);
     }
     response[plane + y * mp.width + x] = r;
 }
@@ -174,82 +188,178 @@ fn ahead(r: i32, i: u32, rb: i32, ib: u32) -> bool {
     return r > rb || (r == rb && i < ib);
 }
 
-fn pxc(f: u32, x: i32, y: i32) -> f32 {
+fn pxi(f: u32, x: i32, y: i32) -> i32 {
     let xc = clamp(x, 0, i32(mp.width) - 1);
     let yc = clamp(y, 0, i32(mp.height) - 1);
-    return f32(frame_px(f, xc, yc));
+    return i32(frame_px(f, xc, yc));
 }
 
-// Mean over three columns around u (linear in u) of row yy.
-fn profile(f: u32, u: f32, yy: i32) -> f32 {
-    let x0 = floor(u);
-    let fr = u - x0;
-    let xi = i32(x0);
-    var s = 0.0;
-    for (var dx = -1; dx <= 1; dx++) {
-        s += (1.0 - fr) * pxc(f, xi + dx, yy) + fr * pxc(f, xi + dx + 1, yy);
+// Three-column sums about column xi of rows top .. top + n − 1.
+fn column_sums(f: u32, xi: i32, top: i32, n: u32, prof: ptr<function, array<i32, MAX_PROFILE>>) {
+    for (var i = 0u; i < n; i++) {
+        let y = top + i32(i);
+        (*prof)[i] = pxi(f, xi - 1, y) + pxi(f, xi, y) + pxi(f, xi + 1, y);
     }
-    return s / 3.0;
 }
 
-// Column xx's sum over rows [top, bottom] inside the frame, times its window coverage.
-fn covered_column(f: u32, xx: i32, top: i32, bottom: i32, lo: f32, hi: f32) -> f32 {
-    let xf = f32(xx);
-    let cover = clamp(min(xf + 0.5, hi) - max(xf - 0.5, lo), 0.0, 1.0);
-    var s = 0.0;
-    for (var r = max(top, 0); r <= min(bottom, i32(mp.height) - 1); r++) {
-        s += pxc(f, xx, r);
-    }
-    return s * cover;
-}
-
-// src/detect/markers.rs `refine` in f32: (u, v, 1) or (0, 0, 0) when it finds no centre.
-fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
-    let h = i32(mp.height);
-    let ru = mp.radius_u;
-    let y0 = max(i32(y) - i32(mp.search_rows), 0);
-    let y1 = min(i32(y) + i32(mp.search_rows), h - 1);
-    var u = f32(x);
-    var v_top = i32(y);
-    // CENTRING_ROUNDS (src/detect/markers.rs): a fixed count, no early stop.
-    for (var it = 0; it < 4; it++) {
-        var ypk = i32(y);
-        var best = -1.0;
-        for (var yy = y0; yy <= y1; yy++) {
-            let s = profile(f, u, yy);
-            if (s > best) { best = s; ypk = yy; }
+// The k-th smallest of prof[0 .. n) (0-based), by counting.
+fn kth_smallest(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, k: u32) -> i32 {
+    for (var i = 0u; i < n; i++) {
+        let x = (*prof)[i];
+        var below = 0u;
+        var equal = 0u;
+        for (var j = 0u; j < n; j++) {
+            let y = (*prof)[j];
+            if (y < x) { below++; } else if (y == x) { equal++; }
         }
-        v_top = ypk;
-        let bottom = ypk + i32(mp.echo_rows);
+        if (below <= k && k < below + equal) { return x; }
+    }
+    return (*prof)[0];
+}
+
+fn half_up(prof: ptr<function, array<i32, MAX_PROFILE>>, r: u32, bg: i32, pk: i32) -> bool {
+    return 2 * (*prof)[r] >= bg + pk;
+}
+
+// src/detect/markers.rs `cap_run`: (first row, last row, 1) or (0, 0, 0).
+fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1_in: u32, gap: u32) -> vec3<u32> {
+    let box1 = min(box1_in, n - 1u);
+    var pk = box0;
+    for (var r = box0; r <= box1; r++) {
+        if ((*prof)[r] > (*prof)[pk]) { pk = r; }
+    }
+    let s_pk = (*prof)[pk];
+    var bg = 0;
+    if (pk >= 3u) {
+        bg = kth_smallest(prof, pk, pk / 4u);
+    } else {
+        bg = (*prof)[0];
+        for (var r = 1u; r < n; r++) { bg = min(bg, (*prof)[r]); }
+    }
+    if (s_pk <= bg) { return vec3<u32>(0u); }
+    var a = pk;
+    while (a > 0u && half_up(prof, a - 1u, bg, s_pk)) { a--; }
+    loop {
+        var lo = 0u;
+        if (a > gap) { lo = a - gap; }
+        var found = false;
+        var r = 0u;
+        for (var q = a; q > lo; q--) {
+            if (half_up(prof, q - 1u, bg, s_pk)) { found = true; r = q - 1u; break; }
+        }
+        if (!found) { break; }
+        var top = r;
+        while (top > 0u && half_up(prof, top - 1u, bg, s_pk)) { top--; }
+        var strong = false;
+        for (var q = top; q <= r; q++) {
+            if (4 * (*prof)[q] >= bg + 3 * s_pk) { strong = true; }
+        }
+        if (!strong) { break; }
+        a = top;
+    }
+    var b = a;
+    while (b + 1u < n && half_up(prof, b + 1u, bg, s_pk)) { b++; }
+    return vec3<u32>(a, b, 1u);
+}
+
+// src/detect/markers.rs `echo_row`.
+fn echo_row(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, a: u32, b: u32) -> f32 {
+    var m = a;
+    for (var r = a; r <= b; r++) {
+        if ((*prof)[r] > (*prof)[m]) { m = r; }
+    }
+    let top = (*prof)[m];
+    let is_flat = (m > 0u && (*prof)[m - 1u] >= top - FLAT_LEVELS)
+        || (m + 1u < n && (*prof)[m + 1u] >= top - FLAT_LEVELS);
+    if (!is_flat) {
+        if (m == 0u || m + 1u >= n) { return f32(m); }
+        let p0 = f32((*prof)[m - 1u]);
+        let p1 = f32(top);
+        let p2 = f32((*prof)[m + 1u]);
+        let denom = p0 - 2.0 * p1 + p2;
+        return f32(m) + clamp(0.5 * (p0 - p2) / denom, -0.5, 0.5);
+    }
+    let level = top - EDGE_LEVELS;
+    var lead = m;
+    while (lead > 0u && (*prof)[lead - 1u] >= level) { lead--; }
+    var trail = m;
+    while (trail + 1u < n && (*prof)[trail + 1u] >= level) { trail++; }
+    var lead_at = f32(lead);
+    if (lead > 0u) {
+        let lo = f32((*prof)[lead - 1u]);
+        let hi = f32((*prof)[lead]);
+        lead_at = f32(lead) - 1.0 + (f32(level) - lo) / (hi - lo);
+    }
+    var trail_at = f32(trail);
+    if (trail + 1u < n) {
+        let hi = f32((*prof)[trail]);
+        let lo = f32((*prof)[trail + 1u]);
+        trail_at = f32(trail) + (hi - f32(level)) / (hi - lo);
+    }
+    return lead_at + 0.5 * min(trail_at - lead_at, mp.period);
+}
+
+// Column c's sum over rows [r0, r1].
+fn rows_sum(f: u32, c: i32, r0: i32, r1: i32) -> i32 {
+    var s = 0;
+    for (var r = r0; r <= r1; r++) { s += pxi(f, c, r); }
+    return s;
+}
+
+// src/detect/markers.rs `refine` (f32 where it is float): (u, v, 1) or (0, 0, 0).
+fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
+    var prof: array<i32, MAX_PROFILE>;
+    let h = i32(mp.height);
+    let top = max(i32(y) - i32(mp.up_rows), 0);
+    let bottom = min(i32(y) + i32(mp.down_rows), h - 1);
+    let n = u32(bottom - top + 1);
+    let box0 = u32(i32(y) - top);
+    let box1 = box0 + mp.tall - 1u;
+    column_sums(f, i32(x), top, n, &prof);
+    let first = cap_run(&prof, n, box0, box1, mp.gap_rows);
+    if (first.z == 0u) { return vec3<f32>(0.0); }
+    let reach = i32(mp.reach);
+    var xc = i32(x) - reach;
+    var best = -1;
+    for (var c = i32(x) - reach; c <= i32(x) + reach; c++) {
+        let s = rows_sum(f, c - 1, top + i32(first.x), top + i32(first.y))
+            + rows_sum(f, c, top + i32(first.x), top + i32(first.y))
+            + rows_sum(f, c + 1, top + i32(first.x), top + i32(first.y));
+        if (s > best) { best = s; xc = c; }
+    }
+    column_sums(f, xc, top, n, &prof);
+    let run = cap_run(&prof, n, box0, box1, mp.gap_rows);
+    if (run.z == 0u) { return vec3<f32>(0.0); }
+    let v = f32(top) + echo_row(&prof, n, run.x, run.y) + mp.radius_v;
+
+    let r0 = top + i32(run.x);
+    let r1 = top + i32(run.y);
+    var lo_s = rows_sum(f, xc - reach, r0, r1);
+    var hi_s = lo_s;
+    for (var c = xc - reach + 1; c <= xc + reach; c++) {
+        let s = rows_sum(f, c, r0, r1);
+        lo_s = min(lo_s, s);
+        hi_s = max(hi_s, s);
+    }
+    let base = 0.5 * f32(lo_s + hi_s);
+    let ru = mp.radius_u;
+    var u = f32(xc);
+    for (var it = 0; it < CENTRING_ROUNDS; it++) {
         let lo = u - ru;
         let hi = u + ru;
-        let c0 = i32(floor(lo));
-        let c1 = i32(ceil(hi));
-        var base = 3.4e38;
-        for (var xx = c0; xx <= c1; xx++) {
-            base = min(base, covered_column(f, xx, ypk, bottom, lo, hi));
-        }
         var sw = 0.0;
         var sx = 0.0;
-        for (var xx = c0; xx <= c1; xx++) {
-            let wgt = max(covered_column(f, xx, ypk, bottom, lo, hi) - base, 0.0);
+        for (var xx = i32(floor(lo)); xx <= i32(ceil(hi)); xx++) {
+            let xf = f32(xx);
+            let cover = clamp(min(xf + 0.5, hi) - max(xf - 0.5, lo), 0.0, 1.0);
+            let wgt = max(f32(rows_sum(f, xx, r0, r1)) - base, 0.0) * cover;
             sw += wgt;
-            sx += wgt * f32(xx);
+            sx += wgt * xf;
         }
         if (sw <= 0.0) { return vec3<f32>(0.0); }
         u = sx / sw;
     }
-    var vt = f32(v_top);
-    if (v_top >= 1 && v_top + 1 <= h - 1) {
-        let a = profile(f, u, v_top - 1);
-        let b = profile(f, u, v_top);
-        let c = profile(f, u, v_top + 1);
-        let den = a - 2.0 * b + c;
-        if (den < 0.0) {
-            vt += clamp(0.5 * (a - c) / den, -0.5, 0.5);
-        }
-    }
-    return vec3<f32>(u, vt + mp.radius_v, 1.0);
+    return vec3<f32>(u, v, 1.0);
 }
 
 @compute @workgroup_size(256)
@@ -340,8 +450,17 @@ fn markers_select(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
     workgroupBarrier();
     if (lid == 0u) {
         var m = 0u;
+        var kept: array<vec2<f32>, MAX_OUT>;
         for (var k = 0u; k < peaks && m < min(mp.max_markers, MAX_OUT); k++) {
             if (fine[k].z > 0.0) {
+                // src/detect/markers.rs `same_ball`: a stronger detection in its window.
+                var dup = false;
+                for (var j = 0u; j < m; j++) {
+                    if (abs(kept[j].x - fine[k].x) <= f32(mp.sep_x)
+                        && abs(kept[j].y - fine[k].y) <= f32(mp.sep_y)) { dup = true; }
+                }
+                if (dup) { continue; }
+                kept[m] = fine[k].xy;
                 let o = out + 4u + 4u * m;
                 let i = peak_i[k];
                 results[o] = bitcast<u32>(fine[k].x);

@@ -128,7 +128,7 @@ pub fn detect_frame_on(
     let count = meta.markers(sequence).len();
     let found = match config.detector {
         Detector::Markers => {
-            let p = MarkerParams::new(config.ball_radius_mm, meta.image.mm_per_px, count);
+            let p = MarkerParams::of(meta, count);
             kernels
                 .markers
                 .detect(ctx, &[img], &p)

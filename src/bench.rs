@@ -237,7 +237,7 @@ pub fn run(
     // The swarm alone, every phase.
     progress("swarm");
     let detected = detect_frames_on(&ds, &config, Backend::Cpu, &nop)?;
-    let fm = assign_identities(&ds, &detected.frames)?;
+    let fm = assign_identities(&ds, &detected.frames, config.detector)?;
     let (phases, _) = solve_phases_on(&ds, &fm, &config, Backend::Cpu, &nop);
     let problems: Vec<(u32, fitness::SwarmProblem)> = phases
         .iter()

@@ -36,7 +36,6 @@ pub struct CalibrationConfig {
     pub seed: u64,
     pub swarm: SwarmConfig,
     pub refine: bool,
-    pub ball_radius_mm: f64,
 }
 
 impl Default for CalibrationConfig {
@@ -48,7 +47,6 @@ impl Default for CalibrationConfig {
             seed: 1,
             swarm: SwarmConfig::default(),
             refine: true,
-            ball_radius_mm: 1.0,
         }
     }
 }
@@ -117,10 +115,7 @@ pub fn detect_frame(
 ) -> Vec<Detection> {
     let count = meta.markers(sequence).len();
     match config.detector {
-        Detector::Markers => detect_markers(
-            img,
-            &MarkerParams::new(config.ball_radius_mm, meta.image.mm_per_px, count),
-        ),
+        Detector::Markers => detect_markers(img, &MarkerParams::of(meta, count)),
         Detector::Orb => paper_orb_markers(&img.to_owned(), count, ORB_MERGE_PX),
     }
 }
@@ -177,8 +172,7 @@ pub fn detect_frames_on(
                 idx.iter().map(|&i| imgs[i].as_ref()).collect();
             let detected = match config.detector {
                 Detector::Markers => {
-                    let p =
-                        MarkerParams::new(config.ball_radius_mm, ds.meta.image.mm_per_px, count);
+                    let p = MarkerParams::of(&ds.meta, count);
                     (kernels.markers.detect(ctx, &refs, &p)).map(|b| (b.detections, b.on_cpu))
                 }
                 Detector::Orb => (kernels
@@ -225,46 +219,134 @@ pub fn detect_frames_on(
     })
 }
 
-/// Assigns marker identities: a frame with every marker found is ordered along its
-/// curve (the detections' bracket-frame points projected on the direction from marker
-/// 1 to the last marker); a frame with fewer follows the previous frame's identified
-/// markers within [`TRACK_GATE_PX`]. Nothing is invented: unmatched markers stay `None`.
-pub fn assign_identities(ds: &Dataset, detections: &[Vec<Detection>]) -> Result<Vec<FrameMarkers>> {
+/// Assigns marker identities: among a frame's candidates the full set of a curve's
+/// markers is the subset whose spacings match the curve's ([`select_curve`]), ordered
+/// along the curve (the candidates' bracket-frame points projected on the direction from
+/// marker 1 to the last marker); a frame without such a subset follows the previous
+/// frame's identified markers within [`TRACK_GATE_PX`]. Nothing is invented: unmatched
+/// markers stay `None`.
+pub fn assign_identities(
+    ds: &Dataset,
+    detections: &[Vec<Detection>],
+    detector: Detector,
+) -> Result<Vec<FrameMarkers>> {
     let mut out: Vec<FrameMarkers> = Vec::with_capacity(ds.frames.len());
     for (i, dets) in detections.iter().enumerate() {
         let mut fm = frame_geometry(ds, i)?;
         let prev = out.last();
-        assign_frame(&ds.meta, &mut fm, dets, prev);
+        assign_frame(&ds.meta, &mut fm, dets, prev, detector);
         out.push(fm);
     }
     Ok(out)
 }
 
+/// A subset of candidates is a curve's full set of markers when the root-mean-square
+/// difference between its spacings and the curve's known ones is at most this (mm). A
+/// rigid chain keeps distances within the image plane, and an axial offset common to
+/// every ball does not change them; a speckle blob or another structure in a ball's
+/// place misses by millimetres.
+pub const SPACING_TOLERANCE_MM: f64 = 1.0;
+
+/// The curve's markers among `dets` (strongest first): the subset of as many candidates
+/// as the curve has markers whose pairwise distances in the image plane (mm) best match
+/// the known ones, ordered along the curve; `None` when no subset is within
+/// [`SPACING_TOLERANCE_MM`]. Ties go to the subset of stronger candidates.
+pub fn select_curve(
+    meta: &crate::dataset::DatasetMeta,
+    fm: &FrameMarkers,
+    dets: &[Detection],
+) -> Option<Vec<[f64; 2]>> {
+    let g = &meta.image;
+    let truth = meta.markers(fm.sequence);
+    let n = truth.len();
+    if n == 0 || dets.len() < n {
+        return None;
+    }
+    let known: Vec<f64> = (0..n)
+        .flat_map(|i| (i + 1..n).map(move |j| (i, j)))
+        .map(|(i, j)| (Vector3::from(truth[i]) - Vector3::from(truth[j])).norm())
+        .collect();
+    let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
+    let along: Vec<f64> = dets
+        .iter()
+        .map(|d| bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir))
+        .collect();
+    let [ku, kv] = g.mm_per_px;
+    let mm = |a: &Detection, b: &Detection| ((a.u - b.u) * ku).hypot((a.v - b.v) * kv);
+    let mut best: Option<(f64, Vec<usize>)> = None;
+    let mut pick: Vec<usize> = (0..n).collect();
+    loop {
+        let mut order = pick.clone();
+        order.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
+        let mut k = 0;
+        let mut sq = 0.0;
+        for i in 0..n {
+            for j in i + 1..n {
+                let e = mm(&dets[order[i]], &dets[order[j]]) - known[k];
+                sq += e * e;
+                k += 1;
+            }
+        }
+        let rms = if k > 0 { (sq / k as f64).sqrt() } else { 0.0 };
+        if best.as_ref().is_none_or(|(b, _)| rms < *b) {
+            best = Some((rms, order));
+        }
+        // The next n-subset in lexicographic order.
+        let m = dets.len();
+        let Some(i) = (0..n).rev().find(|&i| pick[i] < m - n + i) else {
+            break;
+        };
+        pick[i] += 1;
+        for j in i + 1..n {
+            pick[j] = pick[j - 1] + 1;
+        }
+    }
+    let (rms, order) = best?;
+    (rms <= SPACING_TOLERANCE_MM).then(|| order.iter().map(|&i| [dets[i].u, dets[i].v]).collect())
+}
+
+/// Detections ordered along the curve (their bracket-frame points projected on the
+/// direction from marker 1 to the last marker).
+fn order_along_curve(
+    meta: &crate::dataset::DatasetMeta,
+    fm: &FrameMarkers,
+    dets: &[Detection],
+) -> Vec<[f64; 2]> {
+    let truth = meta.markers(fm.sequence);
+    let dir = Vector3::from(truth[truth.len() - 1]) - Vector3::from(truth[0]);
+    let mut order: Vec<(f64, [f64; 2])> = dets
+        .iter()
+        .map(|d| {
+            (
+                bracket_point(&fm.image_to_bracket, &meta.image, d.u, d.v).dot(&dir),
+                [d.u, d.v],
+            )
+        })
+        .collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0));
+    order.into_iter().map(|(_, p)| p).collect()
+}
+
 /// [`assign_identities`] for one frame: `prev` is the frame processed before it (used
-/// only when it is the same sequence's previous frame).
+/// only when it is the same sequence's previous frame). The paper's ORB extraction
+/// ([`Detector::Orb`]) is kept as printed: a frame with exactly as many highlights as
+/// markers is ordered along the curve without the spacing check.
 pub fn assign_frame(
     meta: &crate::dataset::DatasetMeta,
     fm: &mut FrameMarkers,
     dets: &[Detection],
     prev: Option<&FrameMarkers>,
+    detector: Detector,
 ) {
-    let g = &meta.image;
-    let truth = meta.markers(fm.sequence);
-    let n = truth.len();
     let prev = prev.filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
-    if dets.len() == n && n > 0 {
-        let dir = Vector3::from(truth[n - 1]) - Vector3::from(truth[0]);
-        let mut order: Vec<(f64, [f64; 2])> = dets
-            .iter()
-            .map(|d| {
-                (
-                    bracket_point(&fm.image_to_bracket, g, d.u, d.v).dot(&dir),
-                    [d.u, d.v],
-                )
-            })
-            .collect();
-        order.sort_by(|a, b| a.0.total_cmp(&b.0));
-        for (k, (_, p)) in order.into_iter().enumerate() {
+    let n = meta.markers(fm.sequence).len();
+    let set = match detector {
+        Detector::Markers => select_curve(meta, fm, dets),
+        Detector::Orb if dets.len() == n && n > 0 => Some(order_along_curve(meta, fm, dets)),
+        Detector::Orb => None,
+    };
+    if let Some(set) = set {
+        for (k, p) in set.into_iter().enumerate() {
             fm.markers[k] = Some(p);
         }
     } else if let Some(prev) = prev {
@@ -564,7 +646,7 @@ pub fn recalibrate(
 ) -> Result<(Vec<PhaseResult>, BackendUsed)> {
     let nop = || {};
     let d = detect_frames_on(ds, config, backend, &nop)?;
-    let frames = assign_identities(ds, &d.frames)?;
+    let frames = assign_identities(ds, &d.frames, config.detector)?;
     let (phases, solved_by) = solve_phases_on(ds, &frames, config, backend, &nop);
     Ok((phases, d.backend.then(&solved_by)))
 }
@@ -579,7 +661,7 @@ pub fn calibrate_detected_on(
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
     let nop = || {};
-    let frames = assign_identities(ds, &detections.frames)?;
+    let frames = assign_identities(ds, &detections.frames, config.detector)?;
     let (phases, solved_by) =
         solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
     let backend = detections.backend.then(&solved_by);

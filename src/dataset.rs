@@ -23,7 +23,16 @@ pub struct DatasetMeta {
     pub fps: f64,
     pub frames_per_cycle: u32,
     pub max_pose_gap_s: f64,
+    /// The markers' ball radius, mm (`ball_radius_mm`, default
+    /// [`DEFAULT_BALL_RADIUS_MM`]): the detector's box sizes and the echo-to-centre
+    /// step come from it.
+    pub ball_radius_mm: f64,
 }
+
+/// The paper's 2 mm steel balls.
+pub const DEFAULT_BALL_RADIUS_MM: f64 = 1.0;
+/// The largest ball radius `dataset.json` may give (mm).
+pub const MAX_BALL_RADIUS_MM: f64 = 10.0;
 
 impl DatasetMeta {
     /// The paper's setting (Tables 1–2, §4, §6.1): 640×480, 0.1148 mm/px, origin (19, 19),
@@ -56,6 +65,7 @@ impl DatasetMeta {
             fps: 30.0,
             frames_per_cycle: 90,
             max_pose_gap_s: DEFAULT_MAX_POSE_GAP_S,
+            ball_radius_mm: DEFAULT_BALL_RADIUS_MM,
         }
     }
 
@@ -103,6 +113,29 @@ pub struct Truth {
     pub phases: Vec<TruthPhase>,
     /// Per sequence ("1", "2"), per frame, the ball centres' pixel positions, marker 1 first.
     pub markers_px: std::collections::BTreeMap<String, Vec<Vec<[f64; 2]>>>,
+    /// How late the frames' timestamps are against the tracker's clock, s (a simulated
+    /// rig's lag; absent: none).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lag_s: Option<f64>,
+    /// The simulated rig's echo: where the near-surface echo really is and how it was
+    /// drawn (absent for other data).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub echo: Option<EchoTruth>,
+}
+
+/// What a simulated dataset's echo really is (`truth.json`'s `echo`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EchoTruth {
+    /// The balls' true radius, mm (may differ from `dataset.json`'s nominal one).
+    pub ball_radius_mm: f64,
+    /// Depth from the near-surface echo's envelope peak (on the ball's axis, noise-free,
+    /// before log compression and clipping) down to the ball's centre, mm.
+    pub echo_to_centre_mm: f64,
+    /// The axial echo-to-centre offset an estimator should find:
+    /// `echo_to_centre_mm − dataset.json's ball_radius_mm`.
+    pub offset_mm: f64,
+    /// The echo model's parameters, as the simulator was given them.
+    pub model: serde_json::Value,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]

@@ -405,7 +405,13 @@ impl LiveEngine {
             };
             self.last_t[s] = w.t;
             let mut fm = frame_chain(&self.ds.meta, seq, w.frame, &pose);
-            assign_frame(&self.ds.meta, &mut fm, &w.detections, self.last[s].as_ref());
+            assign_frame(
+                &self.ds.meta,
+                &mut fm,
+                &w.detections,
+                self.last[s].as_ref(),
+                self.config.detector,
+            );
             self.last[s] = Some(fm.clone());
             out.extend(self.place(fm));
         }

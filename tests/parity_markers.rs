@@ -145,18 +145,38 @@ fn a_frame_with_too_many_candidates_runs_on_the_cpu() {
     let Some(ctx) = common::gpu() else { return };
     let k = MarkerKernel::new(&ctx).expect("kernel");
     let p = MarkerParams::new(1.0, [0.1148, 0.1148], 4);
-    // Four full-height bars 9 px wide on a flat background: the median and MAD come from
-    // the background (zero response), and ~7 700 pixels per bar pass the threshold.
+    // A grid of short bright bars (9 × 2 px, every 24 × 8 px) on a flat background: the
+    // median and MAD come from the background, and every bar has pixels whose centre box
+    // is brighter than its flanks and the box above: more candidates than the slots.
     let (w, h) = (640usize, 480usize);
     let bars = GrayImage {
         width: w,
         height: h,
         data: (0..w * h)
-            .map(|i| if (i % w) % 160 < 9 { 250 } else { 5 })
+            .map(|i| {
+                if (i % w) % 24 < 9 && (i / w) % 8 < 2 {
+                    250
+                } else {
+                    5
+                }
+            })
             .collect(),
     };
     let normal = streaky(w, h, 5, 5);
     let frames = [&normal, &bars, &normal];
+    {
+        use sonocal::detect::markers::*;
+        let b = StreakBoxes::of(&p);
+        let resp = streak_response(&bars, &b);
+        let thr =
+            threshold_from_histogram(&response_histogram(&resp, b.denominator()), p.min_contrast)
+                * b.denominator();
+        let n = resp.iter().filter(|&&r| r > thr).count();
+        assert!(
+            n > sonocal::gpu::markers::CANDIDATE_SLOTS as usize,
+            "the bars give only {n} candidates"
+        );
+    }
     let batch = run(&k, &ctx, &frames, &p);
     assert_eq!(
         batch.on_cpu,

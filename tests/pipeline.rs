@@ -283,7 +283,7 @@ fn implausible_swarm_answers_are_restarted() {
     let ds = simulate(&SimConfig::new(Fidelity::Realistic, 2, 3), &|| {});
     let cfg = CalibrationConfig::default();
     let dets = sonocal::calibrate::detect_frames(&ds, &cfg, &|| {}).expect("detect");
-    let frames = sonocal::calibrate::assign_identities(&ds, &dets).expect("ids");
+    let frames = sonocal::calibrate::assign_identities(&ds, &dets, cfg.detector).expect("ids");
     let phases = solve_phases(&ds, &frames, &cfg, &|| {});
     let p = phases
         .iter()

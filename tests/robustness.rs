@@ -53,11 +53,13 @@ proptest! {
         };
         for y in 0..h {
             for x in 0..w {
-                let want = if b.fits(w, h) && y < h - b.tall && x >= b.reach() && x < w - b.reach() {
+                let inside = y >= b.lift && y < h - b.tall && x >= b.reach() && x < w - b.reach();
+                let want = if b.fits(w, h) && inside {
                     let c = area(x - b.half, x + b.half, y);
                     let l = area(x - b.reach(), x - b.gap - 1, y);
                     let rr = area(x + b.gap + 1, x + b.reach(), y);
-                    c * b.flank_n() - l.max(rr) * b.centre_n()
+                    let above = area(x - b.half, x + b.half, y - b.lift);
+                    c * b.flank_n() - (l.max(rr) * b.centre_n()).max(above * b.flank_n())
                 } else {
                     0
                 };

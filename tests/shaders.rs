@@ -234,6 +234,7 @@ fn markers_structs_match_their_wgsl_twins() {
             gap,
             flank,
             tall,
+            lift,
             sep_x,
             sep_y,
             centre_n,
@@ -242,12 +243,14 @@ fn markers_structs_match_their_wgsl_twins() {
             min_contrast,
             peak_limit,
             max_markers,
-            search_rows,
-            echo_rows,
+            up_rows,
+            down_rows,
+            gap_rows,
+            reach,
             radius_u,
             radius_v,
-            pad0,
-            pad1
+            period,
+            pad0
         )
     );
     // The constants the host reads the results with.
@@ -275,6 +278,30 @@ fn markers_structs_match_their_wgsl_twins() {
         sonocal::detect::markers::MAD_SCALE_E4
     );
     assert!(src.contains(&scale), "MAD_SCALE_E4 differs from the CPU's");
+    use sonocal::detect::markers::{CENTRING_ROUNDS, EDGE_LEVELS, FLAT_LEVELS};
+    for (line, what) in [
+        (
+            format!("const FLAT_LEVELS: i32 = {FLAT_LEVELS};"),
+            "FLAT_LEVELS",
+        ),
+        (
+            format!("const EDGE_LEVELS: i32 = {EDGE_LEVELS};"),
+            "EDGE_LEVELS",
+        ),
+        (
+            format!("const CENTRING_ROUNDS: i32 = {CENTRING_ROUNDS};"),
+            "CENTRING_ROUNDS",
+        ),
+        (
+            format!(
+                "const MAX_PROFILE: u32 = {}u;",
+                sonocal::gpu::markers::MAX_PROFILE
+            ),
+            "MAX_PROFILE",
+        ),
+    ] {
+        assert!(src.contains(&line), "{what} differs from the CPU's");
+    }
 }
 
 #[test]

@@ -17,7 +17,10 @@ use std::sync::Mutex;
 
 use bytemuck::{Pod, Zeroable};
 
-use crate::detect::markers::{detect_markers, peak_limit, Detection, MarkerParams, StreakBoxes};
+use crate::detect::markers::{
+    detect_markers, peak_limit, reverb_period_px, Detection, MarkerParams, RefineWindow,
+    StreakBoxes,
+};
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step};
 use crate::image::GrayView;
@@ -29,6 +32,8 @@ pub const MAX_OUT: usize = 16;
 pub const OUT_WORDS: usize = 4 + 4 * MAX_OUT;
 /// Most peaks refined per frame (`MAX_PEAKS`).
 pub const MAX_PEAKS: usize = 64;
+/// Most rows of a refinement window (`MAX_PROFILE`).
+pub const MAX_PROFILE: usize = 256;
 /// Candidate slots per frame.
 pub const CANDIDATE_SLOTS: u32 = 16_384;
 /// Stated tolerance between the f32 (GPU) and f64 (CPU) sub-pixel centres.
@@ -56,6 +61,7 @@ pub struct GpuMarkerParams {
     pub gap: u32,
     pub flank: u32,
     pub tall: u32,
+    pub lift: u32,
     pub sep_x: u32,
     pub sep_y: u32,
     pub centre_n: i32,
@@ -64,12 +70,14 @@ pub struct GpuMarkerParams {
     pub min_contrast: u32,
     pub peak_limit: u32,
     pub max_markers: u32,
-    pub search_rows: u32,
-    pub echo_rows: u32,
+    pub up_rows: u32,
+    pub down_rows: u32,
+    pub gap_rows: u32,
+    pub reach: u32,
     pub radius_u: f32,
     pub radius_v: f32,
+    pub period: f32,
     pub pad0: u32,
-    pub pad1: u32,
 }
 
 /// One batch's detections.
@@ -155,6 +163,14 @@ impl MarkerKernel {
                 on_cpu: Vec::new(),
             });
         }
+        let win = RefineWindow::of(p);
+        if win.up + win.down + 1 > MAX_PROFILE {
+            return Err(Error::Gpu(format!(
+                "a {:.1} px marker radius needs a {}-row refinement window, above the shader's {MAX_PROFILE}",
+                p.radius_px[1],
+                win.up + win.down + 1
+            )));
+        }
         if p.max_markers > MAX_OUT {
             return Err(Error::Gpu(format!(
                 "the GPU marker detector returns at most {MAX_OUT} markers per frame, {} asked",
@@ -223,6 +239,7 @@ impl MarkerKernel {
                 gap: b.gap as u32,
                 flank: b.flank as u32,
                 tall: b.tall as u32,
+                lift: b.lift as u32,
                 sep_x: b.sep_x as u32,
                 sep_y: b.sep_y as u32,
                 centre_n: b.centre_n() as i32,
@@ -231,12 +248,14 @@ impl MarkerKernel {
                 min_contrast: p.min_contrast,
                 peak_limit: peak_limit(p.max_markers).min(MAX_PEAKS) as u32,
                 max_markers: p.max_markers as u32,
-                search_rows: (2.0 * p.radius_px[1]).ceil() as u32,
-                echo_rows: p.radius_px[1].round() as u32,
+                up_rows: win.up as u32,
+                down_rows: win.down as u32,
+                gap_rows: win.gap as u32,
+                reach: win.reach as u32,
                 radius_u: p.radius_px[0] as f32,
                 radius_v: p.radius_px[1] as f32,
+                period: reverb_period_px(p) as f32,
                 pad0: 0,
-                pad1: 0,
             };
             ctx.queue
                 .write_buffer(&pool.params[c], 0, bytemuck::bytes_of(&params));

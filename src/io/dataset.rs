@@ -11,7 +11,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 use crate::dataset::{
-    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_MAX_POSE_GAP_S,
+    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_BALL_RADIUS_MM,
+    DEFAULT_MAX_POSE_GAP_S, MAX_BALL_RADIUS_MM,
 };
 use crate::error::{Error, Result};
 use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
@@ -35,6 +36,8 @@ struct MetaFile {
     frames_per_cycle: u32,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     max_pose_gap_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    ball_radius_mm: Option<serde_json::Value>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -59,7 +62,18 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
         // serde_json appends " at line L column C"; put the line first, as every other error does.
         match msg.rfind(" at line ") {
             Some(i) if e.line() > 0 => {
-                Error::line(path, e.line(), format!("{} ({})", &msg[..i], &msg[i + 4..]))
+                // Name the key on that line when there is one (`"fps": NaN` is not JSON).
+                let key = text
+                    .lines()
+                    .nth(e.line() - 1)
+                    .and_then(|l| l.split('"').nth(1).filter(|_| l.contains(':')))
+                    .map(|k| format!("field `{k}`: "))
+                    .unwrap_or_default();
+                Error::line(
+                    path,
+                    e.line(),
+                    format!("{key}{} ({})", &msg[..i], &msg[i + 4..]),
+                )
             }
             _ => Error::file(path, msg),
         }
@@ -124,6 +138,20 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
     if !(gap.is_finite() && gap > 0.0) {
         return Err(bad("max_pose_gap_s", "must be a positive number"));
     }
+    let radius = match &m.ball_radius_mm {
+        None => DEFAULT_BALL_RADIUS_MM,
+        Some(v) => match v.as_f64() {
+            Some(r) if r > 0.0 && r <= MAX_BALL_RADIUS_MM => r,
+            _ => {
+                return Err(bad(
+                    "ball_radius_mm",
+                    &format!(
+                        "is {v}; it must be a number above 0 and at most {MAX_BALL_RADIUS_MM} (mm)"
+                    ),
+                ))
+            }
+        },
+    };
     Ok(DatasetMeta {
         image: ImageGeometry {
             width: m.image.width,
@@ -138,6 +166,7 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
         fps: m.fps,
         frames_per_cycle: m.frames_per_cycle,
         max_pose_gap_s: gap,
+        ball_radius_mm: radius,
     })
 }
 
@@ -161,6 +190,7 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
         frames_per_cycle: meta.frames_per_cycle,
         max_pose_gap_s: (meta.max_pose_gap_s != DEFAULT_MAX_POSE_GAP_S)
             .then_some(meta.max_pose_gap_s),
+        ball_radius_mm: Some(serde_json::json!(meta.ball_radius_mm)),
     };
     serde_json::to_string_pretty(&m).unwrap_or_default()
 }

@@ -1,6 +1,8 @@
 //! The simulated 4-D phantom (`sonocal simulate`): two sequences × N cycles × 90
 //! frames of B-mode images with tracked probe poses and the ground truth.
 
+pub mod echo;
+pub mod family;
 pub mod phantom;
 pub mod ultrasound;
 
@@ -8,11 +10,13 @@ use std::sync::Arc;
 
 use nalgebra::Vector3;
 
+pub use echo::{EchoModel, PulseEcho};
+pub use family::Scenario;
 pub use phantom::{Fidelity, MotionConfig};
 pub use ultrasound::UltrasoundConfig;
 
 use crate::dataset::{
-    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
+    Dataset, DatasetMeta, EchoTruth, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
 };
 use crate::geometry::rotation_vector;
 use crate::image::GrayImage;
@@ -20,7 +24,7 @@ use crate::rng::SplitMix64;
 use phantom::{tracker_noise, Motion};
 use ultrasound::{BallInImage, Scene};
 
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct SimConfig {
     pub fidelity: Fidelity,
     pub cycles: u32,
@@ -28,6 +32,9 @@ pub struct SimConfig {
     pub meta: DatasetMeta,
     pub motion: MotionConfig,
     pub ultrasound: UltrasoundConfig,
+    /// How late the frames' timestamps are against the tracker's clock, s: a frame taken
+    /// at tracker time `t` is stamped `t + lag_s`.
+    pub lag_s: f64,
 }
 
 impl SimConfig {
@@ -39,6 +46,56 @@ impl SimConfig {
             meta: DatasetMeta::paper_default(),
             motion: MotionConfig::default(),
             ultrasound: UltrasoundConfig::default(),
+            lag_s: 0.0,
+        }
+    }
+
+    /// Balls of radius `true_mm`, and `dataset.json` saying `nominal_mm`.
+    pub fn with_ball_radius(mut self, true_mm: f64, nominal_mm: f64) -> Self {
+        self.ultrasound.ball_radius_mm = true_mm;
+        self.meta.ball_radius_mm = nominal_mm;
+        self
+    }
+
+    /// Checks what a user can set; the error names the setting.
+    pub fn validate(&self) -> Result<(), String> {
+        if !(self.lag_s.is_finite() && self.lag_s.abs() <= 1.0) {
+            return Err(format!("lag {} s: must be within ±1 s", self.lag_s));
+        }
+        let r = self.ultrasound.ball_radius_mm;
+        if !(r.is_finite() && r > 0.0 && r <= crate::dataset::MAX_BALL_RADIUS_MM) {
+            return Err(format!(
+                "ball radius {r} mm: must be above 0 and at most 10 mm"
+            ));
+        }
+        let m = &self.motion;
+        for (name, v) in [("sweep", m.sweep_mm), ("sweep frequency", m.sweep_hz)] {
+            if !(v.is_finite() && (0.0..=50.0).contains(&v)) {
+                return Err(format!("{name} {v}: must be in [0, 50]"));
+            }
+        }
+        if let EchoModel::Pulse(p) = &self.ultrasound.echo {
+            p.validate()?;
+        }
+        Ok(())
+    }
+
+    /// What `truth.json` records of the echo: where it really is against the centre.
+    pub fn echo_truth(&self) -> EchoTruth {
+        let us = &self.ultrasound;
+        let r = us.ball_radius_mm;
+        let echo_to_centre_mm = match &us.echo {
+            // The classic cap echo's peak is on the sphere's surface, one radius up.
+            EchoModel::Classic => r,
+            EchoModel::Pulse(p) => {
+                echo::cap_profile(p, r, self.meta.image.probe_thickness_mm / 4.0).0
+            }
+        };
+        EchoTruth {
+            ball_radius_mm: r,
+            echo_to_centre_mm,
+            offset_mm: echo_to_centre_mm - self.meta.ball_radius_mm,
+            model: serde_json::to_value(&us.echo).unwrap_or_default(),
         }
     }
 }
@@ -69,6 +126,9 @@ pub fn plan(config: &SimConfig) -> Plan {
     let mut jitter_rng = SplitMix64::derive(config.seed, 2);
     let mut frames = Vec::new();
     let mut markers_px = std::collections::BTreeMap::new();
+    // Frames: taken at tracker time `t`, stamped `t + lag` (whole nanoseconds).
+    let lag = config.lag_s;
+    let mut taken: Vec<f64> = Vec::new();
     for seq in 1..=2u8 {
         let mut per_frame = Vec::new();
         for f in 0..n_frames {
@@ -78,11 +138,14 @@ pub fn plan(config: &SimConfig) -> Plan {
             } else {
                 nominal
             };
-            // The frame grabber stamps whole nanoseconds; the scene is at that instant.
-            let t = crate::dataset::whole_ns(t);
-            let scene = scene_at(&motion, seq, t, &config.ultrasound);
+            // The frame grabber stamps whole nanoseconds; the scene is at the instant
+            // the stamp stands for, `lag` earlier on the tracker's clock.
+            let stamp = crate::dataset::whole_ns(t + lag);
+            let at = stamp - lag;
+            let scene = scene_at(&motion, seq, at, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
-            frames.push((seq, f, t, scene));
+            frames.push((seq, f, stamp, scene));
+            taken.push(at);
         }
         markers_px.insert(seq.to_string(), per_frame);
     }
@@ -91,9 +154,11 @@ pub fn plan(config: &SimConfig) -> Plan {
     let poses = std::array::from_fn(|i| {
         let seq = i as u8 + 1;
         let times: Vec<f64> = if realistic {
-            // The tracker's own clock: 60 Hz from a random offset, spanning the frames.
-            let first = motion.sequence_start_s[i] - 0.05;
-            let last = motion.sequence_start_s[i] + n_frames as f64 / meta.fps + 0.05;
+            // The tracker's own clock: 60 Hz from a random offset, spanning the frames
+            // (and their stamps, `lag` away).
+            let margin = 0.05 + lag.abs();
+            let first = motion.sequence_start_s[i] - margin;
+            let last = motion.sequence_start_s[i] + n_frames as f64 / meta.fps + margin;
             let dt = 1.0 / config.motion.tracker_hz;
             let start = first + noise_rng.uniform() * dt;
             (0..)
@@ -101,8 +166,14 @@ pub fn plan(config: &SimConfig) -> Plan {
                 .take_while(|&t| t <= last)
                 .collect()
         } else {
-            // Synchronised with the frame grabber: exact poses at the frame times.
-            frames.iter().filter(|f| f.0 == seq).map(|f| f.2).collect()
+            // Synchronised with the frame grabber: exact poses at the frames' instants
+            // (their stamps when there is no lag).
+            frames
+                .iter()
+                .zip(&taken)
+                .filter(|(f, _)| f.0 == seq)
+                .map(|(f, &at)| if lag == 0.0 { f.2 } else { at })
+                .collect()
         };
         times
             .into_iter()
@@ -142,7 +213,15 @@ pub fn plan(config: &SimConfig) -> Plan {
         motion,
         frames,
         poses,
-        truth: Truth { phases, markers_px },
+        truth: Truth {
+            phases,
+            markers_px,
+            lag_s: (lag != 0.0).then_some(lag),
+            echo: (config.ultrasound.echo != EchoModel::Classic
+                || config.ultrasound.ball_radius_mm != meta.ball_radius_mm
+                || meta.ball_radius_mm != crate::dataset::DEFAULT_BALL_RADIUS_MM)
+                .then(|| config.echo_truth()),
+        },
     }
 }
 

@@ -55,6 +55,10 @@ pub struct MotionConfig {
     /// Out-of-plane drift amplitude (mm) and tilt amplitude (rad), realistic only.
     pub drift_mm: f64,
     pub drift_rad: f64,
+    /// The robot sweeping the probe along the curve (in-plane, along the image's u axis):
+    /// amplitude (mm) and frequency (Hz); 0 mm: no sweep.
+    pub sweep_mm: f64,
+    pub sweep_hz: f64,
 }
 
 impl Default for MotionConfig {
@@ -74,6 +78,8 @@ impl Default for MotionConfig {
             wobble_rad: 0.8f64.to_radians(),
             drift_mm: 0.15,
             drift_rad: 0.1f64.to_radians(),
+            sweep_mm: 0.0,
+            sweep_hz: 0.4,
         }
     }
 }
@@ -202,6 +208,11 @@ impl Motion {
         // In-plane: translation along probe x and y, rotation about probe z.
         let mut local_t = Vector3::new(c.wobble_mm * w(0), c.wobble_mm * 0.5 * w(1), 0.0);
         let mut local_r = Vector3::new(0.0, 0.0, c.wobble_rad * w(2));
+        if c.sweep_mm != 0.0 {
+            // The two curves' sweeps a quarter period apart.
+            let phase = std::f64::consts::FRAC_PI_2 * (sequence as f64 - 1.0);
+            local_t.x += c.sweep_mm * (std::f64::consts::TAU * c.sweep_hz * t + phase).sin();
+        }
         if self.fidelity == Fidelity::Realistic {
             local_t.z = c.drift_mm * w(3);
             local_r.x = c.drift_rad * w(4);

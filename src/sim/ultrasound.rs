@@ -4,15 +4,19 @@
 //!
 //! Everything is built in linear echo amplitude and log-compressed at the end:
 //! speckle is the envelope of a complex Gaussian field blurred by the system's
-//! point-spread function (hence Rayleigh); a ball adds its echoes incoherently.
+//! point-spread function (hence Rayleigh). In the classic drawing (the default) a ball
+//! adds its echoes incoherently, as Gaussians along its near surface; the pulse-echo
+//! model of [`super::echo`] sums the sphere's reflectors coherently instead.
 
 use crate::image::GrayImage;
 use crate::rng::SplitMix64;
 
+pub use super::echo::{EchoModel, PulseEcho};
+
 /// Speed of sound in soft tissue and in steel (m/s): a ball's internal reverberation
 /// repeats every `2R · c_tissue / c_steel` of apparent depth.
-const C_TISSUE: f64 = 1540.0;
-const C_STEEL: f64 = 5900.0;
+pub(crate) const C_TISSUE: f64 = 1540.0;
+pub(crate) const C_STEEL: f64 = 5900.0;
 
 /// Rendering parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -33,7 +37,10 @@ pub struct UltrasoundConfig {
     pub reverb_count: usize,
     /// Tissue amplitude left in a ball's shadow.
     pub shadow: f64,
+    /// The balls' true radius, mm (dataset.json's `ball_radius_mm` is the nominal one).
     pub ball_radius_mm: f64,
+    /// How the balls' echoes are drawn (default: [`EchoModel::Classic`]).
+    pub echo: EchoModel,
 }
 
 impl Default for UltrasoundConfig {
@@ -51,6 +58,7 @@ impl Default for UltrasoundConfig {
             reverb_count: 12,
             shadow: 0.3,
             ball_radius_mm: 1.0,
+            echo: EchoModel::Classic,
         }
     }
 }
@@ -77,16 +85,26 @@ pub struct Scene {
     pub skin: (f64, f64),
 }
 
-/// Renders one frame; `rng` drives the speckle.
+/// Renders one frame; `rng` drives the speckle. The echo model is `config.echo`.
 pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) -> GrayImage {
-    let (w, h) = (scene.width, scene.height);
-    let speckle = speckle_field(w, h, config.psf_px, rng);
-    let [ku, kv] = scene.mm_per_px;
-    let r_u = config.ball_radius_mm / ku;
-    let r_v = config.ball_radius_mm / kv;
-    let mut amp = vec![0.0f32; w * h];
+    match &config.echo {
+        EchoModel::Classic => render_classic(scene, config, rng),
+        EchoModel::Pulse(p) => super::echo::render_pulse(scene, config, p, rng),
+    }
+}
 
-    // Tissue echogenicity by depth below the skin line, with shadows under the balls.
+/// Tissue echogenicity (linear amplitude, before speckle) by depth below the skin line:
+/// `above` over it (gel, or tissue), the skin line, fat, gland with a slow texture; the
+/// balls' shadows below them.
+pub(crate) fn tissue_echogenicity(
+    scene: &Scene,
+    config: &UltrasoundConfig,
+    above: f64,
+) -> Vec<f32> {
+    let (w, h) = (scene.width, scene.height);
+    let [ku, _] = scene.mm_per_px;
+    let r_u = config.ball_radius_mm / ku;
+    let mut amp = vec![0.0f32; w * h];
     // Per ball: the shadow's lateral profile per column (zero past ~2.6 radii).
     let shadow_cols: Vec<Vec<f32>> = scene
         .balls
@@ -109,7 +127,7 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
             let skin_v = scene.skin.0 + scene.skin.1 * x as f64;
             let d = yf - skin_v;
             let mut e = if d < 0.0 {
-                config.gel
+                above
             } else if d < 40.0 {
                 config.fat + (config.gland - config.fat) * smoothstep(25.0, 40.0, d)
             } else {
@@ -125,8 +143,24 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
                     e *= 1.0 - depth_in * cols[x];
                 }
             }
-            amp[y * w + x] = e * speckle[y * w + x];
+            amp[y * w + x] = e;
         }
+    }
+    amp
+}
+
+/// The original drawing: each ball's cap echo as a Gaussian in envelope along the
+/// sphere's near surface, column by column, and its comet tail, added incoherently to
+/// the speckle.
+fn render_classic(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) -> GrayImage {
+    let (w, h) = (scene.width, scene.height);
+    let speckle = speckle_field(w, h, config.psf_px, rng);
+    let [ku, kv] = scene.mm_per_px;
+    let r_u = config.ball_radius_mm / ku;
+    let r_v = config.ball_radius_mm / kv;
+    let mut amp = tissue_echogenicity(scene, config, config.gel);
+    for (a, s) in amp.iter_mut().zip(&speckle) {
+        *a *= s;
     }
 
     // Each ball: the cap echo along the sphere's near surface, then its comet tail.
@@ -172,9 +206,20 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
         }
     }
 
-    // Log compression to 8 bits.
-    let dr = config.dynamic_range_db as f32;
-    let floor_db = -(config.unit_grey as f32) / 255.0 * dr;
+    log_compress(&amp, w, h, config.dynamic_range_db, config.unit_grey)
+}
+
+/// Log compression to 8 bits: `unit_grey` at unit amplitude, `dynamic_range_db` over the
+/// 255 grey levels, clipped at 0 and 255.
+pub(crate) fn log_compress(
+    amp: &[f32],
+    w: usize,
+    h: usize,
+    dynamic_range_db: f64,
+    unit_grey: f64,
+) -> GrayImage {
+    let dr = dynamic_range_db as f32;
+    let floor_db = -(unit_grey as f32) / 255.0 * dr;
     let data = amp
         .iter()
         .map(|&a| {
@@ -189,7 +234,7 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
     }
 }
 
-fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
+pub(crate) fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
     let t = ((x - a) / (b - a)).clamp(0.0, 1.0);
     t * t * (3.0 - 2.0 * t)
 }
@@ -198,6 +243,36 @@ fn smoothstep(a: f64, b: f64, x: f64) -> f64 {
 /// unit mean. The PSF sums dozens of independent samples, so the blurred field is
 /// Gaussian (central limit) even from uniform samples, and its envelope is Rayleigh.
 fn speckle_field(w: usize, h: usize, psf: [f64; 2], rng: &mut SplitMix64) -> Vec<f32> {
+    let (re, im, scale) = blurred_white_field(w, h, psf, rng);
+    re.iter()
+        .zip(&im)
+        .map(|(a, b)| (a * a + b * b).sqrt() * scale)
+        .collect()
+}
+
+/// The complex field whose envelope [`speckle_field`] is, scaled so that its envelope
+/// has unit mean.
+pub(crate) fn complex_speckle(
+    w: usize,
+    h: usize,
+    psf: [f64; 2],
+    rng: &mut SplitMix64,
+) -> (Vec<f32>, Vec<f32>) {
+    let (mut re, mut im, scale) = blurred_white_field(w, h, psf, rng);
+    for v in re.iter_mut().chain(im.iter_mut()) {
+        *v *= scale;
+    }
+    (re, im)
+}
+
+/// A complex white field blurred by the PSF, and the factor that gives its envelope
+/// unit mean.
+fn blurred_white_field(
+    w: usize,
+    h: usize,
+    psf: [f64; 2],
+    rng: &mut SplitMix64,
+) -> (Vec<f32>, Vec<f32>, f32) {
     let mut re = vec![0.0f32; w * h];
     let mut im = vec![0.0f32; w * h];
     const INV: f32 = 1.0 / 4_294_967_296.0;
@@ -216,10 +291,7 @@ fn speckle_field(w: usize, h: usize, psf: [f64; 2], rng: &mut SplitMix64) -> Vec
     let var: f32 =
         kx.iter().map(|k| k * k).sum::<f32>() * ky.iter().map(|k| k * k).sum::<f32>() / 12.0;
     let scale = 1.0 / (var.sqrt() * (std::f32::consts::PI / 2.0).sqrt());
-    re.iter()
-        .zip(&im)
-        .map(|(a, b)| (a * a + b * b).sqrt() * scale)
-        .collect()
+    (re, im, scale)
 }
 
 fn gaussian_taps(sigma: f64) -> Vec<f32> {

@@ -61,7 +61,13 @@ pub(super) fn cmd_demo(
     }
     let data_dir = demo_folder(out, keep_data, "sonocal-demo")?;
     println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
-    cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
+    cmd_simulate(
+        &data_dir,
+        FidelityArg::Realistic,
+        cycles,
+        seed,
+        &crate::RigArgs::default_rig(),
+    )?;
     let result = (|| -> anyhow::Result<()> {
         let ds = read_dataset(&data_dir)?;
         let base = CalibrationConfig {

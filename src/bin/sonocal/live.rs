@@ -145,7 +145,13 @@ pub(super) fn cmd_demo_live(
     }
     let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
     println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
-    cmd_simulate(&data_dir, FidelityArg::Realistic, cycles, seed)?;
+    cmd_simulate(
+        &data_dir,
+        FidelityArg::Realistic,
+        cycles,
+        seed,
+        &crate::RigArgs::default_rig(),
+    )?;
     let exe = std::env::current_exe().context("locating the sonocal executable")?;
     let service = format!("sonocal-demo-{}", std::process::id());
     let mut children: Vec<std::process::Child> = Vec::new();

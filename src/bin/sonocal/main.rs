@@ -98,13 +98,42 @@ enum Command {
     },
     /// Write a simulated dataset folder (SPEC §7) with its ground truth.
     Simulate {
+        /// The dataset folder to write (must not exist, or be empty).
         out: PathBuf,
         #[arg(long, value_enum, default_value = "realistic")]
         fidelity: FidelityArg,
-        #[arg(long, default_value_t = 2)]
+        /// Breathing cycles per sequence.
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=1000))]
         cycles: u32,
+        /// Seed of every random draw (speckle, tracker noise, breath, a random rig).
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// A preset rig: default, saturated, fine, physical, high-frequency, lag, still,
+        /// big-ball, or random (a member of the family drawn from the seed). The options
+        /// below change it further.
+        #[arg(long, default_value = "default")]
+        scenario: String,
+        /// The balls' echo: `classic`, or `pulse` and/or key=value pairs, e.g.
+        /// `pulse,mhz=4,gain=45,speckle=0.2,tail=none,background=0.5,tgc=1`
+        /// (docs/simulator.md lists the keys).
+        #[arg(long)]
+        echo: Option<String>,
+        /// How late the frames' timestamps are against the tracker: seconds, or with `ms`.
+        #[arg(long)]
+        lag: Option<String>,
+        /// The balls' radius, mm (written to dataset.json as ball_radius_mm).
+        #[arg(long)]
+        ball_radius: Option<f64>,
+        /// The radius dataset.json states, when it should differ from the true one (a rig
+        /// whose balls are not what its configuration says).
+        #[arg(long)]
+        nominal_radius: Option<f64>,
+        /// The robot sweeps the probe along the curve by this much, mm (0: no sweep).
+        #[arg(long)]
+        sweep: Option<f64>,
+        /// The sweep's frequency, Hz.
+        #[arg(long)]
+        sweep_hz: Option<f64>,
     },
     /// Calibrate a dataset folder and report CR/TRE (and errors against truth if present).
     Calibrate {
@@ -400,15 +429,98 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn cmd_simulate(out: &Path, fidelity: FidelityArg, cycles: u32, seed: u64) -> anyhow::Result<()> {
+/// `simulate`'s rig options.
+#[derive(Default)]
+pub(crate) struct RigArgs {
+    pub scenario: String,
+    pub echo: Option<String>,
+    pub lag: Option<String>,
+    pub ball_radius: Option<f64>,
+    pub nominal_radius: Option<f64>,
+    pub sweep: Option<f64>,
+    pub sweep_hz: Option<f64>,
+}
+
+impl RigArgs {
+    /// Today's phantom.
+    pub fn default_rig() -> Self {
+        RigArgs {
+            scenario: "default".into(),
+            ..RigArgs::default()
+        }
+    }
+}
+
+/// A lag given as seconds (`0.04`) or milliseconds (`40ms`).
+fn parse_lag(s: &str) -> anyhow::Result<f64> {
+    let t = s.trim();
+    let (num, scale) = match t.strip_suffix("ms") {
+        Some(n) => (n, 1e-3),
+        None => (t.strip_suffix('s').unwrap_or(t), 1.0),
+    };
+    match num.trim().parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v * scale),
+        _ => bail!("--lag {s:?}: not a number of seconds (0.04) or milliseconds (40ms)"),
+    }
+}
+
+fn sim_config(
+    fidelity: FidelityArg,
+    cycles: u32,
+    seed: u64,
+    rig: &RigArgs,
+) -> anyhow::Result<SimConfig> {
     let fidelity = match fidelity {
         FidelityArg::Ideal => Fidelity::Ideal,
         FidelityArg::Realistic => Fidelity::Realistic,
     };
-    if cycles == 0 {
-        bail!("--cycles must be at least 1");
+    let Some(scenario) = sim::Scenario::parse(&rig.scenario) else {
+        let names: Vec<&str> = sim::Scenario::ALL.iter().map(|s| s.name()).collect();
+        bail!(
+            "--scenario {:?}: unknown (one of {})",
+            rig.scenario,
+            names.join(", ")
+        );
+    };
+    let mut cfg = scenario.config(fidelity, cycles, seed);
+    if let Some(spec) = &rig.echo {
+        cfg.ultrasound.echo = cfg
+            .ultrasound
+            .echo
+            .with_spec(spec)
+            .map_err(|e| anyhow::anyhow!("--echo: {e}"))?;
     }
-    let cfg = SimConfig::new(fidelity, cycles, seed);
+    if let Some(l) = &rig.lag {
+        cfg.lag_s = parse_lag(l)?;
+    }
+    if let Some(r) = rig.ball_radius {
+        cfg = cfg.with_ball_radius(r, r);
+    }
+    if let Some(r) = rig.nominal_radius {
+        if !(r.is_finite() && r > 0.0 && r <= sonocal::dataset::MAX_BALL_RADIUS_MM) {
+            bail!("--nominal-radius {r}: must be above 0 and at most 10 mm");
+        }
+        cfg.meta.ball_radius_mm = r;
+    }
+    if let Some(a) = rig.sweep {
+        cfg.motion.sweep_mm = a;
+    }
+    if let Some(f) = rig.sweep_hz {
+        cfg.motion.sweep_hz = f;
+    }
+    cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(cfg)
+}
+
+fn cmd_simulate(
+    out: &Path,
+    fidelity: FidelityArg,
+    cycles: u32,
+    seed: u64,
+    rig: &RigArgs,
+) -> anyhow::Result<()> {
+    let cfg = sim_config(fidelity, cycles, seed, rig)?;
+    let fidelity = cfg.fidelity;
     let n = (cfg.meta.frames_per_cycle * cycles * 2) as usize;
     let pb = bar(n, "simulate");
     let ds = sim::simulate(&cfg, &|| pb.inc(1));
@@ -417,11 +529,22 @@ fn cmd_simulate(out: &Path, fidelity: FidelityArg, cycles: u32, seed: u64) -> an
     io::dataset::write_dataset(out, &ds, &|| pb.inc(1))?;
     pb.finish_and_clear();
     println!(
-        "wrote {} ({} frames, {} cycles, {:?}, seed {seed})",
+        "wrote {} ({} frames, {} cycles, {:?}, seed {seed}, scenario {})",
         out.display(),
         n,
         cycles,
-        fidelity
+        fidelity,
+        rig.scenario
+    );
+    let echo = cfg.echo_truth();
+    println!(
+        "echo: {}; balls {:.3} mm (dataset.json {:.3} mm), echo {:.4} mm above the centre; lag {:+.1} ms; sweep {:.1} mm",
+        cfg.ultrasound.echo.describe(),
+        echo.ball_radius_mm,
+        cfg.meta.ball_radius_mm,
+        echo.echo_to_centre_mm,
+        cfg.lag_s * 1e3,
+        cfg.motion.sweep_mm
     );
     Ok(())
 }
@@ -478,7 +601,28 @@ fn main() -> ExitCode {
             fidelity,
             cycles,
             seed,
-        } => cmd_simulate(&out, fidelity, cycles, seed),
+            scenario,
+            echo,
+            lag,
+            ball_radius,
+            nominal_radius,
+            sweep,
+            sweep_hz,
+        } => cmd_simulate(
+            &out,
+            fidelity,
+            cycles,
+            seed,
+            &RigArgs {
+                scenario,
+                echo,
+                lag,
+                ball_radius,
+                nominal_radius,
+                sweep,
+                sweep_hz,
+            },
+        ),
         Command::Calibrate {
             dataset,
             json,
