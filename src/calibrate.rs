@@ -10,6 +10,7 @@ use crate::detect::markers::{
     PAPER_ORB_FEATURES,
 };
 use crate::error::Result;
+use crate::estimate::{EstimateMode, Estimated, FrameInput, PhaseInput, Problem};
 pub use crate::eval::{evaluate, evaluate_truth, Evaluation, MarkerRow, TruthEvaluation};
 use crate::geometry::{
     bracket_point, bracket_to_breast, breast_rotation, image_to_bracket, RotationMode,
@@ -36,6 +37,8 @@ pub struct CalibrationConfig {
     pub seed: u64,
     pub swarm: SwarmConfig,
     pub refine: bool,
+    /// Shared parameters estimated from the recording (offset, lag).
+    pub estimate: EstimateMode,
 }
 
 impl Default for CalibrationConfig {
@@ -47,6 +50,7 @@ impl Default for CalibrationConfig {
             seed: 1,
             swarm: SwarmConfig::default(),
             refine: true,
+            estimate: EstimateMode::Auto,
         }
     }
 }
@@ -440,6 +444,10 @@ pub struct Calibration {
     pub evaluation: Evaluation,
     pub truth: Option<TruthEvaluation>,
     pub backend: BackendUsed,
+    /// The shared parameters estimated from the recording (`None`: not asked for).
+    pub estimated: Option<Estimated>,
+    /// Findings about this calibration (dataset warnings are in the dataset).
+    pub warnings: Vec<String>,
 }
 
 impl Calibration {
@@ -603,6 +611,113 @@ pub fn solve_phases_on(
     }
 }
 
+/// Estimates the shared parameters `config.estimate` asks for ([`crate::estimate`]) and
+/// applies what the data identify: every frame's markers move by the axial offset, its
+/// chain takes the pose at the lag-shifted time (a frame without a tracker pose there
+/// loses its markers, and `warnings` says so), and every solved phase is refined again
+/// from the joint fit's rotation. `None` when nothing was asked.
+pub fn estimate_and_apply(
+    ds: &Dataset,
+    frames: &mut [FrameMarkers],
+    phases: &mut [PhaseResult],
+    config: &CalibrationConfig,
+    warnings: &mut Vec<String>,
+) -> Option<Estimated> {
+    if config.estimate == EstimateMode::None || config.detector == Detector::Orb {
+        return None;
+    }
+    let inputs: Vec<FrameInput> = frames
+        .iter()
+        .enumerate()
+        .map(|(i, fm)| FrameInput {
+            sequence: fm.sequence,
+            timestamp_s: ds.frames.get(i).map_or(f64::NAN, |f| f.timestamp_s),
+            markers: fm.markers.clone(),
+        })
+        .collect();
+    let solved: Vec<usize> = (0..phases.len())
+        .filter(|&i| phases[i].solution.is_some())
+        .collect();
+    let problem = Problem::new(
+        &ds.meta,
+        &ds.poses,
+        &inputs,
+        solved
+            .iter()
+            .map(|&i| PhaseInput {
+                frames: phases[i].frames,
+                params: phases[i]
+                    .solution
+                    .as_ref()
+                    .map(|s| s.params.clone())
+                    .unwrap_or_default(),
+            })
+            .collect(),
+        config.rotation,
+        config.fitness,
+    );
+    let (est, fit) = crate::estimate::estimate(&problem, config.estimate);
+    let s = est.applied();
+    if s == [0.0, 0.0] {
+        return Some(est);
+    }
+    let dv = s[0] / ds.meta.image.mm_per_px[1];
+    // The lag on the nanosecond grid every timestamp is on; a frame whose shifted time
+    // falls past the tracker's first or last sample by no more than the lag's own
+    // uncertainty takes that sample.
+    let lag = crate::dataset::whole_ns(s[1]);
+    let slack = est.lag_s.half_width.unwrap_or(0.0).max(1e-9);
+    let mut lost = Vec::new();
+    for (fm, f) in frames.iter_mut().zip(&ds.frames) {
+        let t = crate::dataset::whole_ns(f.timestamp_s - lag);
+        let samples = &ds.poses[fm.sequence as usize - 1];
+        let clamped = match (samples.first(), samples.last()) {
+            (Some(a), _) if t < a.timestamp_s && a.timestamp_s - t <= slack => a.timestamp_s,
+            (_, Some(b)) if t > b.timestamp_s && t - b.timestamp_s <= slack => b.timestamp_s,
+            _ => t,
+        };
+        match ds.pose_at(fm.sequence, clamped) {
+            Ok(pose) => {
+                fm.image_to_bracket =
+                    image_to_bracket(&ds.meta.image, &pose, ds.meta.bracket_origin_in_tracker_mm);
+                for m in fm.markers.iter_mut().flatten() {
+                    m[1] += dv;
+                }
+            }
+            Err(_) => {
+                lost.push(format!("s{} f{}", fm.sequence, fm.frame));
+                fm.markers.iter_mut().for_each(|m| *m = None);
+            }
+        }
+    }
+    if !lost.is_empty() {
+        warnings.push(format!(
+            "{} frames have no tracker pose at their lag-shifted time and are left out: {}{}",
+            lost.len(),
+            lost.iter().take(8).cloned().collect::<Vec<_>>().join(", "),
+            if lost.len() > 8 { ", …" } else { "" }
+        ));
+    }
+    let solver = config.solver();
+    let polished = crate::par::map(&solved, |&i| {
+        let obs = observations(ds, frames, phases[i].frames);
+        let k = solved.iter().position(|&j| j == i);
+        let start = k
+            .and_then(|k| fit.params[k].clone())
+            .or_else(|| phases[i].solution.as_ref().map(|s| s.params.clone()));
+        match (start, &phases[i].solution) {
+            (Some(start), Some(old)) if !obs.is_empty() => {
+                Some(solve::repolish(&solver, old, &start, &obs))
+            }
+            _ => None,
+        }
+    });
+    for (&i, sol) in solved.iter().zip(polished) {
+        phases[i].solution = sol;
+    }
+    Some(est)
+}
+
 /// Progress callbacks for the three long stages.
 #[derive(Default)]
 pub struct Progress<'a> {
@@ -646,8 +761,10 @@ pub fn recalibrate(
 ) -> Result<(Vec<PhaseResult>, BackendUsed)> {
     let nop = || {};
     let d = detect_frames_on(ds, config, backend, &nop)?;
-    let frames = assign_identities(ds, &d.frames, config.detector)?;
-    let (phases, solved_by) = solve_phases_on(ds, &frames, config, backend, &nop);
+    let mut frames = assign_identities(ds, &d.frames, config.detector)?;
+    let (mut phases, solved_by) = solve_phases_on(ds, &frames, config, backend, &nop);
+    let mut warnings = Vec::new();
+    estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
     Ok((phases, d.backend.then(&solved_by)))
 }
 
@@ -661,10 +778,12 @@ pub fn calibrate_detected_on(
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
     let nop = || {};
-    let frames = assign_identities(ds, &detections.frames, config.detector)?;
-    let (phases, solved_by) =
+    let mut frames = assign_identities(ds, &detections.frames, config.detector)?;
+    let (mut phases, solved_by) =
         solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
     let backend = detections.backend.then(&solved_by);
+    let mut warnings = Vec::new();
+    let estimated = estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
     let evaluation = evaluate(ds, &frames, &phases, config.rotation);
     let truth = evaluate_truth(ds, &frames, &phases, config.rotation);
     Ok(Calibration {
@@ -674,5 +793,7 @@ pub fn calibrate_detected_on(
         evaluation,
         truth,
         backend,
+        estimated,
+        warnings,
     })
 }

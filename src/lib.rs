@@ -14,6 +14,7 @@ pub mod calibrate;
 pub mod dataset;
 pub mod detect;
 pub mod error;
+pub mod estimate;
 pub mod eval;
 pub mod geometry;
 pub mod gpu;

@@ -250,6 +250,8 @@ impl LiveEngine {
             evaluation,
             truth,
             backend: self.used.clone(),
+            estimated: None,
+            warnings: Vec::new(),
         })
     }
 

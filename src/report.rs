@@ -86,8 +86,11 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
             "leave_one_phase_out": crtre(&cal.evaluation.leave_one_phase_out),
             "markers": cal.evaluation.markers,
         },
-        "warnings": ds.warnings,
+        "warnings": ds.warnings.iter().chain(&cal.warnings).collect::<Vec<_>>(),
     });
+    if let Some(e) = &cal.estimated {
+        out["estimated"] = estimated_json(e);
+    }
     if let Some(cc) = &cal.evaluation.cross_cycle {
         out["evaluation"]["cross_cycle"] = crtre(&Some(*cc));
     }
@@ -101,6 +104,63 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
         out["backend_fallback"] = json!(f);
     }
     out
+}
+
+/// The `estimated` block (SPEC §8): per parameter its value, 95 % interval and whether
+/// the data identify it, with the fit's record.
+pub fn estimated_json(e: &crate::estimate::Estimated) -> Value {
+    let param = |p: &crate::estimate::ParamEstimate| {
+        json!({
+            "estimated": p.estimated,
+            "value": p.value,
+            "ci95": p.ci95,
+            "identifiable": p.identifiable,
+            "fitted": p.fitted,
+            "std_error": p.std_error,
+            "half_width": p.half_width,
+            "resolution": p.resolution,
+            "bounds": p.bounds,
+            "reason": p.reason,
+        })
+    };
+    json!({
+        "mode": e.mode.name(),
+        "offset_mm": param(&e.offset_mm),
+        "lag_s": param(&e.lag_s),
+        "applied": { "offset_mm": e.applied()[0], "lag_s": e.applied()[1] },
+        "iterations": e.iterations,
+        "converged": e.converged,
+        "frames_used": e.frames_used,
+        "phases_used": e.phases_used,
+        "rms_before_mm": e.rms_before_mm,
+        "rms_after_mm": e.rms_after_mm,
+    })
+}
+
+/// One line per shared parameter, for people.
+pub fn estimated_lines(e: &crate::estimate::Estimated) -> String {
+    let mut s = String::new();
+    for (name, p, unit, scale) in [
+        ("echo-to-centre offset", &e.offset_mm, "mm", 1.0),
+        ("tracker–image lag", &e.lag_s, "ms", 1e3),
+    ] {
+        if !p.estimated {
+            continue;
+        }
+        match (p.value, p.ci95) {
+            (Some(v), Some([lo, hi])) => s.push_str(&format!(
+                "estimated {name}: {:+.4} {unit} (95 % {:+.4} … {:+.4} {unit}), applied\n",
+                v * scale,
+                lo * scale,
+                hi * scale
+            )),
+            _ => s.push_str(&format!(
+                "estimated {name}: not identified — {}\n",
+                p.reason.as_deref().unwrap_or("no reason given")
+            )),
+        }
+    }
+    s
 }
 
 fn fmt3(x: f64) -> String {
@@ -259,6 +319,12 @@ pub fn summary(cal: &Calibration) -> String {
             "cross-cycle:         CR {:.3} mm, TRE {:.3} mm\n",
             c.cr_mm, c.tre_mm
         ));
+    }
+    if let Some(e) = &cal.estimated {
+        s.push_str(&estimated_lines(e));
+    }
+    for w in &cal.warnings {
+        s.push_str(&format!("warning: {w}\n"));
     }
     if let Some(t) = &cal.truth {
         s.push_str(&format!(

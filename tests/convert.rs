@@ -74,13 +74,18 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
     ]);
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(o.status.success() && err.contains("360 samples"), "{err}");
-    // calibrate on the folder, on the sequence file and on the folder written back.
+    // calibrate on the folder, on the sequence file and on the folder written back. A
+    // sequence file holds one pose per frame (at its time), not the tracker's samples, so
+    // the shared-parameter estimation sees another tracker stream: the files are compared
+    // without it.
     let mut results = Vec::new();
     for (name, input) in [("a", &ds), ("b", &seq), ("c", &back)] {
         let json = d.join(format!("{name}.json"));
         ok(&sonocal(&[
             "calibrate",
             p(input),
+            "--estimate",
+            "none",
             "--backend",
             "cpu",
             "--json",

@@ -94,6 +94,33 @@ fn scan_family() {
         let ds = simulate(&cfg, &|| {});
         let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
         let d = detection_stats(&ds, &cal);
+        if let Some(e) = &cal.estimated {
+            let show =
+                |p: &sonocal::estimate::ParamEstimate, scale: f64| match (p.value, p.half_width) {
+                    (Some(v), Some(h)) => format!("{:+.4}±{:.4}", v * scale, h * scale),
+                    _ => format!(
+                        "n/i (fit {:+.4} ±{:.4}: {})",
+                        p.fitted.unwrap_or(f64::NAN) * scale,
+                        p.half_width.unwrap_or(f64::NAN) * scale,
+                        p.reason
+                            .as_deref()
+                            .unwrap_or("")
+                            .chars()
+                            .take(60)
+                            .collect::<String>()
+                    ),
+                };
+            eprintln!(
+                "{name:>12}: offset {} (truth {:+.4}) mm, lag {} (truth {:+.2}) ms, {} iterations, rms {:.4} → {:.4}",
+                show(&e.offset_mm, 1.0),
+                cfg.echo_truth().offset_mm,
+                show(&e.lag_s, 1e3),
+                cfg.lag_s * 1e3,
+                e.iterations,
+                e.rms_before_mm,
+                e.rms_after_mm
+            );
+        }
         let t = cal.truth.as_ref().expect("truth");
         let echo = cfg.echo_truth();
         let rv = cfg.meta.image.mm_per_px[1];

@@ -90,7 +90,10 @@ fn replay_through_the_live_stack_on_the_gpu_gives_the_offline_gpu_answers() {
 }
 
 /// Replays a simulated two-cycle dataset through acquire ×2 + serve on `backend` at
-/// `rate` × real time and compares every phase with `calibrate` on the same backend.
+/// `rate` × real time and compares every phase with `calibrate` on the same backend,
+/// both without shared-parameter estimation (live, a cycle's phases use the estimates
+/// refreshed from the cycles before it; offline, every phase uses the whole recording's:
+/// `tests/live.rs` checks the live estimates).
 fn replay_through_the_live_stack(backend: &str, rate: &str) {
     let dir = scratch(&format!("replay-{backend}"));
     let data = dir.join("dataset");
@@ -113,6 +116,8 @@ fn replay_through_the_live_stack(backend: &str, rate: &str) {
             data.to_str().unwrap(),
             "--backend",
             backend,
+            "--estimate",
+            "none",
             "--json",
             offline.to_str().unwrap(),
         ])
@@ -137,6 +142,8 @@ fn replay_through_the_live_stack(backend: &str, rate: &str) {
             "2",
             "--backend",
             backend,
+            "--estimate",
+            "none",
             "--json",
             live.to_str().unwrap(),
         ],

@@ -124,6 +124,32 @@ pub fn restart_if_implausible(
     best
 }
 
+/// A solved phase refined again from `start` on new observations (the shared parameters
+/// moved): the swarm's record is kept, the parameters and the fitness are the
+/// refinement's.
+pub fn repolish(
+    config: &SolverConfig,
+    old: &PhaseSolution,
+    start: &[f64],
+    markers: &[MarkerObservation],
+) -> PhaseSolution {
+    let dims = config.rotation.dims();
+    let (params, fit, iters) = if config.refine {
+        let r = refine::refine(config.rotation, config.fitness, &start[..dims], markers);
+        (r.params, r.fitness, r.iterations)
+    } else {
+        let p = start[..dims].to_vec();
+        let f = fitness::fitness_f64(config.rotation, config.fitness, &p, markers);
+        (p, f, 0)
+    };
+    PhaseSolution {
+        params: canonical(config.rotation, params),
+        fitness: fit,
+        refine_iterations: old.refine_iterations + iters,
+        ..old.clone()
+    }
+}
+
 /// Everything after the swarm, wherever it ran: F at its best in f64, the refinement,
 /// and the canonical parameters.
 pub fn finish(

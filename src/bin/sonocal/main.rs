@@ -14,6 +14,7 @@ use sonocal::calibrate::{
 use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
 use sonocal::detect::orb;
+use sonocal::estimate::EstimateMode;
 use sonocal::geometry::RotationMode;
 use sonocal::gpu::GpuContext;
 use sonocal::io;
@@ -375,6 +376,14 @@ struct MethodArgs {
     rotation: RotationArg,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Shared parameters to estimate from the recording: auto (what the data identify),
+    /// none, offset (the axial echo-to-centre offset), lag (tracker–image), offset,lag.
+    #[arg(long, default_value = "auto", value_parser = parse_estimate)]
+    estimate: EstimateMode,
+}
+
+fn parse_estimate(s: &str) -> Result<EstimateMode, String> {
+    EstimateMode::parse(s)
 }
 
 fn config(m: MethodArgs, refine: bool) -> CalibrationConfig {
@@ -393,6 +402,7 @@ fn config(m: MethodArgs, refine: bool) -> CalibrationConfig {
         },
         seed: m.seed,
         refine,
+        estimate: m.estimate,
         ..CalibrationConfig::default()
     }
 }

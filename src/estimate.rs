@@ -1,0 +1,882 @@
+//! What a rig gets wrong, estimated from the recording itself: the axial echo-to-centre
+//! offset and the tracker–image lag, shared by every phase, fitted jointly with the
+//! per-phase rotations (docs/estimation.md).
+//!
+//! Model. A detected marker at pixel `(u, v)` (its centre found one nominal radius below
+//! the near-surface echo) is at `(u, v + δ/k_v)`: `δ` (mm) is what "one radius above the
+//! centre" gets wrong for this probe and ball — a ball larger than dataset.json says, an
+//! echo that peaks below the apex, a detector's leading-edge bias. A frame stamped `t`
+//! was taken at tracker time `t − L`: its pose is interpolated there. Every phase keeps
+//! its own rotation; `(δ, L)` are common to all.
+//!
+//! Fit. The residuals are the calibration's own (its fitness mode; a frame's pose
+//! interpolated between the two tracker samples around `t − L`), with each phase's
+//! rotation eliminated by its Schur complement. Per phase: residuals `r`, their Jacobian
+//! `J` in the phase's parameters and `X` in the shared ones (central differences), and
+//! `X̃ = X − J(JᵀJ)⁻¹JᵀX`. The lag's derivative of an interpolation between noisy
+//! samples is mostly the noise's own "velocity", and it is correlated with the very
+//! noise in `r` (the same two samples): least squares on it fits the noise (a lag of
+//! several ms on data with none, with a confident interval). So the lag is found by
+//! instrumental variables: its instrument `Z` is the derivative along a smooth
+//! trajectory (a local quadratic regression over ± [`SMOOTH_WINDOW_S`]) that leaves out
+//! the two samples each residual uses; the offset is its own instrument. The estimate
+//! solves `Σ Z̃ᵀ r = 0` by Newton steps `Δs = −(Σ Z̃ᵀX̃)⁻¹ Σ Z̃ᵀ r`, each phase following
+//! with `Δθ = −(JᵀJ)⁻¹Jᵀ(r + XΔs)`. Then every phase is polished by the solver's own
+//! refinement at the final `(δ, L)`.
+//!
+//! Uncertainty. The covariance of `(δ, L)` is the cluster-robust sandwich
+//! `M⁻¹ (Σ_c g_c g_cᵀ) M⁻ᵀ · G/(G−1)`, `M = Σ Z̃ᵀX̃`, `g_c = Σ_{p∈c} Z̃ᵀr` over clusters
+//! of [`CLUSTER_PHASES`] consecutive phases: tracker noise is shared by a frame's markers
+//! and drifts slowly, so neither markers nor phases are independent; the 95 % interval
+//! uses Student's t with `G − 1` degrees of freedom.
+//!
+//! Identifiability. A parameter is identified when its interval is narrower than its
+//! resolution (± [`LAG_RESOLUTION_FRAMES`] of a frame period, ± [`OFFSET_RESOLUTION_MM`])
+//! and its estimate stays inside the search bounds; otherwise it is reported as not
+//! identified, with why, and not applied. Each is judged alone first, then those
+//! identified alone are fitted together and judged again (an unidentified lag must not
+//! drag a well-identified offset). A recording whose probe barely moves against the
+//! breast cannot fix a lag: each phase's rotation absorbs it.
+
+use nalgebra::{DMatrix, DVector, Vector3};
+use serde::Serialize;
+
+use crate::dataset::{pose_at, DatasetMeta, PoseSample};
+use crate::geometry::{bracket_point, image_to_bracket, RotationMode};
+use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
+
+/// The lag is searched within ±this (s).
+pub const LAG_BOUND_S: f64 = 0.1;
+/// The offset is searched within ±this many ball radii.
+pub const OFFSET_BOUND_RADII: f64 = 1.0;
+/// A lag is identified when its 95 % interval is within ± this share of a frame period.
+pub const LAG_RESOLUTION_FRAMES: f64 = 0.1;
+/// An offset is identified when its 95 % interval is within ± this (mm): half the
+/// echo-to-centre error that a 0.1 mm marker localisation budget allows either way.
+pub const OFFSET_RESOLUTION_MM: f64 = 0.05;
+/// The most one Newton step moves the offset (ball radii) and the lag (s).
+pub const MAX_STEP_RADII: f64 = 0.25;
+pub const MAX_STEP_LAG_S: f64 = 0.025;
+/// Consecutive phases per cluster of the robust covariance.
+pub const CLUSTER_PHASES: usize = 5;
+/// The lag's instrument: a local quadratic regression of the tracker's samples over
+/// ± this (s), or ± [`SMOOTH_SPACINGS`] of their median spacing if longer.
+pub const SMOOTH_WINDOW_S: f64 = 0.1;
+pub const SMOOTH_SPACINGS: f64 = 4.0;
+/// Gauss–Newton iterations at most.
+pub const MAX_ITERATIONS: usize = 30;
+/// Central-difference steps: offset (mm), lag on the interpolation (s; small, within
+/// one sample interval nearly always), lag on the instrument's trajectory (s), rotation
+/// parameters.
+const STEP_OFFSET_MM: f64 = 1e-3;
+const STEP_LAG_S: f64 = 1e-4;
+const STEP_INSTRUMENT_S: f64 = 5e-3;
+const STEP_PARAM: f64 = 1e-6;
+
+/// Which shared parameters to estimate (`calibrate --estimate`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum EstimateMode {
+    /// Both, keeping what the data identify (the default).
+    Auto,
+    /// None: the nominal model (offset 0, lag 0).
+    None,
+    Offset,
+    Lag,
+    /// Both, as asked.
+    Both,
+}
+
+impl EstimateMode {
+    /// `auto`, `none`, `offset`, `lag`, `offset,lag` (either order).
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let mut words: Vec<&str> = s.split(',').map(str::trim).collect();
+        words.sort_unstable();
+        words.dedup();
+        match words.as_slice() {
+            ["auto"] => Ok(EstimateMode::Auto),
+            ["none"] => Ok(EstimateMode::None),
+            ["offset"] => Ok(EstimateMode::Offset),
+            ["lag"] => Ok(EstimateMode::Lag),
+            ["lag", "offset"] => Ok(EstimateMode::Both),
+            _ => Err(format!(
+                "{s:?}: expected auto, none, offset, lag or offset,lag"
+            )),
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            EstimateMode::Auto => "auto",
+            EstimateMode::None => "none",
+            EstimateMode::Offset => "offset",
+            EstimateMode::Lag => "lag",
+            EstimateMode::Both => "offset,lag",
+        }
+    }
+
+    /// (offset, lag) asked for.
+    pub fn asked(self) -> [bool; 2] {
+        match self {
+            EstimateMode::Auto | EstimateMode::Both => [true, true],
+            EstimateMode::None => [false, false],
+            EstimateMode::Offset => [true, false],
+            EstimateMode::Lag => [false, true],
+        }
+    }
+}
+
+/// One frame as the estimation sees it.
+#[derive(Debug, Clone)]
+pub struct FrameInput {
+    pub sequence: u8,
+    pub timestamp_s: f64,
+    /// Identified ball centres as detected (nominal radius), marker 1 first.
+    pub markers: Vec<Option<[f64; 2]>>,
+}
+
+/// One solved phase: its frames (indices into the frame list) and rotation parameters.
+#[derive(Debug, Clone)]
+pub struct PhaseInput {
+    pub frames: [Option<usize>; 2],
+    pub params: Vec<f64>,
+}
+
+/// One shared parameter's estimate.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ParamEstimate {
+    /// Whether it was estimated at all.
+    pub estimated: bool,
+    /// The estimate, when identified (`None`: not identified, or not estimated).
+    pub value: Option<f64>,
+    /// Its 95 % interval, when identified.
+    pub ci95: Option<[f64; 2]>,
+    pub identifiable: bool,
+    /// The fit's value, its standard error and the interval's half-width, whatever the
+    /// verdict (for the record; only an identified value is applied).
+    pub fitted: Option<f64>,
+    pub std_error: Option<f64>,
+    pub half_width: Option<f64>,
+    /// The half-width at most for it to count as identified.
+    pub resolution: f64,
+    /// The search bounds.
+    pub bounds: [f64; 2],
+    /// Why it is not identified.
+    pub reason: Option<String>,
+}
+
+impl ParamEstimate {
+    fn not_estimated(resolution: f64, bounds: [f64; 2]) -> Self {
+        ParamEstimate {
+            estimated: false,
+            value: None,
+            ci95: None,
+            identifiable: false,
+            fitted: None,
+            std_error: None,
+            half_width: None,
+            resolution,
+            bounds,
+            reason: Some("not estimated".into()),
+        }
+    }
+
+    /// The value to apply: the estimate when identified, else the nominal 0.
+    pub fn applied(&self) -> f64 {
+        if self.identifiable {
+            self.value.unwrap_or(0.0)
+        } else {
+            0.0
+        }
+    }
+}
+
+/// The `estimated` block of a result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Estimated {
+    pub mode: EstimateMode,
+    pub offset_mm: ParamEstimate,
+    pub lag_s: ParamEstimate,
+    /// Newton iterations of the last fit, and whether it converged.
+    pub iterations: usize,
+    pub converged: bool,
+    /// Frames and phases the fit used (frames without a tracker pose over the whole lag
+    /// range are left out of it).
+    pub frames_used: usize,
+    pub phases_used: usize,
+    /// Residual RMS of the fit's components, mm, before (nominal model) and after.
+    pub rms_before_mm: f64,
+    pub rms_after_mm: f64,
+}
+
+impl Estimated {
+    /// The (offset, lag) to apply.
+    pub fn applied(&self) -> [f64; 2] {
+        [self.offset_mm.applied(), self.lag_s.applied()]
+    }
+}
+
+/// A recording's frames and solved phases, with what the chain needs.
+#[derive(Debug)]
+pub struct Problem<'a> {
+    pub meta: &'a DatasetMeta,
+    pub poses: &'a [Vec<PoseSample>; 2],
+    pub frames: &'a [FrameInput],
+    pub phases: Vec<PhaseInput>,
+    pub rotation: RotationMode,
+    pub fitness: FitnessMode,
+    /// Each sequence's instrument half-window (s).
+    window: [f64; 2],
+}
+
+/// Every frame's bracket-frame marker points at one `(δ, L)` (`None`: no pose there).
+type Points = Vec<Option<Vec<Option<Vector3<f64>>>>>;
+
+/// Student's t quantile (two-sided 95 %) for `dof` degrees of freedom: Cornish–Fisher
+/// expansion about the normal's 1.959964 (within 1e-2 for dof ≥ 5).
+pub fn t975(dof: usize) -> f64 {
+    let z: f64 = 1.959_963_985;
+    let n = dof.max(1) as f64;
+    let z3 = z.powi(3);
+    let z5 = z.powi(5);
+    let z7 = z.powi(7);
+    z + (z3 + z) / (4.0 * n)
+        + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * n * n)
+        + (3.0 * z7 + 19.0 * z5 + 17.0 * z3 - 15.0 * z) / (384.0 * n * n * n)
+}
+
+/// The pose on a smooth trajectory through the tracker's samples at time `t`, leaving
+/// out samples `skip` (the pair an interpolation at the instrument's own time uses): a
+/// weighted quadratic regression (tricube weights over ± `window`) of the translations
+/// and of the rotations relative to the sample nearest `t`; `None` with fewer than four
+/// samples in the window or none on either side of `t`.
+pub fn smooth_pose(
+    samples: &[PoseSample],
+    t: f64,
+    window: f64,
+    skip: [usize; 2],
+) -> Option<crate::geometry::Pose> {
+    use nalgebra::{Matrix3, UnitQuaternion};
+    let lo = samples.partition_point(|p| p.timestamp_s < t - window);
+    let hi = samples.partition_point(|p| p.timestamp_s <= t + window);
+    let near: Vec<&PoseSample> = (lo..hi)
+        .filter(|i| !skip.contains(i))
+        .map(|i| &samples[i])
+        .collect();
+    let first = near.first()?;
+    let last = near.last()?;
+    if near.len() < 4 || first.timestamp_s > t || last.timestamp_s < t {
+        return None;
+    }
+    let centre = near.iter().min_by(|a, b| {
+        (a.timestamp_s - t)
+            .abs()
+            .total_cmp(&(b.timestamp_s - t).abs())
+    })?;
+    let r0 = centre.pose.rotation;
+    let mut n = Matrix3::<f64>::zeros();
+    let mut rhs = [Vector3::<f64>::zeros(); 6];
+    for p in &near {
+        let x = (p.timestamp_s - t) / window;
+        let w = (1.0 - x.abs().powi(3)).max(0.0).powi(3);
+        let basis = Vector3::new(1.0, x, x * x);
+        n += w * basis * basis.transpose();
+        let rho = (r0.inverse() * p.pose.rotation).scaled_axis();
+        let tr = p.pose.translation;
+        for c in 0..3 {
+            rhs[c] += w * tr[c] * basis;
+            rhs[3 + c] += w * rho[c] * basis;
+        }
+    }
+    let inv = n.try_inverse()?;
+    let at = |c: usize| (inv * rhs[c])[0];
+    let pose = crate::geometry::Pose {
+        rotation: r0 * UnitQuaternion::from_scaled_axis(Vector3::new(at(3), at(4), at(5))),
+        translation: Vector3::new(at(0), at(1), at(2)),
+    };
+    pose.translation
+        .iter()
+        .all(|v| v.is_finite())
+        .then_some(pose)
+}
+
+/// The two samples an interpolation at `t` uses.
+fn bracket(samples: &[PoseSample], t: f64) -> [usize; 2] {
+    let i = samples.partition_point(|p| p.timestamp_s < t);
+    [i.saturating_sub(1), i]
+}
+
+/// How a frame's pose is taken.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Trajectory {
+    /// Interpolated between the two samples around `t − L` (the calibration's chain).
+    Interpolated,
+    /// On the instrument's smooth trajectory at `t − L + shift`, leaving out the two
+    /// samples the interpolation at `t − L` uses.
+    Instrument(f64),
+}
+
+/// The linearisation of one phase at the current point.
+struct Lin {
+    r: DVector<f64>,
+    j: DMatrix<f64>,
+    /// Derivatives in the active shared parameters, and their instruments.
+    x: DMatrix<f64>,
+    z: DMatrix<f64>,
+    /// `(JᵀJ)⁻¹Jᵀ`.
+    pinv: DMatrix<f64>,
+}
+
+impl Lin {
+    /// `X̃` and `Z̃`: with the phase's own parameters projected out.
+    fn reduced(&self) -> (DMatrix<f64>, DMatrix<f64>) {
+        (
+            &self.x - &self.j * (&self.pinv * &self.x),
+            &self.z - &self.j * (&self.pinv * &self.z),
+        )
+    }
+}
+
+/// The point sets a linearisation needs: the base, and per active parameter its
+/// derivative's pair and its instrument's pair (the same pair for the offset).
+struct PointSets {
+    base: Points,
+    shifted: Vec<[(Points, Points, f64); 2]>,
+}
+
+impl<'a> Problem<'a> {
+    pub fn new(
+        meta: &'a DatasetMeta,
+        poses: &'a [Vec<PoseSample>; 2],
+        frames: &'a [FrameInput],
+        phases: Vec<PhaseInput>,
+        rotation: RotationMode,
+        fitness: FitnessMode,
+    ) -> Self {
+        let window = std::array::from_fn(|i| {
+            let mut gaps: Vec<f64> = poses[i]
+                .windows(2)
+                .map(|w| w[1].timestamp_s - w[0].timestamp_s)
+                .collect();
+            gaps.sort_by(f64::total_cmp);
+            let median = gaps.get(gaps.len() / 2).copied().unwrap_or(0.0);
+            SMOOTH_WINDOW_S.max(SMOOTH_SPACINGS * median)
+        });
+        Problem {
+            meta,
+            poses,
+            frames,
+            phases,
+            rotation,
+            fitness,
+            window,
+        }
+    }
+
+    fn kv(&self) -> f64 {
+        self.meta.image.mm_per_px[1]
+    }
+
+    fn samples(&self, sequence: u8) -> &[PoseSample] {
+        &self.poses[(sequence as usize).saturating_sub(1).min(1)]
+    }
+
+    fn window_of(&self, sequence: u8) -> f64 {
+        self.window[(sequence as usize).saturating_sub(1).min(1)]
+    }
+
+    /// Whether frame `f` has both trajectories over the whole lag range.
+    fn usable(&self, f: &FrameInput) -> bool {
+        let samples = self.samples(f.sequence);
+        (0..=40).all(|i| {
+            let lag = -LAG_BOUND_S + 2.0 * LAG_BOUND_S * i as f64 / 40.0;
+            let t = f.timestamp_s - lag;
+            pose_at(samples, t, self.meta.max_pose_gap_s).is_ok()
+                && [-STEP_INSTRUMENT_S, STEP_INSTRUMENT_S].iter().all(|h| {
+                    smooth_pose(
+                        samples,
+                        t + h,
+                        self.window_of(f.sequence),
+                        bracket(samples, t),
+                    )
+                    .is_some()
+                })
+        })
+    }
+
+    /// Bracket-frame points of a frame's markers under `(δ, L)`; `None` without a pose.
+    fn frame_points(
+        &self,
+        f: &FrameInput,
+        s: [f64; 2],
+        how: Trajectory,
+    ) -> Option<Vec<Option<Vector3<f64>>>> {
+        let samples = self.samples(f.sequence);
+        let t = f.timestamp_s - s[1];
+        let pose = match how {
+            Trajectory::Interpolated => pose_at(samples, t, self.meta.max_pose_gap_s).ok()?,
+            Trajectory::Instrument(h) => smooth_pose(
+                samples,
+                t + h,
+                self.window_of(f.sequence),
+                bracket(samples, t),
+            )?,
+        };
+        let g = &self.meta.image;
+        let itb = image_to_bracket(g, &pose, self.meta.bracket_origin_in_tracker_mm);
+        let dv = s[0] / self.kv();
+        Some(
+            f.markers
+                .iter()
+                .map(|m| m.map(|[u, v]| bracket_point(&itb, g, u, v + dv)))
+                .collect(),
+        )
+    }
+
+    fn points_at(&self, s: [f64; 2], used: &[bool], how: Trajectory) -> Points {
+        let idx: Vec<usize> = (0..self.frames.len()).collect();
+        crate::par::map(&idx, |&i| {
+            used[i]
+                .then(|| self.frame_points(&self.frames[i], s, how))
+                .flatten()
+        })
+    }
+
+    /// A phase's observations from precomputed points (frames without are left out).
+    fn observations(&self, p: &PhaseInput, points: &Points) -> Vec<MarkerObservation> {
+        let t0 = Vector3::from(self.meta.bracket_to_breast_translation_mm);
+        let mut obs = Vec::new();
+        for f in p.frames.iter().flatten() {
+            let Some(pts) = &points[*f] else { continue };
+            let known = self.meta.markers(self.frames[*f].sequence);
+            for (i, q) in pts.iter().enumerate() {
+                if let (Some(q), Some(b)) = (q, known.get(i)) {
+                    obs.push(MarkerObservation {
+                        curve: self.frames[*f].sequence,
+                        index: i as u8,
+                        q: *q,
+                        b: Vector3::from(*b) - t0,
+                    });
+                }
+            }
+        }
+        obs
+    }
+
+    fn cost(&self, phases: &[PhaseInput], points: &Points) -> (f64, usize) {
+        let mut r = Vec::new();
+        let (mut c, mut n) = (0.0, 0);
+        for p in phases {
+            let obs = self.observations(p, points);
+            residuals(self.rotation, self.fitness, &p.params, &obs, &mut r);
+            c += r.iter().map(|e| e * e).sum::<f64>();
+            n += r.len();
+        }
+        (c, n)
+    }
+
+    fn point_sets(&self, s: [f64; 2], act: &[usize], used: &[bool]) -> PointSets {
+        let base = self.points_at(s, used, Trajectory::Interpolated);
+        let shifted = act
+            .iter()
+            .map(|&a| {
+                let pair = |how: Trajectory, h: f64, shift_s: bool| {
+                    let (mut sp, mut sm) = (s, s);
+                    if shift_s {
+                        sp[a] += h;
+                        sm[a] -= h;
+                    }
+                    let (hp, hm) = match how {
+                        Trajectory::Instrument(_) => {
+                            (Trajectory::Instrument(-h), Trajectory::Instrument(h))
+                        }
+                        t => (t, t),
+                    };
+                    (
+                        self.points_at(sp, used, hp),
+                        self.points_at(sm, used, hm),
+                        h,
+                    )
+                };
+                if a == 0 {
+                    let d = pair(Trajectory::Interpolated, STEP_OFFSET_MM, true);
+                    let z = (d.0.clone(), d.1.clone(), d.2);
+                    [d, z]
+                } else {
+                    [
+                        pair(Trajectory::Interpolated, STEP_LAG_S, true),
+                        // `r(L)` takes the pose at `t − L`: shifting the time by −h is +h in L.
+                        pair(Trajectory::Instrument(0.0), STEP_INSTRUMENT_S, false),
+                    ]
+                }
+            })
+            .collect();
+        PointSets { base, shifted }
+    }
+
+    fn linearise(&self, p: &PhaseInput, sets: &PointSets) -> Option<Lin> {
+        let obs = self.observations(p, &sets.base);
+        let mut r0 = Vec::new();
+        residuals(self.rotation, self.fitness, &p.params, &obs, &mut r0);
+        let m = r0.len();
+        let d = p.params.len();
+        if m <= d {
+            return None;
+        }
+        let (mut rp, mut rm) = (Vec::new(), Vec::new());
+        let mut j = DMatrix::<f64>::zeros(m, d);
+        for c in 0..d {
+            let mut tp = p.params.clone();
+            let mut tm = p.params.clone();
+            tp[c] += STEP_PARAM;
+            tm[c] -= STEP_PARAM;
+            residuals(self.rotation, self.fitness, &tp, &obs, &mut rp);
+            residuals(self.rotation, self.fitness, &tm, &obs, &mut rm);
+            for i in 0..m {
+                j[(i, c)] = (rp[i] - rm[i]) / (2.0 * STEP_PARAM);
+            }
+        }
+        let k = sets.shifted.len();
+        let mut x = DMatrix::<f64>::zeros(m, k);
+        let mut z = DMatrix::<f64>::zeros(m, k);
+        for (c, pairs) in sets.shifted.iter().enumerate() {
+            for (which, (plus, minus, h)) in pairs.iter().enumerate() {
+                let op = self.observations(p, plus);
+                let om = self.observations(p, minus);
+                residuals(self.rotation, self.fitness, &p.params, &op, &mut rp);
+                residuals(self.rotation, self.fitness, &p.params, &om, &mut rm);
+                if rp.len() != m || rm.len() != m {
+                    return None;
+                }
+                let target = if which == 0 { &mut x } else { &mut z };
+                for i in 0..m {
+                    target[(i, c)] = (rp[i] - rm[i]) / (2.0 * h);
+                }
+            }
+        }
+        let inv = (j.transpose() * &j).try_inverse()?;
+        let pinv = inv * j.transpose();
+        Some(Lin {
+            r: DVector::from_vec(r0),
+            j,
+            x,
+            z,
+            pinv,
+        })
+    }
+}
+
+/// The result of one fit.
+#[derive(Debug, Clone)]
+pub struct Fit {
+    pub s: [f64; 2],
+    /// Per phase of the problem, its fitted parameters (`None`: left out of the fit).
+    pub params: Vec<Option<Vec<f64>>>,
+    /// Covariance of the active parameters (offset first), robust, and its clusters.
+    pub cov: Option<DMatrix<f64>>,
+    pub clusters: usize,
+    pub iterations: usize,
+    pub converged: bool,
+    pub at_bound: [bool; 2],
+    pub rms_before: f64,
+    pub rms_after: f64,
+    pub phases_used: usize,
+    pub frames_used: usize,
+}
+
+fn bounds(meta: &DatasetMeta) -> [[f64; 2]; 2] {
+    let r = OFFSET_BOUND_RADII * meta.ball_radius_mm;
+    [[-r, r], [-LAG_BOUND_S, LAG_BOUND_S]]
+}
+
+/// Fits the `active` shared parameters (0 offset, 1 lag) from `(0, 0)`.
+pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
+    let act: Vec<usize> = (0..2).filter(|&a| active[a]).collect();
+    let usable: Vec<bool> = crate::par::map(problem.frames, |f| problem.usable(f));
+    // Phases on usable frames only, so that every residual vector keeps its length.
+    let mut index = Vec::new();
+    let mut phases: Vec<PhaseInput> = Vec::new();
+    for (i, p) in problem.phases.iter().enumerate() {
+        let frames = p.frames.map(|f| f.filter(|&i| usable[i]));
+        if frames.iter().any(Option::is_some) {
+            index.push(i);
+            phases.push(PhaseInput {
+                frames,
+                params: p.params.clone(),
+            });
+        }
+    }
+    let frames_used = usable.iter().filter(|&&u| u).count();
+    let bnd = bounds(problem.meta);
+    let mut s = [0.0, 0.0];
+    let (c0, n0) = problem.cost(
+        &phases,
+        &problem.points_at(s, &usable, Trajectory::Interpolated),
+    );
+    let rms_before = (c0 / n0.max(1) as f64).sqrt();
+    let mut iterations = 0;
+    let mut converged = act.is_empty();
+    let mut at_bound = [false; 2];
+    let k = act.len();
+    let mut cov = None;
+    let mut clusters = 0;
+    loop {
+        let sets = problem.point_sets(s, &act, &usable);
+        let lins: Vec<Option<Lin>> = crate::par::map(&phases, |p| problem.linearise(p, &sets));
+        let mut m = DMatrix::<f64>::zeros(k, k);
+        let mut g = DVector::<f64>::zeros(k);
+        let mut meat = DMatrix::<f64>::zeros(k, k);
+        let mut gc = DVector::<f64>::zeros(k);
+        let (mut in_cluster, mut nc) = (0, 0);
+        for l in lins.iter().flatten() {
+            let (xt, zt) = l.reduced();
+            m += zt.transpose() * &xt;
+            let gp = zt.transpose() * &l.r;
+            g += &gp;
+            gc += gp;
+            in_cluster += 1;
+            if in_cluster == CLUSTER_PHASES {
+                meat += &gc * gc.transpose();
+                gc.fill(0.0);
+                in_cluster = 0;
+                nc += 1;
+            }
+        }
+        if in_cluster > 0 {
+            meat += &gc * gc.transpose();
+            nc += 1;
+        }
+        let minv = (k > 0).then(|| m.clone().try_inverse()).flatten();
+        if converged || iterations >= MAX_ITERATIONS || minv.is_none() {
+            // The covariance at the point reached.
+            if let (Some(mi), true) = (minv, nc >= 2) {
+                let scale = nc as f64 / (nc as f64 - 1.0);
+                cov = Some(&mi * meat * mi.transpose() * scale);
+                clusters = nc;
+            }
+            break;
+        }
+        let Some(mi) = minv else { break };
+        iterations += 1;
+        let mut step = -(&mi * &g);
+        // A trust region: a step along a nearly flat direction is cut to size.
+        let limits: Vec<f64> = act
+            .iter()
+            .map(|&ai| {
+                if ai == 0 {
+                    MAX_STEP_RADII * problem.meta.ball_radius_mm
+                } else {
+                    MAX_STEP_LAG_S
+                }
+            })
+            .collect();
+        let over = (0..k)
+            .map(|c| step[c].abs() / limits[c])
+            .fold(1.0f64, f64::max);
+        step /= over;
+        let mut next = s;
+        for (c, &ai) in act.iter().enumerate() {
+            let v = s[ai] + step[c];
+            next[ai] = v.clamp(bnd[ai][0], bnd[ai][1]);
+            at_bound[ai] = next[ai] != v;
+        }
+        let ds = DVector::from_iterator(k, act.iter().map(|&ai| next[ai] - s[ai]));
+        for (p, l) in phases.iter_mut().zip(&lins) {
+            if let Some(l) = l {
+                let dth = -(&l.pinv * (&l.r + &l.x * &ds));
+                for (x, d) in p.params.iter_mut().zip(dth.iter()) {
+                    *x += d;
+                }
+            }
+        }
+        let small = act.iter().all(|&ai| {
+            let tol = if ai == 0 { 1e-6 } else { 1e-7 };
+            (next[ai] - s[ai]).abs() < tol
+        });
+        s = next;
+        if small || at_bound.iter().any(|&b| b) {
+            converged = small;
+            if !small {
+                // Stuck at a bound: one more linearisation gives its covariance.
+                converged = true;
+            }
+        }
+    }
+    let (c1, n1) = problem.cost(
+        &phases,
+        &problem.points_at(s, &usable, Trajectory::Interpolated),
+    );
+    let mut params = vec![None; problem.phases.len()];
+    for (&i, p) in index.iter().zip(&phases) {
+        params[i] = Some(p.params.clone());
+    }
+    Fit {
+        s,
+        params,
+        cov,
+        clusters,
+        iterations,
+        converged: converged && !at_bound.iter().any(|&b| b),
+        at_bound,
+        rms_before,
+        rms_after: (c1 / n1.max(1) as f64).sqrt(),
+        phases_used: phases.len(),
+        frames_used,
+    }
+}
+
+/// Each active parameter's report from a fit.
+fn reports(problem: &Problem<'_>, fit: &Fit, active: [bool; 2]) -> [ParamEstimate; 2] {
+    let bnd = bounds(problem.meta);
+    let res = [
+        OFFSET_RESOLUTION_MM,
+        LAG_RESOLUTION_FRAMES / problem.meta.fps,
+    ];
+    let q = t975(fit.clusters.saturating_sub(1));
+    let mut col = 0;
+    std::array::from_fn(|a| {
+        if !active[a] {
+            return ParamEstimate::not_estimated(res[a], bnd[a]);
+        }
+        let c = col;
+        col += 1;
+        let se = fit.cov.as_ref().map(|m| m[(c, c)].max(0.0).sqrt());
+        let hw = se.map(|s| q * s);
+        let v = fit.s[a];
+        let (unit, scale) = if a == 0 { ("mm", 1.0) } else { ("ms", 1e3) };
+        let reason = if fit.at_bound[a]
+            || (v - bnd[a][0]).abs() < 1e-12
+            || (v - bnd[a][1]).abs() < 1e-12
+        {
+            Some(format!(
+                "the estimate runs to its search bound ({:+.3} {unit}); the data do not fix it within [{:.3}, {:.3}] {unit}",
+                v * scale,
+                bnd[a][0] * scale,
+                bnd[a][1] * scale
+            ))
+        } else if let Some(h) = hw.filter(|h| h.is_finite()) {
+            (h > res[a]).then(|| {
+                let why = if a == 1 {
+                    "the probe moves too little against the breast for the data to fix a lag (each phase's rotation absorbs it)"
+                } else {
+                    "the markers' positions do not fix an axial offset (the paper's fitness uses only their out-of-plane coordinate)"
+                };
+                format!(
+                    "its 95 % interval (±{:.3} {unit}) is wider than the ±{:.3} {unit} that would fix it: {why}",
+                    h * scale,
+                    res[a] * scale
+                )
+            })
+        } else {
+            Some("the data carry no information on it (singular)".into())
+        };
+        let identifiable = reason.is_none();
+        ParamEstimate {
+            estimated: true,
+            value: identifiable.then_some(v),
+            ci95: identifiable.then(|| {
+                let h = hw.unwrap_or(0.0);
+                [v - h, v + h]
+            }),
+            identifiable,
+            fitted: Some(v),
+            std_error: se,
+            half_width: hw,
+            resolution: res[a],
+            bounds: bnd[a],
+            reason,
+        }
+    })
+}
+
+/// Estimates what `mode` asks for and keeps what the data identify: each asked
+/// parameter is fitted alone and judged; those identified alone are fitted together and
+/// judged again, and if the joint fit loses one, the other keeps its own fit. Returns the
+/// report and the fit whose parameters are applied ([`Estimated::applied`]).
+pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
+    let asked = mode.asked();
+    let bnd = bounds(problem.meta);
+    let res = [
+        OFFSET_RESOLUTION_MM,
+        LAG_RESOLUTION_FRAMES / problem.meta.fps,
+    ];
+    let none = || fit(problem, [false, false]);
+    let mut rep: [ParamEstimate; 2] =
+        std::array::from_fn(|a| ParamEstimate::not_estimated(res[a], bnd[a]));
+    let mut solo: [Option<Fit>; 2] = [None, None];
+    for a in 0..2 {
+        if asked[a] {
+            let only = [a == 0, a == 1];
+            let f = fit(problem, only);
+            rep[a] = reports(problem, &f, only)[a].clone();
+            solo[a] = Some(f);
+        }
+    }
+    let ok = [rep[0].identifiable, rep[1].identifiable];
+    // With one identified alone, the other may be identified once the first is modelled
+    // (a large lag's errors hide an offset): the joint fit is tried whenever both were
+    // asked and one is identified, and taken when it identifies both.
+    let mut joint: Option<Fit> = None;
+    if asked[0] && asked[1] && (ok[0] || ok[1]) {
+        let f = fit(problem, [true, true]);
+        let r = reports(problem, &f, [true, true]);
+        if r[0].identifiable && r[1].identifiable {
+            rep = r;
+            joint = Some(f);
+        } else if ok[0] && ok[1] {
+            // Identified alone, confounded together: keep the better-determined one.
+            let rel = |a: usize| rep[a].half_width.unwrap_or(f64::INFINITY) / res[a];
+            let keep = if rel(0) <= rel(1) { 0 } else { 1 };
+            let drop = 1 - keep;
+            rep[drop].identifiable = false;
+            rep[drop].value = None;
+            rep[drop].ci95 = None;
+            rep[drop].reason = Some(format!(
+                "identified alone, but not together with the {}: the two are confounded in these data",
+                if keep == 0 { "offset" } else { "lag" }
+            ));
+        }
+    }
+    let ok = [rep[0].identifiable, rep[1].identifiable];
+    let chosen = match (joint, ok) {
+        (Some(f), _) => f,
+        (None, [true, false]) => solo[0].take().unwrap_or_else(none),
+        (None, [false, true]) => solo[1].take().unwrap_or_else(none),
+        _ => none(),
+    };
+    let [offset_mm, lag_s] = rep;
+    let est = Estimated {
+        mode,
+        offset_mm,
+        lag_s,
+        iterations: chosen.iterations,
+        converged: chosen.converged,
+        frames_used: chosen.frames_used,
+        phases_used: chosen.phases_used,
+        rms_before_mm: chosen.rms_before,
+        rms_after_mm: chosen.rms_after,
+    };
+    (est, chosen)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn t_quantiles() {
+        // Tables: t(0.975; 5) = 2.571, t(0.975; 10) = 2.228, t(0.975; 30) = 2.042.
+        assert!((t975(5) - 2.571).abs() < 0.01, "{}", t975(5));
+        assert!((t975(10) - 2.228).abs() < 0.003, "{}", t975(10));
+        assert!((t975(30) - 2.042).abs() < 0.001, "{}", t975(30));
+    }
+
+    #[test]
+    fn modes_parse() {
+        assert_eq!(EstimateMode::parse("lag,offset"), Ok(EstimateMode::Both));
+        assert_eq!(EstimateMode::parse("offset"), Ok(EstimateMode::Offset));
+        assert_eq!(EstimateMode::parse("none"), Ok(EstimateMode::None));
+        assert!(EstimateMode::parse("offset,tilt").is_err());
+        assert!(EstimateMode::parse("").is_err());
+    }
+}
