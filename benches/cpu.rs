@@ -11,6 +11,7 @@ use sonocal::calibrate::{
 };
 use sonocal::detect::markers::{detect_markers, MarkerParams};
 use sonocal::detect::{fast, orb, pyramid};
+use sonocal::estimate::EstimateMode;
 use sonocal::io::dataset::load_frame;
 use sonocal::rng::fold_seed;
 use sonocal::sim::{simulate, Fidelity, SimConfig};
@@ -86,16 +87,25 @@ fn solver(c: &mut Criterion) {
     g.finish();
 }
 
-/// One whole recalibration: a cycle's 180 frames detected, 90 phases solved and refined.
+/// One whole recalibration: a cycle's 180 frames detected, 90 phases solved and refined;
+/// then the same with the shared parameters (offset, lag) estimated and applied.
 fn cycle(c: &mut Criterion) {
     let ds = sonocal::bench::fixture(1);
-    let cfg = CalibrationConfig::default();
     let mut g = c.benchmark_group("cycle");
     g.throughput(Throughput::Elements(ds.frames.len() as u64));
     g.sample_size(10);
-    g.bench_function("cpu", |b| {
-        b.iter(|| black_box(recalibrate(&ds, &cfg, Backend::Cpu).expect("cycle")))
-    });
+    for (name, estimate) in [
+        ("cpu", EstimateMode::None),
+        ("cpu_estimate", EstimateMode::Auto),
+    ] {
+        let cfg = CalibrationConfig {
+            estimate,
+            ..CalibrationConfig::default()
+        };
+        g.bench_function(name, |b| {
+            b.iter(|| black_box(recalibrate(&ds, &cfg, Backend::Cpu).expect("cycle")))
+        });
+    }
     g.finish();
 }
 

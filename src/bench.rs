@@ -12,6 +12,7 @@ use crate::calibrate::{
 };
 use crate::dataset::Dataset;
 use crate::error::{Error, Result};
+use crate::estimate::EstimateMode;
 use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
 use crate::rng::fold_seed;
@@ -272,29 +273,41 @@ pub fn run(
         push("swarm", "gpu", work, ms, Some(phase_scale));
     }
 
-    // A whole recalibration: detection, identities, chain, swarm and refinement.
-    progress("cycle");
-    let work = format!(
-        "{frames} frames detected + {} phases solved and refined",
-        phases.len()
-    );
-    let ms = time_ms(cfg.repeat, || {
-        recalibrate(&ds, &config, Backend::Cpu).map(|_| ())
-    })?;
-    push("cycle", "cpu", work.clone(), ms, Some(per_cycle));
-    if let Some(g) = gpu {
-        let backend = Backend::Gpu {
-            ctx: g.ctx,
-            kernels: g.kernels,
-        };
+    // A whole recalibration: detection, identities, chain, swarm and refinement; then the
+    // same with the shared parameters (offset, lag) estimated and applied.
+    for (stage, estimate) in [
+        ("cycle", EstimateMode::None),
+        ("cycle+estimate", EstimateMode::Auto),
+    ] {
+        progress(stage);
+        let config = CalibrationConfig { estimate, ..config };
+        let work = format!(
+            "{frames} frames detected + {} phases solved and refined{}",
+            phases.len(),
+            if estimate == EstimateMode::None {
+                ""
+            } else {
+                " + offset and lag estimated"
+            }
+        );
         let ms = time_ms(cfg.repeat, || {
-            gpu_only(
-                "cycle",
-                &recalibrate(&ds, &config, backend)?.1,
-                &["markers", "swarm"],
-            )
+            recalibrate(&ds, &config, Backend::Cpu).map(|_| ())
         })?;
-        push("cycle", "gpu", work, ms, Some(per_cycle));
+        push(stage, "cpu", work.clone(), ms, Some(per_cycle));
+        if let Some(g) = gpu {
+            let backend = Backend::Gpu {
+                ctx: g.ctx,
+                kernels: g.kernels,
+            };
+            let ms = time_ms(cfg.repeat, || {
+                gpu_only(
+                    stage,
+                    &recalibrate(&ds, &config, backend)?.1,
+                    &["markers", "swarm"],
+                )
+            })?;
+            push(stage, "gpu", work, ms, Some(per_cycle));
+        }
     }
 
     // The paper's detector: ORB with 10 features per frame.

@@ -11,7 +11,9 @@ use crate::detect::markers::{
 };
 use crate::error::Result;
 use crate::estimate::{EstimateMode, Estimated, FrameInput, PhaseInput, Problem};
-pub use crate::eval::{evaluate, evaluate_truth, Evaluation, MarkerRow, TruthEvaluation};
+pub use crate::eval::{
+    evaluate, evaluate_truth, evaluate_with_intervals, Evaluation, MarkerRow, TruthEvaluation,
+};
 use crate::geometry::{
     bracket_point, bracket_to_breast, breast_rotation, image_to_bracket, RotationMode,
 };
@@ -446,6 +448,9 @@ pub struct Calibration {
     pub backend: BackendUsed,
     /// The shared parameters estimated from the recording (`None`: not asked for).
     pub estimated: Option<Estimated>,
+    /// Each phase's rotation uncertainty and each marker's residuals (the bright-sphere
+    /// detector only).
+    pub uncertainty: Option<crate::uncertainty::Uncertainty>,
     /// Findings about this calibration (dataset warnings are in the dataset).
     pub warnings: Vec<String>,
 }
@@ -622,7 +627,7 @@ pub fn estimate_and_apply(
     phases: &mut [PhaseResult],
     config: &CalibrationConfig,
     warnings: &mut Vec<String>,
-) -> Option<Estimated> {
+) -> Option<Applied> {
     if config.estimate == EstimateMode::None || config.detector == Detector::Orb {
         return None;
     }
@@ -659,7 +664,11 @@ pub fn estimate_and_apply(
     let (est, fit) = crate::estimate::estimate(&problem, config.estimate);
     let s = est.applied();
     if s == [0.0, 0.0] {
-        return Some(est);
+        return Some(Applied {
+            estimated: est,
+            sensitivities: vec![None; phases.len()],
+            covariance: None,
+        });
     }
     let dv = s[0] / ds.meta.image.mm_per_px[1];
     // The lag on the nanosecond grid every timestamp is on; a frame whose shifted time
@@ -715,7 +724,48 @@ pub fn estimate_and_apply(
     for (&i, sol) in solved.iter().zip(polished) {
         phases[i].solution = sol;
     }
-    Some(est)
+    // The residual RMS of the calibration as applied (the fit's own iterate absorbs each
+    // frame's drift; this one does not).
+    let (mut sq, mut n) = (0.0, 0usize);
+    let solver_mask = config.fitness;
+    for &i in &solved {
+        if let Some(sol) = &phases[i].solution {
+            sq += sol.fitness;
+            n += observations(ds, frames, phases[i].frames)
+                .iter()
+                .map(|o| o.mask(solver_mask).iter().filter(|k| **k).count())
+                .sum::<usize>();
+        }
+    }
+    let mut est = est;
+    est.rms_after_mm = (sq / n.max(1) as f64).sqrt();
+    // How each phase moves with the applied parameters, for its uncertainty.
+    let mut problem = problem;
+    for (k, &i) in solved.iter().enumerate() {
+        if let Some(sol) = &phases[i].solution {
+            problem.phases[k].params = sol.params.clone();
+        }
+    }
+    let sens = crate::estimate::sensitivities(&problem, s, fit.active);
+    let mut sensitivities = vec![None; phases.len()];
+    for (k, &i) in solved.iter().enumerate() {
+        sensitivities[i] = sens[k].clone();
+    }
+    Some(Applied {
+        estimated: est,
+        sensitivities,
+        covariance: fit.cov.clone(),
+    })
+}
+
+/// What [`estimate_and_apply`] estimated and applied.
+#[derive(Debug, Clone)]
+pub struct Applied {
+    pub estimated: Estimated,
+    /// Per phase, `∂θ/∂s` for the applied parameters (offset first).
+    pub sensitivities: Vec<Option<nalgebra::DMatrix<f64>>>,
+    /// Their covariance (`None`: nothing applied).
+    pub covariance: Option<nalgebra::DMatrix<f64>>,
 }
 
 /// Progress callbacks for the three long stages.
@@ -783,9 +833,27 @@ pub fn calibrate_detected_on(
         solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
     let backend = detections.backend.then(&solved_by);
     let mut warnings = Vec::new();
-    let estimated = estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
-    let evaluation = evaluate(ds, &frames, &phases, config.rotation);
-    let truth = evaluate_truth(ds, &frames, &phases, config.rotation);
+    let applied = estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
+    let shared = applied.as_ref().and_then(|a| {
+        a.covariance
+            .as_ref()
+            .map(|c| (a.sensitivities.as_slice(), c))
+    });
+    let uncertainty = (config.detector == Detector::Markers).then(|| {
+        crate::uncertainty::uncertainty(
+            ds,
+            &frames,
+            &phases,
+            config.rotation,
+            config.fitness,
+            shared,
+        )
+    });
+    if let Some(u) = &uncertainty {
+        warnings.extend(u.warnings.iter().cloned());
+    }
+    let evaluation = evaluate_with_intervals(ds, &frames, &phases, config.rotation);
+    let truth = evaluate_truth(ds, &frames, &phases, config.rotation, uncertainty.as_ref());
     Ok(Calibration {
         config: *config,
         frames,
@@ -793,7 +861,8 @@ pub fn calibrate_detected_on(
         evaluation,
         truth,
         backend,
-        estimated,
+        estimated: applied.map(|a| a.estimated),
+        uncertainty,
         warnings,
     })
 }

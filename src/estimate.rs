@@ -21,8 +21,9 @@
 //! trajectory (a local quadratic regression over ± [`SMOOTH_WINDOW_S`]) that leaves out
 //! the two samples each residual uses; the offset is its own instrument. The estimate
 //! solves `Σ Z̃ᵀ r = 0` by Newton steps `Δs = −(Σ Z̃ᵀX̃)⁻¹ Σ Z̃ᵀ r`, each phase following
-//! with `Δθ = −(JᵀJ)⁻¹Jᵀ(r + XΔs)`. Then every phase is polished by the solver's own
-//! refinement at the final `(δ, L)`.
+//! by its linear prediction `Δθ = −(JᵀJ)⁻¹Jᵀ(r + XΔs)` and then refined at the new point
+//! by the solver's own least squares (variable projection). Then every phase is polished
+//! by the solver's refinement at the final `(δ, L)`.
 //!
 //! Uncertainty. The covariance of `(δ, L)` is the cluster-robust sandwich
 //! `M⁻¹ (Σ_c g_c g_cᵀ) M⁻ᵀ · G/(G−1)`, `M = Σ Z̃ᵀX̃`, `g_c = Σ_{p∈c} Z̃ᵀr` over clusters
@@ -57,7 +58,9 @@ pub const OFFSET_RESOLUTION_MM: f64 = 0.05;
 /// The most one Newton step moves the offset (ball radii) and the lag (s).
 pub const MAX_STEP_RADII: f64 = 0.25;
 pub const MAX_STEP_LAG_S: f64 = 0.025;
-/// Consecutive phases per cluster of the robust covariance.
+/// Consecutive phases per cluster of the robust covariance (neighbouring phases share
+/// the tracker's slow errors; the robot's out-of-plane drift is a per-frame nuisance of
+/// the fit itself, see [`Problem`]'s linearisation).
 pub const CLUSTER_PHASES: usize = 5;
 /// The lag's instrument: a local quadratic regression of the tracker's samples over
 /// ± this (s), or ± [`SMOOTH_SPACINGS`] of their median spacing if longer.
@@ -204,7 +207,8 @@ pub struct Estimated {
     /// range are left out of it).
     pub frames_used: usize,
     pub phases_used: usize,
-    /// Residual RMS of the fit's components, mm, before (nominal model) and after.
+    /// Residual RMS of the calibration's components, mm, with the nominal model and with
+    /// the estimates applied.
     pub rms_before_mm: f64,
     pub rms_after_mm: f64,
 }
@@ -227,10 +231,20 @@ pub struct Problem<'a> {
     pub fitness: FitnessMode,
     /// Each sequence's instrument half-window (s).
     window: [f64; 2],
+    /// Per frame, whether it has both trajectories over the whole lag range.
+    usable: Vec<bool>,
 }
 
-/// Every frame's bracket-frame marker points at one `(δ, L)` (`None`: no pose there).
-type Points = Vec<Option<Vec<Option<Vector3<f64>>>>>;
+/// One frame's bracket-frame marker points at one `(δ, L)`, and its probe's z axis
+/// (the image plane's normal) in the bracket frame.
+#[derive(Debug, Clone)]
+struct FramePoints {
+    points: Vec<Option<Vector3<f64>>>,
+    normal: Vector3<f64>,
+}
+
+/// Every frame's points (`None`: no pose there).
+type Points = Vec<Option<FramePoints>>;
 
 /// Student's t quantile (two-sided 95 %) for `dof` degrees of freedom: Cornish–Fisher
 /// expansion about the normal's 1.959964 (within 1e-2 for dof ≥ 5).
@@ -325,6 +339,8 @@ struct Lin {
     z: DMatrix<f64>,
     /// `(JᵀJ)⁻¹Jᵀ`.
     pinv: DMatrix<f64>,
+    /// The rotation's parameters: the first rows of a step.
+    dims: usize,
 }
 
 impl Lin {
@@ -362,7 +378,7 @@ impl<'a> Problem<'a> {
             let median = gaps.get(gaps.len() / 2).copied().unwrap_or(0.0);
             SMOOTH_WINDOW_S.max(SMOOTH_SPACINGS * median)
         });
-        Problem {
+        let mut p = Problem {
             meta,
             poses,
             frames,
@@ -370,7 +386,10 @@ impl<'a> Problem<'a> {
             rotation,
             fitness,
             window,
-        }
+            usable: Vec::new(),
+        };
+        p.usable = crate::par::map(frames, |f| p.frame_usable(f));
+        p
     }
 
     fn kv(&self) -> f64 {
@@ -385,11 +404,12 @@ impl<'a> Problem<'a> {
         self.window[(sequence as usize).saturating_sub(1).min(1)]
     }
 
-    /// Whether frame `f` has both trajectories over the whole lag range.
-    fn usable(&self, f: &FrameInput) -> bool {
+    /// Whether frame `f` has both trajectories over the whole lag range (checked every
+    /// 12.5 ms of it: tracker samples are denser than that).
+    fn frame_usable(&self, f: &FrameInput) -> bool {
         let samples = self.samples(f.sequence);
-        (0..=40).all(|i| {
-            let lag = -LAG_BOUND_S + 2.0 * LAG_BOUND_S * i as f64 / 40.0;
+        (0..=16).all(|i| {
+            let lag = -LAG_BOUND_S + 2.0 * LAG_BOUND_S * i as f64 / 16.0;
             let t = f.timestamp_s - lag;
             pose_at(samples, t, self.meta.max_pose_gap_s).is_ok()
                 && [-STEP_INSTRUMENT_S, STEP_INSTRUMENT_S].iter().all(|h| {
@@ -405,12 +425,7 @@ impl<'a> Problem<'a> {
     }
 
     /// Bracket-frame points of a frame's markers under `(δ, L)`; `None` without a pose.
-    fn frame_points(
-        &self,
-        f: &FrameInput,
-        s: [f64; 2],
-        how: Trajectory,
-    ) -> Option<Vec<Option<Vector3<f64>>>> {
+    fn frame_points(&self, f: &FrameInput, s: [f64; 2], how: Trajectory) -> Option<FramePoints> {
         let samples = self.samples(f.sequence);
         let t = f.timestamp_s - s[1];
         let pose = match how {
@@ -425,12 +440,14 @@ impl<'a> Problem<'a> {
         let g = &self.meta.image;
         let itb = image_to_bracket(g, &pose, self.meta.bracket_origin_in_tracker_mm);
         let dv = s[0] / self.kv();
-        Some(
-            f.markers
+        Some(FramePoints {
+            points: f
+                .markers
                 .iter()
                 .map(|m| m.map(|[u, v]| bracket_point(&itb, g, u, v + dv)))
                 .collect(),
-        )
+            normal: Vector3::new(itb[(0, 2)], itb[(1, 2)], itb[(2, 2)]),
+        })
     }
 
     fn points_at(&self, s: [f64; 2], used: &[bool], how: Trajectory) -> Points {
@@ -442,14 +459,25 @@ impl<'a> Problem<'a> {
         })
     }
 
-    /// A phase's observations from precomputed points (frames without are left out).
+    /// A phase's observations from precomputed points (frames without are left out),
+    /// and for each the index of its frame among the phase's and that frame's normal.
     fn observations(&self, p: &PhaseInput, points: &Points) -> Vec<MarkerObservation> {
+        self.observations_with_frames(p, points).0
+    }
+
+    fn observations_with_frames(
+        &self,
+        p: &PhaseInput,
+        points: &Points,
+    ) -> (Vec<MarkerObservation>, Vec<(usize, Vector3<f64>)>) {
         let t0 = Vector3::from(self.meta.bracket_to_breast_translation_mm);
         let mut obs = Vec::new();
-        for f in p.frames.iter().flatten() {
-            let Some(pts) = &points[*f] else { continue };
+        let mut which = Vec::new();
+        for (k, f) in p.frames.iter().enumerate() {
+            let Some(f) = f else { continue };
+            let Some(fp) = &points[*f] else { continue };
             let known = self.meta.markers(self.frames[*f].sequence);
-            for (i, q) in pts.iter().enumerate() {
+            for (i, q) in fp.points.iter().enumerate() {
                 if let (Some(q), Some(b)) = (q, known.get(i)) {
                     obs.push(MarkerObservation {
                         curve: self.frames[*f].sequence,
@@ -457,10 +485,11 @@ impl<'a> Problem<'a> {
                         q: *q,
                         b: Vector3::from(*b) - t0,
                     });
+                    which.push((k, fp.normal));
                 }
             }
         }
-        obs
+        (obs, which)
     }
 
     fn cost(&self, phases: &[PhaseInput], points: &Points) -> (f64, usize) {
@@ -514,17 +543,28 @@ impl<'a> Problem<'a> {
         PointSets { base, shifted }
     }
 
+    /// A phase's linearisation. Its own parameters are the rotation's and, per frame, a
+    /// shift of the frame's markers along its image plane's normal: the robot's drift out
+    /// of the plane, which the chain (markers on the plane) cannot see and which would
+    /// otherwise bias the shared parameters of a short recording (one drift for a whole
+    /// cycle). Only the rotation's part of a step is kept.
     fn linearise(&self, p: &PhaseInput, sets: &PointSets) -> Option<Lin> {
-        let obs = self.observations(p, &sets.base);
+        let (obs, which) = self.observations_with_frames(p, &sets.base);
         let mut r0 = Vec::new();
         residuals(self.rotation, self.fitness, &p.params, &obs, &mut r0);
         let m = r0.len();
         let d = p.params.len();
-        if m <= d {
+        let frames_in: Vec<usize> = {
+            let mut v: Vec<usize> = which.iter().map(|w| w.0).collect();
+            v.dedup();
+            v
+        };
+        let cols = d + frames_in.len();
+        if m <= cols {
             return None;
         }
         let (mut rp, mut rm) = (Vec::new(), Vec::new());
-        let mut j = DMatrix::<f64>::zeros(m, d);
+        let mut j = DMatrix::<f64>::zeros(m, cols);
         for c in 0..d {
             let mut tp = p.params.clone();
             let mut tm = p.params.clone();
@@ -534,6 +574,19 @@ impl<'a> Problem<'a> {
             residuals(self.rotation, self.fitness, &tm, &obs, &mut rm);
             for i in 0..m {
                 j[(i, c)] = (rp[i] - rm[i]) / (2.0 * STEP_PARAM);
+            }
+        }
+        // The drift columns: `∂e/∂z = R · normal` on each kept component of that frame.
+        let rot = crate::geometry::breast_rotation(self.rotation, &p.params);
+        let mut row = 0;
+        for (o, (k, normal)) in obs.iter().zip(&which) {
+            let de = rot * normal;
+            let col = d + frames_in.iter().position(|f| f == k).unwrap_or(0);
+            for (axis, keep) in o.mask(self.fitness).iter().enumerate() {
+                if *keep {
+                    j[(row, col)] = de[axis];
+                    row += 1;
+                }
             }
         }
         let k = sets.shifted.len();
@@ -562,6 +615,7 @@ impl<'a> Problem<'a> {
             x,
             z,
             pinv,
+            dims: d,
         })
     }
 }
@@ -570,6 +624,8 @@ impl<'a> Problem<'a> {
 #[derive(Debug, Clone)]
 pub struct Fit {
     pub s: [f64; 2],
+    /// Which parameters were fitted (the covariance's rows, offset first).
+    pub active: [bool; 2],
     /// Per phase of the problem, its fitted parameters (`None`: left out of the fit).
     pub params: Vec<Option<Vec<f64>>>,
     /// Covariance of the active parameters (offset first), robust, and its clusters.
@@ -592,7 +648,7 @@ fn bounds(meta: &DatasetMeta) -> [[f64; 2]; 2] {
 /// Fits the `active` shared parameters (0 offset, 1 lag) from `(0, 0)`.
 pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
     let act: Vec<usize> = (0..2).filter(|&a| active[a]).collect();
-    let usable: Vec<bool> = crate::par::map(problem.frames, |f| problem.usable(f));
+    let usable = &problem.usable;
     // Phases on usable frames only, so that every residual vector keeps its length.
     let mut index = Vec::new();
     let mut phases: Vec<PhaseInput> = Vec::new();
@@ -611,7 +667,7 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
     let mut s = [0.0, 0.0];
     let (c0, n0) = problem.cost(
         &phases,
-        &problem.points_at(s, &usable, Trajectory::Interpolated),
+        &problem.points_at(s, usable, Trajectory::Interpolated),
     );
     let rms_before = (c0 / n0.max(1) as f64).sqrt();
     let mut iterations = 0;
@@ -620,8 +676,10 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
     let k = act.len();
     let mut cov = None;
     let mut clusters = 0;
+    let mut damping = 1.0;
+    let mut last_step: Option<DVector<f64>> = None;
     loop {
-        let sets = problem.point_sets(s, &act, &usable);
+        let sets = problem.point_sets(s, &act, usable);
         let lins: Vec<Option<Lin>> = crate::par::map(&phases, |p| problem.linearise(p, &sets));
         let mut m = DMatrix::<f64>::zeros(k, k);
         let mut g = DVector::<f64>::zeros(k);
@@ -647,7 +705,26 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
             nc += 1;
         }
         let minv = (k > 0).then(|| m.clone().try_inverse()).flatten();
-        if converged || iterations >= MAX_ITERATIONS || minv.is_none() {
+        // Hopeless: near its fixed point (the last step well inside its interval) a
+        // parameter whose interval is still over twice its resolution cannot come out
+        // identified; the fit stops there.
+        let hopeless = match (&minv, &last_step) {
+            (Some(mi), Some(prev)) if iterations >= 2 && nc >= 2 => {
+                let c = mi * &meat * mi.transpose() * (nc as f64 / (nc as f64 - 1.0));
+                let q = t975(nc - 1);
+                act.iter().enumerate().any(|(i, &ai)| {
+                    let hw = q * c[(i, i)].max(0.0).sqrt();
+                    let res = if ai == 0 {
+                        OFFSET_RESOLUTION_MM
+                    } else {
+                        LAG_RESOLUTION_FRAMES / problem.meta.fps
+                    };
+                    hw > 2.0 * res && prev[i].abs() < 0.25 * hw
+                })
+            }
+            _ => false,
+        };
+        if converged || hopeless || iterations >= MAX_ITERATIONS || minv.is_none() {
             // The covariance at the point reached.
             if let (Some(mi), true) = (minv, nc >= 2) {
                 let scale = nc as f64 / (nc as f64 - 1.0);
@@ -674,6 +751,15 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
             .map(|c| step[c].abs() / limits[c])
             .fold(1.0f64, f64::max);
         step /= over;
+        // The score is piecewise smooth (an interpolation's slope changes at each tracker
+        // sample): a step that turns back is halved, and so are the later ones.
+        if let Some(prev) = &last_step {
+            if step.dot(prev) < 0.0 {
+                damping *= 0.5;
+            }
+        }
+        step *= damping;
+        last_step = Some(step.clone());
         let mut next = s;
         for (c, &ai) in act.iter().enumerate() {
             let v = s[ai] + step[c];
@@ -681,16 +767,44 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
             at_bound[ai] = next[ai] != v;
         }
         let ds = DVector::from_iterator(k, act.iter().map(|&ai| next[ai] - s[ai]));
-        for (p, l) in phases.iter_mut().zip(&lins) {
-            if let Some(l) = l {
-                let dth = -(&l.pinv * (&l.r + &l.x * &ds));
-                for (x, d) in p.params.iter_mut().zip(dth.iter()) {
-                    *x += d;
+        // Variable projection: each phase's rotation follows the linear prediction, then
+        // is refined at the new point by the solver's own least squares (a prediction
+        // through a poorly conditioned phase cannot run away).
+        let moved = problem.points_at(next, usable, Trajectory::Interpolated);
+        let updated: Vec<Vec<f64>> =
+            crate::par::map(&phases.iter().zip(&lins).collect::<Vec<_>>(), |(p, l)| {
+                let mut start = p.params.clone();
+                if let Some(l) = l {
+                    let dth = -(&l.pinv * (&l.r + &l.x * &ds));
+                    for (x, d) in start.iter_mut().zip(dth.iter().take(l.dims)) {
+                        *x += d;
+                    }
                 }
-            }
+                let obs = problem.observations(p, &moved);
+                let cost = |q: &[f64]| {
+                    let mut r = Vec::new();
+                    residuals(problem.rotation, problem.fitness, q, &obs, &mut r);
+                    r.iter().map(|e| e * e).sum::<f64>()
+                };
+                // From the prediction or, if that is worse, from where the phase was.
+                let from = if cost(&start) <= cost(&p.params) {
+                    start
+                } else {
+                    p.params.clone()
+                };
+                crate::solve::refine::refine(problem.rotation, problem.fitness, &from, &obs).params
+            });
+        for (p, q) in phases.iter_mut().zip(updated) {
+            p.params = q;
         }
+        // Converged at a thousandth of what would identify each parameter.
         let small = act.iter().all(|&ai| {
-            let tol = if ai == 0 { 1e-6 } else { 1e-7 };
+            let tol = 1e-3
+                * if ai == 0 {
+                    OFFSET_RESOLUTION_MM
+                } else {
+                    LAG_RESOLUTION_FRAMES / problem.meta.fps
+                };
             (next[ai] - s[ai]).abs() < tol
         });
         s = next;
@@ -704,7 +818,7 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
     }
     let (c1, n1) = problem.cost(
         &phases,
-        &problem.points_at(s, &usable, Trajectory::Interpolated),
+        &problem.points_at(s, usable, Trajectory::Interpolated),
     );
     let mut params = vec![None; problem.phases.len()];
     for (&i, p) in index.iter().zip(&phases) {
@@ -712,6 +826,7 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
     }
     Fit {
         s,
+        active,
         params,
         cov,
         clusters,
@@ -723,6 +838,29 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
         phases_used: phases.len(),
         frames_used,
     }
+}
+
+/// Per phase of the problem (its `params` as they are now), how its parameters move
+/// with the `active` shared ones at `s`: `∂θ/∂s = −(JᵀJ)⁻¹Jᵀ Z`, with the lag's
+/// instrument for its derivative; `None` for a phase without every frame usable.
+pub fn sensitivities(
+    problem: &Problem<'_>,
+    s: [f64; 2],
+    active: [bool; 2],
+) -> Vec<Option<DMatrix<f64>>> {
+    let act: Vec<usize> = (0..2).filter(|&a| active[a]).collect();
+    if act.is_empty() {
+        return vec![None; problem.phases.len()];
+    }
+    let usable = &problem.usable;
+    let sets = problem.point_sets(s, &act, usable);
+    crate::par::map(&problem.phases, |p| {
+        if p.frames.iter().flatten().any(|&f| !usable[f]) {
+            return None;
+        }
+        let l = problem.linearise(p, &sets)?;
+        Some(-(&l.pinv * &l.z).rows(0, l.dims).into_owned())
+    })
 }
 
 /// Each active parameter's report from a fit.
@@ -814,10 +952,12 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     }
     let ok = [rep[0].identifiable, rep[1].identifiable];
     // With one identified alone, the other may be identified once the first is modelled
-    // (a large lag's errors hide an offset): the joint fit is tried whenever both were
-    // asked and one is identified, and taken when it identifies both.
+    // (a large lag's errors hide an offset): the joint fit is tried when both were asked,
+    // one is identified and the other nearly, and taken when it identifies both.
     let mut joint: Option<Fit> = None;
-    if asked[0] && asked[1] && (ok[0] || ok[1]) {
+    // Worth trying when the one not identified alone is within twice its resolution.
+    let close = |a: usize| rep[a].half_width.is_some_and(|h| h <= 2.0 * res[a]);
+    if asked[0] && asked[1] && ((ok[0] && (ok[1] || close(1))) || (ok[1] && close(0))) {
         let f = fit(problem, [true, true]);
         let r = reports(problem, &f, [true, true]);
         if r[0].identifiable && r[1].identifiable {

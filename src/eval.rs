@@ -28,6 +28,70 @@ pub struct CrTre {
     pub tre_mm: f64,
     /// Test markers pooled.
     pub markers: usize,
+    /// Bootstrap 95 % intervals ([`bootstrap`]), when computed.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub cr_ci95_mm: Option<[f64; 2]>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tre_ci95_mm: Option<[f64; 2]>,
+}
+
+/// Bootstrap replicates of CR/TRE.
+pub const BOOTSTRAP_REPLICATES: usize = 1000;
+/// Consecutive phases per resampled block.
+pub const BOOTSTRAP_BLOCK: usize = 5;
+
+/// One test unit of a protocol: a phase's test errors, with its cycle and phase.
+type Unit = (u32, u32, Vec<f64>);
+
+/// CR/TRE with bootstrap 95 % intervals over phases and cycles: each cycle's phases are
+/// resampled as a circular block bootstrap (blocks of [`BOOTSTRAP_BLOCK`] consecutive
+/// phases, drawn with replacement; neighbouring phases share slow errors), the errors of
+/// the drawn phases pooled, [`BOOTSTRAP_REPLICATES`] times; the intervals are the 2.5 and
+/// 97.5 percentiles. Deterministic (a fixed stream).
+pub fn bootstrap(units: &[Unit]) -> Option<CrTre> {
+    let all: Vec<f64> = units.iter().flat_map(|u| u.2.iter().copied()).collect();
+    let mut point = CrTre::from_errors(&all)?;
+    let mut by_cycle: std::collections::BTreeMap<u32, Vec<&Unit>> = Default::default();
+    for u in units {
+        by_cycle.entry(u.0).or_default().push(u);
+    }
+    for v in by_cycle.values_mut() {
+        v.sort_by_key(|u| u.1);
+    }
+    let mut rng = crate::rng::SplitMix64::new(0x5EED_B007);
+    let (mut crs, mut tres) = (Vec::new(), Vec::new());
+    for _ in 0..BOOTSTRAP_REPLICATES {
+        let (mut sum, mut sq, mut n) = (0.0, 0.0, 0usize);
+        for cyc in by_cycle.values() {
+            let len = cyc.len();
+            let blocks = len.div_ceil(BOOTSTRAP_BLOCK);
+            for _ in 0..blocks {
+                let start = (rng.uniform() * len as f64) as usize % len;
+                for k in 0..BOOTSTRAP_BLOCK.min(len) {
+                    for e in &cyc[(start + k) % len].2 {
+                        sum += e;
+                        sq += e * e;
+                        n += 1;
+                    }
+                }
+            }
+        }
+        if n > 0 {
+            crs.push(sum / n as f64);
+            tres.push((sq / n as f64).sqrt());
+        }
+    }
+    let pct = |v: &mut Vec<f64>| -> Option<[f64; 2]> {
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let at = |q: f64| v[((v.len() - 1) as f64 * q).round() as usize];
+        Some([at(0.025), at(0.975)])
+    };
+    point.cr_ci95_mm = pct(&mut crs);
+    point.tre_ci95_mm = pct(&mut tres);
+    Some(point)
 }
 
 impl CrTre {
@@ -40,6 +104,8 @@ impl CrTre {
             cr_mm: errors.iter().sum::<f64>() / n,
             tre_mm: (errors.iter().map(|e| e * e).sum::<f64>() / n).sqrt(),
             markers: errors.len(),
+            cr_ci95_mm: None,
+            tre_ci95_mm: None,
         })
     }
 }
@@ -140,9 +206,14 @@ pub struct TruthEvaluation {
     pub rotation_error_deg_max: Option<f64>,
     pub rotation_error_deg: Vec<f64>,
     pub detection_error_px_rms: Option<f64>,
+    /// Mean axial (v) and lateral (u) detection error of the recalled markers, px.
+    pub detection_bias_px: Option<[f64; 2]>,
     pub recall: f64,
     pub markers_truth: usize,
     pub markers_recalled: usize,
+    /// Share of solved phases whose truth rotation lies inside their 95 % region (when
+    /// the calibration has per-phase uncertainties).
+    pub rotation_ci95_coverage: Option<f64>,
 }
 
 /// Marker errors `|T·P_I − P_B|` of one phase's frames under a rotation block.
@@ -161,11 +232,33 @@ fn test_errors(
     }
 }
 
+/// Both protocols' CR/TRE with Table 3's per-marker rows (no intervals: the live engine's
+/// per-cycle evaluation; see [`evaluate_with_intervals`]).
 pub fn evaluate(
     ds: &Dataset,
     frames: &[FrameMarkers],
     phases: &[PhaseResult],
     mode: RotationMode,
+) -> Evaluation {
+    evaluation(ds, frames, phases, mode, false)
+}
+
+/// [`evaluate`] with bootstrap 95 % intervals on CR and TRE ([`bootstrap`]).
+pub fn evaluate_with_intervals(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+    mode: RotationMode,
+) -> Evaluation {
+    evaluation(ds, frames, phases, mode, true)
+}
+
+fn evaluation(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+    mode: RotationMode,
+    intervals: bool,
 ) -> Evaluation {
     let fpc = ds.meta.frames_per_cycle as usize;
     // Per cycle present: solved parameters and results by phase.
@@ -178,7 +271,7 @@ pub fn evaluate(
         c.0[p.phase as usize] = p.solution.as_ref().map(|s| s.params.clone());
         c.1[p.phase as usize] = Some(p);
     }
-    let mut lopo = Vec::new();
+    let mut lopo: Vec<Unit> = Vec::new();
     // Per marker: summed calibrated position, error, squared error, count.
     type Acc = (Vector3<f64>, f64, f64, usize);
     let mut rows: std::collections::BTreeMap<(u8, u8), Acc> = Default::default();
@@ -188,8 +281,9 @@ pub fn evaluate(
             let Some(r) = predict_left_out(mode, params, t) else {
                 continue;
             };
+            let mut unit = Vec::new();
             test_errors(ds, frames, p.frames, &r, |curve, i, pos, e| {
-                lopo.push(e);
+                unit.push(e);
                 let row = rows
                     .entry((curve, i))
                     .or_insert((Vector3::zeros(), 0.0, 0.0, 0));
@@ -198,10 +292,11 @@ pub fn evaluate(
                 row.2 += e * e;
                 row.3 += 1;
             });
+            lopo.push((p.cycle, p.phase, unit));
         }
     }
     // Trained on the first cycle, tested on every later one.
-    let mut cross = Vec::new();
+    let mut cross: Vec<Unit> = Vec::new();
     let mut it = cycles.values();
     if let Some((train, _)) = it.next() {
         for (_, index) in it {
@@ -210,7 +305,9 @@ pub fn evaluate(
                     continue;
                 };
                 let r = breast_rotation(mode, trained);
-                test_errors(ds, frames, p.frames, &r, |_, _, _, e| cross.push(e));
+                let mut unit = Vec::new();
+                test_errors(ds, frames, p.frames, &r, |_, _, _, e| unit.push(e));
+                cross.push((p.cycle, p.phase, unit));
             }
         }
     }
@@ -234,9 +331,17 @@ pub fn evaluate(
             }
         })
         .collect();
+    let crtre = |units: &[Unit]| {
+        if intervals {
+            bootstrap(units)
+        } else {
+            let all: Vec<f64> = units.iter().flat_map(|u| u.2.iter().copied()).collect();
+            CrTre::from_errors(&all)
+        }
+    };
     Evaluation {
-        leave_one_phase_out: CrTre::from_errors(&lopo),
-        cross_cycle: CrTre::from_errors(&cross),
+        leave_one_phase_out: crtre(&lopo),
+        cross_cycle: crtre(&cross),
         markers,
     }
 }
@@ -246,10 +351,12 @@ pub fn evaluate_truth(
     frames: &[FrameMarkers],
     phases: &[PhaseResult],
     mode: RotationMode,
+    uncertainty: Option<&crate::uncertainty::Uncertainty>,
 ) -> Option<TruthEvaluation> {
     let truth = ds.truth.as_ref()?;
     let mut rot = Vec::new();
-    for p in phases {
+    let (mut inside, mut judged) = (0usize, 0usize);
+    for (k, p) in phases.iter().enumerate() {
         let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else {
             continue;
         };
@@ -257,8 +364,16 @@ pub fn evaluate_truth(
         let solved = breast_rotation(RotationMode::Unit, &solved_rv);
         let t = breast_rotation(RotationMode::Unit, &rv);
         rot.push(rotation_angle_between(&solved, &t).to_degrees());
+        let region = uncertainty
+            .and_then(|u| u.phases.get(k))
+            .and_then(|x| x.as_ref());
+        if let Some(c) = region.and_then(|r| r.contains(&solved, &t)) {
+            judged += 1;
+            inside += c as usize;
+        }
     }
     let (mut n_truth, mut n_found, mut sq) = (0usize, 0usize, 0.0f64);
+    let (mut su, mut sv) = (0.0f64, 0.0f64);
     for f in frames {
         let Some(tm) = truth.markers(f.sequence, f.frame) else {
             continue;
@@ -270,6 +385,8 @@ pub fn evaluate_truth(
                 if d2.sqrt() <= RECALL_GATE_PX {
                     n_found += 1;
                     sq += d2;
+                    su += m[0] - t[0];
+                    sv += m[1] - t[1];
                 }
             }
         }
@@ -279,6 +396,7 @@ pub fn evaluate_truth(
         rotation_error_deg_max: rot.iter().copied().reduce(f64::max),
         rotation_error_deg: rot,
         detection_error_px_rms: (n_found > 0).then(|| (sq / n_found as f64).sqrt()),
+        detection_bias_px: (n_found > 0).then(|| [sv / n_found as f64, su / n_found as f64]),
         recall: if n_truth > 0 {
             n_found as f64 / n_truth as f64
         } else {
@@ -286,6 +404,7 @@ pub fn evaluate_truth(
         },
         markers_truth: n_truth,
         markers_recalled: n_found,
+        rotation_ci95_coverage: (judged > 0).then(|| inside as f64 / judged as f64),
     })
 }
 

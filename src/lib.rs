@@ -30,6 +30,7 @@ pub mod rng;
 pub mod sim;
 pub mod solve;
 pub mod stream;
+pub mod uncertainty;
 
 pub use dataset::{Dataset, DatasetMeta};
 pub use error::{Error, Result};

@@ -21,6 +21,7 @@ use crate::calibrate::{
 };
 use crate::dataset::{pose_at, Dataset, DatasetMeta, PoseSample};
 use crate::detect::markers::Detection;
+use crate::estimate::{EstimateMode, Estimated, FrameInput, PhaseInput, Problem};
 use crate::eval::CrTre;
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
 use crate::image::GrayView;
@@ -88,6 +89,9 @@ pub struct LiveCycle {
     pub solved: usize,
     pub leave_one_phase_out: Option<CrTre>,
     pub cross_cycle: Option<CrTre>,
+    /// The shared parameters refreshed from the cycles seen so far, this one included
+    /// (when the engine estimates them); applied from the next cycle's phases on.
+    pub estimated: Option<Estimated>,
 }
 
 impl std::fmt::Display for LiveCycle {
@@ -105,14 +109,27 @@ impl std::fmt::Display for LiveCycle {
             self.solved,
             show(self.leave_one_phase_out),
             show(self.cross_cycle)
-        )
+        )?;
+        if let Some(e) = &self.estimated {
+            let one = |p: &crate::estimate::ParamEstimate, unit: &str, scale: f64| match p.value {
+                Some(v) => format!("{:+.3} {unit}", v * scale),
+                None => "not identified".to_string(),
+            };
+            write!(
+                f,
+                "; offset {}, lag {}",
+                one(&e.offset_mm, "mm", 1.0),
+                one(&e.lag_s, "ms", 1e3)
+            )?;
+        }
+        Ok(())
     }
 }
 
 #[derive(Debug, Clone)]
 pub enum LiveOutput {
     Phase(Box<LivePhase>),
-    Cycle(LiveCycle),
+    Cycle(Box<LiveCycle>),
     /// A frame accepted earlier that could not be used after all (no tracker pose within
     /// reach of its timestamp): counted in `rejected`.
     Rejected(Reject),
@@ -125,6 +142,39 @@ struct Waiting {
     frame: u32,
     t: f64,
     detections: Vec<Detection>,
+}
+
+/// Cycles the live estimation of the shared parameters looks back over.
+pub const ESTIMATION_CYCLES: usize = 8;
+
+/// A frame's time and identified markers as detected (before the offset).
+type RawFrame = (f64, Vec<Option<[f64; 2]>>);
+
+/// A solved phase as the live estimation keeps it: its raw frames and rotation.
+#[derive(Debug, Clone)]
+struct WindowPhase {
+    cycle: u32,
+    frames: [Option<FrameInput>; 2],
+    params: Vec<f64>,
+}
+
+/// The shared parameters, estimated live (see [`LiveEngine::estimate_shared`]).
+#[derive(Debug)]
+struct SharedState {
+    mode: EstimateMode,
+    /// In use: applied to every phase solved from now on.
+    applied: [f64; 2],
+    /// The last cycles' solved phases, oldest first.
+    window: VecDeque<WindowPhase>,
+    /// Tracker samples since the window's oldest frame.
+    poses: [Vec<PoseSample>; 2],
+    /// Raw detections of frames placed and not yet solved.
+    raw: BTreeMap<(u8, u32), RawFrame>,
+    /// The estimation under way: the cycle it closes, that cycle's output, the worker.
+    worker: Option<(u32, LiveCycle, std::thread::JoinHandle<Estimated>)>,
+    /// A finished estimate, applied from the first phase of a later cycle.
+    ready: Option<(u32, Estimated)>,
+    latest: Option<Estimated>,
 }
 
 #[derive(Debug, Default)]
@@ -155,6 +205,8 @@ pub struct LiveEngine {
     /// Detection and the swarm run here when set ([`LiveEngine::use_gpu`]).
     gpu: Option<GpuBackend>,
     used: BackendUsed,
+    /// The shared parameters' live estimation, when the configuration asks for it.
+    shared: Option<SharedState>,
     pub counts: LiveCounts,
 }
 
@@ -189,8 +241,72 @@ impl LiveEngine {
             history: None,
             gpu: None,
             used: BackendUsed::cpu(),
+            shared: (config.estimate != EstimateMode::None
+                && config.detector == crate::detect::markers::Detector::Markers)
+                .then(|| SharedState {
+                    mode: config.estimate,
+                    applied: [0.0, 0.0],
+                    window: VecDeque::new(),
+                    poses: [Vec::new(), Vec::new()],
+                    raw: BTreeMap::new(),
+                    worker: None,
+                    ready: None,
+                    latest: None,
+                }),
             counts: LiveCounts::default(),
         }
+    }
+
+    /// The shared parameters (offset mm, lag s) applied to phases solved from now on.
+    pub fn shared_applied(&self) -> [f64; 2] {
+        self.shared.as_ref().map_or([0.0, 0.0], |s| s.applied)
+    }
+
+    /// The latest refreshed estimate of the shared parameters.
+    pub fn shared_latest(&self) -> Option<&Estimated> {
+        self.shared.as_ref().and_then(|s| s.latest.as_ref())
+    }
+
+    /// Cycle results whose estimation has finished meanwhile (call between inputs; an
+    /// estimate is applied from the first phase of a later cycle whichever way it is
+    /// collected).
+    pub fn poll(&mut self) -> Vec<LiveOutput> {
+        let finished = self
+            .shared
+            .as_ref()
+            .and_then(|s| s.worker.as_ref())
+            .is_some_and(|w| w.2.is_finished());
+        if finished {
+            self.join_worker()
+        } else {
+            Vec::new()
+        }
+    }
+
+    /// Waits for the estimation under way, if any, and returns its cycle's result (at the
+    /// end of a run).
+    pub fn flush(&mut self) -> Vec<LiveOutput> {
+        self.join_worker()
+    }
+
+    fn join_worker(&mut self) -> Vec<LiveOutput> {
+        let Some(sh) = &mut self.shared else {
+            return Vec::new();
+        };
+        let Some((c, mut cyc, handle)) = sh.worker.take() else {
+            return Vec::new();
+        };
+        match handle.join() {
+            Ok(est) => {
+                cyc.estimated = Some(est.clone());
+                sh.latest = Some(est.clone());
+                sh.ready = Some((c, est));
+            }
+            Err(_) => {
+                // A failed estimation changes nothing: the engine keeps its estimates.
+            }
+        }
+        vec![LiveOutput::Cycle(Box::new(cyc))]
     }
 
     /// Detect each frame and solve each phase's swarm on `gpu` (the identities, the chain
@@ -241,8 +357,22 @@ impl LiveEngine {
         let mut phases = phases.clone();
         phases.sort_by_key(|p| (p.cycle, p.phase));
         let mode = self.config.rotation;
-        let evaluation = crate::calibrate::evaluate(&self.ds, frames, &phases, mode);
-        let truth = truth.and_then(|t| crate::calibrate::evaluate_truth(t, frames, &phases, mode));
+        let evaluation = crate::calibrate::evaluate_with_intervals(&self.ds, frames, &phases, mode);
+        // As offline, without the shared parameters' share (live, they change per cycle).
+        let uncertainty =
+            (self.config.detector == crate::detect::markers::Detector::Markers).then(|| {
+                crate::uncertainty::uncertainty(
+                    &self.ds,
+                    frames,
+                    &phases,
+                    mode,
+                    self.config.fitness,
+                    None,
+                )
+            });
+        let truth = truth.and_then(|t| {
+            crate::calibrate::evaluate_truth(t, frames, &phases, mode, uncertainty.as_ref())
+        });
         Some(Calibration {
             config: self.config,
             frames: frames.clone(),
@@ -250,8 +380,12 @@ impl LiveEngine {
             evaluation,
             truth,
             backend: self.used.clone(),
-            estimated: None,
-            warnings: Vec::new(),
+            estimated: self.shared_latest().cloned(),
+            warnings: uncertainty
+                .iter()
+                .flat_map(|u| u.warnings.clone())
+                .collect(),
+            uncertainty,
         })
     }
 
@@ -298,12 +432,16 @@ impl LiveEngine {
                 });
             }
         }
-        self.poses[s].push(PoseSample {
+        let sample = PoseSample {
             timestamp_s: t,
             pose: Pose::from_ndi(q, translation),
             ndi_quaternion: q,
             line: 0,
-        });
+        };
+        if let Some(sh) = &mut self.shared {
+            sh.poses[s].push(sample);
+        }
+        self.poses[s].push(sample);
         self.counts.poses += 1;
         Ok(self.drain(s))
     }
@@ -385,15 +523,18 @@ impl LiveEngine {
     fn drain(&mut self, s: usize) -> Vec<LiveOutput> {
         let mut out = Vec::new();
         let latest = self.poses[s].last().map(|p| p.timestamp_s);
+        // A frame stamped `t` was taken at tracker time `t − L` (the lag in use).
+        let lag = crate::dataset::whole_ns(self.shared_applied()[1]);
         while let Some(w) = self.waiting[s].front() {
-            if latest.is_none_or(|l| l < w.t) {
+            if latest.is_none_or(|l| l < w.t - lag) {
                 break;
             }
             let Some(w) = self.waiting[s].pop_front() else {
                 break;
             };
             let seq = s as u8 + 1;
-            let pose = match pose_at(&self.poses[s], w.t, self.ds.meta.max_pose_gap_s) {
+            let at = crate::dataset::whole_ns(w.t - lag);
+            let pose = match pose_at(&self.poses[s], at, self.ds.meta.max_pose_gap_s) {
                 Ok(p) => p,
                 Err(msg) => {
                     self.counts.rejected += 1;
@@ -405,7 +546,7 @@ impl LiveEngine {
                     continue;
                 }
             };
-            self.last_t[s] = w.t;
+            self.last_t[s] = at;
             let mut fm = frame_chain(&self.ds.meta, seq, w.frame, &pose);
             assign_frame(
                 &self.ds.meta,
@@ -415,11 +556,20 @@ impl LiveEngine {
                 self.config.detector,
             );
             self.last[s] = Some(fm.clone());
+            if let Some(sh) = &mut self.shared {
+                sh.raw.insert((seq, w.frame), (w.t, fm.markers.clone()));
+            }
             out.extend(self.place(fm));
         }
         // Frames come in order, so a later frame's bracket starts at or after the last
-        // sample before the last placed frame: older samples are dropped.
-        let last_t = self.last_t[s];
+        // sample before the last placed frame: older samples are dropped — but for the
+        // lag's search range, which a refreshed lag may move the next frame back by.
+        let reach = if self.shared.is_some() {
+            2.0 * crate::estimate::LAG_BOUND_S
+        } else {
+            0.0
+        };
+        let last_t = self.last_t[s] - reach;
         let cut = self.poses[s].partition_point(|p| p.timestamp_s < last_t);
         if cut > 1 {
             self.poses[s].drain(..cut - 1);
@@ -449,7 +599,7 @@ impl LiveEngine {
             .map(|(&c, _)| c)
             .collect();
         for c in open {
-            out.push(LiveOutput::Cycle(self.finish_cycle(c)));
+            out.extend(self.finish_cycle(c));
         }
         out.extend(self.solve_phase(key, frames));
         out
@@ -461,11 +611,62 @@ impl LiveEngine {
         frames: [Option<FrameMarkers>; 2],
     ) -> Vec<LiveOutput> {
         let fpc = self.ds.meta.frames_per_cycle.max(1);
+        let mut out = Vec::new();
+        // Estimates from an earlier cycle reach this phase (joined if still running), and
+        // its frames are chained with what is in use.
+        let mut frames = frames;
+        let mut raw: [Option<FrameInput>; 2] = [None, None];
+        if self.shared.is_some() {
+            if self
+                .shared
+                .as_ref()
+                .and_then(|s| s.worker.as_ref())
+                .is_some_and(|w| w.0 < cycle)
+            {
+                out.extend(self.join_worker());
+            }
+            let meta = &self.ds.meta;
+            if let Some(sh) = &mut self.shared {
+                if sh.ready.as_ref().is_some_and(|r| r.0 < cycle) {
+                    if let Some((_, est)) = sh.ready.take() {
+                        sh.applied = est.applied();
+                    }
+                }
+                let [offset, lag] = sh.applied;
+                let dv = offset / meta.image.mm_per_px[1];
+                for (k, f) in frames.iter_mut().enumerate() {
+                    let Some(fm) = f else { continue };
+                    let Some((t, markers)) = sh.raw.remove(&(fm.sequence, fm.frame)) else {
+                        continue;
+                    };
+                    let at = crate::dataset::whole_ns(t - crate::dataset::whole_ns(lag));
+                    if let Ok(pose) = pose_at(&sh.poses[k], at, meta.max_pose_gap_s) {
+                        fm.image_to_bracket =
+                            frame_chain(meta, fm.sequence, fm.frame, &pose).image_to_bracket;
+                    }
+                    fm.markers = markers
+                        .iter()
+                        .map(|m| m.map(|[u, v]| [u, v + dv]))
+                        .collect();
+                    raw[k] = Some(FrameInput {
+                        sequence: fm.sequence,
+                        timestamp_s: t,
+                        markers,
+                    });
+                }
+            }
+        }
         let obs = phase_observations(&self.ds.meta, [frames[0].as_ref(), frames[1].as_ref()]);
         let key = cycle * fpc + phase;
         let backend = Backend::from(self.gpu.as_ref());
         let (solution, failed) = solve_phase_on(&self.solver, key, &obs, backend);
-        let mut out = Vec::new();
+        if let (Some(sh), Some(sol)) = (&mut self.shared, &solution) {
+            sh.window.push_back(WindowPhase {
+                cycle,
+                frames: raw,
+                params: sol.params.clone(),
+            });
+        }
         if let Some(why) = failed {
             out.push(self.gpu_failed(format!("cycle {cycle} phase {phase}: {why}")));
         }
@@ -506,14 +707,15 @@ impl LiveEngine {
             solution,
         });
         if st.phases.len() as u32 == fpc {
-            out.push(LiveOutput::Cycle(self.finish_cycle(cycle)));
+            out.extend(self.finish_cycle(cycle));
         }
         out
     }
 
     /// The cycle's CR/TRE; the first complete cycle is kept as the cross-cycle reference,
-    /// every other is dropped once reported.
-    fn finish_cycle(&mut self, cycle: u32) -> LiveCycle {
+    /// every other is dropped once reported. With the shared parameters estimated, their
+    /// refresh starts on a worker and the cycle's output comes with it ([`Self::poll`]).
+    fn finish_cycle(&mut self, cycle: u32) -> Vec<LiveOutput> {
         self.counts.cycles += 1;
         let mode = self.config.rotation;
         let first = *self.first_cycle.get_or_insert(cycle);
@@ -546,11 +748,72 @@ impl LiveEngine {
         // cycles will not fill now.
         self.cycles.retain(|&c, st| c == first || !st.reported);
         self.pending.retain(|&(c, _), _| c > cycle);
-        LiveCycle {
+        let fpc = self.ds.meta.frames_per_cycle.max(1);
+        if let Some(sh) = &mut self.shared {
+            sh.raw.retain(|&(_, f), _| f / fpc > cycle);
+        }
+        let live = LiveCycle {
             cycle,
             solved,
             leave_one_phase_out: lopo,
             cross_cycle: cross,
+            estimated: None,
+        };
+        if self.shared.is_none() {
+            return vec![LiveOutput::Cycle(Box::new(live))];
         }
+        // One estimation at a time: an earlier one still running is collected first.
+        let mut out = self.join_worker();
+        self.estimate_shared(cycle, live);
+        out.extend(self.poll());
+        out
+    }
+
+    /// Starts refreshing the shared parameters from the window's cycles on a worker
+    /// thread (the per-frame path does no extra work).
+    fn estimate_shared(&mut self, cycle: u32, live: LiveCycle) {
+        let meta = self.ds.meta.clone();
+        let (rotation, fitness) = (self.config.rotation, self.config.fitness);
+        let Some(sh) = &mut self.shared else { return };
+        // The window: the last cycles up to this one; its tracker samples from a second
+        // before its first frame.
+        let keep_from = cycle.saturating_sub(ESTIMATION_CYCLES as u32 - 1);
+        while sh.window.front().is_some_and(|p| p.cycle < keep_from) {
+            sh.window.pop_front();
+        }
+        let t0 = sh
+            .window
+            .iter()
+            .flat_map(|p| p.frames.iter().flatten().map(|f| f.timestamp_s))
+            .fold(f64::INFINITY, f64::min);
+        // Frames waiting for their phase need their samples too.
+        let t_pending = sh.raw.values().map(|r| r.0).fold(f64::INFINITY, f64::min);
+        let cut = t0.min(t_pending) - 1.0;
+        for list in &mut sh.poses {
+            let n = list.partition_point(|p| p.timestamp_s < cut);
+            list.drain(..n);
+        }
+        let mut frames: Vec<FrameInput> = Vec::new();
+        let mut phases: Vec<PhaseInput> = Vec::new();
+        for p in sh.window.iter().filter(|p| p.cycle <= cycle) {
+            let mut idx = [None, None];
+            for (k, f) in p.frames.iter().enumerate() {
+                if let Some(f) = f {
+                    idx[k] = Some(frames.len());
+                    frames.push(f.clone());
+                }
+            }
+            phases.push(PhaseInput {
+                frames: idx,
+                params: p.params.clone(),
+            });
+        }
+        let poses = sh.poses.clone();
+        let mode = sh.mode;
+        let handle = std::thread::spawn(move || {
+            let problem = Problem::new(&meta, &poses, &frames, phases, rotation, fitness);
+            crate::estimate::estimate(&problem, mode).0
+        });
+        sh.worker = Some((cycle, live, handle));
     }
 }

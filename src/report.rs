@@ -18,7 +18,14 @@ fn matrix16(m: &nalgebra::Matrix4<f64>) -> Vec<f64> {
 
 fn crtre(e: &Option<CrTre>) -> Value {
     match e {
-        Some(e) => json!({ "cr_mm": e.cr_mm, "tre_mm": e.tre_mm, "markers": e.markers }),
+        Some(e) => {
+            let mut v = json!({ "cr_mm": e.cr_mm, "tre_mm": e.tre_mm, "markers": e.markers });
+            if let (Some(c), Some(t)) = (e.cr_ci95_mm, e.tre_ci95_mm) {
+                v["cr_ci95_mm"] = json!(c);
+                v["tre_ci95_mm"] = json!(t);
+            }
+            v
+        }
         None => Value::Null,
     }
 }
@@ -26,10 +33,12 @@ fn crtre(e: &Option<CrTre>) -> Value {
 /// The SPEC §8 result as JSON.
 pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     let cfg = &cal.config;
+    let unc = cal.uncertainty.as_ref();
     let phases: Vec<Value> = cal
         .phases
         .iter()
-        .map(|p| {
+        .enumerate()
+        .map(|(k, p)| {
             let markers = |s: usize| -> Value {
                 match p.frames[s] {
                     Some(fi) => json!(cal.frames[fi].markers),
@@ -61,6 +70,11 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
                     "image_to_breast".into(),
                     json!({ "1": itb(1), "2": itb(2) }),
                 );
+                if let Some(Some(u)) = unc.and_then(|u| u.phases.get(k)) {
+                    obj.insert("rotation_sigma_deg".into(), json!(u.rotation_sigma_deg));
+                    obj.insert("rotation_ci95_deg".into(), json!(u.rotation_ci95_deg));
+                    obj.insert("rotation_cov_rad2".into(), json!(u.rotation_cov_rad2));
+                }
             }
             v
         })
@@ -90,6 +104,12 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     });
     if let Some(e) = &cal.estimated {
         out["estimated"] = estimated_json(e);
+    }
+    if let Some(u) = unc {
+        out["uncertainty"] = json!({
+            "noise": u.noise,
+            "markers": u.markers,
+        });
     }
     if let Some(cc) = &cal.evaluation.cross_cycle {
         out["evaluation"]["cross_cycle"] = crtre(&Some(*cc));
@@ -308,17 +328,44 @@ pub fn summary(cal: &Calibration) -> String {
         ));
     }
     let e = &cal.evaluation;
+    let ci =
+        |v: Option<[f64; 2]>| v.map_or(String::new(), |[a, b]| format!(" (95 % {a:.3}–{b:.3})"));
     if let Some(l) = &e.leave_one_phase_out {
         s.push_str(&format!(
-            "leave-one-phase-out: CR {:.3} mm, TRE {:.3} mm\n",
-            l.cr_mm, l.tre_mm
+            "leave-one-phase-out: CR {:.3} mm{}, TRE {:.3} mm{}\n",
+            l.cr_mm,
+            ci(l.cr_ci95_mm),
+            l.tre_mm,
+            ci(l.tre_ci95_mm)
         ));
     }
     if let Some(c) = &e.cross_cycle {
         s.push_str(&format!(
-            "cross-cycle:         CR {:.3} mm, TRE {:.3} mm\n",
-            c.cr_mm, c.tre_mm
+            "cross-cycle:         CR {:.3} mm{}, TRE {:.3} mm{}\n",
+            c.cr_mm,
+            ci(c.cr_ci95_mm),
+            c.tre_mm,
+            ci(c.tre_ci95_mm)
         ));
+    }
+    if let Some(u) = &cal.uncertainty {
+        let sig: Vec<f64> = u
+            .phases
+            .iter()
+            .flatten()
+            .map(|p| p.rotation_sigma_deg)
+            .collect();
+        let ci95: Vec<f64> = u
+            .phases
+            .iter()
+            .flatten()
+            .map(|p| p.rotation_ci95_deg)
+            .collect();
+        if let (Some(a), Some(b)) = (crate::eval::median(&sig), crate::eval::median(&ci95)) {
+            s.push_str(&format!(
+                "rotation uncertainty: 1σ median {a:.3}°, 95 % bound median {b:.3}°\n"
+            ));
+        }
     }
     if let Some(e) = &cal.estimated {
         s.push_str(&estimated_lines(e));
@@ -336,6 +383,12 @@ pub fn summary(cal: &Calibration) -> String {
             t.markers_recalled,
             t.markers_truth
         ));
+        if let Some(c) = t.rotation_ci95_coverage {
+            s.push_str(&format!(
+                "against truth: the truth rotation lies inside the phase's 95 % region in {:.1}% of phases\n",
+                100.0 * c
+            ));
+        }
     }
     s
 }

@@ -366,6 +366,8 @@ pub fn serve(
                 }
             }
         }
+        // Cycle results whose shared-parameter refresh finished meanwhile.
+        outputs.extend(engine.poll());
         for out in outputs {
             match out {
                 LiveOutput::Phase(p) => {
@@ -386,20 +388,7 @@ pub fn serve(
                     on_event(ServeEvent::Phase(&p, &msg));
                 }
                 LiveOutput::Cycle(c) => {
-                    let nan = f64::NAN;
-                    let lopo = c.leave_one_phase_out;
-                    let cross = c.cross_cycle;
-                    let _ = cycle_pub.send_copy(CycleMsg {
-                        cycle: c.cycle,
-                        solved: c.solved as u32,
-                        lopo_cr_mm: lopo.map_or(nan, |v| v.cr_mm),
-                        lopo_tre_mm: lopo.map_or(nan, |v| v.tre_mm),
-                        cross_cr_mm: cross.map_or(nan, |v| v.cr_mm),
-                        cross_tre_mm: cross.map_or(nan, |v| v.tre_mm),
-                        frames: counts.frames,
-                        frames_dropped: counts.dropped,
-                        rejected: counts.rejected,
-                    });
+                    let _ = cycle_pub.send_copy(cycle_msg(&c, &counts));
                     let _ = notifier.notify();
                     counts.cycles += 1;
                     on_event(ServeEvent::Cycle(&c));
@@ -437,10 +426,62 @@ pub fn serve(
             }
         }
     }
+    // A cycle whose refresh was still running is published before the engine stops.
+    for out in engine.flush() {
+        if let LiveOutput::Cycle(c) = out {
+            let _ = cycle_pub.send_copy(cycle_msg(&c, &counts));
+            let _ = notifier.notify();
+            counts.cycles += 1;
+            on_event(ServeEvent::Cycle(&c));
+        }
+    }
     if let (Some(a), Some(b)) = (first_input, last_input) {
         counts.active_s = b.duration_since(a).as_secs_f64();
     }
     Ok((counts, engine))
+}
+
+/// A cycle's result in its fixed message (NaN where a protocol has no test markers or a
+/// shared parameter is not identified).
+fn cycle_msg(c: &crate::live::LiveCycle, counts: &ServeCounts) -> CycleMsg {
+    let nan = f64::NAN;
+    let lopo = c.leave_one_phase_out;
+    let cross = c.cross_cycle;
+    let mut m = CycleMsg {
+        cycle: c.cycle,
+        solved: c.solved as u32,
+        lopo_cr_mm: lopo.map_or(nan, |v| v.cr_mm),
+        lopo_tre_mm: lopo.map_or(nan, |v| v.tre_mm),
+        cross_cr_mm: cross.map_or(nan, |v| v.cr_mm),
+        cross_tre_mm: cross.map_or(nan, |v| v.tre_mm),
+        frames: counts.frames,
+        frames_dropped: counts.dropped,
+        rejected: counts.rejected,
+        estimated: 0,
+        identified: 0,
+        offset_mm: nan,
+        offset_ci95_mm: [nan; 2],
+        lag_s: nan,
+        lag_ci95_s: [nan; 2],
+    };
+    if let Some(e) = &c.estimated {
+        for (bit, p) in [(1u32, &e.offset_mm), (2, &e.lag_s)] {
+            if p.estimated {
+                m.estimated |= bit;
+            }
+            if let (Some(v), Some(ci)) = (p.value, p.ci95) {
+                m.identified |= bit;
+                if bit == 1 {
+                    m.offset_mm = v;
+                    m.offset_ci95_mm = ci;
+                } else {
+                    m.lag_s = v;
+                    m.lag_ci95_s = ci;
+                }
+            }
+        }
+    }
+    m
 }
 
 /// A phase as SPEC §8 gives it, in a fixed message.
@@ -545,9 +586,20 @@ pub fn watch(names: &Names, limit: Option<u64>, print: &mut dyn FnMut(&str)) -> 
         }
         while let Some(s) = cycle_sub.receive().map_err(io2("receiving a cycle"))? {
             let c = *s.payload();
+            let shared = |bit: u32, v: f64, unit: &str, scale: f64| {
+                if c.identified & bit != 0 {
+                    format!("{:+.3} {unit}", v * scale)
+                } else if c.estimated & bit != 0 {
+                    "not identified".to_string()
+                } else {
+                    "not estimated".to_string()
+                }
+            };
             print(&format!(
-                "cycle {} done: {} phases solved; LOPO CR {:.3} TRE {:.3} mm; cross-cycle CR {:.3} TRE {:.3} mm; {} frames, {} dropped, {} rejected",
-                c.cycle, c.solved, c.lopo_cr_mm, c.lopo_tre_mm, c.cross_cr_mm, c.cross_tre_mm, c.frames, c.frames_dropped, c.rejected
+                "cycle {} done: {} phases solved; LOPO CR {:.3} TRE {:.3} mm; cross-cycle CR {:.3} TRE {:.3} mm; offset {}, lag {}; {} frames, {} dropped, {} rejected",
+                c.cycle, c.solved, c.lopo_cr_mm, c.lopo_tre_mm, c.cross_cr_mm, c.cross_tre_mm,
+                shared(1, c.offset_mm, "mm", 1.0), shared(2, c.lag_s, "ms", 1e3),
+                c.frames, c.frames_dropped, c.rejected
             ));
         }
         if limit.is_some_and(|n| seen >= n) {

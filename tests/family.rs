@@ -122,6 +122,25 @@ fn scan_family() {
             );
         }
         let t = cal.truth.as_ref().expect("truth");
+        if let Some(u) = &cal.uncertainty {
+            let sig: Vec<f64> = u
+                .phases
+                .iter()
+                .flatten()
+                .map(|p| p.rotation_sigma_deg)
+                .collect();
+            let med = sonocal::eval::median(&sig).unwrap_or(f64::NAN);
+            eprintln!(
+                "{name:>12}: coverage {:.3}, σ median {med:.4}°, noise {}; warnings {:?}",
+                t.rotation_ci95_coverage.unwrap_or(f64::NAN),
+                u.noise
+                    .iter()
+                    .map(|c| format!("{} {:.3}", c.name, c.sigma_mm))
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                cal.warnings
+            );
+        }
         let echo = cfg.echo_truth();
         let rv = cfg.meta.image.mm_per_px[1];
         eprintln!(

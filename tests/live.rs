@@ -8,9 +8,10 @@ mod common;
 
 use sonocal::calibrate::{calibrate, calibrate_on, Calibration, CalibrationConfig, GpuBackend};
 use sonocal::dataset::Dataset;
+use sonocal::estimate::EstimateMode;
 use sonocal::io::dataset::load_frame;
 use sonocal::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase, Reject};
-use sonocal::sim::{simulate, Fidelity, SimConfig};
+use sonocal::sim::{simulate, Fidelity, Scenario, SimConfig};
 use sonocal::GrayView;
 
 enum Event {
@@ -51,9 +52,13 @@ fn dataset_folder(
     fidelity: Fidelity,
     name: &str,
 ) -> (Dataset, Vec<RawPose>) {
+    rig_folder(&SimConfig::new(fidelity, cycles, seed), name)
+}
+
+fn rig_folder(cfg: &SimConfig, name: &str) -> (Dataset, Vec<RawPose>) {
     let dir = std::env::temp_dir().join(format!("sonocal-live-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    let ds = simulate(&SimConfig::new(fidelity, cycles, seed), &|| {});
+    let ds = simulate(cfg, &|| {});
     sonocal::io::dataset::write_dataset(&dir, &ds, &|| {}).expect("write");
     let back = sonocal::io::dataset::read_dataset(&dir).expect("read");
     let raw = raw_poses(&dir);
@@ -97,16 +102,21 @@ fn replay(
 ) -> (Vec<LivePhase>, Vec<LiveCycle>) {
     let mut phases = Vec::new();
     let mut cycles = Vec::new();
-    for (_, e) in arrival_order(ds, raw) {
-        for out in feed(engine, ds, &e).expect("accepted") {
+    let mut take = |outs: Vec<LiveOutput>| {
+        for out in outs {
             match out {
                 LiveOutput::Phase(p) => phases.push(*p),
-                LiveOutput::Cycle(c) => cycles.push(c),
+                LiveOutput::Cycle(c) => cycles.push(*c),
                 LiveOutput::Rejected(r) => panic!("rejected {r}"),
                 LiveOutput::Fallback(why) => panic!("GPU fallback: {why}"),
             }
         }
+    };
+    for (_, e) in arrival_order(ds, raw) {
+        take(feed(engine, ds, &e).expect("accepted"));
+        take(engine.poll());
     }
+    take(engine.flush());
     (phases, cycles)
 }
 
@@ -147,7 +157,12 @@ fn assert_same(phases: &[LivePhase], cycles: &[LiveCycle], offline: &Calibration
 #[test]
 fn replay_gives_the_offline_answers() {
     let (ds, raw) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
-    let cfg = CalibrationConfig::default();
+    // Without shared-parameter estimation (live, each cycle's phases use the estimates
+    // refreshed from the cycles before it: `live_estimates_*` below).
+    let cfg = CalibrationConfig {
+        estimate: EstimateMode::None,
+        ..CalibrationConfig::default()
+    };
     let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
     let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
     let (phases, cycles) = replay(&mut engine, &ds, &raw);
@@ -164,7 +179,10 @@ fn replay_on_the_gpu_gives_the_offline_gpu_answers() {
     let Some(ctx) = common::gpu() else { return };
     let gpu = GpuBackend::new(ctx).expect("kernels");
     let (ds, raw) = dataset_folder(2, 5, Fidelity::Realistic, "replay-gpu");
-    let cfg = CalibrationConfig::default();
+    let cfg = CalibrationConfig {
+        estimate: EstimateMode::None,
+        ..CalibrationConfig::default()
+    };
     let offline = calibrate_on(&ds, &cfg, gpu.backend(), &Default::default()).expect("offline");
     assert_eq!(
         offline.backend.stages,
@@ -178,6 +196,57 @@ fn replay_on_the_gpu_gives_the_offline_gpu_answers() {
     assert_same(&phases, &cycles, &offline);
     assert_eq!(engine.backend().stages, ["markers", "swarm"]);
     assert_eq!(engine.backend().fallback, None);
+}
+
+/// Live, the shared parameters are refreshed at each cycle's end from the cycles seen so
+/// far and published with the cycle; the phases of later cycles are solved with them. On
+/// a rig whose frames are stamped 40 ms late and whose robot sweeps the probe: once
+/// three cycles are in, the lag is identified within ±4 ms, and the fourth cycle's
+/// rotations (solved with it) are closer to the truth than the first's (solved with none).
+#[test]
+fn live_estimates_refresh_per_cycle_and_reach_later_cycles() {
+    let rig = Scenario::Lag.config(Fidelity::Realistic, 4, 6);
+    let (ds, raw) = rig_folder(&rig, "estimates");
+    let mut engine = LiveEngine::new(ds.meta.clone(), CalibrationConfig::default());
+    let (phases, cycles) = replay(&mut engine, &ds, &raw);
+    assert_eq!(phases.len(), 360);
+    assert_eq!(cycles.len(), 4, "every cycle published");
+    for c in &cycles {
+        let e = c.estimated.as_ref().expect("refreshed");
+        eprintln!(
+            "after cycle {}: offset {:?} ± {:?}, lag {:?} ± {:?}",
+            c.cycle, e.offset_mm.fitted, e.offset_mm.half_width, e.lag_s.fitted, e.lag_s.half_width,
+        );
+    }
+    let third = cycles[2].estimated.as_ref().expect("refreshed");
+    let lag = third
+        .lag_s
+        .value
+        .expect("the lag identified from three cycles");
+    assert!((lag - rig.lag_s).abs() <= 0.004, "lag {lag} s");
+    // Cycle 3's phases used what cycles 0–2 gave; cycle 3's own refresh waits for a
+    // later cycle.
+    assert_eq!(engine.shared_applied(), third.applied());
+    // Rotation errors of the first and the last cycle's phases.
+    let truth = ds.truth.as_ref().expect("truth");
+    let unit = sonocal::geometry::RotationMode::Unit;
+    let err = |cycle: u32| -> f64 {
+        let e: Vec<f64> = phases
+            .iter()
+            .filter(|p| p.cycle == cycle)
+            .filter_map(|p| {
+                let s = p.solution.as_ref()?;
+                let t =
+                    sonocal::geometry::breast_rotation(unit, &truth.rotation(p.cycle, p.phase)?);
+                let r = sonocal::geometry::breast_rotation(unit, &s.params);
+                Some(sonocal::geometry::rotation_angle_between(&r, &t).to_degrees())
+            })
+            .collect();
+        sonocal::eval::median(&e).expect("phases")
+    };
+    let (first, last) = (err(0), err(3));
+    eprintln!("median rotation error: cycle 0 {first:.3}°, cycle 3 {last:.3}°");
+    assert!(last < first, "cycle 3 {last}° vs cycle 0 {first}°");
 }
 
 /// A GPU stage that refuses the work (more markers than the GPU detector returns) is

@@ -150,6 +150,18 @@ pub struct CycleMsg {
     pub frames: u64,
     pub frames_dropped: u64,
     pub rejected: u64,
+    /// The shared parameters refreshed from the cycles so far (this one included),
+    /// applied from the next cycle's phases on. Bit 0: the offset, bit 1: the lag;
+    /// `estimated`: asked for, `identified`: the data fix it (its value and 95 % interval
+    /// are then set; NaN otherwise).
+    pub estimated: u32,
+    pub identified: u32,
+    /// Axial echo-to-centre offset, mm.
+    pub offset_mm: f64,
+    pub offset_ci95_mm: [f64; 2],
+    /// Tracker–image lag, s (how late the frames' timestamps are).
+    pub lag_s: f64,
+    pub lag_ci95_s: [f64; 2],
 }
 
 /// Any failure of the transport, with what was being done.
@@ -356,7 +368,11 @@ mod tests {
     fn layouts_are_fixed() {
         assert_eq!(core::mem::size_of::<FrameHeader>(), 40);
         assert_eq!(core::mem::size_of::<PoseMsg>(), 88);
-        assert_eq!(core::mem::size_of::<CycleMsg>(), 64);
+        assert_eq!(core::mem::size_of::<CycleMsg>(), 120);
+        assert_eq!(core::mem::align_of::<CycleMsg>(), 8);
+        assert_eq!(core::mem::offset_of!(CycleMsg, estimated), 64);
+        assert_eq!(core::mem::offset_of!(CycleMsg, offset_mm), 72);
+        assert_eq!(core::mem::offset_of!(CycleMsg, lag_ci95_s), 104);
     }
 
     /// A frame goes through shared memory with its header, and a gap in the sample numbers
