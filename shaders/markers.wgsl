@@ -221,8 +221,8 @@ fn half_up(prof: ptr<function, array<i32, MAX_PROFILE>>, r: u32, bg: i32, pk: i3
     return 2 * (*prof)[r] >= bg + pk;
 }
 
-// src/detect/markers.rs `cap_run`: (first row, last row, 1) or (0, 0, 0).
-fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1_in: u32, gap: u32) -> vec3<u32> {
+// src/detect/markers.rs `cap_run`: (first row, last row, 1, background + peak) or 0s.
+fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1_in: u32, gap: u32) -> vec4<i32> {
     let box1 = min(box1_in, n - 1u);
     var pk = box0;
     for (var r = box0; r <= box1; r++) {
@@ -236,7 +236,7 @@ fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1
         bg = (*prof)[0];
         for (var r = 1u; r < n; r++) { bg = min(bg, (*prof)[r]); }
     }
-    if (s_pk <= bg) { return vec3<u32>(0u); }
+    if (s_pk <= bg) { return vec4<i32>(0); }
     var a = pk;
     while (a > 0u && half_up(prof, a - 1u, bg, s_pk)) { a--; }
     loop {
@@ -259,11 +259,11 @@ fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1
     }
     var b = a;
     while (b + 1u < n && half_up(prof, b + 1u, bg, s_pk)) { b++; }
-    return vec3<u32>(a, b, 1u);
+    return vec4<i32>(i32(a), i32(b), 1, bg + s_pk);
 }
 
-// src/detect/markers.rs `echo_row`.
-fn echo_row(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, a: u32, b: u32) -> f32 {
+// src/detect/markers.rs `echo_row`; `level2` is twice the run's half level.
+fn echo_row(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, a: u32, b: u32, level2: i32) -> f32 {
     var m = a;
     for (var r = a; r <= b; r++) {
         if ((*prof)[r] > (*prof)[m]) { m = r; }
@@ -296,7 +296,18 @@ fn echo_row(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, a: u32, b: u32
         let lo = f32((*prof)[trail + 1u]);
         trail_at = f32(trail) + (hi - f32(level)) / (hi - lo);
     }
-    return lead_at + 0.5 * min(trail_at - lead_at, mp.period);
+    // A comet tail follows: the half-level run goes on past the plateau, or starts again.
+    let beyond = trail + u32(ceil(0.5 * mp.period));
+    var tail = b > beyond;
+    let stop = min(n, b + 1u + u32(ceil(2.0 * mp.period)));
+    for (var r = b + 1u; r < stop; r++) {
+        if (2 * (*prof)[r] >= level2) { tail = true; }
+    }
+    let length = trail_at - lead_at;
+    if (tail) {
+        return lead_at + 0.5 * min(length, mp.period);
+    }
+    return lead_at + 0.5 * length;
 }
 
 // Column c's sum over rows [r0, r1].
@@ -317,23 +328,23 @@ fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
     let box1 = box0 + mp.tall - 1u;
     column_sums(f, i32(x), top, n, &prof);
     let first = cap_run(&prof, n, box0, box1, mp.gap_rows);
-    if (first.z == 0u) { return vec3<f32>(0.0); }
+    if (first.z == 0) { return vec3<f32>(0.0); }
     let reach = i32(mp.reach);
     var xc = i32(x) - reach;
     var best = -1;
     for (var c = i32(x) - reach; c <= i32(x) + reach; c++) {
-        let s = rows_sum(f, c - 1, top + i32(first.x), top + i32(first.y))
-            + rows_sum(f, c, top + i32(first.x), top + i32(first.y))
-            + rows_sum(f, c + 1, top + i32(first.x), top + i32(first.y));
+        let s = rows_sum(f, c - 1, top + first.x, top + first.y)
+            + rows_sum(f, c, top + first.x, top + first.y)
+            + rows_sum(f, c + 1, top + first.x, top + first.y);
         if (s > best) { best = s; xc = c; }
     }
     column_sums(f, xc, top, n, &prof);
     let run = cap_run(&prof, n, box0, box1, mp.gap_rows);
-    if (run.z == 0u) { return vec3<f32>(0.0); }
-    let v = f32(top) + echo_row(&prof, n, run.x, run.y) + mp.radius_v;
+    if (run.z == 0) { return vec3<f32>(0.0); }
+    let v = f32(top) + echo_row(&prof, n, u32(run.x), u32(run.y), run.w) + mp.radius_v;
 
-    let r0 = top + i32(run.x);
-    let r1 = top + i32(run.y);
+    let r0 = top + run.x;
+    let r1 = top + run.y;
     var lo_s = rows_sum(f, xc - reach, r0, r1);
     var hi_s = lo_s;
     for (var c = xc - reach + 1; c <= xc + reach; c++) {

@@ -253,14 +253,20 @@ pub fn assign_identities(
 /// place misses by millimetres.
 pub const SPACING_TOLERANCE_MM: f64 = 1.0;
 
-/// The curve's markers among `dets` (strongest first): the subset of as many candidates
-/// as the curve has markers whose pairwise distances in the image plane (mm) best match
-/// the known ones, ordered along the curve; `None` when no subset is within
-/// [`SPACING_TOLERANCE_MM`]. Ties go to the subset of stronger candidates.
+/// The curve's markers among `dets` (strongest first): a subset of as many candidates
+/// as the curve has markers whose pairwise distances in the image plane (mm) match the
+/// known ones within [`SPACING_TOLERANCE_MM`] (RMS), ordered along the curve; `None`
+/// when there is none. The rig's markers are equally spaced along a line, so a set
+/// shifted by one spacing (a false candidate beyond one end, a ball missed at the other)
+/// fits as well as the true one: among the fitting subsets the one that keeps the
+/// previous frame's identities (`prev`: each marker within [`TRACK_GATE_PX`] of where it
+/// was, the closest in sum) wins; without a usable previous frame, the one of the
+/// strongest candidates (summed score), then the best spacing.
 pub fn select_curve(
     meta: &crate::dataset::DatasetMeta,
     fm: &FrameMarkers,
     dets: &[Detection],
+    prev: Option<&FrameMarkers>,
 ) -> Option<Vec<[f64; 2]>> {
     let g = &meta.image;
     let truth = meta.markers(fm.sequence);
@@ -279,7 +285,12 @@ pub fn select_curve(
         .collect();
     let [ku, kv] = g.mm_per_px;
     let mm = |a: &Detection, b: &Detection| ((a.u - b.u) * ku).hypot((a.v - b.v) * kv);
-    let mut best: Option<(f64, Vec<usize>)> = None;
+    // The previous frame's full set of identities, if there is one.
+    let before: Option<Vec<[f64; 2]>> = prev
+        .filter(|p| p.markers.len() == n)
+        .and_then(|p| p.markers.iter().copied().collect());
+    // (tracking distance if any, −summed score, spacing RMS, order): lowest wins.
+    let mut best: Option<((f64, f64, f64), Vec<usize>)> = None;
     let mut pick: Vec<usize> = (0..n).collect();
     loop {
         let mut order = pick.clone();
@@ -294,8 +305,31 @@ pub fn select_curve(
             }
         }
         let rms = if k > 0 { (sq / k as f64).sqrt() } else { 0.0 };
-        if best.as_ref().is_none_or(|(b, _)| rms < *b) {
-            best = Some((rms, order));
+        if rms <= SPACING_TOLERANCE_MM {
+            let track = before.as_ref().map(|b| {
+                let d: Vec<f64> = order
+                    .iter()
+                    .zip(b)
+                    .map(|(&i, p)| (dets[i].u - p[0]).hypot(dets[i].v - p[1]))
+                    .collect();
+                if d.iter().all(|&x| x <= TRACK_GATE_PX) {
+                    d.iter().sum::<f64>()
+                } else {
+                    f64::INFINITY
+                }
+            });
+            let score: f64 = order.iter().map(|&i| dets[i].score).sum();
+            let key = (track.unwrap_or(0.0), -score, rms);
+            let better = best.as_ref().is_none_or(|(b, _)| {
+                key.0
+                    .total_cmp(&b.0)
+                    .then(key.1.total_cmp(&b.1))
+                    .then(key.2.total_cmp(&b.2))
+                    .is_lt()
+            });
+            if better {
+                best = Some((key, order));
+            }
         }
         // The next n-subset in lexicographic order.
         let m = dets.len();
@@ -307,8 +341,8 @@ pub fn select_curve(
             pick[j] = pick[j - 1] + 1;
         }
     }
-    let (rms, order) = best?;
-    (rms <= SPACING_TOLERANCE_MM).then(|| order.iter().map(|&i| [dets[i].u, dets[i].v]).collect())
+    let (_, order) = best?;
+    Some(order.iter().map(|&i| [dets[i].u, dets[i].v]).collect())
 }
 
 /// Detections ordered along the curve (their bracket-frame points projected on the
@@ -347,7 +381,7 @@ pub fn assign_frame(
     let prev = prev.filter(|p| p.sequence == fm.sequence && p.frame + 1 == fm.frame);
     let n = meta.markers(fm.sequence).len();
     let set = match detector {
-        Detector::Markers => select_curve(meta, fm, dets),
+        Detector::Markers => select_curve(meta, fm, dets, prev),
         Detector::Orb if dets.len() == n && n > 0 => Some(order_along_curve(meta, fm, dets)),
         Detector::Orb => None,
     };

@@ -31,6 +31,9 @@
 //! and drifts slowly, so neither markers nor phases are independent; the 95 % interval
 //! uses Student's t with `G − 1` degrees of freedom.
 //!
+//! Applied. An identified parameter is applied when its interval excludes 0; one
+//! consistent with the nominal model is reported and left at 0.
+//!
 //! Identifiability. A parameter is identified when its interval is narrower than its
 //! resolution (± [`LAG_RESOLUTION_FRAMES`] of a frame period, ± [`OFFSET_RESOLUTION_MM`])
 //! and its estimate stays inside the search bounds; otherwise it is reported as not
@@ -184,9 +187,16 @@ impl ParamEstimate {
         }
     }
 
-    /// The value to apply: the estimate when identified, else the nominal 0.
+    /// Whether the estimate is applied: identified, and its 95 % interval excludes the
+    /// nominal 0 (a correction the data cannot tell from none would only add its own
+    /// noise to every marker).
+    pub fn is_applied(&self) -> bool {
+        self.identifiable && self.ci95.is_some_and(|[lo, hi]| lo > 0.0 || hi < 0.0)
+    }
+
+    /// The value to apply: the estimate when [`Self::is_applied`], else the nominal 0.
     pub fn applied(&self) -> f64 {
-        if self.identifiable {
+        if self.is_applied() {
             self.value.unwrap_or(0.0)
         } else {
             0.0

@@ -135,6 +135,7 @@ pub fn estimated_json(e: &crate::estimate::Estimated) -> Value {
             "value": p.value,
             "ci95": p.ci95,
             "identifiable": p.identifiable,
+            "applied": p.is_applied(),
             "fitted": p.fitted,
             "std_error": p.std_error,
             "half_width": p.half_width,
@@ -169,10 +170,15 @@ pub fn estimated_lines(e: &crate::estimate::Estimated) -> String {
         }
         match (p.value, p.ci95) {
             (Some(v), Some([lo, hi])) => s.push_str(&format!(
-                "estimated {name}: {:+.4} {unit} (95 % {:+.4} … {:+.4} {unit}), applied\n",
+                "estimated {name}: {:+.4} {unit} (95 % {:+.4} … {:+.4} {unit}), {}\n",
                 v * scale,
                 lo * scale,
-                hi * scale
+                hi * scale,
+                if p.is_applied() {
+                    "applied"
+                } else {
+                    "consistent with none: not applied"
+                }
             )),
             _ => s.push_str(&format!(
                 "estimated {name}: not identified — {}\n",

@@ -26,6 +26,8 @@ use crate::dataset::Dataset;
 use crate::geometry::{breast_rotation, describe_rotation, rotation_vector, RotationMode};
 use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
 
+/// A phase whose residual RMS exceeds this many times the median phase's is an outlier.
+pub const OUTLIER_RMS: f64 = 5.0;
 /// χ²(3) at 0.95.
 pub const CHI2_3_95: f64 = 7.814_728;
 /// Consecutive phases per block of a marker residual's standard error: one second at 30
@@ -295,7 +297,27 @@ pub fn uncertainty(
         let orig = origins(frames, p.frames, fitness);
         (orig.len() == r.len()).then_some((orig, r, j))
     });
-    let flat: Vec<_> = lins.iter().flatten().cloned().collect();
+    // Phases whose residuals are far above the rest (a marker misidentified, a ball lost
+    // in a shadow) would set the noise model on their own: they are left out of it, and
+    // named.
+    let rms: Vec<Option<f64>> = lins
+        .iter()
+        .map(|l| {
+            l.as_ref()
+                .map(|(_, r, _)| (r.norm_squared() / r.len().max(1) as f64).sqrt())
+        })
+        .collect();
+    let all: Vec<f64> = rms.iter().flatten().copied().collect();
+    let limit = crate::eval::median(&all).map_or(f64::INFINITY, |m| OUTLIER_RMS * m);
+    let outliers: Vec<usize> = (0..phases.len())
+        .filter(|&i| rms[i].is_some_and(|r| r > limit))
+        .collect();
+    let flat: Vec<_> = lins
+        .iter()
+        .enumerate()
+        .filter(|(i, _)| !outliers.contains(i))
+        .filter_map(|(_, l)| l.clone())
+        .collect();
     let var = noise_variances(&flat);
     let names = ["x", "y", "z"];
     let mut noise = vec![NoiseComponent {
@@ -342,7 +364,20 @@ pub fn uncertainty(
         })
         .collect();
     let markers = marker_residuals(ds, frames, phases, mode);
-    let warnings = structure_warnings(&markers);
+    let mut warnings = structure_warnings(&markers);
+    if !outliers.is_empty() {
+        let names: Vec<String> = outliers
+            .iter()
+            .take(8)
+            .map(|&i| format!("cycle {} phase {}", phases[i].cycle, phases[i].phase))
+            .collect();
+        warnings.push(format!(
+            "{} phases fit {OUTLIER_RMS}× worse than the median phase (a marker misidentified or lost?) and are left out of the noise model: {}{}",
+            outliers.len(),
+            names.join(", "),
+            if outliers.len() > 8 { ", …" } else { "" }
+        ));
+    }
     Uncertainty {
         noise,
         phases: per_phase,

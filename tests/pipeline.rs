@@ -29,9 +29,17 @@ fn realistic_accuracy_over_five_seeds() {
         let lopo = cal.evaluation.leave_one_phase_out.expect("lopo");
         let det = t.detection_error_px_rms.expect("detections");
         let rot = t.rotation_error_deg_median.expect("rotations");
+        // The same phases solved from the truth pixels: what the tracker noise alone
+        // leaves, the floor no detector can beat.
+        let floor = truth_pixel_rotation_median(&ds, seed);
         eprintln!(
-            "seed {seed}: recall {:.4} det {det:.3} px, rot median {rot:.4}°, LOPO CR {:.3} TRE {:.3}, cross CR {:.3} TRE {:.3}",
+            "seed {seed}: recall {:.4} det {det:.3} px, rot median {rot:.4}° (truth-pixel floor {floor:.4}°), LOPO CR {:.3} TRE {:.3}, cross CR {:.3} TRE {:.3}",
             t.recall, lopo.cr_mm, lopo.tre_mm, cross.cr_mm, cross.tre_mm
+        );
+        assert!(
+            rot <= floor + 0.01,
+            "seed {seed}: detection adds {}° to the median rotation error",
+            rot - floor
         );
         assert_eq!(t.recall, 1.0, "seed {seed}: recall");
         assert!(det <= 0.3, "seed {seed}: detection error {det} px");
@@ -51,6 +59,32 @@ fn realistic_accuracy_over_five_seeds() {
             "seed {seed}: unsolved phase"
         );
     }
+}
+
+/// The median rotation error (degrees) of the phases solved from the truth pixels.
+fn truth_pixel_rotation_median(ds: &sonocal::Dataset, seed: u64) -> f64 {
+    let truth = ds.truth.as_ref().expect("truth");
+    let cfg = CalibrationConfig {
+        seed,
+        ..CalibrationConfig::default()
+    };
+    let phases = solve_phases(ds, &truth_pixel_frames(ds), &cfg, &|| {});
+    let mut e: Vec<f64> = phases
+        .iter()
+        .map(|p| {
+            let s = p.solution.as_ref().expect("solved");
+            let (_, _, rv) = sonocal::geometry::describe_rotation(cfg.rotation, &s.params);
+            let t = truth.rotation(p.cycle, p.phase).expect("truth rotation");
+            rotation_angle_between(
+                &breast_rotation(RotationMode::Unit, &rv),
+                &breast_rotation(RotationMode::Unit, &t),
+            )
+            .to_degrees()
+        })
+        .collect();
+    e.sort_by(f64::total_cmp);
+    let n = e.len();
+    (e[(n - 1) / 2] + e[n / 2]) / 2.0
 }
 
 fn truth_pixel_frames(ds: &sonocal::Dataset) -> Vec<sonocal::calibrate::FrameMarkers> {

@@ -422,8 +422,8 @@ fn kth_smallest(xs: &[i64], k: usize) -> i64 {
 /// one on ties); the background, the lower quartile of the rows above it; the run of
 /// rows at least half-way from the background to that peak around it; then, upwards,
 /// every run within `gap` rows whose own top reaches three quarters of the way (the
-/// cap's echo above its comet tail). Returns (first row, last row, background).
-fn cap_run(prof: &[i64], box0: usize, box1: usize, gap: usize) -> Option<(usize, usize, i64)> {
+/// cap's echo above its comet tail). Returns (first row, last row, background, peak).
+fn cap_run(prof: &[i64], box0: usize, box1: usize, gap: usize) -> Option<(usize, usize, i64, i64)> {
     let box1 = box1.min(prof.len() - 1);
     let mut pk = box0;
     for r in box0..=box1 {
@@ -466,16 +466,18 @@ fn cap_run(prof: &[i64], box0: usize, box1: usize, gap: usize) -> Option<(usize,
     while b + 1 < prof.len() && half(b + 1) {
         b += 1;
     }
-    Some((a, b, bg))
+    Some((a, b, bg, s_pk))
 }
 
 /// Sub-pixel row (into `prof`) of the echo in rows `[a, b]`: the parabola through its
 /// brightest row and the two beside it (log compression makes a Gaussian echo an exact
 /// parabola); on a flat top (clipped), the midpoint of its two edges taken
-/// [`EDGE_LEVELS`] below the top, each interpolated between the rows around it — but a
-/// plateau longer than `period` rows (the comet tail's: it may hold the first
-/// reverberation) is taken as `period` long from its leading edge.
-fn echo_row(prof: &[i64], a: usize, b: usize, period: f64) -> f64 {
+/// [`EDGE_LEVELS`] below the top, each interpolated between the rows around it — but
+/// when a comet tail follows (the run at half level goes on more than half a period past
+/// the plateau, or starts again within two periods below the run), a plateau longer than
+/// `period` rows (the tail's: it may hold the first reverberation) is taken as `period`
+/// long from its leading edge. `level2 = bg + peak` is twice the run's half level.
+fn echo_row(prof: &[i64], a: usize, b: usize, period: f64, level2: i64) -> f64 {
     let mut m = a;
     for r in a..=b {
         if prof[r] > prof[m] {
@@ -515,7 +517,12 @@ fn echo_row(prof: &[i64], a: usize, b: usize, period: f64) -> f64 {
     } else {
         trail as f64
     };
-    lead_at + 0.5 * (trail_at - lead_at).min(period)
+    let half = |r: usize| 2 * prof[r] >= level2;
+    let beyond = trail + (0.5 * period).ceil() as usize;
+    let below = ((b + 1)..n.min(b + 1 + (2.0 * period).ceil() as usize)).any(half);
+    let tail = b > beyond || below;
+    let length = trail_at - lead_at;
+    lead_at + 0.5 * if tail { length.min(period) } else { length }
 }
 
 /// The comet tail's period in rows: a steel ball's internal reverberation repeats every
@@ -552,7 +559,7 @@ fn refine(img: GrayView<'_>, p: &MarkerParams, x: usize, y: usize) -> Option<(f6
     let gap = rw.gap;
     let mut prof = Vec::new();
     column_sums(img, x as i64, win, &mut prof);
-    let (a0, b0, _) = cap_run(&prof, box0, box1, gap)?;
+    let (a0, b0, _, _) = cap_run(&prof, box0, box1, gap)?;
     let reach = rw.reach as i64;
     let band = |c: i64, a: usize, b: usize| -> i64 {
         (a..=b)
@@ -573,8 +580,8 @@ fn refine(img: GrayView<'_>, p: &MarkerParams, x: usize, y: usize) -> Option<(f6
         }
     }
     column_sums(img, xc, win, &mut prof);
-    let (a, b, _) = cap_run(&prof, box0, box1, gap)?;
-    let v = win.top as f64 + echo_row(&prof, a, b, reverb_period_px(p)) + rv;
+    let (a, b, bg, peak) = cap_run(&prof, box0, box1, gap)?;
+    let v = win.top as f64 + echo_row(&prof, a, b, reverb_period_px(p), bg + peak) + rv;
 
     let rows = (win.top + a as i64)..=(win.top + b as i64);
     let col = |c: i64| -> i64 { rows.clone().map(|r| px(c, r)).sum() };

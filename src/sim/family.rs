@@ -130,7 +130,8 @@ fn saturated() -> PulseEcho {
 /// little); no comet tail (1 in 4) or a first reverberation −20 to −3 dB; gel to tissue
 /// above the balls; ±2 dB/cm of depth gain; 45–60 dB of compression;
 /// balls of 0.75–1.5 mm radius (1 in 4 with dataset.json left at 1.0 mm); pixels of
-/// 0.09, 0.1148 or 0.14 mm; frames stamped −80 to +80 ms off the tracker (1 in 2); the
+/// 0.09, 0.1148 or 0.14 mm; frames stamped −80 to +80 ms off the tracker (1 in 2, realistic
+/// rigs only: an ideal one's tracker is synchronised with the frames); the
 /// robot sweeping the probe 2–5 mm at 0.2–0.6 Hz (1 in 2) or only its wobble.
 pub fn random_member(c: &mut SimConfig) {
     let mut r = SplitMix64::derive(c.seed, 0xFA_3117);
@@ -168,7 +169,12 @@ pub fn random_member(c: &mut SimConfig) {
     }
     let lagged = u(0.0, 1.0) < 0.5;
     let lag = u(-0.080, 0.080);
-    c.lag_s = if lagged { lag } else { 0.0 };
+    // An ideal rig's tracker is synchronised with the frame grabber: no lag.
+    c.lag_s = if lagged && c.fidelity == Fidelity::Realistic {
+        lag
+    } else {
+        0.0
+    };
     let sweep = u(0.0, 1.0) < 0.5;
     let (amp, hz) = (u(2.0, 5.0), u(0.2, 0.6));
     if sweep {
