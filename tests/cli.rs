@@ -3,27 +3,16 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+mod common;
+
+use std::path::Path;
+use std::process::Command;
 
 use sonocal::dataset::DatasetMeta;
 use sonocal::io::dataset::{meta_json, FRAMES_HEADER, POSES_HEADER};
 use sonocal::GrayImage;
 
-fn sonocal(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_sonocal"))
-        .args(args)
-        .env("NO_COLOR", "1")
-        .output()
-        .expect("run sonocal")
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sonocal-cli-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch dir");
-    d
-}
+use common::{scratch, sonocal};
 
 /// A tiny valid dataset: 64×48 frames, 2 frames per cycle, 1 cycle, tracker at 60 Hz.
 fn tiny_dataset(dir: &Path) {
@@ -165,6 +154,26 @@ fn dataset_json_missing_key() {
     expect_refused(&d, &["dataset.json", "fps"]);
 }
 
+/// `ball_radius_mm` ≤ 0, not a number, NaN or above 10 mm is refused, naming the key.
+#[test]
+fn ball_radius_out_of_range_names_the_key() {
+    for (k, bad) in ["0", "-1", "10.5", "\"1.0\"", "NaN", "1e999"]
+        .iter()
+        .enumerate()
+    {
+        let d = scratch(&format!("radius{k}"));
+        tiny_dataset(&d);
+        let s = std::fs::read_to_string(d.join("dataset.json")).expect("r");
+        assert!(s.contains("\"ball_radius_mm\": 1.0"), "{s}");
+        let s = s.replace(
+            "\"ball_radius_mm\": 1.0",
+            &format!("\"ball_radius_mm\": {bad}"),
+        );
+        std::fs::write(d.join("dataset.json"), s).expect("w");
+        expect_refused(&d, &["dataset.json", "ball_radius_mm"]);
+    }
+}
+
 #[test]
 fn frame_listed_but_absent() {
     let d = scratch("absent");
@@ -268,6 +277,13 @@ fn bad_usage_exits_2() {
         Some(2)
     );
     assert_eq!(sonocal(&["frobnicate"]).status.code(), Some(2));
+    let o = sonocal(&["calibrate", "x", "--estimate", "offset,drift"]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(
+        String::from_utf8_lossy(&o.stderr).contains("drift"),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     for cmd in ["demo", "simulate", "calibrate", "orb", "paper", "bench"] {
         let o = sonocal(&[cmd, "--help"]);
         assert!(

@@ -503,3 +503,57 @@ fn describe_member() {
     let e = cfg.echo_truth();
     eprintln!("{} | r {:.3}/{:.3} | px {:?} | lag {:.1} ms sweep {:.1} | echo_to_centre {:.4} offset {:+.4}", cfg.ultrasound.echo.describe(), e.ball_radius_mm, cfg.meta.ball_radius_mm, cfg.meta.image.mm_per_px, cfg.lag_s * 1e3, cfg.motion.sweep_mm, e.echo_to_centre_mm, e.offset_mm);
 }
+
+/// The estimated block of a result as the JSON has it.
+fn lag_json(ds: &sonocal::Dataset, cal: &sonocal::calibrate::Calibration) -> serde_json::Value {
+    sonocal::report::result_json(ds, cal)["estimated"]["lag_s"].clone()
+}
+
+/// A probe held still cannot show a lag: `identifiable: false` and no number, with the
+/// reason (issue #10).
+#[test]
+fn still_probe_reports_lag_not_identifiable() {
+    let cfg = Scenario::Still.config(Fidelity::Realistic, 2, 3);
+    assert!(cfg.lag_s != 0.0, "the still rig has a lag to hide");
+    let ds = simulate(&cfg, &|| {});
+    let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
+    let lag = &cal.estimated.as_ref().expect("estimated").lag_s;
+    assert!(lag.estimated && !lag.identifiable, "{lag:?}");
+    assert_eq!(lag.value, None);
+    assert!(
+        lag.reason
+            .as_deref()
+            .is_some_and(|r| r.contains("moves too little")),
+        "{lag:?}"
+    );
+    let j = lag_json(&ds, &cal);
+    assert_eq!(j["identifiable"], false);
+    assert!(j["value"].is_null() && j["ci95"].is_null(), "{j}");
+    assert_eq!(j["applied"], false);
+}
+
+/// A lag past the search bound (±0.1 s) runs the estimate to the bound: reported as not
+/// identified, naming the bound, and not applied.
+#[test]
+fn lag_beyond_the_search_bound_is_not_identified() {
+    let mut cfg = Scenario::Lag.config(Fidelity::Realistic, 2, 3);
+    cfg.lag_s = 0.15;
+    let ds = simulate(&cfg, &|| {});
+    let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
+    let e = cal.estimated.as_ref().expect("estimated");
+    let lag = &e.lag_s;
+    assert!(!lag.identifiable && lag.value.is_none(), "{lag:?}");
+    assert_eq!(lag.fitted, Some(lag.bounds[1]), "{lag:?}");
+    let reason = lag.reason.as_deref().unwrap_or("");
+    assert!(
+        reason.contains("search bound") && reason.contains("+100.000 ms"),
+        "{reason}"
+    );
+    assert_eq!(e.applied()[1], 0.0);
+    let summary = sonocal::report::estimated_lines(e);
+    assert!(
+        summary.contains("not identified — the estimate runs to its search bound"),
+        "{summary}"
+    );
+    assert_eq!(lag_json(&ds, &cal)["identifiable"], false);
+}

@@ -12,17 +12,12 @@ use std::process::{Child, Command, Stdio};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use common::scratch;
+
 fn bin() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_sonocal"));
     c.env("NO_COLOR", "1").env("XDG_RUNTIME_DIR", "/tmp");
     c
-}
-
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("sonocal-ipc-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).expect("scratch");
-    d
 }
 
 /// Kills every registered child if the test runs past `limit` (a hang must fail, not block CI).

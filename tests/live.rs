@@ -51,18 +51,19 @@ fn dataset_folder(
     seed: u64,
     fidelity: Fidelity,
     name: &str,
-) -> (Dataset, Vec<RawPose>) {
+) -> (Dataset, Vec<RawPose>, common::Scratch) {
     rig_folder(&SimConfig::new(fidelity, cycles, seed), name)
 }
 
-fn rig_folder(cfg: &SimConfig, name: &str) -> (Dataset, Vec<RawPose>) {
-    let dir = std::env::temp_dir().join(format!("sonocal-live-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+/// The folder goes with the dataset (its frames are read from it) and is removed when
+/// the test drops it.
+fn rig_folder(cfg: &SimConfig, name: &str) -> (Dataset, Vec<RawPose>, common::Scratch) {
+    let dir = common::scratch(&format!("live-{name}"));
     let ds = simulate(cfg, &|| {});
     sonocal::io::dataset::write_dataset(&dir, &ds, &|| {}).expect("write");
     let back = sonocal::io::dataset::read_dataset(&dir).expect("read");
     let raw = raw_poses(&dir);
-    (back, raw)
+    (back, raw, dir)
 }
 
 /// Every tracker sample and frame of the dataset in time order (a frame after the samples
@@ -156,7 +157,7 @@ fn assert_same(phases: &[LivePhase], cycles: &[LiveCycle], offline: &Calibration
 
 #[test]
 fn replay_gives_the_offline_answers() {
-    let (ds, raw) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
+    let (ds, raw, _dir) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
     // Without shared-parameter estimation (live, each cycle's phases use the estimates
     // refreshed from the cycles before it: `live_estimates_*` below).
     let cfg = CalibrationConfig {
@@ -178,7 +179,7 @@ fn replay_gives_the_offline_answers() {
 fn replay_on_the_gpu_gives_the_offline_gpu_answers() {
     let Some(ctx) = common::gpu() else { return };
     let gpu = GpuBackend::new(ctx).expect("kernels");
-    let (ds, raw) = dataset_folder(2, 5, Fidelity::Realistic, "replay-gpu");
+    let (ds, raw, _dir) = dataset_folder(2, 5, Fidelity::Realistic, "replay-gpu");
     let cfg = CalibrationConfig {
         estimate: EstimateMode::None,
         ..CalibrationConfig::default()
@@ -206,7 +207,7 @@ fn replay_on_the_gpu_gives_the_offline_gpu_answers() {
 #[test]
 fn live_estimates_refresh_per_cycle_and_reach_later_cycles() {
     let rig = Scenario::Lag.config(Fidelity::Realistic, 4, 6);
-    let (ds, raw) = rig_folder(&rig, "estimates");
+    let (ds, raw, _dir) = rig_folder(&rig, "estimates");
     let mut engine = LiveEngine::new(ds.meta.clone(), CalibrationConfig::default());
     let (phases, cycles) = replay(&mut engine, &ds, &raw);
     assert_eq!(phases.len(), 360);
@@ -289,7 +290,7 @@ fn a_failing_gpu_stage_falls_back_to_the_cpu_and_says_so() {
 
 #[test]
 fn bad_input_is_rejected_counted_and_survived() {
-    let (ds, raw) = dataset_folder(1, 5, Fidelity::Ideal, "bad");
+    let (ds, raw, _dir) = dataset_folder(1, 5, Fidelity::Ideal, "bad");
     let cfg = CalibrationConfig::default();
     let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
     let order = arrival_order(&ds, &raw);

@@ -412,8 +412,7 @@ proptest! {
     /// reader never panics and never returns a frame of the wrong size.
     #[test]
     fn mutated_headers_never_panic(ms in proptest::collection::vec(mutation(), 1..4), compressed in any::<bool>()) {
-        let d = std::env::temp_dir().join(format!("sonocal-mha-fuzz-{}", std::process::id()));
-        std::fs::create_dir_all(&d).unwrap();
+        let d = scratch("fuzz");
         let src = d.join(if compressed { "src-z.mha" } else { "src.mha" });
         if !src.exists() {
             write_small(&src, 3, compressed);

@@ -94,13 +94,43 @@ pub fn add_streaks(
     }
 }
 
-/// A fresh scratch folder for this test binary's `name`.
+/// A scratch folder that is removed with everything in it when dropped (a test leaves
+/// the machine as it found it, passing or failing).
+#[derive(Debug)]
+pub struct Scratch(std::path::PathBuf);
+
+impl std::ops::Deref for Scratch {
+    type Target = std::path::Path;
+    fn deref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::path::Path> for Scratch {
+    fn as_ref(&self) -> &std::path::Path {
+        &self.0
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for Scratch {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.0.as_os_str()
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// A fresh scratch folder for this test binary's `name`, removed when dropped.
 #[allow(dead_code)]
-pub fn scratch(name: &str) -> std::path::PathBuf {
+pub fn scratch(name: &str) -> Scratch {
     let d = std::env::temp_dir().join(format!("sonocal-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("scratch folder");
-    d
+    Scratch(d)
 }
 
 /// A file of the PLUS recordings in tests/data/plus.
@@ -116,6 +146,12 @@ pub fn plus_data(name: &str) -> std::path::PathBuf {
 pub fn sonocal(args: &[&str]) -> std::process::Output {
     std::process::Command::new(env!("CARGO_BIN_EXE_sonocal"))
         .args(args)
+        .env("NO_COLOR", "1")
+        // Mesa complains on stderr without one; the tests read stderr line by line.
+        .env(
+            "XDG_RUNTIME_DIR",
+            std::env::var_os("XDG_RUNTIME_DIR").unwrap_or_else(|| "/tmp".into()),
+        )
         .output()
         .expect("run sonocal")
 }
