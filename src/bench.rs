@@ -416,14 +416,14 @@ pub fn table(r: &BenchReport) -> String {
     );
     let _ = writeln!(
         s,
-        "{:<10} {:<4} {:>10} {:>10} {:>11} {:>10} {:>8}  work",
+        "{:<14} {:<4} {:>10} {:>10} {:>11} {:>10} {:>8}  work",
         "stage", "on", "ms/run", "ms/frame", "ms/cycle", "frames/s", "GPU/CPU"
     );
     let opt = |v: Option<f64>, prec: usize| v.map_or("-".to_string(), |x| format!("{x:.prec$}"));
     for row in &r.rows {
         let _ = writeln!(
             s,
-            "{:<10} {:<4} {:>10.3} {:>10} {:>11} {:>10} {:>8}  {}",
+            "{:<14} {:<4} {:>10.3} {:>10} {:>11} {:>10} {:>8}  {}",
             row.stage,
             row.backend,
             row.ms_per_run,
@@ -433,6 +433,21 @@ pub fn table(r: &BenchReport) -> String {
             opt(row.gpu_over_cpu, 2),
             row.work
         );
+    }
+    for on in ["cpu", "gpu"] {
+        let ms = |stage: &str| {
+            r.rows
+                .iter()
+                .find(|row| row.stage == stage && row.backend == on)
+                .map(|row| row.ms_per_run)
+        };
+        if let (Some(a), Some(b)) = (ms("cycle"), ms("cycle+estimate")) {
+            let _ = writeln!(
+                s,
+                "estimating the offset and lag ({on}): {:.2}× the recalibration without it",
+                b / a
+            );
+        }
     }
     if let Some(t) = &r.transport {
         let _ = writeln!(

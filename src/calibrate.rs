@@ -697,11 +697,22 @@ pub fn estimate_and_apply(
     );
     let (est, fit) = crate::estimate::estimate(&problem, config.estimate);
     let s = est.applied();
+    let (mask, covariance) = crate::estimate::error_covariance(&est, &fit);
+    // How each phase moves with the shared parameters, for its uncertainty.
+    let n_phases = phases.len();
+    let spread = |problem: &Problem<'_>| {
+        let sens = crate::estimate::sensitivities(problem, s, mask);
+        let mut out = vec![None; n_phases];
+        for (k, &i) in solved.iter().enumerate() {
+            out[i] = sens[k].clone();
+        }
+        out
+    };
     if s == [0.0, 0.0] {
         return Some(Applied {
+            sensitivities: spread(&problem),
             estimated: est,
-            sensitivities: vec![None; phases.len()],
-            covariance: None,
+            covariance,
         });
     }
     let dv = s[0] / ds.meta.image.mm_per_px[1];
@@ -773,22 +784,16 @@ pub fn estimate_and_apply(
     }
     let mut est = est;
     est.rms_after_mm = (sq / n.max(1) as f64).sqrt();
-    // How each phase moves with the applied parameters, for its uncertainty.
     let mut problem = problem;
     for (k, &i) in solved.iter().enumerate() {
         if let Some(sol) = &phases[i].solution {
             problem.phases[k].params = sol.params.clone();
         }
     }
-    let sens = crate::estimate::sensitivities(&problem, s, fit.active);
-    let mut sensitivities = vec![None; phases.len()];
-    for (k, &i) in solved.iter().enumerate() {
-        sensitivities[i] = sens[k].clone();
-    }
     Some(Applied {
+        sensitivities: spread(&problem),
         estimated: est,
-        sensitivities,
-        covariance: fit.cov.clone(),
+        covariance,
     })
 }
 
@@ -796,9 +801,10 @@ pub fn estimate_and_apply(
 #[derive(Debug, Clone)]
 pub struct Applied {
     pub estimated: Estimated,
-    /// Per phase, `∂θ/∂s` for the applied parameters (offset first).
+    /// Per phase, `∂θ/∂s` at the applied values for the parameters
+    /// [`crate::estimate::error_covariance`] covers (offset first).
     pub sensitivities: Vec<Option<nalgebra::DMatrix<f64>>>,
-    /// Their covariance (`None`: nothing applied).
+    /// Their error covariance about the applied values (`None`: nothing estimated).
     pub covariance: Option<nalgebra::DMatrix<f64>>,
 }
 

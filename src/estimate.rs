@@ -873,6 +873,55 @@ pub fn sensitivities(
     })
 }
 
+/// The shared parameters' error covariance about the values applied, and which ones it
+/// covers (offset first): every estimated parameter with a standard error. Its block is
+/// the chosen fit's covariance where that fit fitted it, else the parameter's own fit's
+/// variance; to it is added `m mᵀ`, `m = fitted − applied`, so a parameter left at 0 (not
+/// identified, or consistent with none) contributes its whole second moment about 0: a
+/// phase's interval then covers what an unresolved lag or offset may do to its rotation.
+pub fn error_covariance(est: &Estimated, chosen: &Fit) -> ([bool; 2], Option<DMatrix<f64>>) {
+    let params = [&est.offset_mm, &est.lag_s];
+    let applied = est.applied();
+    let mask: [bool; 2] = std::array::from_fn(|a| {
+        params[a].estimated
+            && params[a].fitted.is_some_and(f64::is_finite)
+            && params[a].std_error.is_some_and(f64::is_finite)
+    });
+    let act: Vec<usize> = (0..2).filter(|&a| mask[a]).collect();
+    if act.is_empty() {
+        return (mask, None);
+    }
+    // Row of parameter `a` in the chosen fit's covariance.
+    let row = |a: usize| -> Option<usize> {
+        chosen.active[a].then(|| (0..a).filter(|&b| chosen.active[b]).count())
+    };
+    let k = act.len();
+    let mut c = DMatrix::<f64>::zeros(k, k);
+    for (i, &a) in act.iter().enumerate() {
+        for (j, &b) in act.iter().enumerate() {
+            let from_fit = match (row(a), row(b), chosen.cov.as_ref()) {
+                (Some(ra), Some(rb), Some(cov)) => Some(cov[(ra, rb)]),
+                _ => None,
+            };
+            c[(i, j)] = match from_fit {
+                Some(v) => v,
+                None if a == b => params[a].std_error.map_or(0.0, |s| s * s),
+                None => 0.0,
+            };
+        }
+    }
+    let m: Vec<f64> = act
+        .iter()
+        .map(|&a| params[a].fitted.unwrap_or(0.0) - applied[a])
+        .collect();
+    for i in 0..k {
+        for j in 0..k {
+            c[(i, j)] += m[i] * m[j];
+        }
+    }
+    (mask, Some(c))
+}
+
 /// Each active parameter's report from a fit.
 fn reports(problem: &Problem<'_>, fit: &Fit, active: [bool; 2]) -> [ParamEstimate; 2] {
     let bnd = bounds(problem.meta);

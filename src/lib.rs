@@ -6,7 +6,7 @@
 //! markers in every frame ([`detect`]), solve the breast rotation of every breathing
 //! phase ([`solve`]), and evaluate CR and TRE ([`eval`]). [`calibrate`] runs it all.
 //! The GPU path ([`gpu`], `shaders/`) runs marker detection, ORB and the swarm; the CPU
-//! path is its oracle and fallback. [`bench`] times both on one fixture.
+//! path is its oracle and fallback. [`bench`](mod@bench) times both on one fixture.
 
 pub mod backend;
 pub mod bench;

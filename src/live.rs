@@ -7,7 +7,7 @@
 //! timestamp has arrived, so its pose is interpolated between the same two samples
 //! `calibrate` uses; identities follow the same sequence's previous frame as
 //! [`assign_identities`](crate::calibrate::assign_identities) does; each phase is solved
-//! by the same [`solve::solve`] with the same phase key. Bad input — an unknown
+//! by the same [`crate::solve::solve`] with the same phase key. Bad input — an unknown
 //! sequence, impossible dimensions, a non-finite or non-unit pose, timestamps going
 //! backwards, a frame index not after the previous one — is rejected with a reason and
 //! counted; nothing panics and the engine keeps its state.
@@ -112,7 +112,11 @@ impl std::fmt::Display for LiveCycle {
         )?;
         if let Some(e) = &self.estimated {
             let one = |p: &crate::estimate::ParamEstimate, unit: &str, scale: f64| match p.value {
-                Some(v) => format!("{:+.3} {unit}", v * scale),
+                Some(v) if p.is_applied() => format!("{:+.3} {unit}", v * scale),
+                Some(v) => format!(
+                    "{:+.3} {unit} (consistent with none: not applied)",
+                    v * scale
+                ),
                 None => "not identified".to_string(),
             };
             write!(

@@ -463,11 +463,16 @@ fn cycle_msg(c: &crate::live::LiveCycle, counts: &ServeCounts) -> CycleMsg {
         offset_ci95_mm: [nan; 2],
         lag_s: nan,
         lag_ci95_s: [nan; 2],
+        applied: 0,
+        reserved: 0,
     };
     if let Some(e) = &c.estimated {
         for (bit, p) in [(1u32, &e.offset_mm), (2, &e.lag_s)] {
             if p.estimated {
                 m.estimated |= bit;
+            }
+            if p.is_applied() {
+                m.applied |= bit;
             }
             if let (Some(v), Some(ci)) = (p.value, p.ci95) {
                 m.identified |= bit;
@@ -587,8 +592,13 @@ pub fn watch(names: &Names, limit: Option<u64>, print: &mut dyn FnMut(&str)) -> 
         while let Some(s) = cycle_sub.receive().map_err(io2("receiving a cycle"))? {
             let c = *s.payload();
             let shared = |bit: u32, v: f64, unit: &str, scale: f64| {
-                if c.identified & bit != 0 {
+                if c.applied & bit != 0 {
                     format!("{:+.3} {unit}", v * scale)
+                } else if c.identified & bit != 0 {
+                    format!(
+                        "{:+.3} {unit} (consistent with none: not applied)",
+                        v * scale
+                    )
                 } else if c.estimated & bit != 0 {
                     "not identified".to_string()
                 } else {

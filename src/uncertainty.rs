@@ -354,6 +354,11 @@ pub fn uncertainty(
             let g = tangent(mode, &s.params);
             let cw = &g * cov * g.transpose();
             let c3 = Matrix3::from_fn(|r, c| cw[(r, c)]);
+            // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives
+            // no interval rather than a NaN one.
+            if !c3.iter().all(|x| x.is_finite()) {
+                return None;
+            }
             let eig = c3.symmetric_eigenvalues();
             let lmax = eig.iter().copied().fold(0.0f64, f64::max);
             Some(PhaseUncertainty {

@@ -257,7 +257,12 @@ struct Row {
     bias_v: f64,
     rms: f64,
     rot_median: f64,
+    /// The same calibration (shared parameters estimated) from the truth pixels: what the
+    /// rig's tracker noise and motion leave, the floor no detector can beat.
+    rot_floor: f64,
     cross_tre: f64,
+    /// Cross-cycle TRE of that truth-pixel calibration.
+    tp_tre: f64,
     floor_tre: f64,
     offset: Option<(f64, f64)>,
     offset_truth: f64,
@@ -283,6 +288,7 @@ fn member(name: &str, cfg: &SimConfig) -> Row {
         }
     }
     let floor = sonocal::eval::evaluate(&ds, &cal.frames, &tp, RotationMode::Unit);
+    let (rot_floor, tp_tre) = truth_pixel_calibration(&ds);
     let e = cal.estimated.as_ref().expect("estimated");
     let pair = |p: &sonocal::estimate::ParamEstimate| p.value.zip(p.half_width);
     let judged = cal.phases.iter().filter(|p| p.solution.is_some()).count();
@@ -299,6 +305,8 @@ fn member(name: &str, cfg: &SimConfig) -> Row {
         bias_v: t.detection_bias_px.map_or(f64::NAN, |b| b[0]),
         rms: t.detection_error_px_rms.unwrap_or(f64::NAN),
         rot_median: t.rotation_error_deg_median.unwrap_or(f64::NAN),
+        rot_floor,
+        tp_tre,
         cross_tre: cal.evaluation.cross_cycle.map_or(f64::NAN, |c| c.tre_mm),
         floor_tre: floor.cross_cycle.map_or(f64::NAN, |c| c.tre_mm),
         offset: pair(&e.offset_mm),
@@ -312,8 +320,49 @@ fn member(name: &str, cfg: &SimConfig) -> Row {
     }
 }
 
+/// The default calibration, shared parameters estimated, from the truth pixels: its
+/// median rotation error (degrees) and cross-cycle TRE (mm).
+fn truth_pixel_calibration(ds: &sonocal::Dataset) -> (f64, f64) {
+    use sonocal::calibrate::{estimate_and_apply, frames_with_markers, solve_phases};
+    use sonocal::geometry::{
+        breast_rotation, describe_rotation, rotation_angle_between, RotationMode,
+    };
+    let truth = ds.truth.as_ref().expect("truth");
+    let markers: Vec<Vec<Option<[f64; 2]>>> = ds
+        .frames
+        .iter()
+        .map(|f| {
+            let m = truth.markers(f.sequence, f.frame).expect("truth pixels");
+            m.iter().map(|p| Some(*p)).collect()
+        })
+        .collect();
+    let mut frames = frames_with_markers(ds, &markers).expect("frames");
+    let cfg = CalibrationConfig::default();
+    let mut phases = solve_phases(ds, &frames, &cfg, &|| {});
+    let _ = estimate_and_apply(ds, &mut frames, &mut phases, &cfg, &mut Vec::new());
+    let e: Vec<f64> = phases
+        .iter()
+        .filter_map(|p| {
+            let s = p.solution.as_ref()?;
+            let (_, _, rv) = describe_rotation(cfg.rotation, &s.params);
+            let t = truth.rotation(p.cycle, p.phase)?;
+            Some(
+                rotation_angle_between(
+                    &breast_rotation(RotationMode::Unit, &rv),
+                    &breast_rotation(RotationMode::Unit, &t),
+                )
+                .to_degrees(),
+            )
+        })
+        .collect();
+    let tre = sonocal::eval::evaluate(ds, &frames, &phases, RotationMode::Unit)
+        .cross_cycle
+        .map_or(f64::NAN, |c| c.tre_mm);
+    (sonocal::eval::median(&e).unwrap_or(f64::NAN), tre)
+}
+
 fn print_rows(rows: &[Row]) {
-    eprintln!("| member | recall | axial bias px | RMS px | rotation median ° | cross TRE mm (floor) | offset mm (truth) | lag ms (truth) | in 95 % |");
+    eprintln!("| member | recall | axial bias px | RMS px | rotation median ° (truth pixels) | cross TRE mm (truth rotations; truth pixels) | offset mm (truth) | lag ms (truth) | in 95 % |");
     for r in rows {
         let off = r
             .offset
@@ -322,15 +371,17 @@ fn print_rows(rows: &[Row]) {
             format!("{:+.1}±{:.1}", v * 1e3, h * 1e3)
         });
         eprintln!(
-            "| {}{} | {:.4} | {:+.3} | {:.3} | {:.3} | {:.3} ({:.3}) | {off} ({:+.3}) | {lag} ({:+.1}) | {:.3} |",
+            "| {}{} | {:.4} | {:+.3} | {:.3} | {:.3} ({:.3}) | {:.3} ({:.3}; {:.3}) | {off} ({:+.3}) | {lag} ({:+.1}) | {:.3} |",
             r.name,
             if r.capped { " ᶜ" } else { "" },
             r.recall,
             r.bias_v,
             r.rms,
             r.rot_median,
+            r.rot_floor,
             r.cross_tre,
             r.floor_tre,
+            r.tp_tre,
             r.offset_truth,
             r.lag_truth * 1e3,
             r.inside as f64 / r.judged.max(1) as f64
@@ -344,9 +395,10 @@ fn print_rows(rows: &[Row]) {
 ///
 /// A member whose frames lag the tracker while its probe barely moves against the breast
 /// cannot identify the lag (reported so); its rotations are the breast's at the
-/// tracker's clock, off by the breathing over the lag, and no interval built from its
-/// data covers that: such members are held to the bars that do not involve the truth's
-/// timing, and to reporting the lag as not identified.
+/// tracker's clock, off by the breathing over the lag. Its intervals carry the
+/// unresolved lag's second moment (pooled coverage over all members is asserted too),
+/// but its rotation is held to the bars that do not involve the truth's timing, and
+/// its lag to being reported as not identified.
 #[test]
 fn family_bars() {
     let mut rows = Vec::new();
@@ -383,22 +435,29 @@ fn family_bars() {
     for r in timed.iter().filter(|r| r.ideal) {
         assert!(r.rot_median <= 0.05, "{}: {}°", r.name, r.rot_median);
     }
-    let over: Vec<&str> = realistic
-        .iter()
-        .filter(|r| r.rot_median > 0.20)
-        .map(|r| r.name.as_str())
-        .collect();
-    // Measured: one member at 0.211° (the others 0.15–0.19°); none may go past 0.25°.
-    assert!(over.len() <= 1, "above 0.20°: {over:?}");
-    assert!(realistic.iter().all(|r| r.rot_median <= 0.25));
-    // Cross-cycle TRE against the floor of the truth rotations through the same model.
+    // ≤ 0.20° on every realistic member, unless the rig's own floor (truth pixels) is
+    // there already: then detection may add at most 0.01° to it. None past 0.25°.
     for r in &realistic {
         assert!(
-            r.cross_tre - r.floor_tre <= 0.061,
-            "{}: TRE {} vs floor {}",
+            r.rot_median <= 0.20 || r.rot_median <= r.rot_floor + 0.01,
+            "{}: {}° (floor {}°)",
+            r.name,
+            r.rot_median,
+            r.rot_floor
+        );
+        assert!(r.rot_median <= 0.25, "{}: {}°", r.name, r.rot_median);
+    }
+    // Cross-cycle TRE within 0.06 mm of the floor of the truth rotations through the
+    // same model, unless the truth-pixel calibration is that far already (then detection
+    // may add at most 0.01 mm to it).
+    for r in &realistic {
+        assert!(
+            r.cross_tre - r.floor_tre <= 0.06 || r.cross_tre <= r.tp_tre + 0.01,
+            "{}: TRE {} vs floor {} (truth pixels {})",
             r.name,
             r.cross_tre,
-            r.floor_tre
+            r.floor_tre,
+            r.tp_tre
         );
     }
     // Shared parameters, where identified.
@@ -438,7 +497,13 @@ fn family_bars() {
         coverage,
         all.0 as f64 / all.1 as f64
     );
+    let over_all = all.0 as f64 / all.1 as f64;
+    // Both pooled: an unresolved lag's second moment is in its members' intervals.
     assert!((0.90..=0.99).contains(&coverage), "coverage {coverage}");
+    assert!(
+        (0.90..=0.99).contains(&over_all),
+        "coverage {over_all} over all"
+    );
 }
 
 /// Over noise and motion drawn anew for one rig (seed 112's: 3.1 mm sweep, no lag), the

@@ -162,6 +162,11 @@ pub struct CycleMsg {
     /// Tracker–image lag, s (how late the frames' timestamps are).
     pub lag_s: f64,
     pub lag_ci95_s: [f64; 2],
+    /// Same bits: identified and its interval excludes 0, so the engine applies it (one
+    /// identified but consistent with 0 is reported and left at 0).
+    pub applied: u32,
+    /// Zero; keeps the size a multiple of 8.
+    pub reserved: u32,
 }
 
 /// Any failure of the transport, with what was being done.
@@ -368,11 +373,12 @@ mod tests {
     fn layouts_are_fixed() {
         assert_eq!(core::mem::size_of::<FrameHeader>(), 40);
         assert_eq!(core::mem::size_of::<PoseMsg>(), 88);
-        assert_eq!(core::mem::size_of::<CycleMsg>(), 120);
+        assert_eq!(core::mem::size_of::<CycleMsg>(), 128);
         assert_eq!(core::mem::align_of::<CycleMsg>(), 8);
         assert_eq!(core::mem::offset_of!(CycleMsg, estimated), 64);
         assert_eq!(core::mem::offset_of!(CycleMsg, offset_mm), 72);
         assert_eq!(core::mem::offset_of!(CycleMsg, lag_ci95_s), 104);
+        assert_eq!(core::mem::offset_of!(CycleMsg, applied), 120);
     }
 
     /// A frame goes through shared memory with its header, and a gap in the sample numbers

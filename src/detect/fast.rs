@@ -44,7 +44,7 @@ const BLOCK: usize = 32;
 /// suppression (a corner survives when its score is strictly greater than all 8
 /// neighbours', non-corners counting 0). Sorted by (y, x) like OpenCV's scan.
 ///
-/// Blocks of [`BLOCK`] pixels of a row, all lanes at once, in 8-bit arithmetic. With
+/// Blocks of `BLOCK` pixels of a row, all lanes at once, in 8-bit arithmetic. With
 /// `A` the smallest over the 16 arcs of the arc's brightest ring pixel and `B` the
 /// largest over the arcs of the arc's darkest ring pixel (sliding max/min over 9 by
 /// doubling), a pixel is a dark-ring corner iff `A < I_c − t` and a bright-ring corner

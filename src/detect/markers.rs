@@ -1,21 +1,29 @@
-//! Steel-ball marker detection in B-mode speckle (SPEC §4).
+//! Steel-ball marker detection in B-mode speckle (SPEC §4; docs/detector.md).
 //!
-//! A 2 mm ball shows as a bright echo from its near surface, one radius above its
-//! centre, then a vertical comet tail of reverberations and a shadow. The detector:
+//! A steel ball shows as a bright echo from its near surface, about one radius above its
+//! centre, often followed by a vertical comet tail of reverberations and a shadow. At
+//! clinical gains the echo clips into a plateau several rows tall; at low frequency it
+//! merges with the tail; above it may lie gel (dark) or tissue (speckle). The detector
+//! relies on none of the tail, the background or an unclipped peak:
 //!
-//! 1. **Streak response** from an integral image: the mean of a box one ball radius
-//!    wide and three radii tall hanging below each pixel, minus the mean of the brighter
-//!    of the two flanking boxes at the same depth. Horizontal structures (the skin line,
-//!    the gel boundary) cancel, a one-sided edge does not pass, speckle averages out; a
-//!    comet tail stands out.
-//! 2. **Candidates**: local maxima above a robust threshold (median + 8 MAD of the
-//!    response, and at least [`MarkerParams::min_contrast`] grey levels), greedy
-//!    non-maximum suppression over one ball width × three radii.
-//! 3. **Sub-pixel centre**: the lateral position is the background-subtracted centroid
-//!    of the top of the streak, re-centred until it settles; the near-surface echo is
-//!    the brightest point of the streak's column profile, refined by a parabola (log
-//!    compression makes a Gaussian echo an exact parabola); the centre is that echo
-//!    moved down by the ball's radius.
+//! 1. **Streak response** from an integral image, at every box top: the mean of a box
+//!    one ball radius wide and a quarter radius tall ([`BOX_RADII`]) minus the brightest
+//!    of its three neighbours — the two flanks at the same depth and the box half a
+//!    radius above. Horizontal structures (skin, gel boundary) and one-sided edges fail,
+//!    a tail below the echo's top fails the box above; integer sums, so the GPU twin is
+//!    exact.
+//! 2. **Candidates**: local maxima above a robust threshold (median + 4σ from the MAD of
+//!    a sample of the response, and at least [`MarkerParams::min_contrast`] grey levels),
+//!    greedy non-maximum suppression over two radii × seven radii (one ball's echo and
+//!    tail are one candidate); [`CANDIDATES_PER_MARKER`] per ball are kept, the curve's
+//!    spacings pick the subset ([`crate::calibrate::assign_frame`]).
+//! 3. **Sub-pixel centre** (`refine`) from the echo's own shape in a profile of
+//!    three-column sums: the run of rows at least half-way from the background to the
+//!    peak, walked up to the cap above a brighter tail (`cap_run`); its row from a
+//!    parabola when the top is narrow, the midpoint of edges fitted a fixed level below
+//!    the top when it is clipped flat (`echo_row`); its column from a symmetric
+//!    centroid above half-way across the echo's rows. The centre is that echo moved down
+//!    by `ball_radius_mm`.
 //!
 //! The paper's own extraction (ORB with 10 features, close highlights merged by
 //! averaging) is [`paper_orb_markers`].
@@ -533,11 +541,11 @@ pub fn reverb_period_px(p: &MarkerParams) -> f64 {
 
 /// Sub-pixel ball centre near a streak candidate whose box top is at `(x, y)`.
 ///
-/// 1. The near-surface echo's rows ([`cap_run`]) in the profile of three-column sums at
+/// 1. The near-surface echo's rows (`cap_run`) in the profile of three-column sums at
 ///    the candidate's column;
 /// 2. the echo's column: the brightest three-column band over those rows, within a
 ///    radius of the candidate (integers: the f32 GPU twin chooses the same);
-/// 3. the echo's sub-pixel row ([`echo_row`]) in the profile at that column;
+/// 3. the echo's sub-pixel row (`echo_row`) in the profile at that column;
 /// 4. the lateral centre: the centroid of the echo rows' column sums over a window one
 ///    radius either side, weighted by what rises above half-way between the dimmest and
 ///    the brightest column near the echo, re-centred [`CENTRING_ROUNDS`] times (a fixed

@@ -195,7 +195,7 @@ fn blurred_at(img: &GrayImage, taps: &[f32; 7], x: usize, y: usize) -> u8 {
     s.round_ties_even().clamp(0.0, 255.0) as u8
 }
 
-/// The whole level blurred by [`blurred_at`]'s arithmetic (same operations in the same
+/// The whole level blurred by `blurred_at`'s arithmetic (same operations in the same
 /// order, so bit-identical), for levels with many keypoints. The 3-pixel border, which
 /// no descriptor samples, is left 0.
 pub fn blur_level(img: &GrayImage, taps: &[f32; 7]) -> GrayImage {

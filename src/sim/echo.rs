@@ -12,7 +12,7 @@
 //! ```
 //!
 //! with Gaussian lateral and axial point-spread functions whose widths follow the centre
-//! frequency (σ_ax = 0.55 mm / f[MHz], σ_lat = 0.92 mm / f[MHz]: at 5 MHz the classic
+//! frequency (σ_ax = 0.55 mm / f (MHz), σ_lat = 0.92 mm / f (MHz): at 5 MHz the classic
 //! drawing's 0.9 px and 1.6 px at 0.1148 mm/px) and `k₀ = 2πf/c`. The steel sphere is a
 //! specular reflector: its near surface is sampled in rings of polar angle α about the
 //! beam axis, each ring weighted by the surface it covers, by a specular acceptance

@@ -148,7 +148,7 @@ fn refine_paper(fitness: FitnessMode, p: &[f64], markers: &[MarkerObservation]) 
 }
 
 /// Refines a swarm solution: in `unit` mode over the rotation vector, in `paper` mode
-/// as [`refine_paper`] describes.
+/// as `refine_paper` describes.
 pub fn refine(
     mode: RotationMode,
     fitness: FitnessMode,
