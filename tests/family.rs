@@ -622,3 +622,25 @@ fn lag_beyond_the_search_bound_is_not_identified() {
     );
     assert_eq!(lag_json(&ds, &cal)["identifiable"], false);
 }
+
+/// The rigs of issue #10's table, as this simulator draws them (seed 1, 2 cycles), through
+/// the default calibration; printed for the README. `--ignored`: ~1 min.
+#[test]
+#[ignore]
+fn issue_table() {
+    let rows: Vec<Row> = [
+        ("saturated", Scenario::Saturated, Fidelity::Realistic),
+        ("fine", Scenario::Fine, Fidelity::Realistic),
+        ("saturated, ideal", Scenario::Saturated, Fidelity::Ideal),
+        ("physical", Scenario::Physical, Fidelity::Realistic),
+        ("lag", Scenario::Lag, Fidelity::Realistic),
+        ("still", Scenario::Still, Fidelity::Realistic),
+        ("big-ball", Scenario::BigBall, Fidelity::Realistic),
+        ("high-frequency", Scenario::HighFrequency, Fidelity::Realistic),
+    ]
+    .iter()
+    .map(|(name, s, f)| member(name, &s.config(*f, 2, 1)))
+    .collect();
+    print_rows(&rows);
+    assert_eq!(rows.len(), 8);
+}
