@@ -64,7 +64,7 @@ const OUT_WORDS: u32 = 68u; // 4 + 4 · MAX_OUT
 const MAX_PEAKS: u32 = 64u;
 const BINS: u32 = 512u;
 const SAMPLE_STRIDE: u32 = 7u;
-const MAD_SCALE_E4: i32 = 59304;
+const MAD_SCALE_E4: i32 = 44478;
 // 0: not written (the host clears the buffer first).
 const STATUS_OK: u32 = 1u;
 const STATUS_OVERFLOW: u32 = 2u;

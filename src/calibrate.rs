@@ -246,16 +246,18 @@ pub fn assign_identities(
     Ok(out)
 }
 
-/// A subset of candidates is a curve's full set of markers when the root-mean-square
-/// difference between its spacings and the curve's known ones is at most this (mm). A
-/// rigid chain keeps distances within the image plane, and an axial offset common to
-/// every ball does not change them; a speckle blob or another structure in a ball's
-/// place misses by millimetres.
+/// A subset of candidates is a curve's full set of markers when every one of its
+/// pairwise distances differs from the curve's known one by at most this (mm). A rigid
+/// chain keeps distances within the image plane, and an axial offset common to every
+/// ball does not change them; a speckle blob or another structure in a ball's place
+/// misses by millimetres. (Every pair, not their RMS: a false end marker swung about its
+/// neighbour keeps that spacing and moves the others by about a millimetre each, which
+/// an RMS over six pairs dilutes below one.)
 pub const SPACING_TOLERANCE_MM: f64 = 1.0;
 
 /// The curve's markers among `dets` (strongest first): a subset of as many candidates
 /// as the curve has markers whose pairwise distances in the image plane (mm) match the
-/// known ones within [`SPACING_TOLERANCE_MM`] (RMS), ordered along the curve; `None`
+/// known ones within [`SPACING_TOLERANCE_MM`] (each pair), ordered along the curve; `None`
 /// when there is none. The rig's markers are equally spaced along a line, so a set
 /// shifted by one spacing (a false candidate beyond one end, a ball missed at the other)
 /// fits as well as the true one: among the fitting subsets the one that keeps the
@@ -296,16 +298,17 @@ pub fn select_curve(
         let mut order = pick.clone();
         order.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
         let mut k = 0;
-        let mut sq = 0.0;
+        let (mut sq, mut worst) = (0.0, 0.0f64);
         for i in 0..n {
             for j in i + 1..n {
                 let e = mm(&dets[order[i]], &dets[order[j]]) - known[k];
                 sq += e * e;
+                worst = worst.max(e.abs());
                 k += 1;
             }
         }
         let rms = if k > 0 { (sq / k as f64).sqrt() } else { 0.0 };
-        if rms <= SPACING_TOLERANCE_MM {
+        if worst <= SPACING_TOLERANCE_MM {
             let track = before.as_ref().map(|b| {
                 let d: Vec<f64> = order
                     .iter()

@@ -636,7 +636,11 @@ fn issue_table() {
         ("lag", Scenario::Lag, Fidelity::Realistic),
         ("still", Scenario::Still, Fidelity::Realistic),
         ("big-ball", Scenario::BigBall, Fidelity::Realistic),
-        ("high-frequency", Scenario::HighFrequency, Fidelity::Realistic),
+        (
+            "high-frequency",
+            Scenario::HighFrequency,
+            Fidelity::Realistic,
+        ),
     ]
     .iter()
     .map(|(name, s, f)| member(name, &s.config(*f, 2, 1)))

@@ -12,7 +12,7 @@
 //!    radius above. Horizontal structures (skin, gel boundary) and one-sided edges fail,
 //!    a tail below the echo's top fails the box above; integer sums, so the GPU twin is
 //!    exact.
-//! 2. **Candidates**: local maxima above a robust threshold (median + 4σ from the MAD of
+//! 2. **Candidates**: local maxima above a robust threshold (median + 3σ from the MAD of
 //!    a sample of the response, and at least [`MarkerParams::min_contrast`] grey levels),
 //!    greedy non-maximum suppression over two radii × seven radii (one ball's echo and
 //!    tail are one candidate); [`CANDIDATES_PER_MARKER`] per ball are kept, the curve's
@@ -91,7 +91,7 @@ impl MarkerParams {
 }
 
 /// Candidates the detector returns per ball of the curve (the strongest first).
-pub const CANDIDATES_PER_MARKER: usize = 2;
+pub const CANDIDATES_PER_MARKER: usize = 3;
 
 /// Height of the response's boxes, ball radii: the echo of the near surface, with or
 /// without a comet tail below it.
@@ -165,9 +165,11 @@ impl StreakBoxes {
 pub const SAMPLE_STRIDE: usize = 7;
 /// Histogram bins of the response in whole grey levels, `[-256, 256)`.
 pub const RESPONSE_BINS: usize = 512;
-/// The threshold is the median plus `MAD_SCALE_E4 / 10⁴` MADs (4 × 1.4826: four
-/// standard deviations of a Gaussian).
-pub const MAD_SCALE_E4: i64 = 59_304;
+/// The threshold is the median plus `MAD_SCALE_E4 / 10⁴` MADs (3 × 1.4826: three
+/// standard deviations of a Gaussian; with tissue above the balls a dim echo sits
+/// within four of the speckle's tail, and the curve's spacings, not the threshold, tell
+/// balls from speckle).
+pub const MAD_SCALE_E4: i64 = 44_478;
 
 /// The streak response numerators (see [`StreakBoxes::denominator`]); zero where the
 /// boxes leave the image. Integer sums only, so the GPU twin is exact.
