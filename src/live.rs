@@ -815,8 +815,11 @@ impl LiveEngine {
         let poses = sh.poses.clone();
         let mode = sh.mode;
         let handle = std::thread::spawn(move || {
-            let problem = Problem::new(&meta, &poses, &frames, phases, rotation, fitness);
-            crate::estimate::estimate(&problem, mode).0
+            // One core: the other stays with the frames arriving meanwhile.
+            crate::par::serial(|| {
+                let problem = Problem::new(&meta, &poses, &frames, phases, rotation, fitness);
+                crate::estimate::estimate(&problem, mode).0
+            })
         });
         sh.worker = Some((cycle, live, handle));
     }

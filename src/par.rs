@@ -1,8 +1,27 @@
 //! The one way the CPU path uses both cores: a map over a slice in contiguous chunks,
 //! one scoped thread per core, results in input order.
 
-/// `items.iter().map(f)`, on all cores.
+use std::cell::Cell;
+
+thread_local! {
+    static SERIAL: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with every [`map`] it makes on this thread kept on this thread: background
+/// work (the live engine's estimation) that must not take the core the per-frame path
+/// runs on.
+pub fn serial<R>(f: impl FnOnce() -> R) -> R {
+    let was = SERIAL.with(|s| s.replace(true));
+    let r = f();
+    SERIAL.with(|s| s.set(was));
+    r
+}
+
+/// `items.iter().map(f)`, on all cores (on this thread alone inside [`serial`]).
 pub fn map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    if SERIAL.with(Cell::get) {
+        return items.iter().map(f).collect();
+    }
     let threads = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1);
@@ -41,5 +60,8 @@ mod tests {
         let r = super::try_map(&v, |&x| if x % 300 == 299 { Err(x) } else { Ok(x) });
         assert_eq!(r, Err(299));
         assert!(super::map(&Vec::<u32>::new(), |x| *x).is_empty());
+        let me = std::thread::current().id();
+        let ids = super::serial(|| super::map(&v, |_| std::thread::current().id()));
+        assert!(ids.iter().all(|&id| id == me));
     }
 }
