@@ -355,19 +355,7 @@ pub fn summary(cal: &Calibration) -> String {
         ));
     }
     if let Some(u) = &cal.uncertainty {
-        let sig: Vec<f64> = u
-            .phases
-            .iter()
-            .flatten()
-            .map(|p| p.rotation_sigma_deg)
-            .collect();
-        let ci95: Vec<f64> = u
-            .phases
-            .iter()
-            .flatten()
-            .map(|p| p.rotation_ci95_deg)
-            .collect();
-        if let (Some(a), Some(b)) = (crate::eval::median(&sig), crate::eval::median(&ci95)) {
+        if let Some((a, b)) = u.medians_deg() {
             s.push_str(&format!(
                 "rotation uncertainty: 1σ median {a:.3}°, 95 % bound median {b:.3}°\n"
             ));

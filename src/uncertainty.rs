@@ -102,6 +102,17 @@ pub struct Uncertainty {
     pub warnings: Vec<String>,
 }
 
+impl Uncertainty {
+    /// The median over the solved phases of their 1σ and of their 95 % bound (degrees).
+    pub fn medians_deg(&self) -> Option<(f64, f64)> {
+        let of = |f: fn(&PhaseUncertainty) -> f64| -> Vec<f64> {
+            self.phases.iter().flatten().map(f).collect()
+        };
+        crate::eval::median(&of(|p| p.rotation_sigma_deg))
+            .zip(crate::eval::median(&of(|p| p.rotation_ci95_deg)))
+    }
+}
+
 /// A residual component's origin: (frame index, axis, sequence).
 type Origin = (usize, usize, u8);
 

@@ -2,6 +2,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+mod common;
+
 use sonocal::calibrate::{calibrate, CalibrationConfig, Progress};
 use sonocal::sim::{simulate, Fidelity, Scenario, SimConfig};
 
@@ -123,13 +125,7 @@ fn scan_family() {
         }
         let t = cal.truth.as_ref().expect("truth");
         if let Some(u) = &cal.uncertainty {
-            let sig: Vec<f64> = u
-                .phases
-                .iter()
-                .flatten()
-                .map(|p| p.rotation_sigma_deg)
-                .collect();
-            let med = sonocal::eval::median(&sig).unwrap_or(f64::NAN);
+            let med = u.medians_deg().map_or(f64::NAN, |m| m.0);
             eprintln!(
                 "{name:>12}: coverage {:.3}, σ median {med:.4}°, noise {}; warnings {:?}",
                 t.rotation_ci95_coverage.unwrap_or(f64::NAN),
@@ -323,20 +319,12 @@ fn member(name: &str, cfg: &SimConfig) -> Row {
 /// The default calibration, shared parameters estimated, from the truth pixels: its
 /// median rotation error (degrees) and cross-cycle TRE (mm).
 fn truth_pixel_calibration(ds: &sonocal::Dataset) -> (f64, f64) {
-    use sonocal::calibrate::{estimate_and_apply, frames_with_markers, solve_phases};
+    use sonocal::calibrate::{estimate_and_apply, solve_phases};
     use sonocal::geometry::{
         breast_rotation, describe_rotation, rotation_angle_between, RotationMode,
     };
     let truth = ds.truth.as_ref().expect("truth");
-    let markers: Vec<Vec<Option<[f64; 2]>>> = ds
-        .frames
-        .iter()
-        .map(|f| {
-            let m = truth.markers(f.sequence, f.frame).expect("truth pixels");
-            m.iter().map(|p| Some(*p)).collect()
-        })
-        .collect();
-    let mut frames = frames_with_markers(ds, &markers).expect("frames");
+    let mut frames = common::truth_pixel_frames(ds);
     let cfg = CalibrationConfig::default();
     let mut phases = solve_phases(ds, &frames, &cfg, &|| {});
     let _ = estimate_and_apply(ds, &mut frames, &mut phases, &cfg, &mut Vec::new());
@@ -512,27 +500,18 @@ fn family_bars() {
 #[test]
 #[ignore]
 fn lag_estimate_is_unbiased_and_its_interval_calibrated() {
-    use sonocal::calibrate::{estimate_and_apply, frames_with_markers, solve_phases};
+    use sonocal::calibrate::{estimate_and_apply, solve_phases};
     use sonocal::estimate::EstimateMode;
     let (mut inside, mut n, mut sum, mut sq) = (0, 0, 0.0, 0.0);
     for k in 0..20u64 {
         let mut c = Scenario::Random.config(Fidelity::Realistic, 2, 112);
         c.seed = 10_000 + k;
         let ds = simulate(&c, &|| {});
-        let truth = ds.truth.as_ref().expect("truth");
-        let markers: Vec<Vec<Option<[f64; 2]>>> = ds
-            .frames
-            .iter()
-            .map(|f| {
-                let m = truth.markers(f.sequence, f.frame).expect("truth");
-                m.iter().map(|p| Some(*p)).collect()
-            })
-            .collect();
         let cfg = CalibrationConfig {
             estimate: EstimateMode::None,
             ..CalibrationConfig::default()
         };
-        let mut frames = frames_with_markers(&ds, &markers).expect("frames");
+        let mut frames = common::truth_pixel_frames(&ds);
         let mut phases = solve_phases(&ds, &frames, &cfg, &|| {});
         let lag = CalibrationConfig {
             estimate: EstimateMode::Lag,

@@ -2,9 +2,11 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use sonocal::calibrate::{
-    calibrate, frames_with_markers, solve_phases, CalibrationConfig, Progress,
-};
+mod common;
+
+use sonocal::calibrate::{calibrate, solve_phases, CalibrationConfig, Progress};
+
+use common::truth_pixel_frames;
 use sonocal::geometry::{breast_rotation, rotation_angle_between, RotationMode};
 use sonocal::report::result_json;
 use sonocal::sim::{simulate, Fidelity, SimConfig};
@@ -85,23 +87,6 @@ fn truth_pixel_rotation_median(ds: &sonocal::Dataset, seed: u64) -> f64 {
     e.sort_by(f64::total_cmp);
     let n = e.len();
     (e[(n - 1) / 2] + e[n / 2]) / 2.0
-}
-
-fn truth_pixel_frames(ds: &sonocal::Dataset) -> Vec<sonocal::calibrate::FrameMarkers> {
-    let truth = ds.truth.as_ref().expect("truth");
-    let markers: Vec<Vec<Option<[f64; 2]>>> = ds
-        .frames
-        .iter()
-        .map(|f| {
-            truth
-                .markers(f.sequence, f.frame)
-                .expect("truth pixels")
-                .iter()
-                .map(|p| Some(*p))
-                .collect()
-        })
-        .collect();
-    frames_with_markers(ds, &markers).expect("frames")
 }
 
 /// On `ideal` data, from the truth pixel positions, every phase's rotation is recovered

@@ -179,3 +179,18 @@ pub fn p(path: &std::path::Path) -> &str {
 pub fn json(path: &std::path::Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(path).expect("json file")).expect("json")
 }
+
+/// Every frame's markers at their truth pixel positions (a simulated dataset), chained.
+#[allow(dead_code)]
+pub fn truth_pixel_frames(ds: &sonocal::Dataset) -> Vec<sonocal::calibrate::FrameMarkers> {
+    let truth = ds.truth.as_ref().expect("truth");
+    let markers: Vec<Vec<Option<[f64; 2]>>> = ds
+        .frames
+        .iter()
+        .map(|f| {
+            let m = truth.markers(f.sequence, f.frame).expect("truth pixels");
+            m.iter().map(|p| Some(*p)).collect()
+        })
+        .collect();
+    sonocal::calibrate::frames_with_markers(ds, &markers).expect("frames")
+}

@@ -34,6 +34,17 @@ pub(super) fn demo_folder(out: &Path, keep_data: bool, tag: &str) -> anyhow::Res
     Ok(data_dir)
 }
 
+/// The demos' phantom: the default rig, realistic, into `data_dir`.
+pub(super) fn simulate_phantom(data_dir: &Path, cycles: u32, seed: u64) -> anyhow::Result<()> {
+    cmd_simulate(
+        data_dir,
+        FidelityArg::Realistic,
+        cycles,
+        seed,
+        &crate::RigArgs::default_rig(),
+    )
+}
+
 pub(super) fn measured_row(method: &str, cal: &Calibration, protocol: &str) -> Table4Row {
     let e = match protocol {
         "cross-cycle" => cal.evaluation.cross_cycle,
@@ -61,13 +72,7 @@ pub(super) fn cmd_demo(
     }
     let data_dir = demo_folder(out, keep_data, "sonocal-demo")?;
     println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
-    cmd_simulate(
-        &data_dir,
-        FidelityArg::Realistic,
-        cycles,
-        seed,
-        &crate::RigArgs::default_rig(),
-    )?;
+    simulate_phantom(&data_dir, cycles, seed)?;
     let result = (|| -> anyhow::Result<()> {
         let ds = read_dataset(&data_dir)?;
         let base = CalibrationConfig {

@@ -12,8 +12,8 @@ use sonocal::live::LiveEngine;
 use sonocal::report;
 use sonocal::sim::{self, Fidelity, SimConfig};
 
-use super::demo::{demo_folder, measured_row};
-use super::{cmd_simulate, gpu_backend, write_json, BackendArg, FidelityArg};
+use super::demo::{demo_folder, measured_row, simulate_phantom};
+use super::{gpu_backend, write_json, BackendArg};
 
 fn parse_rate(rate: &str) -> anyhow::Result<sonocal::stream::Rate> {
     use sonocal::stream::Rate;
@@ -145,13 +145,7 @@ pub(super) fn cmd_demo_live(
     }
     let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
     println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
-    cmd_simulate(
-        &data_dir,
-        FidelityArg::Realistic,
-        cycles,
-        seed,
-        &crate::RigArgs::default_rig(),
-    )?;
+    simulate_phantom(&data_dir, cycles, seed)?;
     let exe = std::env::current_exe().context("locating the sonocal executable")?;
     let service = format!("sonocal-demo-{}", std::process::id());
     let mut children: Vec<std::process::Child> = Vec::new();

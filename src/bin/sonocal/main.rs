@@ -109,32 +109,8 @@ enum Command {
         /// Seed of every random draw (speckle, tracker noise, breath, a random rig).
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// A preset rig: default, saturated, fine, physical, high-frequency, lag, still,
-        /// big-ball, or random (a member of the family drawn from the seed). The options
-        /// below change it further.
-        #[arg(long, default_value = "default")]
-        scenario: String,
-        /// The balls' echo: `classic`, or `pulse` and/or key=value pairs, e.g.
-        /// `pulse,mhz=4,gain=45,speckle=0.2,tail=none,background=0.5,tgc=1`
-        /// (docs/simulator.md lists the keys).
-        #[arg(long)]
-        echo: Option<String>,
-        /// How late the frames' timestamps are against the tracker: seconds, or with `ms`.
-        #[arg(long)]
-        lag: Option<String>,
-        /// The balls' radius, mm (written to dataset.json as ball_radius_mm).
-        #[arg(long)]
-        ball_radius: Option<f64>,
-        /// The radius dataset.json states, when it should differ from the true one (a rig
-        /// whose balls are not what its configuration says).
-        #[arg(long)]
-        nominal_radius: Option<f64>,
-        /// The robot sweeps the probe along the curve by this much, mm (0: no sweep).
-        #[arg(long)]
-        sweep: Option<f64>,
-        /// The sweep's frequency, Hz.
-        #[arg(long)]
-        sweep_hz: Option<f64>,
+        #[command(flatten)]
+        rig: RigArgs,
     },
     /// Calibrate a dataset folder and report CR/TRE (and errors against truth if present).
     Calibrate {
@@ -440,14 +416,33 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
 }
 
 /// `simulate`'s rig options.
-#[derive(Default)]
+#[derive(clap::Args, Default)]
 pub(crate) struct RigArgs {
+    /// A preset rig: default, saturated, fine, physical, high-frequency, lag, still,
+    /// big-ball, or random (a member of the family drawn from the seed). The options
+    /// below change it further.
+    #[arg(long, default_value = "default")]
     pub scenario: String,
+    /// The balls' echo: `classic`, or `pulse` and/or key=value pairs, e.g.
+    /// `pulse,mhz=4,gain=45,speckle=0.2,tail=none,background=0.5,tgc=1`
+    /// (docs/simulator.md lists the keys).
+    #[arg(long)]
     pub echo: Option<String>,
+    /// How late the frames' timestamps are against the tracker: seconds, or with `ms`.
+    #[arg(long)]
     pub lag: Option<String>,
+    /// The balls' radius, mm (written to dataset.json as ball_radius_mm).
+    #[arg(long)]
     pub ball_radius: Option<f64>,
+    /// The radius dataset.json states, when it should differ from the true one (a rig
+    /// whose balls are not what its configuration says).
+    #[arg(long)]
     pub nominal_radius: Option<f64>,
+    /// The robot sweeps the probe along the curve by this much, mm (0: no sweep).
+    #[arg(long)]
     pub sweep: Option<f64>,
+    /// The sweep's frequency, Hz.
+    #[arg(long)]
     pub sweep_hz: Option<f64>,
 }
 
@@ -611,28 +606,8 @@ fn main() -> ExitCode {
             fidelity,
             cycles,
             seed,
-            scenario,
-            echo,
-            lag,
-            ball_radius,
-            nominal_radius,
-            sweep,
-            sweep_hz,
-        } => cmd_simulate(
-            &out,
-            fidelity,
-            cycles,
-            seed,
-            &RigArgs {
-                scenario,
-                echo,
-                lag,
-                ball_radius,
-                nominal_radius,
-                sweep,
-                sweep_hz,
-            },
-        ),
+            rig,
+        } => cmd_simulate(&out, fidelity, cycles, seed, &rig),
         Command::Calibrate {
             dataset,
             json,
