@@ -277,6 +277,35 @@ fn bad_usage_exits_2() {
         Some(2)
     );
     assert_eq!(sonocal(&["frobnicate"]).status.code(), Some(2));
+    // Numbers out of range are usage errors too, caught by the parser before any work
+    // (issue #11: some exited 1 after the work, `--idle-exit NaN` panicked).
+    for args in [
+        &["demo", "--cycles", "0"][..],
+        &["demo", "--cycles", "1"],
+        &["simulate", "x", "--cycles", "0"],
+        &["bench", "--repeat", "0"],
+        &["serve", "d", "--idle-exit", "NaN"],
+        &["serve", "d", "--idle-exit", "inf"],
+        &["serve", "d", "--idle-exit", "1e300"],
+        &["serve", "d", "--idle-exit", "-1"],
+        &["serve", "d", "--cycles", "0"],
+        &["simulate", "x", "--lag", "2"],
+        &["simulate", "x", "--lag", "NaNms"],
+        &["simulate", "x", "--ball-radius", "0"],
+        &["simulate", "x", "--sweep", "-1"],
+        &["acquire", "--simulate", "--rate", "1e-300"],
+        &["acquire", "--simulate", "--repeat", "0"],
+        &["watch", "--phases", "0"],
+        &["orb", "x.png", "--json", "y", "--nfeatures", "0"],
+    ] {
+        let o = sonocal(args);
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+    }
     let o = sonocal(&["calibrate", "x", "--estimate", "offset,drift"]);
     assert_eq!(o.status.code(), Some(2));
     assert!(
@@ -357,6 +386,22 @@ fn bench_writes_its_table_as_json() {
         stdout.contains("floor, waking a sleeping thread"),
         "{stdout}"
     );
+}
+
+/// Without `XDG_RUNTIME_DIR`, probing the adapter (`--backend auto`) must not make Mesa
+/// print an error a user would read as sonocal's.
+#[test]
+fn no_driver_noise_without_a_runtime_dir() {
+    let d = scratch("xdg");
+    tiny_dataset(&d);
+    let o = Command::new(env!("CARGO_BIN_EXE_sonocal"))
+        .args(["calibrate", d.to_str().expect("utf8")])
+        .env_remove("XDG_RUNTIME_DIR")
+        .output()
+        .expect("run");
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{stderr}");
+    assert!(!stderr.contains("XDG_RUNTIME_DIR"), "{stderr}");
 }
 
 #[test]

@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use serde_json::json;
 
 use sonocal::calibrate::{
@@ -67,9 +67,6 @@ pub(super) fn cmd_demo(
 ) -> anyhow::Result<()> {
     let start = Instant::now();
     let backend = gpu_backend(backend_arg)?;
-    if cycles < 2 {
-        bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
-    }
     let data_dir = demo_folder(out, keep_data, "sonocal-demo")?;
     println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
     simulate_phantom(&data_dir, cycles, seed)?;

@@ -15,18 +15,6 @@ use sonocal::sim::{self, Fidelity, SimConfig};
 use super::demo::{demo_folder, measured_row, simulate_phantom};
 use super::{gpu_backend, write_json, BackendArg};
 
-fn parse_rate(rate: &str) -> anyhow::Result<sonocal::stream::Rate> {
-    use sonocal::stream::Rate;
-    match rate {
-        "real" => Ok(Rate::Real(1.0)),
-        "max" => Ok(Rate::Max),
-        x => match x.parse::<f64>() {
-            Ok(v) if v.is_finite() && v > 0.0 => Ok(Rate::Real(v)),
-            _ => bail!("--rate {x}: expected real, max or a positive speed-up factor"),
-        },
-    }
-}
-
 #[allow(clippy::too_many_arguments)]
 pub(super) fn cmd_acquire(
     dataset: Option<&Path>,
@@ -35,12 +23,11 @@ pub(super) fn cmd_acquire(
     seed: u64,
     frames: bool,
     poses: bool,
-    rate: &str,
+    rate: sonocal::stream::Rate,
     repeat: u32,
     service: &str,
 ) -> anyhow::Result<()> {
     use sonocal::stream::{acquire, Stream};
-    let rate = parse_rate(rate)?;
     let ds = match (dataset, simulate) {
         (Some(p), false) => io::convert::read_any(p, None)?,
         (None, true) => sim::simulate(&SimConfig::new(Fidelity::Realistic, cycles, seed), &|| {}),
@@ -140,9 +127,6 @@ pub(super) fn cmd_demo_live(
 ) -> anyhow::Result<()> {
     use sonocal::stream::{serve, ServeEvent, ServeStop};
     let start = Instant::now();
-    if cycles < 2 {
-        bail!("--cycles must be at least 2 (the cross-cycle protocol needs two)");
-    }
     let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
     println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
     simulate_phantom(&data_dir, cycles, seed)?;

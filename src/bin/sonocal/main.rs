@@ -26,6 +26,7 @@ mod demo;
 mod live;
 mod plus;
 mod tools;
+mod values;
 
 use demo::cmd_demo;
 use live::{cmd_acquire, cmd_demo_live, cmd_serve};
@@ -84,7 +85,8 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        #[arg(long, default_value_t = 2)]
+        /// Breathing cycles to simulate (at least 2: the cross-cycle protocol needs two).
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(2..=1000))]
         cycles: u32,
         /// Keep the simulated dataset folder in OUT/dataset instead of a temporary folder.
         #[arg(long)]
@@ -142,7 +144,8 @@ enum Command {
     /// OpenCV-compatible ORB on one 8-bit PNG.
     Orb {
         image: PathBuf,
-        #[arg(long, default_value_t = orb::DEFAULT_NFEATURES)]
+        /// Features to keep (OpenCV's `nfeatures`).
+        #[arg(long, default_value_t = orb::DEFAULT_NFEATURES, value_parser = values::count)]
         nfeatures: usize,
         #[arg(long)]
         json: PathBuf,
@@ -161,10 +164,10 @@ enum Command {
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
         /// Timed runs per stage after a warm-up (the median is reported).
-        #[arg(long, default_value_t = 5)]
+        #[arg(long, default_value_t = 5, value_parser = values::count)]
         repeat: usize,
         /// Frames the ORB rows run on (of the cycle's 180).
-        #[arg(long, default_value_t = 180)]
+        #[arg(long, default_value_t = 180, value_parser = values::count)]
         orb_frames: usize,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -176,9 +179,11 @@ enum Command {
     Acquire {
         /// A SPEC §7 dataset folder or a sequence file written by `sonocal convert` (omit with --simulate).
         dataset: Option<PathBuf>,
+        /// Publish a freshly simulated phantom (the default rig) instead of a dataset.
         #[arg(long)]
         simulate: bool,
-        #[arg(long, default_value_t = 2)]
+        /// Breathing cycles of the simulated phantom.
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=1000))]
         cycles: u32,
         #[arg(long, default_value_t = 1)]
         seed: u64,
@@ -186,12 +191,13 @@ enum Command {
         frames: bool,
         #[arg(long)]
         poses: bool,
-        /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
-        #[arg(long, default_value = "real")]
-        rate: String,
+        /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`
+        /// (0.001 to 10⁶).
+        #[arg(long, default_value = "real", value_parser = values::rate)]
+        rate: sonocal::stream::Rate,
         /// Play the dataset this many times back to back, frame indices and timestamps
         /// continuing (a long run, e.g. the soak, from a short recording).
-        #[arg(long, default_value_t = 1)]
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         repeat: u32,
         /// Service name prefix (several stacks can run side by side).
         #[arg(long, default_value = "sonocal")]
@@ -205,10 +211,10 @@ enum Command {
         #[arg(long, default_value = "sonocal")]
         service: String,
         /// Stop after this many completed cycles (default: run until SIGINT/SIGTERM).
-        #[arg(long)]
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         cycles: Option<u64>,
         /// Stop after this many seconds without input, once input has arrived.
-        #[arg(long)]
+        #[arg(long, value_parser = values::seconds)]
         idle_exit: Option<f64>,
         #[command(flatten)]
         method: MethodArgs,
@@ -285,7 +291,7 @@ enum Command {
         #[arg(long, default_value = "sonocal")]
         service: String,
         /// Stop after this many phases (default: until SIGINT/SIGTERM).
-        #[arg(long)]
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         phases: Option<u64>,
     },
     /// The paper's printed worked example under both readings of α.
@@ -428,21 +434,22 @@ pub(crate) struct RigArgs {
     /// (docs/simulator.md lists the keys).
     #[arg(long)]
     pub echo: Option<String>,
-    /// How late the frames' timestamps are against the tracker: seconds, or with `ms`.
-    #[arg(long)]
-    pub lag: Option<String>,
-    /// The balls' radius, mm (written to dataset.json as ball_radius_mm).
-    #[arg(long)]
+    /// How late the frames' timestamps are against the tracker: seconds, or with `ms`
+    /// (within ±1 s).
+    #[arg(long, value_parser = values::lag_s, allow_hyphen_values = true)]
+    pub lag: Option<f64>,
+    /// The balls' radius, mm (written to dataset.json as ball_radius_mm; above 0, at most 10).
+    #[arg(long, value_parser = values::radius_mm)]
     pub ball_radius: Option<f64>,
     /// The radius dataset.json states, when it should differ from the true one (a rig
     /// whose balls are not what its configuration says).
-    #[arg(long)]
+    #[arg(long, value_parser = values::radius_mm)]
     pub nominal_radius: Option<f64>,
-    /// The robot sweeps the probe along the curve by this much, mm (0: no sweep).
-    #[arg(long)]
+    /// The robot sweeps the probe along the curve by this much, mm (0: no sweep; at most 50).
+    #[arg(long, value_parser = values::sweep_mm)]
     pub sweep: Option<f64>,
-    /// The sweep's frequency, Hz.
-    #[arg(long)]
+    /// The sweep's frequency, Hz (at most 50).
+    #[arg(long, value_parser = values::sweep_hz)]
     pub sweep_hz: Option<f64>,
 }
 
@@ -453,19 +460,6 @@ impl RigArgs {
             scenario: "default".into(),
             ..RigArgs::default()
         }
-    }
-}
-
-/// A lag given as seconds (`0.04`) or milliseconds (`40ms`).
-fn parse_lag(s: &str) -> anyhow::Result<f64> {
-    let t = s.trim();
-    let (num, scale) = match t.strip_suffix("ms") {
-        Some(n) => (n, 1e-3),
-        None => (t.strip_suffix('s').unwrap_or(t), 1.0),
-    };
-    match num.trim().parse::<f64>() {
-        Ok(v) if v.is_finite() => Ok(v * scale),
-        _ => bail!("--lag {s:?}: not a number of seconds (0.04) or milliseconds (40ms)"),
     }
 }
 
@@ -495,8 +489,8 @@ fn sim_config(
             .with_spec(spec)
             .map_err(|e| anyhow::anyhow!("--echo: {e}"))?;
     }
-    if let Some(l) = &rig.lag {
-        cfg.lag_s = parse_lag(l)?;
+    if let Some(l) = rig.lag {
+        cfg.lag_s = l;
     }
     if let Some(r) = rig.ball_radius {
         cfg = cfg.with_ball_radius(r, r);
@@ -585,6 +579,13 @@ fn cmd_calibrate(
 }
 
 fn main() -> ExitCode {
+    // Mesa's Vulkan driver prints "XDG_RUNTIME_DIR is invalid or not set" when the
+    // adapter is probed without one (every `--backend auto` run), which reads as sonocal
+    // failing. sonocal keeps nothing there; the temporary folder quiets it. Set before any
+    // thread starts; children (demo --live) inherit it.
+    if std::env::var_os("XDG_RUNTIME_DIR").is_none_or(|d| !Path::new(&d).is_dir()) {
+        std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
+    }
     let cli = Cli::parse();
     let r = match cli.command {
         Command::Demo {
@@ -656,7 +657,7 @@ fn main() -> ExitCode {
             seed,
             frames,
             poses,
-            &rate,
+            rate,
             repeat,
             &service,
         ),

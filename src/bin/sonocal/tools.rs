@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use anyhow::{bail, Context};
+use anyhow::Context;
 use serde_json::json;
 
 use sonocal::calibrate::GpuKernels;
@@ -21,9 +21,6 @@ pub(super) fn cmd_bench(
     orb_frames: usize,
     seed: u64,
 ) -> anyhow::Result<()> {
-    if repeat == 0 {
-        bail!("--repeat must be at least 1");
-    }
     // Unlike `auto` elsewhere, the bench takes a software adapter too: comparing is its job.
     let ctx = match backend {
         BackendArg::Cpu => None,

@@ -1,0 +1,118 @@
+//! Value parsers for the command line's numbers: every float option is range-checked
+//! when the line is parsed, so a bad value is a usage error (exit 2) naming the option's
+//! value, never a panic or an error after the work.
+
+use sonocal::stream::Rate;
+
+fn number(s: &str) -> Result<f64, String> {
+    let v: f64 = s
+        .trim()
+        .parse()
+        .map_err(|_| format!("{} is not a number", shown(s)))?;
+    if v.is_finite() {
+        Ok(v)
+    } else {
+        Err(format!("{} is not a finite number", shown(s)))
+    }
+}
+
+/// The value as a message shows it: at most 40 characters.
+fn shown(s: &str) -> String {
+    let mut t: String = s.chars().take(40).collect();
+    if s.chars().count() > 40 {
+        t.push('…');
+    }
+    format!("{t:?}")
+}
+
+fn within(s: &str, lo: f64, hi: f64, lo_open: bool, unit: &str) -> Result<f64, String> {
+    let v = number(s)?;
+    let above = if lo_open { v > lo } else { v >= lo };
+    if above && v <= hi {
+        Ok(v)
+    } else {
+        Err(format!(
+            "{} is outside {}{lo}, {hi}] {unit}",
+            shown(s),
+            if lo_open { "(" } else { "[" }
+        ))
+    }
+}
+
+/// Seconds to wait, above 0 and at most a year.
+pub fn seconds(s: &str) -> Result<f64, String> {
+    within(s, 0.0, 365.0 * 86_400.0, true, "s")
+}
+
+/// A ball radius, mm: above 0, at most 10 (as dataset.json's `ball_radius_mm`).
+pub fn radius_mm(s: &str) -> Result<f64, String> {
+    within(s, 0.0, sonocal::dataset::MAX_BALL_RADIUS_MM, true, "mm")
+}
+
+/// The robot's sweep, mm, 0 to 50.
+pub fn sweep_mm(s: &str) -> Result<f64, String> {
+    within(s, 0.0, 50.0, false, "mm")
+}
+
+/// The sweep's frequency, Hz, 0 to 50.
+pub fn sweep_hz(s: &str) -> Result<f64, String> {
+    within(s, 0.0, 50.0, false, "Hz")
+}
+
+/// A lag given as seconds (`0.04`, `0.04s`) or milliseconds (`40ms`), within ±1 s.
+pub fn lag_s(s: &str) -> Result<f64, String> {
+    let t = s.trim();
+    let (num, scale) = match t.strip_suffix("ms") {
+        Some(n) => (n, 1e-3),
+        None => (t.strip_suffix('s').unwrap_or(t), 1.0),
+    };
+    let v = number(num)
+        .map_err(|_| format!("{} is not seconds (0.04) or milliseconds (40ms)", shown(s)))?
+        * scale;
+    if v.abs() <= 1.0 {
+        Ok(v)
+    } else {
+        Err(format!("{} is outside [-1, 1] s", shown(s)))
+    }
+}
+
+/// A count from 1 to 100 000 (runs, frames, features).
+pub fn count(s: &str) -> Result<usize, String> {
+    match s.trim().parse::<usize>() {
+        Ok(n) if (1..=100_000).contains(&n) => Ok(n),
+        Ok(n) => Err(format!("{n} is outside [1, 100000]")),
+        Err(_) => Err(format!("{} is not a whole number", shown(s))),
+    }
+}
+
+/// `real` (the dataset's clock), `max`, or a speed-up factor from 0.001 to 10⁶.
+pub fn rate(s: &str) -> Result<Rate, String> {
+    match s {
+        "real" => Ok(Rate::Real(1.0)),
+        "max" => Ok(Rate::Max),
+        x => within(x, 1e-3, 1e6, false, "")
+            .map(Rate::Real)
+            .map_err(|e| format!("expected real, max or a speed-up factor: {e}")),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_hold_and_errors_are_short() {
+        assert_eq!(seconds("1.5"), Ok(1.5));
+        for bad in ["NaN", "inf", "-1", "0", "1e300", "x"] {
+            assert!(seconds(bad).is_err(), "{bad}");
+        }
+        assert_eq!(lag_s("40ms"), Ok(0.04));
+        assert_eq!(lag_s("-0.02"), Ok(-0.02));
+        assert!(lag_s("2").is_err() && lag_s("NaNms").is_err());
+        assert!(radius_mm("0").is_err() && radius_mm("10").is_ok() && radius_mm("10.01").is_err());
+        assert_eq!(rate("max"), Ok(Rate::Max));
+        assert!(rate("1e-300").is_err() && rate("4").is_ok());
+        let long = "9".repeat(100_000);
+        assert!(seconds(&long).unwrap_err().len() < 120);
+    }
+}
