@@ -23,12 +23,10 @@ pub enum Error {
         frame: u32,
         msg: String,
     },
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    /// An operating-system error on a path (the message is the system's; it is shown once,
+    /// not again as a cause).
+    #[error("{}: {err}", path.display())]
+    Io { path: PathBuf, err: std::io::Error },
     /// A setting or argument that cannot be used.
     #[error("{0}")]
     Invalid(String),
@@ -56,7 +54,7 @@ impl Error {
     pub fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         Error::Io {
             path: path.into(),
-            source,
+            err: source,
         }
     }
 }

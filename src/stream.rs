@@ -715,10 +715,7 @@ pub fn wake_floor(samples: usize, rate_hz: f64) -> Result<(Vec<u64>, Vec<u64>)> 
     }
     let mut futex = join(receiver)?;
 
-    let (tx, rx) = UnixDatagram::pair().map_err(|e| Error::Io {
-        path: "unix datagram pair".into(),
-        source: e,
-    })?;
+    let (tx, rx) = UnixDatagram::pair().map_err(|e| Error::io("unix datagram pair", e))?;
     let _ = rx.set_read_timeout(Some(Duration::from_secs(1)));
     let receiver = std::thread::spawn(move || {
         let mut out = Vec::with_capacity(samples);

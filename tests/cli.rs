@@ -388,6 +388,68 @@ fn bench_writes_its_table_as_json() {
     );
 }
 
+/// Output paths are checked before any work, errors name the path once, an input is
+/// never overwritten, and a device, a pipe or a symlink is not replaced by a regular
+/// file (issue #11).
+#[test]
+fn outputs_are_checked_first_and_never_replace_what_they_should_not() {
+    use std::os::unix::fs::FileTypeExt;
+    let d = scratch("outputs");
+    tiny_dataset(&d);
+    let ds = d.to_str().expect("utf8");
+    let one_error = |o: &std::process::Output, needles: &[&str]| {
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
+        assert_eq!(o.status.code(), Some(1), "{stderr}");
+        assert_eq!(lines.len(), 1, "{stderr}");
+        for n in needles {
+            assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
+        }
+        // The system's message once, not repeated as a cause.
+        assert!(lines[0].matches("os error").count() <= 1, "{}", lines[0]);
+    };
+    // A missing folder: refused before the calibration (no "backend:" line, nothing run).
+    let missing = d.join("no/such/r.json");
+    let o = sonocal(&["calibrate", ds, "--json", missing.to_str().expect("utf8")]);
+    one_error(&o, &["does not exist", "no/such"]);
+    assert!(!String::from_utf8_lossy(&o.stderr).contains("backend:"));
+    // A folder in the file's place.
+    let o = sonocal(&["calibrate", ds, "--json", ds]);
+    one_error(&o, &["is a folder"]);
+    // One of the inputs.
+    let meta = d.join("dataset.json");
+    let before = std::fs::read(&meta).expect("dataset.json");
+    let o = sonocal(&["calibrate", ds, "--json", meta.to_str().expect("utf8")]);
+    one_error(&o, &["is one of the inputs"]);
+    assert_eq!(std::fs::read(&meta).expect("dataset.json"), before);
+    // A device stays a device.
+    let o = sonocal(&["calibrate", ds, "--json", "/dev/null"]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::metadata("/dev/null")
+        .expect("/dev/null")
+        .file_type()
+        .is_char_device());
+    // A symlink is kept and its target replaced.
+    let real = d.join("real.json");
+    std::fs::write(&real, "old").expect("write");
+    let link = d.join("link.json");
+    std::os::unix::fs::symlink("real.json", &link).expect("symlink");
+    let o = sonocal(&["calibrate", ds, "--json", link.to_str().expect("utf8")]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    assert!(std::fs::symlink_metadata(&link)
+        .expect("link")
+        .file_type()
+        .is_symlink());
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&real).expect("real")).expect("json");
+    validate(&v);
+    // A symlink to nothing is refused, and nothing is created.
+    let dangling = d.join("dangling.json");
+    std::os::unix::fs::symlink("nowhere/x.json", &dangling).expect("symlink");
+    let o = sonocal(&["calibrate", ds, "--json", dangling.to_str().expect("utf8")]);
+    one_error(&o, &["symbolic link to nothing"]);
+}
+
 /// Without `XDG_RUNTIME_DIR`, probing the adapter (`--backend auto`) must not make Mesa
 /// print an error a user would read as sonocal's.
 #[test]

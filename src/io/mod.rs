@@ -12,9 +12,102 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
+/// Where a write to `path` goes.
+enum Target {
+    /// A regular file, or nothing yet: written through a temporary file and a rename.
+    File(PathBuf),
+    /// A character device or a pipe (`/dev/null`, `/dev/stdout`, a FIFO): written
+    /// through, never replaced.
+    Stream,
+}
+
+/// What writing to `path` would do, or why it may not: a symlink is followed (its
+/// target is replaced, the link kept), a folder or a block device is refused, and the
+/// folder the file goes in must exist.
+fn target(path: &Path) -> Result<Target> {
+    use std::os::unix::fs::FileTypeExt;
+    let refuse = |msg: &str| {
+        Err(Error::File {
+            path: path.to_path_buf(),
+            msg: msg.into(),
+        })
+    };
+    match std::fs::symlink_metadata(path) {
+        Ok(m) if m.file_type().is_symlink() => match std::fs::metadata(path) {
+            // `/dev/stdout` onto a pipe or a terminal: written through.
+            Ok(t) if t.file_type().is_char_device() || t.file_type().is_fifo() => {
+                Ok(Target::Stream)
+            }
+            Ok(_) => match std::fs::canonicalize(path) {
+                Ok(real) if real != path => target(&real),
+                _ => refuse("a symbolic link that cannot be resolved: not written"),
+            },
+            Err(_) => refuse("a symbolic link to nothing: not written"),
+        },
+        Ok(m) if m.is_dir() => refuse("is a folder, not a file"),
+        Ok(m) if m.file_type().is_block_device() => refuse("is a block device: not written"),
+        Ok(m) if m.file_type().is_char_device() || m.file_type().is_fifo() => Ok(Target::Stream),
+        Ok(m) if m.file_type().is_socket() => refuse("is a socket: not written"),
+        Ok(_) => Ok(Target::File(path.to_path_buf())),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            let parent = match path.parent() {
+                Some(p) if !p.as_os_str().is_empty() => p,
+                _ => Path::new("."),
+            };
+            if parent.is_dir() {
+                Ok(Target::File(path.to_path_buf()))
+            } else {
+                refuse(&format!("the folder {} does not exist", parent.display()))
+            }
+        }
+        Err(e) => Err(Error::io(path, e)),
+    }
+}
+
+/// The regular file a multi-part writer (a sequence file) replaces at `path`: a symlink's
+/// target; anything but a regular file or nothing is refused.
+pub fn regular_target(path: &Path) -> Result<PathBuf> {
+    match target(path)? {
+        Target::File(real) => Ok(real),
+        Target::Stream => Err(Error::File {
+            path: path.to_path_buf(),
+            msg: "is a device or a pipe; a sequence file is written to a regular file".into(),
+        }),
+    }
+}
+
+/// Checks, before any work, that [`write_atomic`] could write `path`: its folder exists,
+/// it is not a folder or a block device, and a file can be created beside it (a
+/// read-only or missing folder is found now, not after the calibration).
+pub fn check_writable(path: &Path) -> Result<()> {
+    match target(path)? {
+        Target::Stream => Ok(()),
+        Target::File(real) => {
+            let probe = temp_sibling(&real);
+            std::fs::File::create(&probe).map_err(|e| Error::io(&real, e))?;
+            let _ = std::fs::remove_file(&probe);
+            Ok(())
+        }
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename,
-/// so that a reader sees either the old file or the whole new one.
+/// so that a reader sees either the old file or the whole new one. A symlink is followed
+/// and its target replaced; a character device or a pipe is written through (never
+/// replaced: `--json /dev/stdout` works and `/dev/null` stays a device); a folder, a
+/// block device or a socket is refused.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let path = match target(path)? {
+        Target::Stream => {
+            return std::fs::OpenOptions::new()
+                .write(true)
+                .open(path)
+                .and_then(|mut f| f.write_all(bytes))
+                .map_err(|e| Error::io(path, e));
+        }
+        Target::File(real) => real,
+    };
+    let path = path.as_path();
     let tmp = temp_sibling(path);
     let result = (|| {
         let mut f = std::fs::File::create(&tmp)?;

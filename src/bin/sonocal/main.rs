@@ -421,6 +421,95 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Whether two paths name one existing file.
+fn same_file(a: &Path, b: &Path) -> bool {
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+impl Command {
+    /// The files the command reads that an output must not replace: a dataset folder's
+    /// own files and frames, a sequence file, a configuration.
+    fn input_files(&self) -> Vec<PathBuf> {
+        let dataset = |d: &Path| -> Vec<PathBuf> {
+            if !d.is_dir() {
+                return vec![d.to_path_buf()];
+            }
+            let mut v: Vec<PathBuf> = ["dataset.json", "frames.csv", "poses.csv", "truth.json"]
+                .iter()
+                .map(|n| d.join(n))
+                .collect();
+            if let Ok(rd) = std::fs::read_dir(d.join("frames")) {
+                v.extend(rd.flatten().map(|e| e.path()));
+            }
+            v
+        };
+        let mut v = Vec::new();
+        match self {
+            Command::Calibrate {
+                dataset: d, meta, ..
+            } => {
+                v.extend(dataset(d));
+                v.extend(meta.clone());
+            }
+            Command::Serve { meta, .. } => v.extend(dataset(meta)),
+            Command::Orb { image, .. } => v.push(image.clone()),
+            Command::Convert { input, meta, .. } => {
+                v.extend(dataset(input));
+                v.extend(meta.clone());
+            }
+            Command::Detect {
+                input,
+                config,
+                reference,
+                ..
+            } => {
+                v.extend(dataset(input));
+                v.extend(config.clone());
+                v.extend(reference.clone());
+            }
+            Command::Nwire {
+                config,
+                calibration,
+                validation,
+                baseline,
+                ..
+            } => {
+                v.extend([config.clone(), calibration.clone(), validation.clone()]);
+                v.extend(baseline.clone());
+            }
+            _ => {}
+        }
+        v
+    }
+
+    /// The files the command writes (folders it creates are not among them).
+    fn output_files(&self) -> Vec<&Path> {
+        let mut v: Vec<&Path> = Vec::new();
+        match self {
+            Command::Calibrate { json, figure, .. } => {
+                v.extend(json.as_deref());
+                v.extend(figure.as_deref());
+            }
+            Command::Serve { json, .. } => v.extend(json.as_deref()),
+            Command::Orb { json, .. }
+            | Command::Bench { json, .. }
+            | Command::Detect { json, .. }
+            | Command::Compare { json, .. } => v.push(json),
+            Command::Nwire { json, itk, .. } => {
+                v.push(json);
+                v.extend(itk.as_deref());
+            }
+            // A sequence file it replaces (a folder it creates is checked by convert).
+            Command::Convert { output, .. } if !output.is_dir() => v.push(output),
+            _ => {}
+        }
+        v
+    }
+}
+
 /// `simulate`'s rig options.
 #[derive(clap::Args, Default)]
 pub(crate) struct RigArgs {
@@ -587,6 +676,24 @@ fn main() -> ExitCode {
         std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
     }
     let cli = Cli::parse();
+    // Every file a command will write, checked before any work: a missing folder, a
+    // folder in the file's place or a read-only place is found now, not after a
+    // calibration, and nothing is written when one fails.
+    let inputs = cli.command.input_files();
+    for out in cli.command.output_files() {
+        if let Some(inp) = inputs.iter().find(|i| same_file(out, i)) {
+            eprintln!(
+                "error: {}: is one of the inputs ({}); not overwritten",
+                out.display(),
+                inp.display()
+            );
+            return ExitCode::from(1);
+        }
+        if let Err(e) = io::check_writable(out) {
+            eprintln!("error: {e}");
+            return ExitCode::from(1);
+        }
+    }
     let r = match cli.command {
         Command::Demo {
             out,

@@ -49,6 +49,7 @@ impl SequenceWriter {
         if width == 0 || height == 0 {
             return Err(Error::file(path, "a sequence file needs non-empty frames"));
         }
+        let path = &crate::io::regular_target(path)?;
         let data_tmp = temp_sibling(&path.with_extension("pixels"));
         let f = File::create(&data_tmp).map_err(|e| Error::io(&data_tmp, e))?;
         let w = BufWriter::with_capacity(1 << 16, f);
