@@ -182,6 +182,32 @@ fn frame_listed_but_absent() {
     expect_refused(&d, &["frames.csv line 3", "s1_1.png"]);
 }
 
+/// A frame file outside the dataset folder (absolute, `..`, or a symlink out) is refused
+/// naming the line (issue #11: `/etc/passwd` was opened).
+#[test]
+fn frame_paths_stay_inside_the_dataset() {
+    for (k, file) in ["/etc/passwd", "../outside.png", "frames/../../outside.png"]
+        .iter()
+        .enumerate()
+    {
+        let d = scratch(&format!("escape{k}"));
+        tiny_dataset(&d);
+        replace_line(&d.join("frames.csv"), 2, &format!("1,0,0.1,{file}"));
+        expect_refused(&d, &["frames.csv line 2", "inside the dataset folder"]);
+    }
+    let outside = scratch("escape-target");
+    tiny_dataset(&outside);
+    let d = scratch("escape-link");
+    tiny_dataset(&d);
+    std::fs::remove_file(d.join("frames/s1_0.png")).expect("rm");
+    std::os::unix::fs::symlink(outside.join("frames/s1_0.png"), d.join("frames/s1_0.png"))
+        .expect("symlink");
+    expect_refused(
+        &d,
+        &["frames.csv line 2", "leads out of the dataset folder"],
+    );
+}
+
 #[test]
 fn images_of_mixed_sizes() {
     let d = scratch("mixed");

@@ -321,11 +321,24 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
     Ok((poses, warnings))
 }
 
+/// A field as an error message quotes it: at most 80 characters.
+fn short(s: &str) -> String {
+    let mut t: String = s.chars().take(80).collect();
+    if s.chars().count() > 80 {
+        t.push('…');
+    }
+    t
+}
+
 /// Parses `frames.csv` text: rows sorted by (sequence, frame), timestamps increasing
 /// within a sequence, every file present under `root`.
 pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<FrameEntry>> {
     let mut frames = Vec::new();
     let mut seen = HashSet::new();
+    // Frame files lie inside the dataset folder (SPEC §7: relative to it): an absolute
+    // path, a `..` or a symlink out of the folder is refused, so a dataset cannot make
+    // sonocal open what lies elsewhere.
+    let real_root = std::fs::canonicalize(root).map_err(|e| Error::io(root, e))?;
     for (line, c) in csv_rows(frames_path, text, FRAMES_HEADER)? {
         let sequence = parse_sequence(frames_path, line, c[0])?;
         let frame: u32 = parse_num(frames_path, line, "frame", c[1])?;
@@ -341,12 +354,38 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
         if c[3].is_empty() {
             return Err(Error::line(frames_path, line, "field `file` is empty"));
         }
-        let file = root.join(c[3]);
+        let rel = Path::new(c[3]);
+        if !rel.components().all(|k| {
+            matches!(
+                k,
+                std::path::Component::Normal(_) | std::path::Component::CurDir
+            )
+        }) {
+            return Err(Error::line(
+                frames_path,
+                line,
+                format!(
+                    "field `file` is {:?}: it must be a path inside the dataset folder, relative to it (no leading /, no ..)",
+                    short(c[3])
+                ),
+            ));
+        }
+        let file = root.join(rel);
         if !file.is_file() {
             return Err(Error::line(
                 frames_path,
                 line,
                 format!("frame file {} does not exist", file.display()),
+            ));
+        }
+        if !std::fs::canonicalize(&file).is_ok_and(|f| f.starts_with(&real_root)) {
+            return Err(Error::line(
+                frames_path,
+                line,
+                format!(
+                    "frame file {} leads out of the dataset folder (a symbolic link): refused",
+                    file.display()
+                ),
             ));
         }
         if !seen.insert((sequence, frame)) {
