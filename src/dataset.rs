@@ -1,4 +1,4 @@
-//! The in-memory dataset of SPEC §7: geometry, frames, tracker samples, optional truth.
+//! The in-memory dataset (docs/formats.md): geometry, frames, tracker samples, optional truth.
 
 use std::path::PathBuf;
 use std::sync::Arc;

@@ -1,4 +1,4 @@
-//! Calibration reproducibility and target registration error (SPEC §6, paper eq. 13–14)
+//! Calibration reproducibility and target registration error (paper eq. 13–14)
 //! under the two protocols, and the errors against ground truth.
 //!
 //! * **leave-one-phase-out**: phase t's rotation is predicted from its neighbours around

@@ -1,4 +1,4 @@
-//! Frames and the transform chain of SPEC §1 (paper eq. 1–6), in f64.
+//! Frames and the transform chain of docs/model.md (paper eq. 1–6), in f64.
 //!
 //! A pixel maps to the breast frame by
 //! `P_M = T_M'^M(t) · T_R^M' · T_S^R · T_I^S · P_I` with `P_I = [u, v, -p/2, 1]`.
@@ -8,9 +8,9 @@
 
 use nalgebra::{Matrix3, Matrix4, UnitQuaternion, Vector3, Vector4};
 
-/// Quaternion norms further than this from 1 draw a warning (SPEC §1).
+/// Quaternion norms further than this from 1 draw a warning (docs/model.md).
 pub const QUAT_NORM_WARN: f64 = 1e-3;
-/// Quaternion norms further than this from 1 are rejected (SPEC §1).
+/// Quaternion norms further than this from 1 are rejected (docs/model.md).
 pub const QUAT_NORM_REJECT: f64 = 0.05;
 
 /// The image-to-probe transform `T_I^S` of eq. 6, with the millimetre-per-pixel
@@ -83,7 +83,7 @@ pub enum QuatCheck {
     Reject(f64),
 }
 
-/// Classifies a quaternion's norm by the rules of SPEC §1.
+/// Classifies a quaternion's norm by the rules of docs/model.md.
 pub fn check_quaternion(q: [f64; 4]) -> QuatCheck {
     let n = q.iter().map(|c| c * c).sum::<f64>().sqrt();
     if !n.is_finite() || (n - 1.0).abs() > QUAT_NORM_REJECT {

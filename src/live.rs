@@ -81,7 +81,7 @@ pub struct LivePhase {
     pub solution: Option<PhaseSolution>,
 }
 
-/// A completed cycle's evaluation (SPEC §6): leave-one-phase-out within the cycle, and
+/// A completed cycle's evaluation (README, protocols): leave-one-phase-out within the cycle, and
 /// cross-cycle against the first cycle the engine saw.
 #[derive(Debug, Clone)]
 pub struct LiveCycle {

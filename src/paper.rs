@@ -1,4 +1,4 @@
-//! The paper's printed worked example (§6.1–6.4, Tables 1–2; SPEC §3 E4), run as
+//! The paper's printed worked example (§6.1–6.4, Tables 1–2; erratum E4, docs/model.md), run as
 //! printed under both readings of α, reporting what it actually yields.
 
 use nalgebra::Vector3;
@@ -66,7 +66,7 @@ impl AlphaReading {
 
     pub fn label(self) -> &'static str {
         match self {
-            AlphaReading::MmPerPx => "α = 0.1148 mm/px (SPEC E2)",
+            AlphaReading::MmPerPx => "α = 0.1148 mm/px (erratum E2, docs/model.md)",
             AlphaReading::PxPerMm => "α = 0.1148 px/mm (as printed: 8.71 mm/px)",
         }
     }

@@ -1,4 +1,4 @@
-//! The result file (SPEC §8) and the tables the command line prints.
+//! The result file (docs/formats.md) and the tables the command line prints.
 
 use serde_json::{json, Value};
 
@@ -30,7 +30,7 @@ fn crtre(e: &Option<CrTre>) -> Value {
     }
 }
 
-/// The SPEC §8 result as JSON.
+/// The result (docs/formats.md) as JSON.
 pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     let cfg = &cal.config;
     let unc = cal.uncertainty.as_ref();
@@ -126,7 +126,7 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     out
 }
 
-/// The `estimated` block (SPEC §8): per parameter its value, 95 % interval and whether
+/// The `estimated` block (docs/formats.md): per parameter its value, 95 % interval and whether
 /// the data identify it, with the fit's record.
 pub fn estimated_json(e: &crate::estimate::Estimated) -> Value {
     let param = |p: &crate::estimate::ParamEstimate| {

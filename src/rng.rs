@@ -1,6 +1,6 @@
 //! Random numbers.
 //!
-//! The swarm draws from a counter-based generator (SPEC §5) so that the CPU and
+//! The swarm draws from a counter-based generator (README, the swarm) so that the CPU and
 //! the GPU draw the same numbers: a 32-bit PCG hash (Jarzynski & Olano, "Hash
 //! Functions for GPU Rendering", JCGT 9(3), 2020) chained over
 //! `(seed, phase, particle, iteration, dimension)`, and `u = (h >> 8) · 2^-24`,

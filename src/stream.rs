@@ -489,7 +489,7 @@ fn cycle_msg(c: &crate::live::LiveCycle, counts: &ServeCounts) -> CycleMsg {
     m
 }
 
-/// A phase as SPEC §8 gives it, in a fixed message.
+/// A phase as a result gives it, in a fixed message.
 fn phase_msg(engine: &LiveEngine, p: &LivePhase) -> PhaseMsg {
     let meta = engine.meta();
     let mut m = PhaseMsg {

@@ -583,6 +583,78 @@ fn orb_command_matches_library() {
     }
 }
 
+/// dataset.json: what sonocal writes validates against `schema/dataset.schema.json`, the
+/// schema names exactly the keys the reader takes, and docs/formats.md documents each
+/// (issue #11: the format must ship with the project).
+#[test]
+fn dataset_json_schema_reader_and_docs_agree() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let schema: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(root.join("schema/dataset.schema.json")).expect("schema"),
+    )
+    .expect("schema json");
+    let mut meta = DatasetMeta::paper_default();
+    meta.max_pose_gap_s = 0.05; // written only when not the default
+    let written: serde_json::Value = serde_json::from_str(&meta_json(&meta)).expect("json");
+    let validator = jsonschema::validator_for(&schema).expect("valid schema");
+    assert!(validator.is_valid(&written), "{written}");
+    // Keys, dotted, of what is written and of the schema.
+    fn keys(v: &serde_json::Value, prefix: &str, out: &mut Vec<String>, schema: bool) {
+        let map = if schema {
+            v.get("properties").and_then(|p| p.as_object())
+        } else {
+            v.as_object()
+        };
+        for (k, sub) in map.into_iter().flatten() {
+            let name = format!("{prefix}{k}");
+            out.push(name.clone());
+            let nested = if schema {
+                sub.get("properties").is_some()
+            } else {
+                sub.is_object()
+            };
+            if nested {
+                keys(sub, &format!("{name}."), out, schema);
+            }
+        }
+    }
+    let (mut a, mut b) = (Vec::new(), Vec::new());
+    keys(&written, "", &mut a, false);
+    keys(&schema, "", &mut b, true);
+    a.sort();
+    b.sort();
+    assert_eq!(a, b, "written keys vs schema keys");
+    // The reader refuses what the schema refuses (a sample of each bound) ...
+    let d = scratch("schema");
+    tiny_dataset(&d);
+    for (key, bad) in [
+        ("\"fps\": 30.0", "\"fps\": 0"),
+        ("\"frames_per_cycle\": 2", "\"frames_per_cycle\": 0"),
+        ("\"probe_thickness_mm\": 9.0", "\"probe_thickness_mm\": -1"),
+    ] {
+        let text = std::fs::read_to_string(d.join("dataset.json")).expect("r");
+        assert!(text.contains(key), "{key} in {text}");
+        let broken = text.replace(key, bad);
+        let v: serde_json::Value = serde_json::from_str(&broken).expect("json");
+        assert!(!validator.is_valid(&v), "schema accepts {bad}");
+        assert!(
+            sonocal::io::dataset::parse_meta(&d.join("dataset.json"), &broken).is_err(),
+            "reader accepts {bad}"
+        );
+    }
+    // ... and every key is documented.
+    let docs = std::fs::read_to_string(root.join("docs/formats.md")).expect("docs/formats.md");
+    let leaves = b
+        .iter()
+        .filter(|k| !b.iter().any(|o| o.starts_with(&format!("{k}."))));
+    for k in leaves {
+        assert!(
+            docs.contains(&format!("`{k}`")),
+            "docs/formats.md does not document `{k}`"
+        );
+    }
+}
+
 fn validate(v: &serde_json::Value) {
     let schema: serde_json::Value = serde_json::from_str(
         &std::fs::read_to_string(

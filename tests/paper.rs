@@ -1,4 +1,4 @@
-//! The paper's worked example (SPEC §3 E4): what its printed inputs actually yield.
+//! The paper's worked example (erratum E4, docs/model.md): what its printed inputs actually yield.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 

@@ -1,4 +1,4 @@
-//! sonocal's live message contract (SPEC §9) over iceoryx2 shared memory: the message
+//! sonocal's live message contract (docs/formats.md) over iceoryx2 shared memory: the message
 //! types, the service names, and one function per service that both sides call to open
 //! it, so that publishers and subscribers always agree on its settings.
 //!
@@ -81,7 +81,7 @@ pub struct PoseMsg {
 /// Stop rules as numbers: 0 none (not solved), 1 target, 2 stagnation, 3 max_iter.
 pub const STOP_NAMES: [&str; 4] = ["none", "target", "stagnation", "max_iter"];
 
-/// One recalibrated phase: what SPEC §8 gives for a phase.
+/// One recalibrated phase: what a result gives for a phase (docs/formats.md).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
 #[type_name("sonocal::PhaseMsg")]
@@ -373,6 +373,7 @@ mod tests {
     fn layouts_are_fixed() {
         assert_eq!(core::mem::size_of::<FrameHeader>(), 40);
         assert_eq!(core::mem::size_of::<PoseMsg>(), 88);
+        assert_eq!(core::mem::size_of::<PhaseMsg>(), 648);
         assert_eq!(core::mem::size_of::<CycleMsg>(), 128);
         assert_eq!(core::mem::align_of::<CycleMsg>(), 8);
         assert_eq!(core::mem::offset_of!(CycleMsg, estimated), 64);

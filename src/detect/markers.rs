@@ -1,4 +1,4 @@
-//! Steel-ball marker detection in B-mode speckle (SPEC §4; docs/detector.md).
+//! Steel-ball marker detection in B-mode speckle (docs/detector.md).
 //!
 //! A steel ball shows as a bright echo from its near surface, about one radius above its
 //! centre, often followed by a vertical comet tail of reverberations and a shadow. At

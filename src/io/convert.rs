@@ -1,4 +1,4 @@
-//! Between a PLUS / MetaImage sequence file and a SPEC §7 dataset (folder or in memory).
+//! Between a PLUS / MetaImage sequence file and a dataset (docs/formats.md) (folder or in memory).
 //!
 //! A dataset written as a sequence file keeps everything it needs: frames of both
 //! sequences in the dataset's order, each with its probe pose at the frame's time

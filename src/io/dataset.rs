@@ -1,4 +1,4 @@
-//! Reading and writing the dataset folder of SPEC §7.
+//! Reading and writing the dataset folder (docs/formats.md).
 //!
 //! Reading checks everything that is cheap to check up front (every key, every CSV
 //! row, that every listed frame exists and has a tracker pose within reach, timestamp
@@ -335,7 +335,7 @@ fn short(s: &str) -> String {
 pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<FrameEntry>> {
     let mut frames = Vec::new();
     let mut seen = HashSet::new();
-    // Frame files lie inside the dataset folder (SPEC §7: relative to it): an absolute
+    // Frame files lie inside the dataset folder (docs/formats.md: relative to it): an absolute
     // path, a `..` or a symlink out of the folder is refused, so a dataset cannot make
     // sonocal open what lies elsewhere.
     let real_root = std::fs::canonicalize(root).map_err(|e| Error::io(root, e))?;

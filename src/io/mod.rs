@@ -1,4 +1,4 @@
-//! Files: the dataset folder (SPEC §7), PNG frames, and writes that never leave a
+//! Files: the dataset folder (docs/formats.md), PNG frames, and writes that never leave a
 //! half-written file behind.
 
 pub mod convert;

@@ -1,4 +1,4 @@
-//! 8-bit grayscale PNG, nothing else (SPEC §7).
+//! 8-bit grayscale PNG, nothing else (docs/formats.md).
 
 use std::path::Path;
 

@@ -1,6 +1,6 @@
 //! 8-bit B-mode frames of the phantom: Rayleigh speckle, log compression, a dark gel
 //! layer, the skin line, and each 2 mm steel ball as a bright near-surface echo with
-//! comet-tail reverberation and an acoustic shadow (SPEC §4).
+//! comet-tail reverberation and an acoustic shadow (docs/detector.md).
 //!
 //! Everything is built in linear echo amplitude and log-compressed at the end:
 //! speckle is the envelope of a complex Gaussian field blurred by the system's

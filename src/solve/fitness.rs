@@ -1,4 +1,4 @@
-//! The per-phase residuals and fitness (SPEC §2, paper eq. 7–12, erratum E7).
+//! The per-phase residuals and fitness (docs/model.md, paper eq. 7–12, erratum E7).
 //!
 //! For a marker with bracket-frame point `Q` (see [`crate::geometry::bracket_point`])
 //! and known breast-frame position `P_B`, the residual is

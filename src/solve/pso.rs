@@ -1,4 +1,4 @@
-//! The particle swarm of SPEC §5 (paper §5, errata E1 and E5).
+//! The particle swarm of the paper (§5; errata E1 and E5, docs/model.md).
 //!
 //! Synchronous PSO in f32, shaped like its GPU twin (one workgroup per phase):
 //!

@@ -1,5 +1,5 @@
 //! Levenberg–Marquardt refinement of a swarm solution on the same residuals, in f64
-//! (SPEC §5: an improvement over the paper; the fitness is reported before and after).
+//! (an improvement over the paper; the fitness is reported before and after).
 //!
 //! Central-difference Jacobian (step 1e-6 rad or unit), damping `λ·diag(JᵀJ)`
 //! (Marquardt's scaling), λ divided by 10 on an accepted step and multiplied by 10

@@ -158,7 +158,7 @@ pub(super) fn cmd_demo(
             "{}",
             report::table3(&cal.evaluation.markers, &cal.evaluation.leave_one_phase_out)
         );
-        println!("(The paper's own Table 3 cannot be re-run: its physical positions are not its Table 1 markers, SPEC E6.)\n");
+        println!("(The paper's own Table 3 cannot be re-run: its physical positions are not its Table 1 markers, erratum E6, docs/model.md.)\n");
         print!("{}", report::table4(&rows));
         println!("\nThe paper's method on the same frames:");
         print!("{}", report::summary(&paper_cal));

@@ -1,4 +1,4 @@
-//! The `sonocal` command line (SPEC §10).
+//! The `sonocal` command line (README).
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -99,7 +99,7 @@ enum Command {
         #[arg(long)]
         live: bool,
     },
-    /// Write a simulated dataset folder (SPEC §7) with its ground truth.
+    /// Write a simulated dataset folder (docs/formats.md) with its ground truth.
     Simulate {
         /// The dataset folder to write (must not exist, or be empty).
         out: PathBuf,
@@ -116,13 +116,13 @@ enum Command {
     },
     /// Calibrate a dataset folder and report CR/TRE (and errors against truth if present).
     Calibrate {
-        /// A SPEC §7 dataset folder, or a sequence file (.mha / .igs.mha / .mhd).
+        /// A dataset folder (docs/formats.md), or a sequence file (.mha / .igs.mha / .mhd).
         dataset: PathBuf,
         /// For a sequence file without sonocal's geometry (a PLUS recording): the
         /// dataset.json giving the markers and bracket.
         #[arg(long)]
         meta: Option<PathBuf>,
-        /// Write the SPEC §8 result here.
+        /// Write the result (docs/formats.md) here.
         #[arg(long)]
         json: Option<PathBuf>,
         /// Write the θ(t) figure here (PNG).
@@ -177,7 +177,7 @@ enum Command {
     /// samples (`--poses`), each as its own process as a real stack has them (both flags,
     /// or neither: both, from two threads).
     Acquire {
-        /// A SPEC §7 dataset folder or a sequence file written by `sonocal convert` (omit with --simulate).
+        /// A dataset folder (docs/formats.md) or a sequence file written by `sonocal convert` (omit with --simulate).
         dataset: Option<PathBuf>,
         /// Publish a freshly simulated phantom (the default rig) instead of a dataset.
         #[arg(long)]
@@ -218,7 +218,7 @@ enum Command {
         idle_exit: Option<f64>,
         #[command(flatten)]
         method: MethodArgs,
-        /// At the end, write every phase recalibrated as a SPEC §8 result.
+        /// At the end, write every phase recalibrated as a result (docs/formats.md).
         #[arg(long)]
         json: Option<PathBuf>,
         /// Where each frame is detected and each phase's swarm runs: `auto` (default)
@@ -229,7 +229,7 @@ enum Command {
     /// Bright dots (wire cross-sections, balls) in every frame of a PLUS / MetaImage
     /// sequence file or a dataset folder, sub-pixel; with --config the N-wire patterns.
     Detect {
-        /// A .mha / .igs.mha / .mhd sequence file or a SPEC §7 dataset folder.
+        /// A .mha / .igs.mha / .mhd sequence file or a dataset folder (docs/formats.md).
         input: PathBuf,
         #[arg(long)]
         json: PathBuf,
@@ -274,7 +274,7 @@ enum Command {
         #[arg(long, default_value = "sonocal-compare.json")]
         json: PathBuf,
     },
-    /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a SPEC §7 dataset
+    /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a dataset (docs/formats.md)
     /// folder, either way.
     Convert {
         input: PathBuf,

@@ -411,7 +411,7 @@ pub(super) fn cmd_compare(plus: Option<&Path>, seed: u64, json_out: &Path) -> an
     print!("{}", report::compare_table(&rows));
     println!(
         "
-CR/TRE (SPEC §6) and PRE3D (reprojection of the N-wire middle points) are different measures;"
+CR/TRE (README, protocols) and PRE3D (reprojection of the N-wire middle points) are different measures;"
     );
     println!("the paper quotes N-wire CR/TRE from Carbajal et al., the PRE3D rows are measured on real recordings.");
     write_json(

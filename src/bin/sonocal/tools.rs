@@ -136,7 +136,7 @@ pub(super) fn cmd_paper(seed: u64) -> anyhow::Result<()> {
     println!();
     if at_b > target && best > target {
         println!("Under neither reading does F reach {target} at the printed B (lowest {at_b:.4e}) or anywhere the");
-        println!("solvers find (lowest {best:.4e}): the printed inputs do not reproduce the printed solution (SPEC §3, E4).");
+        println!("solvers find (lowest {best:.4e}): the printed inputs do not reproduce the printed solution (erratum E4, docs/model.md).");
     } else {
         println!("F reaches {target}: at the printed B {at_b:.4e}, best found {best:.4e}.");
     }
