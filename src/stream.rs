@@ -54,6 +54,31 @@ pub struct AcquireReport {
     pub interrupted: bool,
 }
 
+/// Set when any loop of this process sees SIGINT/SIGTERM: iceoryx2 reports a termination
+/// request to one waiter, and `acquire` publishing both streams from two threads must
+/// end both.
+static STOPPING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Waits on `node` for `d`, in slices of at most 100 ms so that a stop seen by another
+/// thread ends this one too; false when the process is asked to end.
+fn wait_or_stop(node: &ipc::iceoryx2::node::Node<ipc::Svc>, d: Duration) -> bool {
+    use std::sync::atomic::Ordering;
+    let until = Instant::now() + d;
+    loop {
+        if STOPPING.load(Ordering::Relaxed) {
+            return false;
+        }
+        let left = until.saturating_duration_since(Instant::now());
+        if node.wait(left.min(Duration::from_millis(100))).is_err() {
+            STOPPING.store(true, Ordering::Relaxed);
+            return false;
+        }
+        if left <= Duration::from_millis(100) {
+            return true;
+        }
+    }
+}
+
 /// Publishes one stream of a dataset in time order; never blocks on a slow subscriber.
 /// `repeat` plays the dataset that many times back to back, frame indices and timestamps
 /// continuing (a long run from a short recording: the soak).
@@ -129,11 +154,11 @@ pub fn acquire(
         if let Rate::Real(speed) = rate {
             let due = Duration::from_secs_f64(((t - t0) / speed.max(1e-6)).max(0.0));
             let now = start.elapsed();
-            if due > now && node.wait(due - now).is_err() {
+            if due > now && !wait_or_stop(&node, due - now) {
                 report.interrupted = true;
                 break;
             }
-        } else if node.wait(Duration::ZERO).is_err() {
+        } else if !wait_or_stop(&node, Duration::ZERO) {
             report.interrupted = true;
             break;
         }

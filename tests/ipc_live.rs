@@ -419,6 +419,50 @@ fn sigterm_ends_serve_cleanly() {
     assert!(log.contains("serve: 0 frames"), "{log}");
 }
 
+/// `acquire` publishing both streams from one process ends both on SIGTERM (issue #11:
+/// only the pose thread stopped; the frames went on to the end).
+#[test]
+fn sigterm_ends_both_streams_of_one_acquire() {
+    let dir = scratch("acquire-term");
+    let data = dataset(&dir, "2");
+    let service = format!("sonocal-test-acqterm-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(60));
+    let mut child = dog.spawn(
+        bin()
+            .arg("acquire")
+            .arg(&data)
+            .args(["--rate", "real", "--service", &service])
+            .stderr(Stdio::piped()),
+    );
+    std::thread::sleep(Duration::from_millis(800));
+    assert!(sonocal_ipc::terminate(child.id()));
+    let status = child.wait().expect("acquire");
+    let mut log = String::new();
+    use std::io::Read;
+    child
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut log)
+        .expect("log");
+    assert!(status.success(), "{status:?}\n{log}");
+    // The recording lasts 12 s (360 frames, 2 × 360 tracker samples); both threads
+    // stopped at the signal, well short of the end.
+    for (st, all) in [("Frames", 360), ("Poses", 720)] {
+        let line = log
+            .lines()
+            .find(|l| l.starts_with(&format!("acquire {st}:")))
+            .unwrap_or_else(|| panic!("no {st} report:\n{log}"));
+        assert!(line.ends_with("interrupted"), "{line}");
+        let sent: usize = line
+            .split_whitespace()
+            .nth(2)
+            .and_then(|n| n.parse().ok())
+            .expect("count");
+        assert!(sent < all / 2, "{line}");
+    }
+}
+
 fn dataset(dir: &Path, cycles: &str) -> PathBuf {
     let data = dir.join("dataset");
     assert!(bin()

@@ -169,6 +169,20 @@ pub struct CycleMsg {
     pub reserved: u32,
 }
 
+/// Asks the process `pid` to end (SIGTERM), as an operator's `kill` would: a node ended
+/// so leaves its iceoryx2 resources removed, where SIGKILL would leave them behind.
+/// Returns whether the signal was sent.
+pub fn terminate(pid: u32) -> bool {
+    use iceoryx2_bb_posix::process::{Process, ProcessId};
+    use iceoryx2_bb_posix::signal::Signal;
+    let Ok(pid) = i32::try_from(pid) else {
+        return false;
+    };
+    Process::from_pid(ProcessId::new(pid))
+        .send_signal(Signal::Terminate)
+        .is_ok()
+}
+
 /// Any failure of the transport, with what was being done.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IpcError(pub String);

@@ -214,10 +214,18 @@ pub(super) fn cmd_demo_live(
         println!("\nwrote {}", json_path.display());
         Ok(())
     })();
-    // Nothing is left running: the acquisition processes have finished or are stopped.
+    // Nothing is left running: the acquisition processes have finished, or are asked to
+    // end (SIGTERM: their iceoryx2 nodes are removed) and, after 5 s, killed.
     for c in &mut children {
         if matches!(c.try_wait(), Ok(None)) {
-            let _ = c.kill();
+            sonocal_ipc::terminate(c.id());
+            let until = Instant::now() + std::time::Duration::from_secs(5);
+            while matches!(c.try_wait(), Ok(None)) && Instant::now() < until {
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            if matches!(c.try_wait(), Ok(None)) {
+                let _ = c.kill();
+            }
         }
         let _ = c.wait();
     }
