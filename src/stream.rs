@@ -266,6 +266,17 @@ pub fn serve(
     let cycles = ipc::cycles_service(&node, names).map_err(ipc_err)?;
     let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
     let results_wake = ipc::results_wake(&node, names).map_err(ipc_err)?;
+    {
+        // One engine per service name: a second would publish every phase again. (A
+        // killed engine's ports were removed when this node was created.)
+        use ipc::iceoryx2::service::port_factory::PortFactory as _;
+        if phases.dynamic_config().number_of_publishers() > 0 {
+            return Err(Error::Invalid(format!(
+                "another engine already serves {:?} (its phases have a publisher): stop it, or give this one another --service",
+                names.prefix
+            )));
+        }
+    }
     let frame_sub = frames
         .subscriber_builder()
         .create()

@@ -419,6 +419,30 @@ fn sigterm_ends_serve_cleanly() {
     assert!(log.contains("serve: 0 frames"), "{log}");
 }
 
+/// A second engine on a service name already served refuses, naming it (issue #11:
+/// both ran and every phase was published twice).
+#[test]
+fn a_second_engine_on_one_service_refuses() {
+    let dir = scratch("two-serves");
+    let data = dataset(&dir, "1");
+    let service = format!("sonocal-test-two-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(60));
+    let (mut first, log) = start_serve(&dog, &data, &service, &[]);
+    let second = bin()
+        .args(["serve", data.to_str().unwrap(), "--service", &service])
+        .output()
+        .expect("second serve");
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert_eq!(second.status.code(), Some(1), "{stderr}");
+    assert!(
+        stderr.contains("another engine already serves") && stderr.contains(&service),
+        "{stderr}"
+    );
+    assert!(sonocal_ipc::terminate(first.id()));
+    assert!(first.wait().expect("serve").success());
+    let _ = log.join();
+}
+
 /// `acquire` publishing both streams from one process ends both on SIGTERM (issue #11:
 /// only the pose thread stopped; the frames went on to the end).
 #[test]
