@@ -895,6 +895,18 @@ pub fn calibrate_detected_on(
     if let Some(u) = &uncertainty {
         warnings.extend(u.warnings.iter().cloned());
     }
+    // A number that is not finite is never reported as a result (a geometry the reader
+    // let through but the chain cannot carry).
+    for p in &phases {
+        if let Some(s) = &p.solution {
+            if !(s.fitness.is_finite() && s.params.iter().all(|x| x.is_finite())) {
+                return Err(crate::Error::Invalid(format!(
+                    "cycle {} phase {}: the calibration gave a non-finite rotation or fitness (check dataset.json's geometry and the poses)",
+                    p.cycle, p.phase
+                )));
+            }
+        }
+    }
     let evaluation = evaluate_with_intervals(ds, &frames, &phases, config.rotation);
     let truth = evaluate_truth(ds, &frames, &phases, config.rotation, uncertainty.as_ref());
     Ok(Calibration {

@@ -631,6 +631,9 @@ fn dataset_json_schema_reader_and_docs_agree() {
         ("\"fps\": 30.0", "\"fps\": 0"),
         ("\"frames_per_cycle\": 2", "\"frames_per_cycle\": 0"),
         ("\"probe_thickness_mm\": 9.0", "\"probe_thickness_mm\": -1"),
+        // Finite but absurd: calibrated into NaN and exit 0 before (issue #11).
+        ("-2217.08", "-1e308"),
+        ("\"fps\": 30.0", "\"fps\": 1e300"),
     ] {
         let text = std::fs::read_to_string(d.join("dataset.json")).expect("r");
         assert!(text.contains(key), "{key} in {text}");

@@ -277,3 +277,45 @@ fn compare_prints_measured_rows_beside_the_quoted() {
         .unwrap()
         .starts_with("quoted"));
 }
+
+/// A sequence file's pose obeys the same rule as a poses.csv row (issue #11: a zero
+/// quaternion calibrated with exit 0, a norm of 1.5 was normalised silently).
+#[test]
+fn sequence_file_poses_are_checked_as_csv_poses_are() {
+    let d = scratch("quat");
+    let ds = d.join("ds");
+    ok(&sonocal(&[
+        "simulate",
+        p(&ds),
+        "--cycles",
+        "1",
+        "--fidelity",
+        "ideal",
+    ]));
+    let seq = d.join("ds.mha");
+    ok(&sonocal(&["convert", p(&ds), p(&seq), "--uncompressed"]));
+    let bytes = std::fs::read(&seq).unwrap();
+    let key = b"Seq_Frame0000_SonocalProbeToTrackerPose = ";
+    let i = bytes
+        .windows(key.len())
+        .position(|w| w == key)
+        .expect("pose field");
+    let j = i + bytes[i..].iter().position(|&b| b == b'\n').unwrap();
+    for (name, value, needle) in [
+        ("zero", "0 0 0 0 1 2 3", "norm 0.0000"),
+        ("long", "1.5 0 0 0 1 2 3", "norm 1.5000"),
+    ] {
+        let bad = d.join(format!("{name}.mha"));
+        let mut b = bytes[..i + key.len()].to_vec();
+        b.extend_from_slice(value.as_bytes());
+        b.extend_from_slice(&bytes[j..]);
+        std::fs::write(&bad, b).unwrap();
+        let o = sonocal(&["calibrate", p(&bad)]);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(1), "{stderr}");
+        assert!(
+            stderr.contains("frame 0") && stderr.contains(needle),
+            "{stderr}"
+        );
+    }
+}

@@ -117,7 +117,16 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
                 format!("{FIELD_POSE}: {} numbers, 7 expected", n.len()),
             ));
         }
-        return Ok(Some(([n[0], n[1], n[2], n[3]], [n[4], n[5], n[6]])));
+        let q = [n[0], n[1], n[2], n[3]];
+        // The same rule as a poses.csv row: normalised, refused when far from unit.
+        if let crate::geometry::QuatCheck::Reject(norm) = crate::geometry::check_quaternion(q) {
+            return Err(frame_err(
+                path,
+                info,
+                format!("{FIELD_POSE}: quaternion norm {norm:.4} is more than 0.05 from 1"),
+            ));
+        }
+        return Ok(Some((q, [n[4], n[5], n[6]])));
     }
     let Some(t) = info.transform(PROBE_TRANSFORM) else {
         return Err(frame_err(
@@ -233,6 +242,13 @@ fn read_sequence_with(
             skipped_pose.push(info.index);
             continue;
         };
+        if let crate::geometry::QuatCheck::Warn(norm) = crate::geometry::check_quaternion(q) {
+            ds.warnings.push(format!(
+                "{} frame {}: quaternion norm {norm:.5} is more than 1e-3 from 1 (normalised)",
+                path.display(),
+                info.index
+            ));
+        }
         let sequence: u8 = match info.fields.get(FIELD_SEQUENCE) {
             Some(s) => match s.as_str() {
                 "1" => 1,

@@ -22,6 +22,14 @@ pub const FORMAT: &str = "sonocal-dataset/1";
 /// Bounds that keep a hostile file from asking for absurd allocations.
 pub const MAX_FRAMES_PER_CYCLE: u32 = 100_000;
 pub const MAX_FRAME_INDEX: u32 = 100_000_000;
+/// The largest coordinate, length or pixel offset dataset.json may give (100 m).
+pub const MAX_COORDINATE_MM: f64 = 100_000.0;
+/// The most millimetres per pixel and the thickest beam (mm), the fastest frame rate (1/s)
+/// and the longest pose gap (s) dataset.json may give.
+pub const MAX_MM_PER_PX: f64 = 10.0;
+pub const MAX_PROBE_THICKNESS_MM: f64 = 100.0;
+pub const MAX_FPS: f64 = 100_000.0;
+pub const MAX_POSE_GAP_S: f64 = 3_600.0;
 pub const FRAMES_HEADER: &str = "sequence,frame,timestamp_s,file";
 pub const POSES_HEADER: &str = "sequence,timestamp_s,qw,qx,qy,qz,tx,ty,tz";
 
@@ -85,11 +93,18 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
             &format!("is {:?}, expected {FORMAT:?}", m.format),
         ));
     }
+    // Finite, and within what a rig can be (coordinates within ±MAX_COORDINATE_MM): a
+    // finite but absurd geometry (1e308 mm) would calibrate into NaN.
     let finite = |field: &str, xs: &[f64]| -> Result<()> {
-        if xs.iter().all(|x| x.is_finite()) {
-            Ok(())
-        } else {
+        if !xs.iter().all(|x| x.is_finite()) {
             Err(bad(field, "must be finite numbers"))
+        } else if xs.iter().any(|x| x.abs() > MAX_COORDINATE_MM) {
+            Err(bad(
+                field,
+                &format!("must be within ±{MAX_COORDINATE_MM} (mm or px)"),
+            ))
+        } else {
+            Ok(())
         }
     };
     if m.image.width == 0 || m.image.height == 0 || m.image.width > 16384 || m.image.height > 16384
@@ -97,16 +112,25 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
         return Err(bad("image.width/height", "must be between 1 and 16384"));
     }
     finite("image.mm_per_px", &m.image.mm_per_px)?;
-    if m.image.mm_per_px.iter().any(|&k| k <= 0.0) {
+    if m.image
+        .mm_per_px
+        .iter()
+        .any(|&k| k <= 0.0 || k > MAX_MM_PER_PX)
+    {
         return Err(bad(
             "image.mm_per_px",
-            "must be positive (millimetres per pixel, never α)",
+            &format!(
+                "must be above 0 and at most {MAX_MM_PER_PX} (millimetres per pixel, never α)"
+            ),
         ));
     }
     finite("image.origin_px", &m.image.origin_px)?;
     finite("image.probe_thickness_mm", &[m.image.probe_thickness_mm])?;
-    if m.image.probe_thickness_mm <= 0.0 {
-        return Err(bad("image.probe_thickness_mm", "must be positive"));
+    if m.image.probe_thickness_mm <= 0.0 || m.image.probe_thickness_mm > MAX_PROBE_THICKNESS_MM {
+        return Err(bad(
+            "image.probe_thickness_mm",
+            &format!("must be above 0 and at most {MAX_PROBE_THICKNESS_MM} mm"),
+        ));
     }
     finite(
         "bracket_origin_in_tracker_mm",
@@ -125,8 +149,11 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
         }
         finite(name, &list.concat())?;
     }
-    if !(m.fps.is_finite() && m.fps > 0.0) {
-        return Err(bad("fps", "must be a positive number"));
+    if !(m.fps.is_finite() && m.fps > 0.0 && m.fps <= MAX_FPS) {
+        return Err(bad(
+            "fps",
+            &format!("must be above 0 and at most {MAX_FPS}"),
+        ));
     }
     if m.frames_per_cycle == 0 || m.frames_per_cycle > MAX_FRAMES_PER_CYCLE {
         return Err(bad(
@@ -135,8 +162,11 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
         ));
     }
     let gap = m.max_pose_gap_s.unwrap_or(DEFAULT_MAX_POSE_GAP_S);
-    if !(gap.is_finite() && gap > 0.0) {
-        return Err(bad("max_pose_gap_s", "must be a positive number"));
+    if !(gap.is_finite() && gap > 0.0 && gap <= MAX_POSE_GAP_S) {
+        return Err(bad(
+            "max_pose_gap_s",
+            &format!("must be above 0 and at most {MAX_POSE_GAP_S} s"),
+        ));
     }
     let radius = match &m.ball_radius_mm {
         None => DEFAULT_BALL_RADIUS_MM,
