@@ -37,6 +37,10 @@ pub const BLOCK_PHASES: usize = 30;
 /// A marker's mean residual is structure when it is at least this many standard errors
 /// from zero and at least [`STRUCTURE_PX`] in the image.
 pub const STRUCTURE_SE: f64 = 4.0;
+/// A marker's mean residual is judged only with at least this many blocks of
+/// [`BLOCK_PHASES`] behind its standard error (five degrees of freedom: with three, one
+/// cycle's worth, 4 "standard errors" happen by chance across sixteen marker axes).
+pub const STRUCTURE_MIN_BLOCKS: usize = 6;
 pub const STRUCTURE_PX: f64 = 0.25;
 
 /// One phase's rotation uncertainty.
@@ -514,8 +518,9 @@ fn structure_warnings(markers: &[MarkerResidual]) -> Vec<String> {
         let name = format!("marker {} of curve C{}", m.index + 1, m.curve);
         let [mu, mv] = m.mean_px;
         let [su, sv] = m.mean_se_px;
+        let judged = m.observations >= STRUCTURE_MIN_BLOCKS * BLOCK_PHASES;
         for (what, mean, se) in [("depth (v)", mv, sv), ("lateral (u)", mu, su)] {
-            if mean.abs() >= STRUCTURE_PX && mean.abs() >= STRUCTURE_SE * se {
+            if judged && mean.abs() >= STRUCTURE_PX && mean.abs() >= STRUCTURE_SE * se {
                 out.push(format!(
                     "{name}: its {what} residual is {mean:+.2} px on average ({:.0} standard errors) — the model places it off in every frame: its position in dataset.json, its ball size, or a bias of the detector",
                     mean.abs() / se.max(1e-12)

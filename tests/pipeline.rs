@@ -333,3 +333,20 @@ fn implausible_swarm_answers_are_restarted() {
     );
     eprintln!("{restarted} of 12000 phase keys needed a restart");
 }
+
+/// One cycle of the default phantom has three blocks of phases behind a marker's mean
+/// residual: too few to call a mean "structure" (it was called on marker 4 of C1 at
+/// "6 standard errors" with two degrees of freedom); with two cycles the rule applies.
+#[test]
+fn one_cycle_raises_no_mean_residual_warning() {
+    let ds = simulate(&SimConfig::new(Fidelity::Realistic, 1, 1), &|| {});
+    let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
+    let flagged: Vec<&String> = cal
+        .warnings
+        .iter()
+        .filter(|w| w.contains("standard errors"))
+        .collect();
+    assert!(flagged.is_empty(), "{flagged:?}");
+    let u = cal.uncertainty.as_ref().expect("uncertainty");
+    assert!(u.markers.iter().all(|m| m.observations == 90));
+}
