@@ -83,6 +83,7 @@ enum Command {
         /// Folder for result.json and theta.png (created if missing).
         #[arg(long, default_value = "sonocal-demo")]
         out: PathBuf,
+        /// Seed of every random draw (simulation and swarm).
         #[arg(long, default_value_t = 1)]
         seed: u64,
         /// Breathing cycles to simulate (at least 2: the cross-cycle protocol needs two).
@@ -91,6 +92,7 @@ enum Command {
         /// Keep the simulated dataset folder in OUT/dataset instead of a temporary folder.
         #[arg(long)]
         keep_data: bool,
+        /// Where detection and the swarm run: `auto` (a hardware GPU if any, else the CPU), `gpu`, `cpu`.
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
         /// The live stack instead: start the frame and tracker acquisition processes and
@@ -103,6 +105,7 @@ enum Command {
     Simulate {
         /// The dataset folder to write (must not exist, or be empty).
         out: PathBuf,
+        /// `realistic` (tracker noise, its own clock, drift) or `ideal` (none of these).
         #[arg(long, value_enum, default_value = "realistic")]
         fidelity: FidelityArg,
         /// Breathing cycles per sequence.
@@ -133,6 +136,7 @@ enum Command {
         /// detections drawn on a frame.
         #[arg(long)]
         export: Option<PathBuf>,
+        /// Where detection and the swarm run: `auto` (a hardware GPU if any, else the CPU), `gpu`, `cpu`.
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
         #[command(flatten)]
@@ -143,10 +147,12 @@ enum Command {
     },
     /// OpenCV-compatible ORB on one 8-bit PNG.
     Orb {
+        /// An 8-bit grey PNG.
         image: PathBuf,
         /// Features to keep (OpenCV's `nfeatures`).
         #[arg(long, default_value_t = orb::DEFAULT_NFEATURES, value_parser = values::count)]
         nfeatures: usize,
+        /// Write the keypoints and descriptors here (JSON).
         #[arg(long)]
         json: PathBuf,
         /// `gpu` runs every ORB kernel on the GPU (same output as the CPU).
@@ -169,6 +175,7 @@ enum Command {
         /// Frames the ORB rows run on (of the cycle's 180).
         #[arg(long, default_value_t = 180, value_parser = values::count)]
         orb_frames: usize,
+        /// Seed of the simulated cycle.
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
@@ -185,10 +192,13 @@ enum Command {
         /// Breathing cycles of the simulated phantom.
         #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=1000))]
         cycles: u32,
+        /// Seed of the simulated phantom.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Publish the frames (alone: this process is the frame grabber).
         #[arg(long)]
         frames: bool,
+        /// Publish the tracker samples (alone: this process is the tracker).
         #[arg(long)]
         poses: bool,
         /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`
@@ -208,6 +218,7 @@ enum Command {
     Serve {
         /// The stack's dataset.json (image geometry, markers, bracket), or its folder.
         meta: PathBuf,
+        /// Service name prefix the acquisition publishes under.
         #[arg(long, default_value = "sonocal")]
         service: String,
         /// Stop after this many completed cycles (default: run until SIGINT/SIGTERM).
@@ -231,6 +242,7 @@ enum Command {
     Detect {
         /// A .mha / .igs.mha / .mhd sequence file or a dataset folder (docs/formats.md).
         input: PathBuf,
+        /// Write every frame's dots (and with --config their wires) here (JSON).
         #[arg(long)]
         json: PathBuf,
         /// A PLUS device-set configuration: its segmentation settings and N-wire phantom
@@ -252,6 +264,7 @@ enum Command {
         /// The validation recording (sequence file).
         #[arg(long)]
         validation: PathBuf,
+        /// Write the calibration and PRE3D here (JSON).
         #[arg(long)]
         json: PathBuf,
         /// PLUS's results file for the same recordings: report how far apart they are.
@@ -269,15 +282,19 @@ enum Command {
         /// copy in this source tree's tests/data/plus).
         #[arg(long)]
         plus: Option<PathBuf>,
+        /// Seed of the simulated phantom for the dynamic method's rows.
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Write the table here (JSON).
         #[arg(long, default_value = "sonocal-compare.json")]
         json: PathBuf,
     },
     /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a dataset (docs/formats.md)
     /// folder, either way.
     Convert {
+        /// A sequence file or a dataset folder.
         input: PathBuf,
+        /// The sequence file (.mha / .igs.mha / .mhd) or dataset folder to write.
         output: PathBuf,
         /// Reading a PLUS recording: the dataset.json with the markers and bracket.
         #[arg(long)]
@@ -288,6 +305,7 @@ enum Command {
     },
     /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
     Watch {
+        /// Service name prefix the engine publishes under.
         #[arg(long, default_value = "sonocal")]
         service: String,
         /// Stop after this many phases (default: until SIGINT/SIGTERM).
@@ -296,6 +314,7 @@ enum Command {
     },
     /// The paper's printed worked example under both readings of α.
     Paper {
+        /// Seed of the swarm.
         #[arg(long, default_value_t = 1)]
         seed: u64,
     },
@@ -350,12 +369,16 @@ fn gpu_context(b: BackendArg) -> anyhow::Result<Option<GpuContext>> {
 /// The calibration method's choices, shared by `calibrate` and `serve`.
 #[derive(clap::Args, Clone, Copy)]
 struct MethodArgs {
+    /// `markers` (the bright-sphere detector, default) or `orb` (the paper's ORB extraction).
     #[arg(long, value_enum, default_value = "markers")]
     detector: DetectorArg,
+    /// `full` (all three coordinates of every marker, default) or `paper` (eq. 12's zero coordinates).
     #[arg(long, value_enum, default_value = "full")]
     fitness: FitnessArg,
+    /// `unit` (a rotation vector, default) or `paper` (θ and an unnormalised axis, as printed).
     #[arg(long, value_enum, default_value = "unit")]
     rotation: RotationArg,
+    /// Seed of the swarm's random numbers.
     #[arg(long, default_value_t = 1)]
     seed: u64,
     /// Shared parameters to estimate from the recording: auto (what the data identify),

@@ -116,3 +116,27 @@ mod tests {
         assert!(seconds(&long).unwrap_err().len() < 120);
     }
 }
+
+#[cfg(test)]
+mod help {
+    /// Every argument of every command says what it is in `--help` (issue #11: `simulate
+    /// OUT`, `--cycles`, `--seed`, `--json` … had no description).
+    #[test]
+    fn every_argument_is_described() {
+        use clap::CommandFactory;
+        let cli = crate::Cli::command();
+        let mut missing = Vec::new();
+        for sub in cli.get_subcommands() {
+            for a in sub.get_arguments() {
+                let id = a.get_id().as_str();
+                if id == "help" || id == "version" {
+                    continue;
+                }
+                if a.get_help().is_none() && a.get_long_help().is_none() {
+                    missing.push(format!("{} {id}", sub.get_name()));
+                }
+            }
+        }
+        assert!(missing.is_empty(), "no help text: {missing:?}");
+    }
+}
