@@ -876,6 +876,16 @@ pub fn calibrate_detected_on(
         solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
     let backend = detections.backend.then(&solved_by);
     let mut warnings = Vec::new();
+    // The method pairs a frame of each curve per phase: with one sequence missing, every
+    // phase rests on one curve's markers alone (weaker, and not the paper's method).
+    for seq in 1..=2u8 {
+        if !ds.frames.iter().any(|f| f.sequence == seq) {
+            warnings.push(format!(
+                "sequence {seq} (curve C{seq}) has no frames: every phase is solved from curve C{} alone",
+                3 - seq
+            ));
+        }
+    }
     let applied = estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
     let shared = applied.as_ref().and_then(|a| {
         a.covariance

@@ -123,6 +123,34 @@ fn tiny_dataset_is_accepted() {
         .all(|p| p["solved"] == false));
 }
 
+/// A dataset with one sequence calibrates, and says that every phase rests on one curve
+/// (issue #11: it said nothing).
+#[test]
+fn one_sequence_is_warned() {
+    let d = scratch("oneseq");
+    tiny_dataset(&d);
+    let text = std::fs::read_to_string(d.join("frames.csv")).expect("frames.csv");
+    let kept: Vec<&str> = text.lines().filter(|l| !l.starts_with("2,")).collect();
+    std::fs::write(d.join("frames.csv"), kept.join("\n") + "\n").expect("w");
+    let out = d.join("r.json");
+    let o = sonocal(&[
+        "calibrate",
+        d.to_str().expect("utf8"),
+        "--json",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json");
+    let warnings = v["warnings"].as_array().expect("warnings");
+    assert!(
+        warnings.iter().any(|w| w
+            .as_str()
+            .is_some_and(|w| w.contains("sequence 2 (curve C2) has no frames"))),
+        "{warnings:?}"
+    );
+}
+
 #[test]
 fn missing_dataset_json() {
     let d = scratch("nojson");
