@@ -93,10 +93,8 @@ fn expect_refused(dir: &Path, needles: &[&str]) {
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
 }
 
-#[test]
-fn tiny_dataset_is_accepted() {
-    let d = scratch("ok");
-    tiny_dataset(&d);
+/// `calibrate DIR --json DIR/r.json`, which must succeed: the result.
+fn calibrated(d: &Path) -> serde_json::Value {
     let out = d.join("r.json");
     let o = sonocal(&[
         "calibrate",
@@ -105,8 +103,14 @@ fn tiny_dataset_is_accepted() {
         out.to_str().expect("utf8"),
     ]);
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json");
+    serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json")
+}
+
+#[test]
+fn tiny_dataset_is_accepted() {
+    let d = scratch("ok");
+    tiny_dataset(&d);
+    let v = calibrated(&d);
     validate(&v);
     // No markers in these frames: every frame is reported short, nothing is invented.
     assert_eq!(
@@ -132,16 +136,7 @@ fn one_sequence_is_warned() {
     let text = std::fs::read_to_string(d.join("frames.csv")).expect("frames.csv");
     let kept: Vec<&str> = text.lines().filter(|l| !l.starts_with("2,")).collect();
     std::fs::write(d.join("frames.csv"), kept.join("\n") + "\n").expect("w");
-    let out = d.join("r.json");
-    let o = sonocal(&[
-        "calibrate",
-        d.to_str().expect("utf8"),
-        "--json",
-        out.to_str().expect("utf8"),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json");
+    let v = calibrated(&d);
     let warnings = v["warnings"].as_array().expect("warnings");
     assert!(
         warnings.iter().any(|w| w
