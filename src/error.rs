@@ -39,7 +39,7 @@ impl Error {
     pub fn file(path: impl Into<PathBuf>, msg: impl Into<String>) -> Self {
         Error::File {
             path: path.into(),
-            msg: msg.into(),
+            msg: cut(&msg.into(), MAX_MESSAGE_CHARS),
         }
     }
 
@@ -47,7 +47,7 @@ impl Error {
         Error::Line {
             path: path.into(),
             line,
-            msg: msg.into(),
+            msg: cut(&msg.into(), MAX_MESSAGE_CHARS),
         }
     }
 
@@ -60,3 +60,50 @@ impl Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// The most characters of a message a file's content can put in an error: a parser that
+/// quotes the offending text (serde quotes a whole string value) must not echo a 10 MB
+/// field back at the user.
+pub const MAX_MESSAGE_CHARS: usize = 240;
+
+/// The most characters of one offending value [`shown`] quotes.
+pub const MAX_SHOWN_CHARS: usize = 60;
+
+/// `s` cut to `max` characters, with how many more there were.
+pub fn cut(s: &str, max: usize) -> String {
+    match s.char_indices().nth(max) {
+        None => s.to_string(),
+        Some((at, _)) => format!(
+            "{}… ({} more characters)",
+            &s[..at],
+            s[at..].chars().count()
+        ),
+    }
+}
+
+/// A value from the input as an error quotes it: in quotes, cut to
+/// [`MAX_SHOWN_CHARS`] characters.
+pub fn shown(s: &str) -> String {
+    match s.char_indices().nth(MAX_SHOWN_CHARS) {
+        None => format!("{s:?}"),
+        Some((at, _)) => format!("{:?}…", &s[..at]),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn long_input_is_cut_in_messages() {
+        let big = "9".repeat(10_000_000);
+        let e = Error::file("x.json", format!("invalid number {big}"));
+        let text = e.to_string();
+        assert!(text.len() < MAX_MESSAGE_CHARS + 80, "{}", text.len());
+        assert!(text.contains("more characters"), "{text}");
+        assert!(shown(&big).len() <= MAX_SHOWN_CHARS + 8);
+        assert_eq!(shown("ab"), "\"ab\"");
+        assert_eq!(cut("héllo", 2), "hé… (3 more characters)");
+        assert_eq!(cut("héllo", 5), "héllo");
+    }
+}

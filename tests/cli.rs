@@ -9,45 +9,10 @@ use std::path::Path;
 use std::process::Command;
 
 use sonocal::dataset::DatasetMeta;
-use sonocal::io::dataset::{meta_json, FRAMES_HEADER, POSES_HEADER};
+use sonocal::io::dataset::meta_json;
 use sonocal::GrayImage;
 
-use common::{scratch, sonocal};
-
-/// A tiny valid dataset: 64×48 frames, 2 frames per cycle, 1 cycle, tracker at 60 Hz.
-fn tiny_dataset(dir: &Path) {
-    let mut meta = DatasetMeta::paper_default();
-    meta.image.width = 64;
-    meta.image.height = 48;
-    meta.frames_per_cycle = 2;
-    std::fs::write(dir.join("dataset.json"), meta_json(&meta)).expect("dataset.json");
-    std::fs::create_dir_all(dir.join("frames")).expect("frames/");
-    let img = GrayImage {
-        width: 64,
-        height: 48,
-        data: (0..64 * 48).map(|i| (i % 251) as u8).collect(),
-    };
-    let png = sonocal::io::png::encode_gray8(&img).expect("png");
-    let mut frames = format!("{FRAMES_HEADER}\n");
-    for s in 1..=2 {
-        for f in 0..2 {
-            let name = format!("frames/s{s}_{f}.png");
-            std::fs::write(dir.join(&name), &png).expect("frame");
-            frames.push_str(&format!("{s},{f},{},{name}\n", 0.1 + f as f64 / 30.0));
-        }
-    }
-    std::fs::write(dir.join("frames.csv"), frames).expect("frames.csv");
-    let mut poses = format!("{POSES_HEADER}\n");
-    for s in 1..=2 {
-        for k in 0..10 {
-            poses.push_str(&format!(
-                "{s},{},0.5822,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78\n",
-                k as f64 / 60.0
-            ));
-        }
-    }
-    std::fs::write(dir.join("poses.csv"), poses).expect("poses.csv");
-}
+use common::{scratch, sonocal, tiny_dataset, validate};
 
 fn replace_line(path: &Path, line: usize, text: &str) {
     let s = std::fs::read_to_string(path).expect("read");
@@ -66,6 +31,7 @@ fn expect_refused(dir: &Path, needles: &[&str]) {
         dir.to_str().expect("utf8"),
         "--json",
         out.to_str().expect("utf8"),
+        "--force",
     ]);
     let stderr = String::from_utf8_lossy(&o.stderr);
     let lines: Vec<&str> = stderr
@@ -437,68 +403,6 @@ fn bench_writes_its_table_as_json() {
     );
 }
 
-/// Output paths are checked before any work, errors name the path once, an input is
-/// never overwritten, and a device, a pipe or a symlink is not replaced by a regular
-/// file (issue #11).
-#[test]
-fn outputs_are_checked_first_and_never_replace_what_they_should_not() {
-    use std::os::unix::fs::FileTypeExt;
-    let d = scratch("outputs");
-    tiny_dataset(&d);
-    let ds = d.to_str().expect("utf8");
-    let one_error = |o: &std::process::Output, needles: &[&str]| {
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
-        assert_eq!(o.status.code(), Some(1), "{stderr}");
-        assert_eq!(lines.len(), 1, "{stderr}");
-        for n in needles {
-            assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
-        }
-        // The system's message once, not repeated as a cause.
-        assert!(lines[0].matches("os error").count() <= 1, "{}", lines[0]);
-    };
-    // A missing folder: refused before the calibration (no "backend:" line, nothing run).
-    let missing = d.join("no/such/r.json");
-    let o = sonocal(&["calibrate", ds, "--json", missing.to_str().expect("utf8")]);
-    one_error(&o, &["does not exist", "no/such"]);
-    assert!(!String::from_utf8_lossy(&o.stderr).contains("backend:"));
-    // A folder in the file's place.
-    let o = sonocal(&["calibrate", ds, "--json", ds]);
-    one_error(&o, &["is a folder"]);
-    // One of the inputs.
-    let meta = d.join("dataset.json");
-    let before = std::fs::read(&meta).expect("dataset.json");
-    let o = sonocal(&["calibrate", ds, "--json", meta.to_str().expect("utf8")]);
-    one_error(&o, &["is one of the inputs"]);
-    assert_eq!(std::fs::read(&meta).expect("dataset.json"), before);
-    // A device stays a device.
-    let o = sonocal(&["calibrate", ds, "--json", "/dev/null"]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(std::fs::metadata("/dev/null")
-        .expect("/dev/null")
-        .file_type()
-        .is_char_device());
-    // A symlink is kept and its target replaced.
-    let real = d.join("real.json");
-    std::fs::write(&real, "old").expect("write");
-    let link = d.join("link.json");
-    std::os::unix::fs::symlink("real.json", &link).expect("symlink");
-    let o = sonocal(&["calibrate", ds, "--json", link.to_str().expect("utf8")]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    assert!(std::fs::symlink_metadata(&link)
-        .expect("link")
-        .file_type()
-        .is_symlink());
-    let v: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&real).expect("real")).expect("json");
-    validate(&v);
-    // A symlink to nothing is refused, and nothing is created.
-    let dangling = d.join("dangling.json");
-    std::os::unix::fs::symlink("nowhere/x.json", &dangling).expect("symlink");
-    let o = sonocal(&["calibrate", ds, "--json", dangling.to_str().expect("utf8")]);
-    one_error(&o, &["symbolic link to nothing"]);
-}
-
 /// Without `XDG_RUNTIME_DIR`, probing the adapter (`--backend auto`) must not make Mesa
 /// print an error a user would read as sonocal's.
 #[test]
@@ -679,25 +583,6 @@ fn dataset_json_schema_reader_and_docs_agree() {
             "docs/formats.md does not document `{k}`"
         );
     }
-}
-
-fn validate(v: &serde_json::Value) {
-    let schema: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(
-            Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/result.schema.json"),
-        )
-        .expect("schema"),
-    )
-    .expect("schema json");
-    let validator = jsonschema::validator_for(&schema).expect("valid schema");
-    let errors: Vec<String> = validator
-        .iter_errors(v)
-        .map(|e| format!("{} at {}", e, e.instance_path))
-        .collect();
-    assert!(
-        errors.is_empty(),
-        "result does not match schema/result.schema.json: {errors:?}"
-    );
 }
 
 /// `simulate` then `calibrate` from the folder: the result validates against the schema

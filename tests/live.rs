@@ -60,7 +60,7 @@ fn dataset_folder(
 fn rig_folder(cfg: &SimConfig, name: &str) -> (Dataset, Vec<RawPose>, common::Scratch) {
     let dir = common::scratch(&format!("live-{name}"));
     let ds = simulate(cfg, &|| {});
-    sonocal::io::dataset::write_dataset(&dir, &ds, &|| {}).expect("write");
+    sonocal::io::dataset::write_dataset(&dir, false, &ds, &|| {}).expect("write");
     let back = sonocal::io::dataset::read_dataset(&dir).expect("read");
     let raw = raw_poses(&dir);
     (back, raw, dir)

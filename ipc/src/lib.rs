@@ -183,6 +183,25 @@ pub fn terminate(pid: u32) -> bool {
         .is_ok()
 }
 
+static STOP_SEEN: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
+
+/// Whether this process was asked to end (SIGINT or SIGTERM) since the first call, which
+/// installs the handlers: from then on those signals no longer end the process, so a
+/// long writer that polls this between steps can remove what it half-wrote and stop.
+/// Sticky: once true, always true.
+pub fn stop_requested() -> bool {
+    use core::sync::atomic::Ordering;
+    use iceoryx2_bb_posix::signal::SignalHandler;
+    if STOP_SEEN.load(Ordering::Relaxed) {
+        return true;
+    }
+    if SignalHandler::termination_requested() {
+        STOP_SEEN.store(true, Ordering::Relaxed);
+        return true;
+    }
+    false
+}
+
 /// Any failure of the transport, with what was being done.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IpcError(pub String);

@@ -56,9 +56,14 @@ pub fn write_sequence(
         global.push((KEY_TRUTH.to_string(), json));
     }
     let g = &ds.meta.image;
+    crate::io::sweep_stale(out);
     let mut w =
         SequenceWriter::create(out, g.width as usize, g.height as usize, compressed, global)?;
     for f in &ds.frames {
+        if crate::interrupted() {
+            // The writer's temporary pixel file goes with it (Drop); nothing is replaced.
+            return Err(Error::file(out, "interrupted: not written"));
+        }
         let img = load_frame(ds, f)?;
         let pose = ds
             .pose_at(f.sequence, f.timestamp_s)
@@ -166,12 +171,20 @@ pub fn read_sequence_dataset(path: &Path, meta: Option<DatasetMeta>) -> Result<D
 /// Converts a sequence file into a dataset folder frame by frame (one frame in memory at
 /// a time; the folder appears whole at the end or not at all). Returns the dataset read
 /// (its frames pointing at files that were renamed into `out`).
-pub fn sequence_to_folder(path: &Path, meta: Option<DatasetMeta>, out: &Path) -> Result<Dataset> {
+pub fn sequence_to_folder(
+    path: &Path,
+    meta: Option<DatasetMeta>,
+    out: &Path,
+    force: bool,
+) -> Result<Dataset> {
     let mut read = None;
-    crate::io::dataset::write_staged(out, |staging| {
+    crate::io::write_staged(out, force, crate::io::dataset::dataset_entry, |staging| {
         let frames = staging.join("frames");
         std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
         let ds = read_sequence_with(path, meta, &mut |sequence, frame, img| {
+            if crate::interrupted() {
+                return Err(Error::file(out, "interrupted: not written"));
+            }
             let name = crate::io::dataset::frame_file_name(sequence, frame);
             let file = staging.join(&name);
             let bytes = crate::io::png::encode_gray8(&img).map_err(|m| Error::file(&file, m))?;

@@ -352,14 +352,6 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
 }
 
 /// A field as an error message quotes it: at most 80 characters.
-fn short(s: &str) -> String {
-    let mut t: String = s.chars().take(80).collect();
-    if s.chars().count() > 80 {
-        t.push('…');
-    }
-    t
-}
-
 /// Parses `frames.csv` text: rows sorted by (sequence, frame), timestamps increasing
 /// within a sequence, every file present under `root`.
 pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<FrameEntry>> {
@@ -395,8 +387,8 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
                 frames_path,
                 line,
                 format!(
-                    "field `file` is {:?}: it must be a path inside the dataset folder, relative to it (no leading /, no ..)",
-                    short(c[3])
+                    "field `file` is {}: it must be a path inside the dataset folder, relative to it (no leading /, no ..)",
+                    crate::error::shown(c[3])
                 ),
             ));
         }
@@ -537,40 +529,73 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
 }
 
 /// Writes a dataset folder with its frames as PNG, atomically: everything goes into a
-/// hidden sibling folder that is renamed into place at the end. `out` must not exist
-/// or be an empty folder.
-pub fn write_dataset(out: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<()> {
-    write_staged(out, |staging| write_into(staging, ds, progress))
+/// hidden sibling folder that is renamed into place at the end. `out` must not exist or
+/// be an empty folder; with `force`, an earlier dataset folder there is replaced
+/// ([`crate::io::write_staged`]).
+pub fn write_dataset(
+    out: &Path,
+    force: bool,
+    ds: &Dataset,
+    progress: &(dyn Fn() + Sync),
+) -> Result<()> {
+    super::write_staged(out, force, dataset_entry, |staging| {
+        write_into(staging, ds, progress)
+    })
 }
 
-/// Runs `fill` on a hidden sibling folder of `out` and renames it into place when it
-/// succeeds (removing it when not): `out` must not exist or be an empty folder.
-pub fn write_staged(out: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    if out.exists() {
-        let empty = out.is_dir()
-            && std::fs::read_dir(out)
-                .map_err(|e| Error::io(out, e))?
-                .next()
-                .is_none();
-        if !empty {
-            return Err(Error::file(
-                out,
-                "already exists and is not an empty folder; not overwriting it",
-            ));
+/// Simulates an acquisition straight into a dataset folder, a batch of frames at a time
+/// (memory stays at one batch, whatever the cycles): the same folder as
+/// [`write_dataset`] of [`crate::sim::simulate`], without holding every frame.
+pub fn simulate_to_folder(
+    out: &Path,
+    force: bool,
+    config: &crate::sim::SimConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Result<()> {
+    const BATCH: usize = 64;
+    let plan = crate::sim::plan(config);
+    super::write_staged(out, force, dataset_entry, |staging| {
+        std::fs::create_dir_all(staging.join("frames")).map_err(|e| Error::io(staging, e))?;
+        let mut frames = Vec::with_capacity(plan.frames.len());
+        for batch in plan.frames.chunks(BATCH) {
+            if crate::interrupted() {
+                return Err(Error::Invalid("interrupted: nothing written".into()));
+            }
+            crate::par::try_map(batch, |planned| -> Result<()> {
+                let img = crate::sim::render_frame(config, planned);
+                let path = staging.join(frame_file_name(planned.0, planned.1));
+                let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+                std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
+                progress();
+                Ok(())
+            })?;
+            frames.extend(batch.iter().map(|(seq, f, t, _)| FrameEntry {
+                sequence: *seq,
+                frame: *f,
+                timestamp_s: *t,
+                source: FrameSource::File(out.join(frame_file_name(*seq, *f))),
+                line: 0,
+            }));
         }
-    }
-    let staging = super::temp_sibling(out);
-    let _ = std::fs::remove_dir_all(&staging);
-    let result = fill(&staging).and_then(|_| {
-        if out.exists() {
-            std::fs::remove_dir(out).map_err(|e| Error::io(out, e))?;
-        }
-        std::fs::rename(&staging, out).map_err(|e| Error::io(out, e))
-    });
-    if result.is_err() {
-        let _ = std::fs::remove_dir_all(&staging);
-    }
-    result
+        let ds = Dataset {
+            root: Some(out.to_path_buf()),
+            meta: config.meta.clone(),
+            frames,
+            poses: plan.poses.clone(),
+            truth: Some(plan.truth.clone()),
+            warnings: Vec::new(),
+        };
+        write_tables(staging, &ds)
+    })
+}
+
+/// Whether `name` is one a dataset folder's writer puts at its top (what `--force` may
+/// replace): the four tables and `frames/`.
+pub fn dataset_entry(name: &str) -> bool {
+    matches!(
+        name,
+        "dataset.json" | "frames.csv" | "poses.csv" | "truth.json" | "frames"
+    )
 }
 
 /// A frame's PNG inside a dataset folder.

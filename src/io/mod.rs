@@ -91,6 +91,161 @@ pub fn check_writable(path: &Path) -> Result<()> {
     }
 }
 
+/// Checks, before any work, a file output under the one policy every command follows: it
+/// is writable ([`check_writable`]), and a file already there is replaced only with
+/// `force` (a device or a pipe is written through, never "replaced", so it needs none).
+pub fn check_file_output(path: &Path, force: bool) -> Result<()> {
+    if let Target::File(real) = target(path)? {
+        if !force && real.exists() {
+            return Err(Error::file(path, "exists; pass --force to replace it"));
+        }
+    }
+    check_writable(path)
+}
+
+/// What a folder output may replace under `--force`: the names its writer puts at the
+/// top of the folder (a dataset's tables and `frames/`, an export's transforms and
+/// figures). A folder holding anything else is never replaced.
+pub type Owned = fn(&str) -> bool;
+
+/// Checks, before any work, a folder output (a dataset, an export): its parent exists
+/// and takes a new entry; the folder is absent or empty, or, with `force`, holds only
+/// what `owned` says its writer writes there.
+pub fn check_folder_output(out: &Path, force: bool, owned: Owned) -> Result<()> {
+    match std::fs::symlink_metadata(out) {
+        Ok(m) if m.file_type().is_symlink() => {
+            return Err(Error::file(
+                out,
+                "is a symbolic link; name the folder itself",
+            ))
+        }
+        Ok(m) if !m.is_dir() => return Err(Error::file(out, "exists and is not a folder")),
+        Ok(_) => {
+            let entries = std::fs::read_dir(out).map_err(|e| Error::io(out, e))?;
+            let names: Vec<String> = entries
+                .flatten()
+                .map(|e| e.file_name().to_string_lossy().into_owned())
+                .collect();
+            if !names.is_empty() && !force {
+                return Err(Error::file(
+                    out,
+                    "exists and is not empty; pass --force to replace it",
+                ));
+            }
+            if let Some(foreign) = names.iter().find(|n| !owned(n)) {
+                return Err(Error::file(
+                    out,
+                    format!(
+                        "holds {}, which sonocal does not write there; not replaced, even with --force",
+                        crate::error::shown(foreign)
+                    ),
+                ));
+            }
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+        Err(e) => return Err(Error::io(out, e)),
+    }
+    let parent = match out.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p,
+        _ => Path::new("."),
+    };
+    if !parent.is_dir() {
+        return Err(Error::file(
+            out,
+            format!("the folder {} does not exist", parent.display()),
+        ));
+    }
+    let probe = temp_sibling(out);
+    std::fs::create_dir(&probe).map_err(|e| Error::io(out, e))?;
+    let _ = std::fs::remove_dir(&probe);
+    Ok(())
+}
+
+/// Writes a folder output whole or not at all: `fill` writes into a hidden sibling that
+/// replaces `out` when it succeeds (and is removed when it fails). `out` is checked with
+/// [`check_folder_output`] first; a folder it replaces is removed only after the new one
+/// is in place.
+pub fn write_staged(
+    out: &Path,
+    force: bool,
+    owned: Owned,
+    fill: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
+    check_folder_output(out, force, owned)?;
+    sweep_stale(out);
+    let staging = temp_sibling(out);
+    let _ = std::fs::remove_dir_all(&staging);
+    let result = fill(&staging).and_then(|_| {
+        if !out.exists() {
+            return std::fs::rename(&staging, out).map_err(|e| Error::io(out, e));
+        }
+        let old = out.with_file_name(format!(
+            ".{}.old-{}",
+            out.file_name()
+                .map(|n| n.to_string_lossy())
+                .unwrap_or_default(),
+            std::process::id()
+        ));
+        std::fs::rename(out, &old).map_err(|e| Error::io(out, e))?;
+        if let Err(e) = std::fs::rename(&staging, out) {
+            let _ = std::fs::rename(&old, out);
+            return Err(Error::io(out, e));
+        }
+        let _ = std::fs::remove_dir_all(&old);
+        Ok(())
+    });
+    if result.is_err() {
+        let _ = std::fs::remove_dir_all(&staging);
+    }
+    result
+}
+
+/// Removes what an earlier, killed writer of `path` left beside it: `.NAME.tmp-PID`,
+/// `.NAME.pixels.tmp-PID` and `.NAME.old-PID` whose process is gone. Another running
+/// writer's are left alone.
+pub fn sweep_stale(path: &Path) {
+    let (Some(name), Some(parent)) = (path.file_name(), path.parent()) else {
+        return;
+    };
+    let parent = if parent.as_os_str().is_empty() {
+        Path::new(".")
+    } else {
+        parent
+    };
+    let name = name.to_string_lossy();
+    let stem = Path::new(name.as_ref())
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let prefixes = [
+        format!(".{name}.tmp-"),
+        format!(".{name}.old-"),
+        format!(".{stem}.pixels.tmp-"),
+    ];
+    let Ok(entries) = std::fs::read_dir(parent) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let n = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = prefixes
+            .iter()
+            .find_map(|p| n.strip_prefix(p.as_str()))
+            .and_then(|rest| rest.parse::<u32>().ok())
+        else {
+            continue;
+        };
+        if pid == std::process::id() || Path::new(&format!("/proc/{pid}")).exists() {
+            continue;
+        }
+        let p = e.path();
+        let _ = if p.is_dir() {
+            std::fs::remove_dir_all(&p)
+        } else {
+            std::fs::remove_file(&p)
+        };
+    }
+}
+
 /// Writes `bytes` to `path` through a temporary file in the same folder and a rename,
 /// so that a reader sees either the old file or the whole new one. A symlink is followed
 /// and its target replaced; a character device or a pipe is written through (never

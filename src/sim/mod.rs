@@ -104,11 +104,13 @@ impl SimConfig {
 #[derive(Debug, Clone)]
 pub struct Plan {
     pub motion: Motion,
-    /// (sequence, frame, timestamp, scene).
-    pub frames: Vec<(u8, u32, f64, Scene)>,
+    pub frames: Vec<PlannedFrame>,
     pub poses: [Vec<PoseSample>; 2],
     pub truth: Truth,
 }
+
+/// One frame of a [`Plan`]: (sequence, frame, timestamp, scene).
+pub type PlannedFrame = (u8, u32, f64, Scene);
 
 /// Lays out the acquisition: where every ball is in every frame, what the tracker reports.
 pub fn plan(config: &SimConfig) -> Plan {
@@ -274,12 +276,18 @@ pub fn render_frames(
     plan: &Plan,
     progress: &(dyn Fn() + Sync),
 ) -> Vec<GrayImage> {
-    crate::par::map(&plan.frames, |(seq, f, _, scene)| {
-        let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
-        let img = ultrasound::render(scene, &config.ultrasound, &mut rng);
+    crate::par::map(&plan.frames, |frame| {
+        let img = render_frame(config, frame);
         progress();
         img
     })
+}
+
+/// Renders one planned frame `(sequence, frame, timestamp, scene)`: the same pixels
+/// whichever order or batch frames are rendered in (each frame's speckle has its own seed).
+pub fn render_frame(config: &SimConfig, (seq, f, _, scene): &PlannedFrame) -> GrayImage {
+    let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
+    ultrasound::render(scene, &config.ultrasound, &mut rng)
 }
 
 /// Simulates an acquisition into an in-memory [`Dataset`].

@@ -194,3 +194,64 @@ pub fn truth_pixel_frames(ds: &sonocal::Dataset) -> Vec<sonocal::calibrate::Fram
         .collect();
     sonocal::calibrate::frames_with_markers(ds, &markers).expect("frames")
 }
+
+/// A tiny valid dataset: 64×48 frames, 2 frames per cycle, 1 cycle, tracker at 60 Hz.
+#[allow(dead_code)]
+pub fn tiny_dataset(dir: &std::path::Path) {
+    let mut meta = sonocal::dataset::DatasetMeta::paper_default();
+    meta.image.width = 64;
+    meta.image.height = 48;
+    meta.frames_per_cycle = 2;
+    std::fs::write(
+        dir.join("dataset.json"),
+        sonocal::io::dataset::meta_json(&meta),
+    )
+    .expect("dataset.json");
+    std::fs::create_dir_all(dir.join("frames")).expect("frames/");
+    let img = sonocal::GrayImage {
+        width: 64,
+        height: 48,
+        data: (0..64 * 48).map(|i| (i % 251) as u8).collect(),
+    };
+    let png = sonocal::io::png::encode_gray8(&img).expect("png");
+    let mut frames = format!("{}\n", sonocal::io::dataset::FRAMES_HEADER);
+    for s in 1..=2 {
+        for f in 0..2 {
+            let name = format!("frames/s{s}_{f}.png");
+            std::fs::write(dir.join(&name), &png).expect("frame");
+            frames.push_str(&format!("{s},{f},{},{name}\n", 0.1 + f as f64 / 30.0));
+        }
+    }
+    std::fs::write(dir.join("frames.csv"), frames).expect("frames.csv");
+    let mut poses = format!("{}\n", sonocal::io::dataset::POSES_HEADER);
+    for s in 1..=2 {
+        for k in 0..10 {
+            poses.push_str(&format!(
+                "{s},{},0.5822,-0.3791,0.7014,0.1651,224.74,-206.98,-2230.78\n",
+                k as f64 / 60.0
+            ));
+        }
+    }
+    std::fs::write(dir.join("poses.csv"), poses).expect("poses.csv");
+}
+
+/// Checks a result JSON against schema/result.schema.json.
+#[allow(dead_code)]
+pub fn validate(v: &serde_json::Value) {
+    let schema: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("schema/result.schema.json"),
+        )
+        .expect("schema"),
+    )
+    .expect("schema json");
+    let validator = jsonschema::validator_for(&schema).expect("valid schema");
+    let errors: Vec<String> = validator
+        .iter_errors(v)
+        .map(|e| format!("{} at {}", e, e.instance_path))
+        .collect();
+    assert!(
+        errors.is_empty(),
+        "result does not match schema/result.schema.json: {errors:?}"
+    );
+}

@@ -17,27 +17,31 @@ use sonocal::solve::FitnessMode;
 use super::{bar, cmd_simulate, gpu_backend, write_json, BackendArg, FidelityArg};
 use sonocal::io;
 
-/// Creates `out` and returns the folder the demo simulates into: `out/dataset` kept, or a
-/// temporary one named after `tag`; whatever was there is removed first.
+/// Creates `out` (its parent exists: checked before) and returns the folder the demo
+/// simulates into: `out/dataset` kept, or a temporary one named after `tag`.
 pub(super) fn demo_folder(out: &Path, keep_data: bool, tag: &str) -> anyhow::Result<PathBuf> {
-    std::fs::create_dir_all(out)
-        .with_context(|| format!("{}: cannot create the output folder", out.display()))?;
-    let data_dir = if keep_data {
+    if !out.is_dir() {
+        std::fs::create_dir(out)
+            .with_context(|| format!("{}: cannot create the output folder", out.display()))?;
+    }
+    Ok(if keep_data {
         out.join("dataset")
     } else {
         std::env::temp_dir().join(format!("{tag}-{}", std::process::id()))
-    };
-    if data_dir.exists() {
-        std::fs::remove_dir_all(&data_dir)
-            .with_context(|| format!("{}: cannot replace", data_dir.display()))?;
-    }
-    Ok(data_dir)
+    })
 }
 
-/// The demos' phantom: the default rig, realistic, into `data_dir`.
-pub(super) fn simulate_phantom(data_dir: &Path, cycles: u32, seed: u64) -> anyhow::Result<()> {
+/// The demos' phantom: the default rig, realistic, into `data_dir` (replaced with
+/// `force`; a temporary folder of this process is always ours to replace).
+pub(super) fn simulate_phantom(
+    data_dir: &Path,
+    force: bool,
+    cycles: u32,
+    seed: u64,
+) -> anyhow::Result<()> {
     cmd_simulate(
         data_dir,
+        force,
         FidelityArg::Realistic,
         cycles,
         seed,
@@ -60,6 +64,7 @@ pub(super) fn measured_row(method: &str, cal: &Calibration, protocol: &str) -> T
 
 pub(super) fn cmd_demo(
     out: &Path,
+    force: bool,
     seed: u64,
     cycles: u32,
     keep_data: bool,
@@ -69,7 +74,7 @@ pub(super) fn cmd_demo(
     let backend = gpu_backend(backend_arg)?;
     let data_dir = demo_folder(out, keep_data, "sonocal-demo")?;
     println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
-    simulate_phantom(&data_dir, cycles, seed)?;
+    simulate_phantom(&data_dir, force || !keep_data, cycles, seed)?;
     let result = (|| -> anyhow::Result<()> {
         let ds = read_dataset(&data_dir)?;
         let base = CalibrationConfig {

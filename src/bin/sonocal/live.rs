@@ -120,6 +120,7 @@ pub(super) fn cmd_serve(
 /// this process, real time; every child is stopped and waited for before returning.
 pub(super) fn cmd_demo_live(
     out: &Path,
+    force: bool,
     seed: u64,
     cycles: u32,
     keep_data: bool,
@@ -129,7 +130,7 @@ pub(super) fn cmd_demo_live(
     let start = Instant::now();
     let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
     println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
-    simulate_phantom(&data_dir, cycles, seed)?;
+    simulate_phantom(&data_dir, force || !keep_data, cycles, seed)?;
     let exe = std::env::current_exe().context("locating the sonocal executable")?;
     let service = format!("sonocal-demo-{}", std::process::id());
     let mut children: Vec<std::process::Child> = Vec::new();

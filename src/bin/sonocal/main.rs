@@ -24,6 +24,7 @@ use sonocal::solve::FitnessMode;
 
 mod demo;
 mod live;
+mod outputs;
 mod plus;
 mod tools;
 mod values;
@@ -42,6 +43,10 @@ use tools::{cmd_bench, cmd_orb, cmd_paper};
 struct Cli {
     #[command(subcommand)]
     command: Command,
+    /// Replace outputs that are already there: files, and folders holding only what
+    /// sonocal writes in them. Without it an existing output is refused before any work.
+    #[arg(long, global = true)]
+    force: bool,
 }
 
 #[derive(Clone, Copy, ValueEnum)]
@@ -162,9 +167,9 @@ enum Command {
     /// CPU against GPU on the same fixture (one simulated cycle in memory): markers,
     /// swarm, the whole recalibration, ORB and an empty submission; a table and JSON.
     Bench {
-        /// Where the table goes as JSON.
-        #[arg(long, default_value = "sonocal-bench.json")]
-        json: PathBuf,
+        /// Also write the table here (JSON).
+        #[arg(long)]
+        json: Option<PathBuf>,
         /// `auto` (default) adds the GPU when any adapter exists, a software one included
         /// (the table says so); `gpu` requires one; `cpu` times the CPU only.
         #[arg(long, value_enum, default_value = "auto")]
@@ -285,9 +290,9 @@ enum Command {
         /// Seed of the simulated phantom for the dynamic method's rows.
         #[arg(long, default_value_t = 1)]
         seed: u64,
-        /// Write the table here (JSON).
-        #[arg(long, default_value = "sonocal-compare.json")]
-        json: PathBuf,
+        /// Also write the table here (JSON).
+        #[arg(long)]
+        json: Option<PathBuf>,
     },
     /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a dataset (docs/formats.md)
     /// folder, either way.
@@ -444,95 +449,6 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Whether two paths name one existing file.
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
-}
-
-impl Command {
-    /// The files the command reads that an output must not replace: a dataset folder's
-    /// own files and frames, a sequence file, a configuration.
-    fn input_files(&self) -> Vec<PathBuf> {
-        let dataset = |d: &Path| -> Vec<PathBuf> {
-            if !d.is_dir() {
-                return vec![d.to_path_buf()];
-            }
-            let mut v: Vec<PathBuf> = ["dataset.json", "frames.csv", "poses.csv", "truth.json"]
-                .iter()
-                .map(|n| d.join(n))
-                .collect();
-            if let Ok(rd) = std::fs::read_dir(d.join("frames")) {
-                v.extend(rd.flatten().map(|e| e.path()));
-            }
-            v
-        };
-        let mut v = Vec::new();
-        match self {
-            Command::Calibrate {
-                dataset: d, meta, ..
-            } => {
-                v.extend(dataset(d));
-                v.extend(meta.clone());
-            }
-            Command::Serve { meta, .. } => v.extend(dataset(meta)),
-            Command::Orb { image, .. } => v.push(image.clone()),
-            Command::Convert { input, meta, .. } => {
-                v.extend(dataset(input));
-                v.extend(meta.clone());
-            }
-            Command::Detect {
-                input,
-                config,
-                reference,
-                ..
-            } => {
-                v.extend(dataset(input));
-                v.extend(config.clone());
-                v.extend(reference.clone());
-            }
-            Command::Nwire {
-                config,
-                calibration,
-                validation,
-                baseline,
-                ..
-            } => {
-                v.extend([config.clone(), calibration.clone(), validation.clone()]);
-                v.extend(baseline.clone());
-            }
-            _ => {}
-        }
-        v
-    }
-
-    /// The files the command writes (folders it creates are not among them).
-    fn output_files(&self) -> Vec<&Path> {
-        let mut v: Vec<&Path> = Vec::new();
-        match self {
-            Command::Calibrate { json, figure, .. } => {
-                v.extend(json.as_deref());
-                v.extend(figure.as_deref());
-            }
-            Command::Serve { json, .. } => v.extend(json.as_deref()),
-            Command::Orb { json, .. }
-            | Command::Bench { json, .. }
-            | Command::Detect { json, .. }
-            | Command::Compare { json, .. } => v.push(json),
-            Command::Nwire { json, itk, .. } => {
-                v.push(json);
-                v.extend(itk.as_deref());
-            }
-            // A sequence file it replaces (a folder it creates is checked by convert).
-            Command::Convert { output, .. } if !output.is_dir() => v.push(output),
-            _ => {}
-        }
-        v
-    }
-}
-
 /// `simulate`'s rig options.
 #[derive(clap::Args, Default)]
 pub(crate) struct RigArgs {
@@ -625,6 +541,7 @@ fn sim_config(
 
 fn cmd_simulate(
     out: &Path,
+    force: bool,
     fidelity: FidelityArg,
     cycles: u32,
     seed: u64,
@@ -634,11 +551,9 @@ fn cmd_simulate(
     let fidelity = cfg.fidelity;
     let n = (cfg.meta.frames_per_cycle * cycles * 2) as usize;
     let pb = bar(n, "simulate");
-    let ds = sim::simulate(&cfg, &|| pb.inc(1));
+    let written = io::dataset::simulate_to_folder(out, force, &cfg, &|| pb.inc(1));
     pb.finish_and_clear();
-    let pb = bar(n, "write");
-    io::dataset::write_dataset(out, &ds, &|| pb.inc(1))?;
-    pb.finish_and_clear();
+    written?;
     println!(
         "wrote {} ({} frames, {} cycles, {:?}, seed {seed}, scenario {})",
         out.display(),
@@ -660,14 +575,20 @@ fn cmd_simulate(
     Ok(())
 }
 
+/// What `calibrate` writes.
+struct CalibrateOutputs<'a> {
+    json: Option<&'a Path>,
+    figure: Option<&'a Path>,
+    export: Option<&'a Path>,
+    force: bool,
+}
+
 fn cmd_calibrate(
     dataset: &Path,
-    json_out: Option<&Path>,
-    figure: Option<&Path>,
+    meta: Option<&Path>,
     backend_arg: BackendArg,
     cfg: CalibrationConfig,
-    meta: Option<&Path>,
-    export: Option<&Path>,
+    out: CalibrateOutputs<'_>,
 ) -> anyhow::Result<()> {
     let backend = gpu_backend(backend_arg)?;
     let ds = io::convert::read_any(dataset, meta.map(read_meta).transpose()?)?;
@@ -676,16 +597,16 @@ fn cmd_calibrate(
     }
     let cal = run_calibration(&ds, &cfg, &backend)?;
     print!("{}", report::summary(&cal));
-    if let Some(p) = json_out {
+    if let Some(p) = out.json {
         write_json(p, &report::result_json(&ds, &cal))?;
         println!("wrote {}", p.display());
     }
-    if let Some(p) = figure {
+    if let Some(p) = out.figure {
         io::write_atomic(p, &report::theta_figure(&ds, &cal).png()?)?;
         println!("wrote {}", p.display());
     }
-    if let Some(dir) = export {
-        plus::export_calibration(dir, &ds, &cal)?;
+    if let Some(dir) = out.export {
+        plus::export_calibration(dir, out.force, &ds, &cal)?;
     }
     Ok(())
 }
@@ -699,24 +620,14 @@ fn main() -> ExitCode {
         std::env::set_var("XDG_RUNTIME_DIR", std::env::temp_dir());
     }
     let cli = Cli::parse();
-    // Every file a command will write, checked before any work: a missing folder, a
-    // folder in the file's place or a read-only place is found now, not after a
-    // calibration, and nothing is written when one fails.
-    let inputs = cli.command.input_files();
-    for out in cli.command.output_files() {
-        if let Some(inp) = inputs.iter().find(|i| same_file(out, i)) {
-            eprintln!(
-                "error: {}: is one of the inputs ({}); not overwritten",
-                out.display(),
-                inp.display()
-            );
-            return ExitCode::from(1);
-        }
-        if let Err(e) = io::check_writable(out) {
-            eprintln!("error: {e}");
-            return ExitCode::from(1);
-        }
+    // Every output, checked before any work: a missing folder, a folder in a file's place,
+    // a read-only place, an input named as an output or a file that is there without
+    // --force is found now, not after a calibration, and nothing is written.
+    if let Err(e) = cli.command.check_outputs(cli.force) {
+        eprintln!("error: {e}");
+        return ExitCode::from(1);
     }
+    let force = cli.force;
     let r = match cli.command {
         Command::Demo {
             out,
@@ -727,9 +638,9 @@ fn main() -> ExitCode {
             live,
         } => {
             if live {
-                cmd_demo_live(&out, seed, cycles, keep_data, backend)
+                cmd_demo_live(&out, force, seed, cycles, keep_data, backend)
             } else {
-                cmd_demo(&out, seed, cycles, keep_data, backend)
+                cmd_demo(&out, force, seed, cycles, keep_data, backend)
             }
         }
         Command::Simulate {
@@ -738,7 +649,10 @@ fn main() -> ExitCode {
             cycles,
             seed,
             rig,
-        } => cmd_simulate(&out, fidelity, cycles, seed, &rig),
+        } => {
+            sonocal::catch_interrupts();
+            cmd_simulate(&out, force, fidelity, cycles, seed, &rig)
+        }
         Command::Calibrate {
             dataset,
             json,
@@ -750,19 +664,25 @@ fn main() -> ExitCode {
             export,
         } => cmd_calibrate(
             &dataset,
-            json.as_deref(),
-            figure.as_deref(),
+            meta.as_deref(),
             backend,
             config(method, !no_refine),
-            meta.as_deref(),
-            export.as_deref(),
+            CalibrateOutputs {
+                json: json.as_deref(),
+                figure: figure.as_deref(),
+                export: export.as_deref(),
+                force,
+            },
         ),
         Command::Convert {
             input,
             output,
             meta,
             uncompressed,
-        } => plus::cmd_convert(&input, &output, meta.as_deref(), !uncompressed),
+        } => {
+            sonocal::catch_interrupts();
+            plus::cmd_convert(&input, &output, meta.as_deref(), !uncompressed, force)
+        }
         Command::Orb {
             image,
             nfeatures,
@@ -829,7 +749,9 @@ fn main() -> ExitCode {
             baseline.as_deref(),
             itk.as_deref(),
         ),
-        Command::Compare { plus, seed, json } => plus::cmd_compare(plus.as_deref(), seed, &json),
+        Command::Compare { plus, seed, json } => {
+            plus::cmd_compare(plus.as_deref(), seed, json.as_deref())
+        }
         Command::Watch { service, phases } => {
             sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
                 println!("{l}")
@@ -843,7 +765,7 @@ fn main() -> ExitCode {
             repeat,
             orb_frames,
             seed,
-        } => cmd_bench(&json, backend, repeat, orb_frames, seed),
+        } => cmd_bench(json.as_deref(), backend, repeat, orb_frames, seed),
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,

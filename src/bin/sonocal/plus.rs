@@ -1,7 +1,7 @@
 //! Real recordings: `detect` (bright dots per frame, optionally the N-wire patterns and
 //! a comparison with PLUS's own segmentation) and `nwire` (N-wire calibration and PRE3D).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde_json::json;
@@ -259,10 +259,34 @@ pub(super) fn cmd_nwire(
 /// (mean ± std over the leave-one-phase-out tests), and a frame with its detections.
 pub(super) fn export_calibration(
     dir: &Path,
+    force: bool,
     ds: &sonocal::Dataset,
     cal: &sonocal::calibrate::Calibration,
 ) -> anyhow::Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut summary = String::new();
+    sonocal::io::write_staged(dir, force, export_entry, |staging| {
+        summary = export_into(staging, dir, ds, cal)
+            .map_err(|e| sonocal::Error::Invalid(format!("{e:#}")))?;
+        Ok(())
+    })?;
+    println!("{summary}");
+    Ok(())
+}
+
+/// Whether `name` is one an export writes (what `--force` may replace in its folder).
+pub(super) fn export_entry(name: &str) -> bool {
+    name.ends_with(".tfm") || name.ends_with(".png")
+}
+
+/// Writes the export into `staging` (to be renamed `dir`); the line to print.
+fn export_into(
+    staging: &Path,
+    dir: &Path,
+    ds: &sonocal::Dataset,
+    cal: &sonocal::calibrate::Calibration,
+) -> anyhow::Result<String> {
+    std::fs::create_dir(staging)
+        .with_context(|| format!("{}: cannot create", staging.display()))?;
     let mut n = 0;
     for p in &cal.phases {
         for s in [1u8, 2] {
@@ -273,14 +297,21 @@ pub(super) fn export_calibration(
                 continue;
             };
             let name = format!("cycle{}_phase{:02}_curve{s}.tfm", p.cycle, p.phase);
-            sonocal::io::write_atomic(&dir.join(name), text.as_bytes())?;
+            std::fs::write(staging.join(&name), text.as_bytes())
+                .with_context(|| format!("{}", dir.join(&name).display()))?;
             n += 1;
         }
     }
-    let theta = dir.join("theta.png");
-    sonocal::io::write_atomic(&theta, &report::theta_figure(ds, cal).png()?)?;
-    let markers = dir.join("marker_errors.png");
-    sonocal::io::write_atomic(&markers, &report::marker_error_figure(cal).png()?)?;
+    let write = |name: &str, bytes: &[u8]| -> anyhow::Result<PathBuf> {
+        std::fs::write(staging.join(name), bytes)
+            .with_context(|| format!("{}", dir.join(name).display()))?;
+        Ok(dir.join(name))
+    };
+    let theta = write("theta.png", &report::theta_figure(ds, cal).png()?)?;
+    let markers = write(
+        "marker_errors.png",
+        &report::marker_error_figure(cal).png()?,
+    )?;
     let mut drawn = None;
     if let Some(i) = cal.frames.iter().position(|f| f.found() == f.markers.len()) {
         let fm = &cal.frames[i];
@@ -294,26 +325,28 @@ pub(super) fn export_calibration(
                 .truth
                 .as_ref()
                 .and_then(|t| t.markers(fm.sequence, fm.frame));
-            let path = dir.join(format!(
-                "detections_seq{}_frame{}.png",
-                fm.sequence, fm.frame
-            ));
-            sonocal::io::write_atomic(&path, &report::detections_figure(&img, fm, truth).png()?)?;
-            drawn = Some(path);
+            let name = format!("detections_seq{}_frame{}.png", fm.sequence, fm.frame);
+            drawn = Some(write(
+                &name,
+                &report::detections_figure(&img, fm, truth).png()?,
+            )?);
         }
     }
-    println!(
+    Ok(format!(
         "exported {n} ITK transforms, {}, {}{} → {}",
         theta.display(),
         markers.display(),
         drawn.map_or(String::new(), |p| format!(", {}", p.display())),
         dir.display()
-    );
-    Ok(())
+    ))
 }
 
 /// `sonocal compare`.
-pub(super) fn cmd_compare(plus: Option<&Path>, seed: u64, json_out: &Path) -> anyhow::Result<()> {
+pub(super) fn cmd_compare(
+    plus: Option<&Path>,
+    seed: u64,
+    json_out: Option<&Path>,
+) -> anyhow::Result<()> {
     use sonocal::report::CompareRow;
     let default = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/plus");
     let dir = plus.unwrap_or(&default);
@@ -414,11 +447,10 @@ pub(super) fn cmd_compare(plus: Option<&Path>, seed: u64, json_out: &Path) -> an
 CR/TRE (README, protocols) and PRE3D (reprojection of the N-wire middle points) are different measures;"
     );
     println!("the paper quotes N-wire CR/TRE from Carbajal et al., the PRE3D rows are measured on real recordings.");
-    write_json(
-        json_out,
-        &json!({"format": "sonocal-compare/1", "rows": rows}),
-    )?;
-    println!("→ {}", json_out.display());
+    if let Some(p) = json_out {
+        write_json(p, &json!({"format": "sonocal-compare/1", "rows": rows}))?;
+        println!("→ {}", p.display());
+    }
     Ok(())
 }
 
@@ -439,11 +471,17 @@ pub(super) fn cmd_convert(
     output: &Path,
     meta: Option<&Path>,
     compressed: bool,
+    force: bool,
 ) -> anyhow::Result<()> {
     use sonocal::io::convert;
     match (mha::is_sequence_file(input), mha::is_sequence_file(output)) {
         (true, false) => {
-            let ds = convert::sequence_to_folder(input, meta.map(read_meta).transpose()?, output)?;
+            let ds = convert::sequence_to_folder(
+                input,
+                meta.map(read_meta).transpose()?,
+                output,
+                force,
+            )?;
             for w in &ds.warnings {
                 eprintln!("warning: {w}");
             }

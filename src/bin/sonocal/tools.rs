@@ -15,7 +15,7 @@ use sonocal::paper;
 use super::{gpu_context, write_json, BackendArg};
 
 pub(super) fn cmd_bench(
-    json_out: &Path,
+    json_out: Option<&Path>,
     backend: BackendArg,
     repeat: usize,
     orb_frames: usize,
@@ -51,8 +51,10 @@ pub(super) fn cmd_bench(
     };
     let report = sonocal::bench::run(&cfg, gpu, &|stage| eprintln!("bench: {stage}"))?;
     print!("{}", sonocal::bench::table(&report));
-    write_json(json_out, &serde_json::to_value(&report)?)?;
-    println!("→ {}", json_out.display());
+    if let Some(p) = json_out {
+        write_json(p, &serde_json::to_value(&report)?)?;
+        println!("→ {}", p.display());
+    }
     Ok(())
 }
 

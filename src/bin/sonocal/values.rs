@@ -2,6 +2,7 @@
 //! when the line is parsed, so a bad value is a usage error (exit 2) naming the option's
 //! value, never a panic or an error after the work.
 
+use sonocal::error::shown;
 use sonocal::stream::Rate;
 
 fn number(s: &str) -> Result<f64, String> {
@@ -14,15 +15,6 @@ fn number(s: &str) -> Result<f64, String> {
     } else {
         Err(format!("{} is not a finite number", shown(s)))
     }
-}
-
-/// The value as a message shows it: at most 40 characters.
-fn shown(s: &str) -> String {
-    let mut t: String = s.chars().take(40).collect();
-    if s.chars().count() > 40 {
-        t.push('…');
-    }
-    format!("{t:?}")
 }
 
 fn within(s: &str, lo: f64, hi: f64, lo_open: bool, unit: &str) -> Result<f64, String> {
