@@ -159,6 +159,66 @@ impl Truth {
             .get(frame as usize)
             .map(|v| v.as_slice())
     }
+
+    /// Whether this truth fits the dataset it came with: sequences "1" and "2" only,
+    /// every frame's markers present (as many as the geometry has for that curve, finite),
+    /// one finite rotation per phase at most, within the cycle. A truth of the wrong shape
+    /// would make every error against it meaningless, so it is refused, not ignored.
+    pub fn check(&self, meta: &DatasetMeta, frames: &[FrameEntry]) -> Result<(), String> {
+        for key in self.markers_px.keys() {
+            if key != "1" && key != "2" {
+                return Err(format!(
+                    "markers_px has sequence {}; only \"1\" and \"2\" exist",
+                    crate::error::shown(key)
+                ));
+            }
+        }
+        for f in frames {
+            let want = meta.markers(f.sequence).len();
+            let Some(m) = self.markers(f.sequence, f.frame) else {
+                return Err(format!(
+                    "markers_px has no entry for sequence {} frame {}",
+                    f.sequence, f.frame
+                ));
+            };
+            if m.len() != want {
+                return Err(format!(
+                    "markers_px[\"{}\"][{}] has {} markers; dataset.json has {want} on that curve",
+                    f.sequence,
+                    f.frame,
+                    m.len()
+                ));
+            }
+            if m.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(format!(
+                    "markers_px[\"{}\"][{}] holds a number that is not finite",
+                    f.sequence, f.frame
+                ));
+            }
+        }
+        let mut seen = std::collections::HashSet::new();
+        for p in &self.phases {
+            if p.phase >= meta.frames_per_cycle {
+                return Err(format!(
+                    "phase {} of cycle {}: a cycle has {} phases",
+                    p.phase, p.cycle, meta.frames_per_cycle
+                ));
+            }
+            if !seen.insert((p.cycle, p.phase)) {
+                return Err(format!("cycle {} phase {} appears twice", p.cycle, p.phase));
+            }
+            if p.rotation_vector.iter().any(|v| !v.is_finite()) {
+                return Err(format!(
+                    "cycle {} phase {}: rotation_vector is not finite",
+                    p.cycle, p.phase
+                ));
+            }
+        }
+        if self.lag_s.is_some_and(|l| !l.is_finite()) {
+            return Err("lag_s is not finite".into());
+        }
+        Ok(())
+    }
 }
 
 /// A dataset ready for the engine: frames sorted by (sequence, frame), poses per sequence

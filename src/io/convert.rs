@@ -348,6 +348,10 @@ fn read_sequence_with(
     if ds.frames.is_empty() {
         return Err(Error::file(path, "no usable frame"));
     }
+    if let Some(t) = &ds.truth {
+        t.check(&ds.meta, &ds.frames)
+            .map_err(|m| Error::file(path, format!("{KEY_TRUTH}: {m}")))?;
+    }
     Ok(ds)
 }
 

@@ -10,6 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
+use super::{limits, read_text};
 use crate::dataset::{
     Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_BALL_RADIUS_MM,
     DEFAULT_MAX_POSE_GAP_S, MAX_BALL_RADIUS_MM,
@@ -225,10 +226,6 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
     serde_json::to_string_pretty(&m).unwrap_or_default()
 }
 
-fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
-}
-
 /// Non-empty data lines after the header, with their 1-based line numbers.
 fn csv_rows<'a>(path: &Path, text: &'a str, header: &str) -> Result<Vec<(usize, Vec<&'a str>)>> {
     let mut lines = text.lines().enumerate();
@@ -393,12 +390,25 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
             ));
         }
         let file = root.join(rel);
-        if !file.is_file() {
-            return Err(Error::line(
-                frames_path,
-                line,
-                format!("frame file {} does not exist", file.display()),
-            ));
+        match std::fs::metadata(&file) {
+            Ok(m) if m.is_file() => {}
+            Ok(_) => {
+                return Err(Error::line(
+                    frames_path,
+                    line,
+                    format!(
+                        "frame file {} is not a regular file (a folder, a device or a pipe)",
+                        file.display()
+                    ),
+                ))
+            }
+            Err(_) => {
+                return Err(Error::line(
+                    frames_path,
+                    line,
+                    format!("frame file {} does not exist", file.display()),
+                ))
+            }
         }
         if !std::fs::canonicalize(&file).is_ok_and(|f| f.starts_with(&real_root)) {
             return Err(Error::line(
@@ -454,16 +464,29 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         ));
     }
     let meta_path = root.join("dataset.json");
-    let meta = parse_meta(&meta_path, &read_text(&meta_path)?)?;
+    let meta = parse_meta(
+        &meta_path,
+        &read_text(&meta_path, limits::DATASET_JSON, "a dataset.json")?,
+    )?;
     let poses_path = root.join("poses.csv");
-    let (poses, warnings) = parse_poses(&poses_path, &read_text(&poses_path)?)?;
+    let (poses, warnings) = parse_poses(
+        &poses_path,
+        &read_text(&poses_path, limits::POSES_CSV, "a poses.csv")?,
+    )?;
     let frames_path = root.join("frames.csv");
-    let frames = parse_frames(root, &frames_path, &read_text(&frames_path)?)?;
+    let frames = parse_frames(
+        root,
+        &frames_path,
+        &read_text(&frames_path, limits::FRAMES_CSV, "a frames.csv")?,
+    )?;
 
     let truth_path = root.join("truth.json");
     let truth = if truth_path.exists() {
-        let t: Truth = serde_json::from_str(&read_text(&truth_path)?)
-            .map_err(|e| Error::line(&truth_path, e.line().max(1), e.to_string()))?;
+        let t: Truth =
+            serde_json::from_str(&read_text(&truth_path, limits::TRUTH_JSON, "a truth.json")?)
+                .map_err(|e| Error::line(&truth_path, e.line().max(1), e.to_string()))?;
+        t.check(&meta, &frames)
+            .map_err(|m| Error::file(&truth_path, m))?;
         Some(t)
     } else {
         None

@@ -12,6 +12,79 @@ use std::path::{Path, PathBuf};
 
 use crate::error::{Error, Result};
 
+/// The most bytes each input is read to (docs/formats.md, "Reading inputs"): a file
+/// larger than its limit is refused before it is read, and a file that grows while read
+/// (a link to `/dev/zero`) stops at the limit.
+pub mod limits {
+    /// `dataset.json`.
+    pub const DATASET_JSON: u64 = 1 << 20;
+    /// `frames.csv`: ~1.7 million rows.
+    pub const FRAMES_CSV: u64 = 128 << 20;
+    /// `poses.csv`: ~3 million samples (50 minutes at 1 kHz).
+    pub const POSES_CSV: u64 = 256 << 20;
+    /// `truth.json`.
+    pub const TRUTH_JSON: u64 = 512 << 20;
+    /// A PLUS configuration or results XML.
+    pub const PLUS_XML: u64 = 64 << 20;
+    /// A PNG (frame or `orb` image).
+    pub const PNG: u64 = 256 << 20;
+}
+
+/// Opens `path` for reading if it is a regular file (a symlink to one is followed) of at
+/// most `limit` bytes; `what` names the input in the error. A device, a pipe (which could
+/// block forever or never end), a socket or a folder is refused.
+pub fn open_regular(path: &Path, limit: u64, what: &str) -> Result<std::fs::File> {
+    let m = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if m.is_dir() {
+        return Err(Error::file(path, format!("is a folder, not {what}")));
+    }
+    if !m.is_file() {
+        return Err(Error::file(
+            path,
+            format!(
+                "is not a regular file (a device, a pipe or a socket): {what} is read from a file"
+            ),
+        ));
+    }
+    if m.len() > limit {
+        return Err(Error::file(
+            path,
+            format!(
+                "is {} bytes; {what} is at most {} MiB",
+                m.len(),
+                limit >> 20
+            ),
+        ));
+    }
+    std::fs::File::open(path).map_err(|e| Error::io(path, e))
+}
+
+/// Reads a text input whole under [`open_regular`]'s rules: never more than `limit`
+/// bytes, whatever the file does while it is read.
+pub fn read_text(path: &Path, limit: u64, what: &str) -> Result<String> {
+    use std::io::Read;
+    let f = open_regular(path, limit, what)?;
+    let mut bytes = Vec::new();
+    f.take(limit + 1)
+        .read_to_end(&mut bytes)
+        .map_err(|e| Error::io(path, e))?;
+    if bytes.len() as u64 > limit {
+        return Err(Error::file(
+            path,
+            format!(
+                "grew past {} MiB while read; {what} is at most that",
+                limit >> 20
+            ),
+        ));
+    }
+    String::from_utf8(bytes).map_err(|e| {
+        Error::file(
+            path,
+            format!("is not UTF-8 text (byte {})", e.utf8_error().valid_up_to()),
+        )
+    })
+}
+
 /// Where a write to `path` goes.
 enum Target {
     /// A regular file, or nothing yet: written through a temporary file and a rename.

@@ -72,7 +72,7 @@ fn parse_doc<'a>(path: &Path, text: &'a str) -> Result<roxmltree::Document<'a>> 
 }
 
 fn read_text(path: &Path) -> Result<String> {
-    std::fs::read_to_string(path).map_err(|e| Error::io(path, e))
+    crate::io::read_text(path, crate::io::limits::PLUS_XML, "a PLUS XML file")
 }
 
 /// A transform element `<Transform From="A" To="B" Matrix="…"/>`, anywhere.

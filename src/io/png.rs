@@ -5,6 +5,10 @@ use std::path::Path;
 use crate::error::{Error, Result};
 use crate::image::GrayImage;
 
+/// The largest width or height read (the same cap as `dataset.json`'s image size): a
+/// small file claiming a huge image is refused before its pixels are allocated.
+pub const MAX_SIDE: usize = 16384;
+
 /// Reads an 8-bit grayscale PNG; any other colour type or depth is refused.
 pub fn read_gray8(path: &Path) -> Result<GrayImage> {
     read_gray8_sized(path, None)
@@ -13,7 +17,7 @@ pub fn read_gray8(path: &Path) -> Result<GrayImage> {
 /// [`read_gray8`], refusing before decoding the pixels a PNG whose header gives another
 /// size than `expected` (width, height): a hostile header cannot make it allocate.
 pub fn read_gray8_sized(path: &Path, expected: Option<(usize, usize)>) -> Result<GrayImage> {
-    let file = std::fs::File::open(path).map_err(|e| Error::io(path, e))?;
+    let file = crate::io::open_regular(path, crate::io::limits::PNG, "a PNG")?;
     decode_gray8_sized(std::io::BufReader::new(file), expected)
         .map_err(|msg| Error::file(path, msg))
 }
@@ -38,6 +42,11 @@ fn decode_gray8_sized(
         ));
     }
     let (w, h) = (info.width as usize, info.height as usize);
+    if w > MAX_SIDE || h > MAX_SIDE {
+        return Err(format!(
+            "image is {w}×{h}; at most {MAX_SIDE} pixels a side are read"
+        ));
+    }
     if let Some((ew, eh)) = expected {
         if (w, h) != (ew, eh) {
             return Err(format!("image is {w}×{h}, dataset.json says {ew}×{eh}"));

@@ -461,8 +461,7 @@ pub(super) fn read_meta(path: &Path) -> anyhow::Result<sonocal::DatasetMeta> {
     } else {
         path.to_path_buf()
     };
-    let text = std::fs::read_to_string(&file)
-        .with_context(|| format!("{}: cannot read", file.display()))?;
+    let text = sonocal::io::read_text(&file, sonocal::io::limits::DATASET_JSON, "a dataset.json")?;
     Ok(sonocal::io::dataset::parse_meta(&file, &text)?)
 }
 

@@ -16,7 +16,6 @@
 //! never sees a half-written file.
 
 use std::collections::BTreeMap;
-use std::fs::File;
 use std::io::{BufRead, BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
 
@@ -26,8 +25,11 @@ use crate::image::GrayImage;
 mod write;
 pub use write::{format_transform, SequenceWriter};
 
-/// A header longer than this is not a sequence file.
-const MAX_HEADER_BYTES: u64 = 256 << 20;
+/// A header longer than this is not a sequence file (PLUS writes ~1 KiB a frame).
+pub const MAX_HEADER_BYTES: u64 = 128 << 20;
+/// Nor one of more lines than this (~12 a frame: 150 000 frames); each line is kept
+/// parsed, so the count, not the bytes, bounds the memory of a header of short lines.
+pub const MAX_HEADER_LINES: usize = 2_000_000;
 /// Nor is one with a line longer than this.
 const MAX_LINE_BYTES: usize = 1 << 20;
 
@@ -155,7 +157,7 @@ pub fn parse_transform(value: &str) -> std::result::Result<[f64; 16], String> {
 
 /// Reads and checks the header of the sequence file at `path`.
 pub fn read_header(path: &Path) -> Result<SequenceHeader> {
-    let file = File::open(path).map_err(|e| Error::io(path, e))?;
+    let file = crate::io::open_regular(path, u64::MAX, "a sequence file")?;
     let file_len = file.metadata().map_err(|e| Error::io(path, e))?.len();
     let mut r = BufReader::new(file);
     let mut global: Vec<(String, String)> = Vec::new();
@@ -171,6 +173,12 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
             .read_until(b'\n', &mut buf)
             .map_err(|e| Error::io(path, e))?;
         line_no += 1;
+        if line_no > MAX_HEADER_LINES {
+            return Err(Error::file(
+                path,
+                format!("header of more than {MAX_HEADER_LINES} lines: not a sequence file"),
+            ));
+        }
         if n == 0 {
             return Err(Error::file(
                 path,
@@ -182,7 +190,10 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
         }
         offset += n as u64;
         if offset > MAX_HEADER_BYTES {
-            return Err(Error::file(path, "header longer than 256 MiB"));
+            return Err(Error::file(
+                path,
+                "header longer than 128 MiB: not a sequence file",
+            ));
         }
         let text = std::str::from_utf8(&buf)
             .map_err(|_| Error::line(path, line_no, "header line is not text"))?;
@@ -502,7 +513,8 @@ impl SequenceReader {
             DataLocation::Local { offset } => (path.to_path_buf(), *offset),
             DataLocation::External(p) => (p.clone(), 0),
         };
-        let mut file = File::open(&file_path).map_err(|e| Error::io(&file_path, e))?;
+        let mut file =
+            crate::io::open_regular(&file_path, u64::MAX, "a sequence file's pixel data")?;
         file.seek(SeekFrom::Start(offset))
             .map_err(|e| Error::io(&file_path, e))?;
         let raw = BufReader::with_capacity(1 << 16, file);

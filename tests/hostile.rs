@@ -1,0 +1,252 @@
+//! Hostile inputs (issue #11): every reader takes regular files only, each up to a byte
+//! limit stated in docs/formats.md; a decoder never allocates what a header claims before
+//! checking it; a truth of the wrong shape is refused; an error never echoes a huge input.
+
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
+mod common;
+
+use std::path::Path;
+use std::process::Output;
+use std::time::{Duration, Instant};
+
+use common::{p, scratch, sonocal, tiny_dataset};
+
+/// Exit 1 within `within`, one `error:` line (at most `max_len` characters) holding
+/// every needle.
+fn refused_fast(run: impl FnOnce() -> Output, within: Duration, needles: &[&str]) -> String {
+    let t = Instant::now();
+    let o = run();
+    assert!(t.elapsed() < within, "took {:?}", t.elapsed());
+    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
+    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert_eq!(lines.len(), 1, "{stderr}");
+    for n in needles {
+        assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
+    }
+    lines[0].to_string()
+}
+
+fn calibrate(d: &Path) -> Output {
+    sonocal(&["calibrate", p(d), "--backend", "cpu"])
+}
+
+fn mkfifo(path: &Path) {
+    let ok = std::process::Command::new("mkfifo")
+        .arg(path)
+        .status()
+        .expect("mkfifo");
+    assert!(ok.success());
+}
+
+/// A table that is a link to `/dev/zero` (which never ends) or a FIFO (which blocks on
+/// open) is refused at once, naming it; a table past its limit is refused before it is
+/// read.
+#[test]
+fn tables_are_regular_files_within_their_limits() {
+    let secs = Duration::from_secs(20);
+    for (name, what) in [
+        ("dataset.json", "a dataset.json"),
+        ("poses.csv", "a poses.csv"),
+        ("frames.csv", "a frames.csv"),
+    ] {
+        let d = scratch(&format!("zero-{name}"));
+        tiny_dataset(&d);
+        std::fs::remove_file(d.join(name)).expect("rm");
+        std::os::unix::fs::symlink("/dev/zero", d.join(name)).expect("symlink");
+        refused_fast(|| calibrate(&d), secs, &[name, "not a regular file", what]);
+        std::fs::remove_file(d.join(name)).expect("rm");
+        mkfifo(&d.join(name));
+        refused_fast(|| calibrate(&d), secs, &[name, "not a regular file"]);
+    }
+    let d = scratch("big-json");
+    tiny_dataset(&d);
+    let mut text = std::fs::read_to_string(d.join("dataset.json")).expect("read");
+    text.push_str(&" ".repeat(2 << 20));
+    std::fs::write(d.join("dataset.json"), text).expect("write");
+    refused_fast(|| calibrate(&d), secs, &["dataset.json", "at most 1 MiB"]);
+    // A PLUS configuration is read the same way.
+    let fifo = d.join("config.xml");
+    mkfifo(&fifo);
+    refused_fast(
+        || {
+            sonocal(&[
+                "detect",
+                p(&common::plus_data("fCal_Test_Validation_3NWires.igs.mha")),
+                "--json",
+                p(&d.join("o.json")),
+                "--config",
+                p(&fifo),
+            ])
+        },
+        secs,
+        &["config.xml", "not a regular file"],
+    );
+    // A sequence file too (opening a FIFO would block).
+    let meta = scratch("fifo-meta");
+    tiny_dataset(&meta);
+    let seq = d.join("s.mha");
+    mkfifo(&seq);
+    refused_fast(
+        || sonocal(&["calibrate", p(&seq), "--meta", p(&meta)]),
+        secs,
+        &["s.mha", "not a regular file"],
+    );
+}
+
+/// A frame that is a device, a pipe or a folder is called what it is, not "does not
+/// exist".
+#[test]
+fn a_frame_that_is_not_a_file_says_so() {
+    let d = scratch("frame-fifo");
+    tiny_dataset(&d);
+    std::fs::remove_file(d.join("frames/s1_1.png")).expect("rm");
+    mkfifo(&d.join("frames/s1_1.png"));
+    refused_fast(
+        || calibrate(&d),
+        Duration::from_secs(20),
+        &["frames.csv line 3", "s1_1.png", "not a regular file"],
+    );
+}
+
+/// A PNG whose header claims 30000×30000 (875 KB on disk, 900 MB decoded) is refused by
+/// `orb` before its pixels are allocated.
+#[test]
+fn orb_refuses_a_png_bomb_before_decoding() {
+    let d = scratch("bomb");
+    let path = d.join("bomb.png");
+    // A valid header and one IDAT of a few compressed rows: enough for any decoder to
+    // learn the size, nowhere near the pixels it claims.
+    {
+        let f = std::fs::File::create(&path).expect("create");
+        let mut e = png::Encoder::new(f, 30_000, 30_000);
+        e.set_color(png::ColorType::Grayscale);
+        e.set_depth(png::BitDepth::Eight);
+        let mut w = e.write_header().expect("header");
+        let mut s = w.stream_writer_with_size(1 << 16).expect("stream");
+        use std::io::Write;
+        let row = vec![0u8; 30_000];
+        for _ in 0..4 {
+            let _ = s.write_all(&row);
+        }
+        drop(s);
+    }
+    let line = refused_fast(
+        || sonocal(&["orb", p(&path), "--json", p(&d.join("o.json"))]),
+        Duration::from_secs(10),
+        &["bomb.png", "30000×30000", "16384"],
+    );
+    assert!(!d.join("o.json").exists(), "{line}");
+}
+
+/// A sequence header of millions of short lines (each kept parsed) is refused by count.
+#[test]
+fn a_header_of_countless_short_lines_is_refused() {
+    let d = scratch("lines");
+    let path = d.join("many.mha");
+    let mut text = String::from("ObjectType = Image\nNDims = 3\n");
+    text.reserve(8 << 20);
+    for _ in 0..2_100_000 {
+        text.push_str("a=\n");
+    }
+    std::fs::write(&path, text).expect("write");
+    refused_fast(
+        || sonocal(&["detect", p(&path), "--json", p(&d.join("o.json"))]),
+        Duration::from_secs(30),
+        &["many.mha", "more than 2000000 lines"],
+    );
+}
+
+/// A `truth.json` that does not fit its dataset is refused, naming what is wrong; it was
+/// accepted before and every "error against truth" came from it.
+#[test]
+fn truth_of_the_wrong_shape_is_refused() {
+    let d = scratch("truth-shape");
+    let sim = d.join("sim");
+    common::ok(&sonocal(&[
+        "simulate",
+        p(&sim),
+        "--cycles",
+        "1",
+        "--fidelity",
+        "ideal",
+    ]));
+    let good: serde_json::Value = common::json(&sim.join("truth.json"));
+    type Break = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Break)> = vec![
+        (
+            "no entry for sequence 2 frame 89",
+            Box::new(|t| {
+                t["markers_px"]["2"].as_array_mut().expect("array").pop();
+            }),
+        ),
+        (
+            "has 3 markers; dataset.json has 4",
+            Box::new(|t| {
+                t["markers_px"]["1"][3].as_array_mut().expect("array").pop();
+            }),
+        ),
+        (
+            "only \"1\" and \"2\"",
+            Box::new(|t| t["markers_px"]["3"] = serde_json::json!([])),
+        ),
+        (
+            "appears twice",
+            Box::new(|t| {
+                let first = t["phases"][0].clone();
+                t["phases"].as_array_mut().expect("array").push(first);
+            }),
+        ),
+        (
+            "a cycle has 90 phases",
+            Box::new(|t| t["phases"][0]["phase"] = serde_json::json!(90)),
+        ),
+    ];
+    for (needle, break_it) in cases {
+        let mut t = good.clone();
+        break_it(&mut t);
+        std::fs::write(sim.join("truth.json"), t.to_string()).expect("write");
+        refused_fast(
+            || calibrate(&sim),
+            Duration::from_secs(30),
+            &["truth.json", needle],
+        );
+    }
+}
+
+/// An input's huge field is cut in the message (it was echoed whole: 10 MB on stderr).
+#[test]
+fn huge_fields_are_cut_in_messages() {
+    let d = scratch("huge-field");
+    tiny_dataset(&d);
+    let text = std::fs::read_to_string(d.join("dataset.json")).expect("read");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let mut v = v;
+    v["fps"] = serde_json::json!("9".repeat(500_000));
+    std::fs::write(d.join("dataset.json"), v.to_string()).expect("write");
+    let line = refused_fast(|| calibrate(&d), Duration::from_secs(20), &["dataset.json"]);
+    assert!(
+        line.chars().count() < 500,
+        "{} characters",
+        line.chars().count()
+    );
+    // frames.csv: a 300 000-character file field.
+    let d = scratch("huge-csv");
+    tiny_dataset(&d);
+    let frames = std::fs::read_to_string(d.join("frames.csv")).expect("read");
+    let long = format!("1,0,0.1,{}\n", "x/".repeat(150_000));
+    let mut lines: Vec<&str> = frames.lines().collect();
+    lines[1] = long.trim_end();
+    std::fs::write(d.join("frames.csv"), lines.join("\n") + "\n").expect("write");
+    let line = refused_fast(
+        || calibrate(&d),
+        Duration::from_secs(20),
+        &["frames.csv line 2"],
+    );
+    assert!(
+        line.chars().count() < 500,
+        "{} characters",
+        line.chars().count()
+    );
+}
