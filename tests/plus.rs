@@ -182,11 +182,68 @@ fn bad_configuration_and_inputs_are_clear_errors() {
             "not parallel",
         ),
         ("broken.xml", cfg[..cfg.len() / 2].to_string(), "not XML"),
+        // Issue #11: the configuration is not trusted. A radius of metres burned 55 s
+        // before "too few middle-wire points"; negative radius and threshold, a wire of
+        // no length and a singular Phantom → Reference were taken and changed the answer.
+        (
+            "radius1000.xml",
+            cfg.replace(
+                "MorphologicalOpeningCircleRadiusMm=\"0.27\"",
+                "MorphologicalOpeningCircleRadiusMm=\"1000\"",
+            ),
+            "MorphologicalOpeningCircleRadiusMm = 1000: must be within [0, 10]",
+        ),
+        (
+            "radius9.xml",
+            cfg.replace(
+                "MorphologicalOpeningCircleRadiusMm=\"0.27\"",
+                "MorphologicalOpeningCircleRadiusMm=\"9\"",
+            ),
+            "at most 32 px",
+        ),
+        (
+            "radiusneg.xml",
+            cfg.replace(
+                "MorphologicalOpeningCircleRadiusMm=\"0.27\"",
+                "MorphologicalOpeningCircleRadiusMm=\"-1\"",
+            ),
+            "MorphologicalOpeningCircleRadiusMm = -1",
+        ),
+        (
+            "thresholdneg.xml",
+            cfg.replace("ThresholdImagePercent=\"10\"", "ThresholdImagePercent=\"-5\""),
+            "ThresholdImagePercent = -5",
+        ),
+        (
+            "zerowire.xml",
+            cfg.replace(
+                "EndPointFront=\"45.0 0.0 10.0\" EndPointBack=\"45.0 40.0 10.0\"",
+                "EndPointFront=\"45.0 0.0 10.0\" EndPointBack=\"45.0 0.0 10.0\"",
+            ),
+            "3:J2_j2\": its ends are 0.0000 mm apart",
+        ),
+        (
+            "singular.xml",
+            cfg.replace(
+                "-0.999657 -0.024738 -0.00864693 87.8909",
+                "0 0 0 87.8909",
+            ),
+            "Phantom\" To=\"Reference\": not a rotation",
+        ),
     ];
     for (name, text, want) in cases {
         let path = d.join(name);
+        assert_ne!(
+            text, cfg,
+            "{name}: the replacement found nothing to replace"
+        );
         std::fs::write(&path, text).unwrap();
+        let t = std::time::Instant::now();
         let o = nwire(&path, &plus_data(VAL), &d.join("out.json"), &[]);
+        assert!(
+            t.elapsed().as_secs() < 20,
+            "{name}: refused only after work"
+        );
         let err = String::from_utf8_lossy(&o.stderr);
         assert_eq!(o.status.code(), Some(1), "{name}: {err}");
         assert!(err.contains(want), "{name}: {err}");

@@ -93,6 +93,42 @@ fn transform(
     Ok(None)
 }
 
+/// A phantom coordinate farther than this is not a phantom, mm.
+const MAX_PHANTOM_MM: f64 = 1e4;
+/// A wire shorter than this has no direction, mm.
+const MIN_WIRE_MM: f64 = 1.0;
+/// The largest opening radius, px (the morphological opening's cost grows with its
+/// square: PLUS's configurations use 3–5 px).
+const MAX_OPENING_PX: f64 = 32.0;
+
+/// Whether `m` is a rigid transform: last row 0 0 0 1, a rotation within 1e-3 of
+/// orthonormal with determinant +1, a finite translation within [`MAX_PHANTOM_MM`] × 100.
+pub fn rigid(m: &Matrix4<f64>) -> std::result::Result<(), String> {
+    let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
+    if last != [0.0, 0.0, 0.0, 1.0] {
+        return Err(format!("last row is {last:?}, not 0 0 0 1"));
+    }
+    let r = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let off = (r.transpose() * r - nalgebra::Matrix3::identity())
+        .abs()
+        .max();
+    if !(off <= 1e-3) {
+        return Err(format!(
+            "not a rotation (RᵀR is {off:.3e} from the identity): singular or scaled"
+        ));
+    }
+    if r.determinant() < 0.0 {
+        return Err("a reflection (determinant −1), not a rotation".into());
+    }
+    if m.fixed_view::<3, 1>(0, 3)
+        .iter()
+        .any(|t| t.abs() > MAX_PHANTOM_MM * 100.0)
+    {
+        return Err("translation beyond 10⁶ mm".into());
+    }
+    Ok(())
+}
+
 /// Reads a PLUS device-set configuration.
 pub fn read_config(path: &Path) -> Result<PlusConfig> {
     let text = read_text(path)?;
@@ -118,11 +154,31 @@ pub fn read_config(path: &Path) -> Result<PlusConfig> {
                 let v = numbers(path, &format!("wire {name:?} {a}"), t, 3)?;
                 Ok(Vector3::new(v[0], v[1], v[2]))
             };
-            wires.push(Wire {
-                front: end("EndPointFront")?,
-                back: end("EndPointBack")?,
-                name,
-            });
+            let (front, back) = (end("EndPointFront")?, end("EndPointBack")?);
+            if front
+                .iter()
+                .chain(back.iter())
+                .any(|c| c.abs() > MAX_PHANTOM_MM)
+            {
+                return Err(xml_err(
+                    path,
+                    format!(
+                        "wire {}: an end point beyond {MAX_PHANTOM_MM} mm",
+                        crate::error::shown(&name)
+                    ),
+                ));
+            }
+            if (back - front).norm() < MIN_WIRE_MM {
+                return Err(xml_err(
+                    path,
+                    format!(
+                        "wire {}: its ends are {:.4} mm apart; a wire is at least {MIN_WIRE_MM} mm long",
+                        crate::error::shown(&name),
+                        (back - front).norm()
+                    ),
+                ));
+            }
+            wires.push(Wire { front, back, name });
         }
         let n = wires.len();
         let w: [Wire; 3] = wires.try_into().map_err(|_| {
@@ -141,15 +197,30 @@ pub fn read_config(path: &Path) -> Result<PlusConfig> {
     }
     let phantom_to_reference = transform(&doc, path, "Phantom", "Reference")?
         .ok_or_else(|| xml_err(path, "no Transform From=\"Phantom\" To=\"Reference\""))?;
+    rigid(&phantom_to_reference).map_err(|m| {
+        xml_err(
+            path,
+            format!("Transform From=\"Phantom\" To=\"Reference\": {m}"),
+        )
+    })?;
     let seg = doc
         .descendants()
         .find(|n| n.has_tag_name("Segmentation"))
         .ok_or_else(|| xml_err(path, "no Segmentation element"))?;
-    let num = |a: &str, default: f64| -> Result<f64> {
-        match seg.attribute(a) {
-            None => Ok(default),
-            Some(t) => Ok(numbers(path, &format!("Segmentation {a}"), t, 1)?[0]),
+    // Every setting within a range that makes sense (docs/formats.md): a negative radius
+    // or threshold used to change the answer, a radius of metres to burn a minute.
+    let num = |a: &str, default: f64, lo: f64, hi: f64| -> Result<f64> {
+        let v = match seg.attribute(a) {
+            None => default,
+            Some(t) => numbers(path, &format!("Segmentation {a}"), t, 1)?[0],
+        };
+        if !(lo..=hi).contains(&v) {
+            return Err(xml_err(
+                path,
+                format!("Segmentation {a} = {v}: must be within [{lo}, {hi}]"),
+            ));
         }
+        Ok(v)
     };
     let pair = |a: &str| -> Result<Option<[usize; 2]>> {
         seg.attribute(a)
@@ -169,22 +240,45 @@ pub fn read_config(path: &Path) -> Result<PlusConfig> {
         (Some(o), Some(s)) => Some((o, s)),
         _ => None,
     };
-    let segmentation = Segmentation {
-        mm_per_px: num("ApproximateSpacingMmPerPixel", 0.078)?,
-        opening_radius_mm: num("MorphologicalOpeningCircleRadiusMm", 0.27)?,
-        threshold_percent: num("ThresholdImagePercent", 10.0)?,
-        clip,
-        collinear_max_mm: num("CollinearPointsMaxDistanceFromLineMm", 0.6)?,
-        max_angle_difference_deg: num("MaxAngleDifferenceDegrees", 10.0)?,
-        min_theta_deg: num("MinThetaDegrees", -70.0)?,
-        max_theta_deg: num("MaxThetaDegrees", 70.0)?,
-        max_candidates: num("NumberOfMaximumFiducialPointCandidates", 20.0)?.clamp(3.0, 60.0)
-            as usize,
-    };
-    if segmentation.mm_per_px <= 0.0 {
+    let mm_per_px = num("ApproximateSpacingMmPerPixel", 0.078, 1e-4, 10.0)?;
+    if mm_per_px <= 0.0 {
         return Err(xml_err(
             path,
             "Segmentation ApproximateSpacingMmPerPixel must be positive",
+        ));
+    }
+    let opening_radius_mm = num("MorphologicalOpeningCircleRadiusMm", 0.27, 0.0, 10.0)?;
+    if opening_radius_mm / mm_per_px > MAX_OPENING_PX {
+        return Err(xml_err(
+            path,
+            format!(
+                "Segmentation MorphologicalOpeningCircleRadiusMm = {opening_radius_mm}: {:.0} px at {mm_per_px} mm/px; at most {MAX_OPENING_PX} px",
+                opening_radius_mm / mm_per_px
+            ),
+        ));
+    }
+    let candidates = num("NumberOfMaximumFiducialPointCandidates", 20.0, 3.0, 60.0)?;
+    if candidates.fract() != 0.0 {
+        return Err(xml_err(
+            path,
+            format!("Segmentation NumberOfMaximumFiducialPointCandidates = {candidates}: a whole number expected"),
+        ));
+    }
+    let segmentation = Segmentation {
+        mm_per_px,
+        opening_radius_mm,
+        threshold_percent: num("ThresholdImagePercent", 10.0, 0.0, 100.0)?,
+        clip,
+        collinear_max_mm: num("CollinearPointsMaxDistanceFromLineMm", 0.6, 1e-3, 50.0)?,
+        max_angle_difference_deg: num("MaxAngleDifferenceDegrees", 10.0, 0.0, 90.0)?,
+        min_theta_deg: num("MinThetaDegrees", -70.0, -90.0, 90.0)?,
+        max_theta_deg: num("MaxThetaDegrees", 70.0, -90.0, 90.0)?,
+        max_candidates: candidates as usize,
+    };
+    if segmentation.min_theta_deg >= segmentation.max_theta_deg {
+        return Err(xml_err(
+            path,
+            "Segmentation MinThetaDegrees must be below MaxThetaDegrees",
         ));
     }
     Ok(PlusConfig {
