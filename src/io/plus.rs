@@ -112,7 +112,7 @@ pub fn rigid(m: &Matrix4<f64>) -> std::result::Result<(), String> {
     let off = (r.transpose() * r - nalgebra::Matrix3::identity())
         .abs()
         .max();
-    if !(off <= 1e-3) {
+    if off.is_nan() || off > 1e-3 {
         return Err(format!(
             "not a rotation (RᵀR is {off:.3e} from the identity): singular or scaled"
         ));
