@@ -343,7 +343,8 @@ fn bad_usage_exits_2() {
 fn bench_writes_its_table_as_json() {
     let d = scratch("bench");
     let out = d.join("bench.json");
-    let gpu = sonocal::gpu::GpuContext::new().is_ok();
+    // Under SONOCAL_REQUIRE_GPU=1 a missing adapter fails here instead of benching the CPU.
+    let gpu = common::gpu().is_some();
     let backend = if gpu { "gpu" } else { "cpu" };
     let o = sonocal(&[
         "bench",

@@ -119,25 +119,40 @@ fn markers_equal_cpu_on_real_random_and_odd_frames() {
     let k = MarkerKernel::new(&ctx).expect("kernel");
     let p = MarkerParams::new(1.0, [0.1148, 0.1148], 8);
     // Real ultrasound (PLUS fCal recording, 820×616) and the speckle goldens.
-    for name in ["plus_fcal12_frame100.png", "speckle_a.png", "speckle_b.png"] {
+    // Each case's least number of detections, so that agreeing on nothing cannot pass:
+    // the PLUS frame's wire dots, the streaks dropped into the random frames.
+    let found = |b: &MarkerBatch| b.detections.iter().map(Vec::len).min().unwrap_or(0);
+    for (name, least) in [
+        ("plus_fcal12_frame100.png", 8),
+        ("speckle_a.png", 1),
+        ("speckle_b.png", 1),
+    ] {
         let img = common::golden(name);
-        check(name, &[&img], &p, &run(&k, &ctx, &[&img], &p));
+        let b = run(&k, &ctx, &[&img], &p);
+        check(name, &[&img], &p, &b);
+        eprintln!("{name}: {} detections", found(&b));
+        assert!(found(&b) >= least, "{name}: {} detections", found(&b));
     }
     // Odd sizes (37×23 is too small for the boxes: no detections on either side).
-    for (w, h, seed) in [(37, 23, 1), (641, 479, 2), (83, 61, 3), (200, 97, 4)] {
+    for (w, h, seed, least) in [
+        (37, 23, 1, 0),
+        (641, 479, 2, 1),
+        (83, 61, 3, 1),
+        (200, 97, 4, 1),
+    ] {
         let imgs: Vec<GrayImage> = (0..3).map(|i| streaky(w, h, seed * 10 + i, 6)).collect();
         let frames: Vec<&GrayImage> = imgs.iter().collect();
-        check(
-            &format!("{w}×{h}"),
-            &frames,
-            &p,
-            &run(&k, &ctx, &frames, &p),
-        );
+        let b = run(&k, &ctx, &frames, &p);
+        check(&format!("{w}×{h}"), &frames, &p, &b);
+        eprintln!("{w}×{h}: at least {} detections a frame", found(&b));
+        assert!(found(&b) >= least, "{w}×{h}: {} detections", found(&b));
     }
     // A batch with more frames than one chunk holds is not needed for correctness here,
     // but different batch shapes must rebuild the pool.
     let a = streaky(120, 90, 9, 4);
-    check("after resize", &[&a], &p, &run(&k, &ctx, &[&a], &p));
+    let b = run(&k, &ctx, &[&a], &p);
+    check("after resize", &[&a], &p, &b);
+    assert!(found(&b) >= 1, "after resize: nothing detected");
 }
 
 #[test]
@@ -200,21 +215,19 @@ fn a_batch_of_mixed_sizes_is_refused() {
 }
 
 /// A frame beyond the adapter's storage binding limit is refused with a message naming the
-/// limit (the calibration then detects it on the CPU). Runs where the limit is small enough
-/// to build such a frame in memory (lavapipe: 128 MiB).
+/// limit (the calibration then detects it on the CPU). The device is opened with its
+/// bindings held to 128 MiB (lavapipe's own limit, WebGPU's default) so that the frame
+/// that crosses it can be built on any adapter.
 #[test]
 fn a_frame_beyond_the_binding_limit_is_refused() {
-    let Some(ctx) = common::gpu() else { return };
+    let Some(ctx) = common::gpu_with_binding_limit(128 << 20) else {
+        return;
+    };
     let limit = ctx
         .limits
         .max_storage_buffer_binding_size
         .min(ctx.limits.max_buffer_size);
-    if limit > 256 << 20 {
-        eprintln!(
-            "skipping: the adapter's {limit} B binding limit needs a frame too large to build here"
-        );
-        return;
-    }
+    assert!(limit <= 128 << 20, "the cap was not applied: {limit}");
     // Square, with 4 B of response per pixel just over the limit.
     let side = (((limit / 4) as f64).sqrt().ceil() as usize) + 1;
     let big = GrayImage {

@@ -1,5 +1,6 @@
 //! Orientation on the GPU against the CPU twin: integer moments exact, the angle within
-//! 1e-3° (contract in `src/gpu/orient.rs`).
+//! 1e-3° (contract in `src/gpu/orient.rs`: a hardware GPU may fuse multiply-adds in
+//! fastAtan2), and bit-identical on lavapipe, as the README says.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -25,6 +26,10 @@ fn orient_close_to_cpu() {
             assert!(d <= 1e-3, "{name} ({x}, {y}): CPU {c} GPU {g}");
         }
         eprintln!("{name}: {} points, {exact} bit-identical", pts.len());
+        assert!(!pts.is_empty(), "{name}: no candidate points");
+        if ctx.describe().contains("llvmpipe") {
+            assert_eq!(exact, pts.len(), "{name}: not bit-identical on lavapipe");
+        }
     }
     assert!(k
         .angles(&ctx, &sonocal::GrayImage::new(40, 40), &[(10, 20)])

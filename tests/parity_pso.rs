@@ -76,13 +76,36 @@ fn compare(rotation: RotationMode, fitness_mode: FitnessMode, max_deg: Option<f6
 
 /// The share of phases whose swarms must stop by the same rule: 95 % (100 % measured over
 /// 8 cycles), except the paper's rotation with the paper's fitness, where it ranged
-/// 90–98 % over those cycles and is reported, not required (the refinement then agrees
-/// to 1e-7° anyway).
+/// 90–98 % over those cycles (its flat valley lets rounding decide between stagnation and
+/// the iteration cap): 85 % there.
 fn same_stop_bar(rotation: RotationMode, fitness_mode: FitnessMode) -> f64 {
     match (rotation, fitness_mode) {
-        (RotationMode::Paper, FitnessMode::Paper) => 0.0,
+        (RotationMode::Paper, FitnessMode::Paper) => 0.85,
         _ => 0.95,
     }
+}
+
+/// The bar on refined CPU/GPU solutions, degrees: the README's figures are 8.6e-6° over
+/// 8 cycles × 4 modes and 1.7e-6° for the whole calibration; 1e-4° leaves a margin of
+/// ~12× for another adapter's rounding while any real disagreement (another minimum, a
+/// refinement stopped early: 1e-3° and up) still fails.
+const REFINED_BAR_DEG: f64 = 1e-4;
+
+/// The size of the terms the f32 fitness cancels (`quad − 2·lin + c` of unit-row
+/// rotations against centred moments, and the mean term): its rounding error is a few
+/// ulps of this, whatever the (small) fitness left.
+fn cancellation_scale(p: &fitness::SwarmProblem) -> f32 {
+    p.rows
+        .iter()
+        .map(|r| {
+            r.s.iter().map(|v| 2.0 * v.abs()).sum::<f32>()
+                + 2.0 * r.t.iter().map(|v| v.abs()).sum::<f32>()
+                + r.c.abs()
+                + r.wsum
+                    * r.bbar.abs()
+                    * (r.qbar.iter().map(|v| v.abs()).sum::<f32>() + r.bbar.abs())
+        })
+        .sum()
 }
 
 fn compare_on(
@@ -113,6 +136,7 @@ fn compare_on(
         .run(&ctx, rotation, &sc, solver.seed, &problems)
         .expect("gpu swarm");
     let mut same_stop = 0;
+    let (mut exact_raw, mut worst_self, mut worst_raw) = (0usize, 0.0f32, 0.0f32);
     let mut worst = 0.0f64;
     let mut worst_fit = 0.0f64;
     let mut parted: Vec<(u32, f64, f64)> = Vec::new();
@@ -124,6 +148,22 @@ fn compare_on(
         let o = &obs[*k as usize];
         let c = pso::solve_phase(rotation, p, &sc, solver.seed, *k);
         same_stop += (c.stop == g.stop) as usize;
+        // The raw swarm outputs, before any refinement.
+        let dp = c
+            .params
+            .iter()
+            .zip(&g.params)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0f32, f32::max);
+        let exact =
+            dp == 0.0 && c.fitness.to_bits() == g.fitness.to_bits() && c.iterations == g.iterations;
+        exact_raw += exact as usize;
+        // The GPU's reported fitness is the fitness of the parameters it reports (the CPU's
+        // f32 fitness there, within f32 rounding of a sum over markers).
+        let at = fitness::fitness_f32(rotation, &g.params, p);
+        worst_self =
+            worst_self.max((at - g.fitness).abs() / (f32::EPSILON * cancellation_scale(p)));
+        worst_raw = worst_raw.max(dp);
         let cs = solve::solve(&solver, *k, o).expect("cpu solution");
         let gs = sonocal::backend::finish_swarm(&solver, *k, o, g);
         let (fc, fg) = (cs.fitness, gs.fitness);
@@ -143,6 +183,23 @@ fn compare_on(
         worst_fit = worst_fit.max((fc - fg).abs() / fc.max(1e-9));
     }
     let frac = same_stop as f64 / problems.len() as f64;
+    eprintln!("{rotation:?}/{fitness_mode:?} raw swarm: {exact_raw} of {} phases bit-identical (parameters, fitness, iterations), parameters up to {worst_raw:.2e} apart, GPU fitness within {worst_self:.2} ulps (of the cancelled terms) of its parameters' CPU fitness", problems.len());
+    assert!(
+        worst_self <= 1.0,
+        "the GPU's fitness is {worst_self:.1} ulps of the cancelled terms from its own parameters' CPU fitness"
+    );
+    // With the same random numbers and the same f32 arithmetic the trajectories are the
+    // CPU's until a rounding differs; on lavapipe (no fused multiply-adds) that leaves
+    // whole phases bit-identical (measured 5–58 of 90 over the 8-cycle scan). A different
+    // update rule, bound handling or random stream leaves none. A hardware GPU may
+    // contract to FMAs: reported there.
+    if ctx.describe().contains("llvmpipe") {
+        assert!(
+            exact_raw >= 2,
+            "only {exact_raw} of {} raw swarm outputs bit-identical to the CPU's",
+            problems.len()
+        );
+    }
     eprintln!("{rotation:?}/{fitness_mode:?} on {}: same stop rule {:.1}%, worst difference {worst:.2e}°, fitness {worst_fit:.2e} relative; in other minima (phase, °, GPU fitness over CPU's − 1): {parted:?}", ctx.describe(), 100.0 * frac);
     assert!(
         frac >= min_same_stop,
@@ -161,7 +218,12 @@ fn compare_on(
 
 #[test]
 fn pso_close_to_cpu_full_unit() {
-    compare(RotationMode::Unit, FitnessMode::Full, Some(0.01), 0);
+    compare(
+        RotationMode::Unit,
+        FitnessMode::Full,
+        Some(REFINED_BAR_DEG),
+        0,
+    );
 }
 
 /// The paper's fitness is multimodal: in this cycle one phase's f32 trajectories part into
@@ -169,7 +231,12 @@ fn pso_close_to_cpu_full_unit() {
 /// (`swarm_minima_over_eight_cycles`) at most one a cycle does.
 #[test]
 fn pso_close_to_cpu_paper_unit() {
-    compare(RotationMode::Unit, FitnessMode::Paper, Some(0.01), 1);
+    compare(
+        RotationMode::Unit,
+        FitnessMode::Paper,
+        Some(REFINED_BAR_DEG),
+        1,
+    );
 }
 
 /// The paper's rotation (eq. 2–3, not normalised) with the full fitness: the minimum lies
@@ -178,17 +245,27 @@ fn pso_close_to_cpu_paper_unit() {
 /// starts end on one solution (before: 0.35° apart after 100 crawling iterations).
 #[test]
 fn pso_close_to_cpu_full_paper_rotation() {
-    compare(RotationMode::Paper, FitnessMode::Full, Some(0.01), 0);
+    compare(
+        RotationMode::Paper,
+        FitnessMode::Full,
+        Some(REFINED_BAR_DEG),
+        0,
+    );
 }
 
 #[test]
 fn pso_close_to_cpu_paper_paper() {
-    compare(RotationMode::Paper, FitnessMode::Paper, Some(0.01), 1);
+    compare(
+        RotationMode::Paper,
+        FitnessMode::Paper,
+        Some(REFINED_BAR_DEG),
+        1,
+    );
 }
 
 /// The scan behind the contract (`cargo test --test parity_pso -- --ignored`, ~1 min on
 /// lavapipe): 8 simulated cycles × 4 modes × 90 phases; the full fitness agrees within
-/// 0.01° in every phase, the paper's parts into another minimum in at most one phase a
+/// 1e-4° (REFINED_BAR_DEG) in every phase, the paper's parts into another minimum in at most one phase a
 /// cycle (measured: one phase of 2 880, cycle 3, unit rotation); the stop rule as
 /// [`same_stop_bar`] says.
 #[test]
@@ -203,7 +280,14 @@ fn swarm_minima_over_eight_cycles() {
         ] {
             eprint!("cycle seed {data_seed}: ");
             let bar = same_stop_bar(rotation, fitness_mode);
-            compare_on(data_seed, rotation, fitness_mode, Some(0.01), apart, bar);
+            compare_on(
+                data_seed,
+                rotation,
+                fitness_mode,
+                Some(REFINED_BAR_DEG),
+                apart,
+                bar,
+            );
         }
     }
 }
@@ -241,7 +325,7 @@ fn calibrate_on_gpu_matches_cpu() {
         worst = worst.max(rotation_angle_between(&ra, &rb).to_degrees());
     }
     eprintln!("180 phases, worst CPU/GPU difference {worst:.2e}°");
-    assert!(worst <= 0.01, "{worst}°");
+    assert!(worst <= REFINED_BAR_DEG, "{worst}°");
     let json = sonocal::report::result_json(&ds, &gpu);
     assert_eq!(json["backend"], "gpu");
     assert_eq!(

@@ -36,10 +36,18 @@ pub struct GpuContext {
 impl GpuContext {
     /// The default adapter (high performance), or an error naming why there is none.
     pub fn new() -> Result<Self> {
-        pollster::block_on(Self::new_async())
+        pollster::block_on(Self::new_async(None))
     }
 
-    async fn new_async() -> Result<Self> {
+    /// The default adapter with its storage binding and buffer sizes held to at most
+    /// `max_bytes` (the device behaves as a smaller GPU would: every kernel's size checks
+    /// read [`GpuContext::limits`]). For tests of what a kernel does past the limit on
+    /// any adapter, and for running as a smaller target would.
+    pub fn with_binding_limit(max_bytes: u32) -> Result<Self> {
+        pollster::block_on(Self::new_async(Some(max_bytes)))
+    }
+
+    async fn new_async(binding_cap: Option<u32>) -> Result<Self> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle();
         // No validation layers: they are a debugging aid, absent on most machines.
         desc.flags = wgpu::InstanceFlags::VALIDATION_INDIRECT_CALL;
@@ -52,7 +60,12 @@ impl GpuContext {
             .await
             .map_err(|e| Error::Gpu(format!("no GPU adapter found ({e}); install a Vulkan driver (mesa-vulkan-drivers) or use --backend cpu")))?;
         let adapter_info = adapter.get_info();
-        let limits = adapter.limits();
+        let mut limits = adapter.limits();
+        if let Some(cap) = binding_cap {
+            limits.max_storage_buffer_binding_size =
+                limits.max_storage_buffer_binding_size.min(cap as u64);
+            limits.max_buffer_size = limits.max_buffer_size.min(cap as u64);
+        }
         let (device, queue) = adapter
             .request_device(&wgpu::DeviceDescriptor {
                 label: Some("sonocal"),

@@ -7,7 +7,17 @@ use sonocal::gpu::GpuContext;
 
 #[allow(dead_code)]
 pub fn gpu() -> Option<GpuContext> {
-    match GpuContext::new() {
+    require(GpuContext::new())
+}
+
+/// [`gpu`] with its storage bindings held to `max_bytes`.
+#[allow(dead_code)]
+pub fn gpu_with_binding_limit(max_bytes: u32) -> Option<GpuContext> {
+    require(GpuContext::with_binding_limit(max_bytes))
+}
+
+fn require(ctx: sonocal::Result<GpuContext>) -> Option<GpuContext> {
+    match ctx {
         Ok(ctx) => {
             eprintln!("GPU test on {}", ctx.describe());
             Some(ctx)
@@ -16,7 +26,14 @@ pub fn gpu() -> Option<GpuContext> {
             if std::env::var("SONOCAL_REQUIRE_GPU").is_ok_and(|v| v == "1") {
                 panic!("SONOCAL_REQUIRE_GPU=1 but {e}");
             }
-            eprintln!("skipping GPU test: {e}");
+            // Straight to the terminal, past the harness's capture: a skip shows in every
+            // run's output, not only in a failing test's.
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED GPU test {}: {e} (set SONOCAL_REQUIRE_GPU=1 to fail instead)",
+                std::thread::current().name().unwrap_or("?")
+            );
             None
         }
     }
