@@ -342,7 +342,7 @@ pub fn run(
         progress("submission");
         let ms = time_ms(cfg.repeat.max(20), || {
             let enc = g.ctx.encoder("empty");
-            g.ctx.queue.submit([enc.finish()]);
+            g.ctx.submit(enc);
             g.ctx.wait()
         })?;
         push(

@@ -89,7 +89,14 @@ fn markers_equal_cpu_on_a_simulated_cycle() {
         .collect();
     let frames: Vec<&GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
     let p = MarkerParams::new(1.0, ds.meta.image.mm_per_px, 4);
+    let before = ctx.submissions();
     let batch = run(&k, &ctx, &frames, &p);
+    assert_eq!(
+        ctx.submissions() - before,
+        1,
+        "a cycle's {} frames in one submission (README)",
+        frames.len()
+    );
     assert!(
         batch.on_cpu.is_empty(),
         "no simulated frame overflows: {:?}",

@@ -292,6 +292,50 @@ fn swarm_minima_over_eight_cycles() {
     }
 }
 
+/// The README's claim: the swarm for all phases is one submission (the readback copy in
+/// the same encoder), on buffers pooled in the kernel — built once for a steady run,
+/// grown only for a larger batch, and the same answers from reused buffers.
+#[test]
+fn swarm_is_one_submission_on_pooled_buffers() {
+    let Some(ctx) = common::gpu() else { return };
+    let kernel = PsoKernel::new(&ctx).expect("kernel");
+    let obs = phase_observations(2);
+    let sc = SwarmConfig::default();
+    let problems: Vec<(u32, fitness::SwarmProblem)> = obs
+        .iter()
+        .enumerate()
+        .map(|(k, o)| (k as u32, fitness::swarm_problem(o, FitnessMode::Full)))
+        .collect();
+    let run = |p: &[(u32, fitness::SwarmProblem)]| {
+        let before = ctx.submissions();
+        let r = kernel
+            .run(&ctx, RotationMode::Unit, &sc, 1, p)
+            .expect("gpu swarm");
+        assert_eq!(
+            ctx.submissions() - before,
+            1,
+            "one submission per swarm call"
+        );
+        r
+    };
+    let first = run(&problems);
+    assert_eq!(kernel.pools_built(), 1);
+    let again = run(&problems);
+    let fewer = run(&problems[..10]);
+    assert_eq!(
+        kernel.pools_built(),
+        1,
+        "the pool is reused, also for fewer phases"
+    );
+    let key = |r: &[sonocal::solve::pso::SwarmResult]| format!("{r:?}");
+    assert_eq!(key(&first), key(&again), "reused buffers, same answers");
+    assert_eq!(key(&first[..10]), key(&fewer));
+    let mut more = problems.clone();
+    more.extend(problems.iter().map(|(k, p)| (k + 90, *p)));
+    run(&more);
+    assert_eq!(kernel.pools_built(), 2, "grown once for a larger batch");
+}
+
 /// The whole calibration with detection and the swarm on the GPU.
 fn calibrate_on_gpu(
     ctx: &sonocal::gpu::GpuContext,

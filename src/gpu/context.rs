@@ -31,6 +31,8 @@ pub struct GpuContext {
     pub queue: wgpu::Queue,
     pub adapter_info: wgpu::AdapterInfo,
     pub limits: wgpu::Limits,
+    /// Submissions made through this context (every kernel submits through it).
+    submitted: std::sync::atomic::AtomicU64,
 }
 
 impl GpuContext {
@@ -87,7 +89,21 @@ impl GpuContext {
             queue,
             adapter_info,
             limits,
+            submitted: std::sync::atomic::AtomicU64::new(0),
         })
+    }
+
+    /// How many submissions went to the queue through this context so far (what the
+    /// README's "one submission per …" claims are tested against).
+    pub fn submissions(&self) -> u64 {
+        self.submitted.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Submits recorded work, counted.
+    pub fn submit(&self, enc: wgpu::CommandEncoder) {
+        self.submitted
+            .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.queue.submit([enc.finish()]);
     }
 
     /// "name (backend, device type)".
@@ -202,7 +218,7 @@ impl GpuContext {
     pub fn dispatch(&self, label: &str, steps: &[Step<'_>]) {
         let mut enc = self.encoder(label);
         self.encode(&mut enc, label, steps);
-        self.queue.submit([enc.finish()]);
+        self.submit(enc);
     }
 
     /// [`GpuContext::read_back`] of `count` values of `T`.
@@ -255,7 +271,7 @@ impl GpuContext {
         staging: &wgpu::Buffer,
         size: u64,
     ) -> Result<Vec<u8>> {
-        self.queue.submit([enc.finish()]);
+        self.submit(enc);
         self.map_read(staging, size)
     }
 

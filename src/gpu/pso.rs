@@ -1,16 +1,18 @@
 //! The swarm on the GPU (`shaders/pso.wgsl`): every phase in one dispatch, one
-//! workgroup per phase, the iteration loop inside the shader.
+//! workgroup per phase, the iteration loop inside the shader; one submission per call
+//! (the copy of the results to the host-mapped buffer in the same encoder), on buffers
+//! pooled in the kernel.
 //!
 //! Parity contract with the CPU twin (`src/solve/pso.rs`), tested in
 //! `tests/parity_pso.rs`: the same random numbers bit for bit (integer hash); the same
-//! stop rule in at least 95% of phases (100% measured over 8 cycles; with the paper's
-//! rotation and fitness 90–98%, reported, not required); after the f64 refinement, solutions within
-//! 0.01° of the CPU's. (WGSL lets the compiler fuse multiply-adds, so f32 trajectories
-//! may part after many iterations; the refinement removes the difference.) With the
-//! paper's fitness, which is multimodal, parted trajectories can settle in different
-//! minima: measured in 1 of 720 phases (0.27° apart, fitness 7 % higher on the GPU), so
-//! there one phase in 90 may miss the 0.01° with its fitness within 10 %; with the full
-//! fitness no phase of 1 440 did.
+//! stop rule in at least 95 % of phases (85 % with the paper's rotation and fitness,
+//! whose flat valley lets rounding decide); each reported fitness that of the reported
+//! parameters (within an ulp of the terms the f32 fitness cancels); after the f64
+//! refinement, solutions within 1e-4° of the CPU's. (A compiler may fuse multiply-adds,
+//! so f32 trajectories part after a rounding differs; the refinement removes the
+//! difference.) With the paper's fitness, which is multimodal, parted trajectories can
+//! settle in different minima: one phase in 90 may then miss the bar, each answer
+//! plausible on its own; with the full fitness none may.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -99,11 +101,54 @@ impl From<&RowMoments> for GpuRow {
     }
 }
 
-/// The compiled swarm and probe pipelines.
+/// The swarm's buffers, kept for the next call: uniform, problems, results and the
+/// host-mapped copy, for up to `capacity` phases.
+#[derive(Debug)]
+struct Pool {
+    capacity: usize,
+    params: wgpu::Buffer,
+    problems: wgpu::Buffer,
+    results: wgpu::Buffer,
+    staging: wgpu::Buffer,
+}
+
+impl Pool {
+    fn new(ctx: &GpuContext, capacity: usize) -> Self {
+        let buffer = |label: &str, size: usize, usage: wgpu::BufferUsages| {
+            ctx.device.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(label),
+                size: size as u64,
+                usage,
+                mapped_at_creation: false,
+            })
+        };
+        use wgpu::BufferUsages as U;
+        let results = capacity * std::mem::size_of::<GpuResult>();
+        Pool {
+            capacity,
+            params: buffer(
+                "pso params",
+                std::mem::size_of::<GpuParams>(),
+                U::UNIFORM | U::COPY_DST,
+            ),
+            problems: buffer(
+                "pso problems",
+                capacity * std::mem::size_of::<GpuProblem>(),
+                U::STORAGE | U::COPY_DST,
+            ),
+            results: buffer("pso results", results, U::STORAGE | U::COPY_SRC),
+            staging: buffer("pso readback", results, U::MAP_READ | U::COPY_DST),
+        }
+    }
+}
+
+/// The compiled swarm and probe pipelines, and the swarm's buffer pool.
 #[derive(Debug)]
 pub struct PsoKernel {
     swarm: wgpu::ComputePipeline,
     probe: wgpu::ComputePipeline,
+    pool: std::sync::Mutex<Option<Pool>>,
+    pools_built: std::sync::atomic::AtomicUsize,
 }
 
 impl PsoKernel {
@@ -112,10 +157,20 @@ impl PsoKernel {
         Ok(PsoKernel {
             swarm: ctx.pipeline(&module, "pso.wgsl", "swarm")?,
             probe: ctx.pipeline(&module, "pso.wgsl", "rng_probe")?,
+            pool: std::sync::Mutex::new(None),
+            pools_built: std::sync::atomic::AtomicUsize::new(0),
         })
     }
 
-    /// Runs the swarm on every `(phase_key, problem)` in one submission.
+    /// How many times the buffer pool was (re)built: once for a steady run (it grows only
+    /// when a call has more phases than any before).
+    pub fn pools_built(&self) -> usize {
+        self.pools_built.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// Runs the swarm on every `(phase_key, problem)`: one submission (the dispatch and
+    /// the copy of its results to the host-mapped buffer in one encoder), one wait, on
+    /// pooled buffers.
     pub fn run(
         &self,
         ctx: &GpuContext,
@@ -169,31 +224,36 @@ impl PsoKernel {
                 pad: [0; 3],
             })
             .collect();
-        let ub = ctx.upload(
-            "pso params",
-            bytemuck::bytes_of(&params),
-            wgpu::BufferUsages::UNIFORM,
-        );
-        let pb = ctx.upload(
-            "pso problems",
-            bytemuck::cast_slice(&gpu_problems),
-            wgpu::BufferUsages::STORAGE,
-        );
-        let ob = ctx.scratch(
-            "pso results",
-            (problems.len() * std::mem::size_of::<GpuResult>()) as u64,
-            true,
-        );
-        let groups = [problems.len() as u32, 1, 1];
-        ctx.dispatch(
+        let mut guard = self
+            .pool
+            .lock()
+            .map_err(|_| Error::Gpu("swarm buffer pool poisoned by an earlier panic".into()))?;
+        if guard.as_ref().is_none_or(|p| p.capacity < problems.len()) {
+            *guard = Some(Pool::new(ctx, problems.len()));
+            self.pools_built
+                .fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        }
+        let Some(pool) = guard.as_ref() else {
+            return Err(Error::Gpu("swarm buffer pool missing".into()));
+        };
+        ctx.queue
+            .write_buffer(&pool.params, 0, bytemuck::bytes_of(&params));
+        ctx.queue
+            .write_buffer(&pool.problems, 0, bytemuck::cast_slice(&gpu_problems));
+        let mut enc = ctx.encoder("pso");
+        ctx.encode(
+            &mut enc,
             "pso",
             &[Step {
                 pipeline: &self.swarm,
-                bindings: &[(0, &ub), (1, &pb), (2, &ob)],
-                groups,
+                bindings: &[(0, &pool.params), (1, &pool.problems), (2, &pool.results)],
+                groups: [problems.len() as u32, 1, 1],
             }],
         );
-        let out: Vec<GpuResult> = ctx.read("pso results", &ob, problems.len())?;
+        let size = (problems.len() * std::mem::size_of::<GpuResult>()) as u64;
+        let raw = ctx.submit_and_read(enc, &pool.results, &pool.staging, size)?;
+        let out: &[GpuResult] =
+            bytemuck::try_cast_slice(&raw).map_err(|e| Error::Gpu(format!("pso results: {e}")))?;
         out.iter()
             .map(|r| {
                 let stop = match r.stop {
