@@ -7,47 +7,10 @@
 
 mod common;
 
-use std::collections::HashMap;
-
 use sonocal::detect::orb;
 use sonocal::gpu::orb::OrbKernel;
 
-/// The contract of both GPU ORB paths: the same keypoints as the CPU (octave, position,
-/// size, angle bit-exact; response within 1e-5 relative), each with the CPU's descriptor.
-fn assert_same(what: &str, gpu: &orb::OrbResult, cpu: &orb::OrbResult) {
-    assert_eq!(
-        gpu.keypoints.len(),
-        cpu.keypoints.len(),
-        "{what}: keypoint count"
-    );
-    assert_eq!(
-        gpu.descriptors.len(),
-        gpu.keypoints.len(),
-        "{what}: descriptor count"
-    );
-    let index: HashMap<(u32, u32, u32), usize> = cpu
-        .keypoints
-        .iter()
-        .enumerate()
-        .map(|(i, kp)| ((kp.octave, kp.x.to_bits(), kp.y.to_bits()), i))
-        .collect();
-    for (g, gd) in gpu.keypoints.iter().zip(&gpu.descriptors) {
-        let i = *index
-            .get(&(g.octave, g.x.to_bits(), g.y.to_bits()))
-            .unwrap_or_else(|| panic!("{what}: GPU keypoint {g:?} not in the CPU set"));
-        let c = &cpu.keypoints[i];
-        assert_eq!(
-            (g.size.to_bits(), g.angle.to_bits()),
-            (c.size.to_bits(), c.angle.to_bits()),
-            "{what}: {g:?} vs {c:?}"
-        );
-        assert!(
-            (g.response - c.response).abs() <= 1e-5 * c.response.abs(),
-            "{what}: response {g:?} vs {c:?}"
-        );
-        assert_eq!(gd, &cpu.descriptors[i], "{what}: descriptor of {g:?}");
-    }
-}
+use common::assert_same_orb as assert_same;
 
 /// The batched path (two submissions for a whole batch) on the goldens, one at a time and
 /// all three sizes' frames together with a simulated cycle's frames.

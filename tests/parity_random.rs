@@ -1,6 +1,7 @@
 //! The GPU kernels against their CPU twins on random images of random sizes (proptest),
-//! under each kernel's contract: FAST and the pyramid bit-exact, markers as
-//! `src/gpu/markers.rs` states. One adapter and one set of kernels serve every case.
+//! under each kernel's contract: FAST and the pyramid bit-exact, the batched kernels that
+//! production runs — markers as `src/gpu/markers.rs` states, ORB as `src/gpu/orb` does
+//! (the CPU's keypoints, angles and descriptors). One adapter and one set of kernels serve every case.
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
@@ -13,6 +14,7 @@ use sonocal::detect::markers::{detect_markers, MarkerParams};
 use sonocal::detect::{fast, pyramid};
 use sonocal::gpu::fast::FastKernel;
 use sonocal::gpu::markers::{MarkerKernel, CENTRE_TOLERANCE_PX};
+use sonocal::gpu::orb::OrbKernel;
 use sonocal::gpu::pyramid::PyramidKernel;
 use sonocal::gpu::GpuContext;
 use sonocal::GrayImage;
@@ -22,6 +24,7 @@ struct Kernels {
     fast: FastKernel,
     pyramid: PyramidKernel,
     markers: MarkerKernel,
+    orb: OrbKernel,
 }
 
 fn kernels() -> Option<&'static Kernels> {
@@ -32,6 +35,7 @@ fn kernels() -> Option<&'static Kernels> {
             fast: FastKernel::new(&ctx).expect("fast"),
             pyramid: PyramidKernel::new(&ctx).expect("pyramid"),
             markers: MarkerKernel::new(&ctx).expect("markers"),
+            orb: OrbKernel::new(&ctx).expect("orb"),
             ctx,
         })
     })
@@ -75,6 +79,18 @@ proptest! {
         for (l, (g, c)) in gpu.iter().zip(&cpu).enumerate() {
             prop_assert_eq!((g.width, g.height), (c.width, c.height), "level {}", l);
             prop_assert!(g.data == c.data, "level {} differs", l);
+        }
+    }
+
+    #[test]
+    fn orb_batch_matches_cpu_on_random_images(w in 32usize..300, h in 32usize..240, seed in any::<u64>(), blocky in any::<bool>(), streaks in 0usize..6, frames in 1usize..4, n in 5usize..300) {
+        let Some(k) = kernels() else { return Ok(()) };
+        let imgs: Vec<GrayImage> = (0..frames).map(|i| image(w, h, seed.wrapping_add(i as u64), blocky, streaks)).collect();
+        let refs: Vec<&GrayImage> = imgs.iter().collect();
+        let batch = k.orb.detect_and_compute(&k.ctx, &refs, n).expect("gpu orb");
+        prop_assert_eq!(batch.results.len(), frames);
+        for (f, img) in imgs.iter().enumerate() {
+            common::assert_same_orb(&format!("{w}×{h} frame {f} n={n}"), &batch.results[f], &sonocal::detect::orb::detect_and_compute(img, n));
         }
     }
 

@@ -272,3 +272,45 @@ pub fn validate(v: &serde_json::Value) {
         "result does not match schema/result.schema.json: {errors:?}"
     );
 }
+
+/// The contract of both GPU ORB paths: the same keypoints as the CPU (octave, position,
+/// size, angle bit-exact; response within 1e-5 relative), each with the CPU's descriptor.
+#[allow(dead_code)]
+pub fn assert_same_orb(
+    what: &str,
+    gpu: &sonocal::detect::orb::OrbResult,
+    cpu: &sonocal::detect::orb::OrbResult,
+) {
+    assert_eq!(
+        gpu.keypoints.len(),
+        cpu.keypoints.len(),
+        "{what}: keypoint count"
+    );
+    assert_eq!(
+        gpu.descriptors.len(),
+        gpu.keypoints.len(),
+        "{what}: descriptor count"
+    );
+    let index: std::collections::HashMap<(u32, u32, u32), usize> = cpu
+        .keypoints
+        .iter()
+        .enumerate()
+        .map(|(i, kp)| ((kp.octave, kp.x.to_bits(), kp.y.to_bits()), i))
+        .collect();
+    for (g, gd) in gpu.keypoints.iter().zip(&gpu.descriptors) {
+        let i = *index
+            .get(&(g.octave, g.x.to_bits(), g.y.to_bits()))
+            .unwrap_or_else(|| panic!("{what}: GPU keypoint {g:?} not in the CPU set"));
+        let c = &cpu.keypoints[i];
+        assert_eq!(
+            (g.size.to_bits(), g.angle.to_bits()),
+            (c.size.to_bits(), c.angle.to_bits()),
+            "{what}: {g:?} vs {c:?}"
+        );
+        assert!(
+            (g.response - c.response).abs() <= 1e-5 * c.response.abs(),
+            "{what}: response {g:?} vs {c:?}"
+        );
+        assert_eq!(gd, &cpu.descriptors[i], "{what}: descriptor of {g:?}");
+    }
+}
