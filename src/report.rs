@@ -377,6 +377,14 @@ pub fn summary(cal: &Calibration) -> String {
             t.markers_recalled,
             t.markers_truth
         ));
+        if t.markers_truth > 0 && t.recall < 0.5 {
+            s.push_str(&format!(
+                "warning: the {} detector found only {:.1}% of the balls the truth has: every figure above rests on the {} it found, not on the rig\n",
+                cal.config.detector.name(),
+                100.0 * t.recall,
+                t.markers_recalled
+            ));
+        }
         if let Some(c) = t.rotation_ci95_coverage {
             s.push_str(&format!(
                 "against truth: the truth rotation lies inside the phase's 95 % region in {:.1}% of phases\n",

@@ -6,58 +6,12 @@
 
 mod common;
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
+use common::live::{bin, start_serve, Watchdog};
 use common::scratch;
-
-fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sonocal"));
-    c.env("NO_COLOR", "1").env("XDG_RUNTIME_DIR", "/tmp");
-    c
-}
-
-/// Kills every registered child if the test runs past `limit` (a hang must fail, not block CI).
-struct Watchdog {
-    children: Arc<Mutex<Vec<u32>>>,
-}
-
-impl Watchdog {
-    fn new(limit: Duration) -> Self {
-        let children: Arc<Mutex<Vec<u32>>> = Arc::default();
-        let c = children.clone();
-        std::thread::spawn(move || {
-            std::thread::sleep(limit);
-            for pid in c.lock().map(|v| v.clone()).unwrap_or_default() {
-                let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
-            }
-        });
-        Watchdog { children }
-    }
-
-    fn spawn(&self, cmd: &mut Command) -> Child {
-        let child = cmd.spawn().expect("spawn");
-        self.children.lock().expect("lock").push(child.id());
-        child
-    }
-}
-
-impl Drop for Watchdog {
-    /// A test that fails (panics) leaves none of its processes behind: every child that
-    /// still runs a sonocal command is killed.
-    fn drop(&mut self) {
-        for pid in self.children.lock().map(|v| v.clone()).unwrap_or_default() {
-            let ours = std::fs::read(format!("/proc/{pid}/cmdline"))
-                .is_ok_and(|c| String::from_utf8_lossy(&c).contains("sonocal"));
-            if ours {
-                let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
-            }
-        }
-    }
-}
 
 fn phases(path: &Path) -> (Vec<serde_json::Value>, serde_json::Value) {
     let v: serde_json::Value =
@@ -225,44 +179,6 @@ fn demo_live_runs_two_cycles_and_stops_everything() {
         .map(str::to_string)
         .collect();
     assert!(left.is_empty(), "still running: {left:?}");
-}
-
-/// Starts `sonocal serve` on `dir`'s dataset.json and returns once its subscribers exist.
-fn start_serve(
-    dog: &Watchdog,
-    dir: &Path,
-    service: &str,
-    extra: &[&str],
-) -> (Child, std::thread::JoinHandle<String>) {
-    let mut serve = dog.spawn(
-        bin()
-            .arg("serve")
-            .arg(dir)
-            .args(["--service", service])
-            .args(extra)
-            .stderr(Stdio::piped()),
-    );
-    let mut err = BufReader::new(serve.stderr.take().expect("stderr"));
-    // Lines before (the backend chosen) go to the log.
-    let mut head = String::new();
-    loop {
-        let mut line = String::new();
-        let n = err.read_line(&mut line).expect("serve starts");
-        assert!(n > 0, "serve ended before subscribing:\n{head}");
-        if line.contains("waiting on") {
-            break;
-        }
-        head.push_str(&line);
-    }
-    let log = std::thread::spawn(move || {
-        let mut rest = head;
-        for l in err.lines().map_while(Result::ok) {
-            rest.push_str(&l);
-            rest.push('\n');
-        }
-        rest
-    });
-    (serve, log)
 }
 
 /// Samples that lie (a header that disagrees with its payload, impossible dimensions, an

@@ -5,6 +5,8 @@
 
 use sonocal::gpu::GpuContext;
 
+pub mod live;
+
 #[allow(dead_code)]
 pub fn gpu() -> Option<GpuContext> {
     require(GpuContext::new())

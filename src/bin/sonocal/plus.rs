@@ -137,6 +137,13 @@ pub(super) fn cmd_detect(
         invalid.len(),
         unrecognised.len()
     );
+    if cfg.is_none() && !mha::is_sequence_file(input) {
+        println!(
+            "note: detect finds PLUS-style dots (N-wire cross-sections: opening radius {:.1} px, threshold {:.0} % of the brightest), not a ball's echo; `calibrate` finds the balls with its marker detector",
+            params.opening_radius_px,
+            100.0 * params.threshold_fraction
+        );
+    }
     if let Some(r) = reference {
         let res = read_results(r)?;
         let t0 = first_t

@@ -1,0 +1,94 @@
+//! The live stack's processes for the tests that run it: the binary, a watchdog that
+//! kills what a hung or failed test started, `serve` started and awaited.
+
+#![allow(dead_code)]
+
+use std::io::{BufRead, BufReader};
+use std::path::Path;
+use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+/// The `sonocal` binary, quiet and with a runtime folder for Mesa.
+pub fn bin() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_sonocal"));
+    c.env("NO_COLOR", "1").env("XDG_RUNTIME_DIR", "/tmp");
+    c
+}
+
+/// Kills every registered child if the test runs past `limit` (a hang must fail, not block CI).
+pub struct Watchdog {
+    children: Arc<Mutex<Vec<u32>>>,
+}
+
+impl Watchdog {
+    pub fn new(limit: Duration) -> Self {
+        let children: Arc<Mutex<Vec<u32>>> = Arc::default();
+        let c = children.clone();
+        std::thread::spawn(move || {
+            std::thread::sleep(limit);
+            for pid in c.lock().map(|v| v.clone()).unwrap_or_default() {
+                let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+            }
+        });
+        Watchdog { children }
+    }
+
+    pub fn spawn(&self, cmd: &mut Command) -> Child {
+        let child = cmd.spawn().expect("spawn");
+        self.children.lock().expect("lock").push(child.id());
+        child
+    }
+}
+
+impl Drop for Watchdog {
+    /// A test that fails (panics) leaves none of its processes behind: every child that
+    /// still runs a sonocal command is killed.
+    fn drop(&mut self) {
+        for pid in self.children.lock().map(|v| v.clone()).unwrap_or_default() {
+            let ours = std::fs::read(format!("/proc/{pid}/cmdline"))
+                .is_ok_and(|c| String::from_utf8_lossy(&c).contains("sonocal"));
+            if ours {
+                let _ = Command::new("kill").args(["-9", &pid.to_string()]).status();
+            }
+        }
+    }
+}
+
+/// Starts `sonocal serve` on `dir`'s dataset.json and returns once its subscribers exist.
+pub fn start_serve(
+    dog: &Watchdog,
+    dir: &Path,
+    service: &str,
+    extra: &[&str],
+) -> (Child, std::thread::JoinHandle<String>) {
+    let mut serve = dog.spawn(
+        bin()
+            .arg("serve")
+            .arg(dir)
+            .args(["--service", service])
+            .args(extra)
+            .stderr(Stdio::piped()),
+    );
+    let mut err = BufReader::new(serve.stderr.take().expect("stderr"));
+    // Lines before (the backend chosen) go to the log.
+    let mut head = String::new();
+    loop {
+        let mut line = String::new();
+        let n = err.read_line(&mut line).expect("serve starts");
+        assert!(n > 0, "serve ended before subscribing:\n{head}");
+        if line.contains("waiting on") {
+            break;
+        }
+        head.push_str(&line);
+    }
+    let log = std::thread::spawn(move || {
+        let mut rest = head;
+        for l in err.lines().map_while(Result::ok) {
+            rest.push_str(&l);
+            rest.push('\n');
+        }
+        rest
+    });
+    (serve, log)
+}
