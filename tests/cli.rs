@@ -632,7 +632,9 @@ fn simulate_then_calibrate_validates_against_schema() {
             < 0.5
     );
     assert!(v["truth"]["recall"].as_f64().expect("recall") == 1.0);
-    let png = sonocal::io::png::decode_gray8(std::fs::File::open(&fig).expect("fig"));
+    let png = sonocal::io::png::decode_gray8(std::io::BufReader::new(
+        std::fs::File::open(&fig).expect("fig"),
+    ));
     assert!(png.is_err(), "the figure is RGB, not a grayscale frame");
     assert!(std::fs::metadata(&fig).expect("fig").len() > 1000);
     // The paper's choices are one flag away and say so in the result.

@@ -250,3 +250,67 @@ fn huge_fields_are_cut_in_messages() {
         line.chars().count()
     );
 }
+
+/// Frames in the formats scanners export are read by rule (docs/formats.md): TIFF and BMP
+/// give the PNG's pixels, grey stored as RGB is that grey, JPEG close to it; true colour,
+/// transparency and 16-bit samples are refused with the reason. Written with the `image`
+/// crate's encoders, read through sonocal's decoder.
+#[test]
+fn frame_formats_are_read_by_rule() {
+    use image::{ImageFormat, Luma, Rgb, Rgba};
+    let d = scratch("formats");
+    let (w, h) = (64u32, 48u32);
+    let grey = image::ImageBuffer::from_fn(w, h, |x, y| Luma([((x * 3 + y * 5) % 251) as u8]));
+    let want: Vec<u8> = grey.as_raw().clone();
+    let read = |name: &str| sonocal::io::png::read_gray8(&d.join(name));
+    for (name, fmt) in [("g.tif", ImageFormat::Tiff), ("g.bmp", ImageFormat::Bmp)] {
+        grey.save_with_format(d.join(name), fmt).expect("write");
+        assert_eq!(read(name).expect(name).data, want, "{name}");
+    }
+    // Grey stored as RGB (a scanner's export) is that grey.
+    let rgb = image::ImageBuffer::from_fn(w, h, |x, y| {
+        let v = grey.get_pixel(x, y)[0];
+        Rgb([v, v, v])
+    });
+    rgb.save_with_format(d.join("rgb.png"), ImageFormat::Png)
+        .expect("write");
+    assert_eq!(read("rgb.png").expect("rgb").data, want);
+    // Named .png but a TIFF: told by content.
+    std::fs::copy(d.join("g.tif"), d.join("tiff-named.png")).expect("copy");
+    assert_eq!(read("tiff-named.png").expect("by content").data, want);
+    // JPEG: lossy, close.
+    let mut jpeg = std::fs::File::create(d.join("g.jpg")).expect("create");
+    image::codecs::jpeg::JpegEncoder::new_with_quality(&mut jpeg, 100)
+        .encode_image(&grey)
+        .expect("jpeg");
+    drop(jpeg);
+    let j = read("g.jpg").expect("jpeg");
+    let worst = j
+        .data
+        .iter()
+        .zip(&want)
+        .map(|(a, b)| (*a as i32 - *b as i32).abs())
+        .max()
+        .expect("pixels");
+    assert!(worst <= 8, "JPEG off by {worst}");
+    // Refused, with the reason.
+    let mut colour = rgb.clone();
+    colour.put_pixel(5, 7, Rgb([200, 10, 10]));
+    colour.save(d.join("colour.png")).expect("write");
+    let e = read("colour.png").expect_err("colour").to_string();
+    assert!(e.contains("colour: pixel (5, 7)"), "{e}");
+    let mut clear = image::ImageBuffer::from_pixel(w, h, Rgba([9u8, 9, 9, 255]));
+    clear.put_pixel(1, 2, Rgba([9, 9, 9, 0]));
+    clear.save(d.join("alpha.png")).expect("write");
+    let e = read("alpha.png").expect_err("alpha").to_string();
+    assert!(e.contains("transparent at pixel (1, 2)"), "{e}");
+    let deep: image::ImageBuffer<Luma<u16>, Vec<u16>> =
+        image::ImageBuffer::from_pixel(w, h, Luma([4000u16]));
+    deep.save_with_format(d.join("deep.tif"), ImageFormat::Tiff)
+        .expect("write");
+    let e = read("deep.tif").expect_err("16-bit").to_string();
+    assert!(e.contains("16 bits") && e.contains("8-bit grey"), "{e}");
+    std::fs::write(d.join("text.png"), "not an image at all").expect("write");
+    let e = read("text.png").expect_err("text").to_string();
+    assert!(e.contains("not an image sonocal reads"), "{e}");
+}

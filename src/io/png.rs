@@ -1,5 +1,10 @@
-//! 8-bit grayscale PNG, nothing else (docs/formats.md).
+//! Frame images. Read: PNG, JPEG, TIFF and BMP (what ultrasound machines export), by
+//! content, through the `image` crate with its limits set from [`MAX_SIDE`]; 8-bit grey as
+//! it is, grey stored as colour (every pixel R = G = B, opaque) taken as grey, anything else
+//! (true colour, transparency, 16-bit or float samples) refused by rule with the reason
+//! (docs/formats.md). Written: 8-bit grey PNG (frames), RGB PNG (figures).
 
+use std::io::{BufRead, Seek};
 use std::path::Path;
 
 use crate::error::{Error, Result};
@@ -9,39 +14,53 @@ use crate::image::GrayImage;
 /// small file claiming a huge image is refused before its pixels are allocated.
 pub const MAX_SIDE: usize = 16384;
 
-/// Reads an 8-bit grayscale PNG; any other colour type or depth is refused.
+/// Reads a frame image (PNG, JPEG, TIFF or BMP) as 8-bit grey; see the module's rules.
 pub fn read_gray8(path: &Path) -> Result<GrayImage> {
     read_gray8_sized(path, None)
 }
 
-/// [`read_gray8`], refusing before decoding the pixels a PNG whose header gives another
+/// [`read_gray8`], refusing before decoding the pixels an image whose header gives another
 /// size than `expected` (width, height): a hostile header cannot make it allocate.
 pub fn read_gray8_sized(path: &Path, expected: Option<(usize, usize)>) -> Result<GrayImage> {
-    let file = crate::io::open_regular(path, crate::io::limits::PNG, "a PNG")?;
+    let file = crate::io::open_regular(path, crate::io::limits::PNG, "an image")?;
     decode_gray8_sized(std::io::BufReader::new(file), expected)
         .map_err(|msg| Error::file(path, msg))
 }
 
-pub fn decode_gray8(r: impl std::io::Read) -> Result<GrayImage, String> {
+/// Decodes an image held in a reader (see [`read_gray8`]).
+pub fn decode_gray8(r: impl BufRead + Seek) -> Result<GrayImage, String> {
     decode_gray8_sized(r, None)
 }
 
 fn decode_gray8_sized(
-    r: impl std::io::Read,
+    r: impl BufRead + Seek,
     expected: Option<(usize, usize)>,
 ) -> Result<GrayImage, String> {
-    let decoder = ::png::Decoder::new(r);
-    let mut reader = decoder
-        .read_info()
-        .map_err(|e| format!("not a readable PNG: {e}"))?;
-    let info = reader.info();
-    if info.color_type != ::png::ColorType::Grayscale || info.bit_depth != ::png::BitDepth::Eight {
-        return Err(format!(
-            "PNG is {:?} at {} bits; frames must be 8-bit grayscale",
-            info.color_type, info.bit_depth as u8
-        ));
+    use image::{ColorType, ImageDecoder, ImageFormat};
+    let mut reader = image::ImageReader::new(r)
+        .with_guessed_format()
+        .map_err(|e| format!("cannot read: {e}"))?;
+    match reader.format() {
+        Some(ImageFormat::Png | ImageFormat::Jpeg | ImageFormat::Tiff | ImageFormat::Bmp) => {}
+        Some(f) => return Err(format!("is {f:?}; frames are PNG, JPEG, TIFF or BMP")),
+        None => return Err("not an image sonocal reads (PNG, JPEG, TIFF or BMP)".into()),
     }
-    let (w, h) = (info.width as usize, info.height as usize);
+    // The size is checked below from the header (with its numbers in the message); the
+    // decoder's own allocations are held to what the largest frame read needs.
+    let mut limits = image::Limits::default();
+    limits.max_alloc = Some((MAX_SIDE * MAX_SIDE * 4) as u64);
+    reader.limits(limits);
+    let format = reader
+        .format()
+        .map_or("image".to_string(), |f| format!("{f:?}"));
+    let decoder = reader.into_decoder().map_err(|e| match e {
+        image::ImageError::Limits(_) => {
+            format!("{format} needs more memory to decode than a {MAX_SIDE}×{MAX_SIDE} frame")
+        }
+        e => format!("not a readable {format}: {e}"),
+    })?;
+    let (w, h) = decoder.dimensions();
+    let (w, h) = (w as usize, h as usize);
     if w > MAX_SIDE || h > MAX_SIDE {
         return Err(format!(
             "image is {w}×{h}; at most {MAX_SIDE} pixels a side are read"
@@ -52,18 +71,62 @@ fn decode_gray8_sized(
             return Err(format!("image is {w}×{h}, dataset.json says {ew}×{eh}"));
         }
     }
-    let mut buf = vec![0u8; reader.output_buffer_size()];
-    let frame = reader
-        .next_frame(&mut buf)
-        .map_err(|e| format!("PNG data is damaged: {e}"))?;
-    buf.truncate(frame.buffer_size());
-    if frame.line_size != w {
-        return Err(format!(
-            "unexpected PNG row size {} for width {w}",
-            frame.line_size
-        ));
+    let color = decoder.color_type();
+    let channels = match color {
+        ColorType::L8 => 1,
+        ColorType::La8 => 2,
+        ColorType::Rgb8 => 3,
+        ColorType::Rgba8 => 4,
+        other => {
+            return Err(format!(
+                "{format} of {other:?} samples ({} bits a pixel); frames must be 8-bit grey (export them at the scanner's display mapping)",
+                other.bits_per_pixel()
+            ))
+        }
+    };
+    let mut buf = vec![0u8; decoder.total_bytes() as usize];
+    decoder
+        .read_image(&mut buf)
+        .map_err(|e| format!("{format} data is damaged: {e}"))?;
+    if buf.len() != w * h * channels {
+        return Err(format!("{format} size does not match its data"));
     }
-    GrayImage::from_vec(w, h, buf).ok_or_else(|| "PNG size does not match its data".to_string())
+    let data = if channels == 1 {
+        buf
+    } else {
+        grey_of(&buf, w, channels, &format)?
+    };
+    GrayImage::from_vec(w, h, data).ok_or_else(|| format!("{format} size does not match its data"))
+}
+
+/// The grey of pixels stored as colour: every pixel R = G = B and opaque, else refused
+/// naming the first pixel that is not (a colour overlay or transparency is not B-mode).
+fn grey_of(buf: &[u8], w: usize, channels: usize, format: &str) -> Result<Vec<u8>, String> {
+    let mut out = Vec::with_capacity(buf.len() / channels);
+    for (i, px) in buf.chunks_exact(channels).enumerate() {
+        let (grey, alpha) = match channels {
+            2 => (true, px[1]),
+            3 => (px[0] == px[1] && px[1] == px[2], 255),
+            _ => (px[0] == px[1] && px[1] == px[2], px[3]),
+        };
+        if !grey {
+            return Err(format!(
+                "{format} has colour: pixel ({}, {}) is {:?}; a B-mode frame is grey (export it without colour overlays)",
+                i % w,
+                i / w,
+                &px[..3]
+            ));
+        }
+        if alpha != 255 {
+            return Err(format!(
+                "{format} is transparent at pixel ({}, {}) (alpha {alpha}); frames are opaque",
+                i % w,
+                i / w
+            ));
+        }
+        out.push(px[0]);
+    }
+    Ok(out)
 }
 
 /// Encodes an 8-bit grayscale PNG (fast compression: frames are mostly speckle).

@@ -150,9 +150,9 @@ enum Command {
         #[arg(long)]
         no_refine: bool,
     },
-    /// OpenCV-compatible ORB on one 8-bit PNG.
+    /// OpenCV-compatible ORB on one 8-bit grey image.
     Orb {
-        /// An 8-bit grey PNG.
+        /// An 8-bit grey image (PNG, TIFF, BMP or JPEG; grey stored as RGB is read as grey).
         image: PathBuf,
         /// Features to keep (OpenCV's `nfeatures`).
         #[arg(long, default_value_t = orb::DEFAULT_NFEATURES, value_parser = values::count)]
