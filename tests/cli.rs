@@ -72,25 +72,20 @@ fn calibrated(d: &Path) -> serde_json::Value {
     serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json")
 }
 
+/// A dataset whose frames show none of its markers solves no phase: an error naming
+/// what was found against what dataset.json expects, and no result written (it was
+/// exit 0 with a result of unsolved phases).
 #[test]
-fn tiny_dataset_is_accepted() {
+fn frames_without_markers_are_refused_with_the_reason() {
     let d = scratch("ok");
     tiny_dataset(&d);
-    let v = calibrated(&d);
-    validate(&v);
-    // No markers in these frames: every frame is reported short, nothing is invented.
-    assert_eq!(
-        v["frames_with_missing_markers"]
-            .as_array()
-            .expect("list")
-            .len(),
-        4
+    expect_refused(
+        &d,
+        &[
+            "no phase could be solved",
+            "found 0 of the 16 markers dataset.json expects in 4 frames",
+        ],
     );
-    assert!(v["phases"]
-        .as_array()
-        .expect("phases")
-        .iter()
-        .all(|p| p["solved"] == false));
 }
 
 /// A dataset with one sequence calibrates, and says that every phase rests on one curve
@@ -98,7 +93,7 @@ fn tiny_dataset_is_accepted() {
 #[test]
 fn one_sequence_is_warned() {
     let d = scratch("oneseq");
-    tiny_dataset(&d);
+    common::simulated(&d);
     let text = std::fs::read_to_string(d.join("frames.csv")).expect("frames.csv");
     let kept: Vec<&str> = text.lines().filter(|l| !l.starts_with("2,")).collect();
     std::fs::write(d.join("frames.csv"), kept.join("\n") + "\n").expect("w");
@@ -409,7 +404,7 @@ fn bench_writes_its_table_as_json() {
 #[test]
 fn no_driver_noise_without_a_runtime_dir() {
     let d = scratch("xdg");
-    tiny_dataset(&d);
+    common::simulated(&d);
     let o = Command::new(env!("CARGO_BIN_EXE_sonocal"))
         .args(["calibrate", d.to_str().expect("utf8")])
         .env_remove("XDG_RUNTIME_DIR")

@@ -314,3 +314,84 @@ fn frame_formats_are_read_by_rule() {
     let e = read("text.png").expect_err("text").to_string();
     assert!(e.contains("not an image sonocal reads"), "{e}");
 }
+
+/// Inputs at the edge of what is accepted: each is refused with one line, or calibrated
+/// with a result that validates against the schema (no `null` where a number belongs, no
+/// exit 0 with a non-finite answer).
+#[test]
+fn edge_cases_are_refused_or_give_a_valid_result() {
+    let d = scratch("edges");
+    let base = d.join("base");
+    common::ok(&sonocal(&[
+        "simulate",
+        p(&base),
+        "--cycles",
+        "2",
+        "--fidelity",
+        "ideal",
+    ]));
+    type Edit = Box<dyn Fn(&mut serde_json::Value)>;
+    let cases: Vec<(&str, Edit)> = vec![
+        (
+            "bracket at the coordinate bound",
+            Box::new(|m| m["bracket_origin_in_tracker_mm"] = serde_json::json!([1e5, -1e5, 1e5])),
+        ),
+        (
+            "bracket past the bound (refused: must be within ±100000)",
+            Box::new(|m| m["bracket_origin_in_tracker_mm"] = serde_json::json!([1e308, 0, 0])),
+        ),
+        (
+            "breast far from the bracket",
+            Box::new(|m| {
+                m["bracket_to_breast_translation_mm"] = serde_json::json!([9e4, -9e4, 9e4])
+            }),
+        ),
+        (
+            "tiny pixels",
+            Box::new(|m| m["image"]["mm_per_px"] = serde_json::json!([1e-6, 1e-6])),
+        ),
+        (
+            "origin far outside the image",
+            Box::new(|m| m["image"]["origin_px"] = serde_json::json!([-9e4, 9e4])),
+        ),
+        (
+            "all markers at one point (refused: markers 1 and 2 are 0.000 mm apart)",
+            Box::new(|m| {
+                for c in ["c1", "c2"] {
+                    for k in m["markers_mm"][c].as_array_mut().expect("markers") {
+                        *k = serde_json::json!([1.0, 2.0, 3.0]);
+                    }
+                }
+            }),
+        ),
+    ];
+    let meta_text = std::fs::read_to_string(base.join("dataset.json")).expect("meta");
+    for (name, edit) in cases {
+        let mut m: serde_json::Value = serde_json::from_str(&meta_text).expect("json");
+        edit(&mut m);
+        std::fs::write(base.join("dataset.json"), m.to_string()).expect("write");
+        let out = d.join("r.json");
+        let _ = std::fs::remove_file(&out);
+        let o = sonocal(&["calibrate", p(&base), "--backend", "cpu", "--json", p(&out)]);
+        let stderr = String::from_utf8_lossy(&o.stderr);
+        match o.status.code() {
+            Some(0) => {
+                assert!(!name.contains("(refused"), "{name}: accepted");
+                common::validate(&common::json(&out))
+            }
+            Some(1) => {
+                let errors = stderr.lines().filter(|l| l.starts_with("error")).count();
+                assert_eq!(errors, 1, "{name}: {stderr}");
+                assert!(!out.exists(), "{name}: refused but wrote a result");
+                if let Some(why) = name.split("(refused: ").nth(1) {
+                    assert!(
+                        stderr.contains(why.trim_end_matches(')')),
+                        "{name}: {stderr}"
+                    );
+                }
+            }
+            c => panic!("{name}: exit {c:?}: {stderr}"),
+        }
+        eprintln!("{name}: exit {:?}", o.status.code());
+    }
+}

@@ -41,7 +41,7 @@ fn names(dir: &std::path::Path) -> Vec<String> {
 fn outputs_are_checked_first_and_never_replace_what_they_should_not() {
     use std::os::unix::fs::FileTypeExt;
     let d = scratch("outputs");
-    tiny_dataset(&d);
+    common::simulated(&d);
     let ds = d.to_str().expect("utf8");
     let one_error = |o: &std::process::Output, needles: &[&str]| {
         let stderr = String::from_utf8_lossy(&o.stderr);
@@ -110,7 +110,7 @@ fn outputs_are_checked_first_and_never_replace_what_they_should_not() {
 #[test]
 fn existing_files_need_force() {
     let d = scratch("force-files");
-    tiny_dataset(&d);
+    common::simulated(&d);
     let ds = p(&d);
     let json = d.join("r.json");
     let fig = d.join("t.png");

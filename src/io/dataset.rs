@@ -183,6 +183,27 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
             }
         },
     };
+    // Steel balls cannot overlap: two markers of a curve closer than a diameter are a
+    // typing error (a repeated row), and would make the curve's identities ambiguous.
+    for (name, list) in [("c1", &m.markers_mm.c1), ("c2", &m.markers_mm.c2)] {
+        for (i, a) in list.iter().enumerate() {
+            for (j, b) in list.iter().enumerate().skip(i + 1) {
+                let d =
+                    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
+                if d < 2.0 * radius {
+                    return Err(bad(
+                        &format!("markers_mm.{name}"),
+                        &format!(
+                            "markers {} and {} are {d:.3} mm apart; balls of radius {radius} mm are at least {} mm apart",
+                            i + 1,
+                            j + 1,
+                            2.0 * radius
+                        ),
+                    ));
+                }
+            }
+        }
+    }
     Ok(DatasetMeta {
         image: ImageGeometry {
             width: m.image.width,

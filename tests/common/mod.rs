@@ -316,3 +316,17 @@ pub fn assert_same_orb(
         assert_eq!(gd, &cpu.descriptors[i], "{what}: descriptor of {g:?}");
     }
 }
+
+/// A small dataset that calibrates: the default rig, ideal, one cycle (180 frames),
+/// simulated into `dir` (absent or empty).
+#[allow(dead_code)]
+pub fn simulated(dir: &std::path::Path) {
+    ok(&sonocal(&[
+        "simulate",
+        p(dir),
+        "--cycles",
+        "1",
+        "--fidelity",
+        "ideal",
+    ]));
+}

@@ -440,6 +440,17 @@ fn run_calibration(
     if let Some(f) = &cal.backend.fallback {
         eprintln!("warning: {f}");
     }
+    // A calibration that solved no phase is no calibration: an error, not a result of
+    // nulls behind exit 0.
+    if !cal.phases.iter().any(|p| p.solution.is_some()) {
+        let markers: usize = cal.frames.iter().map(|f| f.markers.len()).sum();
+        let found: usize = cal.frames.iter().map(|f| f.found()).sum();
+        bail!(
+            "no phase could be solved: the {} detector found {found} of the {markers} markers dataset.json expects in {} frames; check markers_mm, the image geometry and ball_radius_mm against the frames",
+            cfg.detector.name(),
+            cal.frames.len(),
+        );
+    }
     Ok(cal)
 }
 
