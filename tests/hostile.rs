@@ -347,7 +347,7 @@ fn edge_cases_are_refused_or_give_a_valid_result() {
             }),
         ),
         (
-            "tiny pixels",
+            "tiny pixels (refused: the detector sees balls of 0.5 to 128 px)",
             Box::new(|m| m["image"]["mm_per_px"] = serde_json::json!([1e-6, 1e-6])),
         ),
         (

@@ -69,9 +69,19 @@ pub struct MarkerParams {
 }
 
 impl MarkerParams {
+    /// The radius in pixels is held to [`MIN_RADIUS_PX`, `MAX_RADIUS_PX`] (what
+    /// `dataset.json` may give; the boxes' integer sums stay far from overflow).
     pub fn new(ball_radius_mm: f64, mm_per_px: [f64; 2], max_markers: usize) -> Self {
+        let px = |k: f64| {
+            let r = ball_radius_mm / k;
+            if r.is_finite() {
+                r.clamp(MIN_RADIUS_PX, MAX_RADIUS_PX)
+            } else {
+                MAX_RADIUS_PX
+            }
+        };
         MarkerParams {
-            radius_px: [ball_radius_mm / mm_per_px[0], ball_radius_mm / mm_per_px[1]],
+            radius_px: [px(mm_per_px[0]), px(mm_per_px[1])],
             max_markers,
             min_contrast: 25,
         }
@@ -89,6 +99,12 @@ impl MarkerParams {
         )
     }
 }
+
+/// The smallest ball radius the detector looks for, pixels: a ball smaller than a pixel
+/// is not seen.
+pub const MIN_RADIUS_PX: f64 = 0.5;
+/// The largest, pixels (a 1 mm ball at 0.008 mm a pixel).
+pub const MAX_RADIUS_PX: f64 = 128.0;
 
 /// Candidates the detector returns per ball of the curve (the strongest first).
 pub const CANDIDATES_PER_MARKER: usize = 3;

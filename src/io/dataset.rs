@@ -183,6 +183,23 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
             }
         },
     };
+    // The balls as the detector sees them: at least half a pixel, at most 128 pixels in
+    // radius along each image axis.
+    for (k, axis) in ["u", "v"].iter().enumerate() {
+        let r = radius / m.image.mm_per_px[k];
+        if !(crate::detect::markers::MIN_RADIUS_PX..=crate::detect::markers::MAX_RADIUS_PX)
+            .contains(&r)
+        {
+            return Err(bad(
+                "image.mm_per_px",
+                &format!(
+                    "makes a ball of radius {radius} mm {r:.3} px along {axis}; the detector sees balls of {} to {} px",
+                    crate::detect::markers::MIN_RADIUS_PX,
+                    crate::detect::markers::MAX_RADIUS_PX
+                ),
+            ));
+        }
+    }
     // Steel balls cannot overlap: two markers of a curve closer than a diameter are a
     // typing error (a repeated row), and would make the curve's identities ambiguous.
     for (name, list) in [("c1", &m.markers_mm.c1), ("c2", &m.markers_mm.c2)] {
