@@ -1,0 +1,291 @@
+//! A blocking reader of messages from any byte stream (a TCP socket).
+
+use std::io::Read;
+
+use crate::{crc64, Error, Header, Result, HEADER_SIZE};
+
+/// Reads messages one at a time: [`Reader::next_header`], then one of [`Reader::body`]
+/// (into the reader's buffer, reused), [`Reader::body_head`] + [`Reader::body_rest_into`]
+/// (the rest straight into the caller's memory: a shared-memory sample) or
+/// [`Reader::skip_body`]; a body left unread is skipped by the next `next_header`. A body larger
+/// than the limit is refused before anything is allocated for it.
+#[derive(Debug)]
+pub struct Reader<R> {
+    inner: R,
+    limit: u64,
+    buf: Vec<u8>,
+    pending: Option<Header>,
+    /// A body begun with `body_head`: its header, bytes left, CRC so far.
+    rest: Option<(Header, u64, u64)>,
+}
+
+impl<R: Read> Reader<R> {
+    /// `limit`: the largest body read, bytes.
+    pub fn new(inner: R, limit: u64) -> Self {
+        Reader {
+            inner,
+            limit,
+            buf: Vec::new(),
+            pending: None,
+            rest: None,
+        }
+    }
+
+    pub fn get_ref(&self) -> &R {
+        &self.inner
+    }
+
+    /// The next message's header; `None` at a clean end of stream (between messages).
+    /// A body announced larger than the limit is [`Error::TooLarge`] (the stream cannot
+    /// be resynchronised: the caller drops the connection).
+    pub fn next_header(&mut self) -> Result<Option<Header>> {
+        if let Some(h) = self.pending.take() {
+            // The previous body was not consumed: skip it to stay in step.
+            self.skip(h.body_size)?;
+        }
+        if let Some((_, left, _)) = self.rest.take() {
+            self.skip(left)?;
+        }
+        let mut b = [0u8; HEADER_SIZE];
+        let mut got = 0;
+        while got < HEADER_SIZE {
+            match self.inner.read(&mut b[got..]) {
+                Ok(0) if got == 0 => return Ok(None),
+                Ok(0) => {
+                    return Err(Error::Truncated {
+                        what: "header",
+                        need: HEADER_SIZE,
+                        have: got,
+                    })
+                }
+                Ok(n) => got += n,
+                Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+                Err(e) => return Err(e.into()),
+            }
+        }
+        let h = Header::decode(&b);
+        if h.body_size > self.limit {
+            return Err(Error::TooLarge {
+                body_size: h.body_size,
+                limit: self.limit,
+            });
+        }
+        self.pending = Some(h);
+        Ok(Some(h))
+    }
+
+    fn take_pending(&mut self) -> Result<Header> {
+        self.pending
+            .take()
+            .ok_or_else(|| Error::Malformed("no message header read before its body".into()))
+    }
+
+    fn check(h: &Header, crc: u64) -> Result<()> {
+        if crc == h.crc {
+            Ok(())
+        } else {
+            Err(Error::Crc {
+                type_name: h.type_name.as_str().into_owned(),
+                device_name: h.device_name.as_str().into_owned(),
+                header: h.crc,
+                body: crc,
+            })
+        }
+    }
+
+    /// The whole body of the message whose header was just read, CRC checked, in the
+    /// reader's buffer (grown only when a body is larger than any before).
+    pub fn body(&mut self) -> Result<&[u8]> {
+        let h = self.take_pending()?;
+        let n = h.body_size as usize;
+        if self.buf.len() < n {
+            self.buf.resize(n, 0);
+        }
+        read_exact(&mut self.inner, &mut self.buf[..n], "body")?;
+        Self::check(&h, crc64(&self.buf[..n], 0))?;
+        Ok(&self.buf[..n])
+    }
+
+    /// The body's first `head` bytes (into the reader's buffer): for an IMAGE, the
+    /// extended and image headers, to decide where the pixels go; then
+    /// [`Reader::body_rest_into`] reads the rest straight into that memory (a shared-memory
+    /// sample: no copy), the CRC checked over both parts.
+    pub fn body_head(&mut self, head: usize) -> Result<&[u8]> {
+        let h = self.take_pending()?;
+        let n = h.body_size as usize;
+        if head > n {
+            self.skip(n as u64)?;
+            return Err(Error::Truncated {
+                what: "body",
+                need: head,
+                have: n,
+            });
+        }
+        if self.buf.len() < head {
+            self.buf.resize(head, 0);
+        }
+        read_exact(&mut self.inner, &mut self.buf[..head], "body")?;
+        let crc = crc64(&self.buf[..head], 0);
+        self.rest = Some((h, (n - head) as u64, crc));
+        Ok(&self.buf[..head])
+    }
+
+    /// The rest of a body begun with [`Reader::body_head`], into `dst` (exactly that
+    /// long), CRC checked. A `dst` of another length is refused and the rest skipped.
+    pub fn body_rest_into(&mut self, dst: &mut [u8]) -> Result<()> {
+        let (h, left, crc) = self
+            .rest
+            .take()
+            .ok_or_else(|| Error::Malformed("no body begun with body_head".into()))?;
+        if dst.len() as u64 != left {
+            self.skip(left)?;
+            return Err(Error::Malformed(format!(
+                "the body's remaining {left} bytes were given {} bytes to go to",
+                dst.len()
+            )));
+        }
+        read_exact(&mut self.inner, dst, "body")?;
+        Self::check(&h, crc64(dst, crc))
+    }
+
+    /// Skips the body of the message whose header was just read (an unknown type, a
+    /// device nobody asked for).
+    pub fn skip_body(&mut self) -> Result<()> {
+        let h = self.take_pending()?;
+        self.skip(h.body_size)
+    }
+
+    fn skip(&mut self, n: u64) -> Result<()> {
+        let copied = std::io::copy(&mut (&mut self.inner).take(n), &mut std::io::sink())?;
+        if copied < n {
+            return Err(Error::Truncated {
+                what: "body",
+                need: n as usize,
+                have: copied as usize,
+            });
+        }
+        Ok(())
+    }
+}
+
+fn read_exact(r: &mut impl Read, dst: &mut [u8], what: &'static str) -> Result<()> {
+    let mut got = 0;
+    while got < dst.len() {
+        match r.read(&mut dst[got..]) {
+            Ok(0) => {
+                return Err(Error::Truncated {
+                    what,
+                    need: dst.len(),
+                    have: got,
+                })
+            }
+            Ok(n) => got += n,
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e.into()),
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+#[allow(clippy::expect_used)]
+mod tests {
+    use super::*;
+    use crate::{encode_message, split_body, Envelope, Name, Transform};
+
+    fn transform_message(device: &str, m: [f32; 12]) -> Vec<u8> {
+        let mut out = Vec::new();
+        let env = Envelope {
+            version: 1,
+            type_name: Name::new("TRANSFORM").expect("name"),
+            device_name: Name::new(device).expect("name"),
+            timestamp: crate::timestamp_from_secs(12.5),
+            msg_id: 0,
+            metadata: None,
+        };
+        encode_message(&mut out, &env, |o| Transform(m).encode(o)).expect("encode");
+        out
+    }
+
+    #[test]
+    fn reads_skips_and_checks() {
+        let mut stream = transform_message("A", [1.0; 12]);
+        stream.extend(transform_message("B", [2.0; 12]));
+        let mut broken = transform_message("C", [3.0; 12]);
+        let last = broken.len() - 1;
+        broken[last] ^= 1;
+        stream.extend(broken);
+        stream.extend(transform_message("D", [4.0; 12]));
+        let mut r = Reader::new(&stream[..], 1 << 20);
+        let h = r.next_header().expect("read").expect("a message");
+        assert_eq!(h.device_name.as_str(), "A");
+        r.skip_body().expect("skip");
+        let h = r.next_header().expect("read").expect("a message");
+        let body = r.body().expect("body");
+        let t = Transform::decode(split_body(&h, body).expect("split").content).expect("t");
+        assert_eq!(t.0, [2.0; 12]);
+        assert!(r.next_header().expect("read").is_some());
+        assert!(matches!(r.body(), Err(Error::Crc { .. })));
+        // Still in step after a bad CRC; a header whose body is not read is skipped.
+        let h = r.next_header().expect("read").expect("a message");
+        assert_eq!(h.device_name.as_str(), "D");
+        assert!(r.next_header().expect("read").is_none());
+    }
+
+    /// An IMAGE read in two parts: the headers into the reader, the pixels straight into
+    /// the caller's memory (a shared-memory sample), the CRC over both.
+    #[test]
+    fn image_pixels_go_straight_to_the_callers_memory() {
+        let pixels: Vec<u8> = (0..64 * 48).map(|i| (i % 251) as u8).collect();
+        let img = crate::Image {
+            version: 1,
+            components: 1,
+            scalar_type: crate::ScalarType::U8,
+            endian: 2,
+            coordinate: 2,
+            size: [64, 48, 1],
+            axes: [[0.1148, 0.0, 0.0], [0.0, 0.1148, 0.0], [0.0, 0.0, 1.0]],
+            centre: [0.0; 3],
+            subvolume_offset: [0; 3],
+            subvolume_size: [64, 48, 1],
+            pixels: &pixels,
+        };
+        let mut m = Vec::new();
+        let env = Envelope {
+            version: 2,
+            type_name: Name::new("IMAGE").expect("name"),
+            device_name: Name::new("Image_Reference").expect("name"),
+            timestamp: 5,
+            msg_id: 1,
+            metadata: None,
+        };
+        encode_message(&mut m, &env, |o| img.encode(o)).expect("encode");
+        let mut r = Reader::new(&m[..], 1 << 20);
+        r.next_header().expect("read").expect("a message");
+        let mut sample = vec![0u8; pixels.len()];
+        let head = crate::EXT_HEADER_SIZE + crate::content::IMAGE_HEADER_SIZE;
+        let h = r.body_head(head).expect("head");
+        let im = crate::Image::decode_header(&h[crate::EXT_HEADER_SIZE..]).expect("image");
+        assert_eq!(im.pixel_bytes().expect("size"), pixels.len());
+        r.body_rest_into(&mut sample).expect("pixels");
+        assert_eq!(sample, pixels);
+        // A corrupted pixel is caught by the CRC over both parts.
+        let last = m.len() - 1;
+        m[last] ^= 0xFF;
+        let mut r = Reader::new(&m[..], 1 << 20);
+        r.next_header().expect("read").expect("a message");
+        r.body_head(head).expect("head");
+        let e = r.body_rest_into(&mut sample);
+        assert!(matches!(e, Err(Error::Crc { .. })));
+    }
+
+    #[test]
+    fn a_huge_body_is_refused_before_allocation() {
+        let mut m = transform_message("A", [0.0; 12]);
+        m[42..50].copy_from_slice(&u64::MAX.to_be_bytes());
+        let mut r = Reader::new(&m[..], 1 << 20);
+        assert!(matches!(r.next_header(), Err(Error::TooLarge { .. })));
+        let mut r = Reader::new(&m[..30], 1 << 20);
+        assert!(matches!(r.next_header(), Err(Error::Truncated { .. })));
+    }
+}
