@@ -3,6 +3,7 @@
 
 pub mod convert;
 pub mod dataset;
+mod folder;
 pub mod mha;
 pub mod plus;
 pub mod png;
