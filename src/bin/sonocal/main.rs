@@ -23,6 +23,7 @@ use sonocal::sim::{self, Fidelity, SimConfig};
 use sonocal::solve::FitnessMode;
 
 mod demo;
+mod igtl;
 mod live;
 mod outputs;
 mod plus;
@@ -316,6 +317,33 @@ enum Command {
         /// Stop after this many phases (default: until SIGINT/SIGTERM).
         #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         phases: Option<u64>,
+    },
+    /// Serve a dataset or sequence file over OpenIGTLink as PlusServer serves a tracked
+    /// probe: each frame an IMAGE, each tracker sample a TRANSFORM, at the dataset's
+    /// timestamps, to the first client that connects (docs/igtl.md).
+    IgtlReplay {
+        /// A dataset folder or a sequence file (.mha / .igs.mha / .mhd).
+        input: PathBuf,
+        /// For a PLUS recording: the dataset.json with the geometry.
+        #[arg(long)]
+        meta: Option<PathBuf>,
+        /// `PORT` (this machine only: 127.0.0.1) or `HOST:PORT` (0.0.0.0:PORT for others);
+        /// port 0 picks a free one, printed on stderr.
+        #[arg(long, default_value = "18944")]
+        listen: String,
+        /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
+        #[arg(long, default_value = "real", value_parser = values::rate)]
+        rate: sonocal::stream::Rate,
+        /// The IMAGE messages' device name.
+        #[arg(long, default_value = "Image_Reference")]
+        image_device: String,
+        /// The TRANSFORM messages' device name.
+        #[arg(long, default_value = "ProbeToTracker")]
+        probe_device: String,
+        /// OpenIGTLink header version: 2 (protocol 3, with `SonocalSequence` and
+        /// `SonocalFrame` metadata) or 1 (protocol 1–2, no metadata).
+        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=2))]
+        header_version: u16,
     },
     /// The paper's printed worked example under both readings of α.
     Paper {
@@ -701,6 +729,23 @@ fn main() -> ExitCode {
             backend,
         } => cmd_orb(&image, nfeatures, &json, backend),
         Command::Paper { seed } => cmd_paper(seed),
+        Command::IgtlReplay {
+            input,
+            meta,
+            listen,
+            rate,
+            image_device,
+            probe_device,
+            header_version,
+        } => igtl::cmd_igtl_replay(&igtl::Replay {
+            input: &input,
+            meta: meta.as_deref(),
+            listen: &listen,
+            rate,
+            image_device: &image_device,
+            probe_device: &probe_device,
+            version: header_version,
+        }),
         Command::Acquire {
             dataset,
             simulate,

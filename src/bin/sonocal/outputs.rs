@@ -50,6 +50,10 @@ impl Command {
                 v.extend(meta.clone());
             }
             Command::Serve { meta, .. } => v.extend(dataset(meta)),
+            Command::IgtlReplay { input, meta, .. } => {
+                v.extend(dataset(input));
+                v.extend(meta.clone());
+            }
             Command::Orb { image, .. } => v.push(image.clone()),
             Command::Convert { input, meta, .. } => {
                 v.extend(dataset(input));

@@ -1,0 +1,174 @@
+//! `sonocal igtl-replay`: a dataset or sequence file served over OpenIGTLink as PlusServer
+//! serves a tracked probe (docs/igtl.md): each frame an IMAGE, each tracker sample a
+//! TRANSFORM, at the dataset's timestamps.
+
+use std::io::Write;
+use std::net::TcpListener;
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use sonocal::stream::Rate;
+use sonocal_igtl::{
+    encode_message, timestamp_from_secs, Envelope, Image, Meta, Name, ScalarType, Transform,
+};
+
+/// What `igtl-replay` was asked for.
+pub(super) struct Replay<'a> {
+    pub input: &'a Path,
+    pub meta: Option<&'a Path>,
+    pub listen: &'a str,
+    pub rate: Rate,
+    pub image_device: &'a str,
+    pub probe_device: &'a str,
+    pub version: u16,
+}
+
+/// One message of the replay, in time order within its sequence.
+enum Event {
+    Pose(usize),
+    Frame(usize),
+}
+
+/// `PORT` alone is 127.0.0.1:PORT (this machine only); `HOST:PORT` as given.
+fn listen_addr(s: &str) -> String {
+    if s.parse::<u16>().is_ok() {
+        format!("127.0.0.1:{s}")
+    } else {
+        s.to_string()
+    }
+}
+
+pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
+    let image_device = Name::<20>::new(r.image_device).context("--image-device")?;
+    let probe_device = Name::<20>::new(r.probe_device).context("--probe-device")?;
+    let ds = sonocal::io::convert::read_any(r.input, r.meta.map(super::read_meta).transpose()?)?;
+    for w in &ds.warnings {
+        eprintln!("warning: {w}");
+    }
+    let addr = listen_addr(r.listen);
+    let listener = TcpListener::bind(&addr).with_context(|| format!("--listen {addr}"))?;
+    let local = listener.local_addr()?;
+    eprintln!("igtl-replay: listening on {local}");
+    let (mut sock, peer) = listener.accept().context("accepting a client")?;
+    sock.set_nodelay(true)?;
+    eprintln!("igtl-replay: client {peer}");
+    let g = &ds.meta.image;
+    let (w, h) = (g.width as u16, g.height as u16);
+    let [ku, kv] = g.mm_per_px.map(|k| k as f32);
+    let mut buf = Vec::new();
+    let (mut images, mut transforms) = (0usize, 0usize);
+    let start = Instant::now();
+    // The sequences one after the other, as the two curves were scanned; each paced from
+    // its own first event.
+    let mut offset_s = 0.0;
+    for seq in [1u8, 2] {
+        let poses = &ds.poses[seq as usize - 1];
+        let frames: Vec<usize> = (0..ds.frames.len())
+            .filter(|&i| ds.frames[i].sequence == seq)
+            .collect();
+        let mut events: Vec<(f64, Event)> = poses
+            .iter()
+            .enumerate()
+            .map(|(i, p)| (p.timestamp_s, Event::Pose(i)))
+            .chain(
+                frames
+                    .iter()
+                    .map(|&i| (ds.frames[i].timestamp_s, Event::Frame(i))),
+            )
+            .collect();
+        events.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let Some(t0) = events.first().map(|e| e.0) else {
+            continue;
+        };
+        let seq_text = seq.to_string();
+        for (t, ev) in &events {
+            if let Rate::Real(speed) = r.rate {
+                let due = Duration::from_secs_f64(((offset_s + t - t0) / speed).max(0.0));
+                if let Some(wait) = due.checked_sub(start.elapsed()) {
+                    std::thread::sleep(wait);
+                }
+            }
+            buf.clear();
+            match ev {
+                Event::Pose(i) => {
+                    let m = poses[*i].pose.matrix();
+                    let rows = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
+                    let meta = [Meta {
+                        key: b"SonocalSequence",
+                        encoding: 3,
+                        value: seq_text.as_bytes(),
+                    }];
+                    let env = Envelope {
+                        version: r.version,
+                        type_name: Name::new("TRANSFORM")?,
+                        device_name: probe_device,
+                        timestamp: timestamp_from_secs(*t),
+                        msg_id: transforms as u32,
+                        metadata: (r.version >= 2).then_some(&meta[..]),
+                    };
+                    encode_message(&mut buf, &env, |o| Transform::from_rows(&rows).encode(o))?;
+                    transforms += 1;
+                }
+                Event::Frame(i) => {
+                    let f = &ds.frames[*i];
+                    let img = sonocal::io::dataset::load_frame(&ds, f)?;
+                    let frame_text = f.frame.to_string();
+                    let meta = [
+                        Meta {
+                            key: b"SonocalSequence",
+                            encoding: 3,
+                            value: seq_text.as_bytes(),
+                        },
+                        Meta {
+                            key: b"SonocalFrame",
+                            encoding: 3,
+                            value: frame_text.as_bytes(),
+                        },
+                    ];
+                    let msg = Image {
+                        version: 1,
+                        components: 1,
+                        scalar_type: ScalarType::U8,
+                        endian: 2,
+                        coordinate: 2,
+                        size: [w, h, 1],
+                        // The image's own frame: i along u, j along v, pixel (0, 0) at the
+                        // origin (so the centre is half the image away).
+                        axes: [[ku, 0.0, 0.0], [0.0, kv, 0.0], [0.0, 0.0, 1.0]],
+                        centre: [
+                            (w as f32 - 1.0) / 2.0 * ku,
+                            (h as f32 - 1.0) / 2.0 * kv,
+                            0.0,
+                        ],
+                        subvolume_offset: [0; 3],
+                        subvolume_size: [w, h, 1],
+                        pixels: &img.data,
+                    };
+                    let env = Envelope {
+                        version: r.version,
+                        type_name: Name::new("IMAGE")?,
+                        device_name: image_device,
+                        timestamp: timestamp_from_secs(*t),
+                        msg_id: images as u32,
+                        metadata: (r.version >= 2).then_some(&meta[..]),
+                    };
+                    encode_message(&mut buf, &env, |o| msg.encode(o))?;
+                    images += 1;
+                }
+            }
+            if let Err(e) = sock.write_all(&buf) {
+                anyhow::bail!(
+                    "client {peer}: {e} after {images} images and {transforms} transforms"
+                );
+            }
+        }
+        offset_s += events.last().map_or(0.0, |e| e.0) - t0;
+    }
+    sock.flush()?;
+    println!(
+        "igtl-replay: sent {images} IMAGE ({}) and {transforms} TRANSFORM ({}) to {peer}",
+        r.image_device, r.probe_device
+    );
+    Ok(())
+}
