@@ -1,10 +1,9 @@
 //! The `sonocal` command line (README).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::ExitCode;
 
 use anyhow::bail;
-use clap::{Parser, Subcommand, ValueEnum};
 use indicatif::{ProgressBar, ProgressStyle};
 
 use sonocal::calibrate::{
@@ -13,8 +12,6 @@ use sonocal::calibrate::{
 };
 use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
-use sonocal::detect::orb;
-use sonocal::estimate::EstimateMode;
 use sonocal::geometry::RotationMode;
 use sonocal::gpu::GpuContext;
 use sonocal::io;
@@ -22,6 +19,7 @@ use sonocal::report;
 use sonocal::sim::{self, Fidelity, SimConfig};
 use sonocal::solve::FitnessMode;
 
+mod cli;
 mod demo;
 mod igtl;
 mod live;
@@ -30,328 +28,15 @@ mod plus;
 mod tools;
 mod values;
 
+use clap::Parser;
+use cli::{
+    BackendArg, Cli, Command, DetectorArg, FidelityArg, FitnessArg, MethodArgs, RigArgs,
+    RotationArg,
+};
 use demo::cmd_demo;
 use live::{cmd_acquire, cmd_demo_live, cmd_serve};
 use plus::read_meta;
 use tools::{cmd_bench, cmd_orb, cmd_paper};
-
-#[derive(Parser)]
-#[command(
-    name = "sonocal",
-    version,
-    about = "Dynamic ultrasound calibration for a breast intervention robot (Guo et al. 2022)"
-)]
-struct Cli {
-    #[command(subcommand)]
-    command: Command,
-    /// Replace outputs that are already there: files, and folders holding only what
-    /// sonocal writes in them. Without it an existing output is refused before any work.
-    #[arg(long, global = true)]
-    force: bool,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum FidelityArg {
-    Ideal,
-    Realistic,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum BackendArg {
-    Cpu,
-    Gpu,
-    Auto,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum DetectorArg {
-    Markers,
-    Orb,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum FitnessArg {
-    Paper,
-    Full,
-}
-
-#[derive(Clone, Copy, ValueEnum)]
-enum RotationArg {
-    Paper,
-    Unit,
-}
-
-#[derive(Subcommand)]
-enum Command {
-    /// Simulate the built-in phantom, calibrate it, print the paper's Tables 3–4 with
-    /// this engine's measured rows, write the result JSON and the θ(t) figure.
-    Demo {
-        /// Folder for result.json and theta.png (created if missing).
-        #[arg(long, default_value = "sonocal-demo")]
-        out: PathBuf,
-        /// Seed of every random draw (simulation and swarm).
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Breathing cycles to simulate (at least 2: the cross-cycle protocol needs two).
-        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(2..=1000))]
-        cycles: u32,
-        /// Keep the simulated dataset folder in OUT/dataset instead of a temporary folder.
-        #[arg(long)]
-        keep_data: bool,
-        /// Where detection and the swarm run: `auto` (a hardware GPU if any, else the CPU), `gpu`, `cpu`.
-        #[arg(long, value_enum, default_value = "auto")]
-        backend: BackendArg,
-        /// The live stack instead: start the frame and tracker acquisition processes and
-        /// the engine over iceoryx2, run the cycles in real time, stop them all, print the
-        /// tables from what the engine published.
-        #[arg(long)]
-        live: bool,
-    },
-    /// Write a simulated dataset folder (docs/formats.md) with its ground truth.
-    Simulate {
-        /// The dataset folder to write (must not exist, or be empty).
-        out: PathBuf,
-        /// `realistic` (tracker noise, its own clock, drift) or `ideal` (none of these).
-        #[arg(long, value_enum, default_value = "realistic")]
-        fidelity: FidelityArg,
-        /// Breathing cycles per sequence.
-        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=1000))]
-        cycles: u32,
-        /// Seed of every random draw (speckle, tracker noise, breath, a random rig).
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        #[command(flatten)]
-        rig: RigArgs,
-    },
-    /// Calibrate a dataset folder and report CR/TRE (and errors against truth if present).
-    Calibrate {
-        /// A dataset folder (docs/formats.md), or a sequence file (.mha / .igs.mha / .mhd).
-        dataset: PathBuf,
-        /// For a sequence file without sonocal's geometry (a PLUS recording): the
-        /// dataset.json giving the markers and bracket.
-        #[arg(long)]
-        meta: Option<PathBuf>,
-        /// Write the result (docs/formats.md) here.
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Write the θ(t) figure here (PNG).
-        #[arg(long)]
-        figure: Option<PathBuf>,
-        /// Write each phase's image → breast transform per curve into this folder as ITK
-        /// transform files (3D Slicer reads them), and PNG figures: per-marker errors, the
-        /// detections drawn on a frame.
-        #[arg(long)]
-        export: Option<PathBuf>,
-        /// Where detection and the swarm run: `auto` (a hardware GPU if any, else the CPU), `gpu`, `cpu`.
-        #[arg(long, value_enum, default_value = "auto")]
-        backend: BackendArg,
-        #[command(flatten)]
-        method: MethodArgs,
-        /// Skip the Levenberg–Marquardt refinement after the swarm.
-        #[arg(long)]
-        no_refine: bool,
-    },
-    /// OpenCV-compatible ORB on one 8-bit grey image.
-    Orb {
-        /// An 8-bit grey image (PNG, TIFF, BMP or JPEG; grey stored as RGB is read as grey).
-        image: PathBuf,
-        /// Features to keep (OpenCV's `nfeatures`).
-        #[arg(long, default_value_t = orb::DEFAULT_NFEATURES, value_parser = values::count)]
-        nfeatures: usize,
-        /// Write the keypoints and descriptors here (JSON).
-        #[arg(long)]
-        json: PathBuf,
-        /// `gpu` runs every ORB kernel on the GPU (same output as the CPU).
-        #[arg(long, value_enum, default_value = "cpu")]
-        backend: BackendArg,
-    },
-    /// CPU against GPU on the same fixture (one simulated cycle in memory): markers,
-    /// swarm, the whole recalibration, ORB and an empty submission; a table and JSON.
-    Bench {
-        /// Also write the table here (JSON).
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// `auto` (default) adds the GPU when any adapter exists, a software one included
-        /// (the table says so); `gpu` requires one; `cpu` times the CPU only.
-        #[arg(long, value_enum, default_value = "auto")]
-        backend: BackendArg,
-        /// Timed runs per stage after a warm-up (the median is reported).
-        #[arg(long, default_value_t = 5, value_parser = values::count)]
-        repeat: usize,
-        /// Frames the ORB rows run on (of the cycle's 180).
-        #[arg(long, default_value_t = 180, value_parser = values::count)]
-        orb_frames: usize,
-        /// Seed of the simulated cycle.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-    },
-    /// Publish a dataset folder (or a freshly simulated phantom) on the live services, at
-    /// its timestamps or as fast as possible: the frames (`--frames`) or the tracker
-    /// samples (`--poses`), each as its own process as a real stack has them (both flags,
-    /// or neither: both, from two threads).
-    Acquire {
-        /// A dataset folder (docs/formats.md) or a sequence file written by `sonocal convert` (omit with --simulate).
-        dataset: Option<PathBuf>,
-        /// Publish a freshly simulated phantom (the default rig) instead of a dataset.
-        #[arg(long)]
-        simulate: bool,
-        /// Breathing cycles of the simulated phantom.
-        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u32).range(1..=1000))]
-        cycles: u32,
-        /// Seed of the simulated phantom.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Publish the frames (alone: this process is the frame grabber).
-        #[arg(long)]
-        frames: bool,
-        /// Publish the tracker samples (alone: this process is the tracker).
-        #[arg(long)]
-        poses: bool,
-        /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`
-        /// (0.001 to 10⁶).
-        #[arg(long, default_value = "real", value_parser = values::rate)]
-        rate: sonocal::stream::Rate,
-        /// Play the dataset this many times back to back, frame indices and timestamps
-        /// continuing (a long run, e.g. the soak, from a short recording).
-        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
-        repeat: u32,
-        /// Service name prefix (several stacks can run side by side).
-        #[arg(long, default_value = "sonocal")]
-        service: String,
-    },
-    /// The live engine: subscribe to frames and poses, recalibrate each phase as soon as
-    /// both sequences have its frame, publish each phase and each cycle's CR/TRE.
-    Serve {
-        /// The stack's dataset.json (image geometry, markers, bracket), or its folder.
-        meta: PathBuf,
-        /// Service name prefix the acquisition publishes under.
-        #[arg(long, default_value = "sonocal")]
-        service: String,
-        /// Stop after this many completed cycles (default: run until SIGINT/SIGTERM).
-        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
-        cycles: Option<u64>,
-        /// Stop after this many seconds without input, once input has arrived.
-        #[arg(long, value_parser = values::seconds)]
-        idle_exit: Option<f64>,
-        #[command(flatten)]
-        method: MethodArgs,
-        /// At the end, write every phase recalibrated as a result (docs/formats.md).
-        #[arg(long)]
-        json: Option<PathBuf>,
-        /// Where each frame is detected and each phase's swarm runs: `auto` (default)
-        /// takes a hardware GPU when there is one, `gpu` any adapter (lavapipe included).
-        #[arg(long, value_enum, default_value = "auto")]
-        backend: BackendArg,
-    },
-    /// Bright dots (wire cross-sections, balls) in every frame of a PLUS / MetaImage
-    /// sequence file or a dataset folder, sub-pixel; with --config the N-wire patterns.
-    Detect {
-        /// A .mha / .igs.mha / .mhd sequence file or a dataset folder (docs/formats.md).
-        input: PathBuf,
-        /// Write every frame's dots (and with --config their wires) here (JSON).
-        #[arg(long)]
-        json: PathBuf,
-        /// A PLUS device-set configuration: its segmentation settings and N-wire phantom
-        /// (each frame's dots identified by wire).
-        #[arg(long)]
-        config: Option<PathBuf>,
-        /// A PLUS freehand-calibration results file: compare with its segmented points.
-        #[arg(long)]
-        reference: Option<PathBuf>,
-    },
-    /// N-wire phantom calibration (PLUS fCal's method): image → probe and PRE3D.
-    Nwire {
-        /// The PLUS device-set configuration (phantom wires, Phantom → Reference).
-        #[arg(long)]
-        config: PathBuf,
-        /// The calibration recording (sequence file).
-        #[arg(long)]
-        calibration: PathBuf,
-        /// The validation recording (sequence file).
-        #[arg(long)]
-        validation: PathBuf,
-        /// Write the calibration and PRE3D here (JSON).
-        #[arg(long)]
-        json: PathBuf,
-        /// PLUS's results file for the same recordings: report how far apart they are.
-        #[arg(long)]
-        baseline: Option<PathBuf>,
-        /// Write image → probe as an ITK transform file (3D Slicer reads it).
-        #[arg(long)]
-        itk: Option<PathBuf>,
-    },
-    /// The paper's Table 4 with measured rows: this engine's dynamic method on the
-    /// simulated phantom (CR/TRE, both protocols) and N-wire calibration on the real PLUS
-    /// recordings (PRE3D), next to the paper's quoted figures.
-    Compare {
-        /// Folder with the PLUS recordings, configuration and results (default: the
-        /// copy in this source tree's tests/data/plus).
-        #[arg(long)]
-        plus: Option<PathBuf>,
-        /// Seed of the simulated phantom for the dynamic method's rows.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-        /// Also write the table here (JSON).
-        #[arg(long)]
-        json: Option<PathBuf>,
-    },
-    /// Convert between a sequence file (.mha / .igs.mha / .mhd) and a dataset (docs/formats.md)
-    /// folder, either way.
-    Convert {
-        /// A sequence file or a dataset folder.
-        input: PathBuf,
-        /// The sequence file (.mha / .igs.mha / .mhd) or dataset folder to write.
-        output: PathBuf,
-        /// Reading a PLUS recording: the dataset.json with the markers and bracket.
-        #[arg(long)]
-        meta: Option<PathBuf>,
-        /// Writing a sequence file: store the pixels uncompressed.
-        #[arg(long)]
-        uncompressed: bool,
-    },
-    /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
-    Watch {
-        /// Service name prefix the engine publishes under.
-        #[arg(long, default_value = "sonocal")]
-        service: String,
-        /// Stop after this many phases (default: until SIGINT/SIGTERM).
-        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
-        phases: Option<u64>,
-    },
-    /// Serve a dataset or sequence file over OpenIGTLink as PlusServer serves a tracked
-    /// probe: each frame an IMAGE, each tracker sample a TRANSFORM, at the dataset's
-    /// timestamps, to the first client that connects (docs/igtl.md).
-    IgtlReplay {
-        /// A dataset folder or a sequence file (.mha / .igs.mha / .mhd).
-        input: PathBuf,
-        /// For a PLUS recording: the dataset.json with the geometry.
-        #[arg(long)]
-        meta: Option<PathBuf>,
-        /// `PORT` (this machine only: 127.0.0.1) or `HOST:PORT` (0.0.0.0:PORT for others);
-        /// port 0 picks a free one, printed on stderr.
-        #[arg(long, default_value = "18944")]
-        listen: String,
-        /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
-        #[arg(long, default_value = "real", value_parser = values::rate)]
-        rate: sonocal::stream::Rate,
-        /// The IMAGE messages' device name.
-        #[arg(long, default_value = "Image_Reference")]
-        image_device: String,
-        /// The TRANSFORM messages' device name.
-        #[arg(long, default_value = "ProbeToTracker")]
-        probe_device: String,
-        /// OpenIGTLink header version: 2 (protocol 3, with `SonocalSequence` and
-        /// `SonocalFrame` metadata) or 1 (protocol 1–2, no metadata).
-        #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=2))]
-        header_version: u16,
-    },
-    /// The paper's printed worked example under both readings of α.
-    Paper {
-        /// Seed of the swarm.
-        #[arg(long, default_value_t = 1)]
-        seed: u64,
-    },
-}
 
 fn bar(len: usize, what: &str) -> ProgressBar {
     let pb = ProgressBar::new(len as u64);
@@ -397,31 +82,6 @@ fn gpu_context(b: BackendArg) -> anyhow::Result<Option<GpuContext>> {
             }
         },
     }
-}
-
-/// The calibration method's choices, shared by `calibrate` and `serve`.
-#[derive(clap::Args, Clone, Copy)]
-struct MethodArgs {
-    /// `markers` (the bright-sphere detector, default) or `orb` (the paper's ORB extraction).
-    #[arg(long, value_enum, default_value = "markers")]
-    detector: DetectorArg,
-    /// `full` (all three coordinates of every marker, default) or `paper` (eq. 12's zero coordinates).
-    #[arg(long, value_enum, default_value = "full")]
-    fitness: FitnessArg,
-    /// `unit` (a rotation vector, default) or `paper` (θ and an unnormalised axis, as printed).
-    #[arg(long, value_enum, default_value = "unit")]
-    rotation: RotationArg,
-    /// Seed of the swarm's random numbers.
-    #[arg(long, default_value_t = 1)]
-    seed: u64,
-    /// Shared parameters to estimate from the recording: auto (what the data identify),
-    /// none, offset (the axial echo-to-centre offset), lag (tracker–image), offset,lag.
-    #[arg(long, default_value = "auto", value_parser = parse_estimate)]
-    estimate: EstimateMode,
-}
-
-fn parse_estimate(s: &str) -> Result<EstimateMode, String> {
-    EstimateMode::parse(s)
 }
 
 fn config(m: MethodArgs, refine: bool) -> CalibrationConfig {
@@ -486,48 +146,6 @@ fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     io::write_atomic(path, text.as_bytes())?;
     Ok(())
-}
-
-/// `simulate`'s rig options.
-#[derive(clap::Args, Default)]
-pub(crate) struct RigArgs {
-    /// A preset rig: default, saturated, fine, physical, high-frequency, lag, still,
-    /// big-ball, or random (a member of the family drawn from the seed). The options
-    /// below change it further.
-    #[arg(long, default_value = "default")]
-    pub scenario: String,
-    /// The balls' echo: `classic`, or `pulse` and/or key=value pairs, e.g.
-    /// `pulse,mhz=4,gain=45,speckle=0.2,tail=none,background=0.5,tgc=1`
-    /// (docs/simulator.md lists the keys).
-    #[arg(long)]
-    pub echo: Option<String>,
-    /// How late the frames' timestamps are against the tracker: seconds, or with `ms`
-    /// (within ±1 s).
-    #[arg(long, value_parser = values::lag_s, allow_hyphen_values = true)]
-    pub lag: Option<f64>,
-    /// The balls' radius, mm (written to dataset.json as ball_radius_mm; above 0, at most 10).
-    #[arg(long, value_parser = values::radius_mm)]
-    pub ball_radius: Option<f64>,
-    /// The radius dataset.json states, when it should differ from the true one (a rig
-    /// whose balls are not what its configuration says).
-    #[arg(long, value_parser = values::radius_mm)]
-    pub nominal_radius: Option<f64>,
-    /// The robot sweeps the probe along the curve by this much, mm (0: no sweep; at most 50).
-    #[arg(long, value_parser = values::sweep_mm)]
-    pub sweep: Option<f64>,
-    /// The sweep's frequency, Hz (at most 50).
-    #[arg(long, value_parser = values::sweep_hz)]
-    pub sweep_hz: Option<f64>,
-}
-
-impl RigArgs {
-    /// Today's phantom.
-    pub fn default_rig() -> Self {
-        RigArgs {
-            scenario: "default".into(),
-            ..RigArgs::default()
-        }
-    }
 }
 
 fn sim_config(
