@@ -104,14 +104,7 @@ fn no_refine_reports_the_swarm_as_it_is() {
 fn convert_uncompressed_stores_raw_pixels() {
     let d = scratch("uncompressed");
     let data = d.join("ds");
-    ok(&sonocal(&[
-        "simulate",
-        p(&data),
-        "--cycles",
-        "1",
-        "--fidelity",
-        "ideal",
-    ]));
+    common::simulated(&data);
     let raw = d.join("raw.mha");
     let packed = d.join("packed.mha");
     ok(&sonocal(&["convert", p(&data), p(&raw), "--uncompressed"]));
@@ -213,14 +206,7 @@ fn watch_prints_what_serve_publishes_from_a_simulated_acquisition() {
 fn low_recall_and_dots_are_explained() {
     let d = scratch("explained");
     let data = d.join("ds");
-    ok(&sonocal(&[
-        "simulate",
-        p(&data),
-        "--cycles",
-        "2",
-        "--fidelity",
-        "ideal",
-    ]));
+    common::simulated_with(&data, &["--cycles", "2"]);
     let out = ok(&sonocal(&[
         "calibrate",
         p(&data),

@@ -178,16 +178,7 @@ fn plus_recording_reads_as_a_dataset_with_a_geometry() {
 fn calibrate_exports_itk_transforms_and_figures() {
     let d = scratch("export");
     let ds = d.join("ds");
-    ok(&sonocal(&[
-        "simulate",
-        p(&ds),
-        "--cycles",
-        "1",
-        "--fidelity",
-        "ideal",
-        "--seed",
-        "5",
-    ]));
+    common::simulated_with(&ds, &["--seed", "5"]);
     let json = d.join("r.json");
     let ex = d.join("export");
     ok(&sonocal(&[
@@ -284,14 +275,7 @@ fn compare_prints_measured_rows_beside_the_quoted() {
 fn sequence_file_poses_are_checked_as_csv_poses_are() {
     let d = scratch("quat");
     let ds = d.join("ds");
-    ok(&sonocal(&[
-        "simulate",
-        p(&ds),
-        "--cycles",
-        "1",
-        "--fidelity",
-        "ideal",
-    ]));
+    common::simulated(&ds);
     let seq = d.join("ds.mha");
     ok(&sonocal(&["convert", p(&ds), p(&seq), "--uncompressed"]));
     let bytes = std::fs::read(&seq).unwrap();

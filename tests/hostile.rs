@@ -18,14 +18,7 @@ fn refused_fast(run: impl FnOnce() -> Output, within: Duration, needles: &[&str]
     let t = Instant::now();
     let o = run();
     assert!(t.elapsed() < within, "took {:?}", t.elapsed());
-    let stderr = String::from_utf8_lossy(&o.stderr).into_owned();
-    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
-    assert_eq!(o.status.code(), Some(1), "{stderr}");
-    assert_eq!(lines.len(), 1, "{stderr}");
-    for n in needles {
-        assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
-    }
-    lines[0].to_string()
+    common::refused(&o, needles)
 }
 
 fn calibrate(d: &Path) -> Output {
@@ -164,14 +157,7 @@ fn a_header_of_countless_short_lines_is_refused() {
 fn truth_of_the_wrong_shape_is_refused() {
     let d = scratch("truth-shape");
     let sim = d.join("sim");
-    common::ok(&sonocal(&[
-        "simulate",
-        p(&sim),
-        "--cycles",
-        "1",
-        "--fidelity",
-        "ideal",
-    ]));
+    common::simulated(&sim);
     let good: serde_json::Value = common::json(&sim.join("truth.json"));
     type Break = Box<dyn Fn(&mut serde_json::Value)>;
     let cases: Vec<(&str, Break)> = vec![
@@ -322,14 +308,7 @@ fn frame_formats_are_read_by_rule() {
 fn edge_cases_are_refused_or_give_a_valid_result() {
     let d = scratch("edges");
     let base = d.join("base");
-    common::ok(&sonocal(&[
-        "simulate",
-        p(&base),
-        "--cycles",
-        "2",
-        "--fidelity",
-        "ideal",
-    ]));
+    common::simulated_with(&base, &["--cycles", "2"]);
     type Edit = Box<dyn Fn(&mut serde_json::Value)>;
     let cases: Vec<(&str, Edit)> = vec![
         (

@@ -14,27 +14,10 @@ use std::time::Duration;
 use common::live::{bin, Watchdog};
 use common::{p, scratch};
 
-/// The Python with pyigtl, or `None` (skip said past the capture; CI requires it).
-fn python() -> Option<String> {
-    match std::env::var("SONOCAL_PYTHON") {
-        Ok(p) if !p.is_empty() => Some(p),
-        _ => {
-            assert!(
-                std::env::var("SONOCAL_REQUIRE_PEERS").map_or(true, |v| v != "1"),
-                "SONOCAL_REQUIRE_PEERS=1 but SONOCAL_PYTHON is not set"
-            );
-            use std::io::Write;
-            let _ = writeln!(
-                std::io::stderr(),
-                "SKIPPED igtl-replay interop test: set SONOCAL_PYTHON to a Python with pyigtl (.ci/run does)"
-            );
-            None
-        }
-    }
-}
-
 fn replay_and_decode(version: &str) {
-    let Some(py) = python() else { return };
+    let Some(py) = common::python("igtl-replay interop test") else {
+        return;
+    };
     let d = scratch(&format!("igtl-replay-v{version}"));
     let data = d.join("ds");
     common::simulated(&data);

@@ -7,21 +7,10 @@
 
 mod common;
 
-use std::process::{Command, Output};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use common::{p, scratch, sonocal, tiny_dataset, validate};
-
-/// Exit 1 and one `error:` line containing every needle.
-fn refused(o: &Output, needles: &[&str]) {
-    let stderr = String::from_utf8_lossy(&o.stderr);
-    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
-    assert_eq!(o.status.code(), Some(1), "{stderr}");
-    assert_eq!(lines.len(), 1, "{stderr}");
-    for n in needles {
-        assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
-    }
-}
+use common::{ok, p, refused, scratch, sonocal, tiny_dataset, validate};
 
 /// The names in a folder, sorted (hidden ones included).
 fn names(dir: &std::path::Path) -> Vec<String> {
@@ -44,15 +33,9 @@ fn outputs_are_checked_first_and_never_replace_what_they_should_not() {
     common::simulated(&d);
     let ds = d.to_str().expect("utf8");
     let one_error = |o: &std::process::Output, needles: &[&str]| {
-        let stderr = String::from_utf8_lossy(&o.stderr);
-        let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
-        assert_eq!(o.status.code(), Some(1), "{stderr}");
-        assert_eq!(lines.len(), 1, "{stderr}");
-        for n in needles {
-            assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
-        }
+        let line = refused(o, needles);
         // The system's message once, not repeated as a cause.
-        assert!(lines[0].matches("os error").count() <= 1, "{}", lines[0]);
+        assert!(line.matches("os error").count() <= 1, "{line}");
     };
     // A missing folder: refused before the calibration (no "backend:" line, nothing run).
     let missing = d.join("no/such/r.json");
@@ -179,15 +162,7 @@ fn existing_files_need_force() {
 fn folders_are_written_whole_and_replaced_only_when_sonocal_wrote_them() {
     let d = scratch("force-folders");
     let sim = d.join("sim");
-    let ok = |o: &Output| assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    ok(&sonocal(&[
-        "simulate",
-        p(&sim),
-        "--cycles",
-        "1",
-        "--fidelity",
-        "ideal",
-    ]));
+    common::simulated(&sim);
     let before = std::fs::read(sim.join("poses.csv")).expect("poses.csv");
     // Refused before simulating: nothing printed as written, the folder as it was.
     let o = sonocal(&["simulate", p(&sim), "--cycles", "1", "--seed", "2"]);
@@ -229,26 +204,17 @@ fn folders_are_written_whole_and_replaced_only_when_sonocal_wrote_them() {
     // An export: staged, so a second one with --force replaces the first whole (a
     // transform only the first wrote is gone), and a foreign file stops it.
     let ex = d.join("ex");
-    ok(&sonocal(&[
-        "calibrate",
-        p(&sim),
-        "--backend",
-        "cpu",
-        "--export",
-        p(&ex),
-    ]));
+    let export = |force: bool| {
+        let mut args = vec!["calibrate", p(&sim), "--backend", "cpu", "--export", p(&ex)];
+        if force {
+            args.push("--force");
+        }
+        sonocal(&args)
+    };
+    ok(&export(false));
     std::fs::write(ex.join("cycle9_phase99_curve1.tfm"), "old").expect("write");
-    let o = sonocal(&["calibrate", p(&sim), "--backend", "cpu", "--export", p(&ex)]);
-    refused(&o, &["ex", "pass --force"]);
-    ok(&sonocal(&[
-        "calibrate",
-        p(&sim),
-        "--backend",
-        "cpu",
-        "--export",
-        p(&ex),
-        "--force",
-    ]));
+    refused(&export(false), &["ex", "pass --force"]);
+    ok(&export(true));
     let listed = names(&ex);
     assert!(
         !listed.iter().any(|n| n.starts_with("cycle9")),
@@ -256,10 +222,7 @@ fn folders_are_written_whole_and_replaced_only_when_sonocal_wrote_them() {
     );
     assert!(listed.iter().any(|n| n == "theta.png"), "{listed:?}");
     std::fs::write(ex.join("notes.txt"), "mine").expect("write");
-    refused(
-        &sonocal(&["calibrate", p(&sim), "--export", p(&ex), "--force"]),
-        &["notes.txt"],
-    );
+    refused(&export(true), &["notes.txt"]);
     assert!(ex.join("notes.txt").exists());
     let mut all = names(&d);
     all.retain(|n| n.starts_with('.'));

@@ -321,12 +321,56 @@ pub fn assert_same_orb(
 /// simulated into `dir` (absent or empty).
 #[allow(dead_code)]
 pub fn simulated(dir: &std::path::Path) {
-    ok(&sonocal(&[
-        "simulate",
-        p(dir),
-        "--cycles",
-        "1",
-        "--fidelity",
-        "ideal",
-    ]));
+    simulated_with(dir, &[]);
+}
+
+/// [`simulated`] with further `simulate` arguments; a `--cycles` or `--fidelity` among
+/// them replaces the default one.
+#[allow(dead_code)]
+pub fn simulated_with(dir: &std::path::Path, extra: &[&str]) {
+    let mut args = vec!["simulate", p(dir)];
+    for (flag, default) in [("--cycles", "1"), ("--fidelity", "ideal")] {
+        if !extra.contains(&flag) {
+            args.extend([flag, default]);
+        }
+    }
+    args.extend_from_slice(extra);
+    ok(&sonocal(&args));
+}
+
+/// A command refused as bad input: exit 1 and one `error:` line holding every needle,
+/// which is returned.
+#[allow(dead_code)]
+pub fn refused(o: &std::process::Output, needles: &[&str]) -> String {
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    let lines: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error")).collect();
+    assert_eq!(o.status.code(), Some(1), "{stderr}");
+    assert_eq!(lines.len(), 1, "{stderr}");
+    for n in needles {
+        assert!(lines[0].contains(n), "{:?} lacks {n:?}", lines[0]);
+    }
+    lines[0].to_string()
+}
+
+/// The Python with pyigtl for the OpenIGTLink interop tests (`SONOCAL_PYTHON`; `.ci/run`
+/// makes the venv), or `None` with the skip printed past the harness's capture; with
+/// `SONOCAL_REQUIRE_PEERS=1` (CI) its absence fails the test.
+#[allow(dead_code)]
+pub fn python(test: &str) -> Option<String> {
+    match std::env::var("SONOCAL_PYTHON") {
+        Ok(p) if !p.is_empty() => Some(p),
+        _ => {
+            if std::env::var("SONOCAL_REQUIRE_PEERS").is_ok_and(|v| v == "1") {
+                panic!(
+                    "SONOCAL_REQUIRE_PEERS=1 but SONOCAL_PYTHON (a Python with pyigtl) is not set"
+                );
+            }
+            use std::io::Write;
+            let _ = writeln!(
+                std::io::stderr(),
+                "SKIPPED {test}: set SONOCAL_PYTHON to a Python with pyigtl (.ci/run does)"
+            );
+            None
+        }
+    }
 }

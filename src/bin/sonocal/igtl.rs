@@ -24,6 +24,15 @@ pub(super) struct Replay<'a> {
     pub version: u16,
 }
 
+/// An ASCII metadata entry.
+fn ascii<'a>(key: &'a str, value: &'a str) -> Meta<'a> {
+    Meta {
+        key: key.as_bytes(),
+        encoding: 3,
+        value: value.as_bytes(),
+    }
+}
+
 /// One message of the replay, in time order within its sequence.
 enum Event {
     Pose(usize),
@@ -42,6 +51,7 @@ fn listen_addr(s: &str) -> String {
 pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
     let image_device = Name::<20>::new(r.image_device).context("--image-device")?;
     let probe_device = Name::<20>::new(r.probe_device).context("--probe-device")?;
+    let (image_type, transform_type) = (Name::<12>::new("IMAGE")?, Name::<12>::new("TRANSFORM")?);
     let ds = sonocal::io::convert::read_any(r.input, r.meta.map(super::read_meta).transpose()?)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
@@ -94,14 +104,10 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
                 Event::Pose(i) => {
                     let m = poses[*i].pose.matrix();
                     let rows = std::array::from_fn(|r| std::array::from_fn(|c| m[(r, c)]));
-                    let meta = [Meta {
-                        key: b"SonocalSequence",
-                        encoding: 3,
-                        value: seq_text.as_bytes(),
-                    }];
+                    let meta = [ascii("SonocalSequence", &seq_text)];
                     let env = Envelope {
                         version: r.version,
-                        type_name: Name::new("TRANSFORM")?,
+                        type_name: transform_type,
                         device_name: probe_device,
                         timestamp: timestamp_from_secs(*t),
                         msg_id: transforms as u32,
@@ -115,16 +121,8 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
                     let img = sonocal::io::dataset::load_frame(&ds, f)?;
                     let frame_text = f.frame.to_string();
                     let meta = [
-                        Meta {
-                            key: b"SonocalSequence",
-                            encoding: 3,
-                            value: seq_text.as_bytes(),
-                        },
-                        Meta {
-                            key: b"SonocalFrame",
-                            encoding: 3,
-                            value: frame_text.as_bytes(),
-                        },
+                        ascii("SonocalSequence", &seq_text),
+                        ascii("SonocalFrame", &frame_text),
                     ];
                     let msg = Image {
                         version: 1,
@@ -147,7 +145,7 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
                     };
                     let env = Envelope {
                         version: r.version,
-                        type_name: Name::new("IMAGE")?,
+                        type_name: image_type,
                         device_name: image_device,
                         timestamp: timestamp_from_secs(*t),
                         msg_id: images as u32,

@@ -1,5 +1,5 @@
 """Writes OpenIGTLink messages encoded by pyigtl (an independent implementation) into
-OUT_DIR, one file each, with what they hold in OUT_DIR/golden.json, for igtl/tests/pyigtl.rs.
+OUT_DIR, one file each, with what they hold in OUT_DIR/golden.json, for tests/igtl_golden.rs.
 
 usage: python pyigtl_golden.py OUT_DIR
 """

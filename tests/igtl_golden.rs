@@ -5,59 +5,35 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
-use std::path::{Path, PathBuf};
+mod common;
+
+use std::path::Path;
 
 use sonocal_igtl::{
     encode_message, split_body, Envelope, Header, Image, Meta, StringMsg, Transform, HEADER_SIZE,
 };
 
-struct Scratch(PathBuf);
-
-impl Drop for Scratch {
-    fn drop(&mut self) {
-        let _ = std::fs::remove_dir_all(&self.0);
-    }
-}
-
-/// The Python that has pyigtl, or `None` (the skip said on the terminal).
-fn python() -> Option<String> {
-    match std::env::var("SONOCAL_PYTHON") {
-        Ok(p) if !p.is_empty() => Some(p),
-        _ => {
-            if std::env::var("SONOCAL_REQUIRE_PEERS").is_ok_and(|v| v == "1") {
-                panic!(
-                    "SONOCAL_REQUIRE_PEERS=1 but SONOCAL_PYTHON (a Python with pyigtl) is not set"
-                );
-            }
-            use std::io::Write;
-            let _ = writeln!(
-                std::io::stderr(),
-                "SKIPPED pyigtl golden test: set SONOCAL_PYTHON to a Python with pyigtl (.ci/run does)"
-            );
-            None
-        }
-    }
-}
-
 #[test]
 fn pyigtl_messages_decode_and_reencode_byte_identical() {
-    let Some(py) = python() else { return };
-    let dir = Scratch(std::env::temp_dir().join(format!("sonocal-igtl-{}", std::process::id())));
-    std::fs::create_dir_all(&dir.0).unwrap();
-    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/pyigtl_golden.py");
+    let Some(py) = common::python("pyigtl golden test") else {
+        return;
+    };
+    let scratch = common::scratch("igtl-golden");
+    let dir = scratch.as_ref() as &Path;
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/python/pyigtl_golden.py");
     let o = std::process::Command::new(&py)
         .arg(&script)
-        .arg(&dir.0)
+        .arg(dir)
         .output()
         .expect("run python");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
     let golden: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(dir.0.join("golden.json")).unwrap()).unwrap();
+        serde_json::from_str(&std::fs::read_to_string(dir.join("golden.json")).unwrap()).unwrap();
     let cases = golden.as_array().unwrap();
     assert_eq!(cases.len(), 6);
     for case in cases {
         let file = case["file"].as_str().unwrap();
-        let bytes = std::fs::read(dir.0.join(file)).unwrap();
+        let bytes = std::fs::read(dir.join(file)).unwrap();
         let mut hb = [0u8; HEADER_SIZE];
         hb.copy_from_slice(&bytes[..HEADER_SIZE]);
         let h = Header::decode(&hb);
