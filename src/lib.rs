@@ -18,6 +18,7 @@ pub mod estimate;
 pub mod eval;
 pub mod geometry;
 pub mod gpu;
+pub mod identity;
 pub mod image;
 pub mod io;
 pub mod live;

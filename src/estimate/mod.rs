@@ -45,6 +45,7 @@
 use nalgebra::DMatrix;
 use serde::Serialize;
 
+pub mod apply;
 mod fit;
 use fit::bounds;
 pub use fit::{fit, sensitivities, smooth_pose, t975, Fit, Problem};
