@@ -27,8 +27,8 @@ pub mod limits {
     pub const TRUTH_JSON: u64 = 512 << 20;
     /// A PLUS configuration or results XML.
     pub const PLUS_XML: u64 = 64 << 20;
-    /// A PNG (frame or `orb` image).
-    pub const PNG: u64 = 256 << 20;
+    /// An image file (a frame or `orb`'s image; PNG, JPEG, TIFF or BMP).
+    pub const IMAGE: u64 = 256 << 20;
 }
 
 /// Opens `path` for reading if it is a regular file (a symlink to one is followed) of at

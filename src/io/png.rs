@@ -22,7 +22,7 @@ pub fn read_gray8(path: &Path) -> Result<GrayImage> {
 /// [`read_gray8`], refusing before decoding the pixels an image whose header gives another
 /// size than `expected` (width, height): a hostile header cannot make it allocate.
 pub fn read_gray8_sized(path: &Path, expected: Option<(usize, usize)>) -> Result<GrayImage> {
-    let file = crate::io::open_regular(path, crate::io::limits::PNG, "an image")?;
+    let file = crate::io::open_regular(path, crate::io::limits::IMAGE, "an image")?;
     decode_gray8_sized(std::io::BufReader::new(file), expected)
         .map_err(|msg| Error::file(path, msg))
 }

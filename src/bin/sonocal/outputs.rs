@@ -16,14 +16,6 @@ pub(crate) struct FolderOutput<'a> {
     pub owned: io::Owned,
 }
 
-/// Whether two paths name one existing file.
-fn same_file(a: &Path, b: &Path) -> bool {
-    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
-        (Ok(x), Ok(y)) => x == y,
-        _ => false,
-    }
-}
-
 impl Command {
     /// The files the command reads that an output must not replace: a dataset folder's
     /// own files and frames, a sequence file, a configuration.
@@ -174,9 +166,20 @@ impl Command {
                 }
             }
         }
-        let inputs = self.input_files();
-        for out in self.output_files() {
-            if let Some(inp) = inputs.iter().find(|i| same_file(&out, i)) {
+        // Each input resolved once (a dataset lists every frame; none when nothing is
+        // written), each output looked up.
+        let outputs = self.output_files();
+        let inputs: std::collections::HashMap<PathBuf, PathBuf> = if outputs.is_empty() {
+            Default::default()
+        } else {
+            self.input_files()
+                .into_iter()
+                .filter_map(|i| std::fs::canonicalize(&i).ok().map(|real| (real, i)))
+                .collect()
+        };
+        for out in outputs {
+            let real = std::fs::canonicalize(&out).ok();
+            if let Some(inp) = real.and_then(|r| inputs.get(&r)) {
                 return Err(format!(
                     "{}: is one of the inputs ({}); not overwritten",
                     out.display(),
