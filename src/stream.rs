@@ -18,7 +18,11 @@ use crate::image::GrayView;
 use crate::io::dataset::load_frame;
 use crate::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase};
 
+mod igtl_in;
+mod igtl_out;
 mod measure;
+pub use igtl_in::{igtl_acquire, pose_of, BridgeCounts, BridgeEvent, IgtlSource};
+pub use igtl_out::{ResultServer, ResultServerCounts};
 pub use measure::{transport_latency, wake_floor};
 
 fn ipc_err(e: ipc::IpcError) -> Error {
@@ -245,7 +249,7 @@ pub struct ServeStop {
 #[derive(Debug)]
 pub enum ServeEvent<'a> {
     Phase(&'a LivePhase, &'a PhaseMsg),
-    Cycle(&'a LiveCycle),
+    Cycle(&'a LiveCycle, &'a CycleMsg),
     Rejected(String),
     DeadNodes(usize),
     /// The GPU failed; the engine continues on the CPU.
@@ -427,10 +431,11 @@ pub fn serve(
                     on_event(ServeEvent::Phase(&p, &msg));
                 }
                 LiveOutput::Cycle(c) => {
-                    let _ = cycle_pub.send_copy(cycle_msg(&c, &counts));
+                    let msg = cycle_msg(&c, &counts);
+                    let _ = cycle_pub.send_copy(msg);
                     let _ = notifier.notify();
                     counts.cycles += 1;
-                    on_event(ServeEvent::Cycle(&c));
+                    on_event(ServeEvent::Cycle(&c, &msg));
                     if stop.cycles.is_some_and(|n| counts.cycles >= n) {
                         done = true;
                     }
@@ -468,10 +473,11 @@ pub fn serve(
     // A cycle whose refresh was still running is published before the engine stops.
     for out in engine.flush() {
         if let LiveOutput::Cycle(c) = out {
-            let _ = cycle_pub.send_copy(cycle_msg(&c, &counts));
+            let msg = cycle_msg(&c, &counts);
+            let _ = cycle_pub.send_copy(msg);
             let _ = notifier.notify();
             counts.cycles += 1;
-            on_event(ServeEvent::Cycle(&c));
+            on_event(ServeEvent::Cycle(&c, &msg));
         }
     }
     if let (Some(a), Some(b)) = (first_input, last_input) {

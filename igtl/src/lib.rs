@@ -201,21 +201,74 @@ impl Header {
     pub fn timestamp_s(&self) -> f64 {
         timestamp_secs(self.timestamp)
     }
+
+    /// The timestamp in nanoseconds since 1970, exact.
+    pub fn timestamp_ns(&self) -> u64 {
+        timestamp_nanos(self.timestamp)
+    }
 }
 
-/// A header timestamp as seconds.
+/// Nanoseconds as a fraction of a second in 2⁻³² units, bit by bit as the protocol's
+/// reference library converts them (OpenIGTLink `igtl_util.c`, `igtl_nanosec_to_frac`:
+/// each bit worth half the previous one rounded up, from 0.5 s down). Not the exact
+/// scaling — it differs by up to ~9 ns — but what every C++ server (PlusServer) sends, and
+/// [`frac_to_nanosec`] gives its nanoseconds back exactly.
+pub fn nanosec_to_frac(mut ns: u32) -> u32 {
+    let (mut base, mut mask, mut r) = (1_000_000_000u32, 0x8000_0000u32, 0u32);
+    while mask != 0 {
+        base = (base + 1) >> 1;
+        if ns >= base {
+            r |= mask;
+            ns -= base;
+        }
+        mask >>= 1;
+    }
+    r
+}
+
+/// The inverse of [`nanosec_to_frac`] (`igtl_frac_to_nanosec`): the sum of each set bit's
+/// worth. A fraction written by exact scaling may come to a little over 10⁹.
+pub fn frac_to_nanosec(frac: u32) -> u32 {
+    let (mut base, mut mask, mut r) = (1_000_000_000u32, 0x8000_0000u32, 0u32);
+    while mask != 0 {
+        base = (base + 1) >> 1;
+        if frac & mask != 0 {
+            r += base;
+        }
+        mask >>= 1;
+    }
+    r
+}
+
+/// A header timestamp as nanoseconds since 1970 (the fraction read as the reference library
+/// reads it), exact: a PlusServer's nanoseconds come back as it had them.
+pub fn timestamp_nanos(t: u64) -> u64 {
+    (t >> 32) * 1_000_000_000 + frac_to_nanosec((t & 0xFFFF_FFFF) as u32) as u64
+}
+
+/// A header timestamp as seconds (of f64 precision: ~0.2 µs at today's dates; see
+/// [`timestamp_nanos`] for the exact value).
 pub fn timestamp_secs(t: u64) -> f64 {
-    (t >> 32) as f64 + (t & 0xFFFF_FFFF) as f64 / 4_294_967_296.0
+    (t >> 32) as f64 + frac_to_nanosec((t & 0xFFFF_FFFF) as u32) as f64 * 1e-9
 }
 
-/// Seconds (0 to 2³²) as a header timestamp, the fraction rounded to the nearest 2⁻³² s.
+/// Nanoseconds since 1970 (up to 2³² s) as a header timestamp, the fraction as the
+/// reference library writes it.
+pub fn timestamp_from_nanos(ns: u64) -> u64 {
+    let secs = (ns / 1_000_000_000).min(u32::MAX as u64);
+    let frac = nanosec_to_frac((ns - secs * 1_000_000_000).min(999_999_999) as u32);
+    (secs << 32) | frac as u64
+}
+
+/// Seconds (0 to 2³²) as a header timestamp: rounded to the nanosecond, then as
+/// [`timestamp_from_nanos`].
 pub fn timestamp_from_secs(s: f64) -> u64 {
     if !(s.is_finite() && s > 0.0) {
         return 0;
     }
     let whole = s.floor().min(u32::MAX as f64);
-    let frac = ((s - whole) * 4_294_967_296.0).round().min(u32::MAX as f64);
-    ((whole as u64) << 32) | frac as u64
+    let ns = ((s - whole) * 1e9).round().min(999_999_999.0) as u64;
+    timestamp_from_nanos(whole as u64 * 1_000_000_000 + ns)
 }
 
 /// Header version 2's extended header.
@@ -228,6 +281,83 @@ pub struct ExtHeader {
     /// The metadata's keys and values.
     pub meta_size: u32,
     pub msg_id: u32,
+}
+
+impl ExtHeader {
+    /// The extended header at the start of a version-2 body (its size at least 12).
+    pub fn decode(body: &[u8]) -> Result<ExtHeader> {
+        need("extended header", body.len(), EXT_HEADER_SIZE)?;
+        let ext = ExtHeader {
+            ext_header_size: be16(body, 0),
+            meta_header_size: be16(body, 2),
+            meta_size: be32(body, 4),
+            msg_id: be32(body, 8),
+        };
+        if (ext.ext_header_size as usize) < EXT_HEADER_SIZE {
+            return Err(Error::Malformed(format!(
+                "extended header size {}: at least {EXT_HEADER_SIZE}",
+                ext.ext_header_size
+            )));
+        }
+        Ok(ext)
+    }
+
+    /// The metadata's bytes at the end of the body: its header and its entries.
+    pub fn meta_len(&self) -> usize {
+        self.meta_header_size as usize + self.meta_size as usize
+    }
+}
+
+/// The metadata entries of `meta` (the body's last [`ExtHeader::meta_len`] bytes).
+pub fn parse_metadata<'a>(ext: &ExtHeader, meta: &'a [u8]) -> Result<Vec<Meta<'a>>> {
+    let mut metadata = Vec::new();
+    need("metadata", meta.len(), ext.meta_len())?;
+    if ext.meta_header_size > 0 {
+        need("metadata header", meta.len(), 2)?;
+        let count = be16(meta, 0) as usize;
+        if 2 + 8 * count != ext.meta_header_size as usize {
+            return Err(Error::Malformed(format!(
+                "metadata header of {} bytes for {count} entries (2 + 8 each)",
+                ext.meta_header_size
+            )));
+        }
+        let mut at = ext.meta_header_size as usize;
+        for i in 0..count {
+            let h = 2 + 8 * i;
+            let (k, enc, v) = (
+                be16(meta, h) as usize,
+                be16(meta, h + 2),
+                be32(meta, h + 4) as usize,
+            );
+            need("metadata", meta.len(), at + k + v)?;
+            metadata.push(Meta {
+                key: &meta[at..at + k],
+                encoding: enc,
+                value: &meta[at + k..at + k + v],
+            });
+            at += k + v;
+        }
+        if at != meta.len() {
+            return Err(Error::Malformed(format!(
+                "metadata of {} bytes, its entries use {}",
+                meta.len() - ext.meta_header_size as usize,
+                at - ext.meta_header_size as usize
+            )));
+        }
+    } else if ext.meta_size != 0 {
+        return Err(Error::Malformed(
+            "metadata without a metadata header".into(),
+        ));
+    }
+    Ok(metadata)
+}
+
+/// The value of metadata entry `key`, when it is there and text.
+pub fn meta_value<'a>(metadata: &[Meta<'a>], key: &str) -> Option<&'a str> {
+    metadata
+        .iter()
+        .find(|m| m.key == key.as_bytes())
+        .and_then(|m| std::str::from_utf8(m.value).ok())
 }
 
 /// One metadata entry: key, value's character encoding (IANA MIBenum: 3 ASCII, 106
@@ -270,62 +400,13 @@ pub fn split_body<'a>(header: &Header, body: &'a [u8]) -> Result<Body<'a>> {
             metadata: Vec::new(),
         });
     }
-    need("extended header", body.len(), EXT_HEADER_SIZE)?;
-    let ext = ExtHeader {
-        ext_header_size: be16(body, 0),
-        meta_header_size: be16(body, 2),
-        meta_size: be32(body, 4),
-        msg_id: be32(body, 8),
-    };
+    let ext = ExtHeader::decode(body)?;
     let start = ext.ext_header_size as usize;
-    if start < EXT_HEADER_SIZE {
-        return Err(Error::Malformed(format!(
-            "extended header size {start}: at least {EXT_HEADER_SIZE}"
-        )));
-    }
-    let meta_len = ext.meta_header_size as usize + ext.meta_size as usize;
+    let meta_len = ext.meta_len();
     need("extended header and metadata", body.len(), start + meta_len)?;
     let content_end = body.len() - meta_len;
     let content = &body[start..content_end];
-    let meta = &body[content_end..];
-    let mut metadata = Vec::new();
-    if ext.meta_header_size > 0 {
-        need("metadata header", meta.len(), 2)?;
-        let count = be16(meta, 0) as usize;
-        if 2 + 8 * count != ext.meta_header_size as usize {
-            return Err(Error::Malformed(format!(
-                "metadata header of {} bytes for {count} entries (2 + 8 each)",
-                ext.meta_header_size
-            )));
-        }
-        let mut at = ext.meta_header_size as usize;
-        for i in 0..count {
-            let h = 2 + 8 * i;
-            let (k, enc, v) = (
-                be16(meta, h) as usize,
-                be16(meta, h + 2),
-                be32(meta, h + 4) as usize,
-            );
-            need("metadata", meta.len(), at + k + v)?;
-            metadata.push(Meta {
-                key: &meta[at..at + k],
-                encoding: enc,
-                value: &meta[at + k..at + k + v],
-            });
-            at += k + v;
-        }
-        if at != meta.len() {
-            return Err(Error::Malformed(format!(
-                "metadata of {} bytes, its entries use {}",
-                meta.len() - ext.meta_header_size as usize,
-                at - ext.meta_header_size as usize
-            )));
-        }
-    } else if ext.meta_size != 0 {
-        return Err(Error::Malformed(
-            "metadata without a metadata header".into(),
-        ));
-    }
+    let metadata = parse_metadata(&ext, &body[content_end..])?;
     Ok(Body {
         ext: Some(ext),
         content,
@@ -421,6 +502,26 @@ mod tests {
         assert_eq!(crc64(b"123456789", 0), 0x6C40_DF5F_0B49_7347);
         let (a, b) = b"123456789".split_at(4);
         assert_eq!(crc64(b, crc64(a, 0)), 0x6C40_DF5F_0B49_7347);
+    }
+
+    /// The reference library's fraction: nanoseconds come back exactly, and the values
+    /// are its (a few checked by hand against `igtl_nanosec_to_frac`'s halving bases).
+    #[test]
+    fn timestamp_fractions_are_the_reference_librarys() {
+        assert_eq!(nanosec_to_frac(500_000_000), 0x8000_0000);
+        assert_eq!(nanosec_to_frac(250_000_000), 0x4000_0000);
+        assert_eq!(nanosec_to_frac(999_999_999), 4_294_967_256);
+        assert_eq!(frac_to_nanosec(0xFFFF_FFFF), 1_000_000_010);
+        let mut x = 12345u64;
+        for _ in 0..100_000 {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            let ns = ((x >> 33) % 1_000_000_000) as u32;
+            assert_eq!(frac_to_nanosec(nanosec_to_frac(ns)), ns);
+        }
+        let t = 1_700_000_000 * 1_000_000_000 + 123_456_789;
+        assert_eq!(timestamp_nanos(timestamp_from_nanos(t)), t);
     }
 
     #[test]

@@ -115,11 +115,10 @@ impl<R: Read> Reader<R> {
         let n = h.body_size as usize;
         if head > n {
             self.skip(n as u64)?;
-            return Err(Error::Truncated {
-                what: "body",
-                need: head,
-                have: n,
-            });
+            return Err(Error::Malformed(format!(
+                "{} body of {n} bytes: its headers alone take {head}",
+                h.type_name.as_str()
+            )));
         }
         if self.buf.len() < head {
             self.buf.resize(head, 0);
@@ -148,9 +147,54 @@ impl<R: Read> Reader<R> {
         Self::check(&h, crc64(dst, crc))
     }
 
+    /// The next `dst.len()` bytes of a body begun with [`Reader::body_head`], straight into
+    /// `dst` (an IMAGE's pixels, when a version-2 body's metadata follows them). The CRC is
+    /// checked when the body's last byte is read; more than is left is refused and the rest
+    /// skipped.
+    pub fn body_next_into(&mut self, dst: &mut [u8]) -> Result<()> {
+        let (h, left, crc) = self
+            .rest
+            .take()
+            .ok_or_else(|| Error::Malformed("no body begun with body_head".into()))?;
+        if dst.len() as u64 > left {
+            self.skip(left)?;
+            return Err(Error::Malformed(format!(
+                "{} bytes asked of a body with {left} left",
+                dst.len()
+            )));
+        }
+        read_exact(&mut self.inner, dst, "body")?;
+        let crc = crc64(dst, crc);
+        let left = left - dst.len() as u64;
+        if left == 0 {
+            return Self::check(&h, crc);
+        }
+        self.rest = Some((h, left, crc));
+        Ok(())
+    }
+
+    /// What is left of a body begun with [`Reader::body_head`] (a version-2 body's
+    /// metadata), into the reader's buffer, the CRC checked over the whole body.
+    pub fn body_rest(&mut self) -> Result<&[u8]> {
+        let (h, left, crc) = self
+            .rest
+            .take()
+            .ok_or_else(|| Error::Malformed("no body begun with body_head".into()))?;
+        let n = left as usize;
+        if self.buf.len() < n {
+            self.buf.resize(n, 0);
+        }
+        read_exact(&mut self.inner, &mut self.buf[..n], "body")?;
+        Self::check(&h, crc64(&self.buf[..n], crc))?;
+        Ok(&self.buf[..n])
+    }
+
     /// Skips the body of the message whose header was just read (an unknown type, a
-    /// device nobody asked for).
+    /// device nobody asked for), or what is left of one begun with [`Reader::body_head`].
     pub fn skip_body(&mut self) -> Result<()> {
+        if let Some((_, left, _)) = self.rest.take() {
+            return self.skip(left);
+        }
         let h = self.take_pending()?;
         self.skip(h.body_size)
     }
@@ -277,6 +321,64 @@ mod tests {
         r.body_head(head).expect("head");
         let e = r.body_rest_into(&mut sample);
         assert!(matches!(e, Err(Error::Crc { .. })));
+    }
+
+    /// A version-2 IMAGE with metadata: pixels into the caller's memory, then the metadata
+    /// that follows them, the CRC over all three parts.
+    #[test]
+    fn pixels_then_metadata() {
+        let pixels: Vec<u8> = (0..32 * 16).map(|i| (i % 7) as u8).collect();
+        let img = crate::Image {
+            version: 1,
+            components: 1,
+            scalar_type: crate::ScalarType::U8,
+            endian: 2,
+            coordinate: 2,
+            size: [32, 16, 1],
+            axes: [[0.2, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 1.0]],
+            centre: [0.0; 3],
+            subvolume_offset: [0; 3],
+            subvolume_size: [32, 16, 1],
+            pixels: &pixels,
+        };
+        let meta = [crate::Meta {
+            key: b"SonocalFrame",
+            encoding: 3,
+            value: b"17",
+        }];
+        let env = Envelope {
+            version: 2,
+            type_name: Name::new("IMAGE").expect("name"),
+            device_name: Name::new("Image_Reference").expect("name"),
+            timestamp: 5,
+            msg_id: 1,
+            metadata: Some(&meta),
+        };
+        let mut m = Vec::new();
+        encode_message(&mut m, &env, |o| img.encode(o)).expect("encode");
+        for corrupt in [false, true] {
+            let mut m = m.clone();
+            if corrupt {
+                let last = m.len() - 1;
+                m[last] ^= 1;
+            }
+            let mut r = Reader::new(&m[..], 1 << 20);
+            r.next_header().expect("read").expect("a message");
+            let head = crate::EXT_HEADER_SIZE + crate::content::IMAGE_HEADER_SIZE;
+            let ext = crate::ExtHeader::decode(r.body_head(head).expect("head")).expect("ext");
+            let mut sample = vec![0u8; pixels.len()];
+            r.body_next_into(&mut sample).expect("pixels");
+            assert_eq!(sample, pixels);
+            match r.body_rest() {
+                Ok(rest) => {
+                    assert!(!corrupt);
+                    let md = crate::parse_metadata(&ext, rest).expect("metadata");
+                    assert_eq!(crate::meta_value(&md, "SonocalFrame"), Some("17"));
+                }
+                Err(e) => assert!(corrupt && matches!(e, Error::Crc { .. }), "{e}"),
+            }
+            assert!(r.next_header().expect("read").is_none());
+        }
     }
 
     #[test]

@@ -62,6 +62,18 @@ pub fn start_serve(
     service: &str,
     extra: &[&str],
 ) -> (Child, std::thread::JoinHandle<String>) {
+    let (child, log, _) = start_serve_head(dog, dir, service, extra);
+    (child, log)
+}
+
+/// [`start_serve`], also returning what serve said before it subscribed (the backend, the
+/// OpenIGTLink address).
+pub fn start_serve_head(
+    dog: &Watchdog,
+    dir: &Path,
+    service: &str,
+    extra: &[&str],
+) -> (Child, std::thread::JoinHandle<String>, String) {
     let mut serve = dog.spawn(
         bin()
             .arg("serve")
@@ -82,6 +94,7 @@ pub fn start_serve(
         }
         head.push_str(&line);
     }
+    let said = head.clone();
     let log = std::thread::spawn(move || {
         let mut rest = head;
         for l in err.lines().map_while(Result::ok) {
@@ -90,5 +103,5 @@ pub fn start_serve(
         }
         rest
     });
-    (serve, log)
+    (serve, log, said)
 }

@@ -1,6 +1,7 @@
 """An OpenIGTLink client made of pyigtl's own message classes (an independent decoder):
-connects to HOST PORT, reads messages until the server closes, checks each body's CRC,
-and writes what it decoded to OUT_JSON. For tests/igtl_replay.rs.
+connects to HOST PORT (saying "igtl-client: connected"), reads messages until the server
+closes, checks each body's CRC, and writes what it decoded to OUT_JSON. For
+tests/igtl_replay.rs and tests/igtl_chain.rs.
 
 usage: python igtl_client.py HOST PORT OUT_JSON
 """
@@ -14,7 +15,8 @@ import pyigtl
 from pyigtl.messages import CRC64, MessageBase
 
 host, port, out = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-s = socket.create_connection((host, port), timeout=30)
+s = socket.create_connection((host, port), timeout=60)
+print("igtl-client: connected", flush=True)
 f = s.makefile("rb")
 messages = []
 while True:
@@ -40,6 +42,8 @@ while True:
             entry["pixels_sum"] = int(msg.image.astype(np.int64).sum())
         elif fields["message_type"] == "TRANSFORM":
             entry["matrix"] = np.asarray(msg.matrix, dtype=np.float64).tolist()
+        elif fields["message_type"] == "STRING":
+            entry["string"] = msg.string
     messages.append(entry)
 with open(out, "w") as o:
     json.dump(messages, o)

@@ -217,6 +217,10 @@ pub(crate) enum Command {
         /// takes a hardware GPU when there is one, `gpu` any adapter (lavapipe included).
         #[arg(long, value_enum, default_value = "auto")]
         backend: BackendArg,
+        /// Also serve the results over OpenIGTLink (3D Slicer): `PORT` (127.0.0.1) or
+        /// `HOST:PORT`; port 0 picks a free one, printed on stderr (docs/igtl.md).
+        #[arg(long, value_name = "[HOST:]PORT")]
+        igtl_listen: Option<String>,
     },
     /// Bright dots (wire cross-sections, balls) in every frame of a PLUS / MetaImage
     /// sequence file or a dataset folder, sub-pixel; with --config the N-wire patterns.
@@ -319,6 +323,40 @@ pub(crate) enum Command {
         /// `SonocalFrame` metadata) or 1 (protocol 1–2, no metadata).
         #[arg(long, default_value_t = 2, value_parser = clap::value_parser!(u16).range(1..=2))]
         header_version: u16,
+    },
+    /// Acquire from an OpenIGTLink server (PlusServer): the IMAGE messages of one device
+    /// as frames, the TRANSFORM messages of the probe as tracker samples, published to the
+    /// live stack; reconnects when the server goes away (docs/igtl.md).
+    IgtlAcquire {
+        /// The stack's dataset.json (the frames' size and spacing are checked against it),
+        /// or its folder.
+        meta: PathBuf,
+        /// The server, `HOST:PORT`.
+        #[arg(long, value_name = "HOST:PORT")]
+        connect: String,
+        /// Service name prefix to publish under.
+        #[arg(long, default_value = "sonocal")]
+        service: String,
+        /// The IMAGE device whose images are the frames.
+        #[arg(long, default_value = "Image_Reference")]
+        image_device: String,
+        /// The TRANSFORM device that is the probe's pose in the tracker.
+        #[arg(long, default_value = "ProbeToTracker")]
+        probe_device: String,
+        /// The curve (1 or 2) of messages without `SonocalSequence` metadata.
+        #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=2))]
+        sequence: u32,
+        /// Take the frames' spacing from dataset.json whatever the IMAGE says (a server
+        /// sending its images in pixels, 1 mm each).
+        #[arg(long)]
+        trust_dataset_spacing: bool,
+        /// Seconds of silence after which a connection is given up and made again.
+        #[arg(long, default_value = "5", value_parser = values::seconds)]
+        silence: f64,
+        /// Stop with an error after this many seconds without a connection (default: try
+        /// until SIGINT/SIGTERM).
+        #[arg(long, value_parser = values::seconds)]
+        give_up: Option<f64>,
     },
     /// The paper's printed worked example under both readings of α.
     Paper {

@@ -1,6 +1,7 @@
-//! `sonocal igtl-replay`: a dataset or sequence file served over OpenIGTLink as PlusServer
-//! serves a tracked probe (docs/igtl.md): each frame an IMAGE, each tracker sample a
-//! TRANSFORM, at the dataset's timestamps.
+//! The OpenIGTLink commands (docs/igtl.md): `igtl-replay` serves a dataset or sequence file
+//! as PlusServer serves a tracked probe (each frame an IMAGE, each tracker sample a
+//! TRANSFORM, at the dataset's timestamps); `igtl-acquire` is a client of such a server
+//! feeding the live stack.
 
 use std::io::Write;
 use std::net::TcpListener;
@@ -40,7 +41,7 @@ enum Event {
 }
 
 /// `PORT` alone is 127.0.0.1:PORT (this machine only); `HOST:PORT` as given.
-fn listen_addr(s: &str) -> String {
+pub(super) fn listen_addr(s: &str) -> String {
     if s.parse::<u16>().is_ok() {
         format!("127.0.0.1:{s}")
     } else {
@@ -169,4 +170,59 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
         r.image_device, r.probe_device
     );
     Ok(())
+}
+
+/// `igtl-acquire`: until SIGINT/SIGTERM (or `--give-up`), then the counts.
+pub(super) fn cmd_igtl_acquire(
+    meta: &Path,
+    service: &str,
+    src: sonocal::stream::IgtlSource,
+) -> anyhow::Result<()> {
+    use sonocal::stream::{igtl_acquire, BridgeEvent};
+    let meta = super::read_meta(meta)?;
+    let names = sonocal::stream_names(service);
+    eprintln!(
+        "igtl-acquire: {} ({} → frames, {} → tracker) to {service}/frames and {service}/poses",
+        src.connect, src.image_device, src.probe_device
+    );
+    let mut gave_up = None;
+    let counts = igtl_acquire(&meta, &names, &src, &mut |e| match e {
+        BridgeEvent::Connected(a) => eprintln!("igtl-acquire: connected to {a}"),
+        BridgeEvent::ConnectFailed { error, retry_in } => {
+            eprintln!(
+                "igtl-acquire: {error}; again in {:.1} s",
+                retry_in.as_secs_f64()
+            )
+        }
+        BridgeEvent::Disconnected { why, messages } => {
+            eprintln!("igtl-acquire: disconnected after {messages} messages: {why}")
+        }
+        BridgeEvent::GaveUp(why) => gave_up = Some(why),
+        // Each kind said at its 1st, 10th, 100th, … time: a stream of one fault does not
+        // flood the terminal, and the counts at the end say how many.
+        BridgeEvent::Dropped { kind, why, count } => {
+            if said_now(count) {
+                eprintln!("igtl-acquire: dropped ({kind}, {count} so far): {why}");
+            }
+        }
+    })?;
+    eprintln!(
+        "igtl-acquire: {} frames and {} tracker samples published; {} connections, {} disconnects; {} CRC failures, {} malformed, {} of unknown types, {} ignored, {} images and {} poses refused, {} backwards, {} frames missing",
+        counts.frames, counts.poses, counts.connections, counts.disconnects, counts.crc_failures,
+        counts.malformed, counts.unknown_types, counts.ignored, counts.refused_images,
+        counts.refused_poses, counts.backwards, counts.frames_missing
+    );
+    if let Some(why) = gave_up {
+        anyhow::bail!(why);
+    }
+    Ok(())
+}
+
+/// Whether the `count`th of a kind of fault is said: the 1st, 10th, 100th, …
+fn said_now(count: u64) -> bool {
+    let mut v = count;
+    while v >= 10 && v % 10 == 0 {
+        v /= 10;
+    }
+    v == 1
 }

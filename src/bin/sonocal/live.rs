@@ -69,6 +69,7 @@ pub(super) fn cmd_acquire(
     Ok(())
 }
 
+#[allow(clippy::too_many_arguments)]
 pub(super) fn cmd_serve(
     meta: &Path,
     service: &str,
@@ -77,9 +78,22 @@ pub(super) fn cmd_serve(
     cfg: CalibrationConfig,
     json_out: Option<&Path>,
     backend: BackendArg,
+    igtl_listen: Option<&str>,
 ) -> anyhow::Result<()> {
-    use sonocal::stream::{serve, ServeEvent, ServeStop};
+    use sonocal::stream::{serve, ResultServer, ServeEvent, ServeStop};
     let meta = super::read_meta(meta)?;
+    let fpc = meta.frames_per_cycle;
+    let mut igtl = match igtl_listen {
+        Some(a) => {
+            let s = ResultServer::bind(
+                &super::igtl::listen_addr(a),
+                std::sync::Arc::new(|m: &str| eprintln!("serve: {m}")),
+            )?;
+            eprintln!("serve: OpenIGTLink results on {}", s.local_addr());
+            Some(s)
+        }
+        None => None,
+    };
     let stop = ServeStop {
         cycles,
         idle: idle_exit.map(std::time::Duration::from_secs_f64),
@@ -94,13 +108,31 @@ pub(super) fn cmd_serve(
         stop,
         &mut || eprintln!("serve: waiting on {service}/frames and {service}/poses"),
         &mut |e| match e {
-            ServeEvent::Cycle(c) => eprintln!("{c}"),
+            ServeEvent::Cycle(c, m) => {
+                eprintln!("{c}");
+                if let Some(s) = &mut igtl {
+                    s.cycle(m, fpc, sonocal_ipc::wall_ns());
+                }
+            }
             ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
             ServeEvent::DeadNodes(n) => eprintln!("serve: {n} dead publisher node(s) cleaned up"),
             ServeEvent::Fallback(why) => eprintln!("serve: {why}"),
-            ServeEvent::Phase(..) => {}
+            ServeEvent::Phase(_, m) => {
+                if let Some(s) = &mut igtl {
+                    s.phase(m);
+                }
+            }
         },
     )?;
+    if let Some(s) = igtl.take() {
+        let n = s.counts();
+        // Dropping the server lets what is queued go out (up to a second) and closes it.
+        drop(s);
+        eprintln!(
+            "serve: OpenIGTLink: {} clients, {} dropped as slow, {} gone, {} messages sent",
+            n.clients, n.dropped_slow, n.closed, n.messages
+        );
+    }
     eprintln!(
         "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} tracker samples dropped, {} rejected, {} publisher restarts; {:.0} frames/s over {:.1} s of input",
         counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.poses_dropped, counts.rejected, counts.restarts,
@@ -171,7 +203,7 @@ pub(super) fn cmd_demo_live(
             },
             &mut |e| match e {
                 ServeEvent::Phase(_, m) => latencies.push(m.latency_ns as f64 * 1e-6),
-                ServeEvent::Cycle(c) => println!("  published {c}"),
+                ServeEvent::Cycle(c, _) => println!("  published {c}"),
                 ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
                 ServeEvent::Fallback(why) => eprintln!("{why}"),
                 ServeEvent::DeadNodes(_) => {}

@@ -393,6 +393,7 @@ fn main() -> ExitCode {
             method,
             json,
             backend,
+            igtl_listen,
         } => cmd_serve(
             &meta,
             &service,
@@ -401,6 +402,30 @@ fn main() -> ExitCode {
             config(method, true),
             json.as_deref(),
             backend,
+            igtl_listen.as_deref(),
+        ),
+        Command::IgtlAcquire {
+            meta,
+            connect,
+            service,
+            image_device,
+            probe_device,
+            sequence,
+            trust_dataset_spacing,
+            silence,
+            give_up,
+        } => igtl::cmd_igtl_acquire(
+            &meta,
+            &service,
+            sonocal::stream::IgtlSource {
+                connect,
+                image_device,
+                probe_device,
+                sequence,
+                check_spacing: !trust_dataset_spacing,
+                silence: std::time::Duration::from_secs_f64(silence),
+                give_up: give_up.map(std::time::Duration::from_secs_f64),
+            },
         ),
         Command::Detect {
             input,
