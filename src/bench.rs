@@ -48,6 +48,23 @@ pub struct BenchReport {
     pub rows: Vec<BenchRow>,
     /// iceoryx2 alone: a 640×480 frame from `send` to the subscriber holding it.
     pub transport: Option<Transport>,
+    /// The OpenIGTLink bridge (`igtl-acquire`) on 640×480 IMAGE messages.
+    pub igtl: Option<IgtlBench>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct IgtlBench {
+    /// One IMAGE decoded from memory into a shared-memory sample and published, ms
+    /// (median and slowest of five runs' means).
+    pub decode_ms_median: f64,
+    pub decode_ms_max: f64,
+    /// Unpaced over localhost TCP.
+    pub frames: usize,
+    pub frames_per_s: f64,
+    pub frames_lost: u64,
+    /// Paced at `rate_hz`: server write → subscriber holds the sample.
+    pub rate_hz: f64,
+    pub latency: Latency,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -371,6 +388,24 @@ pub fn run(
         None
     };
 
+    let igtl = if cfg.transport_samples > 0 {
+        progress("igtl");
+        let names = sonocal_ipc::Names::new(&format!("sonocal-bench-igtl-{}", std::process::id()));
+        let m = crate::stream::igtl_bridge(&names, cfg.transport_samples, 100.0)?;
+        let ms = |ns: u64| ns as f64 * 1e-6;
+        Some(IgtlBench {
+            decode_ms_median: ms(m.decode_ns[m.decode_ns.len() / 2]),
+            decode_ms_max: m.decode_ns.last().map_or(f64::NAN, |&v| ms(v)),
+            frames: m.frames,
+            frames_per_s: m.received as f64 / m.seconds.max(1e-9),
+            frames_lost: m.lost,
+            rate_hz: m.rate_hz,
+            latency: Latency::of(&m.latency_ns),
+        })
+    } else {
+        None
+    };
+
     Ok(BenchReport {
         format: "sonocal-bench-1",
         machine: Machine {
@@ -387,6 +422,7 @@ pub fn run(
         frames_per_cycle: cycle_frames,
         rows,
         transport,
+        igtl,
     })
 }
 
@@ -465,6 +501,14 @@ pub fn table(r: &BenchReport) -> String {
                 l.p50_us, l.p99_us, l.max_us
             );
         }
+    }
+    if let Some(g) = &r.igtl {
+        let _ = writeln!(
+            s,
+            "\nOpenIGTLink bridge (igtl-acquire, 640×480 IMAGE → shared memory): decode {:.3} ms per frame (slowest run {:.3}); localhost unpaced {:.0} frames/s over {} frames, {} lost; at {} Hz server write → subscriber p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs",
+            g.decode_ms_median, g.decode_ms_max, g.frames_per_s, g.frames, g.frames_lost,
+            g.rate_hz, g.latency.p50_us, g.latency.p99_us, g.latency.max_us
+        );
     }
     s
 }

@@ -142,12 +142,12 @@ fn is_defined_type(t: &str) -> bool {
 
 /// The socket as the reader sees it: reads wait in slices so that a stop request (SIGINT,
 /// SIGTERM) is seen, and a server silent past `silence` ends the connection.
-struct Socket<'a> {
-    sock: &'a TcpStream,
-    node: &'a ipc::iceoryx2::node::Node<ipc::Svc>,
-    silence: Duration,
-    last: Instant,
-    bytes: u64,
+pub(super) struct Socket<'a> {
+    pub(super) sock: &'a TcpStream,
+    pub(super) node: &'a ipc::iceoryx2::node::Node<ipc::Svc>,
+    pub(super) silence: Duration,
+    pub(super) last: Instant,
+    pub(super) bytes: u64,
 }
 
 impl Read for Socket<'_> {
@@ -188,13 +188,13 @@ struct Last {
 }
 
 /// The bridge's state across connections: what was published last, the counters.
-struct Bridge<'a> {
+pub(super) struct Bridge<'a> {
     meta: &'a DatasetMeta,
     src: &'a IgtlSource,
     frame_pub: ipc::FramePublisher,
     pose_pub: ipc::PosePublisher,
     notifier: ipc::iceoryx2::port::notifier::Notifier<ipc::Svc>,
-    counts: BridgeCounts,
+    pub(super) counts: BridgeCounts,
     /// Messages read (any type, any device).
     messages: u64,
     frames_last: [Option<Last>; 2],
@@ -204,7 +204,7 @@ struct Bridge<'a> {
 }
 
 /// Why a connection ended.
-enum End {
+pub(super) enum End {
     /// The process was asked to stop.
     Stop,
     /// The connection is given up for this reason (then reconnected).
@@ -234,7 +234,33 @@ fn sequence_of(md: &[Meta<'_>], default: u32) -> std::result::Result<u32, String
     }
 }
 
-impl Bridge<'_> {
+impl<'a> Bridge<'a> {
+    /// The bridge's publishers on `names`' frames and poses services.
+    pub(super) fn open(
+        meta: &'a DatasetMeta,
+        src: &'a IgtlSource,
+        node: &ipc::iceoryx2::node::Node<ipc::Svc>,
+        names: &Names,
+    ) -> Result<Self> {
+        let frames = ipc::frames_service(node, names).map_err(ipc_err)?;
+        let poses = ipc::poses_service(node, names).map_err(ipc_err)?;
+        let wake = ipc::engine_wake(node, names).map_err(ipc_err)?;
+        let bytes = meta.image.width as usize * meta.image.height as usize;
+        Ok(Bridge {
+            meta,
+            src,
+            frame_pub: ipc::frame_publisher(&frames, bytes).map_err(ipc_err)?,
+            pose_pub: ipc::pose_publisher(&poses).map_err(ipc_err)?,
+            notifier: ipc::notifier(&wake).map_err(ipc_err)?,
+            counts: BridgeCounts::default(),
+            messages: 0,
+            frames_last: [None; 2],
+            poses_last: [None; 2],
+            frame_sample: 0,
+            pose_sample: 0,
+        })
+    }
+
     fn drop_msg(&mut self, kind: &'static str, why: String, on: &mut dyn FnMut(BridgeEvent<'_>)) {
         let c = &mut self.counts;
         let count = match kind {
@@ -252,7 +278,11 @@ impl Bridge<'_> {
     }
 
     /// Reads messages until the connection ends.
-    fn run(&mut self, reader: &mut Reader<Socket<'_>>, on: &mut dyn FnMut(BridgeEvent<'_>)) -> End {
+    pub(super) fn run<R: Read>(
+        &mut self,
+        reader: &mut Reader<R>,
+        on: &mut dyn FnMut(BridgeEvent<'_>),
+    ) -> End {
         loop {
             let h = match reader.next_header() {
                 Ok(Some(h)) => h,
@@ -312,9 +342,9 @@ impl Bridge<'_> {
 
     /// An IMAGE of the frames' device: checked against the dataset, pixels straight into a
     /// loaned sample, published once the CRC holds.
-    fn image(
+    fn image<R: Read>(
         &mut self,
-        reader: &mut Reader<Socket<'_>>,
+        reader: &mut Reader<R>,
         h: &Header,
         on: &mut dyn FnMut(BridgeEvent<'_>),
     ) -> sonocal_igtl::Result<()> {
@@ -483,9 +513,9 @@ impl Bridge<'_> {
     }
 
     /// A TRANSFORM of the probe device: a tracker sample.
-    fn transform(
+    fn transform<R: Read>(
         &mut self,
-        reader: &mut Reader<Socket<'_>>,
+        reader: &mut Reader<R>,
         h: &Header,
         on: &mut dyn FnMut(BridgeEvent<'_>),
     ) -> sonocal_igtl::Result<()> {
@@ -572,23 +602,7 @@ pub fn igtl_acquire(
         sonocal_igtl::Name::<20>::new(d).map_err(|e| Error::Invalid(format!("{what}: {e}")))?;
     }
     let node = ipc::node("sonocal-igtl-acquire").map_err(ipc_err)?;
-    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
-    let poses = ipc::poses_service(&node, names).map_err(ipc_err)?;
-    let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
-    let bytes = meta.image.width as usize * meta.image.height as usize;
-    let mut bridge = Bridge {
-        meta,
-        src,
-        frame_pub: ipc::frame_publisher(&frames, bytes).map_err(ipc_err)?,
-        pose_pub: ipc::pose_publisher(&poses).map_err(ipc_err)?,
-        notifier: ipc::notifier(&wake).map_err(ipc_err)?,
-        counts: BridgeCounts::default(),
-        messages: 0,
-        frames_last: [None; 2],
-        poses_last: [None; 2],
-        frame_sample: 0,
-        pose_sample: 0,
-    };
+    let mut bridge = Bridge::open(meta, src, &node, names)?;
     let mut backoff = BACKOFF_MIN;
     let mut since = Instant::now();
     loop {
@@ -669,3 +683,6 @@ pub fn igtl_acquire(
     let _ = node.wait(super::LINGER);
     Ok(bridge.counts)
 }
+
+#[cfg(test)]
+mod tests;

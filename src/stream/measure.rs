@@ -128,3 +128,219 @@ pub fn wake_floor(samples: usize, rate_hz: f64) -> Result<(Vec<u64>, Vec<u64>)> 
     datagram.sort_unstable();
     Ok((futex, datagram))
 }
+
+/// The OpenIGTLink bridge (`igtl-acquire`) measured for `sonocal bench`.
+#[derive(Debug, Clone)]
+pub struct IgtlMeasure {
+    /// One 640×480 IMAGE (header version 2, with metadata) decoded from memory into a
+    /// loaned shared-memory sample and published: the mean of each of five runs of
+    /// [`IGTL_DECODE_MESSAGES`] messages, ns, sorted.
+    pub decode_ns: Vec<u64>,
+    /// Unpaced over localhost TCP: frames sent, seconds from the first byte to the last
+    /// frame received, frames received, frames lost (gaps in the sample numbers).
+    pub frames: usize,
+    pub seconds: f64,
+    pub received: usize,
+    pub lost: u64,
+    /// Paced: from the start of the server's write to the subscriber holding the sample
+    /// (socket, decode and CRC, publish, wake-up), ns, sorted.
+    pub latency_ns: Vec<u64>,
+    pub rate_hz: f64,
+}
+
+/// Messages per decode run of [`igtl_bridge`].
+pub const IGTL_DECODE_MESSAGES: usize = 100;
+
+/// A 640×480 IMAGE as PlusServer sends it, with `SonocalFrame` metadata; its header
+/// timestamp `t_ns`.
+fn igtl_image(frame: u32, t_ns: u64, pixels: &[u8]) -> Result<Vec<u8>> {
+    use sonocal_igtl::{encode_message, timestamp_from_nanos, Envelope, Image, Meta, Name};
+    let f = frame.to_string();
+    let meta = [Meta {
+        key: b"SonocalFrame",
+        encoding: 3,
+        value: f.as_bytes(),
+    }];
+    let img = Image {
+        version: 1,
+        components: 1,
+        scalar_type: sonocal_igtl::ScalarType::U8,
+        endian: 2,
+        coordinate: 2,
+        size: [640, 480, 1],
+        axes: [[0.1148, 0.0, 0.0], [0.0, 0.1148, 0.0], [0.0, 0.0, 1.0]],
+        centre: [0.0; 3],
+        subvolume_offset: [0; 3],
+        subvolume_size: [640, 480, 1],
+        pixels,
+    };
+    let bad = |e: sonocal_igtl::Error| Error::Invalid(format!("encoding an IMAGE: {e}"));
+    let env = Envelope {
+        version: 2,
+        type_name: Name::new("IMAGE").map_err(bad)?,
+        device_name: Name::new("Image_Reference").map_err(bad)?,
+        timestamp: timestamp_from_nanos(t_ns),
+        msg_id: frame,
+        metadata: Some(&meta),
+    };
+    let mut out = Vec::with_capacity(640 * 480 + 200);
+    encode_message(&mut out, &env, |o| img.encode(o)).map_err(bad)?;
+    Ok(out)
+}
+
+/// `igtl-acquire`'s work on 640×480 frames: decoding into shared memory, sustained
+/// throughput over localhost unpaced (`frames` frames), and latency at `rate_hz`.
+pub fn igtl_bridge(names: &Names, frames: usize, rate_hz: f64) -> Result<IgtlMeasure> {
+    use super::igtl_in::{Bridge, End, IgtlSource, Socket, BODY_LIMIT};
+    use sonocal_igtl::Reader;
+    let meta = crate::dataset::DatasetMeta::paper_default();
+    let src = IgtlSource {
+        connect: String::new(),
+        image_device: "Image_Reference".into(),
+        probe_device: "ProbeToTracker".into(),
+        sequence: 1,
+        check_spacing: true,
+        silence: Duration::from_secs(5),
+        give_up: None,
+    };
+    let pixels: Vec<u8> = (0..640 * 480).map(|i| (i % 251) as u8).collect();
+    let node = ipc::node("sonocal-bench-igtl").map_err(ipc_err)?;
+
+    // Decoding from memory.
+    let mut decode_ns = Vec::new();
+    for run in 0..5 {
+        let leaf = Names::new(&format!("{}/decode{run}", names.prefix));
+        let mut stream = Vec::new();
+        for k in 0..IGTL_DECODE_MESSAGES {
+            stream.extend(igtl_image(k as u32, 1_000_000 + k as u64, &pixels)?);
+        }
+        let mut bridge = Bridge::open(&meta, &src, &node, &leaf)?;
+        let mut reader = Reader::new(&stream[..], BODY_LIMIT);
+        let t = Instant::now();
+        let _ = bridge.run(&mut reader, &mut |_| {});
+        let ns = t.elapsed().as_nanos() as u64 / IGTL_DECODE_MESSAGES as u64;
+        if bridge.counts.frames as usize != IGTL_DECODE_MESSAGES {
+            return Err(Error::Invalid(format!(
+                "the decode bench published {} of {IGTL_DECODE_MESSAGES} frames",
+                bridge.counts.frames
+            )));
+        }
+        decode_ns.push(ns);
+    }
+    decode_ns.sort_unstable();
+
+    // Over localhost: a server thread writes the frames (unpaced, then paced), the bridge
+    // reads them into shared memory, a subscriber thread takes them.
+    let over_tcp = |leaf: &str, n: usize, rate: Option<f64>| -> Result<(f64, Vec<u64>, u64)> {
+        let leaf = Names::new(&format!("{}/{leaf}", names.prefix));
+        let listener = std::net::TcpListener::bind("127.0.0.1:0")
+            .map_err(|e| Error::io("bench: localhost listener", e))?;
+        let addr = listener
+            .local_addr()
+            .map_err(|e| Error::io("bench: localhost listener", e))?;
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
+        let sub_names = leaf.clone();
+        // (frame, wall clock when held) per frame received, frames lost, last arrival.
+        type Received = (Vec<(u32, u64)>, u64, Instant);
+        let receiver = std::thread::spawn(move || -> Result<Received> {
+            let node = ipc::node("sonocal-bench-igtl-sub").map_err(ipc_err)?;
+            let frames = ipc::frames_service(&node, &sub_names).map_err(ipc_err)?;
+            let wake = ipc::engine_wake(&node, &sub_names).map_err(ipc_err)?;
+            let sub = frames
+                .subscriber_builder()
+                .create()
+                .map_err(io2("subscriber"))?;
+            let listener = ipc::listener(&wake).map_err(ipc_err)?;
+            let _ = ready_tx.send(());
+            let (mut lat, mut lost, mut last) = (Vec::with_capacity(n), 0u64, None::<u64>);
+            let deadline = Instant::now() + Duration::from_secs(60);
+            let mut end = Instant::now();
+            while lat.len() + (lost as usize) < n && Instant::now() < deadline {
+                let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+                while let Some(s) = sub.receive().map_err(io2("receive"))? {
+                    let now = ipc::wall_ns();
+                    let h = *s.user_header();
+                    lat.push((h.frame, now));
+                    lost += last.map_or(h.sample, |l| h.sample.saturating_sub(l + 1));
+                    last = Some(h.sample);
+                    end = Instant::now();
+                }
+            }
+            Ok((lat, lost, end))
+        });
+        let _ = ready_rx.recv_timeout(Duration::from_secs(10));
+        let pixels = pixels.clone();
+        let writer = std::thread::spawn(move || -> Result<(Instant, Vec<u64>)> {
+            use std::io::Write;
+            let (mut sock, _) = listener
+                .accept()
+                .map_err(|e| Error::io("bench: accepting", e))?;
+            let _ = sock.set_nodelay(true);
+            let start = Instant::now();
+            let period = rate.map(|r| Duration::from_secs_f64(1.0 / r));
+            // Each write's start (wall clock), by frame: the latency runs from there, not
+            // from encoding the message (a server's own work).
+            let mut written = Vec::with_capacity(n);
+            for k in 0..n {
+                if let Some(p) = period {
+                    let due = start + p * k as u32;
+                    if let Some(w) = due.checked_duration_since(Instant::now()) {
+                        std::thread::sleep(w);
+                    }
+                }
+                let m = igtl_image(k as u32, ipc::wall_ns(), &pixels)?;
+                written.push(ipc::wall_ns());
+                sock.write_all(&m)
+                    .map_err(|e| Error::io("bench: writing to the bridge", e))?;
+            }
+            Ok((start, written))
+        });
+        let mut bridge = Bridge::open(&meta, &src, &node, &leaf)?;
+        let sock = std::net::TcpStream::connect(addr)
+            .map_err(|e| Error::io("bench: connecting to the server", e))?;
+        let _ = sock.set_nodelay(true);
+        let _ = sock.set_read_timeout(Some(Duration::from_millis(100)));
+        let mut reader = Reader::new(
+            Socket {
+                sock: &sock,
+                node: &node,
+                silence: Duration::from_secs(5),
+                last: Instant::now(),
+                bytes: 0,
+            },
+            BODY_LIMIT,
+        );
+        let ended = bridge.run(&mut reader, &mut |_| {});
+        let (start, written) = writer
+            .join()
+            .map_err(|_| Error::Invalid("the bench's server panicked".into()))??;
+        let (got, lost, end) = receiver
+            .join()
+            .map_err(|_| Error::Invalid("the bench's subscriber panicked".into()))??;
+        if let End::Lost(why) = ended {
+            if why != "the server closed the connection" {
+                return Err(Error::Invalid(format!(
+                    "bench: the bridge's connection: {why}"
+                )));
+            }
+        }
+        let mut lat: Vec<u64> = got
+            .iter()
+            .filter_map(|&(f, at)| written.get(f as usize).map(|&w| at.saturating_sub(w)))
+            .collect();
+        lat.sort_unstable();
+        let lost = (n as u64).saturating_sub(lat.len() as u64).max(lost);
+        Ok((end.duration_since(start).as_secs_f64(), lat, lost))
+    };
+    let (seconds, got, lost) = over_tcp("throughput", frames, None)?;
+    let (_, latency_ns, _) = over_tcp("latency", (rate_hz * 5.0) as usize, Some(rate_hz))?;
+    Ok(IgtlMeasure {
+        decode_ns,
+        frames,
+        seconds,
+        received: got.len(),
+        lost,
+        latency_ns,
+        rate_hz,
+    })
+}
