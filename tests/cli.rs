@@ -365,6 +365,20 @@ fn bench_writes_its_table_as_json() {
     let json: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out).expect("bench.json")).expect("json");
     assert_eq!(json["format"], "sonocal-bench-1");
+    // The OpenIGTLink bridge's rows: decode, throughput, latency.
+    let g = &json["igtl"];
+    assert!(
+        g["decode_ms_median"].as_f64().is_some_and(|v| v > 0.0),
+        "{g}"
+    );
+    assert!(g["frames_per_s"].as_f64().is_some_and(|v| v > 0.0), "{g}");
+    assert!(
+        g["latency"]["p99_us"].as_f64().is_some_and(|v| v > 0.0),
+        "{g}"
+    );
+    let lost = g["frames_lost"].as_u64().expect("frames_lost");
+    assert!(lost <= g["frames"].as_u64().expect("frames"), "{g}");
+    assert!(stdout.contains("OpenIGTLink bridge"), "{stdout}");
     let rows = json["rows"].as_array().expect("rows");
     for stage in ["markers", "swarm", "cycle", "orb10"] {
         let on: Vec<&str> = rows

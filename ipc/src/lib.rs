@@ -246,11 +246,19 @@ pub fn node(role: &str) -> Result<Node<Svc>> {
     // IOX2_LOG_LEVEL asks for more.
     set_log_level_from_env_or(LogLevel::Error);
     let name = NodeName::new(role).map_err(ctx("node name"))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&name)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Svc>()
-        .map_err(ctx("creating the iceoryx2 node"))
+        .map_err(ctx("creating the iceoryx2 node"))?;
+    // iceoryx2 installs its SIGINT/SIGTERM handlers on their first query, not with the
+    // node: query once now, so that a signal between here and the first wait (a process
+    // told to stop as soon as it said it is ready) ends it cleanly instead of killing it.
+    // Nothing can have been recorded before the handlers existed, so nothing is lost.
+    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
+        STOP_SEEN.store(true, core::sync::atomic::Ordering::Relaxed);
+    }
+    Ok(node)
 }
 
 pub type FramesService =
@@ -413,6 +421,80 @@ mod tests {
         assert_eq!(core::mem::offset_of!(CycleMsg, offset_mm), 72);
         assert_eq!(core::mem::offset_of!(CycleMsg, lag_ci95_s), 104);
         assert_eq!(core::mem::offset_of!(CycleMsg, applied), 120);
+    }
+
+    /// Every message's size, alignment and field offsets are ipc/layout.json's, which the
+    /// Python twins (python/sonocal_ipc) are checked against too.
+    #[test]
+    fn layouts_match_layout_json() {
+        fn size_of_field<T, F>(_: fn(&T) -> &F) -> usize {
+            core::mem::size_of::<F>()
+        }
+        macro_rules! layout {
+            ($t:ty; $($f:ident),*) => {
+                (
+                    core::mem::size_of::<$t>(),
+                    core::mem::align_of::<$t>(),
+                    vec![$((
+                        stringify!($f).to_string(),
+                        core::mem::offset_of!($t, $f),
+                        size_of_field(|m: &$t| &m.$f),
+                    )),*],
+                )
+            };
+        }
+        let rust = [
+            (
+                "sonocal::FrameHeader",
+                layout!(FrameHeader; sequence, frame, width, height,
+                timestamp_ns, sample, published_ns),
+            ),
+            (
+                "sonocal::PoseMsg",
+                layout!(PoseMsg; sequence, status, timestamp_ns, sample,
+                published_ns, quaternion, translation),
+            ),
+            (
+                "sonocal::PhaseMsg",
+                layout!(PhaseMsg; cycle, phase, solved, stop, iterations,
+                marker_count, found_mask, pad, theta_rad, axis, rotation_vector, fitness,
+                markers_px, image_to_breast, latency_ns, published_ns, frames_dropped,
+                rejected),
+            ),
+            (
+                "sonocal::CycleMsg",
+                layout!(CycleMsg; cycle, solved, lopo_cr_mm, lopo_tre_mm,
+                cross_cr_mm, cross_tre_mm, frames, frames_dropped, rejected, estimated,
+                identified, offset_mm, offset_ci95_mm, lag_s, lag_ci95_s, applied, reserved),
+            ),
+        ];
+        let text = include_str!("../layout.json");
+        let file: serde_json::Value = serde_json::from_str(text).unwrap_or_default();
+        let msgs = &file["messages"];
+        assert_eq!(msgs.as_object().map(|m| m.len()), Some(rust.len()));
+        for (name, (size, align, fields)) in rust {
+            let m = &msgs[name];
+            assert_eq!(m["size"].as_u64(), Some(size as u64), "{name} size");
+            assert_eq!(m["align"].as_u64(), Some(align as u64), "{name} align");
+            let listed: Vec<(String, usize, usize)> = m["fields"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .map(|f| {
+                            (
+                                f[0].as_str().unwrap_or("").to_string(),
+                                f[1].as_u64().unwrap_or(u64::MAX) as usize,
+                                f[2].as_u64().unwrap_or(u64::MAX) as usize,
+                            )
+                        })
+                        .collect()
+                })
+                .unwrap_or_default();
+            assert_eq!(
+                listed, fields,
+                "{name}: ipc/layout.json differs from the Rust type"
+            );
+        }
     }
 
     /// A frame goes through shared memory with its header, and a gap in the sample numbers
