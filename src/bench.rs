@@ -65,6 +65,19 @@ pub struct IgtlBench {
     /// Paced at `rate_hz`: server write → subscriber holds the sample.
     pub rate_hz: f64,
     pub latency: Latency,
+    /// `serve --igtl-listen`: what publishing a phase costs the engine with no client, a
+    /// reading one, and a reading one beside one that stopped reading.
+    pub result_server: Vec<ResultServerRow>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ResultServerRow {
+    pub clients: &'static str,
+    pub calls: usize,
+    #[serde(flatten)]
+    pub cost: Latency,
+    /// Clients dropped as slow during the run.
+    pub dropped_slow: u64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -393,6 +406,17 @@ pub fn run(
         let names = sonocal_ipc::Names::new(&format!("sonocal-bench-igtl-{}", std::process::id()));
         let m = crate::stream::igtl_bridge(&names, cfg.transport_samples, 100.0)?;
         let ms = |ns: u64| ns as f64 * 1e-6;
+        // Enough phases at 5 kHz to fill a stalled client's socket buffers and queue.
+        let calls = 5 * cfg.transport_samples;
+        let result_server = crate::stream::result_server_costs(calls, 5000.0)?
+            .into_iter()
+            .map(|(clients, costs, dropped_slow)| ResultServerRow {
+                clients,
+                calls: costs.len(),
+                cost: Latency::of(&costs),
+                dropped_slow,
+            })
+            .collect();
         Some(IgtlBench {
             decode_ms_median: ms(m.decode_ns[m.decode_ns.len() / 2]),
             decode_ms_max: m.decode_ns.last().map_or(f64::NAN, |&v| ms(v)),
@@ -401,6 +425,7 @@ pub fn run(
             frames_lost: m.lost,
             rate_hz: m.rate_hz,
             latency: Latency::of(&m.latency_ns),
+            result_server,
         })
     } else {
         None
@@ -509,6 +534,13 @@ pub fn table(r: &BenchReport) -> String {
             g.decode_ms_median, g.decode_ms_max, g.frames_per_s, g.frames, g.frames_lost,
             g.rate_hz, g.latency.p50_us, g.latency.p99_us, g.latency.max_us
         );
+        for row in &g.result_server {
+            let _ = writeln!(
+                s,
+                "  serve --igtl-listen, publishing a phase ({}, {} calls at 5 kHz): p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; {} dropped as slow",
+                row.clients, row.calls, row.cost.p50_us, row.cost.p99_us, row.cost.max_us, row.dropped_slow
+            );
+        }
     }
     s
 }

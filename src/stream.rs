@@ -23,7 +23,10 @@ mod igtl_out;
 mod measure;
 pub use igtl_in::{igtl_acquire, pose_of, BridgeCounts, BridgeEvent, IgtlSource};
 pub use igtl_out::{ResultServer, ResultServerCounts};
-pub use measure::{igtl_bridge, transport_latency, wake_floor, IgtlMeasure, IGTL_DECODE_MESSAGES};
+pub use measure::{
+    igtl_bridge, result_server_costs, transport_latency, wake_floor, IgtlMeasure, ResultServerCost,
+    IGTL_DECODE_MESSAGES,
+};
 
 fn ipc_err(e: ipc::IpcError) -> Error {
     Error::Invalid(format!("iceoryx2: {e}"))

@@ -112,6 +112,9 @@ fn services_the_python_side_creates_first_are_ones_serve_opens() {
     assert_eq!(line.trim(), "open");
     // `start_serve` fails unless serve opens every service and subscribes.
     let (serve, log) = start_serve(&dog, &data, &service, &["--cycles", "1"]);
+    // iceoryx2 installs its signal handlers at serve's first wait, just after it says it is
+    // waiting: a SIGTERM in between would kill it (noted in docs/python.md).
+    std::thread::sleep(Duration::from_millis(500));
     sonocal_ipc::terminate(serve.id());
     let mut serve = serve;
     assert!(serve.wait().unwrap().success(), "{}", log.join().unwrap());

@@ -246,19 +246,11 @@ pub fn node(role: &str) -> Result<Node<Svc>> {
     // IOX2_LOG_LEVEL asks for more.
     set_log_level_from_env_or(LogLevel::Error);
     let name = NodeName::new(role).map_err(ctx("node name"))?;
-    let node = NodeBuilder::new()
+    NodeBuilder::new()
         .name(&name)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Svc>()
-        .map_err(ctx("creating the iceoryx2 node"))?;
-    // iceoryx2 installs its SIGINT/SIGTERM handlers on their first query, not with the
-    // node: query once now, so that a signal between here and the first wait (a process
-    // told to stop as soon as it said it is ready) ends it cleanly instead of killing it.
-    // Nothing can have been recorded before the handlers existed, so nothing is lost.
-    if iceoryx2_bb_posix::signal::SignalHandler::termination_requested() {
-        STOP_SEEN.store(true, core::sync::atomic::Ordering::Relaxed);
-    }
-    Ok(node)
+        .map_err(ctx("creating the iceoryx2 node"))
 }
 
 pub type FramesService =

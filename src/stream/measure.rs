@@ -344,3 +344,75 @@ pub fn igtl_bridge(names: &Names, frames: usize, rate_hz: f64) -> Result<IgtlMea
         rate_hz,
     })
 }
+
+/// What one `ResultServer::phase` call costs the engine (encoding both transforms and
+/// handing them to every client), ns sorted, for `calls` phases at `rate_hz`: with no
+/// client, with one that reads, and with one that reads beside one that has stopped
+/// reading (dropped once its socket and queue fill; the calls must not wait for it).
+/// Each case: its name, the sorted costs, and how many clients were dropped as slow.
+pub type ResultServerCost = (&'static str, Vec<u64>, u64);
+
+pub fn result_server_costs(calls: usize, rate_hz: f64) -> Result<Vec<ResultServerCost>> {
+    use super::igtl_out::ResultServer;
+    use std::net::TcpStream;
+    let mut phase = sonocal_ipc::PhaseMsg {
+        solved: 1,
+        stop: 1,
+        iterations: 40,
+        theta_rad: 0.1,
+        fitness: 0.2,
+        ..sonocal_ipc::PhaseMsg::default()
+    };
+    for s in 0..2 {
+        phase.image_to_breast[s] = [
+            1.0, 0.0, 0.0, 10.0, 0.0, 1.0, 0.0, 20.0, 0.0, 0.0, 1.0, 30.0, 0.0, 0.0, 0.0, 1.0,
+        ];
+    }
+    let period = Duration::from_secs_f64(1.0 / rate_hz.max(1.0));
+    let mut run = |readers: usize, stalled: bool| -> Result<(Vec<u64>, u64)> {
+        let mut server = ResultServer::bind("127.0.0.1:0", std::sync::Arc::new(|_: &str| {}))?;
+        let addr = server.local_addr();
+        let connect = || TcpStream::connect(addr).map_err(|e| Error::io("bench: connecting", e));
+        let _stalled = if stalled { Some(connect()?) } else { None };
+        let drains: Vec<std::thread::JoinHandle<()>> = (0..readers)
+            .map(|_| {
+                connect().map(|s| {
+                    std::thread::spawn(move || {
+                        let _ = std::io::copy(&mut &s, &mut std::io::sink());
+                    })
+                })
+            })
+            .collect::<Result<_>>()?;
+        let want = readers + usize::from(stalled);
+        let until = Instant::now() + Duration::from_secs(10);
+        while server.clients() < want && Instant::now() < until {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        let mut out = Vec::with_capacity(calls);
+        for k in 0..calls {
+            phase.phase = k as u32 % 90;
+            phase.cycle = k as u32 / 90;
+            let t = Instant::now();
+            server.phase(&phase);
+            out.push(t.elapsed().as_nanos() as u64);
+            std::thread::sleep(period);
+        }
+        let dropped = server.counts().dropped_slow;
+        drop(server);
+        for d in drains {
+            let _ = d.join();
+        }
+        out.sort_unstable();
+        Ok((out, dropped))
+    };
+    let mut cases = Vec::new();
+    for (name, readers, stalled) in [
+        ("no client", 0, false),
+        ("one reading", 1, false),
+        ("one reading + one stalled", 1, true),
+    ] {
+        let (costs, dropped) = run(readers, stalled)?;
+        cases.push((name, costs, dropped));
+    }
+    Ok(cases)
+}
