@@ -13,6 +13,14 @@ use std::time::Duration;
 use common::live::{bin, start_serve, Watchdog};
 use common::scratch;
 
+/// The real-time replays and the live demo, one at a time: side by side on two cores (the
+/// GPU one compiling lavapipe's shaders at its start) each starved the other's engine for
+/// over a second and its queues overflowed.
+fn heavy() -> std::sync::MutexGuard<'static, ()> {
+    static HEAVY: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    HEAVY.lock().unwrap_or_else(|e| e.into_inner())
+}
+
 fn phases(path: &Path) -> (Vec<serde_json::Value>, serde_json::Value) {
     let v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(path).expect("result")).expect("json");
@@ -28,14 +36,16 @@ fn replay_through_the_live_stack_gives_the_offline_answers() {
 }
 
 /// `serve --backend gpu`: each frame detected and each phase's swarm run on the GPU as it
-/// arrives gives `calibrate --backend gpu`'s answers (real time: lavapipe detects a frame
-/// in a few milliseconds on these two cores, so faster replays would drop frames).
+/// arrives gives `calibrate --backend gpu`'s answers (at half real time: lavapipe, a CPU
+/// renderer, kept up with real time on a 2-vCPU Intel Xeon but not on a 2.45 GHz AMD EPYC,
+/// where the engine fell behind, its tracker queue overflowed and frames lost their poses —
+/// the commit before this one fails the same way there).
 #[test]
 fn replay_through_the_live_stack_on_the_gpu_gives_the_offline_gpu_answers() {
     if common::gpu().is_none() {
         return;
     }
-    replay_through_the_live_stack("gpu", "1");
+    replay_through_the_live_stack("gpu", "0.5");
 }
 
 /// Replays a simulated two-cycle dataset through acquire ×2 + serve on `backend` at
@@ -44,6 +54,7 @@ fn replay_through_the_live_stack_on_the_gpu_gives_the_offline_gpu_answers() {
 /// refreshed from the cycles before it; offline, every phase uses the whole recording's:
 /// `tests/live.rs` checks the live estimates).
 fn replay_through_the_live_stack(backend: &str, rate: &str) {
+    let _one_at_a_time = heavy();
     let dir = scratch(&format!("replay-{backend}"));
     let data = dir.join("dataset");
     let st = bin()
@@ -137,6 +148,7 @@ fn replay_through_the_live_stack(backend: &str, rate: &str) {
 /// runs two cycles in real time, prints the tables, and leaves nothing running.
 #[test]
 fn demo_live_runs_two_cycles_and_stops_everything() {
+    let _one_at_a_time = heavy();
     let dir = scratch("demo");
     let dog = Watchdog::new(Duration::from_secs(180));
     let child = dog.spawn(
