@@ -54,7 +54,7 @@ fn acquire_py_drives_serve_to_calibrates_answers() {
         .output()
         .expect("calibrate");
     assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    let dog = Watchdog::new(Duration::from_secs(120));
+    let dog = Watchdog::new(Duration::from_secs(150));
     let service = format!("sonocal-test-py-{}", std::process::id());
     let live = d.join("live.json");
     let (mut serve, log) = start_serve(
@@ -66,7 +66,9 @@ fn acquire_py_drives_serve_to_calibrates_answers() {
     let acq = dog.spawn(
         Command::new(&py)
             .arg(format!("{ROOT}/python/examples/acquire.py"))
-            .args([p(&data), "--service", &service, "--rate", "4"])
+            // Real time: at 4× under the suite's load serve fell behind and lost tracker
+            // samples (docs/python.md, known limits).
+            .args([p(&data), "--service", &service, "--rate", "real"])
             .stderr(Stdio::piped()),
     );
     let status = serve.wait().expect("serve");
