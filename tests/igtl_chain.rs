@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStderr, ChildStdout, Command, Stdio};
 use std::time::Duration;
 
-use common::live::{bin, start_serve_head, Watchdog};
+use common::live::{bin, calibrate_offline, start_serve_head, Watchdog};
 use common::{p, scratch};
 use sonocal::dataset::Dataset;
 use sonocal::geometry::Pose;
@@ -146,18 +146,7 @@ fn pyigtl_server_to_igtl_acquire_to_serve_to_pyigtl_client_gives_calibrates_resu
     let d = scratch("igtl-chain");
     let (data, ds) = wire_dataset(&d, "7");
     let offline = d.join("offline.json");
-    let o = bin()
-        .args([
-            "calibrate",
-            p(&data),
-            "--estimate",
-            "none",
-            "--json",
-            p(&offline),
-        ])
-        .output()
-        .expect("calibrate");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    calibrate_offline(&data, &offline, &[]);
 
     let dog = Watchdog::new(Duration::from_secs(150));
     let service = format!("sonocal-test-igtl-{}", std::process::id());

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
-use common::live::{bin, start_serve, Watchdog};
+use common::live::{bin, calibrate_offline, start_serve, Watchdog};
 use common::scratch;
 
 /// The real-time replays and the live demo, one at a time: side by side on two cores (the
@@ -70,24 +70,7 @@ fn replay_through_the_live_stack(backend: &str, rate: &str) {
         .expect("simulate");
     assert!(st.status.success());
     let offline = dir.join("offline.json");
-    let st = bin()
-        .args([
-            "calibrate",
-            data.to_str().unwrap(),
-            "--backend",
-            backend,
-            "--estimate",
-            "none",
-            "--json",
-            offline.to_str().unwrap(),
-        ])
-        .output()
-        .expect("calibrate");
-    assert!(
-        st.status.success(),
-        "{}",
-        String::from_utf8_lossy(&st.stderr)
-    );
+    calibrate_offline(&data, &offline, &["--backend", backend]);
 
     let service = format!("sonocal-test-{backend}-{}", std::process::id());
     let live = dir.join("live.json");

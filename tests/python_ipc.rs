@@ -11,7 +11,7 @@ mod common;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::live::{bin, start_serve, Watchdog};
+use common::live::{calibrate_offline, start_serve, Watchdog};
 use common::{p, scratch};
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -42,18 +42,7 @@ fn acquire_py_drives_serve_to_calibrates_answers() {
         &["--cycles", "2", "--fidelity", "realistic", "--seed", "7"],
     );
     let offline = d.join("offline.json");
-    let o = bin()
-        .args([
-            "calibrate",
-            p(&data),
-            "--estimate",
-            "none",
-            "--json",
-            p(&offline),
-        ])
-        .output()
-        .expect("calibrate");
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    calibrate_offline(&data, &offline, &[]);
     let dog = Watchdog::new(Duration::from_secs(150));
     let service = format!("sonocal-test-py-{}", std::process::id());
     let live = d.join("live.json");

@@ -147,6 +147,32 @@ impl<'a> Image<'a> {
         usize::try_from(n).map_err(|_| Error::Malformed("IMAGE too large".into()))
     }
 
+    /// A grey 8-bit image of `width` × `height` pixels, one slice, as a tracked probe's frame
+    /// is sent: little-endian, LPS, the i and j axes along x and y with lengths `spacing`
+    /// (mm), k of 1 mm, its centre at `centre`, the whole image as the subvolume.
+    pub fn grey8(
+        width: u16,
+        height: u16,
+        spacing: [f32; 2],
+        centre: [f32; 3],
+        pixels: &'a [u8],
+    ) -> Self {
+        let [ku, kv] = spacing;
+        Image {
+            version: 1,
+            components: 1,
+            scalar_type: ScalarType::U8,
+            endian: 2,
+            coordinate: 2,
+            size: [width, height, 1],
+            axes: [[ku, 0.0, 0.0], [0.0, kv, 0.0], [0.0, 0.0, 1.0]],
+            centre,
+            subvolume_offset: [0; 3],
+            subvolume_size: [width, height, 1],
+            pixels,
+        }
+    }
+
     /// Each axis's pixel spacing, mm (the axes' lengths).
     pub fn spacing(&self) -> [f32; 3] {
         self.axes

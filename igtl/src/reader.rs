@@ -132,19 +132,16 @@ impl<R: Read> Reader<R> {
     /// The rest of a body begun with [`Reader::body_head`], into `dst` (exactly that
     /// long), CRC checked. A `dst` of another length is refused and the rest skipped.
     pub fn body_rest_into(&mut self, dst: &mut [u8]) -> Result<()> {
-        let (h, left, crc) = self
-            .rest
-            .take()
-            .ok_or_else(|| Error::Malformed("no body begun with body_head".into()))?;
-        if dst.len() as u64 != left {
+        let left = self.rest.as_ref().map_or(0, |r| r.1);
+        if self.rest.is_some() && dst.len() as u64 != left {
+            self.rest = None;
             self.skip(left)?;
             return Err(Error::Malformed(format!(
                 "the body's remaining {left} bytes were given {} bytes to go to",
                 dst.len()
             )));
         }
-        read_exact(&mut self.inner, dst, "body")?;
-        Self::check(&h, crc64(dst, crc))
+        self.body_next_into(dst)
     }
 
     /// The next `dst.len()` bytes of a body begun with [`Reader::body_head`], straight into
@@ -281,19 +278,7 @@ mod tests {
     #[test]
     fn image_pixels_go_straight_to_the_callers_memory() {
         let pixels: Vec<u8> = (0..64 * 48).map(|i| (i % 251) as u8).collect();
-        let img = crate::Image {
-            version: 1,
-            components: 1,
-            scalar_type: crate::ScalarType::U8,
-            endian: 2,
-            coordinate: 2,
-            size: [64, 48, 1],
-            axes: [[0.1148, 0.0, 0.0], [0.0, 0.1148, 0.0], [0.0, 0.0, 1.0]],
-            centre: [0.0; 3],
-            subvolume_offset: [0; 3],
-            subvolume_size: [64, 48, 1],
-            pixels: &pixels,
-        };
+        let img = crate::Image::grey8(64, 48, [0.1148; 2], [0.0; 3], &pixels);
         let mut m = Vec::new();
         let env = Envelope {
             version: 2,
@@ -328,19 +313,7 @@ mod tests {
     #[test]
     fn pixels_then_metadata() {
         let pixels: Vec<u8> = (0..32 * 16).map(|i| (i % 7) as u8).collect();
-        let img = crate::Image {
-            version: 1,
-            components: 1,
-            scalar_type: crate::ScalarType::U8,
-            endian: 2,
-            coordinate: 2,
-            size: [32, 16, 1],
-            axes: [[0.2, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 1.0]],
-            centre: [0.0; 3],
-            subvolume_offset: [0; 3],
-            subvolume_size: [32, 16, 1],
-            pixels: &pixels,
-        };
+        let img = crate::Image::grey8(32, 16, [0.2; 2], [0.0; 3], &pixels);
         let meta = [crate::Meta {
             key: b"SonocalFrame",
             encoding: 3,

@@ -51,7 +51,23 @@ pub struct IgtlSource {
     pub give_up: Option<Duration>,
 }
 
-/// What the bridge did (printed at its end; `--json`).
+impl IgtlSource {
+    /// A PlusServer at `connect` with the command line's defaults: `Image_Reference`,
+    /// `ProbeToTracker`, sequence 1, spacing checked, 5 s of silence, never giving up.
+    pub fn plus_server(connect: &str) -> Self {
+        IgtlSource {
+            connect: connect.to_string(),
+            image_device: "Image_Reference".into(),
+            probe_device: "ProbeToTracker".into(),
+            sequence: 1,
+            check_spacing: true,
+            silence: Duration::from_secs(5),
+            give_up: None,
+        }
+    }
+}
+
+/// What the bridge did (printed at its end).
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct BridgeCounts {
     pub connections: u64,
@@ -381,13 +397,9 @@ impl<'a> Bridge<'a> {
             .frame_pub
             .loan_slice(pixels)
             .map_err(|e| sonocal_igtl::Error::Malformed(format!("loaning a frame: {e:?}")))?;
-        // The pixels go from the socket into shared memory; a bad CRC drops the sample
-        // unsent.
-        if meta_len == 0 {
-            reader.body_rest_into(sample.payload_mut())?;
-        } else {
-            reader.body_next_into(sample.payload_mut())?;
-        }
+        // The pixels go from the socket into shared memory (the CRC checked there when
+        // nothing follows them, else with the metadata); a bad CRC drops the sample unsent.
+        reader.body_next_into(sample.payload_mut())?;
         let md = match ext {
             Some(ext) if meta_len > 0 => {
                 parse_metadata(&ext, reader.body_rest()?).map_err(inside)?

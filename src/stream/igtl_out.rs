@@ -8,7 +8,7 @@
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
@@ -62,8 +62,8 @@ pub struct ResultServer {
     msg_id: u32,
     buf: Vec<u8>,
     log: Log,
-    /// Messages handed out (for the counts, without taking the lock per message).
-    sent: AtomicU64,
+    /// Messages handed out (only the engine thread counts them: no lock per message).
+    sent: u64,
 }
 
 impl std::fmt::Debug for ResultServer {
@@ -114,7 +114,7 @@ impl ResultServer {
             msg_id: 0,
             buf: Vec::new(),
             log,
-            sent: AtomicU64::new(0),
+            sent: 0,
         })
     }
 
@@ -124,7 +124,7 @@ impl ResultServer {
 
     pub fn counts(&self) -> ResultServerCounts {
         let mut c = self.counts.lock().map(|c| *c).unwrap_or_default();
-        c.messages = self.sent.load(Ordering::Relaxed);
+        c.messages = self.sent;
         c
     }
 
@@ -143,7 +143,7 @@ impl ResultServer {
         while k < clients.len() {
             match clients[k].tx.try_send(msg.clone()) {
                 Ok(()) => {
-                    self.sent.fetch_add(1, Ordering::Relaxed);
+                    self.sent += 1;
                     k += 1;
                 }
                 Err(e) => {

@@ -17,24 +17,17 @@ pub fn transport_latency(names: &Names, samples: usize, rate_hz: f64) -> Result<
     let (ready_tx, ready_rx) = std::sync::mpsc::channel::<()>();
     let sub_names = names.clone();
     let receiver = std::thread::spawn(move || -> Result<Vec<u64>> {
-        let node = ipc::node("sonocal-bench-sub").map_err(ipc_err)?;
-        let frames = ipc::frames_service(&node, &sub_names).map_err(ipc_err)?;
-        let wake = ipc::engine_wake(&node, &sub_names).map_err(ipc_err)?;
-        let sub = frames
-            .subscriber_builder()
-            .create()
-            .map_err(io2("subscriber"))?;
-        let listener = ipc::listener(&wake).map_err(ipc_err)?;
-        let _ = ready_tx.send(());
         let mut out = Vec::with_capacity(samples);
-        let deadline = Instant::now() + Duration::from_secs(30);
-        while out.len() < samples && Instant::now() < deadline {
-            let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
-            while let Some(s) = sub.receive().map_err(io2("receive"))? {
-                let now = ipc::wall_ns();
-                out.push(now.saturating_sub(s.user_header().published_ns));
-            }
-        }
+        take_frames(
+            "sonocal-bench-sub",
+            &sub_names,
+            &ready_tx,
+            Duration::from_secs(30),
+            |h, now| {
+                out.push(now.saturating_sub(h.published_ns));
+                out.len() < samples
+            },
+        )?;
         Ok(out)
     });
     let _ = ready_rx.recv_timeout(Duration::from_secs(10));
@@ -65,6 +58,37 @@ pub fn transport_latency(names: &Names, samples: usize, rate_hz: f64) -> Result<
         .map_err(|_| Error::Invalid("the transport bench's receiver panicked".into()))??;
     lat.sort_unstable();
     Ok(lat)
+}
+
+/// A frames subscriber on `names` (its own node, `role`) waiting on the engine's wake-up:
+/// says `ready` once it exists, then hands each frame's header and the wall clock when it
+/// was held to `take`, until `take` returns false or `limit` has passed.
+fn take_frames(
+    role: &str,
+    names: &Names,
+    ready: &std::sync::mpsc::Sender<()>,
+    limit: Duration,
+    mut take: impl FnMut(FrameHeader, u64) -> bool,
+) -> Result<()> {
+    let node = ipc::node(role).map_err(ipc_err)?;
+    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
+    let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
+    let sub = frames
+        .subscriber_builder()
+        .create()
+        .map_err(io2("subscriber"))?;
+    let listener = ipc::listener(&wake).map_err(ipc_err)?;
+    let _ = ready.send(());
+    let deadline = Instant::now() + limit;
+    while Instant::now() < deadline {
+        let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
+        while let Some(s) = sub.receive().map_err(io2("receive"))? {
+            if !take(*s.user_header(), ipc::wall_ns()) {
+                return Ok(());
+            }
+        }
+    }
+    Ok(())
 }
 
 /// What waking a sleeping thread costs on this machine, without iceoryx2: the floor
@@ -161,19 +185,7 @@ fn igtl_image(frame: u32, t_ns: u64, pixels: &[u8]) -> Result<Vec<u8>> {
         encoding: 3,
         value: f.as_bytes(),
     }];
-    let img = Image {
-        version: 1,
-        components: 1,
-        scalar_type: sonocal_igtl::ScalarType::U8,
-        endian: 2,
-        coordinate: 2,
-        size: [640, 480, 1],
-        axes: [[0.1148, 0.0, 0.0], [0.0, 0.1148, 0.0], [0.0, 0.0, 1.0]],
-        centre: [0.0; 3],
-        subvolume_offset: [0; 3],
-        subvolume_size: [640, 480, 1],
-        pixels,
-    };
+    let img = Image::grey8(640, 480, [0.1148; 2], [0.0; 3], pixels);
     let bad = |e: sonocal_igtl::Error| Error::Invalid(format!("encoding an IMAGE: {e}"));
     let env = Envelope {
         version: 2,
@@ -194,15 +206,7 @@ pub fn igtl_bridge(names: &Names, frames: usize, rate_hz: f64) -> Result<IgtlMea
     use super::igtl_in::{Bridge, End, IgtlSource, Socket, BODY_LIMIT};
     use sonocal_igtl::Reader;
     let meta = crate::dataset::DatasetMeta::paper_default();
-    let src = IgtlSource {
-        connect: String::new(),
-        image_device: "Image_Reference".into(),
-        probe_device: "ProbeToTracker".into(),
-        sequence: 1,
-        check_spacing: true,
-        silence: Duration::from_secs(5),
-        give_up: None,
-    };
+    let src = IgtlSource::plus_server("");
     let pixels: Vec<u8> = (0..640 * 480).map(|i| (i % 251) as u8).collect();
     let node = ipc::node("sonocal-bench-igtl").map_err(ipc_err)?;
 
@@ -243,29 +247,22 @@ pub fn igtl_bridge(names: &Names, frames: usize, rate_hz: f64) -> Result<IgtlMea
         // (frame, wall clock when held) per frame received, frames lost, last arrival.
         type Received = (Vec<(u32, u64)>, u64, Instant);
         let receiver = std::thread::spawn(move || -> Result<Received> {
-            let node = ipc::node("sonocal-bench-igtl-sub").map_err(ipc_err)?;
-            let frames = ipc::frames_service(&node, &sub_names).map_err(ipc_err)?;
-            let wake = ipc::engine_wake(&node, &sub_names).map_err(ipc_err)?;
-            let sub = frames
-                .subscriber_builder()
-                .create()
-                .map_err(io2("subscriber"))?;
-            let listener = ipc::listener(&wake).map_err(ipc_err)?;
-            let _ = ready_tx.send(());
             let (mut lat, mut lost, mut last) = (Vec::with_capacity(n), 0u64, None::<u64>);
-            let deadline = Instant::now() + Duration::from_secs(60);
             let mut end = Instant::now();
-            while lat.len() + (lost as usize) < n && Instant::now() < deadline {
-                let _ = listener.timed_wait(|_| {}, Duration::from_millis(100));
-                while let Some(s) = sub.receive().map_err(io2("receive"))? {
-                    let now = ipc::wall_ns();
-                    let h = *s.user_header();
+            let limit = Duration::from_secs(60);
+            take_frames(
+                "sonocal-bench-igtl-sub",
+                &sub_names,
+                &ready_tx,
+                limit,
+                |h, now| {
                     lat.push((h.frame, now));
                     lost += last.map_or(h.sample, |l| h.sample.saturating_sub(l + 1));
                     last = Some(h.sample);
                     end = Instant::now();
-                }
-            }
+                    lat.len() + (lost as usize) < n
+                },
+            )?;
             Ok((lat, lost, end))
         });
         let _ = ready_rx.recv_timeout(Duration::from_secs(10));

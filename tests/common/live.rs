@@ -16,6 +16,21 @@ pub fn bin() -> Command {
     c
 }
 
+/// `sonocal calibrate DATA --estimate none --json OUT` with `extra` arguments, which must
+/// succeed: the offline answers a live run is compared with (live, a cycle's phases use the
+/// estimates refreshed from the cycles before it, so both go without).
+pub fn calibrate_offline(data: &Path, out: &Path, extra: &[&str]) {
+    let o = bin()
+        .arg("calibrate")
+        .arg(data)
+        .args(["--estimate", "none", "--json"])
+        .arg(out)
+        .args(extra)
+        .output()
+        .expect("calibrate");
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+}
+
 /// Kills every registered child if the test runs past `limit` (a hang must fail, not block CI).
 pub struct Watchdog {
     children: Arc<Mutex<Vec<u32>>>,

@@ -10,9 +10,7 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use sonocal::stream::Rate;
-use sonocal_igtl::{
-    encode_message, timestamp_from_secs, Envelope, Image, Meta, Name, ScalarType, Transform,
-};
+use sonocal_igtl::{encode_message, timestamp_from_secs, Envelope, Image, Meta, Name, Transform};
 
 /// What `igtl-replay` was asked for.
 pub(super) struct Replay<'a> {
@@ -125,25 +123,14 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
                         ascii("SonocalSequence", &seq_text),
                         ascii("SonocalFrame", &frame_text),
                     ];
-                    let msg = Image {
-                        version: 1,
-                        components: 1,
-                        scalar_type: ScalarType::U8,
-                        endian: 2,
-                        coordinate: 2,
-                        size: [w, h, 1],
-                        // The image's own frame: i along u, j along v, pixel (0, 0) at the
-                        // origin (so the centre is half the image away).
-                        axes: [[ku, 0.0, 0.0], [0.0, kv, 0.0], [0.0, 0.0, 1.0]],
-                        centre: [
-                            (w as f32 - 1.0) / 2.0 * ku,
-                            (h as f32 - 1.0) / 2.0 * kv,
-                            0.0,
-                        ],
-                        subvolume_offset: [0; 3],
-                        subvolume_size: [w, h, 1],
-                        pixels: &img.data,
-                    };
+                    // The image's own frame: i along u, j along v, pixel (0, 0) at the
+                    // origin (so the centre is half the image away).
+                    let centre = [
+                        (w as f32 - 1.0) / 2.0 * ku,
+                        (h as f32 - 1.0) / 2.0 * kv,
+                        0.0,
+                    ];
+                    let msg = Image::grey8(w, h, [ku, kv], centre, &img.data);
                     let env = Envelope {
                         version: r.version,
                         type_name: image_type,

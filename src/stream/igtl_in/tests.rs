@@ -19,15 +19,7 @@ fn meta() -> DatasetMeta {
 }
 
 fn source() -> IgtlSource {
-    IgtlSource {
-        connect: String::new(),
-        image_device: "Image_Reference".into(),
-        probe_device: "ProbeToTracker".into(),
-        sequence: 1,
-        check_spacing: true,
-        silence: Duration::from_secs(5),
-        give_up: None,
-    }
+    IgtlSource::plus_server("")
 }
 
 /// What an image message is made of, to be spoiled one field at a time.
@@ -64,21 +56,11 @@ fn image(i: &Img) -> Vec<u8> {
         * i.scalar.size();
     let pixels: Vec<u8> = (0..n).map(|k| (k % 253) as u8).collect();
     let msg = Image {
-        version: 1,
         components: i.components,
         scalar_type: i.scalar,
-        endian: 2,
-        coordinate: 2,
         size: i.size,
-        axes: [
-            [i.spacing, 0.0, 0.0],
-            [0.0, i.spacing, 0.0],
-            [0.0, 0.0, 1.0],
-        ],
-        centre: [0.0; 3],
-        subvolume_offset: [0; 3],
         subvolume_size: i.size,
-        pixels: &pixels,
+        ..Image::grey8(W, H, [i.spacing; 2], [0.0; 3], &pixels)
     };
     let frame = i.frame.map(|f| f.to_string());
     let meta: Vec<Meta<'_>> = frame
