@@ -7,6 +7,7 @@
 use std::collections::HashMap;
 use std::time::{Duration, Instant};
 
+use sonocal_ipc::iceoryx2::node::NodeWaitFailure;
 use sonocal_ipc::iceoryx2::prelude::*;
 use sonocal_ipc::iceoryx2::waitset::WaitSetRunResult;
 use sonocal_ipc::{self as ipc, CycleMsg, FrameHeader, Names, PhaseMsg, PoseMsg, MAX_MARKERS};
@@ -79,12 +80,16 @@ fn wait_or_stop(node: &ipc::iceoryx2::node::Node<ipc::Svc>, d: Duration) -> bool
             return false;
         }
         let left = until.saturating_duration_since(Instant::now());
-        if node.wait(left.min(Duration::from_millis(100))).is_err() {
-            STOPPING.store(true, Ordering::Relaxed);
-            return false;
-        }
-        if left <= Duration::from_millis(100) {
-            return true;
+        match node.wait(left.min(Duration::from_millis(100))) {
+            Err(NodeWaitFailure::TerminationRequest) => {
+                STOPPING.store(true, Ordering::Relaxed);
+                return false;
+            }
+            // Any signal iceoryx2 catches cuts the sleep short (SIGINT/SIGTERM too: the
+            // next wait reports them): sleep on until `until`.
+            Err(NodeWaitFailure::Interrupt) => continue,
+            Ok(()) if left <= Duration::from_millis(100) => return true,
+            Ok(()) => {}
         }
     }
 }
@@ -211,7 +216,7 @@ pub fn acquire(
     // A sample lives in its publisher's memory until received: stay a moment so that the
     // subscribers take the last ones before this process's ports go.
     if !report.interrupted {
-        let _ = node.wait(LINGER);
+        let _ = wait_or_stop(&node, LINGER);
     }
     Ok(report)
 }
@@ -321,6 +326,8 @@ pub fn serve(
     let mut first_input: Option<Instant> = None;
     let mut last_cleanup = Instant::now();
     let mut done = false;
+    // A frame is still queued: wait for nothing before the next round.
+    let mut more = false;
     ready();
     while !done {
         let mut woke = false;
@@ -332,19 +339,28 @@ pub fn serve(
                     }
                     CallbackProgression::Continue
                 },
-                Duration::from_millis(200),
+                if more {
+                    Duration::ZERO
+                } else {
+                    Duration::from_millis(200)
+                },
             )
             .map_err(io2("waiting"))?;
-        if matches!(
-            r,
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-        ) {
+        // `Interrupt` is any signal iceoryx2 catches (SIGTSTP, SIGCONT, SIGUSR1, …, and
+        // SIGINT/SIGTERM themselves, which the next wait then reports): only a termination
+        // request ends the loop.
+        if r == WaitSetRunResult::TerminationRequest {
             break;
         }
         if woke {
             let _ = listener.try_wait(|_| {});
         }
-        // Tracker samples first, so that the frames that follow find their poses.
+        // Tracker samples first, so that the frame that follows finds its pose; then one
+        // frame, and back to the wait (at once when more are queued), the results of that
+        // frame published first. Frames coming faster than they are detected thus never
+        // starve the tracker's queue (it would overflow and later frames lose their
+        // poses), a stop request is seen between any two frames, and a phase goes out as
+        // soon as its frame is done.
         let mut outputs: Vec<LiveOutput> = Vec::new();
         let mut gap = |key: &'static str, sample: u64, counts: &mut ServeCounts| {
             if let Some(&prev) = last_sample.get(key) {
@@ -387,29 +403,31 @@ pub fn serve(
                 }
             }
         }
-        while let Some(s) = frame_sub.receive().map_err(io2("receiving a frame"))? {
+        more = false;
+        if let Some(s) = frame_sub.receive().map_err(io2("receiving a frame"))? {
+            more = true;
             let h = *s.user_header();
             counts.frames += 1;
             last_input = Some(Instant::now());
             gap("frames", h.sample, &mut counts);
             let (w, hh) = (h.width as usize, h.height as usize);
             // The pixels are read where they lie, in shared memory.
-            let Some(view) = GrayView::new(w, hh, s.payload()) else {
+            if let Some(view) = GrayView::new(w, hh, s.payload()) {
+                published.insert((h.sequence.min(255) as u8, h.frame), h.published_ns);
+                match engine.on_frame(h.sequence, h.frame, h.timestamp_ns as f64 / 1e9, view) {
+                    Ok(o) => outputs.extend(o),
+                    Err(e) => {
+                        counts.rejected += 1;
+                        on_event(ServeEvent::Rejected(e.to_string()));
+                    }
+                }
+            } else {
                 counts.rejected += 1;
                 on_event(ServeEvent::Rejected(format!(
                     "frame sample {}: header says {w}×{hh}, payload has {} bytes",
                     h.sample,
                     s.payload().len()
                 )));
-                continue;
-            };
-            published.insert((h.sequence.min(255) as u8, h.frame), h.published_ns);
-            match engine.on_frame(h.sequence, h.frame, h.timestamp_ns as f64 / 1e9, view) {
-                Ok(o) => outputs.extend(o),
-                Err(e) => {
-                    counts.rejected += 1;
-                    on_event(ServeEvent::Rejected(e.to_string()));
-                }
             }
         }
         // Cycle results whose shared-parameter refresh finished meanwhile.
@@ -615,10 +633,7 @@ pub fn watch(names: &Names, limit: Option<u64>, print: &mut dyn FnMut(&str)) -> 
                 Duration::from_millis(500),
             )
             .map_err(io2("waiting"))?;
-        if matches!(
-            r,
-            WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt
-        ) {
+        if r == WaitSetRunResult::TerminationRequest {
             break;
         }
         let _ = listener.try_wait(|_| {});

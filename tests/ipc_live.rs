@@ -32,8 +32,10 @@ fn phases(path: &Path) -> (Vec<serde_json::Value>, serde_json::Value) {
 
 #[test]
 fn replay_through_the_live_stack_gives_the_offline_answers() {
-    // 2× real time: at 4× on a 2.45 GHz AMD EPYC VM in the dev profile the engine lost
-    // tracker samples (a run ending at 2.294 s each time: under investigation, issue #12).
+    // 2× real time: the engine's frame queue then holds 2 s of frames, room for the suite's
+    // load on two cores. (At 4× it once lost a run of tracker samples ending at 2.294 s
+    // each time: the newest 256 of sequence 1's, kept by a queue that serve did not read
+    // while it drained frames — fixed; `a_flood_of_frames_never_starves_the_tracker`.)
     replay_through_the_live_stack("cpu", "2");
 }
 
@@ -317,19 +319,76 @@ fn sigterm_ends_serve_cleanly() {
         .expect("simulate")
         .status
         .success());
-    let service = format!("sonocal-test-term-{}", std::process::id());
     let dog = Watchdog::new(Duration::from_secs(60));
-    let (mut serve, log) = start_serve(&dog, &data, &service, &[]);
-    std::thread::sleep(Duration::from_millis(300));
-    assert!(Command::new("kill")
-        .args(["-TERM", &serve.id().to_string()])
-        .status()
-        .expect("kill")
-        .success());
+    // At once after it says it is ready (its handlers must already be installed: iceoryx2
+    // installs them lazily, and a signal before that killed serve), and in its wait.
+    for (k, delay) in [0u64, 0, 0, 300].into_iter().enumerate() {
+        let service = format!("sonocal-test-term-{}-{k}", std::process::id());
+        let (mut serve, log) = start_serve(&dog, &data, &service, &[]);
+        std::thread::sleep(Duration::from_millis(delay));
+        assert!(sonocal_ipc::terminate(serve.id()));
+        let status = serve.wait().expect("serve");
+        let log = log.join().expect("log");
+        assert!(
+            status.success(),
+            "SIGTERM {delay} ms after ready: {status:?}\n{log}"
+        );
+        assert!(log.contains("serve: 0 frames"), "{log}");
+    }
+}
+
+/// Signals other than SIGINT/SIGTERM that iceoryx2's handlers catch (SIGTSTP — a
+/// terminal's Ctrl-Z —, SIGCONT, SIGUSR1, SIGURG) cut the processes' waits short but end
+/// nothing: `serve` and both `acquire` processes go on (they once took any of them for a
+/// stop), every frame and tracker sample arrives, and SIGTERM still ends serve cleanly.
+#[test]
+fn stray_signals_end_no_live_process() {
+    let _one_at_a_time = heavy();
+    let dir = scratch("stray-signals");
+    let data = dataset(&dir, "1");
+    let service = format!("sonocal-test-stray-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(90));
+    let (mut serve, log) = start_serve(&dog, &data, &service, &["--estimate", "none"]);
+    let frames = acquire(&dog, &data, "--frames", "2", &service);
+    let poses = acquire(&dog, &data, "--poses", "2", &service);
+    for _ in 0..5 {
+        std::thread::sleep(Duration::from_millis(300));
+        for pid in [serve.id(), frames.id(), poses.id()] {
+            for sig in ["-TSTP", "-CONT", "-USR1", "-URG"] {
+                assert!(Command::new("kill")
+                    .args([sig, &pid.to_string()])
+                    .status()
+                    .expect("kill")
+                    .success());
+            }
+        }
+    }
+    for (what, child) in [("frames", frames), ("poses", poses)] {
+        let out = child.wait_with_output().expect("acquire");
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(out.status.success(), "acquire {what}: {err}");
+        assert!(!err.contains("interrupted"), "acquire {what}: {err}");
+    }
+    // The engine is still there after the acquisition has ended.
+    assert!(serve.try_wait().expect("serve").is_none(), "serve ended");
+    assert!(sonocal_ipc::terminate(serve.id()));
     let status = serve.wait().expect("serve");
     let log = log.join().expect("log");
-    assert!(status.success(), "{status:?}\n{log}");
-    assert!(log.contains("serve: 0 frames"), "{log}");
+    assert!(status.success(), "{log}");
+    let rows = |f: &str| {
+        std::fs::read_to_string(data.join(f))
+            .expect("csv")
+            .lines()
+            .count()
+            - 1
+    };
+    let want = format!(
+        "serve: {} frames, {} poses,",
+        rows("frames.csv"),
+        rows("poses.csv")
+    );
+    assert!(log.contains(&want), "{want}\n{log}");
+    assert!(log.contains(" 0 tracker samples dropped"), "{log}");
 }
 
 /// A second engine on a service name already served refuses, naming it (issue #11:
@@ -426,6 +485,68 @@ fn acquire(dog: &Watchdog, data: &Path, what: &str, rate: &str, service: &str) -
             .args([what, "--rate", rate, "--service", service])
             .stderr(Stdio::piped()),
     )
+}
+
+/// Frames arriving faster than the engine detects them (published as fast as the frame
+/// grabber can, four passes) beside a tracker at 4× real time: the engine loses frames —
+/// the oldest, counted — but reads the tracker between any two frames, so no tracker
+/// sample is lost. (It once drained every queued frame before looking at the tracker
+/// again: under such a flood the tracker's queue overflowed and the frames that followed
+/// had no pose.)
+#[test]
+fn a_flood_of_frames_never_starves_the_tracker() {
+    let _one_at_a_time = heavy();
+    let dir = scratch("frame-flood");
+    let data = dataset(&dir, "2");
+    let service = format!("sonocal-test-flood-{}", std::process::id());
+    let dog = Watchdog::new(Duration::from_secs(120));
+    let (mut serve, log) = start_serve(
+        &dog,
+        &data,
+        &service,
+        &["--idle-exit", "2", "--estimate", "none", "--backend", "cpu"],
+    );
+    let mut frames = dog.spawn(
+        bin()
+            .arg("acquire")
+            .arg(&data)
+            .args(["--frames", "--rate", "max", "--repeat", "4"])
+            .args(["--service", &service])
+            .stderr(Stdio::piped()),
+    );
+    let mut poses = acquire(&dog, &data, "--poses", "4", &service);
+    assert!(frames.wait().expect("frames").success());
+    assert!(poses.wait().expect("poses").success());
+    let status = serve.wait().expect("serve");
+    let log = log.join().expect("log");
+    assert!(status.success(), "serve failed:\n{log}");
+    let summary = log
+        .lines()
+        .rfind(|l| l.contains(" tracker samples dropped"))
+        .unwrap_or_else(|| panic!("no summary:\n{log}"));
+    let count = |what: &str| -> u64 {
+        let at = summary
+            .find(what)
+            .unwrap_or_else(|| panic!("{what}: {summary}"));
+        let digits: String = summary[..at]
+            .trim_end()
+            .rsplit(|c: char| !c.is_ascii_digit())
+            .next()
+            .unwrap_or_default()
+            .to_owned();
+        digits
+            .parse()
+            .unwrap_or_else(|_| panic!("{what}: {summary}"))
+    };
+    // The flood happened: the engine could not keep up with the frames.
+    assert!(count(" dropped,") > 0, "no frame was lost: no flood\n{log}");
+    assert_eq!(count(" tracker samples dropped"), 0, "{log}");
+    let published = std::fs::read_to_string(data.join("poses.csv"))
+        .expect("poses.csv")
+        .lines()
+        .count() as u64
+        - 1;
+    assert_eq!(count(" poses,"), published, "{log}");
 }
 
 /// A subscriber slower than the publisher loses the oldest frames (the sample numbers

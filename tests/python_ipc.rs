@@ -55,8 +55,7 @@ fn acquire_py_drives_serve_to_calibrates_answers() {
     let acq = dog.spawn(
         Command::new(&py)
             .arg(format!("{ROOT}/python/examples/acquire.py"))
-            // Real time: at 4× under the suite's load serve fell behind and lost tracker
-            // samples (docs/python.md, known limits).
+            // Real time, as an acquisition process runs (tests/ipc_live.rs replays faster).
             .args([p(&data), "--service", &service, "--rate", "real"])
             .stderr(Stdio::piped()),
     );
@@ -103,9 +102,8 @@ fn services_the_python_side_creates_first_are_ones_serve_opens() {
     assert_eq!(line.trim(), "open");
     // `start_serve` fails unless serve opens every service and subscribes.
     let (serve, log) = start_serve(&dog, &data, &service, &["--cycles", "1"]);
-    // iceoryx2 installs its signal handlers at serve's first wait, just after it says it is
-    // waiting: a SIGTERM in between would kill it (noted in docs/python.md).
-    std::thread::sleep(Duration::from_millis(500));
+    // At once: the signal handlers are installed with serve's node, before it says it is
+    // waiting (iceoryx2 itself installs them lazily, and a SIGTERM here once killed serve).
     sonocal_ipc::terminate(serve.id());
     let mut serve = serve;
     assert!(serve.wait().unwrap().success(), "{}", log.join().unwrap());

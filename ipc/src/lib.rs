@@ -184,6 +184,8 @@ pub fn terminate(pid: u32) -> bool {
 }
 
 static STOP_SEEN: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
+/// iceoryx2's signal handlers were installed (by the first [`stop_requested`] or [`node`]).
+static HANDLERS: core::sync::atomic::AtomicBool = core::sync::atomic::AtomicBool::new(false);
 
 /// Whether this process was asked to end (SIGINT or SIGTERM) since the first call, which
 /// installs the handlers: from then on those signals no longer end the process, so a
@@ -195,6 +197,7 @@ pub fn stop_requested() -> bool {
     if STOP_SEEN.load(Ordering::Relaxed) {
         return true;
     }
+    HANDLERS.store(true, Ordering::Relaxed);
     if SignalHandler::termination_requested() {
         STOP_SEEN.store(true, Ordering::Relaxed);
         return true;
@@ -246,11 +249,20 @@ pub fn node(role: &str) -> Result<Node<Svc>> {
     // IOX2_LOG_LEVEL asks for more.
     set_log_level_from_env_or(LogLevel::Error);
     let name = NodeName::new(role).map_err(ctx("node name"))?;
-    NodeBuilder::new()
+    let node = NodeBuilder::new()
         .name(&name)
         .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
         .create::<Svc>()
-        .map_err(ctx("creating the iceoryx2 node"))
+        .map_err(ctx("creating the iceoryx2 node"))?;
+    // iceoryx2 installs its SIGINT/SIGTERM handlers on their first query, not with the
+    // node: query once now, so that a signal between here and the first wait (a process
+    // told to stop as soon as it said it is ready) ends it cleanly instead of killing it.
+    // Only the process's first query: a later one could take a signal the handlers had
+    // already recorded away from the waits that end the loops.
+    if !HANDLERS.swap(true, core::sync::atomic::Ordering::Relaxed) {
+        stop_requested();
+    }
+    Ok(node)
 }
 
 pub type FramesService =

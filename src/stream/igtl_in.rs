@@ -692,7 +692,7 @@ pub fn igtl_acquire(
         }
     }
     // Samples live in this publisher's memory until taken: stay a moment for the last.
-    let _ = node.wait(super::LINGER);
+    let _ = wait_or_stop(&node, super::LINGER);
     Ok(bridge.counts)
 }
 
