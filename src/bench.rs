@@ -66,7 +66,8 @@ pub struct IgtlBench {
     pub rate_hz: f64,
     pub latency: Latency,
     /// `serve --igtl-listen`: what publishing a phase costs the engine with no client, a
-    /// reading one, and a reading one beside one that stopped reading.
+    /// reading one, and a reading one beside one that stopped reading — paced, then
+    /// unpaced until the stalled one is dropped.
     pub result_server: Vec<ResultServerRow>,
 }
 
@@ -406,7 +407,7 @@ pub fn run(
         let names = sonocal_ipc::Names::new(&format!("sonocal-bench-igtl-{}", std::process::id()));
         let m = crate::stream::igtl_bridge(&names, cfg.transport_samples, 100.0)?;
         let ms = |ns: u64| ns as f64 * 1e-6;
-        // Enough phases at 5 kHz to fill a stalled client's socket buffers and queue.
+        // Phases at 5 kHz, then (beside a stalled client) unpaced until it is dropped.
         let calls = 5 * cfg.transport_samples;
         let result_server = crate::stream::result_server_costs(calls, 5000.0)?
             .into_iter()
@@ -537,8 +538,9 @@ pub fn table(r: &BenchReport) -> String {
         for row in &g.result_server {
             let _ = writeln!(
                 s,
-                "  serve --igtl-listen, publishing a phase ({}, {} calls at 5 kHz): p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; {} dropped as slow",
-                row.clients, row.calls, row.cost.p50_us, row.cost.p99_us, row.cost.max_us, row.dropped_slow
+                "  serve --igtl-listen, publishing a phase ({}, {} calls{}): p50 {:.1} µs, p99 {:.1} µs, max {:.1} µs; {} dropped as slow",
+                row.clients, row.calls, if row.clients.contains("unpaced") { "" } else { " at 5 kHz" },
+                row.cost.p50_us, row.cost.p99_us, row.cost.max_us, row.dropped_slow
             );
         }
     }

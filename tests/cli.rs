@@ -379,6 +379,13 @@ fn bench_writes_its_table_as_json() {
     let lost = g["frames_lost"].as_u64().expect("frames_lost");
     assert!(lost <= g["frames"].as_u64().expect("frames"), "{g}");
     assert!(stdout.contains("OpenIGTLink bridge"), "{stdout}");
+    // Publishing results: a client that stops reading is dropped within the run (paced or
+    // in the unpaced calls after), a reading one never.
+    let rs = g["result_server"].as_array().expect("result_server");
+    assert_eq!(rs.len(), 4, "{g}");
+    let dropped = |r: &serde_json::Value| r["dropped_slow"].as_u64().expect("dropped_slow");
+    assert_eq!(dropped(&rs[0]) + dropped(&rs[1]), 0, "{g}");
+    assert_eq!(dropped(&rs[2]) + dropped(&rs[3]), 1, "{g}");
     let rows = json["rows"].as_array().expect("rows");
     for stage in ["markers", "swarm", "cycle", "orb10"] {
         let on: Vec<&str> = rows

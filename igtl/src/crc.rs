@@ -99,10 +99,21 @@ fn crc64_serial(data: &[u8], mut crc: u64) -> u64 {
 }
 
 /// The body CRC: ECMA-182, MSB first, no reflection, no final XOR; `crc` is 0 to start
-/// and the previous value to continue over a body read in parts. A long buffer is folded as
-/// four lanes at once (independent chains keep the core busy) and the lanes joined by the
-/// CRC's linearity: `crc(A‖B) = crc(A) · x^(8|B|) ⊕ crc(B)` (no initial value or final XOR).
+/// and the previous value to continue over a body read in parts. On x86-64 with PCLMULQDQ
+/// (every x86-64 CPU since 2010) a long buffer is folded 64 bytes at a time by carry-less
+/// multiplication ([`clmul`]); elsewhere by the tables ([`crc64_tables`]).
 pub fn crc64(data: &[u8], crc: u64) -> u64 {
+    #[cfg(target_arch = "x86_64")]
+    if data.len() >= clmul::MIN_LEN && clmul::available() {
+        return clmul::crc64(data, crc);
+    }
+    crc64_tables(data, crc)
+}
+
+/// [`crc64`] by the tables: a long buffer is folded as four lanes at once (independent
+/// chains keep the core busy) and the lanes joined by the CRC's linearity:
+/// `crc(A‖B) = crc(A) · x^(8|B|) ⊕ crc(B)` (no initial value or final XOR).
+pub fn crc64_tables(data: &[u8], crc: u64) -> u64 {
     const LANES: usize = 4;
     let lane = data.len() / LANES / 16 * 16;
     if lane < 1024 {
@@ -129,6 +140,118 @@ pub fn crc64(data: &[u8], crc: u64) -> u64 {
     crc64_serial(tail, joined)
 }
 
+/// `x^n mod P`, as the CRC register holds a polynomial (bit 63 the x⁶³ coefficient).
+const fn x_pow_mod(n: u32) -> u64 {
+    if n < 64 {
+        return 1 << n;
+    }
+    let mut r = 1u64 << 63;
+    let mut k = 63;
+    while k < n {
+        r = if r & (1 << 63) != 0 {
+            (r << 1) ^ POLY
+        } else {
+            r << 1
+        };
+        k += 1;
+    }
+    r
+}
+
+/// Folding by carry-less multiplication (the method of Intel's white paper "Fast CRC
+/// Computation for Generic Polynomials Using PCLMULQDQ", 2009, MSB-first form; written here
+/// from the algebra, not from its code). The message so far is kept as a 128-bit
+/// polynomial `X` congruent to it mod P. Appending 128 bits `B` makes it
+/// `X · x¹²⁸ + B ≡ X_hi · (x¹⁹² mod P) + X_lo · (x¹²⁸ mod P) + B`, two 64 × 64-bit
+/// carry-less products, no reduction; four such chains run at once 512 bits apart
+/// (constants x⁵⁷⁶, x⁵¹² mod P) and are folded into one at the end. The CRC is then
+/// `X · x⁶⁴ mod P`, which is the table CRC of X's sixteen bytes from 0. The register to
+/// continue from is added into the first eight bytes, as the table step does.
+#[cfg(target_arch = "x86_64")]
+mod clmul {
+    use core::arch::x86_64::{
+        __m128i, _mm_clmulepi64_si128, _mm_extract_epi64, _mm_set_epi64x, _mm_xor_si128,
+    };
+
+    use super::{crc64_serial, x_pow_mod};
+
+    /// Below this the tables are as fast.
+    pub const MIN_LEN: usize = 256;
+
+    const K576: i64 = x_pow_mod(576) as i64;
+    const K512: i64 = x_pow_mod(512) as i64;
+    const K192: i64 = x_pow_mod(192) as i64;
+    const K128: i64 = x_pow_mod(128) as i64;
+
+    pub fn available() -> bool {
+        std::is_x86_feature_detected!("pclmulqdq") && std::is_x86_feature_detected!("sse4.1")
+    }
+
+    pub fn crc64(data: &[u8], crc: u64) -> u64 {
+        // The only unsafe code of the crate: calling a function compiled for PCLMULQDQ and
+        // SSE4.1 (its body is safe code).
+        #[allow(unsafe_code)]
+        // SAFETY: `available()` (the caller's condition) found both features on this CPU.
+        unsafe {
+            fold(data, crc)
+        }
+    }
+
+    /// Sixteen bytes as a 128-bit polynomial, the first byte highest.
+    #[target_feature(enable = "pclmulqdq,sse4.1")]
+    fn block(b: &[u8]) -> __m128i {
+        let mut hi = [0u8; 8];
+        let mut lo = [0u8; 8];
+        hi.copy_from_slice(&b[..8]);
+        lo.copy_from_slice(&b[8..16]);
+        _mm_set_epi64x(i64::from_be_bytes(hi), i64::from_be_bytes(lo))
+    }
+
+    /// `X · x^b`, not reduced: `X_hi · k_hi ⊕ X_lo · k_lo` with `k = (x^(b+64), x^b) mod P`.
+    #[target_feature(enable = "pclmulqdq,sse4.1")]
+    fn fold_by(x: __m128i, k: __m128i) -> __m128i {
+        // 0x11: the high halves (X_hi · k_hi); 0x00: the low halves (X_lo · k_lo).
+        _mm_xor_si128(
+            _mm_clmulepi64_si128::<0x11>(x, k),
+            _mm_clmulepi64_si128::<0x00>(x, k),
+        )
+    }
+
+    #[target_feature(enable = "pclmulqdq,sse4.1")]
+    fn fold(data: &[u8], crc: u64) -> u64 {
+        let k512 = _mm_set_epi64x(K576, K512);
+        let k128 = _mm_set_epi64x(K192, K128);
+        let whole = data.len() / 64 * 64;
+        let (body, tail) = data.split_at(whole);
+        let mut chunks = body.chunks_exact(64);
+        let Some(first) = chunks.next() else {
+            return crc64_serial(data, crc);
+        };
+        let mut x = [
+            _mm_xor_si128(block(&first[..16]), _mm_set_epi64x(crc as i64, 0)),
+            block(&first[16..32]),
+            block(&first[32..48]),
+            block(&first[48..64]),
+        ];
+        for c in chunks {
+            for (lane, b) in x.iter_mut().zip(c.chunks_exact(16)) {
+                *lane = _mm_xor_si128(fold_by(*lane, k512), block(b));
+            }
+        }
+        let mut acc = x[0];
+        for lane in &x[1..] {
+            acc = _mm_xor_si128(fold_by(acc, k128), *lane);
+        }
+        let hi = _mm_extract_epi64::<1>(acc) as u64;
+        let lo = _mm_extract_epi64::<0>(acc) as u64;
+        let mut bytes = [0u8; 16];
+        bytes[..8].copy_from_slice(&hi.to_be_bytes());
+        bytes[8..].copy_from_slice(&lo.to_be_bytes());
+        // X · x⁶⁴ mod P, then the bytes after the last 64.
+        crc64_serial(tail, crc64_serial(&bytes, 0))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -153,7 +276,7 @@ mod tests {
         let big: Vec<u8> = (0..70_001u32)
             .map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8)
             .collect();
-        for n in [4096, 4111, 65_536, 70_001] {
+        for n in [255, 256, 257, 319, 320, 4096, 4111, 65_536, 70_001] {
             for start in [0u64, 0x0123_4567_89AB_CDEF] {
                 let want = big[..n].iter().fold(start, |crc, &b| {
                     CRC_TABLES[0][(b ^ (crc >> 56) as u8) as usize] ^ (crc << 8)
@@ -161,5 +284,30 @@ mod tests {
                 assert_eq!(crc64(&big[..n], start), want, "{n} bytes from {start:#x}");
             }
         }
+    }
+
+    /// The carry-less folding is the table CRC at every length from 0 to 1 100 bytes (every
+    /// tail after the last 64 bytes, every count of 64-byte blocks up to 17) and continuing
+    /// from any register.
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn clmul_folding_is_the_table_crc() {
+        assert!(
+            clmul::available(),
+            "this CPU has no PCLMULQDQ: the tables serve"
+        );
+        let big: Vec<u8> = (0..1100u32)
+            .map(|i| (i.wrapping_mul(2_246_822_519) >> 11) as u8)
+            .collect();
+        for n in 0..=big.len() {
+            for start in [0u64, u64::MAX, 0x8000_0000_0000_0001] {
+                assert_eq!(
+                    clmul::crc64(&big[..n], start),
+                    crc64_tables(&big[..n], start),
+                    "{n} bytes from {start:#x}"
+                );
+            }
+        }
+        assert_eq!(clmul::crc64(b"123456789", 0), 0x6C40_DF5F_0B49_7347);
     }
 }

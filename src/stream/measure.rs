@@ -345,8 +345,9 @@ pub fn igtl_bridge(names: &Names, frames: usize, rate_hz: f64) -> Result<IgtlMea
 /// What one `ResultServer::phase` call costs the engine (encoding both transforms and
 /// handing them to every client), ns sorted, for `calls` phases at `rate_hz`: with no
 /// client, with one that reads, and with one that reads beside one that has stopped
-/// reading (dropped once its socket and queue fill; the calls must not wait for it).
-/// Each case: its name, the sorted costs, and how many clients were dropped as slow.
+/// reading (dropped once its socket and queue fill; the calls must not wait for it) — and
+/// then, beside that stalled one, unpaced until it is dropped. Each case: its name, the
+/// sorted costs, and how many clients were dropped as slow.
 pub type ResultServerCost = (&'static str, Vec<u64>, u64);
 
 pub fn result_server_costs(calls: usize, rate_hz: f64) -> Result<Vec<ResultServerCost>> {
@@ -366,7 +367,8 @@ pub fn result_server_costs(calls: usize, rate_hz: f64) -> Result<Vec<ResultServe
         ];
     }
     let period = Duration::from_secs_f64(1.0 / rate_hz.max(1.0));
-    let mut run = |readers: usize, stalled: bool| -> Result<(Vec<u64>, u64)> {
+    type Run = ((Vec<u64>, u64), (Vec<u64>, u64));
+    let mut run = |readers: usize, stalled: bool| -> Result<Run> {
         let mut server = ResultServer::bind("127.0.0.1:0", std::sync::Arc::new(|_: &str| {}))?;
         let addr = server.local_addr();
         let connect = || TcpStream::connect(addr).map_err(|e| Error::io("bench: connecting", e));
@@ -386,21 +388,37 @@ pub fn result_server_costs(calls: usize, rate_hz: f64) -> Result<Vec<ResultServe
             std::thread::sleep(Duration::from_millis(5));
         }
         let mut out = Vec::with_capacity(calls);
-        for k in 0..calls {
-            phase.phase = k as u32 % 90;
-            phase.cycle = k as u32 / 90;
+        let mut k = 0u32;
+        let mut call = |server: &mut ResultServer| {
+            phase.phase = k % 90;
+            phase.cycle = k / 90;
+            k += 1;
             let t = Instant::now();
             server.phase(&phase);
-            out.push(t.elapsed().as_nanos() as u64);
+            t.elapsed().as_nanos() as u64
+        };
+        for _ in 0..calls {
+            out.push(call(&mut server));
             std::thread::sleep(period);
         }
         let dropped = server.counts().dropped_slow;
+        // Then, beside a stalled client, as fast as the engine can until it is dropped (its
+        // socket buffers and queue full): what the calls cost while it fills and goes.
+        let mut fill = Vec::new();
+        if stalled && dropped == 0 {
+            let until = Instant::now() + Duration::from_secs(20);
+            while server.counts().dropped_slow == dropped && Instant::now() < until {
+                fill.push(call(&mut server));
+            }
+        }
+        let fill_dropped = server.counts().dropped_slow - dropped;
         drop(server);
         for d in drains {
             let _ = d.join();
         }
         out.sort_unstable();
-        Ok((out, dropped))
+        fill.sort_unstable();
+        Ok(((out, dropped), (fill, fill_dropped)))
     };
     let mut cases = Vec::new();
     for (name, readers, stalled) in [
@@ -408,8 +426,15 @@ pub fn result_server_costs(calls: usize, rate_hz: f64) -> Result<Vec<ResultServe
         ("one reading", 1, false),
         ("one reading + one stalled", 1, true),
     ] {
-        let (costs, dropped) = run(readers, stalled)?;
+        let ((costs, dropped), (fill, fill_dropped)) = run(readers, stalled)?;
         cases.push((name, costs, dropped));
+        if stalled {
+            cases.push((
+                "one reading + one stalled, unpaced until it is dropped",
+                fill,
+                fill_dropped,
+            ));
+        }
     }
     Ok(cases)
 }
