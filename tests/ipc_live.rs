@@ -6,11 +6,13 @@
 
 mod common;
 
-use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::path::Path;
+use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::live::{bin, calibrate_offline, start_serve, Watchdog};
+use common::live::{
+    acquire, bin, calibrate_offline, csv_rows, live_dataset, start_serve, summary_count, Watchdog,
+};
 use common::scratch;
 
 /// The real-time replays and the live demo, one at a time: side by side on two cores (the
@@ -300,103 +302,12 @@ fn malformed_samples_are_rejected_and_the_engine_keeps_running() {
     );
 }
 
-/// SIGTERM ends `serve` cleanly: exit 0, its summary printed (the loop was left and its
-/// ports dropped), no dead node left behind.
-#[test]
-fn sigterm_ends_serve_cleanly() {
-    let dir = scratch("sigterm");
-    let data = dir.join("dataset");
-    assert!(bin()
-        .args([
-            "simulate",
-            data.to_str().unwrap(),
-            "--cycles",
-            "1",
-            "--fidelity",
-            "ideal"
-        ])
-        .output()
-        .expect("simulate")
-        .status
-        .success());
-    let dog = Watchdog::new(Duration::from_secs(60));
-    // At once after it says it is ready (its handlers must already be installed: iceoryx2
-    // installs them lazily, and a signal before that killed serve), and in its wait.
-    for (k, delay) in [0u64, 0, 0, 300].into_iter().enumerate() {
-        let service = format!("sonocal-test-term-{}-{k}", std::process::id());
-        let (mut serve, log) = start_serve(&dog, &data, &service, &[]);
-        std::thread::sleep(Duration::from_millis(delay));
-        assert!(sonocal_ipc::terminate(serve.id()));
-        let status = serve.wait().expect("serve");
-        let log = log.join().expect("log");
-        assert!(
-            status.success(),
-            "SIGTERM {delay} ms after ready: {status:?}\n{log}"
-        );
-        assert!(log.contains("serve: 0 frames"), "{log}");
-    }
-}
-
-/// Signals other than SIGINT/SIGTERM that iceoryx2's handlers catch (SIGTSTP — a
-/// terminal's Ctrl-Z —, SIGCONT, SIGUSR1, SIGURG) cut the processes' waits short but end
-/// nothing: `serve` and both `acquire` processes go on (they once took any of them for a
-/// stop), every frame and tracker sample arrives, and SIGTERM still ends serve cleanly.
-#[test]
-fn stray_signals_end_no_live_process() {
-    let _one_at_a_time = heavy();
-    let dir = scratch("stray-signals");
-    let data = dataset(&dir, "1");
-    let service = format!("sonocal-test-stray-{}", std::process::id());
-    let dog = Watchdog::new(Duration::from_secs(90));
-    let (mut serve, log) = start_serve(&dog, &data, &service, &["--estimate", "none"]);
-    let frames = acquire(&dog, &data, "--frames", "2", &service);
-    let poses = acquire(&dog, &data, "--poses", "2", &service);
-    for _ in 0..5 {
-        std::thread::sleep(Duration::from_millis(300));
-        for pid in [serve.id(), frames.id(), poses.id()] {
-            for sig in ["-TSTP", "-CONT", "-USR1", "-URG"] {
-                assert!(Command::new("kill")
-                    .args([sig, &pid.to_string()])
-                    .status()
-                    .expect("kill")
-                    .success());
-            }
-        }
-    }
-    for (what, child) in [("frames", frames), ("poses", poses)] {
-        let out = child.wait_with_output().expect("acquire");
-        let err = String::from_utf8_lossy(&out.stderr);
-        assert!(out.status.success(), "acquire {what}: {err}");
-        assert!(!err.contains("interrupted"), "acquire {what}: {err}");
-    }
-    // The engine is still there after the acquisition has ended.
-    assert!(serve.try_wait().expect("serve").is_none(), "serve ended");
-    assert!(sonocal_ipc::terminate(serve.id()));
-    let status = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(status.success(), "{log}");
-    let rows = |f: &str| {
-        std::fs::read_to_string(data.join(f))
-            .expect("csv")
-            .lines()
-            .count()
-            - 1
-    };
-    let want = format!(
-        "serve: {} frames, {} poses,",
-        rows("frames.csv"),
-        rows("poses.csv")
-    );
-    assert!(log.contains(&want), "{want}\n{log}");
-    assert!(log.contains(" 0 tracker samples dropped"), "{log}");
-}
-
 /// A second engine on a service name already served refuses, naming it (issue #11:
 /// both ran and every phase was published twice).
 #[test]
 fn a_second_engine_on_one_service_refuses() {
     let dir = scratch("two-serves");
-    let data = dataset(&dir, "1");
+    let data = live_dataset(&dir, "1");
     let service = format!("sonocal-test-two-{}", std::process::id());
     let dog = Watchdog::new(Duration::from_secs(60));
     let (mut first, log) = start_serve(&dog, &data, &service, &[]);
@@ -415,78 +326,6 @@ fn a_second_engine_on_one_service_refuses() {
     let _ = log.join();
 }
 
-/// `acquire` publishing both streams from one process ends both on SIGTERM (issue #11:
-/// only the pose thread stopped; the frames went on to the end).
-#[test]
-fn sigterm_ends_both_streams_of_one_acquire() {
-    let dir = scratch("acquire-term");
-    let data = dataset(&dir, "2");
-    let service = format!("sonocal-test-acqterm-{}", std::process::id());
-    let dog = Watchdog::new(Duration::from_secs(60));
-    let mut child = dog.spawn(
-        bin()
-            .arg("acquire")
-            .arg(&data)
-            .args(["--rate", "real", "--service", &service])
-            .stderr(Stdio::piped()),
-    );
-    std::thread::sleep(Duration::from_millis(800));
-    assert!(sonocal_ipc::terminate(child.id()));
-    let status = child.wait().expect("acquire");
-    let mut log = String::new();
-    use std::io::Read;
-    child
-        .stderr
-        .take()
-        .expect("stderr")
-        .read_to_string(&mut log)
-        .expect("log");
-    assert!(status.success(), "{status:?}\n{log}");
-    // The recording lasts 12 s (360 frames, 2 × 360 tracker samples); both threads
-    // stopped at the signal, well short of the end.
-    for (st, all) in [("Frames", 360), ("Poses", 720)] {
-        let line = log
-            .lines()
-            .find(|l| l.starts_with(&format!("acquire {st}:")))
-            .unwrap_or_else(|| panic!("no {st} report:\n{log}"));
-        assert!(line.ends_with("interrupted"), "{line}");
-        let sent: usize = line
-            .split_whitespace()
-            .nth(2)
-            .and_then(|n| n.parse().ok())
-            .expect("count");
-        assert!(sent < all / 2, "{line}");
-    }
-}
-
-fn dataset(dir: &Path, cycles: &str) -> PathBuf {
-    let data = dir.join("dataset");
-    assert!(bin()
-        .args([
-            "simulate",
-            data.to_str().unwrap(),
-            "--cycles",
-            cycles,
-            "--seed",
-            "11"
-        ])
-        .output()
-        .expect("simulate")
-        .status
-        .success());
-    data
-}
-
-fn acquire(dog: &Watchdog, data: &Path, what: &str, rate: &str, service: &str) -> Child {
-    dog.spawn(
-        bin()
-            .arg("acquire")
-            .arg(data)
-            .args([what, "--rate", rate, "--service", service])
-            .stderr(Stdio::piped()),
-    )
-}
-
 /// Frames arriving faster than the engine detects them (published as fast as the frame
 /// grabber can, four passes) beside a tracker at 4× real time: the engine loses frames —
 /// the oldest, counted — but reads the tracker between any two frames, so no tracker
@@ -497,7 +336,7 @@ fn acquire(dog: &Watchdog, data: &Path, what: &str, rate: &str, service: &str) -
 fn a_flood_of_frames_never_starves_the_tracker() {
     let _one_at_a_time = heavy();
     let dir = scratch("frame-flood");
-    let data = dataset(&dir, "2");
+    let data = live_dataset(&dir, "2");
     let service = format!("sonocal-test-flood-{}", std::process::id());
     let dog = Watchdog::new(Duration::from_secs(120));
     let (mut serve, log) = start_serve(
@@ -520,33 +359,17 @@ fn a_flood_of_frames_never_starves_the_tracker() {
     let status = serve.wait().expect("serve");
     let log = log.join().expect("log");
     assert!(status.success(), "serve failed:\n{log}");
-    let summary = log
-        .lines()
-        .rfind(|l| l.contains(" tracker samples dropped"))
-        .unwrap_or_else(|| panic!("no summary:\n{log}"));
-    let count = |what: &str| -> u64 {
-        let at = summary
-            .find(what)
-            .unwrap_or_else(|| panic!("{what}: {summary}"));
-        let digits: String = summary[..at]
-            .trim_end()
-            .rsplit(|c: char| !c.is_ascii_digit())
-            .next()
-            .unwrap_or_default()
-            .to_owned();
-        digits
-            .parse()
-            .unwrap_or_else(|_| panic!("{what}: {summary}"))
-    };
     // The flood happened: the engine could not keep up with the frames.
-    assert!(count(" dropped,") > 0, "no frame was lost: no flood\n{log}");
-    assert_eq!(count(" tracker samples dropped"), 0, "{log}");
-    let published = std::fs::read_to_string(data.join("poses.csv"))
-        .expect("poses.csv")
-        .lines()
-        .count() as u64
-        - 1;
-    assert_eq!(count(" poses,"), published, "{log}");
+    assert!(
+        summary_count(&log, " dropped,") > 0,
+        "no frame was lost: no flood\n{log}"
+    );
+    assert_eq!(summary_count(&log, " tracker samples dropped"), 0, "{log}");
+    assert_eq!(
+        summary_count(&log, " poses,"),
+        csv_rows(&data, "poses.csv"),
+        "{log}"
+    );
 }
 
 /// A subscriber slower than the publisher loses the oldest frames (the sample numbers
@@ -555,7 +378,7 @@ fn a_flood_of_frames_never_starves_the_tracker() {
 fn a_slow_subscriber_loses_the_oldest_frames_and_never_stalls_acquisition() {
     use sonocal_ipc as ipc;
     let dir = scratch("slow");
-    let data = dataset(&dir, "2");
+    let data = live_dataset(&dir, "2");
     let service = format!("sonocal-test-slow-{}", std::process::id());
     let names = ipc::Names::new(&service);
     let node = ipc::node("sonocal-test-slow").expect("node");
@@ -598,7 +421,7 @@ fn a_slow_subscriber_loses_the_oldest_frames_and_never_stalls_acquisition() {
 #[test]
 fn the_engine_can_die_and_come_back_and_start_after_acquisition() {
     let dir = scratch("engine-restart");
-    let data = dataset(&dir, "2");
+    let data = live_dataset(&dir, "2");
     let service = format!("sonocal-test-restart-{}", std::process::id());
     let dog = Watchdog::new(Duration::from_secs(150));
     // Acquisition first, no engine yet.
@@ -646,7 +469,7 @@ fn the_engine_can_die_and_come_back_and_start_after_acquisition() {
 #[test]
 fn a_killed_publisher_is_noticed_and_its_restart_picked_up() {
     let dir = scratch("publisher-restart");
-    let data = dataset(&dir, "2");
+    let data = live_dataset(&dir, "2");
     let service = format!("sonocal-test-pubkill-{}", std::process::id());
     let dog = Watchdog::new(Duration::from_secs(150));
     let out = dir.join("live.json");
@@ -687,56 +510,5 @@ fn a_killed_publisher_is_noticed_and_its_restart_picked_up() {
     assert!(
         solved > 90,
         "recalibration went on after the restart: {solved} phases\n{log}"
-    );
-}
-
-/// SIGINT ends `serve` and `acquire` mid-run with exit 0, and their ports are gone from the
-/// services (removed by them, not left for dead-node cleanup).
-#[test]
-fn sigint_ends_every_process_and_removes_its_ports() {
-    use sonocal_ipc::iceoryx2::prelude::PortFactory;
-    use sonocal_ipc::{self as ipc};
-    let dir = scratch("sigint");
-    let data = dataset(&dir, "2");
-    let service = format!("sonocal-test-int-{}", std::process::id());
-    let names = ipc::Names::new(&service);
-    let node = ipc::node("sonocal-test-observer").expect("node");
-    let frames = ipc::frames_service(&node, &names).expect("frames");
-    let dog = Watchdog::new(Duration::from_secs(90));
-    let (mut serve, log) = start_serve(&dog, &data, &service, &[]);
-    let publisher = acquire(&dog, &data, "--frames", "real", &service);
-    std::thread::sleep(Duration::from_millis(1500));
-    assert_eq!(
-        frames.dynamic_config().number_of_subscribers(),
-        1,
-        "the engine subscribes"
-    );
-    assert_eq!(
-        frames.dynamic_config().number_of_publishers(),
-        1,
-        "acquisition publishes"
-    );
-    for pid in [publisher.id(), serve.id()] {
-        assert!(Command::new("kill")
-            .args(["-INT", &pid.to_string()])
-            .status()
-            .expect("kill")
-            .success());
-    }
-    let p = publisher.wait_with_output().expect("acquire");
-    assert!(p.status.success(), "{}", String::from_utf8_lossy(&p.stderr));
-    assert!(String::from_utf8_lossy(&p.stderr).contains("interrupted"));
-    let st = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(st.success(), "{log}");
-    assert_eq!(
-        frames.dynamic_config().number_of_subscribers(),
-        0,
-        "the engine's port is gone"
-    );
-    assert_eq!(
-        frames.dynamic_config().number_of_publishers(),
-        0,
-        "acquisition's port is gone"
     );
 }

@@ -38,9 +38,11 @@ static CRC_TABLES: [[u64; 256]; 16] = {
 const POLY: u64 = 0x42F0_E1EB_A9EA_3693;
 
 /// `a · b mod P` in GF(2)[x] (bit 63 the x⁶³ coefficient, as the CRC register holds it).
-fn mulmod(a: u64, b: u64) -> u64 {
+const fn mulmod(a: u64, b: u64) -> u64 {
     let mut r = 0u64;
-    for i in (0..64).rev() {
+    let mut i = 64;
+    while i > 0 {
+        i -= 1;
         r = if r & (1 << 63) != 0 {
             (r << 1) ^ POLY
         } else {
@@ -53,8 +55,9 @@ fn mulmod(a: u64, b: u64) -> u64 {
     r
 }
 
-/// The CRC register after `n` more zero bytes: `crc · x^(8n) mod P`.
-fn shift_zeros(crc: u64, n: usize) -> u64 {
+/// The CRC register after `n` more zero bytes: `crc · x^(8n) mod P` (with `crc` = 1,
+/// `x^(8n) mod P`: the folding constants).
+const fn shift_zeros(crc: u64, n: usize) -> u64 {
     let (mut result, mut base, mut k) = (1u64, 2u64, 8 * n as u64);
     while k > 0 {
         if k & 1 == 1 {
@@ -140,24 +143,6 @@ pub fn crc64_tables(data: &[u8], crc: u64) -> u64 {
     crc64_serial(tail, joined)
 }
 
-/// `x^n mod P`, as the CRC register holds a polynomial (bit 63 the x⁶³ coefficient).
-const fn x_pow_mod(n: u32) -> u64 {
-    if n < 64 {
-        return 1 << n;
-    }
-    let mut r = 1u64 << 63;
-    let mut k = 63;
-    while k < n {
-        r = if r & (1 << 63) != 0 {
-            (r << 1) ^ POLY
-        } else {
-            r << 1
-        };
-        k += 1;
-    }
-    r
-}
-
 /// Folding by carry-less multiplication (the method of Intel's white paper "Fast CRC
 /// Computation for Generic Polynomials Using PCLMULQDQ", 2009, MSB-first form; written here
 /// from the algebra, not from its code). The message so far is kept as a 128-bit
@@ -173,15 +158,16 @@ mod clmul {
         __m128i, _mm_clmulepi64_si128, _mm_extract_epi64, _mm_set_epi64x, _mm_xor_si128,
     };
 
-    use super::{crc64_serial, x_pow_mod};
+    use super::{crc64_serial, shift_zeros};
 
     /// Below this the tables are as fast.
     pub const MIN_LEN: usize = 256;
 
-    const K576: i64 = x_pow_mod(576) as i64;
-    const K512: i64 = x_pow_mod(512) as i64;
-    const K192: i64 = x_pow_mod(192) as i64;
-    const K128: i64 = x_pow_mod(128) as i64;
+    // x^576, x^512, x^192, x^128 mod P: 72, 64, 24 and 16 zero bytes.
+    const K576: i64 = shift_zeros(1, 72) as i64;
+    const K512: i64 = shift_zeros(1, 64) as i64;
+    const K192: i64 = shift_zeros(1, 24) as i64;
+    const K128: i64 = shift_zeros(1, 16) as i64;
 
     pub fn available() -> bool {
         std::is_x86_feature_detected!("pclmulqdq") && std::is_x86_feature_detected!("sse4.1")

@@ -120,3 +120,57 @@ pub fn start_serve_head(
     });
     (serve, log, said)
 }
+
+/// A simulated recording for the live tests: the default (realistic) rig, `cycles`
+/// breathing cycles, seed 11, in `dir/dataset`.
+pub fn live_dataset(dir: &Path, cycles: &str) -> std::path::PathBuf {
+    let data = dir.join("dataset");
+    super::simulated_with(
+        &data,
+        &[
+            "--cycles",
+            cycles,
+            "--fidelity",
+            "realistic",
+            "--seed",
+            "11",
+        ],
+    );
+    data
+}
+
+/// `sonocal acquire DATA WHAT --rate RATE --service SERVICE` under the watchdog, its
+/// stderr piped.
+pub fn acquire(dog: &Watchdog, data: &Path, what: &str, rate: &str, service: &str) -> Child {
+    dog.spawn(
+        bin()
+            .arg("acquire")
+            .arg(data)
+            .args([what, "--rate", rate, "--service", service])
+            .stderr(Stdio::piped()),
+    )
+}
+
+/// A number of serve's last summary line (`serve: N frames, N poses, …; N dropped, N
+/// tracker samples dropped, …`): the one just before `what` (e.g. `" poses,"`).
+pub fn summary_count(log: &str, what: &str) -> u64 {
+    let summary = log
+        .lines()
+        .rfind(|l| l.contains(" tracker samples dropped"))
+        .unwrap_or_else(|| panic!("no summary:\n{log}"));
+    let at = summary
+        .find(what)
+        .unwrap_or_else(|| panic!("{what}: {summary}"));
+    summary[..at]
+        .trim_end()
+        .rsplit(|c: char| !c.is_ascii_digit())
+        .next()
+        .and_then(|d| d.parse().ok())
+        .unwrap_or_else(|| panic!("{what}: {summary}"))
+}
+
+/// The data rows of a dataset's CSV file (`frames.csv`, `poses.csv`).
+pub fn csv_rows(data: &Path, file: &str) -> u64 {
+    let text = std::fs::read_to_string(data.join(file)).expect("csv");
+    text.lines().count().saturating_sub(1) as u64
+}
