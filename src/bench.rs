@@ -6,15 +6,15 @@ use std::time::Instant;
 
 use serde::Serialize;
 
+use crate::calibrate::estimate::EstimateMode;
 use crate::calibrate::{
     assign_identities, detect_frames_on, observations, recalibrate, solve_phases_on, Backend,
     CalibrationConfig, GpuKernels,
 };
-use crate::dataset::Dataset;
 use crate::error::{Error, Result};
-use crate::estimate::EstimateMode;
 use crate::gpu::GpuContext;
 use crate::io::dataset::load_frame;
+use crate::recording::Dataset;
 use crate::rng::fold_seed;
 use crate::sim::{simulate, Fidelity, SimConfig};
 use crate::solve::{fitness, pso};
@@ -389,8 +389,8 @@ pub fn run(
         progress("transport");
         let rate_hz = 500.0;
         let names = sonocal_ipc::Names::new(&format!("sonocal-bench-{}", std::process::id()));
-        let lat = crate::stream::transport_latency(&names, cfg.transport_samples, rate_hz)?;
-        let (futex, datagram) = crate::stream::wake_floor(cfg.transport_samples, rate_hz)?;
+        let lat = crate::live::stream::transport_latency(&names, cfg.transport_samples, rate_hz)?;
+        let (futex, datagram) = crate::live::stream::wake_floor(cfg.transport_samples, rate_hz)?;
         Some(Transport {
             samples: lat.len(),
             rate_hz,
@@ -405,11 +405,11 @@ pub fn run(
     let igtl = if cfg.transport_samples > 0 {
         progress("igtl");
         let names = sonocal_ipc::Names::new(&format!("sonocal-bench-igtl-{}", std::process::id()));
-        let m = crate::stream::igtl_bridge(&names, cfg.transport_samples, 100.0)?;
+        let m = crate::live::stream::igtl_bridge(&names, cfg.transport_samples, 100.0)?;
         let ms = |ns: u64| ns as f64 * 1e-6;
         // Phases at 5 kHz, then (beside a stalled client) unpaced until it is dropped.
         let calls = 5 * cfg.transport_samples;
-        let result_server = crate::stream::result_server_costs(calls, 5000.0)?
+        let result_server = crate::live::stream::result_server_costs(calls, 5000.0)?
             .into_iter()
             .map(|(clients, costs, dropped_slow)| ResultServerRow {
                 clients,

@@ -8,34 +8,33 @@
 //! The GPU path ([`gpu`], `shaders/`) runs marker detection, ORB and the swarm; the CPU
 //! path is its oracle and fallback. [`bench`](mod@bench) times both on one fixture.
 
-pub mod backend;
 pub mod bench;
 pub mod calibrate;
-pub mod dataset;
 pub mod detect;
 pub mod error;
-pub mod estimate;
-pub mod eval;
 pub mod geometry;
 pub mod gpu;
-pub mod identity;
 pub mod image;
 pub mod io;
 pub mod live;
 pub mod nwire;
-pub mod paper;
 pub mod par;
-pub mod plot;
+pub mod recording;
 pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod solve;
-pub mod stream;
-pub mod uncertainty;
 
-pub use dataset::{Dataset, DatasetMeta};
+// The paths of the flat layout before issue #13, kept so that moving a file breaks no
+// user: `sonocal::dataset::Dataset`, `sonocal::eval::evaluate`, `sonocal::stream::serve`, …
+pub use calibrate::{backend, estimate, eval, identity, uncertainty};
+pub use live::stream;
+pub use recording as dataset;
+pub use report::{paper, plot};
+
 pub use error::{Error, Result};
 pub use image::{GrayImage, GrayView};
+pub use recording::{Dataset, DatasetMeta};
 
 static CATCHING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 

@@ -91,7 +91,7 @@ impl MarkerParams {
     /// size, and [`CANDIDATES_PER_MARKER`] candidates per ball (the identity assignment
     /// keeps the subset whose spacings match the curve's, see
     /// [`crate::calibrate::assign_frame`]).
-    pub fn of(meta: &crate::dataset::DatasetMeta, markers: usize) -> Self {
+    pub fn of(meta: &crate::recording::DatasetMeta, markers: usize) -> Self {
         Self::new(
             meta.ball_radius_mm,
             meta.image.mm_per_px,

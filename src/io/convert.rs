@@ -16,12 +16,12 @@ use std::sync::Arc;
 
 use nalgebra::{Matrix3, UnitQuaternion, Vector3};
 
-use crate::dataset::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth};
 use crate::error::{Error, Result};
 use crate::geometry::Pose;
 use crate::image::GrayView;
 use crate::io::dataset::{load_frame, meta_json, parse_meta};
 use crate::io::mha::{format_transform, FrameInfo, SequenceReader, SequenceWriter};
+use crate::recording::{Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth};
 
 const KEY_DATASET: &str = "SonocalDataset";
 const KEY_TRUTH: &str = "SonocalTruth";
@@ -301,7 +301,7 @@ fn read_sequence_with(
         let timestamp_s = info
             .timestamp_s
             .ok_or_else(|| frame_err(path, info, "no Timestamp"))?;
-        let timestamp_s = crate::dataset::whole_ns(timestamp_s);
+        let timestamp_s = crate::recording::whole_ns(timestamp_s);
         if let Some(prev) = ds.poses[s].last() {
             if timestamp_s <= prev.timestamp_s {
                 return Err(frame_err(

@@ -3,7 +3,6 @@
 
 pub mod convert;
 pub mod dataset;
-mod folder;
 pub mod mha;
 pub mod plus;
 pub mod png;

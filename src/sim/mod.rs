@@ -15,11 +15,11 @@ pub use family::Scenario;
 pub use phantom::{Fidelity, MotionConfig};
 pub use ultrasound::UltrasoundConfig;
 
-use crate::dataset::{
-    Dataset, DatasetMeta, EchoTruth, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
-};
 use crate::geometry::rotation_vector;
 use crate::image::GrayImage;
+use crate::recording::{
+    Dataset, DatasetMeta, EchoTruth, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
+};
 use crate::rng::SplitMix64;
 use phantom::{tracker_noise, Motion};
 use ultrasound::{BallInImage, Scene};
@@ -63,7 +63,7 @@ impl SimConfig {
             return Err(format!("lag {} s: must be within ±1 s", self.lag_s));
         }
         let r = self.ultrasound.ball_radius_mm;
-        if !(r.is_finite() && r > 0.0 && r <= crate::dataset::MAX_BALL_RADIUS_MM) {
+        if !(r.is_finite() && r > 0.0 && r <= crate::recording::MAX_BALL_RADIUS_MM) {
             return Err(format!(
                 "ball radius {r} mm: must be above 0 and at most 10 mm"
             ));
@@ -142,7 +142,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             };
             // The frame grabber stamps whole nanoseconds; the scene is at the instant
             // the stamp stands for, `lag` earlier on the tracker's clock.
-            let stamp = crate::dataset::whole_ns(t + lag);
+            let stamp = crate::recording::whole_ns(t + lag);
             let at = stamp - lag;
             let scene = scene_at(&motion, seq, at, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
@@ -181,7 +181,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             .into_iter()
             .enumerate()
             .map(|(k, t)| {
-                let t = crate::dataset::whole_ns(t);
+                let t = crate::recording::whole_ns(t);
                 let mut pose = motion.probe_in_tracker(seq, t);
                 if realistic {
                     pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));
@@ -221,7 +221,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             lag_s: (lag != 0.0).then_some(lag),
             echo: (config.ultrasound.echo != EchoModel::Classic
                 || config.ultrasound.ball_radius_mm != meta.ball_radius_mm
-                || meta.ball_radius_mm != crate::dataset::DEFAULT_BALL_RADIUS_MM)
+                || meta.ball_radius_mm != crate::recording::DEFAULT_BALL_RADIUS_MM)
                 .then(|| config.echo_truth()),
         },
     }

@@ -11,8 +11,8 @@
 
 use nalgebra::{Rotation3, UnitQuaternion, Vector3};
 
-use crate::dataset::DatasetMeta;
 use crate::geometry::Pose;
+use crate::recording::DatasetMeta;
 use crate::rng::SplitMix64;
 
 /// How faithful the simulation is.

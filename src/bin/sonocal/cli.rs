@@ -5,8 +5,8 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand, ValueEnum};
 
+use sonocal::calibrate::estimate::EstimateMode;
 use sonocal::detect::orb;
-use sonocal::estimate::EstimateMode;
 
 use super::values;
 
@@ -185,7 +185,7 @@ pub(crate) enum Command {
         /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`
         /// (0.001 to 10⁶).
         #[arg(long, default_value = "real", value_parser = values::rate)]
-        rate: sonocal::stream::Rate,
+        rate: sonocal::live::stream::Rate,
         /// Play the dataset this many times back to back, frame indices and timestamps
         /// continuing (a long run, e.g. the soak, from a short recording).
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
@@ -312,7 +312,7 @@ pub(crate) enum Command {
         listen: String,
         /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
         #[arg(long, default_value = "real", value_parser = values::rate)]
-        rate: sonocal::stream::Rate,
+        rate: sonocal::live::stream::Rate,
         /// The IMAGE messages' device name.
         #[arg(long, default_value = "Image_Reference")]
         image_device: String,

@@ -9,7 +9,7 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
-use sonocal::stream::Rate;
+use sonocal::live::stream::Rate;
 use sonocal_igtl::{encode_message, timestamp_from_secs, Envelope, Image, Meta, Name, Transform};
 
 /// What `igtl-replay` was asked for.
@@ -163,9 +163,9 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
 pub(super) fn cmd_igtl_acquire(
     meta: &Path,
     service: &str,
-    src: sonocal::stream::IgtlSource,
+    src: sonocal::live::stream::IgtlSource,
 ) -> anyhow::Result<()> {
-    use sonocal::stream::{igtl_acquire, BridgeEvent};
+    use sonocal::live::stream::{igtl_acquire, BridgeEvent};
     let meta = super::read_meta(meta)?;
     let names = sonocal::stream_names(service);
     eprintln!(

@@ -23,11 +23,11 @@ pub(super) fn cmd_acquire(
     seed: u64,
     frames: bool,
     poses: bool,
-    rate: sonocal::stream::Rate,
+    rate: sonocal::live::stream::Rate,
     repeat: u32,
     service: &str,
 ) -> anyhow::Result<()> {
-    use sonocal::stream::{acquire, Stream};
+    use sonocal::live::stream::{acquire, Stream};
     let ds = match (dataset, simulate) {
         (Some(p), false) => io::convert::read_any(p, None)?,
         (None, true) => sim::simulate(&SimConfig::new(Fidelity::Realistic, cycles, seed), &|| {}),
@@ -80,7 +80,7 @@ pub(super) fn cmd_serve(
     backend: BackendArg,
     igtl_listen: Option<&str>,
 ) -> anyhow::Result<()> {
-    use sonocal::stream::{serve, ResultServer, ServeEvent, ServeStop};
+    use sonocal::live::stream::{serve, ResultServer, ServeEvent, ServeStop};
     let meta = super::read_meta(meta)?;
     let fpc = meta.frames_per_cycle;
     let mut igtl = match igtl_listen {
@@ -158,7 +158,7 @@ pub(super) fn cmd_demo_live(
     keep_data: bool,
     backend: BackendArg,
 ) -> anyhow::Result<()> {
-    use sonocal::stream::{serve, ServeEvent, ServeStop};
+    use sonocal::live::stream::{serve, ServeEvent, ServeStop};
     let start = Instant::now();
     let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
     println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");

@@ -10,11 +10,11 @@ use sonocal::calibrate::{
     calibrate_detected_on, detect_frames_on, Backend, Calibration, CalibrationConfig, GpuBackend,
     Progress,
 };
-use sonocal::dataset::Dataset;
 use sonocal::detect::markers::Detector;
 use sonocal::geometry::RotationMode;
 use sonocal::gpu::GpuContext;
 use sonocal::io;
+use sonocal::recording::Dataset;
 use sonocal::report;
 use sonocal::sim::{self, Fidelity, SimConfig};
 use sonocal::solve::FitnessMode;
@@ -181,7 +181,7 @@ fn sim_config(
         cfg = cfg.with_ball_radius(r, r);
     }
     if let Some(r) = rig.nominal_radius {
-        if !(r.is_finite() && r > 0.0 && r <= sonocal::dataset::MAX_BALL_RADIUS_MM) {
+        if !(r.is_finite() && r > 0.0 && r <= sonocal::recording::MAX_BALL_RADIUS_MM) {
             bail!("--nominal-radius {r}: must be above 0 and at most 10 mm");
         }
         cfg.meta.ball_radius_mm = r;
@@ -417,7 +417,7 @@ fn main() -> ExitCode {
         } => igtl::cmd_igtl_acquire(
             &meta,
             &service,
-            sonocal::stream::IgtlSource {
+            sonocal::live::stream::IgtlSource {
                 connect,
                 image_device,
                 probe_device,
@@ -452,7 +452,7 @@ fn main() -> ExitCode {
             plus::cmd_compare(plus.as_deref(), seed, json.as_deref())
         }
         Command::Watch { service, phases } => {
-            sonocal::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
+            sonocal::live::stream::watch(&sonocal::stream_names(&service), phases, &mut |l| {
                 println!("{l}")
             })
             .map(|_| ())

@@ -10,7 +10,7 @@ use sonocal::detect::orb;
 use sonocal::geometry::describe_rotation;
 use sonocal::gpu::GpuContext;
 use sonocal::io;
-use sonocal::paper;
+use sonocal::report::paper;
 
 use super::{gpu_context, write_json, BackendArg};
 

@@ -3,7 +3,7 @@
 //! value, never a panic or an error after the work.
 
 use sonocal::error::shown;
-use sonocal::stream::Rate;
+use sonocal::live::stream::Rate;
 
 fn number(s: &str) -> Result<f64, String> {
     let v: f64 = s
@@ -38,7 +38,7 @@ pub fn seconds(s: &str) -> Result<f64, String> {
 
 /// A ball radius, mm: above 0, at most 10 (as dataset.json's `ball_radius_mm`).
 pub fn radius_mm(s: &str) -> Result<f64, String> {
-    within(s, 0.0, sonocal::dataset::MAX_BALL_RADIUS_MM, true, "mm")
+    within(s, 0.0, sonocal::recording::MAX_BALL_RADIUS_MM, true, "mm")
 }
 
 /// The robot's sweep, mm, 0 to 50.

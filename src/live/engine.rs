@@ -14,17 +14,19 @@
 
 use std::collections::{BTreeMap, VecDeque};
 
-use crate::backend::{detect_frame_on, solve_phase_on, Backend, BackendUsed, GpuBackend};
+use crate::calibrate::backend::{
+    detect_frame_on, solve_phase_on, Backend, BackendUsed, GpuBackend,
+};
+use crate::calibrate::estimate::{EstimateMode, Estimated, FrameInput};
+use crate::calibrate::eval::CrTre;
 use crate::calibrate::{
     assign_frame, frame_chain, phase_observations, Calibration, CalibrationConfig, FrameMarkers,
     PhaseResult,
 };
-use crate::dataset::{pose_at, Dataset, DatasetMeta, PoseSample};
 use crate::detect::markers::Detection;
-use crate::estimate::{EstimateMode, Estimated, FrameInput};
-use crate::eval::CrTre;
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
 use crate::image::GrayView;
+use crate::recording::{pose_at, Dataset, DatasetMeta, PoseSample};
 use crate::solve::{PhaseSolution, SolverConfig};
 
 mod cycle;
@@ -113,14 +115,17 @@ impl std::fmt::Display for LiveCycle {
             show(self.cross_cycle)
         )?;
         if let Some(e) = &self.estimated {
-            let one = |p: &crate::estimate::ParamEstimate, unit: &str, scale: f64| match p.value {
-                Some(v) if p.is_applied() => format!("{:+.3} {unit}", v * scale),
-                Some(v) => format!(
-                    "{:+.3} {unit} (consistent with none: not applied)",
-                    v * scale
-                ),
-                None => "not identified".to_string(),
-            };
+            let one =
+                |p: &crate::calibrate::estimate::ParamEstimate, unit: &str, scale: f64| match p
+                    .value
+                {
+                    Some(v) if p.is_applied() => format!("{:+.3} {unit}", v * scale),
+                    Some(v) => format!(
+                        "{:+.3} {unit} (consistent with none: not applied)",
+                        v * scale
+                    ),
+                    None => "not identified".to_string(),
+                };
             write!(
                 f,
                 "; offset {}, lag {}",
@@ -347,7 +352,7 @@ impl LiveEngine {
         // As offline, without the shared parameters' share (live, they change per cycle).
         let uncertainty =
             (self.config.detector == crate::detect::markers::Detector::Markers).then(|| {
-                crate::uncertainty::uncertainty(
+                crate::calibrate::uncertainty::uncertainty(
                     &self.ds,
                     frames,
                     &phases,
@@ -398,7 +403,7 @@ impl LiveEngine {
             Err(r) => return self.rejected(r),
         };
         let seq = s as u8 + 1;
-        let t = crate::dataset::whole_ns(t);
+        let t = crate::recording::whole_ns(t);
         let finite = t.is_finite() && translation.iter().all(|v| v.is_finite());
         if let (false, _) | (_, QuatCheck::Reject(_)) = (finite, check_quaternion(q)) {
             let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
@@ -510,7 +515,7 @@ impl LiveEngine {
         let mut out = Vec::new();
         let latest = self.poses[s].last().map(|p| p.timestamp_s);
         // A frame stamped `t` was taken at tracker time `t − L` (the lag in use).
-        let lag = crate::dataset::whole_ns(self.shared_applied()[1]);
+        let lag = crate::recording::whole_ns(self.shared_applied()[1]);
         while let Some(w) = self.waiting[s].front() {
             if latest.is_none_or(|l| l < w.t - lag) {
                 break;
@@ -519,7 +524,7 @@ impl LiveEngine {
                 break;
             };
             let seq = s as u8 + 1;
-            let at = crate::dataset::whole_ns(w.t - lag);
+            let at = crate::recording::whole_ns(w.t - lag);
             let pose = match pose_at(&self.poses[s], at, self.ds.meta.max_pose_gap_s) {
                 Ok(p) => p,
                 Err(msg) => {
@@ -551,7 +556,7 @@ impl LiveEngine {
         // sample before the last placed frame: older samples are dropped — but for the
         // lag's search range, which a refreshed lag may move the next frame back by.
         let reach = if self.shared.is_some() {
-            2.0 * crate::estimate::LAG_BOUND_S
+            2.0 * crate::calibrate::estimate::LAG_BOUND_S
         } else {
             0.0
         };
@@ -625,7 +630,7 @@ impl LiveEngine {
                     let Some((t, markers)) = sh.raw.remove(&(fm.sequence, fm.frame)) else {
                         continue;
                     };
-                    let at = crate::dataset::whole_ns(t - crate::dataset::whole_ns(lag));
+                    let at = crate::recording::whole_ns(t - crate::recording::whole_ns(lag));
                     if let Ok(pose) = pose_at(&sh.poses[k], at, meta.max_pose_gap_s) {
                         fm.image_to_bracket =
                             frame_chain(meta, fm.sequence, fm.frame, &pose).image_to_bracket;

@@ -2,10 +2,13 @@
 
 use serde_json::{json, Value};
 
+pub mod paper;
+pub mod plot;
+
+use crate::calibrate::eval::CrTre;
 use crate::calibrate::{Calibration, MarkerRow};
-use crate::dataset::Dataset;
-use crate::eval::CrTre;
 use crate::geometry::{describe_rotation, RotationMode};
+use crate::recording::Dataset;
 
 /// Format tag of the result file.
 pub const RESULT_FORMAT: &str = "sonocal-result/1";
@@ -128,8 +131,8 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
 
 /// The `estimated` block (docs/formats.md): per parameter its value, 95 % interval and whether
 /// the data identify it, with the fit's record.
-pub fn estimated_json(e: &crate::estimate::Estimated) -> Value {
-    let param = |p: &crate::estimate::ParamEstimate| {
+pub fn estimated_json(e: &crate::calibrate::estimate::Estimated) -> Value {
+    let param = |p: &crate::calibrate::estimate::ParamEstimate| {
         json!({
             "estimated": p.estimated,
             "value": p.value,
@@ -159,7 +162,7 @@ pub fn estimated_json(e: &crate::estimate::Estimated) -> Value {
 }
 
 /// One line per shared parameter, for people.
-pub fn estimated_lines(e: &crate::estimate::Estimated) -> String {
+pub fn estimated_lines(e: &crate::calibrate::estimate::Estimated) -> String {
     let mut s = String::new();
     for (name, p, unit, scale) in [
         ("echo-to-centre offset", &e.offset_mm, "mm", 1.0),
@@ -396,10 +399,10 @@ pub fn summary(cal: &Calibration) -> String {
 }
 
 /// θ(t) over the cycle, truth (lines) against solved (dots), one colour per cycle.
-pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::plot::Canvas {
+pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::report::plot::Canvas {
     let colors = [
-        crate::plot::BLUE,
-        crate::plot::GREEN,
+        crate::report::plot::BLUE,
+        crate::report::plot::GREEN,
         [148, 103, 189],
         [140, 86, 75],
     ];
@@ -421,7 +424,7 @@ pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::plot::Canvas {
                     )
                 })
                 .collect();
-            series.push(crate::plot::Series {
+            series.push(crate::report::plot::Series {
                 label: format!("truth, cycle {c}"),
                 points: pts,
                 color,
@@ -444,18 +447,18 @@ pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::plot::Canvas {
             })
             .collect();
         let dot = if c == 0 {
-            crate::plot::RED
+            crate::report::plot::RED
         } else {
             [255, 127, 14]
         };
-        series.push(crate::plot::Series {
+        series.push(crate::report::plot::Series {
             label: format!("solved, cycle {c}"),
             points: pts,
             color: dot,
             joined: false,
         });
     }
-    crate::plot::chart(
+    crate::report::plot::chart(
         "breast rotation θ(t) over the breathing cycle",
         "phase (frame within the cycle)",
         "θ (deg)",
@@ -557,21 +560,21 @@ fn lps_flip() -> nalgebra::Matrix4<f64> {
 
 /// Per-marker test errors (leave-one-phase-out): mean with a bar of ± one standard
 /// deviation, curve C1's markers then C2's.
-pub fn marker_error_figure(cal: &Calibration) -> crate::plot::Canvas {
+pub fn marker_error_figure(cal: &Calibration) -> crate::report::plot::Canvas {
     let rows = &cal.evaluation.markers;
-    let mut series = vec![crate::plot::Series {
+    let mut series = vec![crate::report::plot::Series {
         label: "mean error, bar: +/- 1 std".into(),
         points: rows
             .iter()
             .enumerate()
             .map(|(k, r)| (k as f64 + 1.0, r.mean_error_mm))
             .collect(),
-        color: crate::plot::BLUE,
+        color: crate::report::plot::BLUE,
         joined: false,
     }];
     // Half a marker of room on either side (unlabelled, in the background's colour).
     let y = rows.first().map_or(0.0, |r| r.mean_error_mm);
-    series.push(crate::plot::Series {
+    series.push(crate::report::plot::Series {
         label: String::new(),
         points: vec![(0.5, y), (rows.len() as f64 + 0.5, y)],
         color: [255, 255, 255],
@@ -579,17 +582,17 @@ pub fn marker_error_figure(cal: &Calibration) -> crate::plot::Canvas {
     });
     for (k, r) in rows.iter().enumerate() {
         let x = k as f64 + 1.0;
-        series.push(crate::plot::Series {
+        series.push(crate::report::plot::Series {
             label: String::new(),
             points: vec![
                 (x, (r.mean_error_mm - r.std_error_mm).max(0.0)),
                 (x, r.mean_error_mm + r.std_error_mm),
             ],
-            color: crate::plot::BLUE,
+            color: crate::report::plot::BLUE,
             joined: true,
         });
     }
-    crate::plot::chart(
+    crate::report::plot::chart(
         "per-marker error, leave-one-phase-out (markers 1-4: curve C1, 5-8: C2)",
         "marker",
         "error (mm)",
@@ -605,8 +608,8 @@ pub fn detections_figure(
     img: &crate::image::GrayImage,
     fm: &crate::calibrate::FrameMarkers,
     truth: Option<&[[f64; 2]]>,
-) -> crate::plot::Canvas {
-    let mut c = crate::plot::Canvas::new(img.width, img.height);
+) -> crate::report::plot::Canvas {
+    let mut c = crate::report::plot::Canvas::new(img.width, img.height);
     for (px, &g) in c.rgb.chunks_exact_mut(3).zip(&img.data) {
         px.copy_from_slice(&[g, g, g]);
     }
@@ -622,7 +625,7 @@ pub fn detections_figure(
                 v + 12.0 * t0.sin(),
                 u + 12.0 * t1.cos(),
                 v + 12.0 * t1.sin(),
-                crate::plot::GREEN,
+                crate::report::plot::GREEN,
                 2,
             );
         }
@@ -630,12 +633,12 @@ pub fn detections_figure(
             u as i64 + 14,
             v as i64 - 20,
             &format!("{}", k + 1),
-            crate::plot::GREEN,
+            crate::report::plot::GREEN,
             2,
         );
     }
     for &[u, v] in truth.unwrap_or(&[]) {
-        c.dot(u, v, 2.5, crate::plot::RED);
+        c.dot(u, v, 2.5, crate::report::plot::RED);
     }
     c.text(
         8,

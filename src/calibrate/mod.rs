@@ -3,23 +3,31 @@
 
 use nalgebra::{Matrix4, Vector3};
 
-pub use crate::backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
-use crate::dataset::Dataset;
+pub mod backend;
+pub mod estimate;
+pub mod eval;
+pub mod identity;
+pub mod uncertainty;
+
+pub use crate::calibrate::backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
+pub use crate::calibrate::estimate::apply::{estimate_and_apply, Applied};
+use crate::calibrate::estimate::{EstimateMode, Estimated};
+pub use crate::calibrate::eval::{
+    evaluate, evaluate_truth, evaluate_with_intervals, Evaluation, MarkerRow, TruthEvaluation,
+};
+pub use crate::calibrate::identity::{
+    assign_frame, assign_identities, select_curve, SPACING_TOLERANCE_MM,
+};
 use crate::detect::markers::{
     detect_markers, orb_markers, paper_orb_markers, Detection, Detector, MarkerParams,
     PAPER_ORB_FEATURES,
 };
 use crate::error::Result;
-pub use crate::estimate::apply::{estimate_and_apply, Applied};
-use crate::estimate::{EstimateMode, Estimated};
-pub use crate::eval::{
-    evaluate, evaluate_truth, evaluate_with_intervals, Evaluation, MarkerRow, TruthEvaluation,
-};
 use crate::geometry::{
     bracket_point, bracket_to_breast, breast_rotation, image_to_bracket, RotationMode,
 };
-pub use crate::identity::{assign_frame, assign_identities, select_curve, SPACING_TOLERANCE_MM};
 use crate::io::dataset::load_frame;
+use crate::recording::Dataset;
 use crate::rng::fold_seed;
 use crate::solve::{
     self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig,
@@ -117,7 +125,7 @@ pub fn detect_frames(
 /// ORB extraction copies them: its pyramid owns level 0).
 pub fn detect_frame(
     config: &CalibrationConfig,
-    meta: &crate::dataset::DatasetMeta,
+    meta: &crate::recording::DatasetMeta,
     sequence: u8,
     img: crate::image::GrayView<'_>,
 ) -> Vec<Detection> {
@@ -229,7 +237,7 @@ pub fn detect_frames_on(
 
 /// A frame's chain from its pose, no markers yet.
 pub fn frame_chain(
-    meta: &crate::dataset::DatasetMeta,
+    meta: &crate::recording::DatasetMeta,
     sequence: u8,
     frame: u32,
     pose: &crate::geometry::Pose,
@@ -297,7 +305,7 @@ pub struct Calibration {
     pub estimated: Option<Estimated>,
     /// Each phase's rotation uncertainty and each marker's residuals (the bright-sphere
     /// detector only).
-    pub uncertainty: Option<crate::uncertainty::Uncertainty>,
+    pub uncertainty: Option<crate::calibrate::uncertainty::Uncertainty>,
     /// Findings about this calibration (dataset warnings are in the dataset).
     pub warnings: Vec<String>,
 }
@@ -338,7 +346,7 @@ pub fn observations(
 
 /// [`observations`] from the phase's two frames themselves.
 pub fn phase_observations(
-    meta: &crate::dataset::DatasetMeta,
+    meta: &crate::recording::DatasetMeta,
     frames: [Option<&FrameMarkers>; 2],
 ) -> Vec<MarkerObservation> {
     let t0 = Vector3::from(meta.bracket_to_breast_translation_mm);
@@ -440,7 +448,9 @@ pub fn solve_phases_on(
         Ok(results) => {
             for (&i, r) in work.iter().zip(&results) {
                 let key = phases[i].cycle * fpc + phases[i].phase;
-                phases[i].solution = Some(crate::backend::finish_swarm(&solver, key, &obs[i], r));
+                phases[i].solution = Some(crate::calibrate::backend::finish_swarm(
+                    &solver, key, &obs[i], r,
+                ));
                 progress();
             }
             (
@@ -545,7 +555,7 @@ pub fn calibrate_detected_on(
             .map(|c| (a.sensitivities.as_slice(), c))
     });
     let uncertainty = (config.detector == Detector::Markers).then(|| {
-        crate::uncertainty::uncertainty(
+        crate::calibrate::uncertainty::uncertainty(
             ds,
             &frames,
             &phases,

@@ -205,7 +205,7 @@ fn igtl_image(frame: u32, t_ns: u64, pixels: &[u8]) -> Result<Vec<u8>> {
 pub fn igtl_bridge(names: &Names, frames: usize, rate_hz: f64) -> Result<IgtlMeasure> {
     use super::igtl_in::{Bridge, End, IgtlSource, Socket, BODY_LIMIT};
     use sonocal_igtl::Reader;
-    let meta = crate::dataset::DatasetMeta::paper_default();
+    let meta = crate::recording::DatasetMeta::paper_default();
     let src = IgtlSource::plus_server("");
     let pixels: Vec<u8> = (0..640 * 480).map(|i| (i % 251) as u8).collect();
     let node = ipc::node("sonocal-bench-igtl").map_err(ipc_err)?;

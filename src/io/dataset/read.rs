@@ -10,17 +10,14 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-pub use super::folder::{
-    dataset_entry, frame_file_name, simulate_to_folder, write_dataset, write_tables,
-};
-use super::{limits, read_text};
-use crate::dataset::{
-    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_BALL_RADIUS_MM,
-    DEFAULT_MAX_POSE_GAP_S, MAX_BALL_RADIUS_MM,
-};
 use crate::error::{Error, Result};
 use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
 use crate::image::GrayImage;
+use crate::io::{limits, read_text};
+use crate::recording::{
+    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_BALL_RADIUS_MM,
+    DEFAULT_MAX_POSE_GAP_S, MAX_BALL_RADIUS_MM,
+};
 
 pub const FORMAT: &str = "sonocal-dataset/1";
 /// Bounds that keep a hostile file from asking for absurd allocations.
@@ -347,7 +344,7 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
     let mut poses: [Vec<PoseSample>; 2] = [Vec::new(), Vec::new()];
     for (line, c) in csv_rows(poses_path, text, POSES_HEADER)? {
         let seq = parse_sequence(poses_path, line, c[0])?;
-        let t = crate::dataset::whole_ns(parse_f64(poses_path, line, "timestamp_s", c[1])?);
+        let t = crate::recording::whole_ns(parse_f64(poses_path, line, "timestamp_s", c[1])?);
         let names = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"];
         let mut v = [0.0; 7];
         for k in 0..7 {
@@ -410,7 +407,7 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
             ));
         }
         let timestamp_s =
-            crate::dataset::whole_ns(parse_f64(frames_path, line, "timestamp_s", c[2])?);
+            crate::recording::whole_ns(parse_f64(frames_path, line, "timestamp_s", c[2])?);
         if c[3].is_empty() {
             return Err(Error::line(frames_path, line, "field `file` is empty"));
         }
@@ -558,7 +555,7 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
     let img = match &f.source {
         FrameSource::Memory(img) => img.clone(),
         FrameSource::File(path) => std::sync::Arc::new(
-            super::png::read_gray8_sized(
+            crate::io::png::read_gray8_sized(
                 path,
                 Some((ds.meta.image.width as usize, ds.meta.image.height as usize)),
             )

@@ -17,8 +17,8 @@ use sonocal_igtl::{
 use sonocal_ipc::{self as ipc, FrameHeader, Names, PoseMsg};
 
 use super::{ipc_err, wait_or_stop, STOPPING};
-use crate::dataset::DatasetMeta;
 use crate::error::{Error, Result};
+use crate::recording::DatasetMeta;
 
 /// The largest body read: a 4096 × 4096 frame with headers and metadata to spare.
 pub const BODY_LIMIT: u64 = ipc::MAX_FRAME_BYTES as u64 + (1 << 20);

@@ -5,9 +5,9 @@
 
 use std::path::Path;
 
-use super::dataset::{load_frame, meta_json, FRAMES_HEADER, POSES_HEADER};
-use crate::dataset::{Dataset, FrameEntry, FrameSource};
+use super::read::{load_frame, meta_json, FRAMES_HEADER, POSES_HEADER};
 use crate::error::{Error, Result};
+use crate::recording::{Dataset, FrameEntry, FrameSource};
 
 /// Writes a dataset folder with its frames as PNG, atomically: everything goes into a
 /// hidden sibling folder that is renamed into place at the end. `out` must not exist or
@@ -19,7 +19,7 @@ pub fn write_dataset(
     ds: &Dataset,
     progress: &(dyn Fn() + Sync),
 ) -> Result<()> {
-    super::write_staged(out, force, dataset_entry, |staging| {
+    crate::io::write_staged(out, force, dataset_entry, |staging| {
         write_into(staging, ds, progress)
     })
 }
@@ -35,7 +35,7 @@ pub fn simulate_to_folder(
 ) -> Result<()> {
     const BATCH: usize = 64;
     let plan = crate::sim::plan(config);
-    super::write_staged(out, force, dataset_entry, |staging| {
+    crate::io::write_staged(out, force, dataset_entry, |staging| {
         std::fs::create_dir_all(staging.join("frames")).map_err(|e| Error::io(staging, e))?;
         let mut frames = Vec::with_capacity(plan.frames.len());
         for batch in plan.frames.chunks(BATCH) {
@@ -45,7 +45,8 @@ pub fn simulate_to_folder(
             crate::par::try_map(batch, |planned| -> Result<()> {
                 let img = crate::sim::render_frame(config, planned);
                 let path = staging.join(frame_file_name(planned.0, planned.1));
-                let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+                let bytes =
+                    crate::io::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
                 std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
                 progress();
                 Ok(())
@@ -96,7 +97,7 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
     crate::par::try_map(&jobs, |&(f, name)| -> Result<()> {
         let img = load_frame(ds, f)?;
         let path = dir.join(name);
-        let bytes = super::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
+        let bytes = crate::io::png::encode_gray8(&img).map_err(|m| Error::file(&path, m))?;
         std::fs::write(&path, bytes).map_err(|e| Error::io(&path, e))?;
         progress();
         Ok(())

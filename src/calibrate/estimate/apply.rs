@@ -2,14 +2,14 @@
 //! frame's markers, the lag into every frame's pose, each solved phase refined again
 //! (re-exported by [`crate::calibrate`]).
 
+use crate::calibrate::estimate::{EstimateMode, Estimated, FrameInput, PhaseInput, Problem};
 use crate::calibrate::{observations, CalibrationConfig, FrameMarkers, PhaseResult};
-use crate::dataset::Dataset;
 use crate::detect::markers::Detector;
-use crate::estimate::{EstimateMode, Estimated, FrameInput, PhaseInput, Problem};
 use crate::geometry::image_to_bracket;
+use crate::recording::Dataset;
 use crate::solve;
 
-/// Estimates the shared parameters `config.estimate` asks for ([`crate::estimate`]) and
+/// Estimates the shared parameters `config.estimate` asks for ([`crate::calibrate::estimate`]) and
 /// applies what the data identify: every frame's markers move by the axial offset, its
 /// chain takes the pose at the lag-shifted time (a frame without a tracker pose there
 /// loses its markers, and `warnings` says so), and every solved phase is refined again
@@ -54,13 +54,13 @@ pub fn estimate_and_apply(
         config.rotation,
         config.fitness,
     );
-    let (est, fit) = crate::estimate::estimate(&problem, config.estimate);
+    let (est, fit) = crate::calibrate::estimate::estimate(&problem, config.estimate);
     let s = est.applied();
-    let (mask, covariance) = crate::estimate::error_covariance(&est, &fit);
+    let (mask, covariance) = crate::calibrate::estimate::error_covariance(&est, &fit);
     // How each phase moves with the shared parameters, for its uncertainty.
     let n_phases = phases.len();
     let spread = |problem: &Problem<'_>| {
-        let sens = crate::estimate::sensitivities(problem, s, mask);
+        let sens = crate::calibrate::estimate::sensitivities(problem, s, mask);
         let mut out = vec![None; n_phases];
         for (k, &i) in solved.iter().enumerate() {
             out[i] = sens[k].clone();
@@ -78,11 +78,11 @@ pub fn estimate_and_apply(
     // The lag on the nanosecond grid every timestamp is on; a frame whose shifted time
     // falls past the tracker's first or last sample by no more than the lag's own
     // uncertainty takes that sample.
-    let lag = crate::dataset::whole_ns(s[1]);
+    let lag = crate::recording::whole_ns(s[1]);
     let slack = est.lag_s.half_width.unwrap_or(0.0).max(1e-9);
     let mut lost = Vec::new();
     for (fm, f) in frames.iter_mut().zip(&ds.frames) {
-        let t = crate::dataset::whole_ns(f.timestamp_s - lag);
+        let t = crate::recording::whole_ns(f.timestamp_s - lag);
         let samples = &ds.poses[fm.sequence as usize - 1];
         let clamped = match (samples.first(), samples.last()) {
             (Some(a), _) if t < a.timestamp_s && a.timestamp_s - t <= slack => a.timestamp_s,
@@ -161,7 +161,7 @@ pub fn estimate_and_apply(
 pub struct Applied {
     pub estimated: Estimated,
     /// Per phase, `∂θ/∂s` at the applied values for the parameters
-    /// [`crate::estimate::error_covariance`] covers (offset first).
+    /// [`crate::calibrate::estimate::error_covariance`] covers (offset first).
     pub sensitivities: Vec<Option<nalgebra::DMatrix<f64>>>,
     /// Their error covariance about the applied values (`None`: nothing estimated).
     pub covariance: Option<nalgebra::DMatrix<f64>>,

@@ -3,8 +3,8 @@
 //! cycle's first phase.
 
 use super::{LiveCycle, LiveEngine, LiveOutput, ESTIMATION_CYCLES};
+use crate::calibrate::estimate::{FrameInput, PhaseInput, Problem};
 use crate::calibrate::PhaseResult;
-use crate::estimate::{FrameInput, PhaseInput, Problem};
 
 impl LiveEngine {
     /// The cycle's CR/TRE; the first complete cycle is kept as the cross-cycle reference,
@@ -109,7 +109,7 @@ impl LiveEngine {
             // One core: the other stays with the frames arriving meanwhile.
             crate::par::serial(|| {
                 let problem = Problem::new(&meta, &poses, &frames, phases, rotation, fitness);
-                crate::estimate::estimate(&problem, mode).0
+                crate::calibrate::estimate::estimate(&problem, mode).0
             })
         });
         sh.worker = Some((cycle, live, handle));

@@ -12,12 +12,12 @@ use sonocal_ipc::iceoryx2::prelude::*;
 use sonocal_ipc::iceoryx2::waitset::WaitSetRunResult;
 use sonocal_ipc::{self as ipc, CycleMsg, FrameHeader, Names, PhaseMsg, PoseMsg, MAX_MARKERS};
 
-use crate::dataset::Dataset;
 use crate::error::{Error, Result};
 use crate::geometry::{bracket_to_breast, breast_rotation, describe_rotation};
 use crate::image::GrayView;
 use crate::io::dataset::load_frame;
 use crate::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase};
+use crate::recording::Dataset;
 
 mod igtl_in;
 mod igtl_out;
@@ -165,7 +165,7 @@ pub fn acquire(
     for k in 0..n * repeat.max(1) as usize {
         let pass = (k / n.max(1)) as u32;
         let (t, s, i) = items[k % n];
-        let t = crate::dataset::whole_ns(t + pass as f64 * span);
+        let t = crate::recording::whole_ns(t + pass as f64 * span);
         if let Rate::Real(speed) = rate {
             let due = Duration::from_secs_f64(((t - t0) / speed.max(1e-6)).max(0.0));
             let now = start.elapsed();

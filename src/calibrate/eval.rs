@@ -19,8 +19,8 @@ use serde::Serialize;
 use crate::geometry::{breast_rotation, RotationMode};
 
 use crate::calibrate::{observations, FrameMarkers, PhaseResult, RECALL_GATE_PX};
-use crate::dataset::Dataset;
 use crate::geometry::{describe_rotation, rotation_angle_between};
+use crate::recording::Dataset;
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct CrTre {
@@ -351,7 +351,7 @@ pub fn evaluate_truth(
     frames: &[FrameMarkers],
     phases: &[PhaseResult],
     mode: RotationMode,
-    uncertainty: Option<&crate::uncertainty::Uncertainty>,
+    uncertainty: Option<&crate::calibrate::uncertainty::Uncertainty>,
 ) -> Option<TruthEvaluation> {
     let truth = ds.truth.as_ref()?;
     let mut rot = Vec::new();

@@ -5,10 +5,10 @@
 use nalgebra::Vector3;
 
 use crate::calibrate::{frame_geometry, FrameMarkers, TRACK_GATE_PX};
-use crate::dataset::Dataset;
 use crate::detect::markers::{Detection, Detector};
 use crate::error::Result;
 use crate::geometry::bracket_point;
+use crate::recording::Dataset;
 
 /// Assigns marker identities: among a frame's candidates the full set of a curve's
 /// markers is the subset whose spacings match the curve's ([`select_curve`]), ordered
@@ -50,7 +50,7 @@ pub const SPACING_TOLERANCE_MM: f64 = 1.0;
 /// was, the closest in sum) wins; without a usable previous frame, the one of the
 /// strongest candidates (summed score), then the best spacing.
 pub fn select_curve(
-    meta: &crate::dataset::DatasetMeta,
+    meta: &crate::recording::DatasetMeta,
     fm: &FrameMarkers,
     dets: &[Detection],
     prev: Option<&FrameMarkers>,
@@ -136,7 +136,7 @@ pub fn select_curve(
 /// Detections ordered along the curve (their bracket-frame points projected on the
 /// direction from marker 1 to the last marker).
 fn order_along_curve(
-    meta: &crate::dataset::DatasetMeta,
+    meta: &crate::recording::DatasetMeta,
     fm: &FrameMarkers,
     dets: &[Detection],
 ) -> Vec<[f64; 2]> {
@@ -160,7 +160,7 @@ fn order_along_curve(
 /// ([`Detector::Orb`]) is kept as printed: a frame with exactly as many highlights as
 /// markers is ordered along the curve without the spacing check.
 pub fn assign_frame(
-    meta: &crate::dataset::DatasetMeta,
+    meta: &crate::recording::DatasetMeta,
     fm: &mut FrameMarkers,
     dets: &[Detection],
     prev: Option<&FrameMarkers>,

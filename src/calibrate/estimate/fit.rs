@@ -6,8 +6,8 @@
 use nalgebra::{DMatrix, DVector, Vector3};
 
 use super::*;
-use crate::dataset::{pose_at, DatasetMeta, PoseSample};
 use crate::geometry::{bracket_point, image_to_bracket, RotationMode};
+use crate::recording::{pose_at, DatasetMeta, PoseSample};
 use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
 
 /// A recording's frames and solved phases, with what the chain needs.

@@ -3,7 +3,6 @@
 //! [`BackendUsed`] record (or the returned reason) says so.
 
 use crate::calibrate::{detect_frame, CalibrationConfig, ORB_MERGE_PX};
-use crate::dataset::DatasetMeta;
 use crate::detect::markers::{orb_markers, Detection, Detector, MarkerParams, PAPER_ORB_FEATURES};
 use crate::error::Result;
 use crate::gpu::markers::MarkerKernel;
@@ -11,6 +10,7 @@ use crate::gpu::orb::OrbKernel;
 use crate::gpu::pso::PsoKernel;
 use crate::gpu::GpuContext;
 use crate::image::GrayView;
+use crate::recording::DatasetMeta;
 use crate::solve::{self, fitness::swarm_problem, MarkerObservation, PhaseSolution, SolverConfig};
 
 /// The GPU kernels a calibration runs, compiled once.

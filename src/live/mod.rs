@@ -1,0 +1,6 @@
+//! The live stack.
+
+mod engine;
+pub mod stream;
+
+pub use engine::*;
