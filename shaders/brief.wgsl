@@ -95,7 +95,7 @@ fn brief(@builtin(global_invocation_id) id: vec3<u32>) {
 }
 
 // ---- Batched: keypoints of any frame and level of the frames' level buffer
-// (src/gpu/orb.rs); each names its image.
+// (src/gpu/orb/); each names its image.
 @group(0) @binding(5) var<storage, read> images: array<Image>;
 
 @compute @workgroup_size(64)

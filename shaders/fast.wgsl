@@ -106,7 +106,7 @@ fn fast_nms(@builtin(global_invocation_id) id: vec3<u32>) {
     }
 }
 
-// ---- Batched: one pyramid level of every frame (src/gpu/orb.rs).
+// ---- Batched: one pyramid level of every frame (src/gpu/orb/).
 @group(0) @binding(4) var<uniform> ol: OrbLevel;
 @group(0) @binding(5) var<storage, read_write> counts: array<atomic<u32>>;
 // Per corner: x | y << 16, FAST score.

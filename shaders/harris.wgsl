@@ -53,7 +53,7 @@ fn harris(@builtin(global_invocation_id) id: vec3<u32>) {
 }
 
 // ---- Batched: every corner that passed the score cut on one level of every frame
-// (src/gpu/orb.rs); 256 invocations per frame stride over its list.
+// (src/gpu/orb/); 256 invocations per frame stride over its list.
 @group(0) @binding(4) var<uniform> ol: OrbLevel;
 @group(0) @binding(5) var<storage, read> counts: array<u32>;
 // Per entry: x | y << 16, then the response (f32 bits) written here.

@@ -2,7 +2,7 @@
 // markers_columns (column sums), markers_rows (their running sums along each row),
 // markers_response (the streak response, six reads a pixel), markers_select (one
 // workgroup per frame: threshold, candidates, greedy suppression, sub-pixel centres).
-// CPU twin: src/detect/markers.rs (streak_response, threshold_from_histogram,
+// CPU twin: src/detect/markers/ (streak_response, threshold_from_histogram,
 // streak_peaks, refine); Rust twin of MarkerParams: src/gpu/markers.rs.
 // Pixels are 8-bit, packed four to a u32 (little-endian); frame f starts at word
 // f · words_per_frame. Integer arithmetic up to the peaks; the refinement is f32.
@@ -221,7 +221,7 @@ fn half_up(prof: ptr<function, array<i32, MAX_PROFILE>>, r: u32, bg: i32, pk: i3
     return 2 * (*prof)[r] >= bg + pk;
 }
 
-// src/detect/markers.rs `cap_run`: (first row, last row, 1, background + peak) or 0s.
+// src/detect/markers/centre.rs `cap_run`: (first row, last row, 1, background + peak) or 0s.
 fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1_in: u32, gap: u32) -> vec4<i32> {
     let box1 = min(box1_in, n - 1u);
     var pk = box0;
@@ -262,7 +262,7 @@ fn cap_run(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, box0: u32, box1
     return vec4<i32>(i32(a), i32(b), 1, bg + s_pk);
 }
 
-// src/detect/markers.rs `echo_row`; `level2` is twice the run's half level.
+// src/detect/markers/centre.rs `echo_row`; `level2` is twice the run's half level.
 fn echo_row(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, a: u32, b: u32, level2: i32) -> f32 {
     var m = a;
     for (var r = a; r <= b; r++) {
@@ -317,7 +317,7 @@ fn rows_sum(f: u32, c: i32, r0: i32, r1: i32) -> i32 {
     return s;
 }
 
-// src/detect/markers.rs `refine` (f32 where it is float): (u, v, 1) or (0, 0, 0).
+// src/detect/markers/centre.rs `refine` (f32 where it is float): (u, v, 1) or (0, 0, 0).
 fn refine(f: u32, x: u32, y: u32) -> vec3<f32> {
     var prof: array<i32, MAX_PROFILE>;
     let h = i32(mp.height);
@@ -464,7 +464,7 @@ fn markers_select(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
         var kept: array<vec2<f32>, MAX_OUT>;
         for (var k = 0u; k < peaks && m < min(mp.max_markers, MAX_OUT); k++) {
             if (fine[k].z > 0.0) {
-                // src/detect/markers.rs `same_ball`: a stronger detection in its window.
+                // src/detect/markers/mod.rs `same_ball`: a stronger detection in its window.
                 var dup = false;
                 for (var j = 0u; j < m; j++) {
                     if (abs(kept[j].x - fine[k].x) <= f32(mp.sep_x)

@@ -1,5 +1,5 @@
 
-// ---- orb_level.wgsl, appended to the ORB kernels' sources by the host (src/gpu/orb.rs
+// ---- orb_level.wgsl, appended to the ORB kernels' sources by the host (src/gpu/orb/
 // OrbLevel is its Rust twin): one pyramid level of a batch of frames, for the `*_batch`
 // entry points. Each frame's levels sit one after another in one word-packed buffer.
 struct OrbLevel {

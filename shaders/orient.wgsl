@@ -77,7 +77,7 @@ fn orient(@builtin(global_invocation_id) id: vec3<u32>) {
     angle[k] = angle_at(0u, op.width, i32(p & 0xffffu), i32(p >> 16u));
 }
 
-// ---- Batched: every kept keypoint of one level of every frame (src/gpu/orb.rs).
+// ---- Batched: every kept keypoint of one level of every frame (src/gpu/orb/).
 @group(0) @binding(4) var<uniform> ol: OrbLevel;
 @group(0) @binding(5) var<storage, read> counts: array<u32>;
 // Per kept keypoint: x | y << 16, response bits, then the angle (f32 bits) written here.

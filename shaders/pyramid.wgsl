@@ -43,7 +43,7 @@ fn resize(@builtin(global_invocation_id) id: vec3<u32>) {
 }
 
 // ---- Batched: level `ol.level` of every frame from the level before it, in place in the
-// frames' level buffer (src/gpu/orb.rs); one invocation per destination word.
+// frames' level buffer (src/gpu/orb/); one invocation per destination word.
 @group(0) @binding(5) var<uniform> ol: OrbLevel;
 @group(0) @binding(6) var<storage, read_write> levels: array<u32>;
 

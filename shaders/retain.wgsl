@@ -1,6 +1,6 @@
 // OpenCV's KeyPointsFilter::retainBest on the GPU (ORB.md §5): keep every point whose
 // response is at least the n-th largest, ties at the boundary included. CPU twin:
-// src/detect/orb.rs (retain_best); host: src/gpu/orb.rs. One workgroup per frame,
+// src/detect/orb.rs (retain_best); host: src/gpu/orb/. One workgroup per frame,
 // one dispatch per level; the kept points are compacted in no fixed order (the host
 // restores the scan order).
 

@@ -2,11 +2,26 @@
 //! Guo et al., "Calibration method for a breast intervention robot based on
 //! four-dimensional ultrasound image guidance", Autonomous Robots (2022).
 //!
-//! The CPU reference path: simulate or read a dataset ([`sim`], [`io`]), find the
-//! markers in every frame ([`detect`]), solve the breast rotation of every breathing
-//! phase ([`solve`]), and evaluate CR and TRE ([`eval`]). [`calibrate`] runs it all.
-//! The GPU path ([`gpu`], `shaders/`) runs marker detection, ORB and the swarm; the CPU
-//! path is its oracle and fallback. [`bench`](mod@bench) times both on one fixture.
+//! The rooms, by the stages a frame travels; each uses only the rooms above it in this
+//! list (and its own folder's `mod.rs` says what it may use):
+//!
+//! - foundations: [`geometry`] (frames, eq. 1–6, quaternions), [`image`], [`rng`],
+//!   [`par`] (the one way the crate uses cores), [`error`], [`interrupt`];
+//! - the input in memory: [`recording`] (a dataset), [`sim`] (the simulated phantom);
+//! - one frame: [`detect`] (the marker detector, OpenCV-exact ORB); one phase: [`solve`]
+//!   (swarm + Levenberg–Marquardt); the same on a GPU: [`gpu`] (`shaders/`), held to the
+//!   CPU path, which is its oracle and fallback;
+//! - files: [`io`] (the dataset folder, PNG, PLUS's sequence files and XML; it checks a
+//!   dataset's ball size against the detector's range and writes simulations);
+//! - a calibration: [`calibrate`] (the pipeline, its backends, identities, CR/TRE,
+//!   uncertainty, the shared parameters estimated from the recording);
+//! - beside it: [`nwire`] (PLUS's N-wire phantom, image → probe);
+//! - the output: [`report`] (the result file, tables, figures, the paper's example);
+//! - live: [`live`] (the engine, and its processes over iceoryx2 and OpenIGTLink);
+//! - [`bench`](mod@bench): times the CPU and GPU paths on one fixture.
+//!
+//! The wire contracts are crates of their own, which use none of these rooms:
+//! `sonocal-ipc` (`ipc/`, the live messages) and `sonocal-igtl` (`igtl/`, OpenIGTLink).
 
 pub mod bench;
 pub mod calibrate;
@@ -15,6 +30,7 @@ pub mod error;
 pub mod geometry;
 pub mod gpu;
 pub mod image;
+pub mod interrupt;
 pub mod io;
 pub mod live;
 pub mod nwire;
@@ -34,23 +50,8 @@ pub use report::{paper, plot};
 
 pub use error::{Error, Result};
 pub use image::{GrayImage, GrayView};
+pub use interrupt::{catch_interrupts, interrupted};
 pub use recording::{Dataset, DatasetMeta};
-
-static CATCHING: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
-
-/// From now on SIGINT/SIGTERM no longer end the process at once: long writers (a
-/// simulation into a folder, a conversion) see [`interrupted`] between frames, remove
-/// what they half-wrote and return an error. For the commands that only write; a process
-/// that never calls this ends on those signals as usual.
-pub fn catch_interrupts() {
-    CATCHING.store(true, std::sync::atomic::Ordering::Relaxed);
-    let _ = sonocal_ipc::stop_requested();
-}
-
-/// Whether SIGINT/SIGTERM arrived since [`catch_interrupts`] (always false without it).
-pub fn interrupted() -> bool {
-    CATCHING.load(std::sync::atomic::Ordering::Relaxed) && sonocal_ipc::stop_requested()
-}
 
 /// The live services' names under a prefix (`sonocal` by default).
 pub fn stream_names(prefix: &str) -> sonocal_ipc::Names {

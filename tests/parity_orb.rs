@@ -1,7 +1,7 @@
 //! ORB with every kernel on the GPU against the CPU path (which equals OpenCV's golden
 //! output): the same keypoints in the same order (octave and position), angles, sizes and
 //! descriptors exact, Harris responses within 1e-5 relative (contract in
-//! `src/gpu/orb.rs`).
+//! `src/gpu/orb/`).
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 

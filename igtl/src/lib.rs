@@ -7,6 +7,9 @@
 //! its size. No allocation per message beyond the body; no async runtime: a blocking
 //! [`Reader`] over any `Read` with a body-size limit checked before allocating.
 //!
+//! Uses the standard library only (no sonocal type): the engine's bridge
+//! (`sonocal::live::stream`) and the tests use it.
+//!
 //! Conventions (the specification's): every number big-endian (an IMAGE's pixels in the
 //! endianness its header states); names NUL-padded ASCII; a timestamp is seconds since
 //! 1970 in the high 32 bits and a binary fraction of a second in the low 32.

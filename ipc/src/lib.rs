@@ -2,6 +2,9 @@
 //! types, the service names, and one function per service that both sides call to open
 //! it, so that publishers and subscribers always agree on its settings.
 //!
+//! Uses iceoryx2 and bytemuck only: the engine (`sonocal`) and every acquisition process
+//! depend on this crate, never the other way.
+//!
 //! - `frames`: each frame a `[u8]` slice (row-major 8-bit pixels) with a [`FrameHeader`]
 //!   user header; the subscriber's queue overflows safely (the oldest frame is lost, the
 //!   header's `sample` number shows the gap) so acquisition never stalls.

@@ -2,7 +2,7 @@
 //! on it. A GPU error never loses work: the stage runs on the CPU instead and the
 //! [`BackendUsed`] record (or the returned reason) says so.
 
-use crate::calibrate::{detect_frame, CalibrationConfig, ORB_MERGE_PX};
+use crate::calibrate::config::{detect_frame, CalibrationConfig, ORB_MERGE_PX};
 use crate::detect::markers::{orb_markers, Detection, Detector, MarkerParams, PAPER_ORB_FEATURES};
 use crate::error::Result;
 use crate::gpu::markers::MarkerKernel;

@@ -18,7 +18,9 @@ use serde::Serialize;
 
 use crate::geometry::{breast_rotation, RotationMode};
 
-use crate::calibrate::{observations, FrameMarkers, PhaseResult, RECALL_GATE_PX};
+use crate::calibrate::config::RECALL_GATE_PX;
+use crate::calibrate::frames::{observations, FrameMarkers, PhaseResult};
+pub use crate::calibrate::stats::median;
 use crate::geometry::{describe_rotation, rotation_angle_between};
 use crate::recording::Dataset;
 
@@ -163,21 +165,6 @@ pub fn predict_left_out(
         pa,
         kb as f64 / (kb + ka) as f64,
     ))
-}
-
-/// Median of a list (mean of the middle two for even lengths).
-pub fn median(values: &[f64]) -> Option<f64> {
-    if values.is_empty() {
-        return None;
-    }
-    let mut v = values.to_vec();
-    v.sort_by(|a, b| a.total_cmp(b));
-    let m = v.len() / 2;
-    Some(if v.len() % 2 == 1 {
-        v[m]
-    } else {
-        0.5 * (v[m - 1] + v[m])
-    })
 }
 
 /// Per-marker statistics of the leave-one-phase-out test (the paper's Table 3).

@@ -4,7 +4,8 @@
 
 use nalgebra::Vector3;
 
-use crate::calibrate::{frame_geometry, FrameMarkers, TRACK_GATE_PX};
+use crate::calibrate::config::TRACK_GATE_PX;
+use crate::calibrate::frames::{frame_geometry, FrameMarkers};
 use crate::detect::markers::{Detection, Detector};
 use crate::error::Result;
 use crate::geometry::bracket_point;

@@ -1,111 +1,43 @@
-//! The whole calibration on the CPU: markers in every frame → per-phase problems →
-//! swarm + refinement → CR/TRE under both protocols → errors against truth.
+//! The calibration of a recording: markers in every frame → identities → per-phase
+//! problems → swarm + refinement → CR/TRE under both protocols → errors against truth.
+//! Uses the stages below it (recording, io, detect, solve, gpu); the live engine, the
+//! reports and the command line use it.
+//!
+//! This file is the pipeline. Beside it: what every part shares ([`config`]: what a
+//! calibration is asked to do; [`frames`]: a frame's markers and chain, a phase's result;
+//! [`stats`]), where each stage runs ([`backend`]), which detection is which ball
+//! ([`identity`]), CR/TRE ([`eval`]), how sure each phase is ([`uncertainty`]), and what
+//! the rig gets wrong, estimated from the recording itself ([`estimate`]).
 
-use nalgebra::{Matrix4, Vector3};
+use nalgebra::Matrix4;
 
 pub mod backend;
+pub mod config;
 pub mod estimate;
 pub mod eval;
+pub mod frames;
 pub mod identity;
+pub mod stats;
 pub mod uncertainty;
 
-pub use crate::calibrate::backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
-pub use crate::calibrate::estimate::apply::{estimate_and_apply, Applied};
-use crate::calibrate::estimate::{EstimateMode, Estimated};
-pub use crate::calibrate::eval::{
+pub use backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
+pub use config::{detect_frame, CalibrationConfig, ORB_MERGE_PX, RECALL_GATE_PX, TRACK_GATE_PX};
+pub use estimate::apply::{estimate_and_apply, Applied};
+pub use eval::{
     evaluate, evaluate_truth, evaluate_with_intervals, Evaluation, MarkerRow, TruthEvaluation,
 };
-pub use crate::calibrate::identity::{
-    assign_frame, assign_identities, select_curve, SPACING_TOLERANCE_MM,
+pub use frames::{
+    frame_chain, frames_with_markers, observations, phase_observations, FrameMarkers, PhaseResult,
 };
-use crate::detect::markers::{
-    detect_markers, orb_markers, paper_orb_markers, Detection, Detector, MarkerParams,
-    PAPER_ORB_FEATURES,
-};
+pub use identity::{assign_frame, assign_identities, select_curve, SPACING_TOLERANCE_MM};
+
+use crate::detect::markers::{orb_markers, Detection, Detector, MarkerParams, PAPER_ORB_FEATURES};
 use crate::error::Result;
-use crate::geometry::{
-    bracket_point, bracket_to_breast, breast_rotation, image_to_bracket, RotationMode,
-};
+use crate::geometry::{bracket_to_breast, breast_rotation};
 use crate::io::dataset::load_frame;
 use crate::recording::Dataset;
-use crate::rng::fold_seed;
-use crate::solve::{
-    self, FitnessMode, MarkerObservation, PhaseSolution, SolverConfig, SwarmConfig,
-};
-
-/// A truth marker counts as found when a detection with its identity lies this close.
-pub const RECALL_GATE_PX: f64 = 3.0;
-/// Identity tracking: a marker is followed from one frame to the next within this distance.
-pub const TRACK_GATE_PX: f64 = 15.0;
-/// The paper's extraction merges keypoints closer than this (a ball is ~17 px wide at
-/// 0.1148 mm/px; neighbouring balls are ~98 px apart).
-pub const ORB_MERGE_PX: f64 = 20.0;
-
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CalibrationConfig {
-    pub detector: Detector,
-    pub fitness: FitnessMode,
-    pub rotation: RotationMode,
-    pub seed: u64,
-    pub swarm: SwarmConfig,
-    pub refine: bool,
-    /// Shared parameters estimated from the recording (offset, lag).
-    pub estimate: EstimateMode,
-}
-
-impl Default for CalibrationConfig {
-    fn default() -> Self {
-        CalibrationConfig {
-            detector: Detector::Markers,
-            fitness: FitnessMode::Full,
-            rotation: RotationMode::Unit,
-            seed: 1,
-            swarm: SwarmConfig::default(),
-            refine: true,
-            estimate: EstimateMode::Auto,
-        }
-    }
-}
-
-impl CalibrationConfig {
-    /// The per-phase solver's settings (the seed folded to the swarm's 32 bits).
-    pub fn solver(&self) -> SolverConfig {
-        SolverConfig {
-            rotation: self.rotation,
-            fitness: self.fitness,
-            swarm: self.swarm,
-            refine: self.refine,
-            seed: fold_seed(self.seed),
-        }
-    }
-
-    /// The paper's own choices: ORB extraction, eq. 12, eq. 2–3 as printed.
-    pub fn paper() -> Self {
-        CalibrationConfig {
-            detector: Detector::Orb,
-            fitness: FitnessMode::Paper,
-            rotation: RotationMode::Paper,
-            ..Self::default()
-        }
-    }
-}
-
-/// One frame's markers, identities assigned (`markers[i]` is marker i of the curve).
-#[derive(Debug, Clone)]
-pub struct FrameMarkers {
-    pub sequence: u8,
-    pub frame: u32,
-    pub image_to_bracket: Matrix4<f64>,
-    pub markers: Vec<Option<[f64; 2]>>,
-    /// Detections the detector returned (before identity assignment).
-    pub detected: usize,
-}
-
-impl FrameMarkers {
-    pub fn found(&self) -> usize {
-        self.markers.iter().filter(|m| m.is_some()).count()
-    }
-}
+use crate::solve::{self, MarkerObservation};
+use estimate::Estimated;
 
 /// Detects the markers of every frame (on all cores), reading each frame's pixels once.
 pub fn detect_frames(
@@ -119,21 +51,6 @@ pub fn detect_frames(
         progress();
         Ok(d)
     })
-}
-
-/// One frame's detections with `config`'s detector, the pixels read where they lie (the
-/// ORB extraction copies them: its pyramid owns level 0).
-pub fn detect_frame(
-    config: &CalibrationConfig,
-    meta: &crate::recording::DatasetMeta,
-    sequence: u8,
-    img: crate::image::GrayView<'_>,
-) -> Vec<Detection> {
-    let count = meta.markers(sequence).len();
-    match config.detector {
-        Detector::Markers => detect_markers(img, &MarkerParams::of(meta, count)),
-        Detector::Orb => paper_orb_markers(&img.to_owned(), count, ORB_MERGE_PX),
-    }
 }
 
 /// Every frame's detections and where they were made.
@@ -235,64 +152,6 @@ pub fn detect_frames_on(
     })
 }
 
-/// A frame's chain from its pose, no markers yet.
-pub fn frame_chain(
-    meta: &crate::recording::DatasetMeta,
-    sequence: u8,
-    frame: u32,
-    pose: &crate::geometry::Pose,
-) -> FrameMarkers {
-    FrameMarkers {
-        sequence,
-        frame,
-        image_to_bracket: image_to_bracket(&meta.image, pose, meta.bracket_origin_in_tracker_mm),
-        markers: vec![None; meta.markers(sequence).len()],
-        detected: 0,
-    }
-}
-
-/// Frame `i` of the dataset with its pose-dependent chain and no markers yet.
-pub(crate) fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
-    let f = &ds.frames[i];
-    let pose = ds
-        .pose_at(f.sequence, f.timestamp_s)
-        .map_err(|msg| crate::Error::Frame {
-            path: ds.root.clone().unwrap_or_default().join("frames.csv"),
-            sequence: f.sequence,
-            frame: f.frame,
-            msg,
-        })?;
-    Ok(frame_chain(&ds.meta, f.sequence, f.frame, &pose))
-}
-
-/// Frames whose marker positions (identities already known) come from elsewhere: the
-/// truth, a previous run, another detector.
-pub fn frames_with_markers(
-    ds: &Dataset,
-    markers: &[Vec<Option<[f64; 2]>>],
-) -> Result<Vec<FrameMarkers>> {
-    (0..ds.frames.len().min(markers.len()))
-        .map(|i| {
-            let mut fm = frame_geometry(ds, i)?;
-            for (slot, m) in fm.markers.iter_mut().zip(&markers[i]) {
-                *slot = *m;
-            }
-            fm.detected = fm.found();
-            Ok(fm)
-        })
-        .collect()
-}
-
-/// One phase of one cycle, solved or not.
-#[derive(Debug, Clone)]
-pub struct PhaseResult {
-    pub cycle: u32,
-    pub phase: u32,
-    /// Index into the frame-marker list of each sequence's frame for this phase.
-    pub frames: [Option<usize>; 2],
-    pub solution: Option<PhaseSolution>,
-}
-
 #[derive(Debug, Clone)]
 pub struct Calibration {
     pub config: CalibrationConfig,
@@ -333,38 +192,6 @@ impl Calibration {
     pub fn frames_short(&self) -> impl Iterator<Item = &FrameMarkers> {
         self.frames.iter().filter(|f| f.found() < f.markers.len())
     }
-}
-
-/// A phase's solver input: every identified marker of both sequences' frames.
-pub fn observations(
-    ds: &Dataset,
-    frames: &[FrameMarkers],
-    idx: [Option<usize>; 2],
-) -> Vec<MarkerObservation> {
-    phase_observations(&ds.meta, idx.map(|i| i.map(|i| &frames[i])))
-}
-
-/// [`observations`] from the phase's two frames themselves.
-pub fn phase_observations(
-    meta: &crate::recording::DatasetMeta,
-    frames: [Option<&FrameMarkers>; 2],
-) -> Vec<MarkerObservation> {
-    let t0 = Vector3::from(meta.bracket_to_breast_translation_mm);
-    let mut obs = Vec::new();
-    for fm in frames.iter().flatten() {
-        let truth = meta.markers(fm.sequence);
-        for (i, m) in fm.markers.iter().enumerate() {
-            if let (Some([u, v]), Some(p)) = (m, truth.get(i)) {
-                obs.push(MarkerObservation {
-                    curve: fm.sequence,
-                    index: i as u8,
-                    q: bracket_point(&fm.image_to_bracket, &meta.image, *u, *v),
-                    b: Vector3::from(*p) - t0,
-                });
-            }
-        }
-    }
-    obs
 }
 
 /// Groups frames into (cycle, phase), sorted.
@@ -572,7 +399,7 @@ pub fn calibrate_detected_on(
     for p in &phases {
         if let Some(s) = &p.solution {
             if !(s.fitness.is_finite() && s.params.iter().all(|x| x.is_finite())) {
-                return Err(crate::Error::Invalid(format!(
+                return Err(crate::error::Error::Invalid(format!(
                     "cycle {} phase {}: the calibration gave a non-finite rotation or fitness (check dataset.json's geometry and the poses)",
                     p.cycle, p.phase
                 )));

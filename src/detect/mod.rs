@@ -1,5 +1,7 @@
-//! Detection: OpenCV-exact ORB ([`orb`], [`fast`], [`pyramid`]) and the steel-ball
-//! marker detectors ([`markers`]).
+//! Detection in one frame, on the CPU: OpenCV-exact ORB ([`orb`], [`fast`],
+//! [`pyramid`]), the steel-ball marker detector ([`markers`]) and the N-wire phantom's
+//! bright dots ([`dots`]). Uses the image, the recording's geometry and rng only; the GPU
+//! kernels ([`crate::gpu`]) are held to these.
 
 pub mod dots;
 pub mod fast;

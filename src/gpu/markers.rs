@@ -2,7 +2,7 @@
 //! frame uploaded once, four passes per chunk of frames, all chunks in one submission,
 //! and only the detections come back.
 //!
-//! Parity contract with `src/detect/markers.rs` (`tests/parity_markers.rs`): the streak
+//! Parity contract with `src/detect/markers/` (`tests/parity_markers.rs`): the streak
 //! response, the threshold and the peaks are integer arithmetic and bit-exact, so every
 //! frame has the same detections in the same order with bit-identical scores; the
 //! sub-pixel centres are refined in f32 (the CPU uses f64) and agree within

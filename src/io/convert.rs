@@ -60,7 +60,7 @@ pub fn write_sequence(
     let mut w =
         SequenceWriter::create(out, g.width as usize, g.height as usize, compressed, global)?;
     for f in &ds.frames {
-        if crate::interrupted() {
+        if crate::interrupt::interrupted() {
             // The writer's temporary pixel file goes with it (Drop); nothing is replaced.
             return Err(Error::file(out, "interrupted: not written"));
         }
@@ -182,7 +182,7 @@ pub fn sequence_to_folder(
         let frames = staging.join("frames");
         std::fs::create_dir_all(&frames).map_err(|e| Error::io(&frames, e))?;
         let ds = read_sequence_with(path, meta, &mut |sequence, frame, img| {
-            if crate::interrupted() {
+            if crate::interrupt::interrupted() {
                 return Err(Error::file(out, "interrupted: not written"));
             }
             let name = crate::io::dataset::frame_file_name(sequence, frame);

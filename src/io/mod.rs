@@ -1,5 +1,8 @@
-//! Files: the dataset folder (docs/formats.md), PNG frames, and writes that never leave a
-//! half-written file behind.
+//! Files: the dataset folder ([`dataset`], docs/formats.md), PNG frames ([`png`]), PLUS's
+//! sequence files ([`mha`]) and XML ([`plus`]), conversions between them ([`convert`]),
+//! and writes that never leave a half-written file behind (here). Uses the recording, the
+//! image, the marker detector's limits and the simulator (a simulation written straight
+//! into a folder); nothing above them.
 
 pub mod convert;
 pub mod dataset;

@@ -102,7 +102,7 @@ const MIN_WIRE_MM: f64 = 1.0;
 const MAX_OPENING_PX: f64 = 32.0;
 
 /// Whether `m` is a rigid transform: last row 0 0 0 1, a rotation within 1e-3 of
-/// orthonormal with determinant +1, a finite translation within [`MAX_PHANTOM_MM`] × 100.
+/// orthonormal with determinant +1, a finite translation within `MAX_PHANTOM_MM` × 100.
 pub fn rigid(m: &Matrix4<f64>) -> std::result::Result<(), String> {
     let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
     if last != [0.0, 0.0, 0.0, 1.0] {

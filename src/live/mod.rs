@@ -1,6 +1,13 @@
-//! The live stack.
+//! The live stack: the engine ([`LiveEngine`], transport-free: samples and frames in as
+//! they arrive, each phase recalibrated as soon as it can be) and the processes that run
+//! it over iceoryx2 and OpenIGTLink ([`stream`]). Uses the calibration and the stages
+//! below it, the wire crates `sonocal-ipc` and `sonocal-igtl`; only bench and the command
+//! line use it. `engine.rs` (with `engine/cycle.rs`, a cycle's end) is the engine,
+//! `output.rs` what it hands out.
 
 mod engine;
+mod output;
 pub mod stream;
 
-pub use engine::*;
+pub use engine::{LiveEngine, ESTIMATION_CYCLES, MAX_WAITING};
+pub use output::{LiveCounts, LiveCycle, LiveOutput, LivePhase, Reject};

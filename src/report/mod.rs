@@ -1,13 +1,19 @@
-//! The result file (docs/formats.md) and the tables the command line prints.
+//! The output: the result file (docs/formats.md), the tables the command line prints,
+//! the figures ([`figures`] drawn with [`plot`]) and the paper's printed example
+//! ([`paper`]). Uses the calibration's results and the stages below; only bench and the
+//! command line use it.
 
 use serde_json::{json, Value};
 
+pub mod figures;
 pub mod paper;
 pub mod plot;
 
+pub use figures::{detections_figure, marker_error_figure, theta_figure};
+
 use crate::calibrate::eval::CrTre;
 use crate::calibrate::{Calibration, MarkerRow};
-use crate::geometry::{describe_rotation, RotationMode};
+use crate::geometry::describe_rotation;
 use crate::recording::Dataset;
 
 /// Format tag of the result file.
@@ -398,76 +404,6 @@ pub fn summary(cal: &Calibration) -> String {
     s
 }
 
-/// θ(t) over the cycle, truth (lines) against solved (dots), one colour per cycle.
-pub fn theta_figure(ds: &Dataset, cal: &Calibration) -> crate::report::plot::Canvas {
-    let colors = [
-        crate::report::plot::BLUE,
-        crate::report::plot::GREEN,
-        [148, 103, 189],
-        [140, 86, 75],
-    ];
-    let mut series = Vec::new();
-    let cycles = cal.phases.iter().map(|p| p.cycle + 1).max().unwrap_or(0);
-    for c in 0..cycles {
-        let color = colors[c as usize % colors.len()];
-        if let Some(t) = &ds.truth {
-            let pts = t
-                .phases
-                .iter()
-                .filter(|p| p.cycle == c)
-                .map(|p| {
-                    (
-                        p.phase as f64,
-                        nalgebra::Vector3::from(p.rotation_vector)
-                            .norm()
-                            .to_degrees(),
-                    )
-                })
-                .collect();
-            series.push(crate::report::plot::Series {
-                label: format!("truth, cycle {c}"),
-                points: pts,
-                color,
-                joined: true,
-            });
-        }
-        let pts = cal
-            .phases
-            .iter()
-            .filter(|p| p.cycle == c)
-            .filter_map(|p| {
-                let s = p.solution.as_ref()?;
-                let (theta, _, rv) = describe_rotation(cal.config.rotation, &s.params);
-                let deg = if cal.config.rotation == RotationMode::Unit {
-                    theta
-                } else {
-                    nalgebra::Vector3::from(rv).norm()
-                };
-                Some((p.phase as f64, deg.to_degrees()))
-            })
-            .collect();
-        let dot = if c == 0 {
-            crate::report::plot::RED
-        } else {
-            [255, 127, 14]
-        };
-        series.push(crate::report::plot::Series {
-            label: format!("solved, cycle {c}"),
-            points: pts,
-            color: dot,
-            joined: false,
-        });
-    }
-    crate::report::plot::chart(
-        "breast rotation θ(t) over the breathing cycle",
-        "phase (frame within the cycle)",
-        "θ (deg)",
-        &series,
-        960,
-        540,
-    )
-}
-
 /// One row of `sonocal compare`: a method, what was measured, the value (mean, and the
 /// standard deviation where the measure has one), and where the numbers come from.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -556,99 +492,4 @@ pub fn read_itk_transform(text: &str) -> Option<nalgebra::Matrix4<f64>> {
 /// `F = diag(−1, −1, 1)`: between ITK's LPS and Slicer's RAS (its own inverse).
 fn lps_flip() -> nalgebra::Matrix4<f64> {
     nalgebra::Matrix4::from_diagonal(&nalgebra::Vector4::new(-1.0, -1.0, 1.0, 1.0))
-}
-
-/// Per-marker test errors (leave-one-phase-out): mean with a bar of ± one standard
-/// deviation, curve C1's markers then C2's.
-pub fn marker_error_figure(cal: &Calibration) -> crate::report::plot::Canvas {
-    let rows = &cal.evaluation.markers;
-    let mut series = vec![crate::report::plot::Series {
-        label: "mean error, bar: +/- 1 std".into(),
-        points: rows
-            .iter()
-            .enumerate()
-            .map(|(k, r)| (k as f64 + 1.0, r.mean_error_mm))
-            .collect(),
-        color: crate::report::plot::BLUE,
-        joined: false,
-    }];
-    // Half a marker of room on either side (unlabelled, in the background's colour).
-    let y = rows.first().map_or(0.0, |r| r.mean_error_mm);
-    series.push(crate::report::plot::Series {
-        label: String::new(),
-        points: vec![(0.5, y), (rows.len() as f64 + 0.5, y)],
-        color: [255, 255, 255],
-        joined: false,
-    });
-    for (k, r) in rows.iter().enumerate() {
-        let x = k as f64 + 1.0;
-        series.push(crate::report::plot::Series {
-            label: String::new(),
-            points: vec![
-                (x, (r.mean_error_mm - r.std_error_mm).max(0.0)),
-                (x, r.mean_error_mm + r.std_error_mm),
-            ],
-            color: crate::report::plot::BLUE,
-            joined: true,
-        });
-    }
-    crate::report::plot::chart(
-        "per-marker error, leave-one-phase-out (markers 1-4: curve C1, 5-8: C2)",
-        "marker",
-        "error (mm)",
-        &series,
-        960,
-        540,
-    )
-}
-
-/// A frame with its identified markers drawn (green rings, numbered) and, when known,
-/// the true ball centres (red dots).
-pub fn detections_figure(
-    img: &crate::image::GrayImage,
-    fm: &crate::calibrate::FrameMarkers,
-    truth: Option<&[[f64; 2]]>,
-) -> crate::report::plot::Canvas {
-    let mut c = crate::report::plot::Canvas::new(img.width, img.height);
-    for (px, &g) in c.rgb.chunks_exact_mut(3).zip(&img.data) {
-        px.copy_from_slice(&[g, g, g]);
-    }
-    for (k, m) in fm.markers.iter().enumerate() {
-        let Some([u, v]) = *m else { continue };
-        for a in 0..48 {
-            let (t0, t1) = (
-                a as f64 / 48.0 * std::f64::consts::TAU,
-                (a + 1) as f64 / 48.0 * std::f64::consts::TAU,
-            );
-            c.line(
-                u + 12.0 * t0.cos(),
-                v + 12.0 * t0.sin(),
-                u + 12.0 * t1.cos(),
-                v + 12.0 * t1.sin(),
-                crate::report::plot::GREEN,
-                2,
-            );
-        }
-        c.text(
-            u as i64 + 14,
-            v as i64 - 20,
-            &format!("{}", k + 1),
-            crate::report::plot::GREEN,
-            2,
-        );
-    }
-    for &[u, v] in truth.unwrap_or(&[]) {
-        c.dot(u, v, 2.5, crate::report::plot::RED);
-    }
-    c.text(
-        8,
-        8,
-        &format!(
-            "sequence {} frame {}: detections (green), truth (red)",
-            fm.sequence, fm.frame
-        ),
-        [255, 255, 0],
-        2,
-    );
-    c
 }

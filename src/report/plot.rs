@@ -148,7 +148,7 @@ impl Canvas {
 
     pub fn png(&self) -> Result<Vec<u8>> {
         crate::io::png::encode_rgb8(self.width, self.height, &self.rgb)
-            .map_err(crate::Error::Invalid)
+            .map_err(crate::error::Error::Invalid)
     }
 }
 

@@ -1,9 +1,13 @@
 //! The simulated 4-D phantom (`sonocal simulate`): two sequences × N cycles × 90
-//! frames of B-mode images with tracked probe poses and the ground truth.
+//! frames of B-mode images with tracked probe poses and the ground truth. Uses the
+//! recording (what it produces), geometry, rng and par only; [`phantom`] moves it,
+//! [`ultrasound`] draws the frame and the classic ball, [`echo`] and [`pulse`] the
+//! pulse-echo ball, [`family`] the scenarios.
 
 pub mod echo;
 pub mod family;
 pub mod phantom;
+pub mod pulse;
 pub mod ultrasound;
 
 use std::sync::Arc;
@@ -88,7 +92,7 @@ impl SimConfig {
             // The classic cap echo's peak is on the sphere's surface, one radius up.
             EchoModel::Classic => r,
             EchoModel::Pulse(p) => {
-                echo::cap_profile(p, r, self.meta.image.probe_thickness_mm / 4.0).0
+                pulse::cap_profile(p, r, self.meta.image.probe_thickness_mm / 4.0).0
             }
         };
         EchoTruth {
@@ -287,7 +291,16 @@ pub fn render_frames(
 /// whichever order or batch frames are rendered in (each frame's speckle has its own seed).
 pub fn render_frame(config: &SimConfig, (seq, f, _, scene): &PlannedFrame) -> GrayImage {
     let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
-    ultrasound::render(scene, &config.ultrasound, &mut rng)
+    render(scene, &config.ultrasound, &mut rng)
+}
+
+/// Renders one frame; `rng` drives the speckle. The balls' echo is drawn by
+/// `config.echo`: the classic drawing ([`ultrasound`]) or the pulse-echo model ([`pulse`]).
+pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) -> GrayImage {
+    match &config.echo {
+        EchoModel::Classic => ultrasound::render_classic(scene, config, rng),
+        EchoModel::Pulse(p) => pulse::render_pulse(scene, config, p, rng),
+    }
 }
 
 /// Simulates an acquisition into an in-memory [`Dataset`].

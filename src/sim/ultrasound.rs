@@ -6,17 +6,12 @@
 //! speckle is the envelope of a complex Gaussian field blurred by the system's
 //! point-spread function (hence Rayleigh). In the classic drawing (the default) a ball
 //! adds its echoes incoherently, as Gaussians along its near surface; the pulse-echo
-//! model of [`super::echo`] sums the sphere's reflectors coherently instead.
+//! model of [`super::pulse`] sums the sphere's reflectors coherently instead.
 
 use crate::image::GrayImage;
 use crate::rng::SplitMix64;
 
-pub use super::echo::{EchoModel, PulseEcho};
-
-/// Speed of sound in soft tissue and in steel (m/s): a ball's internal reverberation
-/// repeats every `2R · c_tissue / c_steel` of apparent depth.
-pub(crate) const C_TISSUE: f64 = 1540.0;
-pub(crate) const C_STEEL: f64 = 5900.0;
+use super::echo::{EchoModel, C_STEEL, C_TISSUE};
 
 /// Rendering parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -85,14 +80,6 @@ pub struct Scene {
     pub skin: (f64, f64),
 }
 
-/// Renders one frame; `rng` drives the speckle. The echo model is `config.echo`.
-pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) -> GrayImage {
-    match &config.echo {
-        EchoModel::Classic => render_classic(scene, config, rng),
-        EchoModel::Pulse(p) => super::echo::render_pulse(scene, config, p, rng),
-    }
-}
-
 /// Tissue echogenicity (linear amplitude, before speckle) by depth below the skin line:
 /// `above` over it (gel, or tissue), the skin line, fat, gland with a slow texture; the
 /// balls' shadows below them.
@@ -152,7 +139,11 @@ pub(crate) fn tissue_echogenicity(
 /// The original drawing: each ball's cap echo as a Gaussian in envelope along the
 /// sphere's near surface, column by column, and its comet tail, added incoherently to
 /// the speckle.
-fn render_classic(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) -> GrayImage {
+pub(crate) fn render_classic(
+    scene: &Scene,
+    config: &UltrasoundConfig,
+    rng: &mut SplitMix64,
+) -> GrayImage {
     let (w, h) = (scene.width, scene.height);
     let speckle = speckle_field(w, h, config.psf_px, rng);
     let [ku, kv] = scene.mm_per_px;

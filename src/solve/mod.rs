@@ -1,5 +1,5 @@
 //! The per-phase solver: the swarm (global search, f32, same on CPU and GPU) and
-//! the Levenberg–Marquardt refinement (local, f64).
+//! the Levenberg–Marquardt refinement (local, f64). Uses geometry and rng only.
 
 pub mod fitness;
 pub mod pso;

@@ -1,4 +1,6 @@
-//! The `sonocal` command line (README).
+//! The `sonocal` command line (README): `cli.rs` its grammar, `outputs.rs` the output
+//! policy, this file the dispatch and `calibrate`/`simulate`, one file per family of the
+//! other commands. Uses the library only.
 
 use std::path::Path;
 use std::process::ExitCode;

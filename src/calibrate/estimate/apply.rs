@@ -2,8 +2,9 @@
 //! frame's markers, the lag into every frame's pose, each solved phase refined again
 //! (re-exported by [`crate::calibrate`]).
 
+use crate::calibrate::config::CalibrationConfig;
 use crate::calibrate::estimate::{EstimateMode, Estimated, FrameInput, PhaseInput, Problem};
-use crate::calibrate::{observations, CalibrationConfig, FrameMarkers, PhaseResult};
+use crate::calibrate::frames::{observations, FrameMarkers, PhaseResult};
 use crate::detect::markers::Detector;
 use crate::geometry::image_to_bracket;
 use crate::recording::Dataset;

@@ -2,6 +2,11 @@
 //! offset and the tracker–image lag, shared by every phase, fitted jointly with the
 //! per-phase rotations (docs/estimation.md).
 //!
+//! Uses the recording, the geometry, the detector's parameters, the solver and the
+//! calibration's shared types ([`super::config`], [`super::frames`]); the pipeline and
+//! the live engine call it.
+//! `problem.rs` holds the problem, `fit.rs` the fit, `apply.rs` the estimates applied.
+//!
 //! Model. A detected marker at pixel `(u, v)` (its centre found one nominal radius below
 //! the near-surface echo) is at `(u, v + δ/k_v)`: `δ` (mm) is what "one radius above the
 //! centre" gets wrong for this probe and ball — a ball larger than dataset.json says, an
@@ -47,8 +52,10 @@ use serde::Serialize;
 
 pub mod apply;
 mod fit;
+mod problem;
 use fit::bounds;
-pub use fit::{fit, sensitivities, smooth_pose, t975, Fit, Problem};
+pub use fit::{fit, sensitivities, t975, Fit};
+pub use problem::{smooth_pose, Problem};
 
 /// The lag is searched within ±this (s).
 pub const LAG_BOUND_S: f64 = 0.1;

@@ -6,6 +6,9 @@
 //! reproduces bit for bit, so the host computes them for the kept keypoints (a few
 //! hundred numbers per frame) and the levels stay on the GPU for the second submission.
 //!
+//! The batch's buffers and records are laid out in `layout.rs`. Uses the CPU ORB
+//! ([`crate::detect::orb`]) as its contract and the kernels beside it.
+//!
 //! Parity contract with `src/detect/orb.rs` (`tests/parity_orb.rs`): the pyramid, FAST,
 //! the score cut and the descriptors are exact; Harris is within the tolerance of
 //! `src/gpu/harris.rs`, so the Harris cut can differ from the CPU's only where two

@@ -1,4 +1,6 @@
-//! The dataset folder.
+//! The dataset folder (docs/formats.md): `read.rs` checks it whole and reads it (pixels
+//! one frame at a time), `write.rs` writes it atomically, from memory or a simulation
+//! streamed. Uses the recording, the image and the file policy of [`crate::io`].
 
 mod read;
 mod write;

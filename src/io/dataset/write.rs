@@ -39,7 +39,7 @@ pub fn simulate_to_folder(
         std::fs::create_dir_all(staging.join("frames")).map_err(|e| Error::io(staging, e))?;
         let mut frames = Vec::with_capacity(plan.frames.len());
         for batch in plan.frames.chunks(BATCH) {
-            if crate::interrupted() {
+            if crate::interrupt::interrupted() {
                 return Err(Error::Invalid("interrupted: nothing written".into()));
             }
             crate::par::try_map(batch, |planned| -> Result<()> {

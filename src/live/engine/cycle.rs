@@ -2,9 +2,10 @@
 //! worker thread from the last [`super::ESTIMATION_CYCLES`] cycles, applied from a later
 //! cycle's first phase.
 
-use super::{LiveCycle, LiveEngine, LiveOutput, ESTIMATION_CYCLES};
+use super::{LiveEngine, ESTIMATION_CYCLES};
 use crate::calibrate::estimate::{FrameInput, PhaseInput, Problem};
 use crate::calibrate::PhaseResult;
+use crate::live::output::{LiveCycle, LiveOutput};
 
 impl LiveEngine {
     /// The cycle's CR/TRE; the first complete cycle is kept as the cross-cycle reference,

@@ -5,7 +5,7 @@ use std::time::{Duration, Instant};
 
 use sonocal_ipc::{self as ipc, FrameHeader, Names};
 
-use super::{io2, ipc_err};
+use super::waiting::{io2, ipc_err};
 use crate::error::{Error, Result};
 
 /// Transport alone: `samples` 640×480 frames published at `rate_hz` from one thread,

@@ -6,7 +6,10 @@
 
 use super::*;
 use proptest::prelude::*;
-use sonocal_igtl::{encode_message, timestamp_from_nanos, Envelope, Name};
+use sonocal_igtl::{
+    encode_message, timestamp_from_nanos, Envelope, Image, Name, ScalarType, Transform,
+};
+use sonocal_ipc::FrameHeader;
 
 const W: u16 = 64;
 const H: u16 = 48;

@@ -1,0 +1,397 @@
+//! `sonocal serve`: the [`LiveEngine`] on what arrives, each phase and cycle published
+//! as soon as it is done (docs/formats.md, the queues and the reading order).
+
+use std::collections::HashMap;
+use std::time::{Duration, Instant};
+
+use sonocal_ipc::iceoryx2::prelude::*;
+use sonocal_ipc::iceoryx2::waitset::WaitSetRunResult;
+use sonocal_ipc::{self as ipc, CycleMsg, Names, PhaseMsg, MAX_MARKERS};
+
+use crate::error::{Error, Result};
+use crate::geometry::{bracket_to_breast, breast_rotation, describe_rotation};
+use crate::image::GrayView;
+use crate::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase};
+
+use super::waiting::{io2, ipc_err};
+
+/// What `serve` counts (the `live` object of its result file).
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+pub struct ServeCounts {
+    pub frames: u64,
+    pub poses: u64,
+    /// Frames lost in the subscriber's queue (gaps in the publisher's sample numbers).
+    pub dropped: u64,
+    /// Tracker samples lost the same way.
+    pub poses_dropped: u64,
+    /// Samples refused: bad header, bad size, bad pose, order, …
+    pub rejected: u64,
+    /// A publisher's sample numbers started again (it was restarted).
+    #[serde(rename = "publisher_restarts")]
+    pub restarts: u64,
+    /// Dead nodes whose resources were removed.
+    #[serde(rename = "dead_nodes_cleaned")]
+    pub dead_nodes: u64,
+    pub phases: u64,
+    pub cycles: u64,
+    /// From the first input to the last, s.
+    pub active_s: f64,
+}
+
+/// When `serve` stops on its own.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ServeStop {
+    /// After this many completed cycles.
+    pub cycles: Option<u64>,
+    /// After this long without any input once something has arrived.
+    pub idle: Option<Duration>,
+}
+
+/// Everything `serve` reports as it goes.
+#[derive(Debug)]
+pub enum ServeEvent<'a> {
+    Phase(&'a LivePhase, &'a PhaseMsg),
+    Cycle(&'a LiveCycle, &'a CycleMsg),
+    Rejected(String),
+    DeadNodes(usize),
+    /// The GPU failed; the engine continues on the CPU.
+    Fallback(String),
+}
+
+/// Runs `engine` (made for the dataset's metadata, on the CPU or a GPU, keeping its
+/// history or not) on the live streams until `stop` or SIGINT/SIGTERM, and returns it.
+/// `ready` runs once the subscribers exist (what is published before is not kept).
+pub fn serve(
+    mut engine: LiveEngine,
+    names: &Names,
+    stop: ServeStop,
+    ready: &mut dyn FnMut(),
+    on_event: &mut dyn FnMut(ServeEvent<'_>),
+) -> Result<(ServeCounts, LiveEngine)> {
+    let node = ipc::node("sonocal-serve").map_err(ipc_err)?;
+    let frames = ipc::frames_service(&node, names).map_err(ipc_err)?;
+    let poses = ipc::poses_service(&node, names).map_err(ipc_err)?;
+    let phases = ipc::phases_service(&node, names).map_err(ipc_err)?;
+    let cycles = ipc::cycles_service(&node, names).map_err(ipc_err)?;
+    let wake = ipc::engine_wake(&node, names).map_err(ipc_err)?;
+    let results_wake = ipc::results_wake(&node, names).map_err(ipc_err)?;
+    {
+        // One engine per service name: a second would publish every phase again. (A
+        // killed engine's ports were removed when this node was created.)
+        use ipc::iceoryx2::service::port_factory::PortFactory as _;
+        if phases.dynamic_config().number_of_publishers() > 0 {
+            return Err(Error::Invalid(format!(
+                "another engine already serves {:?} (its phases have a publisher): stop it, or give this one another --service",
+                names.prefix
+            )));
+        }
+    }
+    let frame_sub = frames
+        .subscriber_builder()
+        .create()
+        .map_err(io2("frames subscriber"))?;
+    let pose_sub = poses
+        .subscriber_builder()
+        .create()
+        .map_err(io2("poses subscriber"))?;
+    let phase_pub = phases
+        .publisher_builder()
+        .create()
+        .map_err(io2("phases publisher"))?;
+    let cycle_pub = cycles
+        .publisher_builder()
+        .create()
+        .map_err(io2("cycles publisher"))?;
+    let listener = ipc::listener(&wake).map_err(ipc_err)?;
+    let notifier = ipc::notifier(&results_wake).map_err(ipc_err)?;
+    let waitset = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<ipc::Svc>()
+        .map_err(io2("waitset"))?;
+    let guard = waitset
+        .attach_notification(&listener)
+        .map_err(io2("attaching the listener"))?;
+
+    let fpc = engine.meta().frames_per_cycle.max(1);
+    let mut counts = ServeCounts::default();
+    let mut last_sample: HashMap<&'static str, u64> = HashMap::new();
+    let mut published: HashMap<(u8, u32), u64> = HashMap::new();
+    let mut last_input: Option<Instant> = None;
+    let mut first_input: Option<Instant> = None;
+    let mut last_cleanup = Instant::now();
+    let mut done = false;
+    // A frame is still queued: wait for nothing before the next round.
+    let mut more = false;
+    ready();
+    while !done {
+        let mut woke = false;
+        let r = waitset
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    if id.has_event_from(&guard) {
+                        woke = true;
+                    }
+                    CallbackProgression::Continue
+                },
+                if more {
+                    Duration::ZERO
+                } else {
+                    Duration::from_millis(200)
+                },
+            )
+            .map_err(io2("waiting"))?;
+        // `Interrupt` is any signal iceoryx2 catches (SIGTSTP, SIGCONT, SIGUSR1, …, and
+        // SIGINT/SIGTERM themselves, which the next wait then reports): only a termination
+        // request ends the loop.
+        if r == WaitSetRunResult::TerminationRequest {
+            break;
+        }
+        if woke {
+            let _ = listener.try_wait(|_| {});
+        }
+        // Tracker samples first, so that the frame that follows finds its pose; then one
+        // frame, and back to the wait (at once when more are queued), the results of that
+        // frame published first. Frames coming faster than they are detected thus never
+        // starve the tracker's queue (it would overflow and later frames lose their
+        // poses), a stop request is seen between any two frames, and a phase goes out as
+        // soon as its frame is done.
+        let mut outputs: Vec<LiveOutput> = Vec::new();
+        let mut gap = |key: &'static str, sample: u64, counts: &mut ServeCounts| {
+            if let Some(&prev) = last_sample.get(key) {
+                if sample > prev + 1 {
+                    let lost = sample - prev - 1;
+                    if key == "frames" {
+                        counts.dropped += lost;
+                    } else {
+                        counts.poses_dropped += lost;
+                    }
+                } else if sample <= prev {
+                    counts.restarts += 1;
+                }
+            }
+            last_sample.insert(key, sample);
+        };
+        while let Some(s) = pose_sub.receive().map_err(io2("receiving a pose"))? {
+            let m = *s.payload();
+            counts.poses += 1;
+            last_input = Some(Instant::now());
+            gap("poses", m.sample, &mut counts);
+            if m.status != 0 {
+                counts.rejected += 1;
+                on_event(ServeEvent::Rejected(format!(
+                    "pose sample {}: tracker status {}",
+                    m.sample, m.status
+                )));
+                continue;
+            }
+            match engine.on_pose(
+                m.sequence,
+                m.timestamp_ns as f64 / 1e9,
+                m.quaternion,
+                m.translation,
+            ) {
+                Ok(o) => outputs.extend(o),
+                Err(e) => {
+                    counts.rejected += 1;
+                    on_event(ServeEvent::Rejected(e.to_string()));
+                }
+            }
+        }
+        more = false;
+        if let Some(s) = frame_sub.receive().map_err(io2("receiving a frame"))? {
+            more = true;
+            let h = *s.user_header();
+            counts.frames += 1;
+            last_input = Some(Instant::now());
+            gap("frames", h.sample, &mut counts);
+            let (w, hh) = (h.width as usize, h.height as usize);
+            // The pixels are read where they lie, in shared memory.
+            if let Some(view) = GrayView::new(w, hh, s.payload()) {
+                published.insert((h.sequence.min(255) as u8, h.frame), h.published_ns);
+                match engine.on_frame(h.sequence, h.frame, h.timestamp_ns as f64 / 1e9, view) {
+                    Ok(o) => outputs.extend(o),
+                    Err(e) => {
+                        counts.rejected += 1;
+                        on_event(ServeEvent::Rejected(e.to_string()));
+                    }
+                }
+            } else {
+                counts.rejected += 1;
+                on_event(ServeEvent::Rejected(format!(
+                    "frame sample {}: header says {w}×{hh}, payload has {} bytes",
+                    h.sample,
+                    s.payload().len()
+                )));
+            }
+        }
+        // Cycle results whose shared-parameter refresh finished meanwhile.
+        outputs.extend(engine.poll());
+        for out in outputs {
+            match out {
+                LiveOutput::Phase(p) => {
+                    let key = p.cycle * fpc + p.phase;
+                    let sent = [1u8, 2]
+                        .iter()
+                        .filter_map(|&s| published.remove(&(s, key)))
+                        .max()
+                        .unwrap_or(0);
+                    let mut msg = phase_msg(&engine, &p);
+                    msg.published_ns = ipc::wall_ns();
+                    msg.latency_ns = msg.published_ns.saturating_sub(sent);
+                    msg.frames_dropped = counts.dropped;
+                    msg.rejected = counts.rejected;
+                    let _ = phase_pub.send_copy(msg);
+                    let _ = notifier.notify();
+                    counts.phases += 1;
+                    on_event(ServeEvent::Phase(&p, &msg));
+                }
+                LiveOutput::Cycle(c) => {
+                    let msg = cycle_msg(&c, &counts);
+                    let _ = cycle_pub.send_copy(msg);
+                    let _ = notifier.notify();
+                    counts.cycles += 1;
+                    on_event(ServeEvent::Cycle(&c, &msg));
+                    if stop.cycles.is_some_and(|n| counts.cycles >= n) {
+                        done = true;
+                    }
+                }
+                LiveOutput::Rejected(r) => {
+                    counts.rejected += 1;
+                    on_event(ServeEvent::Rejected(r.to_string()));
+                }
+                LiveOutput::Fallback(why) => on_event(ServeEvent::Fallback(why)),
+            }
+        }
+        // Publish times of frames whose phase never completed go after two cycles.
+        if published.len() > 4 * fpc as usize {
+            if let Some(&newest) = published.keys().map(|(_, f)| f).max() {
+                published.retain(|&(_, f), _| f + 2 * fpc > newest);
+            }
+        }
+        if last_cleanup.elapsed() > Duration::from_secs(1) {
+            last_cleanup = Instant::now();
+            let dead = ipc::cleanup_dead_nodes();
+            if dead > 0 {
+                counts.dead_nodes += dead as u64;
+                on_event(ServeEvent::DeadNodes(dead));
+            }
+        }
+        if first_input.is_none() {
+            first_input = last_input;
+        }
+        if let (Some(idle), Some(last)) = (stop.idle, last_input) {
+            if last.elapsed() > idle {
+                done = true;
+            }
+        }
+    }
+    // A cycle whose refresh was still running is published before the engine stops.
+    for out in engine.flush() {
+        if let LiveOutput::Cycle(c) = out {
+            let msg = cycle_msg(&c, &counts);
+            let _ = cycle_pub.send_copy(msg);
+            let _ = notifier.notify();
+            counts.cycles += 1;
+            on_event(ServeEvent::Cycle(&c, &msg));
+        }
+    }
+    if let (Some(a), Some(b)) = (first_input, last_input) {
+        counts.active_s = b.duration_since(a).as_secs_f64();
+    }
+    Ok((counts, engine))
+}
+
+/// A cycle's result in its fixed message (NaN where a protocol has no test markers or a
+/// shared parameter is not identified).
+fn cycle_msg(c: &crate::live::LiveCycle, counts: &ServeCounts) -> CycleMsg {
+    let nan = f64::NAN;
+    let lopo = c.leave_one_phase_out;
+    let cross = c.cross_cycle;
+    let mut m = CycleMsg {
+        cycle: c.cycle,
+        solved: c.solved as u32,
+        lopo_cr_mm: lopo.map_or(nan, |v| v.cr_mm),
+        lopo_tre_mm: lopo.map_or(nan, |v| v.tre_mm),
+        cross_cr_mm: cross.map_or(nan, |v| v.cr_mm),
+        cross_tre_mm: cross.map_or(nan, |v| v.tre_mm),
+        frames: counts.frames,
+        frames_dropped: counts.dropped,
+        rejected: counts.rejected,
+        estimated: 0,
+        identified: 0,
+        offset_mm: nan,
+        offset_ci95_mm: [nan; 2],
+        lag_s: nan,
+        lag_ci95_s: [nan; 2],
+        applied: 0,
+        reserved: 0,
+    };
+    if let Some(e) = &c.estimated {
+        for (bit, p) in [(1u32, &e.offset_mm), (2, &e.lag_s)] {
+            if p.estimated {
+                m.estimated |= bit;
+            }
+            if p.is_applied() {
+                m.applied |= bit;
+            }
+            if let (Some(v), Some(ci)) = (p.value, p.ci95) {
+                m.identified |= bit;
+                if bit == 1 {
+                    m.offset_mm = v;
+                    m.offset_ci95_mm = ci;
+                } else {
+                    m.lag_s = v;
+                    m.lag_ci95_s = ci;
+                }
+            }
+        }
+    }
+    m
+}
+
+/// A phase as a result gives it, in a fixed message.
+fn phase_msg(engine: &LiveEngine, p: &LivePhase) -> PhaseMsg {
+    let meta = engine.meta();
+    let mut m = PhaseMsg {
+        cycle: p.cycle,
+        phase: p.phase,
+        ..PhaseMsg::default()
+    };
+    for (s, f) in p.frames.iter().enumerate() {
+        let Some(f) = f else { continue };
+        m.marker_count[s] = f.markers.len().min(MAX_MARKERS) as u32;
+        for (i, mk) in f.markers.iter().take(MAX_MARKERS).enumerate() {
+            if let Some(px) = mk {
+                m.markers_px[s][i] = *px;
+                m.found_mask[s] |= 1 << i;
+            }
+        }
+    }
+    let Some(sol) = &p.solution else { return m };
+    let mode = engine.config().rotation;
+    let (theta, axis, rv) = describe_rotation(mode, &sol.params);
+    m.solved = 1;
+    m.stop = match sol.stop {
+        crate::solve::pso::StopRule::Target => 1,
+        crate::solve::pso::StopRule::Stagnation => 2,
+        crate::solve::pso::StopRule::MaxIter => 3,
+    };
+    m.iterations = sol.iterations;
+    m.theta_rad = theta;
+    m.axis = axis;
+    m.rotation_vector = rv;
+    m.fitness = sol.fitness;
+    let r = breast_rotation(mode, &sol.params);
+    let t = bracket_to_breast(&r, meta.bracket_to_breast_translation_mm);
+    for (s, f) in p.frames.iter().enumerate() {
+        if let Some(f) = f {
+            let itb = t * f.image_to_bracket;
+            for row in 0..4 {
+                for col in 0..4 {
+                    m.image_to_breast[s][row * 4 + col] = itb[(row, col)];
+                }
+            }
+        }
+    }
+    m
+}
