@@ -1,9 +1,13 @@
 //! The simulated 4-D phantom (`sonocal simulate`): two sequences × N cycles × 90
-//! frames of B-mode images with tracked probe poses and the ground truth.
+//! frames of B-mode images with tracked probe poses and the ground truth. Uses the
+//! recording (what it produces), geometry, rng and par only; [`phantom`] moves it,
+//! [`ultrasound`] draws the frame and the classic ball, [`echo`] and [`pulse`] the
+//! pulse-echo ball, [`family`] the scenarios.
 
 pub mod echo;
 pub mod family;
 pub mod phantom;
+pub mod pulse;
 pub mod ultrasound;
 
 use std::sync::Arc;
@@ -15,11 +19,11 @@ pub use family::Scenario;
 pub use phantom::{Fidelity, MotionConfig};
 pub use ultrasound::UltrasoundConfig;
 
-use crate::dataset::{
-    Dataset, DatasetMeta, EchoTruth, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
-};
 use crate::geometry::rotation_vector;
 use crate::image::GrayImage;
+use crate::recording::{
+    Dataset, DatasetMeta, EchoTruth, FrameEntry, FrameSource, PoseSample, Truth, TruthPhase,
+};
 use crate::rng::SplitMix64;
 use phantom::{tracker_noise, Motion};
 use ultrasound::{BallInImage, Scene};
@@ -63,7 +67,7 @@ impl SimConfig {
             return Err(format!("lag {} s: must be within ±1 s", self.lag_s));
         }
         let r = self.ultrasound.ball_radius_mm;
-        if !(r.is_finite() && r > 0.0 && r <= crate::dataset::MAX_BALL_RADIUS_MM) {
+        if !(r.is_finite() && r > 0.0 && r <= crate::recording::MAX_BALL_RADIUS_MM) {
             return Err(format!(
                 "ball radius {r} mm: must be above 0 and at most 10 mm"
             ));
@@ -88,7 +92,7 @@ impl SimConfig {
             // The classic cap echo's peak is on the sphere's surface, one radius up.
             EchoModel::Classic => r,
             EchoModel::Pulse(p) => {
-                echo::cap_profile(p, r, self.meta.image.probe_thickness_mm / 4.0).0
+                pulse::cap_profile(p, r, self.meta.image.probe_thickness_mm / 4.0).0
             }
         };
         EchoTruth {
@@ -142,7 +146,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             };
             // The frame grabber stamps whole nanoseconds; the scene is at the instant
             // the stamp stands for, `lag` earlier on the tracker's clock.
-            let stamp = crate::dataset::whole_ns(t + lag);
+            let stamp = crate::recording::whole_ns(t + lag);
             let at = stamp - lag;
             let scene = scene_at(&motion, seq, at, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
@@ -181,7 +185,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             .into_iter()
             .enumerate()
             .map(|(k, t)| {
-                let t = crate::dataset::whole_ns(t);
+                let t = crate::recording::whole_ns(t);
                 let mut pose = motion.probe_in_tracker(seq, t);
                 if realistic {
                     pose = pose.compose(&tracker_noise(&mut noise_rng, &config.motion));
@@ -221,7 +225,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             lag_s: (lag != 0.0).then_some(lag),
             echo: (config.ultrasound.echo != EchoModel::Classic
                 || config.ultrasound.ball_radius_mm != meta.ball_radius_mm
-                || meta.ball_radius_mm != crate::dataset::DEFAULT_BALL_RADIUS_MM)
+                || meta.ball_radius_mm != crate::recording::DEFAULT_BALL_RADIUS_MM)
                 .then(|| config.echo_truth()),
         },
     }
@@ -287,7 +291,16 @@ pub fn render_frames(
 /// whichever order or batch frames are rendered in (each frame's speckle has its own seed).
 pub fn render_frame(config: &SimConfig, (seq, f, _, scene): &PlannedFrame) -> GrayImage {
     let mut rng = SplitMix64::derive(config.seed, 1000 + ((*seq as u64) << 32) + *f as u64);
-    ultrasound::render(scene, &config.ultrasound, &mut rng)
+    render(scene, &config.ultrasound, &mut rng)
+}
+
+/// Renders one frame; `rng` drives the speckle. The balls' echo is drawn by
+/// `config.echo`: the classic drawing ([`ultrasound`]) or the pulse-echo model ([`pulse`]).
+pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) -> GrayImage {
+    match &config.echo {
+        EchoModel::Classic => ultrasound::render_classic(scene, config, rng),
+        EchoModel::Pulse(p) => pulse::render_pulse(scene, config, p, rng),
+    }
 }
 
 /// Simulates an acquisition into an in-memory [`Dataset`].
