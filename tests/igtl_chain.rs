@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, ChildStderr, ChildStdout, Command, Stdio};
 use std::time::Duration;
 
-use common::live::{bin, calibrate_offline, start_serve_head, Watchdog};
+use common::live::{bin, calibrate_offline, serve_log, start_serve_head, Watchdog};
 use common::{p, scratch};
 use sonocal::dataset::Dataset;
 use sonocal::geometry::Pose;
@@ -168,10 +168,7 @@ fn pyigtl_server_to_igtl_acquire_to_serve_to_pyigtl_client_gives_calibrates_resu
     let (mut server, mut server_out, port) = pyigtl_server(&dog, &py, &d, &[]);
     let acquire = igtl_acquire(&dog, &data, &port, &service);
 
-    let mut serve = serve;
-    let status = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(status.success(), "serve failed:\n{log}");
+    let log = serve_log(serve, log);
     assert!(client.wait().expect("client").success());
     let sent = line_after(&mut server_out, "igtl-server: sent ");
     assert!(server.wait().expect("server").success());
@@ -275,7 +272,7 @@ fn a_crashed_server_is_reconnected_and_the_gap_counted() {
     let dog = Watchdog::new(Duration::from_secs(150));
     let service = format!("sonocal-test-igtl-crash-{}", std::process::id());
     let json = d.join("live.json");
-    let (mut serve, log, _) = start_serve_head(
+    let (serve, log, _) = start_serve_head(
         &dog,
         &data,
         &service,
@@ -303,9 +300,7 @@ fn a_crashed_server_is_reconnected_and_the_gap_counted() {
         &d,
         &["--speed", "2", "--port", &port, "--from", &resume_s],
     );
-    let status = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(status.success(), "serve failed:\n{log}");
+    let log = serve_log(serve, log);
     assert!(second.wait().expect("second server").success());
     let acq = stop(acquire);
     // Two at least: a reconnection can land in the crashing server's backlog and be reset.

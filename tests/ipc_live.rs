@@ -11,7 +11,8 @@ use std::process::{Command, Stdio};
 use std::time::Duration;
 
 use common::live::{
-    acquire, bin, calibrate_offline, csv_rows, live_dataset, start_serve, summary_count, Watchdog,
+    acquire, bin, calibrate_offline, csv_rows, live_dataset, serve_log, start_serve, summary_count,
+    Watchdog,
 };
 use common::scratch;
 
@@ -82,7 +83,7 @@ fn replay_through_the_live_stack(backend: &str, rate: &str) {
     let live = dir.join("live.json");
     let dog = Watchdog::new(Duration::from_secs(120));
     // Returns once the engine's subscribers exist (samples sent before are not kept).
-    let (mut serve, log) = start_serve(
+    let (serve, log) = start_serve(
         &dog,
         &data,
         &service,
@@ -102,9 +103,7 @@ fn replay_through_the_live_stack(backend: &str, rate: &str) {
     let mut poses = acquire("--poses");
     assert!(frames.wait().expect("frames").success());
     assert!(poses.wait().expect("poses").success());
-    let status = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(status.success(), "serve failed:\n{log}");
+    let log = serve_log(serve, log);
     assert!(
         log.contains("0 dropped, 0 tracker samples dropped, 0 rejected"),
         "{log}"
@@ -339,7 +338,7 @@ fn a_flood_of_frames_never_starves_the_tracker() {
     let data = live_dataset(&dir, "2");
     let service = format!("sonocal-test-flood-{}", std::process::id());
     let dog = Watchdog::new(Duration::from_secs(120));
-    let (mut serve, log) = start_serve(
+    let (serve, log) = start_serve(
         &dog,
         &data,
         &service,
@@ -356,9 +355,7 @@ fn a_flood_of_frames_never_starves_the_tracker() {
     let mut poses = acquire(&dog, &data, "--poses", "4", &service);
     assert!(frames.wait().expect("frames").success());
     assert!(poses.wait().expect("poses").success());
-    let status = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(status.success(), "serve failed:\n{log}");
+    let log = serve_log(serve, log);
     // The flood happened: the engine could not keep up with the frames.
     assert!(
         summary_count(&log, " dropped,") > 0,

@@ -11,7 +11,7 @@ mod common;
 use std::process::{Command, Stdio};
 use std::time::Duration;
 
-use common::live::{calibrate_offline, start_serve, Watchdog};
+use common::live::{calibrate_offline, serve_log, start_serve, Watchdog};
 use common::{p, scratch};
 
 const ROOT: &str = env!("CARGO_MANIFEST_DIR");
@@ -46,7 +46,7 @@ fn acquire_py_drives_serve_to_calibrates_answers() {
     let dog = Watchdog::new(Duration::from_secs(150));
     let service = format!("sonocal-test-py-{}", std::process::id());
     let live = d.join("live.json");
-    let (mut serve, log) = start_serve(
+    let (serve, log) = start_serve(
         &dog,
         &data,
         &service,
@@ -59,9 +59,7 @@ fn acquire_py_drives_serve_to_calibrates_answers() {
             .args([p(&data), "--service", &service, "--rate", "real"])
             .stderr(Stdio::piped()),
     );
-    let status = serve.wait().expect("serve");
-    let log = log.join().expect("log");
-    assert!(status.success(), "serve failed:\n{log}");
+    let log = serve_log(serve, log);
     let a = acq.wait_with_output().expect("acquire.py");
     assert!(a.status.success(), "{}", String::from_utf8_lossy(&a.stderr));
     assert!(

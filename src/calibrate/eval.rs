@@ -21,6 +21,7 @@ use crate::geometry::{breast_rotation, RotationMode};
 use crate::calibrate::config::RECALL_GATE_PX;
 use crate::calibrate::frames::{observations, FrameMarkers, PhaseResult};
 pub use crate::calibrate::stats::median;
+use crate::calibrate::uncertainty::Uncertainty;
 use crate::geometry::{describe_rotation, rotation_angle_between};
 use crate::recording::Dataset;
 
@@ -338,7 +339,7 @@ pub fn evaluate_truth(
     frames: &[FrameMarkers],
     phases: &[PhaseResult],
     mode: RotationMode,
-    uncertainty: Option<&crate::calibrate::uncertainty::Uncertainty>,
+    uncertainty: Option<&Uncertainty>,
 ) -> Option<TruthEvaluation> {
     let truth = ds.truth.as_ref()?;
     let mut rot = Vec::new();

@@ -164,7 +164,7 @@ pub struct Calibration {
     pub estimated: Option<Estimated>,
     /// Each phase's rotation uncertainty and each marker's residuals (the bright-sphere
     /// detector only).
-    pub uncertainty: Option<crate::calibrate::uncertainty::Uncertainty>,
+    pub uncertainty: Option<uncertainty::Uncertainty>,
     /// Findings about this calibration (dataset warnings are in the dataset).
     pub warnings: Vec<String>,
 }
@@ -275,9 +275,7 @@ pub fn solve_phases_on(
         Ok(results) => {
             for (&i, r) in work.iter().zip(&results) {
                 let key = phases[i].cycle * fpc + phases[i].phase;
-                phases[i].solution = Some(crate::calibrate::backend::finish_swarm(
-                    &solver, key, &obs[i], r,
-                ));
+                phases[i].solution = Some(backend::finish_swarm(&solver, key, &obs[i], r));
                 progress();
             }
             (
@@ -382,7 +380,7 @@ pub fn calibrate_detected_on(
             .map(|c| (a.sensitivities.as_slice(), c))
     });
     let uncertainty = (config.detector == Detector::Markers).then(|| {
-        crate::calibrate::uncertainty::uncertainty(
+        uncertainty::uncertainty(
             ds,
             &frames,
             &phases,

@@ -22,6 +22,7 @@ use nalgebra::{DMatrix, DVector, Matrix3, Vector3};
 use serde::Serialize;
 
 use crate::calibrate::frames::{observations, FrameMarkers, PhaseResult};
+use crate::calibrate::stats::median;
 use crate::geometry::{breast_rotation, describe_rotation, rotation_vector, RotationMode};
 use crate::recording::Dataset;
 use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
@@ -112,9 +113,7 @@ impl Uncertainty {
         let of = |f: fn(&PhaseUncertainty) -> f64| -> Vec<f64> {
             self.phases.iter().flatten().map(f).collect()
         };
-        crate::calibrate::stats::median(&of(|p| p.rotation_sigma_deg)).zip(
-            crate::calibrate::stats::median(&of(|p| p.rotation_ci95_deg)),
-        )
+        median(&of(|p| p.rotation_sigma_deg)).zip(median(&of(|p| p.rotation_ci95_deg)))
     }
 }
 
@@ -324,7 +323,7 @@ pub fn uncertainty(
         })
         .collect();
     let all: Vec<f64> = rms.iter().flatten().copied().collect();
-    let limit = crate::calibrate::stats::median(&all).map_or(f64::INFINITY, |m| OUTLIER_RMS * m);
+    let limit = median(&all).map_or(f64::INFINITY, |m| OUTLIER_RMS * m);
     let outliers: Vec<usize> = (0..phases.len())
         .filter(|&i| rms[i].is_some_and(|r| r > limit))
         .collect();

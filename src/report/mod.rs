@@ -11,6 +11,7 @@ pub mod plot;
 
 pub use figures::{detections_figure, marker_error_figure, theta_figure};
 
+use crate::calibrate::estimate::{Estimated, ParamEstimate};
 use crate::calibrate::eval::CrTre;
 use crate::calibrate::{Calibration, MarkerRow};
 use crate::geometry::describe_rotation;
@@ -137,8 +138,8 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
 
 /// The `estimated` block (docs/formats.md): per parameter its value, 95 % interval and whether
 /// the data identify it, with the fit's record.
-pub fn estimated_json(e: &crate::calibrate::estimate::Estimated) -> Value {
-    let param = |p: &crate::calibrate::estimate::ParamEstimate| {
+pub fn estimated_json(e: &Estimated) -> Value {
+    let param = |p: &ParamEstimate| {
         json!({
             "estimated": p.estimated,
             "value": p.value,
@@ -168,7 +169,7 @@ pub fn estimated_json(e: &crate::calibrate::estimate::Estimated) -> Value {
 }
 
 /// One line per shared parameter, for people.
-pub fn estimated_lines(e: &crate::calibrate::estimate::Estimated) -> String {
+pub fn estimated_lines(e: &Estimated) -> String {
     let mut s = String::new();
     for (name, p, unit, scale) in [
         ("echo-to-centre offset", &e.offset_mm, "mm", 1.0),

@@ -81,6 +81,18 @@ pub fn start_serve(
     (child, log)
 }
 
+/// Waits for `serve` to end by itself, asserts it succeeded, and returns what it said.
+pub fn serve_log(mut serve: Child, log: std::thread::JoinHandle<String>) -> String {
+    let status = serve.wait().expect("serve");
+    let log = log.join().expect("log");
+    assert!(
+        status.success(),
+        "serve failed:
+{log}"
+    );
+    log
+}
+
 /// [`start_serve`], also returning what serve said before it subscribed (the backend, the
 /// OpenIGTLink address).
 pub fn start_serve_head(

@@ -55,13 +55,13 @@ pub fn estimate_and_apply(
         config.rotation,
         config.fitness,
     );
-    let (est, fit) = crate::calibrate::estimate::estimate(&problem, config.estimate);
+    let (est, fit) = super::estimate(&problem, config.estimate);
     let s = est.applied();
-    let (mask, covariance) = crate::calibrate::estimate::error_covariance(&est, &fit);
+    let (mask, covariance) = super::error_covariance(&est, &fit);
     // How each phase moves with the shared parameters, for its uncertainty.
     let n_phases = phases.len();
     let spread = |problem: &Problem<'_>| {
-        let sens = crate::calibrate::estimate::sensitivities(problem, s, mask);
+        let sens = super::sensitivities(problem, s, mask);
         let mut out = vec![None; n_phases];
         for (k, &i) in solved.iter().enumerate() {
             out[i] = sens[k].clone();

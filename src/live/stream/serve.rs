@@ -197,9 +197,9 @@ pub fn serve(
                 }
             }
         }
-        more = false;
-        if let Some(s) = frame_sub.receive().map_err(io2("receiving a frame"))? {
-            more = true;
+        let frame = frame_sub.receive().map_err(io2("receiving a frame"))?;
+        more = frame.is_some();
+        if let Some(s) = frame {
             let h = *s.user_header();
             counts.frames += 1;
             last_input = Some(Instant::now());
