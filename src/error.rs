@@ -81,6 +81,16 @@ pub fn cut(s: &str, max: usize) -> String {
     }
 }
 
+/// A number as a message shows it: as written when it is of a reasonable size, in
+/// exponent notation when very large or small (1e308 is not printed as 309 digits).
+pub fn shown_number(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() || (1e-6..1e15).contains(&v.abs()) {
+        format!("{v}")
+    } else {
+        format!("{v:e}")
+    }
+}
+
 /// A value from the input as an error quotes it: in quotes, cut to
 /// [`MAX_SHOWN_CHARS`] characters.
 pub fn shown(s: &str) -> String {

@@ -12,6 +12,23 @@ use nalgebra::{Matrix3, Matrix4, UnitQuaternion, Vector3, Vector4};
 pub const QUAT_NORM_WARN: f64 = 1e-3;
 /// Quaternion norms further than this from 1 are rejected (docs/model.md).
 pub const QUAT_NORM_REJECT: f64 = 0.05;
+/// The largest coordinate a geometry or a tracker translation may have (100 m): a
+/// finite but absurd value (1e300 mm) would calibrate into overflow.
+pub const MAX_COORDINATE_MM: f64 = 100_000.0;
+
+/// Why a tracker translation is not one (not finite, or beyond ±[`MAX_COORDINATE_MM`]).
+pub fn check_translation(t: [f64; 3]) -> Result<(), String> {
+    if let Some(v) = t
+        .iter()
+        .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM)
+    {
+        return Err(format!(
+            "translation component {} is not within ±{MAX_COORDINATE_MM} mm",
+            crate::error::shown_number(*v)
+        ));
+    }
+    Ok(())
+}
 
 /// The image-to-probe transform `T_I^S` of eq. 6, with the millimetre-per-pixel
 /// reading of the paper's α and β (erratum E2).

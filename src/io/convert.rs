@@ -105,8 +105,17 @@ fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Erro
 }
 
 /// The probe pose of a frame: `SonocalProbeToTrackerPose` when present, else the
-/// rigid `ProbeToTrackerTransform` (refused when scaled or sheared).
+/// rigid `ProbeToTrackerTransform` (refused when scaled or sheared); none when the
+/// frame's `ProbeToTrackerTransformStatus` is INVALID, whichever field carries the pose.
 fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3])>> {
+    let status = info
+        .fields
+        .get(&format!("{PROBE_TRANSFORM}TransformStatus"));
+    if info.transform(PROBE_TRANSFORM).is_some_and(|t| !t.ok)
+        || status.is_some_and(|v| v.trim().eq_ignore_ascii_case("INVALID"))
+    {
+        return Ok(None);
+    }
     if let Some(v) = info.fields.get(FIELD_POSE) {
         let n: Vec<f64> = v
             .split_whitespace()
@@ -131,7 +140,10 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
                 format!("{FIELD_POSE}: quaternion norm {norm:.4} is more than 0.05 from 1"),
             ));
         }
-        return Ok(Some((q, [n[4], n[5], n[6]])));
+        let t = [n[4], n[5], n[6]];
+        crate::geometry::check_translation(t)
+            .map_err(|m| frame_err(path, info, format!("{FIELD_POSE}: {m}")))?;
+        return Ok(Some((q, t)));
     }
     let Some(t) = info.transform(PROBE_TRANSFORM) else {
         return Err(frame_err(
@@ -156,6 +168,8 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
     }
     let q = UnitQuaternion::from_matrix(&r);
     let tr = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
+    crate::geometry::check_translation([tr.x, tr.y, tr.z])
+        .map_err(|m| frame_err(path, info, format!("{PROBE_TRANSFORM}Transform: {m}")))?;
     Ok(Some(([q.w, q.i, q.j, q.k], [tr.x, tr.y, tr.z])))
 }
 

@@ -33,10 +33,27 @@ use crate::solve::SolverConfig;
 
 mod cycle;
 
+use super::order::{FrameStamp, Order, Settled, Verdict};
 use super::output::{LiveCounts, LiveCycle, LiveOutput, LivePhase, Reject};
 
 /// Frames of one sequence that may wait for their tracker sample (20 s at 30 fps).
 pub const MAX_WAITING: usize = 600;
+/// Tracker time kept behind a sequence's newest sample, s: longer than frames may wait
+/// ([`MAX_WAITING`] at 30 fps). Older samples are shed and counted.
+pub const POSE_WINDOW_S: f64 = 30.0;
+/// Tracker samples kept per sequence whatever their times (32 s at 1 kHz); beyond it
+/// the oldest are shed and counted.
+pub const MAX_POSES: usize = 32_768;
+/// Frames waiting for the other sequence's frame of their phase (the curves are scanned
+/// one after the other, so a whole scan of one curve may wait: 36 min at 30 fps); beyond
+/// it the oldest are shed and counted.
+pub const MAX_UNPAIRED: usize = 65_536;
+/// Tracker samples the live estimation keeps per sequence (from its oldest frame still
+/// needed: 73 min at 60 Hz); beyond it the oldest are shed and counted.
+pub const MAX_ESTIMATION_POSES: usize = 262_144;
+/// Cycles of phases kept for a result file ([`LiveEngine::keep_history`]; ~40 kB a
+/// cycle): beyond it the oldest cycle is shed and counted, and the result says so.
+pub const MAX_HISTORY_CYCLES: usize = 2000;
 
 #[derive(Debug)]
 struct Waiting {
@@ -93,7 +110,12 @@ pub struct LiveEngine {
     config: CalibrationConfig,
     solver: SolverConfig,
     poses: [Vec<PoseSample>; 2],
-    last_frame: [Option<u32>; 2],
+    /// Each sequence's tracker times and frames in order, a wild value held until the
+    /// next says what it was ([`super::order`]); what is held waits beside it.
+    pose_order: [Order<f64>; 2],
+    held_pose: [Option<PoseSample>; 2],
+    frame_order: [Order<FrameStamp>; 2],
+    held_frame: [Option<Waiting>; 2],
     /// Timestamp of each sequence's last frame given its pose.
     last_t: [f64; 2],
     waiting: [VecDeque<Waiting>; 2],
@@ -120,6 +142,12 @@ fn sequence_index(sequence: u32) -> Result<usize, Reject> {
 
 impl LiveEngine {
     pub fn new(meta: DatasetMeta, config: CalibrationConfig) -> Self {
+        let period = if meta.fps > 0.0 { 1.0 / meta.fps } else { 0.1 };
+        let frame_limit = FrameStamp {
+            index: meta.frames_per_cycle.max(1),
+            t: period,
+        };
+        let pose_limit = meta.max_pose_gap_s;
         LiveEngine {
             ds: Dataset {
                 root: None,
@@ -132,7 +160,10 @@ impl LiveEngine {
             solver: config.solver(),
             config,
             poses: [Vec::new(), Vec::new()],
-            last_frame: [None; 2],
+            pose_order: [Order::new(pose_limit), Order::new(pose_limit)],
+            held_pose: [None, None],
+            frame_order: [Order::new(frame_limit), Order::new(frame_limit)],
+            held_frame: [None, None],
             last_t: [f64::NEG_INFINITY; 2],
             waiting: [VecDeque::new(), VecDeque::new()],
             last: [None, None],
@@ -187,7 +218,23 @@ impl LiveEngine {
     /// Waits for the estimation under way, if any, and returns its cycle's result (at the
     /// end of a run).
     pub fn flush(&mut self) -> Vec<LiveOutput> {
-        self.join_worker()
+        // What was held for the next value, which did not come: taken now.
+        let mut out = Vec::new();
+        for s in 0..2 {
+            if self.pose_order[s].release().is_some() {
+                if let Some(p) = self.held_pose[s].take() {
+                    self.take_pose(s, p);
+                }
+            }
+            if self.frame_order[s].release().is_some() {
+                if let Some(w) = self.held_frame[s].take() {
+                    self.waiting[s].push_back(w);
+                }
+            }
+            out.extend(self.drain(s));
+        }
+        out.extend(self.join_worker());
+        out
     }
 
     /// Detect each frame and solve each phase's swarm on `gpu` (the identities, the chain
@@ -262,9 +309,15 @@ impl LiveEngine {
             truth,
             backend: self.used.clone(),
             estimated: self.shared_latest().cloned(),
-            warnings: uncertainty
-                .iter()
-                .flat_map(|u| u.warnings.clone())
+            warnings: (self.counts.history_shed > 0)
+                .then(|| {
+                    format!(
+                        "the live engine keeps the newest {MAX_HISTORY_CYCLES} cycles for a result: {} earlier phases were shed and are not in it",
+                        self.counts.history_shed
+                    )
+                })
+                .into_iter()
+                .chain(uncertainty.iter().flat_map(|u| u.warnings.clone()))
                 .collect(),
             uncertainty,
         })
@@ -294,24 +347,24 @@ impl LiveEngine {
         };
         let seq = s as u8 + 1;
         let t = crate::recording::whole_ns(t);
-        let finite = t.is_finite() && translation.iter().all(|v| v.is_finite());
-        if let (false, _) | (_, QuatCheck::Reject(_)) = (finite, check_quaternion(q)) {
-            let norm = q.iter().map(|c| c * c).sum::<f64>().sqrt();
+        // The checks `calibrate` makes of poses.csv: a finite time, a unit quaternion,
+        // a translation within reach.
+        let why = if !t.is_finite() {
+            Some("its timestamp is not finite".to_string())
+        } else if let QuatCheck::Reject(n) = check_quaternion(q) {
+            Some(format!(
+                "its quaternion norm {} is more than 0.05 from 1",
+                crate::error::shown_number(n)
+            ))
+        } else {
+            crate::geometry::check_translation(translation).err()
+        };
+        if let Some(why) = why {
             return self.rejected(Reject::Pose {
                 sequence: seq,
                 t,
-                norm,
+                why,
             });
-        }
-        if let Some(prev) = self.poses[s].last() {
-            if t < prev.timestamp_s {
-                let previous = prev.timestamp_s;
-                return self.rejected(Reject::Backwards {
-                    sequence: seq,
-                    t,
-                    previous,
-                });
-            }
         }
         let sample = PoseSample {
             timestamp_s: t,
@@ -319,12 +372,77 @@ impl LiveEngine {
             ndi_quaternion: q,
             line: 0,
         };
+        let checked = self.pose_order[s].check(t);
+        let mut out = Vec::new();
+        match checked.settled {
+            Some(Settled::Confirmed(_)) => {
+                if let Some(h) = self.held_pose[s].take() {
+                    self.take_pose(s, h);
+                }
+            }
+            Some(Settled::Wild(h)) => {
+                self.held_pose[s] = None;
+                self.counts.rejected += 1;
+                out.push(LiveOutput::Rejected(Reject::Wild {
+                    sequence: seq,
+                    what: format!("tracker sample at {h} s"),
+                    next: format!("{t} s"),
+                }));
+            }
+            None => {}
+        }
+        match checked.verdict {
+            Verdict::Take => self.take_pose(s, sample),
+            Verdict::Hold => self.held_pose[s] = Some(sample),
+            Verdict::Back { last } => {
+                return self.rejected(Reject::Backwards {
+                    sequence: seq,
+                    t,
+                    previous: last,
+                });
+            }
+        }
+        out.extend(self.drain(s));
+        Ok(out)
+    }
+
+    /// A tracker sample in order: kept (within [`POSE_WINDOW_S`] and [`MAX_POSES`] of the
+    /// newest; what falls out is counted as shed).
+    fn take_pose(&mut self, s: usize, sample: PoseSample) {
+        let t = sample.timestamp_s;
         if let Some(sh) = &mut self.shared {
             sh.poses[s].push(sample);
+            // The estimation needs the samples from its oldest frame on (the window's, or
+            // one waiting for its phase), a lag's reach before it; with no frame, none
+            // older than the main list keeps. Looked at every 1024 samples.
+            if sh.poses[s].len() % 1024 == 0 {
+                let seq = s as u8 + 1;
+                let waiting = sh.raw.range((seq, 0)..=(seq, u32::MAX)).next().map(|r| r.1 .0);
+                let solved = sh
+                    .window
+                    .iter()
+                    .filter_map(|p| p.frames[s].as_ref())
+                    .map(|f| f.timestamp_s)
+                    .next();
+                let oldest = waiting.into_iter().chain(solved).fold(f64::INFINITY, f64::min);
+                let reach = 1.0 + 2.0 * crate::calibrate::estimate::LAG_BOUND_S;
+                let cut = if oldest.is_finite() {
+                    oldest - reach
+                } else {
+                    t - POSE_WINDOW_S
+                };
+                let list = &mut sh.poses[s];
+                let n = list.partition_point(|p| p.timestamp_s < cut);
+                let n = n.max(list.len().saturating_sub(MAX_ESTIMATION_POSES));
+                // Only what the cap takes was still needed: counted.
+                let needed = list[..n].iter().filter(|p| p.timestamp_s >= cut).count();
+                self.counts.poses_shed += needed as u64;
+                list.drain(..n);
+            }
         }
         self.poses[s].push(sample);
         self.counts.poses += 1;
-        Ok(self.drain(s))
+        self.counts.poses_shed += shed_old(&mut self.poses[s], t - POSE_WINDOW_S);
     }
 
     /// A frame, its pixels read in place. Detection runs now; the phase is solved as soon
@@ -361,28 +479,57 @@ impl LiveEngine {
                 msg: "timestamp is not finite".into(),
             });
         }
-        if let Some(previous) = self.last_frame[s] {
-            if frame <= previous {
-                return self.rejected(Reject::Order {
+        let stamp = FrameStamp { index: frame, t };
+        let checked = self.frame_order[s].check(stamp);
+        let mut out = Vec::new();
+        match checked.settled {
+            Some(Settled::Confirmed(_)) => {
+                if let Some(h) = self.held_frame[s].take() {
+                    self.waiting[s].push_back(h);
+                }
+            }
+            Some(Settled::Wild(h)) => {
+                self.held_frame[s] = None;
+                self.counts.rejected += 1;
+                out.push(LiveOutput::Rejected(Reject::Wild {
+                    sequence: seq,
+                    what: format!("frame {} at {} s", h.index, h.t),
+                    next: format!("frame {frame} at {t} s"),
+                }));
+            }
+            None => {}
+        }
+        if let Verdict::Back { last } = checked.verdict {
+            return self.rejected(if frame <= last.index {
+                Reject::Order {
                     sequence: seq,
                     frame,
-                    previous,
-                });
-            }
+                    previous: last.index,
+                }
+            } else {
+                Reject::Backwards {
+                    sequence: seq,
+                    t,
+                    previous: last.t,
+                }
+            });
         }
-        self.last_frame[s] = Some(frame);
         let backend = Backend::from(self.gpu.as_ref());
         let (detections, failed) = detect_frame_on(&self.config, &self.ds.meta, seq, img, backend);
-        let mut out = Vec::new();
         if let Some(why) = failed {
             out.push(self.gpu_failed(format!("sequence {seq} frame {frame}: {why}")));
         }
         self.counts.frames += 1;
-        self.waiting[s].push_back(Waiting {
+        let w = Waiting {
             frame,
             t,
             detections,
-        });
+        };
+        if checked.verdict == Verdict::Hold {
+            self.held_frame[s] = Some(w);
+            return Ok(out);
+        }
+        self.waiting[s].push_back(w);
         // No tracker for this long: the oldest frames cannot wait any more.
         while self.waiting[s].len() > MAX_WAITING {
             if let Some(w) = self.waiting[s].pop_front() {
@@ -466,6 +613,7 @@ impl LiveEngine {
         let slot = self.pending.entry(key).or_default();
         slot[s] = Some(fm);
         if slot.iter().any(Option::is_none) {
+            self.shed_unpaired();
             return Vec::new();
         }
         let Some(frames) = self.pending.remove(&key) else {
@@ -484,6 +632,25 @@ impl LiveEngine {
         }
         out.extend(self.solve_phase(key, frames));
         out
+    }
+
+    /// Frames waiting for their partner beyond [`MAX_UNPAIRED`] will not be solved: the
+    /// oldest are shed, counted.
+    fn shed_unpaired(&mut self) {
+        let before = self.pending.len();
+        while self.pending.len() > MAX_UNPAIRED {
+            self.pending.pop_first();
+        }
+        let shed = before - self.pending.len();
+        if shed > 0 {
+            self.counts.unpaired_shed += shed as u64;
+            if let Some(sh) = &mut self.shared {
+                let fpc = self.ds.meta.frames_per_cycle.max(1);
+                let pending = &self.pending;
+                sh.raw
+                    .retain(|&(_, f), _| pending.contains_key(&(f / fpc, f % fpc)));
+            }
+        }
     }
 
     fn solve_phase(
@@ -540,7 +707,20 @@ impl LiveEngine {
         let obs = phase_observations(&self.ds.meta, [frames[0].as_ref(), frames[1].as_ref()]);
         let key = cycle * fpc + phase;
         let backend = Backend::from(self.gpu.as_ref());
-        let (solution, failed) = solve_phase_on(&self.solver, key, &obs, backend);
+        let (mut solution, failed) = solve_phase_on(&self.solver, key, &obs, backend);
+        // As offline: a number that is not finite is never a result.
+        if solution
+            .as_ref()
+            .is_some_and(|s| !(s.fitness.is_finite() && s.params.iter().all(|x| x.is_finite())))
+        {
+            solution = None;
+            self.counts.rejected += 1;
+            out.push(LiveOutput::Rejected(Reject::Phase {
+                cycle,
+                phase,
+                msg: "the calibration gave a non-finite rotation or fitness (check dataset.json's geometry and the poses): not solved".into(),
+            }));
+        }
         if let (Some(sh), Some(sol)) = (&mut self.shared, &solution) {
             sh.window.push_back(WindowPhase {
                 cycle,
@@ -572,6 +752,10 @@ impl LiveEngine {
                 frames: hidx,
                 solution: solution.clone(),
             });
+            let max_phases = MAX_HISTORY_CYCLES * fpc as usize;
+            if hp.len() > max_phases {
+                self.counts.history_shed += trim_history(hf, hp, max_phases - max_phases / 10);
+            }
         }
         let st = self.cycles.entry(cycle).or_default();
         let mut idx = [None, None];
@@ -592,4 +776,44 @@ impl LiveEngine {
         }
         out
     }
+}
+
+/// Sheds the samples of `list` before `cut` (a little late: only once the oldest is a
+/// second past it, so that the list is not shifted on every sample) and any beyond
+/// [`MAX_POSES`]; returns how many.
+fn shed_old(list: &mut Vec<PoseSample>, cut: f64) -> u64 {
+    let mut n = 0;
+    if list.first().is_some_and(|p| p.timestamp_s < cut - 1.0) {
+        n = list.partition_point(|p| p.timestamp_s < cut);
+    }
+    if list.len() - n > MAX_POSES + MAX_POSES / 8 {
+        n = list.len() - MAX_POSES;
+    }
+    list.drain(..n);
+    n as u64
+}
+
+/// Keeps the history's newest phases, at most `keep` of them and whole cycles (the
+/// oldest cycle partly kept is shed too); returns the phases shed.
+fn trim_history(frames: &mut Vec<FrameMarkers>, phases: &mut Vec<PhaseResult>, keep: usize) -> u64 {
+    if phases.len() <= keep {
+        return 0;
+    }
+    let mut cycles: Vec<u32> = phases.iter().map(|p| p.cycle).collect();
+    cycles.sort_unstable();
+    // The cycle of the oldest phase kept, moved on to the next whole cycle.
+    let cut = cycles[phases.len() - keep - 1];
+    let before = phases.len();
+    let old = std::mem::take(frames);
+    let mut old: Vec<Option<FrameMarkers>> = old.into_iter().map(Some).collect();
+    phases.retain(|p| p.cycle > cut);
+    for p in phases.iter_mut() {
+        for f in p.frames.iter_mut() {
+            *f = f.and_then(|i| old.get_mut(i)?.take()).map(|fm| {
+                frames.push(fm);
+                frames.len() - 1
+            });
+        }
+    }
+    (before - phases.len()) as u64
 }

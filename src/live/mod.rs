@@ -6,8 +6,12 @@
 //! `output.rs` what it hands out.
 
 mod engine;
+pub mod order;
 mod output;
 pub mod stream;
 
-pub use engine::{LiveEngine, ESTIMATION_CYCLES, MAX_WAITING};
+pub use engine::{
+    LiveEngine, ESTIMATION_CYCLES, MAX_ESTIMATION_POSES, MAX_HISTORY_CYCLES, MAX_POSES, MAX_UNPAIRED, MAX_WAITING,
+    POSE_WINDOW_S,
+};
 pub use output::{LiveCounts, LiveCycle, LiveOutput, LivePhase, Reject};

@@ -21,9 +21,9 @@ pub enum Reject {
         want_w: usize,
         want_h: usize,
     },
-    #[error("sequence {sequence}: pose at t = {t} s is not finite or its quaternion norm {norm} is not 1")]
-    Pose { sequence: u8, t: f64, norm: f64 },
-    #[error("sequence {sequence}: timestamp {t} s is before the previous {previous} s")]
+    #[error("sequence {sequence}: tracker sample at t = {} s refused: {why}", crate::error::shown_number(*t))]
+    Pose { sequence: u8, t: f64, why: String },
+    #[error("sequence {sequence}: timestamp {} s is before the previous {} s", crate::error::shown_number(*t), crate::error::shown_number(*previous))]
     Backwards { sequence: u8, t: f64, previous: f64 },
     #[error("sequence {sequence}: frame {frame} does not follow frame {previous}")]
     Order {
@@ -31,6 +31,16 @@ pub enum Reject {
         frame: u32,
         previous: u32,
     },
+    /// A value far ahead of its stream (a wild timestamp or frame index) that the next
+    /// value showed to be wild: dropped, the stream goes on from before it.
+    #[error("sequence {sequence}: {what} leapt ahead and the next ({next}) came before it: dropped as wild")]
+    Wild {
+        sequence: u8,
+        what: String,
+        next: String,
+    },
+    #[error("cycle {cycle} phase {phase}: {msg}")]
+    Phase { cycle: u32, phase: u32, msg: String },
     #[error("sequence {sequence} frame {frame}: {msg}")]
     NoPose {
         sequence: u8,
@@ -47,6 +57,15 @@ pub struct LiveCounts {
     pub rejected: u64,
     pub phases: u64,
     pub cycles: u64,
+    /// Tracker samples shed by the engine's bounds (older than
+    /// [`POSE_WINDOW_S`](super::POSE_WINDOW_S) behind the newest, or past
+    /// [`MAX_POSES`](super::MAX_POSES)).
+    pub poses_shed: u64,
+    /// Frames shed while waiting for the other sequence's frame of their phase
+    /// ([`MAX_UNPAIRED`](super::MAX_UNPAIRED)).
+    pub unpaired_shed: u64,
+    /// Phases shed from the kept history ([`MAX_HISTORY_CYCLES`](super::MAX_HISTORY_CYCLES)).
+    pub history_shed: u64,
 }
 
 /// One recalibrated phase.

@@ -10,6 +10,7 @@
 //! cleanly, its ports dropped and their shared memory removed.
 
 mod acquire;
+pub mod console;
 mod igtl_in;
 mod igtl_out;
 mod measure;
@@ -17,6 +18,7 @@ mod serve;
 mod waiting;
 mod watch;
 pub use acquire::{acquire, AcquireReport, Rate, Stream};
+pub use console::Console;
 pub use igtl_in::{igtl_acquire, pose_of, BridgeCounts, BridgeEvent, IgtlSource};
 pub use igtl_out::{ResultServer, ResultServerCounts};
 pub use measure::{
@@ -24,5 +26,5 @@ pub use measure::{
     IGTL_DECODE_MESSAGES,
 };
 pub use serve::{serve, ServeCounts, ServeEvent, ServeStop};
-pub use waiting::LINGER;
+pub use waiting::{exit_with_parent, LINGER};
 pub use watch::watch;

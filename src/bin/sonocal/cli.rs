@@ -193,6 +193,9 @@ pub(crate) enum Command {
         /// Service name prefix (several stacks can run side by side).
         #[arg(long, default_value = "sonocal")]
         service: String,
+        /// End when the process PID (this one's parent, `demo --live`) is gone.
+        #[arg(long, hide = true, value_name = "PID")]
+        exit_with_parent: Option<u32>,
     },
     /// The live engine: subscribe to frames and poses, recalibrate each phase as soon as
     /// both sequences have its frame, publish each phase and each cycle's CR/TRE.

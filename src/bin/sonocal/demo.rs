@@ -20,6 +20,7 @@ use sonocal::io;
 /// Creates `out` (its parent exists: checked before) and returns the folder the demo
 /// simulates into: `out/dataset` kept, or a temporary one named after `tag`.
 pub(super) fn demo_folder(out: &Path, keep_data: bool, tag: &str) -> anyhow::Result<PathBuf> {
+    sweep_stale_demos(&std::env::temp_dir());
     if !out.is_dir() {
         std::fs::create_dir(out)
             .with_context(|| format!("{}: cannot create the output folder", out.display()))?;
@@ -29,6 +30,56 @@ pub(super) fn demo_folder(out: &Path, keep_data: bool, tag: &str) -> anyhow::Res
     } else {
         std::env::temp_dir().join(format!("{tag}-{}", std::process::id()))
     })
+}
+
+/// Removes what demos killed before they could clean up left in `tmp`: their temporary
+/// dataset folders (`sonocal-demo-PID`, `sonocal-demo-live-PID`) and a simulation's
+/// staging beside them (`.sonocal-demo-PID.tmp-PID`, `….old-PID`), when that process is
+/// gone. Another running demo's are left alone.
+pub(super) fn sweep_stale_demos(tmp: &Path) {
+    let Ok(entries) = std::fs::read_dir(tmp) else {
+        return;
+    };
+    let gone = |pid: &str| {
+        pid.parse::<u32>()
+            .is_ok_and(|p| p != std::process::id() && !Path::new(&format!("/proc/{p}")).exists())
+    };
+    for e in entries.flatten() {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let bare = name.strip_prefix('.').unwrap_or(&name);
+        let Some(rest) = ["sonocal-demo-live-", "sonocal-demo-"]
+            .iter()
+            .find_map(|p| bare.strip_prefix(p))
+        else {
+            continue;
+        };
+        // `PID`, or `PID.tmp-PID2` / `PID.old-PID2` for a staging folder.
+        let (pid, writer) = match rest.split_once('.') {
+            Some((pid, tail)) if name.starts_with('.') => {
+                match tail
+                    .strip_prefix("tmp-")
+                    .or_else(|| tail.strip_prefix("old-"))
+                {
+                    Some(w) => (pid, Some(w)),
+                    None => continue,
+                }
+            }
+            None if !name.starts_with('.') => (rest, None),
+            _ => continue,
+        };
+        if gone(pid) && writer.is_none_or(gone) {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+/// Fails once SIGINT/SIGTERM has arrived (the demos catch them: they stop between
+/// steps, remove their temporary data and write nothing).
+pub(super) fn not_interrupted() -> anyhow::Result<()> {
+    if sonocal::interrupt::interrupted() {
+        anyhow::bail!("interrupted: nothing written");
+    }
+    Ok(())
 }
 
 /// The demos' phantom: the default rig, realistic, into `data_dir` (replaced with
@@ -71,11 +122,13 @@ pub(super) fn cmd_demo(
     backend_arg: BackendArg,
 ) -> anyhow::Result<()> {
     let start = Instant::now();
+    sonocal::catch_interrupts();
     let backend = gpu_backend(backend_arg)?;
     let data_dir = demo_folder(out, keep_data, "sonocal-demo")?;
     println!("sonocal demo: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}");
     simulate_phantom(&data_dir, force || !keep_data, cycles, seed)?;
     let result = (|| -> anyhow::Result<()> {
+        not_interrupted()?;
         let ds = read_dataset(&data_dir)?;
         let base = CalibrationConfig {
             seed,
@@ -110,6 +163,7 @@ pub(super) fn cmd_demo(
         let mut rows = report::paper_table4();
         let mut default_cal = None;
         for (name, fitness, rotation) in variants {
+            not_interrupted()?;
             let cfg = CalibrationConfig {
                 fitness,
                 rotation,
@@ -132,6 +186,7 @@ pub(super) fn cmd_demo(
             seed,
             ..CalibrationConfig::paper()
         };
+        not_interrupted()?;
         let fb = bar(ds.frames.len(), "ORB");
         let det_orb = detect_frames_on(&ds, &paper_cfg, Backend::from(backend.as_ref()), &|| {
             fb.inc(1)
@@ -168,6 +223,7 @@ pub(super) fn cmd_demo(
         println!("\nThe paper's method on the same frames:");
         print!("{}", report::summary(&paper_cal));
 
+        not_interrupted()?;
         let json_path = out.join("result.json");
         let mut value = report::result_json(&ds, &cal);
         value["demo"] = json!({

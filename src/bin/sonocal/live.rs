@@ -80,16 +80,53 @@ pub(super) fn cmd_serve(
     backend: BackendArg,
     igtl_listen: Option<&str>,
 ) -> anyhow::Result<()> {
-    use sonocal::live::stream::{serve, ResultServer, ServeEvent, ServeStop};
+    use sonocal::live::stream::Console;
     let meta = super::read_meta(meta)?;
     let fpc = meta.frames_per_cycle;
+    // Everything serve says goes through the console: a terminal nobody reads never
+    // stalls the engine, and a flood of rejections is a count per second.
+    let console = Console::stderr();
+    let r = serve_with(
+        meta,
+        fpc,
+        &console,
+        service,
+        cycles,
+        idle_exit,
+        cfg,
+        json_out,
+        backend,
+        igtl_listen,
+    );
+    if let Err(e) = &r {
+        console.line(format!("error: {}", format!("{e:#}").replace('\n', " ")));
+    }
+    console.finish(std::time::Duration::from_secs(2));
+    r.map_err(|_| anyhow::anyhow!(super::ALREADY_SAID))
+}
+
+#[allow(clippy::too_many_arguments)]
+fn serve_with(
+    meta: sonocal::DatasetMeta,
+    fpc: u32,
+    console: &sonocal::live::stream::Console,
+    service: &str,
+    cycles: Option<u64>,
+    idle_exit: Option<f64>,
+    cfg: CalibrationConfig,
+    json_out: Option<&Path>,
+    backend: BackendArg,
+    igtl_listen: Option<&str>,
+) -> anyhow::Result<()> {
+    use sonocal::live::stream::{serve, ResultServer, ServeEvent, ServeStop};
     let mut igtl = match igtl_listen {
         Some(a) => {
+            let log = console.clone();
             let s = ResultServer::bind(
                 &super::igtl::listen_addr(a),
-                std::sync::Arc::new(|m: &str| eprintln!("serve: {m}")),
+                std::sync::Arc::new(move |m: &str| log.event("serve", m)),
             )?;
-            eprintln!("serve: OpenIGTLink results on {}", s.local_addr());
+            console.line(format!("serve: OpenIGTLink results on {}", s.local_addr()));
             Some(s)
         }
         None => None,
@@ -106,17 +143,23 @@ pub(super) fn cmd_serve(
         engine,
         &sonocal::stream_names(service),
         stop,
-        &mut || eprintln!("serve: waiting on {service}/frames and {service}/poses"),
+        &mut || {
+            console.line(format!(
+                "serve: waiting on {service}/frames and {service}/poses"
+            ))
+        },
         &mut |e| match e {
             ServeEvent::Cycle(c, m) => {
-                eprintln!("{c}");
+                console.line(c.to_string());
                 if let Some(s) = &mut igtl {
                     s.cycle(m, fpc, sonocal_ipc::wall_ns());
                 }
             }
-            ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
-            ServeEvent::DeadNodes(n) => eprintln!("serve: {n} dead publisher node(s) cleaned up"),
-            ServeEvent::Fallback(why) => eprintln!("serve: {why}"),
+            ServeEvent::Rejected(r) => console.event("rejected", r),
+            ServeEvent::DeadNodes(n) => {
+                console.line(format!("serve: {n} dead publisher node(s) cleaned up"))
+            }
+            ServeEvent::Fallback(why) => console.line(format!("serve: {why}")),
             ServeEvent::Phase(_, m) => {
                 if let Some(s) = &mut igtl {
                     s.phase(m);
@@ -128,22 +171,35 @@ pub(super) fn cmd_serve(
         let n = s.counts();
         // Dropping the server lets what is queued go out (up to a second) and closes it.
         drop(s);
-        eprintln!(
-            "serve: OpenIGTLink: {} clients, {} dropped as slow, {} gone, {} messages sent",
-            n.clients, n.dropped_slow, n.closed, n.messages
-        );
+        console.line(format!(
+            "serve: OpenIGTLink: {} clients, {} refused (too many), {} dropped as slow, {} gone, {} messages sent",
+            n.clients, n.refused, n.dropped_slow, n.closed, n.messages
+        ));
     }
-    eprintln!(
-        "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} tracker samples dropped, {} rejected, {} publisher restarts; {:.0} frames/s over {:.1} s of input",
-        counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.poses_dropped, counts.rejected, counts.restarts,
+    console.line(format!(
+        "serve: {} frames, {} poses, {} phases, {} cycles; {} dropped, {} tracker samples dropped, {} rejected, {} publisher restarts, {} bad sample numbers; shed by the engine's bounds: {} tracker samples, {} unpaired frames, {} kept phases; {:.0} frames/s over {:.1} s of input",
+        counts.frames, counts.poses, counts.phases, counts.cycles, counts.dropped, counts.poses_dropped, counts.rejected, counts.restarts, counts.bad_sample_numbers,
+        counts.poses_shed, counts.unpaired_shed, counts.history_shed,
         counts.frames as f64 / counts.active_s.max(1e-9), counts.active_s
-    );
+    ));
     if let Some(out) = json_out {
         let cal = engine.calibration(None).context("no history kept")?;
+        if !cal.phases.iter().any(|p| p.solution.is_some()) {
+            bail!(
+                "{}: not written: no phase was recalibrated ({} frames and {} tracker samples received)",
+                out.display(),
+                counts.frames,
+                counts.poses
+            );
+        }
         let mut v = report::result_json(engine.dataset(), &cal);
         v["live"] = json!(counts);
         write_json(out, &v)?;
-        eprintln!("serve: {} phases → {}", cal.phases.len(), out.display());
+        console.line(format!(
+            "serve: {} phases → {}",
+            cal.phases.len(),
+            out.display()
+        ));
     }
     Ok(())
 }
@@ -158,8 +214,12 @@ pub(super) fn cmd_demo_live(
     keep_data: bool,
     backend: BackendArg,
 ) -> anyhow::Result<()> {
-    use sonocal::live::stream::{serve, ServeEvent, ServeStop};
+    use sonocal::live::stream::{serve, Console, ServeEvent, ServeStop};
     let start = Instant::now();
+    // SIGINT/SIGTERM: the simulation and the engine stop between steps, the children are
+    // stopped, and nothing is written.
+    sonocal::catch_interrupts();
+    let console = Console::stderr();
     let data_dir = demo_folder(out, keep_data, "sonocal-demo-live")?;
     println!("sonocal demo --live: simulated realistic phantom, {cycles} cycles × 2 sequences × 90 frames, seed {seed}, in real time over iceoryx2");
     simulate_phantom(&data_dir, force || !keep_data, cycles, seed)?;
@@ -190,6 +250,7 @@ pub(super) fn cmd_demo_live(
                         .arg("acquire")
                         .arg(&data_dir)
                         .args([what, "--rate", "real", "--service", &service])
+                        .args(["--exit-with-parent", &std::process::id().to_string()])
                         .stderr(std::process::Stdio::null())
                         .spawn();
                     match c {
@@ -204,13 +265,23 @@ pub(super) fn cmd_demo_live(
             &mut |e| match e {
                 ServeEvent::Phase(_, m) => latencies.push(m.latency_ns as f64 * 1e-6),
                 ServeEvent::Cycle(c, _) => println!("  published {c}"),
-                ServeEvent::Rejected(r) => eprintln!("rejected: {r}"),
-                ServeEvent::Fallback(why) => eprintln!("{why}"),
+                ServeEvent::Rejected(r) => console.event("rejected", r),
+                ServeEvent::Fallback(why) => console.line(why),
                 ServeEvent::DeadNodes(_) => {}
             },
         )?;
         if let Some(e) = spawn_error.take() {
             return Err(e);
+        }
+        if sonocal_ipc::stop_requested() {
+            bail!("interrupted: nothing written");
+        }
+        if counts.phases == 0 {
+            bail!(
+                "no phase was recalibrated ({} frames and {} tracker samples arrived): nothing written",
+                counts.frames,
+                counts.poses
+            );
         }
         let cal = engine.calibration(Some(&ds)).context("no history kept")?;
         latencies.sort_by(f64::total_cmp);
@@ -265,6 +336,7 @@ pub(super) fn cmd_demo_live(
     if !keep_data {
         let _ = std::fs::remove_dir_all(&data_dir);
     }
+    console.finish(std::time::Duration::from_secs(2));
     result?;
     println!(
         "demo --live finished in {:.1} s",

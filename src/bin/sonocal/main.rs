@@ -144,6 +144,9 @@ fn run_calibration(
     Ok(cal)
 }
 
+/// The error of a command that has said its error itself (through its console).
+pub(crate) const ALREADY_SAID: &str = "(said above)";
+
 fn write_json(path: &Path, value: &serde_json::Value) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     io::write_atomic(path, text.as_bytes())?;
@@ -376,17 +379,23 @@ fn main() -> ExitCode {
             rate,
             repeat,
             service,
-        } => cmd_acquire(
-            dataset.as_deref(),
-            simulate,
-            cycles,
-            seed,
-            frames,
-            poses,
-            rate,
-            repeat,
-            &service,
-        ),
+            exit_with_parent,
+        } => {
+            if let Some(pid) = exit_with_parent {
+                sonocal::live::stream::exit_with_parent(pid);
+            }
+            cmd_acquire(
+                dataset.as_deref(),
+                simulate,
+                cycles,
+                seed,
+                frames,
+                poses,
+                rate,
+                repeat,
+                &service,
+            )
+        }
         Command::Serve {
             meta,
             service,
@@ -470,6 +479,7 @@ fn main() -> ExitCode {
     };
     match r {
         Ok(()) => ExitCode::SUCCESS,
+        Err(e) if e.to_string() == ALREADY_SAID => ExitCode::from(1),
         Err(e) => {
             eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
             ExitCode::from(1)

@@ -24,7 +24,7 @@ pub const FORMAT: &str = "sonocal-dataset/1";
 pub const MAX_FRAMES_PER_CYCLE: u32 = 100_000;
 pub const MAX_FRAME_INDEX: u32 = 100_000_000;
 /// The largest coordinate, length or pixel offset dataset.json may give (100 m).
-pub const MAX_COORDINATE_MM: f64 = 100_000.0;
+pub use crate::geometry::MAX_COORDINATE_MM;
 /// The most millimetres per pixel and the thickest beam (mm), the fastest frame rate (1/s)
 /// and the longest pose gap (s) dataset.json may give.
 pub const MAX_MM_PER_PX: f64 = 10.0;
@@ -351,6 +351,8 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
             v[k] = parse_f64(poses_path, line, names[k], c[k + 2])?;
         }
         let q = [v[0], v[1], v[2], v[3]];
+        crate::geometry::check_translation([v[4], v[5], v[6]])
+            .map_err(|m| Error::line(poses_path, line, m))?;
         match check_quaternion(q) {
             QuatCheck::Reject(n) => {
                 return Err(Error::line(

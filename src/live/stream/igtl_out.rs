@@ -4,12 +4,16 @@
 //! header version 2 with the phase's numbers as metadata. Each client has its own writer
 //! thread and a bounded queue; the engine only encodes once and hands every client a
 //! shared buffer, so a client that stops reading fills its queue and is dropped — the
-//! engine never waits on a socket.
+//! engine never waits on a socket. A client that closes is reaped within
+//! [`REAP_INTERVAL`] (its thread ends, its descriptors are closed) whether or not a
+//! result is sent meanwhile; at most [`MAX_CLIENTS`] are served at once and the rest are
+//! told so (a STATUS) and closed, so clients cannot take the descriptors and threads the
+//! engine needs.
 
 use std::io::Write;
 use std::net::{Shutdown, SocketAddr, TcpListener, TcpStream};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::mpsc::{sync_channel, SyncSender, TrySendError};
+use std::sync::mpsc::{sync_channel, RecvTimeoutError, SyncSender, TrySendError};
 use std::sync::{Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::Duration;
@@ -24,6 +28,10 @@ use crate::error::{Error, Result};
 /// Messages a client may have waiting before it counts as not reading and is dropped
 /// (two cycles of transforms).
 pub const CLIENT_QUEUE: usize = 400;
+/// Clients served at once; a client beyond is sent a STATUS (Busy) and closed.
+pub const MAX_CLIENTS: usize = 16;
+/// How often each client's writer looks whether its client has closed.
+pub const REAP_INTERVAL: Duration = Duration::from_millis(50);
 /// The device names of the results.
 pub const PHASE_DEVICES: [&str; 2] = ["ImageToBreast_C1", "ImageToBreast_C2"];
 pub const CYCLE_DEVICE: &str = "SonocalCycle";
@@ -32,6 +40,8 @@ pub const CYCLE_DEVICE: &str = "SonocalCycle";
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct ResultServerCounts {
     pub clients: u64,
+    /// Turned away: [`MAX_CLIENTS`] were connected already.
+    pub refused: u64,
     /// Dropped because their queue filled (they stopped reading).
     pub dropped_slow: u64,
     /// Gone on their own (closed, reset).
@@ -347,46 +357,157 @@ fn accept_loop(
     log: Log,
 ) {
     while !stop.load(Ordering::Relaxed) {
+        reap(&clients, &counts, &log);
         match listener.accept() {
             Ok((sock, peer)) => {
-                let _ = sock.set_nonblocking(false);
-                let _ = sock.set_nodelay(true);
-                // A client that stops reading must not hold the writer (and the exit) for
-                // ever once its queue is drained at the end.
-                let _ = sock.set_write_timeout(Some(Duration::from_secs(5)));
-                let Ok(shut) = sock.try_clone() else { continue };
-                let (tx, rx) = sync_channel::<Arc<Vec<u8>>>(CLIENT_QUEUE);
-                let writer = std::thread::Builder::new()
-                    .name("igtl-client".into())
-                    .spawn(move || {
-                        let mut sock = sock;
-                        for m in rx {
-                            if sock.write_all(&m).is_err() {
-                                break;
-                            }
-                        }
-                    });
-                let Ok(writer) = writer else { continue };
-                if let Ok(mut n) = counts.lock() {
-                    n.clients += 1;
+                let full = clients.lock().map_or(true, |c| c.len() >= MAX_CLIENTS);
+                if full {
+                    refuse(sock);
+                    if let Ok(mut n) = counts.lock() {
+                        n.refused += 1;
+                    }
+                    log(&format!(
+                        "igtl: client {peer} refused: {MAX_CLIENTS} clients are connected already"
+                    ));
+                    continue;
                 }
-                log(&format!("igtl: client {peer} connected"));
-                if let Ok(mut c) = clients.lock() {
-                    c.push(Client {
-                        peer,
-                        tx,
-                        sock: shut,
-                        writer,
-                    });
+                match start_client(sock, peer) {
+                    Ok(client) => {
+                        if let Ok(mut n) = counts.lock() {
+                            n.clients += 1;
+                        }
+                        log(&format!("igtl: client {peer} connected"));
+                        if let Ok(mut c) = clients.lock() {
+                            c.push(client);
+                        }
+                    }
+                    Err(e) => log(&format!("igtl: client {peer} not served: {e}")),
                 }
             }
             Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(Duration::from_millis(50));
+                std::thread::sleep(REAP_INTERVAL);
             }
             Err(e) => {
+                // Out of descriptors, say: said (the console counts repeats), and tried
+                // again once clients have been reaped.
                 log(&format!("igtl: accepting a client: {e}"));
                 std::thread::sleep(Duration::from_millis(200));
             }
         }
     }
 }
+
+/// Removes the clients whose writer has ended (their client closed or reset), closing
+/// what they held.
+fn reap(clients: &Mutex<Vec<Client>>, counts: &Mutex<ResultServerCounts>, log: &Log) {
+    let gone: Vec<Client> = {
+        let Ok(mut c) = clients.lock() else { return };
+        let (gone, kept) = std::mem::take(&mut *c)
+            .into_iter()
+            .partition(|c| c.writer.is_finished());
+        *c = kept;
+        gone
+    };
+    for c in gone {
+        if let Ok(mut n) = counts.lock() {
+            n.closed += 1;
+        }
+        log(&format!("igtl: client {} gone", c.peer));
+        let _ = c.writer.join();
+    }
+}
+
+/// A client's writer thread: what the engine hands it goes out in order; between
+/// messages it looks every [`REAP_INTERVAL`] whether the client has closed, and ends
+/// (closing the socket) when it has.
+fn start_client(sock: TcpStream, peer: SocketAddr) -> std::io::Result<Client> {
+    sock.set_nonblocking(false)?;
+    let _ = sock.set_nodelay(true);
+    // A client that stops reading must not hold the writer (and the exit) for ever once
+    // its queue is drained at the end.
+    sock.set_write_timeout(Some(Duration::from_secs(5)))?;
+    // Reads only look whether the client closed: they never wait.
+    sock.set_read_timeout(Some(Duration::from_micros(1)))?;
+    let shut = sock.try_clone()?;
+    let (tx, rx) = sync_channel::<Arc<Vec<u8>>>(CLIENT_QUEUE);
+    let writer = std::thread::Builder::new()
+        .name("igtl-client".into())
+        .spawn(move || {
+            let mut sock = sock;
+            loop {
+                match rx.recv_timeout(REAP_INTERVAL) {
+                    Ok(m) => {
+                        if sock.write_all(&m).is_err() {
+                            break;
+                        }
+                    }
+                    Err(RecvTimeoutError::Timeout) => {
+                        if closed(&mut sock) {
+                            break;
+                        }
+                    }
+                    Err(RecvTimeoutError::Disconnected) => break,
+                }
+            }
+        })?;
+    Ok(Client {
+        peer,
+        tx,
+        sock: shut,
+        writer,
+    })
+}
+
+/// Whether the client has closed its side (what it sends is read and ignored).
+fn closed(sock: &mut TcpStream) -> bool {
+    use std::io::{ErrorKind, Read};
+    let mut buf = [0u8; 4096];
+    match sock.read(&mut buf) {
+        Ok(0) => true,
+        Ok(_) => false,
+        Err(e) => !matches!(
+            e.kind(),
+            ErrorKind::WouldBlock | ErrorKind::TimedOut | ErrorKind::Interrupted
+        ),
+    }
+}
+
+/// Tells a client beyond [`MAX_CLIENTS`] why it is not served (a STATUS, Busy) and
+/// closes it; a client that does not take it within 100 ms is closed anyway.
+fn refuse(mut sock: TcpStream) {
+    let _ = sock.set_nonblocking(false);
+    let _ = sock.set_write_timeout(Some(Duration::from_millis(100)));
+    let text = format!("sonocal serves at most {MAX_CLIENTS} OpenIGTLink clients at once");
+    let mut buf = Vec::new();
+    let (Ok(type_name), Ok(device_name), Ok(error_name)) = (
+        Name::new("STATUS"),
+        Name::new(CYCLE_DEVICE),
+        Name::new("TooManyClients"),
+    ) else {
+        return;
+    };
+    let env = Envelope {
+        version: 2,
+        type_name,
+        device_name,
+        timestamp: timestamp_from_nanos(sonocal_ipc::wall_ns()),
+        msg_id: 0,
+        metadata: Some(&[]),
+    };
+    let ok = encode_message(&mut buf, &env, |o| {
+        Status {
+            code: STATUS_BUSY,
+            subcode: 0,
+            error_name,
+            message: text.as_bytes(),
+        }
+        .encode(o)
+    });
+    if ok.is_ok() {
+        let _ = sock.write_all(&buf);
+    }
+    let _ = sock.shutdown(Shutdown::Both);
+}
+
+/// OpenIGTLink's STATUS code for "busy".
+const STATUS_BUSY: u16 = 6;

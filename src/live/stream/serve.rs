@@ -11,6 +11,7 @@ use sonocal_ipc::{self as ipc, CycleMsg, Names, PhaseMsg, MAX_MARKERS};
 use crate::error::{Error, Result};
 use crate::geometry::{bracket_to_breast, breast_rotation, describe_rotation};
 use crate::image::GrayView;
+use crate::live::order::{Order, Settled, Verdict};
 use crate::live::{LiveCycle, LiveEngine, LiveOutput, LivePhase};
 
 use super::waiting::{io2, ipc_err};
@@ -26,9 +27,18 @@ pub struct ServeCounts {
     pub poses_dropped: u64,
     /// Samples refused: bad header, bad size, bad pose, order, …
     pub rejected: u64,
-    /// A publisher's sample numbers started again (it was restarted).
+    /// A new publisher took over a sequence another publisher was sending (a restarted
+    /// acquisition process).
     #[serde(rename = "publisher_restarts")]
     pub restarts: u64,
+    /// Sample numbers that broke their publisher's count (went back, or leapt ahead and
+    /// the next came before them): the sample is used, the number is not believed.
+    pub bad_sample_numbers: u64,
+    /// Tracker samples, frames waiting for their partner and kept phases shed by the
+    /// engine's bounds (docs/formats.md, the live engine's bounds).
+    pub poses_shed: u64,
+    pub unpaired_shed: u64,
+    pub history_shed: u64,
     /// Dead nodes whose resources were removed.
     #[serde(rename = "dead_nodes_cleaned")]
     pub dead_nodes: u64,
@@ -114,7 +124,7 @@ pub fn serve(
 
     let fpc = engine.meta().frames_per_cycle.max(1);
     let mut counts = ServeCounts::default();
-    let mut last_sample: HashMap<&'static str, u64> = HashMap::new();
+    let mut tracks = Tracks::default();
     let mut published: HashMap<(u8, u32), u64> = HashMap::new();
     let mut last_input: Option<Instant> = None;
     let mut first_input: Option<Instant> = None;
@@ -123,109 +133,113 @@ pub fn serve(
     // A frame is still queued: wait for nothing before the next round.
     let mut more = false;
     ready();
-    while !done {
-        let mut woke = false;
-        let r = waitset
-            .wait_and_process_once_with_timeout(
-                |id| {
-                    if id.has_event_from(&guard) {
-                        woke = true;
-                    }
-                    CallbackProgression::Continue
-                },
-                if more {
-                    Duration::ZERO
-                } else {
-                    Duration::from_millis(200)
-                },
-            )
-            .map_err(io2("waiting"))?;
-        // `Interrupt` is any signal iceoryx2 catches (SIGTSTP, SIGCONT, SIGUSR1, …, and
-        // SIGINT/SIGTERM themselves, which the next wait then reports): only a termination
-        // request ends the loop.
-        if r == WaitSetRunResult::TerminationRequest {
-            break;
-        }
-        if woke {
-            let _ = listener.try_wait(|_| {});
-        }
-        // Tracker samples first, so that the frame that follows finds its pose; then one
-        // frame, and back to the wait (at once when more are queued), the results of that
-        // frame published first. Frames coming faster than they are detected thus never
-        // starve the tracker's queue (it would overflow and later frames lose their
-        // poses), a stop request is seen between any two frames, and a phase goes out as
-        // soon as its frame is done.
+    let mut ending = false;
+    while !ending {
+        // Stopping (asked to, or by the stop rule last round): nothing more is taken in,
+        // what the engine holds is solved and published, then the loop ends.
+        ending = done;
         let mut outputs: Vec<LiveOutput> = Vec::new();
-        let mut gap = |key: &'static str, sample: u64, counts: &mut ServeCounts| {
-            if let Some(&prev) = last_sample.get(key) {
-                if sample > prev + 1 {
-                    let lost = sample - prev - 1;
-                    if key == "frames" {
-                        counts.dropped += lost;
-                    } else {
-                        counts.poses_dropped += lost;
-                    }
-                } else if sample <= prev {
-                    counts.restarts += 1;
+        if !ending {
+            'round: {
+                let mut woke = false;
+                let r = waitset
+                    .wait_and_process_once_with_timeout(
+                        |id| {
+                            if id.has_event_from(&guard) {
+                                woke = true;
+                            }
+                            CallbackProgression::Continue
+                        },
+                        if more {
+                            Duration::ZERO
+                        } else {
+                            Duration::from_millis(200)
+                        },
+                    )
+                    .map_err(io2("waiting"))?;
+                // `Interrupt` is any signal iceoryx2 catches (SIGTSTP, SIGCONT, SIGUSR1, …, and
+                // SIGINT/SIGTERM themselves, which the next wait then reports): only a termination
+                // request ends the loop.
+                if r == WaitSetRunResult::TerminationRequest {
+                    ending = true;
+                    break 'round;
                 }
-            }
-            last_sample.insert(key, sample);
-        };
-        while let Some(s) = pose_sub.receive().map_err(io2("receiving a pose"))? {
-            let m = *s.payload();
-            counts.poses += 1;
-            last_input = Some(Instant::now());
-            gap("poses", m.sample, &mut counts);
-            if m.status != 0 {
-                counts.rejected += 1;
-                on_event(ServeEvent::Rejected(format!(
-                    "pose sample {}: tracker status {}",
-                    m.sample, m.status
-                )));
-                continue;
-            }
-            match engine.on_pose(
-                m.sequence,
-                m.timestamp_ns as f64 / 1e9,
-                m.quaternion,
-                m.translation,
-            ) {
-                Ok(o) => outputs.extend(o),
-                Err(e) => {
-                    counts.rejected += 1;
-                    on_event(ServeEvent::Rejected(e.to_string()));
+                if woke {
+                    let _ = listener.try_wait(|_| {});
                 }
-            }
-        }
-        let frame = frame_sub.receive().map_err(io2("receiving a frame"))?;
-        more = frame.is_some();
-        if let Some(s) = frame {
-            let h = *s.user_header();
-            counts.frames += 1;
-            last_input = Some(Instant::now());
-            gap("frames", h.sample, &mut counts);
-            let (w, hh) = (h.width as usize, h.height as usize);
-            // The pixels are read where they lie, in shared memory.
-            if let Some(view) = GrayView::new(w, hh, s.payload()) {
-                published.insert((h.sequence.min(255) as u8, h.frame), h.published_ns);
-                match engine.on_frame(h.sequence, h.frame, h.timestamp_ns as f64 / 1e9, view) {
-                    Ok(o) => outputs.extend(o),
-                    Err(e) => {
+                // Tracker samples first, so that the frame that follows finds its pose; then one
+                // frame, and back to the wait (at once when more are queued), the results of that
+                // frame published first. Frames coming faster than they are detected thus never
+                // starve the tracker's queue (it would overflow and later frames lose their
+                // poses), a stop request is seen between any two frames, and a phase goes out as
+                // soon as its frame is done.
+                while let Some(s) = pose_sub.receive().map_err(io2("receiving a pose"))? {
+                    let m = *s.payload();
+                    counts.poses += 1;
+                    last_input = Some(Instant::now());
+                    let publisher = s.header().publisher_id().value();
+                    tracks.note(publisher, Kind::Poses, m.sequence, m.sample, &mut counts);
+                    if m.status != 0 {
                         counts.rejected += 1;
-                        on_event(ServeEvent::Rejected(e.to_string()));
+                        on_event(ServeEvent::Rejected(format!(
+                            "pose sample {}: tracker status {}",
+                            m.sample, m.status
+                        )));
+                        continue;
+                    }
+                    match engine.on_pose(
+                        m.sequence,
+                        m.timestamp_ns as f64 / 1e9,
+                        m.quaternion,
+                        m.translation,
+                    ) {
+                        Ok(o) => outputs.extend(o),
+                        Err(e) => {
+                            counts.rejected += 1;
+                            on_event(ServeEvent::Rejected(e.to_string()));
+                        }
                     }
                 }
-            } else {
-                counts.rejected += 1;
-                on_event(ServeEvent::Rejected(format!(
-                    "frame sample {}: header says {w}×{hh}, payload has {} bytes",
-                    h.sample,
-                    s.payload().len()
-                )));
+                let frame = frame_sub.receive().map_err(io2("receiving a frame"))?;
+                more = frame.is_some();
+                if let Some(s) = frame {
+                    let h = *s.user_header();
+                    counts.frames += 1;
+                    last_input = Some(Instant::now());
+                    let publisher = s.header().publisher_id().value();
+                    tracks.note(publisher, Kind::Frames, h.sequence, h.sample, &mut counts);
+                    let (w, hh) = (h.width as usize, h.height as usize);
+                    // The pixels are read where they lie, in shared memory.
+                    if let Some(view) = GrayView::new(w, hh, s.payload()) {
+                        published.insert((h.sequence.min(255) as u8, h.frame), h.published_ns);
+                        match engine.on_frame(
+                            h.sequence,
+                            h.frame,
+                            h.timestamp_ns as f64 / 1e9,
+                            view,
+                        ) {
+                            Ok(o) => outputs.extend(o),
+                            Err(e) => {
+                                counts.rejected += 1;
+                                on_event(ServeEvent::Rejected(e.to_string()));
+                            }
+                        }
+                    } else {
+                        counts.rejected += 1;
+                        on_event(ServeEvent::Rejected(format!(
+                            "frame sample {}: header says {w}×{hh}, payload has {} bytes",
+                            h.sample,
+                            s.payload().len()
+                        )));
+                    }
+                }
             }
         }
         // Cycle results whose shared-parameter refresh finished meanwhile.
         outputs.extend(engine.poll());
+        if ending {
+            outputs.extend(engine.flush());
+        }
         for out in outputs {
             match out {
                 LiveOutput::Phase(p) => {
@@ -285,20 +299,111 @@ pub fn serve(
             }
         }
     }
-    // A cycle whose refresh was still running is published before the engine stops.
-    for out in engine.flush() {
-        if let LiveOutput::Cycle(c) = out {
-            let msg = cycle_msg(&c, &counts);
-            let _ = cycle_pub.send_copy(msg);
-            let _ = notifier.notify();
-            counts.cycles += 1;
-            on_event(ServeEvent::Cycle(&c, &msg));
-        }
-    }
     if let (Some(a), Some(b)) = (first_input, last_input) {
         counts.active_s = b.duration_since(a).as_secs_f64();
     }
+    let e = engine.counts;
+    (counts.poses_shed, counts.unpaired_shed, counts.history_shed) =
+        (e.poses_shed, e.unpaired_shed, e.history_shed);
     Ok((counts, engine))
+}
+
+/// The two streams a publisher may send.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+enum Kind {
+    Frames,
+    Poses,
+}
+
+/// Publishers tracked at once; the one heard from longest ago is forgotten beyond.
+pub const MAX_PUBLISHERS_TRACKED: usize = 64;
+/// A sample number further ahead than this is believed only once the next confirms it.
+const SAMPLE_LEAP: u64 = 1 << 16;
+
+/// One publisher's stream: its sample numbers' order.
+#[derive(Debug)]
+struct Track {
+    order: Order<u64>,
+    heard: u64,
+    /// Counted as a restart already.
+    took_over: bool,
+}
+
+/// Each publisher's sample numbers, kept apart (two `igtl-acquire`s, one per curve, each
+/// count their own), and which publisher last sent each sequence.
+#[derive(Debug, Default)]
+struct Tracks {
+    tracks: HashMap<(u128, Kind), Track>,
+    owners: HashMap<(Kind, u32), u128>,
+    tick: u64,
+}
+
+impl Tracks {
+    /// Counts the samples lost before `sample` (a gap in its publisher's numbers, once it
+    /// is believed) and a publisher taking over a sequence another one sent.
+    fn note(
+        &mut self,
+        publisher: u128,
+        kind: Kind,
+        sequence: u32,
+        sample: u64,
+        counts: &mut ServeCounts,
+    ) {
+        self.tick += 1;
+        if !self.tracks.contains_key(&(publisher, kind))
+            && self.tracks.len() >= MAX_PUBLISHERS_TRACKED
+        {
+            if let Some(oldest) = self
+                .tracks
+                .iter()
+                .min_by_key(|(_, t)| t.heard)
+                .map(|(k, _)| *k)
+            {
+                self.tracks.remove(&oldest);
+            }
+        }
+        let track = self.tracks.entry((publisher, kind)).or_insert(Track {
+            order: Order::new(SAMPLE_LEAP),
+            heard: 0,
+            took_over: false,
+        });
+        track.heard = self.tick;
+        if sequence <= 2 {
+            let owner = self.owners.entry((kind, sequence)).or_insert(publisher);
+            if *owner != publisher {
+                *owner = publisher;
+                if !track.took_over {
+                    track.took_over = true;
+                    counts.restarts += 1;
+                }
+            }
+        }
+        let lost = match kind {
+            Kind::Frames => &mut counts.dropped,
+            Kind::Poses => &mut counts.poses_dropped,
+        };
+        let mut prev = track.order.last();
+        let checked = track.order.check(sample);
+        match checked.settled {
+            Some(Settled::Confirmed(h)) => {
+                if let Some(p) = prev {
+                    *lost += h - p - 1;
+                }
+                prev = Some(h);
+            }
+            Some(Settled::Wild(_)) => counts.bad_sample_numbers += 1,
+            None => {}
+        }
+        match checked.verdict {
+            Verdict::Take => {
+                if let Some(p) = prev {
+                    *lost += sample - p - 1;
+                }
+            }
+            Verdict::Hold => {}
+            Verdict::Back { .. } => counts.bad_sample_numbers += 1,
+        }
+    }
 }
 
 /// A cycle's result in its fixed message (NaN where a protocol has no test markers or a

@@ -26,13 +26,34 @@ pub const LINGER: Duration = Duration::from_millis(500);
 pub(super) static STOPPING: std::sync::atomic::AtomicBool =
     std::sync::atomic::AtomicBool::new(false);
 
+/// The process whose end ends this one (0: none).
+static PARENT: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+
+/// From now on every wait of this process ends it as a stop request would once its
+/// parent `pid` is gone (the parent was killed, even by SIGKILL: this process is then
+/// handed to another parent). `demo --live` starts its acquisition processes so, and
+/// none outlives it.
+pub fn exit_with_parent(pid: u32) {
+    PARENT.store(pid, std::sync::atomic::Ordering::Relaxed);
+}
+
+fn orphaned() -> bool {
+    let p = PARENT.load(std::sync::atomic::Ordering::Relaxed);
+    p != 0 && std::os::unix::process::parent_id() != p
+}
+
 /// Waits on `node` for `d`, in slices of at most 100 ms so that a stop seen by another
-/// thread ends this one too; false when the process is asked to end.
+/// thread ends this one too; false when the process is asked to end (or its parent,
+/// [`exit_with_parent`], is gone).
 pub(super) fn wait_or_stop(node: &ipc::iceoryx2::node::Node<ipc::Svc>, d: Duration) -> bool {
     use std::sync::atomic::Ordering;
     let until = Instant::now() + d;
     loop {
         if STOPPING.load(Ordering::Relaxed) {
+            return false;
+        }
+        if orphaned() {
+            STOPPING.store(true, Ordering::Relaxed);
             return false;
         }
         let left = until.saturating_duration_since(Instant::now());
