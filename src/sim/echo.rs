@@ -156,7 +156,10 @@ impl PulseEcho {
             if v.is_finite() && v >= lo && v <= hi {
                 Ok(())
             } else {
-                Err(format!("echo `{name}` is {v}; it must be in [{lo}, {hi}]"))
+                Err(format!(
+                    "echo `{name}` is {}; it must be in [{lo}, {hi}]",
+                    crate::error::shown_number(v)
+                ))
             }
         };
         check("mhz", self.frequency_mhz, 1.0, 20.0)?;

@@ -222,7 +222,7 @@ pub(crate) enum Command {
         backend: BackendArg,
         /// Also serve the results over OpenIGTLink (3D Slicer): `PORT` (127.0.0.1) or
         /// `HOST:PORT`; port 0 picks a free one, printed on stderr (docs/igtl.md).
-        #[arg(long, value_name = "[HOST:]PORT")]
+        #[arg(long, value_name = "[HOST:]PORT", value_parser = values::listen_addr)]
         igtl_listen: Option<String>,
     },
     /// Bright dots (wire cross-sections, balls) in every frame of a PLUS / MetaImage
@@ -311,16 +311,16 @@ pub(crate) enum Command {
         meta: Option<PathBuf>,
         /// `PORT` (this machine only: 127.0.0.1) or `HOST:PORT` (0.0.0.0:PORT for others);
         /// port 0 picks a free one, printed on stderr.
-        #[arg(long, default_value = "18944")]
+        #[arg(long, default_value = "18944", value_parser = values::listen_addr)]
         listen: String,
         /// `real` (the dataset's clock), `max`, or a speed-up factor such as `4`.
         #[arg(long, default_value = "real", value_parser = values::rate)]
         rate: sonocal::live::stream::Rate,
         /// The IMAGE messages' device name.
-        #[arg(long, default_value = "Image_Reference")]
+        #[arg(long, default_value = "Image_Reference", value_parser = values::device_name)]
         image_device: String,
         /// The TRANSFORM messages' device name.
-        #[arg(long, default_value = "ProbeToTracker")]
+        #[arg(long, default_value = "ProbeToTracker", value_parser = values::device_name)]
         probe_device: String,
         /// OpenIGTLink header version: 2 (protocol 3, with `SonocalSequence` and
         /// `SonocalFrame` metadata) or 1 (protocol 1–2, no metadata).
@@ -335,16 +335,16 @@ pub(crate) enum Command {
         /// or its folder.
         meta: PathBuf,
         /// The server, `HOST:PORT`.
-        #[arg(long, value_name = "HOST:PORT")]
+        #[arg(long, value_name = "HOST:PORT", value_parser = values::connect_addr)]
         connect: String,
         /// Service name prefix to publish under.
         #[arg(long, default_value = "sonocal")]
         service: String,
         /// The IMAGE device whose images are the frames.
-        #[arg(long, default_value = "Image_Reference")]
+        #[arg(long, default_value = "Image_Reference", value_parser = values::device_name)]
         image_device: String,
         /// The TRANSFORM device that is the probe's pose in the tracker.
-        #[arg(long, default_value = "ProbeToTracker")]
+        #[arg(long, default_value = "ProbeToTracker", value_parser = values::device_name)]
         probe_device: String,
         /// The curve (1 or 2) of messages without `SonocalSequence` metadata.
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..=2))]

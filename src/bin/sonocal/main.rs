@@ -144,6 +144,24 @@ fn run_calibration(
     Ok(cal)
 }
 
+/// A usage error found after the command line was parsed (a combination of options, a
+/// value only the rig can judge): exit 2, as clap's own.
+#[derive(Debug)]
+pub(crate) struct Usage(pub String);
+
+impl std::fmt::Display for Usage {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for Usage {}
+
+/// `Err(Usage(msg))`.
+pub(crate) fn usage<T>(msg: impl Into<String>) -> anyhow::Result<T> {
+    Err(Usage(msg.into()).into())
+}
+
 /// The error of a command that has said its error itself (through its console).
 pub(crate) const ALREADY_SAID: &str = "(said above)";
 
@@ -165,19 +183,18 @@ fn sim_config(
     };
     let Some(scenario) = sim::Scenario::parse(&rig.scenario) else {
         let names: Vec<&str> = sim::Scenario::ALL.iter().map(|s| s.name()).collect();
-        bail!(
+        return usage(format!(
             "--scenario {:?}: unknown (one of {})",
             rig.scenario,
             names.join(", ")
-        );
+        ));
     };
     let mut cfg = scenario.config(fidelity, cycles, seed);
     if let Some(spec) = &rig.echo {
-        cfg.ultrasound.echo = cfg
-            .ultrasound
-            .echo
-            .with_spec(spec)
-            .map_err(|e| anyhow::anyhow!("--echo: {e}"))?;
+        cfg.ultrasound.echo = match cfg.ultrasound.echo.with_spec(spec) {
+            Ok(e) => e,
+            Err(e) => return usage(format!("--echo: {e}")),
+        };
     }
     if let Some(l) = rig.lag {
         cfg.lag_s = l;
@@ -187,7 +204,10 @@ fn sim_config(
     }
     if let Some(r) = rig.nominal_radius {
         if !(r.is_finite() && r > 0.0 && r <= sonocal::recording::MAX_BALL_RADIUS_MM) {
-            bail!("--nominal-radius {r}: must be above 0 and at most 10 mm");
+            return usage(format!(
+                "--nominal-radius {}: must be above 0 and at most 10 mm",
+                sonocal::error::shown_number(r)
+            ));
         }
         cfg.meta.ball_radius_mm = r;
     }
@@ -197,7 +217,20 @@ fn sim_config(
     if let Some(f) = rig.sweep_hz {
         cfg.motion.sweep_hz = f;
     }
-    cfg.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
+    if let Err(e) = cfg.validate() {
+        return usage(e.to_string());
+    }
+    // What `calibrate` would refuse is not written: the rig's dataset.json, read back as
+    // the reader reads it (a ball too large for its markers' spacing, too small for the
+    // pixels, …).
+    let text = io::dataset::meta_json(&cfg.meta);
+    if let Err(e) = io::dataset::parse_meta(Path::new("dataset.json"), &text) {
+        let why = e.to_string();
+        let why = why.strip_prefix("dataset.json: ").unwrap_or(&why);
+        return usage(format!(
+            "this rig's dataset would be refused by calibrate: {why}"
+        ));
+    }
     Ok(cfg)
 }
 
@@ -480,6 +513,10 @@ fn main() -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if e.to_string() == ALREADY_SAID => ExitCode::from(1),
+        Err(e) if e.downcast_ref::<Usage>().is_some() => {
+            eprintln!("error: {e}");
+            ExitCode::from(2)
+        }
         Err(e) => {
             eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
             ExitCode::from(1)

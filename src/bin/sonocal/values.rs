@@ -77,6 +77,57 @@ pub fn count(s: &str) -> Result<usize, String> {
     }
 }
 
+/// A server to connect to: `HOST:PORT` (`[V6]:PORT` for an IPv6 address), a host that is
+/// not empty and a port from 1 to 65535. Whether the host resolves is found when
+/// connecting (a name may come up later).
+pub fn connect_addr(s: &str) -> Result<String, String> {
+    let Some((host, port)) = s.rsplit_once(':') else {
+        return Err(format!("{} is not HOST:PORT", shown(s)));
+    };
+    let host = host.trim_start_matches('[').trim_end_matches(']');
+    if host.is_empty() || host.chars().any(char::is_whitespace) {
+        return Err(format!("{}: no host before the port", shown(s)));
+    }
+    match port.parse::<u16>() {
+        Ok(p) if p > 0 => Ok(s.to_string()),
+        _ => Err(format!(
+            "{}: the port must be a number from 1 to 65535",
+            shown(s)
+        )),
+    }
+}
+
+/// Where to listen: `PORT` (127.0.0.1) or `HOST:PORT`, the port from 0 (any free one) to
+/// 65535.
+pub fn listen_addr(s: &str) -> Result<String, String> {
+    if s.parse::<u16>().is_ok() {
+        return Ok(s.to_string());
+    }
+    if s.chars().all(|c| c.is_ascii_digit()) && !s.is_empty() {
+        return Err(format!("{}: a port is from 0 to 65535", shown(s)));
+    }
+    let Some((host, port)) = s.rsplit_once(':') else {
+        return Err(format!("{} is not PORT or HOST:PORT", shown(s)));
+    };
+    if host.is_empty() {
+        return Err(format!("{}: no host before the port", shown(s)));
+    }
+    match port.parse::<u16>() {
+        Ok(_) => Ok(s.to_string()),
+        Err(_) => Err(format!(
+            "{}: the port must be a number from 0 to 65535",
+            shown(s)
+        )),
+    }
+}
+
+/// An OpenIGTLink device name: at most 20 bytes of ASCII (the header's field).
+pub fn device_name(s: &str) -> Result<String, String> {
+    sonocal_igtl::Name::<20>::new(s)
+        .map(|_| s.to_string())
+        .map_err(|e| format!("{}: {e}", shown(s)))
+}
+
 /// `real` (the dataset's clock), `max`, or a speed-up factor from 0.001 to 10⁶.
 pub fn rate(s: &str) -> Result<Rate, String> {
     match s {
@@ -106,6 +157,15 @@ mod tests {
         assert!(rate("1e-300").is_err() && rate("4").is_ok());
         let long = "9".repeat(100_000);
         assert!(seconds(&long).unwrap_err().len() < 120);
+        for bad in ["127.0.0.1:99999", "", "localhost", ":18944", "h:0", "h:x"] {
+            assert!(connect_addr(bad).is_err(), "{bad}");
+        }
+        assert!(connect_addr("127.0.0.1:18944").is_ok() && connect_addr("[::1]:1").is_ok());
+        for bad in ["70000", "", "h:70000", ":1"] {
+            assert!(listen_addr(bad).is_err(), "{bad}");
+        }
+        assert!(listen_addr("0").is_ok() && listen_addr("0.0.0.0:18944").is_ok());
+        assert!(device_name(&"x".repeat(21)).is_err() && device_name("Image_Reference").is_ok());
     }
 }
 

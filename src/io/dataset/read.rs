@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::error::{Error, Result};
+use crate::error::{shown_number, Error, Result};
 use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
 use crate::image::GrayImage;
 use crate::io::{limits, read_text};
@@ -66,25 +66,26 @@ struct MarkersFile {
 
 /// Parses and checks `dataset.json`.
 pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
-    let m: MetaFile = serde_json::from_str(text).map_err(|e| {
+    // The path of the value that is wrong (`image.width`, `markers_mm.c1[2]`), whatever
+    // the file's layout: serde_json's line alone names nothing in a one-line file.
+    let de = &mut serde_json::Deserializer::from_str(text);
+    let m: MetaFile = serde_path_to_error::deserialize(de).map_err(|e| {
+        let field = e.path().to_string();
+        let e = e.into_inner();
         let msg = e.to_string();
         // serde_json appends " at line L column C"; put the line first, as every other error does.
-        match msg.rfind(" at line ") {
-            Some(i) if e.line() > 0 => {
-                // Name the key on that line when there is one (`"fps": NaN` is not JSON).
-                let key = text
-                    .lines()
-                    .nth(e.line() - 1)
-                    .and_then(|l| l.split('"').nth(1).filter(|_| l.contains(':')))
-                    .map(|k| format!("field `{k}`: "))
-                    .unwrap_or_default();
-                Error::line(
-                    path,
-                    e.line(),
-                    format!("{key}{} ({})", &msg[..i], &msg[i + 4..]),
-                )
-            }
-            _ => Error::file(path, msg),
+        let (what, at) = match msg.rfind(" at line ") {
+            Some(i) => (msg[..i].to_string(), Some(msg[i + 4..].to_string())),
+            None => (msg.clone(), None),
+        };
+        let what = if field.is_empty() || field == "." {
+            what
+        } else {
+            format!("field `{field}`: {what}")
+        };
+        match at {
+            Some(at) if e.line() > 0 => Error::line(path, e.line(), format!("{what} ({at})")),
+            _ => Error::file(path, what),
         }
     })?;
     let bad = |field: &str, why: &str| Error::file(path, format!("field `{field}`: {why}"));
@@ -193,7 +194,9 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
             return Err(bad(
                 "image.mm_per_px",
                 &format!(
-                    "makes a ball of radius {radius} mm {r:.3} px along {axis}; the detector sees balls of {} to {} px",
+                    "makes a ball of radius {} mm {} px along {axis}; the detector sees balls of {} to {} px",
+                    shown_number(radius),
+                    shown_number(r),
                     crate::detect::markers::MIN_RADIUS_PX,
                     crate::detect::markers::MAX_RADIUS_PX
                 ),
@@ -211,10 +214,11 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
                     return Err(bad(
                         &format!("markers_mm.{name}"),
                         &format!(
-                            "markers {} and {} are {d:.3} mm apart; balls of radius {radius} mm are at least {} mm apart",
+                            "markers {} and {} are {d:.3} mm apart; balls of radius {} mm are at least {} mm apart",
                             i + 1,
                             j + 1,
-                            2.0 * radius
+                            shown_number(radius),
+                            shown_number(2.0 * radius)
                         ),
                     ));
                 }
@@ -373,7 +377,7 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
                 return Err(Error::line(
                     poses_path,
                     line,
-                    format!("timestamp {t} s is not after the previous sample of sequence {seq} ({} s, line {})", prev.timestamp_s, prev.line),
+                    format!("timestamp {} s is not after the previous sample of sequence {seq} ({} s, line {})", shown_number(t), shown_number(prev.timestamp_s), prev.line),
                 ));
             }
         }
@@ -486,7 +490,7 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
                 w[1].line,
                 format!(
                     "timestamps out of order: sequence {} frame {} at {} s is not after frame {} at {} s (line {})",
-                    w[1].sequence, w[1].frame, w[1].timestamp_s, w[0].frame, w[0].timestamp_s, w[0].line
+                    w[1].sequence, w[1].frame, shown_number(w[1].timestamp_s), w[0].frame, shown_number(w[0].timestamp_s), w[0].line
                 ),
             ));
         }

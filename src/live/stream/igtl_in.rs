@@ -48,7 +48,8 @@ pub struct IgtlSource {
     pub check_spacing: bool,
     /// A connection on which nothing arrives for this long is given up and reconnected.
     pub silence: Duration,
-    /// Stop when no connection succeeds for this long (None: keep trying until stopped).
+    /// Stop when no connection carries a message for this long — none succeeds, or each
+    /// is closed before its first message (None: keep trying until stopped).
     pub give_up: Option<Duration>,
 }
 
@@ -419,7 +420,7 @@ pub fn igtl_acquire(
                 if src.give_up.is_some_and(|g| since.elapsed() >= g) {
                     bridge.counts.gave_up = true;
                     on(BridgeEvent::GaveUp(format!(
-                        "--connect {}: {error}; no connection for {:.1} s",
+                        "--connect {}: {error}; no message for {:.1} s",
                         src.connect,
                         since.elapsed().as_secs_f64()
                     )));
@@ -454,13 +455,28 @@ pub fn igtl_acquire(
         let end = bridge.run(&mut reader, on);
         bridge.counts.bytes += reader.get_ref().bytes;
         let _ = sock.shutdown(std::net::Shutdown::Both);
-        since = Instant::now();
+        // Only a connection that carried something counts as one for `give_up`.
+        if bridge.messages > before {
+            since = Instant::now();
+        }
         match end {
             End::Stop => break,
             End::Lost(why) => {
                 bridge.counts.disconnects += 1;
                 let messages = bridge.messages - before;
-                on(BridgeEvent::Disconnected { why, messages });
+                on(BridgeEvent::Disconnected {
+                    why: why.clone(),
+                    messages,
+                });
+                if src.give_up.is_some_and(|g| since.elapsed() >= g) {
+                    bridge.counts.gave_up = true;
+                    on(BridgeEvent::GaveUp(format!(
+                        "--connect {}: {why}; no message for {:.1} s",
+                        src.connect,
+                        since.elapsed().as_secs_f64()
+                    )));
+                    break;
+                }
                 // A connection that carried something starts the back-off again; one that
                 // the server closed at once doubles it (no busy loop against a server
                 // that accepts and hangs up).
