@@ -53,7 +53,23 @@ pub fn write_sequence(
     if let Some(t) = &ds.truth {
         let json = serde_json::to_string(t)
             .map_err(|e| Error::Invalid(format!("truth cannot be written: {e}")))?;
-        global.push((KEY_TRUTH.to_string(), json));
+        global.extend(split_key(KEY_TRUTH, &json));
+    }
+    // What the reader takes (docs/formats.md), known before any frame is written: the
+    // header's lines (7 a frame) and its global part's bytes.
+    let lines = global.len() + 20 + 7 * ds.frames.len();
+    let bytes: usize = global.iter().map(|(k, v)| k.len() + v.len() + 4).sum();
+    if lines > crate::io::mha::MAX_HEADER_LINES || bytes as u64 > crate::io::mha::MAX_HEADER_BYTES
+    {
+        return Err(Error::file(
+            out,
+            format!(
+                "not written: {} frames and {bytes} bytes of geometry and truth make a header of more than a reader takes ({} lines, {} MiB)",
+                ds.frames.len(),
+                crate::io::mha::MAX_HEADER_LINES,
+                crate::io::mha::MAX_HEADER_BYTES >> 20
+            ),
+        ));
     }
     let g = &ds.meta.image;
     crate::io::sweep_stale(out);
@@ -98,6 +114,63 @@ pub fn write_sequence(
     let n = ds.frames.len();
     w.finish()?;
     Ok(n)
+}
+
+/// The most bytes of a value one header line carries: a longer value (a long
+/// simulation's truth) goes on several lines.
+const PART_BYTES: usize = 512 << 10;
+
+/// `key = value` as header lines: one when the value is short, else `KEYParts = N` and
+/// `KEY0000 = …`, `KEY0001 = …` (cut between characters that are not white space, which
+/// a header trims).
+fn split_key(key: &str, value: &str) -> Vec<(String, String)> {
+    if value.len() <= PART_BYTES {
+        return vec![(key.to_string(), value.to_string())];
+    }
+    let mut parts = Vec::new();
+    let mut rest = value;
+    while !rest.is_empty() {
+        let mut at = rest.len().min(PART_BYTES);
+        while at < rest.len()
+            && (!rest.is_char_boundary(at)
+                || rest[..at].ends_with(char::is_whitespace)
+                || rest[at..].starts_with(char::is_whitespace))
+        {
+            at += 1;
+        }
+        parts.push(rest[..at].to_string());
+        rest = &rest[at..];
+    }
+    let mut v = vec![(format!("{key}Parts"), parts.len().to_string())];
+    v.extend(
+        parts
+            .into_iter()
+            .enumerate()
+            .map(|(i, p)| (format!("{key}{i:04}"), p)),
+    );
+    v
+}
+
+/// A value written by [`split_key`], joined again.
+fn joined_key(path: &Path, h: &crate::io::mha::SequenceHeader, key: &str) -> Result<Option<String>> {
+    if let Some(v) = h.get(key) {
+        return Ok(Some(v.to_string()));
+    }
+    let Some(n) = h.get(&format!("{key}Parts")) else {
+        return Ok(None);
+    };
+    let n: usize = n
+        .trim()
+        .parse()
+        .map_err(|_| Error::file(path, format!("{key}Parts = {n}: not a count")))?;
+    let mut v = String::new();
+    for i in 0..n {
+        let part = h
+            .get(&format!("{key}{i:04}"))
+            .ok_or_else(|| Error::file(path, format!("{key}Parts = {n} but no {key}{i:04}")))?;
+        v.push_str(part);
+    }
+    Ok(Some(v))
 }
 
 fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Error {
@@ -232,9 +305,9 @@ fn read_sequence_with(
             ))
         }
     };
-    let truth: Option<Truth> = match h.get(KEY_TRUTH) {
+    let truth: Option<Truth> = match joined_key(path, h, KEY_TRUTH)? {
         Some(t) => Some(
-            serde_json::from_str(t).map_err(|e| Error::file(path, format!("{KEY_TRUTH}: {e}")))?,
+            serde_json::from_str(&t).map_err(|e| Error::file(path, format!("{KEY_TRUTH}: {e}")))?,
         ),
         None => None,
     };

@@ -62,6 +62,23 @@ pub fn open_regular(path: &Path, limit: u64, what: &str) -> Result<std::fs::File
     std::fs::File::open(path).map_err(|e| Error::io(path, e))
 }
 
+/// Checks, before any work, that an input file is there and a regular file (a symlink
+/// to one is followed): a folder, a device, a pipe or a socket is refused now, not
+/// after the computation that needs it.
+pub fn check_input_file(path: &Path) -> Result<()> {
+    let m = std::fs::metadata(path).map_err(|e| Error::io(path, e))?;
+    if m.is_dir() {
+        return Err(Error::file(path, "is a folder, not a file"));
+    }
+    if !m.is_file() {
+        return Err(Error::file(
+            path,
+            "is not a regular file (a device, a pipe or a socket): inputs are read from files",
+        ));
+    }
+    Ok(())
+}
+
 /// Reads a text input whole under [`open_regular`]'s rules: never more than `limit`
 /// bytes, whatever the file does while it is read.
 pub fn read_text(path: &Path, limit: u64, what: &str) -> Result<String> {

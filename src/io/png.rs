@@ -13,6 +13,10 @@ use crate::image::GrayImage;
 /// The largest width or height read (the same cap as `dataset.json`'s image size): a
 /// small file claiming a huge image is refused before its pixels are allocated.
 pub const MAX_SIDE: usize = 16384;
+/// The most pixels an image read may have (16 Mi: 4096 × 4096, 5461 × 3072): a few
+/// kilobytes of JPEG claiming 16384 × 16384 would decode to 256 MiB and take ORB's
+/// pyramid and corners past gigabytes. The memory an image costs is bounded by it.
+pub const MAX_PIXELS: usize = 16 << 20;
 
 /// Reads a frame image (PNG, JPEG, TIFF or BMP) as 8-bit grey; see the module's rules.
 pub fn read_gray8(path: &Path) -> Result<GrayImage> {
@@ -48,14 +52,17 @@ fn decode_gray8_sized(
     // The size is checked below from the header (with its numbers in the message); the
     // decoder's own allocations are held to what the largest frame read needs.
     let mut limits = image::Limits::default();
-    limits.max_alloc = Some((MAX_SIDE * MAX_SIDE * 4) as u64);
+    limits.max_alloc = Some((MAX_PIXELS * 4 + (16 << 20)) as u64);
     reader.limits(limits);
     let format = reader
         .format()
         .map_or("image".to_string(), |f| format!("{f:?}"));
     let decoder = reader.into_decoder().map_err(|e| match e {
         image::ImageError::Limits(_) => {
-            format!("{format} needs more memory to decode than a {MAX_SIDE}×{MAX_SIDE} frame")
+            format!(
+                "{format} needs more memory to decode than an image of {} Mi pixels",
+                MAX_PIXELS >> 20
+            )
         }
         e => format!("not a readable {format}: {e}"),
     })?;
@@ -64,6 +71,13 @@ fn decode_gray8_sized(
     if w > MAX_SIDE || h > MAX_SIDE {
         return Err(format!(
             "image is {w}×{h}; at most {MAX_SIDE} pixels a side are read"
+        ));
+    }
+    if w * h > MAX_PIXELS {
+        return Err(format!(
+            "image is {w}×{h} ({} Mi pixels); at most {} Mi pixels are read (4096×4096)",
+            (w * h) >> 20,
+            MAX_PIXELS >> 20
         ));
     }
     if let Some((ew, eh)) = expected {

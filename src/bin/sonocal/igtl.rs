@@ -38,6 +38,9 @@ enum Event {
     Frame(usize),
 }
 
+/// How long `igtl-replay` waits on a client that reads nothing before dropping it.
+pub(super) const REPLAY_WRITE_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// `PORT` alone is 127.0.0.1:PORT (this machine only); `HOST:PORT` as given.
 pub(super) fn listen_addr(s: &str) -> String {
     if s.parse::<u16>().is_ok() {
@@ -61,6 +64,8 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
     eprintln!("igtl-replay: listening on {local}");
     let (mut sock, peer) = listener.accept().context("accepting a client")?;
     sock.set_nodelay(true)?;
+    // A client that stops reading is dropped after this long, not waited on for ever.
+    sock.set_write_timeout(Some(REPLAY_WRITE_TIMEOUT))?;
     eprintln!("igtl-replay: client {peer}");
     let g = &ds.meta.image;
     let (w, h) = (g.width as u16, g.height as u16);
@@ -144,6 +149,15 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
                 }
             }
             if let Err(e) = sock.write_all(&buf) {
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut
+                ) {
+                    anyhow::bail!(
+                        "client {peer} read nothing for {} s: dropped after {images} images and {transforms} transforms",
+                        REPLAY_WRITE_TIMEOUT.as_secs()
+                    );
+                }
                 anyhow::bail!(
                     "client {peer}: {e} after {images} images and {transforms} transforms"
                 );
@@ -165,43 +179,57 @@ pub(super) fn cmd_igtl_acquire(
     service: &str,
     src: sonocal::live::stream::IgtlSource,
 ) -> anyhow::Result<()> {
-    use sonocal::live::stream::{igtl_acquire, BridgeEvent};
+    use sonocal::live::stream::{igtl_acquire, BridgeEvent, Console};
     let meta = super::read_meta(meta)?;
+    // Said through the console: a terminal nobody reads never stalls the bridge.
+    let console = Console::stderr();
     let names = sonocal::stream_names(service);
-    eprintln!(
+    console.line(format!(
         "igtl-acquire: {} ({} → frames, {} → tracker) to {service}/frames and {service}/poses",
         src.connect, src.image_device, src.probe_device
-    );
+    ));
     let mut gave_up = None;
     let counts = igtl_acquire(&meta, &names, &src, &mut |e| match e {
-        BridgeEvent::Connected(a) => eprintln!("igtl-acquire: connected to {a}"),
-        BridgeEvent::ConnectFailed { error, retry_in } => {
-            eprintln!(
-                "igtl-acquire: {error}; again in {:.1} s",
-                retry_in.as_secs_f64()
-            )
-        }
-        BridgeEvent::Disconnected { why, messages } => {
-            eprintln!("igtl-acquire: disconnected after {messages} messages: {why}")
-        }
+        BridgeEvent::Connected(a) => console.line(format!("igtl-acquire: connected to {a}")),
+        BridgeEvent::ConnectFailed { error, retry_in } => console.event(
+            "igtl-acquire",
+            format!("{error}; again in {:.1} s", retry_in.as_secs_f64()),
+        ),
+        BridgeEvent::Disconnected { why, messages } => console.event(
+            "igtl-acquire",
+            format!("disconnected after {messages} messages: {why}"),
+        ),
         BridgeEvent::GaveUp(why) => gave_up = Some(why),
         // Each kind said at its 1st, 10th, 100th, … time: a stream of one fault does not
         // flood the terminal, and the counts at the end say how many.
         BridgeEvent::Dropped { kind, why, count } => {
             if said_now(count) {
-                eprintln!("igtl-acquire: dropped ({kind}, {count} so far): {why}");
+                console.line(format!(
+                    "igtl-acquire: dropped ({kind}, {count} so far): {why}"
+                ));
             }
         }
-    })?;
-    eprintln!(
-        "igtl-acquire: {} frames and {} tracker samples published; {} connections, {} disconnects; {} CRC failures, {} malformed, {} of unknown types, {} ignored, {} images and {} poses refused, {} backwards, {} frames missing",
+    });
+    let counts = match counts {
+        Ok(c) => c,
+        Err(e) => {
+            console.line(format!("error: {e}"));
+            console.finish(Duration::from_secs(2));
+            anyhow::bail!(super::ALREADY_SAID);
+        }
+    };
+    console.line(format!(
+        "igtl-acquire: {} frames and {} tracker samples published; {} connections, {} disconnects; {} CRC failures, {} malformed, {} of unknown types, {} ignored, {} images and {} poses refused, {} backwards, {} wild, {} frames missing",
         counts.frames, counts.poses, counts.connections, counts.disconnects, counts.crc_failures,
         counts.malformed, counts.unknown_types, counts.ignored, counts.refused_images,
-        counts.refused_poses, counts.backwards, counts.frames_missing
-    );
+        counts.refused_poses, counts.backwards, counts.wild, counts.frames_missing
+    ));
     if let Some(why) = gave_up {
-        anyhow::bail!(why);
+        console.line(format!("error: {why}"));
+        console.finish(Duration::from_secs(2));
+        anyhow::bail!(super::ALREADY_SAID);
     }
+    console.finish(Duration::from_secs(2));
     Ok(())
 }
 

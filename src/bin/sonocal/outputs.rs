@@ -2,7 +2,10 @@
 //! any work: a file's folder must exist, a folder output's parent must; nothing already
 //! there is replaced without `--force` (a device or a pipe is written through, never
 //! replaced); `--force` replaces a folder only when it holds nothing but what sonocal
-//! writes there; an output is never one of the command's inputs.
+//! writes there; an output is never one of the command's inputs, a folder output never
+//! holds one or lies inside an input folder, two outputs are never one path and a file
+//! output never lies inside a folder output. Every input file is there and a regular
+//! file before any work, too.
 
 use std::path::{Path, PathBuf};
 
@@ -22,7 +25,10 @@ impl Command {
     fn input_files(&self) -> Vec<PathBuf> {
         let dataset = |d: &Path| -> Vec<PathBuf> {
             if !d.is_dir() {
-                return vec![d.to_path_buf()];
+                // A sequence file, and a `.mhd`'s pixel files.
+                let mut v = vec![d.to_path_buf()];
+                v.extend([true, false].iter().filter_map(|&c| io::mha::sidecar_of(d, c)));
+                return v;
             }
             let mut v: Vec<PathBuf> = ["dataset.json", "frames.csv", "poses.csv", "truth.json"]
                 .iter()
@@ -76,9 +82,79 @@ impl Command {
         v
     }
 
+    /// The files the command reads directly (not a dataset folder), by option: each must
+    /// be a regular file before any work.
+    fn input_file_options(&self) -> Vec<(&'static str, PathBuf)> {
+        let mut v: Vec<(&'static str, PathBuf)> = Vec::new();
+        let dataset = |name: &'static str, d: &Path| -> Option<(&'static str, PathBuf)> {
+            (!d.is_dir()).then(|| (name, d.to_path_buf()))
+        };
+        match self {
+            Command::Calibrate {
+                dataset: d, meta, ..
+            } => {
+                v.extend(dataset("DATASET", d));
+                v.extend(meta.clone().map(|m| ("--meta", m)));
+            }
+            Command::IgtlReplay { input, meta, .. } | Command::Convert { input, meta, .. } => {
+                v.extend(dataset("INPUT", input));
+                v.extend(meta.clone().map(|m| ("--meta", m)));
+            }
+            Command::Orb { image, .. } => v.push(("IMAGE", image.clone())),
+            Command::Detect {
+                input,
+                config,
+                reference,
+                ..
+            } => {
+                v.extend(dataset("INPUT", input));
+                v.extend(config.clone().map(|m| ("--config", m)));
+                v.extend(reference.clone().map(|m| ("--reference", m)));
+            }
+            Command::Nwire {
+                config,
+                calibration,
+                validation,
+                baseline,
+                ..
+            } => {
+                v.push(("--config", config.clone()));
+                v.push(("--calibration", calibration.clone()));
+                v.push(("--validation", validation.clone()));
+                v.extend(baseline.clone().map(|m| ("--baseline", m)));
+            }
+            _ => {}
+        }
+        v
+    }
+
+    /// The dataset folders the command reads (a folder output may not lie inside one).
+    fn input_folders(&self) -> Vec<PathBuf> {
+        let d = match self {
+            Command::Calibrate { dataset, .. } => dataset,
+            Command::Convert { input, .. }
+            | Command::IgtlReplay { input, .. }
+            | Command::Detect { input, .. } => input,
+            Command::Acquire {
+                dataset: Some(d), ..
+            } => d,
+            _ => return Vec::new(),
+        };
+        if d.is_dir() {
+            vec![d.clone()]
+        } else {
+            Vec::new()
+        }
+    }
+
     /// The files the command writes.
     fn output_files(&self) -> Vec<PathBuf> {
-        let mut v: Vec<PathBuf> = Vec::new();
+        self.output_file_options().into_iter().map(|o| o.1).collect()
+    }
+
+    /// The files the command writes, by option.
+    fn output_file_options(&self) -> Vec<(&'static str, PathBuf)> {
+        let mut v: Vec<(&'static str, PathBuf)> = Vec::new();
         match self {
             Command::Demo { out, live, .. } => {
                 let names: &[&str] = if *live {
@@ -86,22 +162,32 @@ impl Command {
                 } else {
                     &["result.json", "result_paper_method.json", "theta.png"]
                 };
-                v.extend(names.iter().map(|n| out.join(n)));
+                v.extend(names.iter().map(|n| ("--out", out.join(n))));
             }
             Command::Calibrate { json, figure, .. } => {
-                v.extend(json.clone());
-                v.extend(figure.clone());
+                v.extend(json.clone().map(|p| ("--json", p)));
+                v.extend(figure.clone().map(|p| ("--figure", p)));
             }
             Command::Serve { json, .. }
             | Command::Bench { json, .. }
-            | Command::Compare { json, .. } => v.extend(json.clone()),
-            Command::Orb { json, .. } | Command::Detect { json, .. } => v.push(json.clone()),
-            Command::Nwire { json, itk, .. } => {
-                v.push(json.clone());
-                v.extend(itk.clone());
+            | Command::Compare { json, .. } => v.extend(json.clone().map(|p| ("--json", p))),
+            Command::Orb { json, .. } | Command::Detect { json, .. } => {
+                v.push(("--json", json.clone()))
             }
-            Command::Convert { output, .. } if io::mha::is_sequence_file(output) => {
-                v.push(output.clone())
+            Command::Nwire { json, itk, .. } => {
+                v.push(("--json", json.clone()));
+                v.extend(itk.clone().map(|p| ("--itk", p)));
+            }
+            Command::Convert {
+                output,
+                uncompressed,
+                ..
+            } if io::mha::is_sequence_file(output) => {
+                v.push(("OUTPUT", output.clone()));
+                // A MetaImage header's pixels: the pixel file follows the same policy.
+                v.extend(
+                    io::mha::sidecar_of(output, !uncompressed).map(|p| ("OUTPUT's pixel file", p)),
+                );
             }
             _ => {}
         }
@@ -166,6 +252,63 @@ impl Command {
                 }
             }
         }
+        for (name, path) in self.input_file_options() {
+            io::check_input_file(&path).map_err(|e| format!("{name}: {e}"))?;
+        }
+        // No two outputs on one path, no file output inside a folder output.
+        let files: Vec<(&str, PathBuf, PathBuf)> = self
+            .output_file_options()
+            .into_iter()
+            .map(|(name, p)| {
+                let real = resolved(&p);
+                (name, p, real)
+            })
+            .collect();
+        for (i, a) in files.iter().enumerate() {
+            if let Some(b) = files[i + 1..].iter().find(|b| b.2 == a.2) {
+                return Err(format!(
+                    "{}: {} and {} name the same file; give each its own",
+                    a.1.display(),
+                    a.0,
+                    b.0
+                ));
+            }
+        }
+        let inputs_all: Vec<PathBuf> = self
+            .input_files()
+            .iter()
+            .filter_map(|i| std::fs::canonicalize(i).ok())
+            .collect();
+        let input_folders: Vec<PathBuf> = self
+            .input_folders()
+            .iter()
+            .filter_map(|d| std::fs::canonicalize(d).ok())
+            .collect();
+        for f in self.output_folders() {
+            let folder = resolved(f.path);
+            if let Some(file) = files.iter().find(|x| x.2.starts_with(&folder)) {
+                return Err(format!(
+                    "{}: {} lies inside the output folder {}, which is written whole; put it elsewhere",
+                    file.1.display(),
+                    file.0,
+                    f.path.display()
+                ));
+            }
+            if let Some(inp) = inputs_all.iter().find(|i| i.starts_with(&folder)) {
+                return Err(format!(
+                    "{}: holds an input of this command ({}); an output folder never holds one, --force or not",
+                    f.path.display(),
+                    inp.display()
+                ));
+            }
+            if let Some(d) = input_folders.iter().find(|d| folder.starts_with(d)) {
+                return Err(format!(
+                    "{}: lies inside the input folder {}; an output folder is written elsewhere, --force or not",
+                    f.path.display(),
+                    d.display()
+                ));
+            }
+        }
         // Each input resolved once (a dataset lists every frame; none when nothing is
         // written), each output looked up.
         let outputs = self.output_files();
@@ -192,5 +335,21 @@ impl Command {
             io::check_folder_output(f.path, force, f.owned).map_err(|e| e.to_string())?;
         }
         Ok(())
+    }
+}
+
+/// Where `p` is once written: a path that exists resolved (links followed), else its
+/// folder resolved with its name on it (a relative or linked folder compares the same).
+fn resolved(p: &Path) -> PathBuf {
+    if let Ok(real) = std::fs::canonicalize(p) {
+        return real;
+    }
+    let parent = match p.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    match (std::fs::canonicalize(parent), p.file_name()) {
+        (Ok(d), Some(n)) => d.join(n),
+        _ => p.to_path_buf(),
     }
 }

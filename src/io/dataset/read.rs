@@ -113,6 +113,17 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
     {
         return Err(bad("image.width/height", "must be between 1 and 16384"));
     }
+    if m.image.width as usize * m.image.height as usize > crate::io::png::MAX_PIXELS {
+        return Err(bad(
+            "image.width/height",
+            &format!(
+                "{}×{} is more than the {} Mi pixels a frame may have",
+                m.image.width,
+                m.image.height,
+                crate::io::png::MAX_PIXELS >> 20
+            ),
+        ));
+    }
     finite("image.mm_per_px", &m.image.mm_per_px)?;
     if m.image
         .mm_per_px

@@ -14,7 +14,7 @@ pub const MAX_HEADER_BYTES: u64 = 128 << 20;
 /// parsed, so the count, not the bytes, bounds the memory of a header of short lines.
 pub const MAX_HEADER_LINES: usize = 2_000_000;
 /// Nor is one with a line longer than this.
-const MAX_LINE_BYTES: usize = 1 << 20;
+pub const MAX_LINE_BYTES: usize = 1 << 20;
 
 /// One per-frame transform: row-major 4×4, mm; `ok` is its `…TransformStatus`
 /// (absent counts as OK, as PLUS writes it).
@@ -282,8 +282,16 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
     }
     let frame_bytes = width
         .checked_mul(height)
-        .filter(|&b| b <= 1 << 30)
-        .ok_or_else(|| Error::file(path, format!("DimSize = {dims_text}: frames too large")))?;
+        .filter(|&b| b <= crate::io::png::MAX_PIXELS)
+        .ok_or_else(|| {
+            Error::file(
+                path,
+                format!(
+                    "DimSize = {dims_text}: frames of more than {} Mi pixels are not read",
+                    crate::io::png::MAX_PIXELS >> 20
+                ),
+            )
+        })?;
     let total = (frame_bytes as u64)
         .checked_mul(frames as u64)
         .ok_or_else(|| Error::file(path, format!("DimSize = {dims_text}: too large")))?;

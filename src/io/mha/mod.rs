@@ -25,7 +25,7 @@ mod write;
 
 pub use header::{
     is_sequence_file, parse_transform, read_header, DataLocation, FrameInfo, SequenceHeader,
-    Transform, MAX_HEADER_BYTES, MAX_HEADER_LINES,
+    Transform, MAX_HEADER_BYTES, MAX_HEADER_LINES, MAX_LINE_BYTES,
 };
 pub use read::{SequenceFrame, SequenceReader};
-pub use write::{format_transform, SequenceWriter};
+pub use write::{format_transform, sidecar_of, SequenceWriter};

@@ -8,8 +8,20 @@ use crate::error::{Error, Result};
 use crate::image::GrayView;
 use crate::io::{temp_sibling, write_atomic};
 
+/// The pixel file a sequence file named `path` is written with: `NAME.raw` (or
+/// `NAME.zraw` when compressed) beside a `.mhd`; none for any other name (one `.mha`).
+pub fn sidecar_of(path: &Path, compressed: bool) -> Option<PathBuf> {
+    let mhd = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("mhd"));
+    mhd.then(|| path.with_extension(if compressed { "zraw" } else { "raw" }))
+}
+
 /// Writes a sequence file frame by frame (see the module docs). `.mhd` writes the
 /// pixels beside it as `.raw` (or `.zraw` when compressed); any other name one `.mha`.
+/// The pixel file follows the header's policy (a link is followed, its target
+/// replaced); a `.mhd` replaced takes its old pixel file with it. What sonocal's reader
+/// would refuse (a header past its limits) is not written.
 pub struct SequenceWriter {
     path: PathBuf,
     width: usize,
@@ -129,19 +141,27 @@ impl SequenceWriter {
         file.sync_all().map_err(io)?;
         let data_len = file.metadata().map_err(io)?.len();
         drop(file);
-        let mhd = self
-            .path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("mhd"));
-        let data_name = mhd.then(|| {
-            self.path
-                .with_extension(if self.compressed { "zraw" } else { "raw" })
-        });
+        let data_name = sidecar_of(&self.path, self.compressed);
         let header = self.header_text(data_len, data_name.as_deref());
+        check_header(&self.path, &header)?;
         match data_name {
             Some(raw) => {
-                std::fs::rename(&self.data_tmp, &raw).map_err(|e| Error::io(&raw, e))?;
-                write_atomic(&self.path, header.as_bytes())
+                // The pixel file the header being replaced named, if it is another.
+                let old = super::read_header(&self.path).ok().and_then(|h| match h.data {
+                    super::DataLocation::External(p) => Some(p),
+                    super::DataLocation::Local { .. } => None,
+                });
+                let target = crate::io::regular_target(&raw)?;
+                std::fs::rename(&self.data_tmp, &target).map_err(|e| Error::io(&raw, e))?;
+                write_atomic(&self.path, header.as_bytes())?;
+                if let Some(old) = old {
+                    let same = std::fs::canonicalize(&old).ok() == std::fs::canonicalize(&target).ok();
+                    let beside = old.parent() == raw.parent();
+                    if !same && beside && old.is_file() {
+                        let _ = std::fs::remove_file(&old);
+                    }
+                }
+                Ok(())
             }
             None => {
                 let out = temp_sibling(&self.path);
@@ -222,6 +242,37 @@ impl Drop for SequenceWriter {
     fn drop(&mut self) {
         self.sink = None;
         let _ = std::fs::remove_file(&self.data_tmp);
+    }
+}
+
+/// Refuses a header sonocal's reader would refuse (docs/formats.md, the limits): more
+/// than [`super::MAX_HEADER_BYTES`] bytes, [`super::MAX_HEADER_LINES`] lines or a line
+/// longer than [`super::MAX_LINE_BYTES`].
+fn check_header(path: &Path, header: &str) -> Result<()> {
+    let lines = header.lines().count();
+    let longest = header.lines().map(str::len).max().unwrap_or(0);
+    let why = if header.len() as u64 > super::MAX_HEADER_BYTES {
+        Some(format!(
+            "its header would be {} bytes, more than the {} MiB a sequence file's reader takes",
+            header.len(),
+            super::MAX_HEADER_BYTES >> 20
+        ))
+    } else if lines > super::MAX_HEADER_LINES {
+        Some(format!(
+            "its header would be {lines} lines, more than the {} a reader takes",
+            super::MAX_HEADER_LINES
+        ))
+    } else if longest > super::MAX_LINE_BYTES {
+        Some(format!(
+            "a header line would be {longest} bytes, more than the {} MiB a reader takes",
+            super::MAX_LINE_BYTES >> 20
+        ))
+    } else {
+        None
+    };
+    match why {
+        Some(w) => Err(Error::file(path, format!("not written: {w}"))),
+        None => Ok(()),
     }
 }
 

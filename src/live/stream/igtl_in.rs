@@ -17,6 +17,7 @@ use sonocal_ipc::{self as ipc, Names};
 
 use super::waiting::{ipc_err, wait_or_stop, LINGER, STOPPING};
 use crate::error::{Error, Result};
+use crate::live::order::{FrameStamp, Order};
 use crate::recording::DatasetMeta;
 
 mod messages;
@@ -94,6 +95,9 @@ pub struct BridgeCounts {
     pub refused_poses: u64,
     /// Samples whose timestamp goes back before the previous one of their stream.
     pub backwards: u64,
+    /// Samples that leapt ahead of their stream and that the next showed to be wild
+    /// (published all the same: the engine drops them as wild too).
+    pub wild: u64,
     /// Frames missing between two received ones (by their frame index).
     pub frames_missing: u64,
     /// Stopped because no connection succeeded for `give_up`.
@@ -198,13 +202,6 @@ impl Read for Socket<'_> {
     }
 }
 
-/// Last sample of one stream (frames or poses of one sequence).
-#[derive(Debug, Clone, Copy)]
-struct Last {
-    t: f64,
-    frame: u32,
-}
-
 /// The bridge's state across connections: what was published last, the counters.
 pub(super) struct Bridge<'a> {
     meta: &'a DatasetMeta,
@@ -215,8 +212,9 @@ pub(super) struct Bridge<'a> {
     pub(super) counts: BridgeCounts,
     /// Messages read (any type, any device).
     messages: u64,
-    frames_last: [Option<Last>; 2],
-    poses_last: [Option<f64>; 2],
+    /// Each sequence's frames and tracker times in order (`crate::live::order`).
+    frames: [Order<FrameStamp>; 2],
+    poses: [Order<f64>; 2],
     frame_sample: u64,
     pose_sample: u64,
 }
@@ -264,6 +262,10 @@ impl<'a> Bridge<'a> {
         let poses = ipc::poses_service(node, names).map_err(ipc_err)?;
         let wake = ipc::engine_wake(node, names).map_err(ipc_err)?;
         let bytes = meta.image.width as usize * meta.image.height as usize;
+        let frame_limit = FrameStamp {
+            index: meta.frames_per_cycle.max(1),
+            t: if meta.fps > 0.0 { 1.0 / meta.fps } else { 0.1 },
+        };
         Ok(Bridge {
             meta,
             src,
@@ -272,8 +274,8 @@ impl<'a> Bridge<'a> {
             notifier: ipc::notifier(&wake).map_err(ipc_err)?,
             counts: BridgeCounts::default(),
             messages: 0,
-            frames_last: [None; 2],
-            poses_last: [None; 2],
+            frames: [Order::new(frame_limit), Order::new(frame_limit)],
+            poses: [Order::new(meta.max_pose_gap_s), Order::new(meta.max_pose_gap_s)],
             frame_sample: 0,
             pose_sample: 0,
         })
@@ -288,6 +290,7 @@ impl<'a> Bridge<'a> {
             "image refused" => &mut c.refused_images,
             "pose refused" => &mut c.refused_poses,
             "backwards" => &mut c.backwards,
+            "wild" => &mut c.wild,
             _ => &mut c.ignored,
         };
         *count += 1;

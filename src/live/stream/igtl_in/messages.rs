@@ -11,7 +11,8 @@ use sonocal_igtl::{
 };
 use sonocal_ipc::{self as ipc, FrameHeader, PoseMsg};
 
-use super::{inside, pose_of, sequence_of, Bridge, BridgeEvent, Last, SPACING_TOLERANCE};
+use super::{inside, pose_of, sequence_of, Bridge, BridgeEvent, SPACING_TOLERANCE};
+use crate::live::order::{FrameStamp, Settled, Verdict};
 
 impl Bridge<'_> {
     /// An IMAGE of the frames' device: checked against the dataset, pixels straight into a
@@ -88,35 +89,59 @@ impl Bridge<'_> {
             },
             // No frame index on the wire: the first image is frame 0, each later one as many
             // frame periods on as its timestamp says (at least one), so a gap keeps the phase.
-            None => self.frames_last[s].map_or(0, |l| {
+            None => self.frames[s].last().map_or(0, |l| {
                 let periods = ((t - l.t) * self.meta.fps).round();
-                l.frame
+                l.index
                     .saturating_add(periods.clamp(1.0, u32::MAX as f64) as u32)
             }),
         };
-        if let Some(l) = self.frames_last[s] {
-            if t < l.t {
-                let why = format!(
-                    "sequence {seq} image at {t:.6} s is before the previous at {:.6} s",
-                    l.t
-                );
-                self.drop_msg("backwards", why, on);
-                return Ok(());
+        // In order, one wild value costing itself only (`crate::live::order`): a frame
+        // that leaps ahead is published (the engine holds it too) but believed only once
+        // the next follows it; what it skipped is counted then.
+        let mut prev = self.frames[s].last();
+        let checked = self.frames[s].check(FrameStamp { index: frame, t });
+        match checked.settled {
+            Some(Settled::Confirmed(h)) => {
+                if let Some(p) = prev {
+                    self.counts.frames_missing += (h.index - p.index - 1) as u64;
+                }
+                prev = Some(h);
             }
-            if frame <= l.frame {
+            Some(Settled::Wild(h)) => {
                 let why = format!(
-                    "sequence {seq} frame {frame} does not follow frame {}",
-                    l.frame
+                    "sequence {seq} frame {} at {:.6} s leapt ahead and frame {frame} at {t:.6} s came before it",
+                    h.index, h.t
                 );
-                self.drop_msg("backwards", why, on);
-                return Ok(());
+                self.drop_msg("wild", why, on);
             }
-            let missing = (frame - l.frame - 1) as u64;
-            self.counts.frames_missing += missing;
-            // A gap in the sample numbers is how `serve` counts lost frames.
-            self.frame_sample += missing;
+            None => {}
         }
-        self.frames_last[s] = Some(Last { t, frame });
+        match checked.verdict {
+            Verdict::Back { last } => {
+                let why = if frame <= last.index {
+                    format!(
+                        "sequence {seq} frame {frame} does not follow frame {}",
+                        last.index
+                    )
+                } else {
+                    format!(
+                        "sequence {seq} image at {t:.6} s is before the previous at {:.6} s",
+                        last.t
+                    )
+                };
+                self.drop_msg("backwards", why, on);
+                return Ok(());
+            }
+            Verdict::Take => {
+                if let Some(p) = prev {
+                    let missing = (frame - p.index - 1) as u64;
+                    self.counts.frames_missing += missing;
+                    // A gap in the sample numbers is how `serve` counts lost frames.
+                    self.frame_sample += missing;
+                }
+            }
+            Verdict::Hold => {}
+        }
         let g = &self.meta.image;
         *sample.user_header_mut() = FrameHeader {
             sequence: seq,
@@ -203,16 +228,19 @@ impl Bridge<'_> {
         let s = seq as usize - 1;
         let ns = h.timestamp_ns();
         let t = ns as f64 * 1e-9;
-        if let Some(prev) = self.poses_last[s] {
-            if t < prev {
-                let why = format!(
-                    "sequence {seq} transform at {t:.6} s is before the previous at {prev:.6} s"
-                );
-                self.drop_msg("backwards", why, on);
-                return Ok(());
-            }
+        let checked = self.poses[s].check(t);
+        if let Some(Settled::Wild(h)) = checked.settled {
+            let why = format!(
+                "sequence {seq} transform at {h:.6} s leapt ahead and the next at {t:.6} s came before it"
+            );
+            self.drop_msg("wild", why, on);
         }
-        self.poses_last[s] = Some(t);
+        if let Verdict::Back { last } = checked.verdict {
+            let why =
+                format!("sequence {seq} transform at {t:.6} s is before the previous at {last:.6} s");
+            self.drop_msg("backwards", why, on);
+            return Ok(());
+        }
         let msg = PoseMsg {
             sequence: seq,
             status: 0,
