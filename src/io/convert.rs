@@ -59,8 +59,7 @@ pub fn write_sequence(
     // header's lines (7 a frame) and its global part's bytes.
     let lines = global.len() + 20 + 7 * ds.frames.len();
     let bytes: usize = global.iter().map(|(k, v)| k.len() + v.len() + 4).sum();
-    if lines > crate::io::mha::MAX_HEADER_LINES || bytes as u64 > crate::io::mha::MAX_HEADER_BYTES
-    {
+    if lines > crate::io::mha::MAX_HEADER_LINES || bytes as u64 > crate::io::mha::MAX_HEADER_BYTES {
         return Err(Error::file(
             out,
             format!(
@@ -152,7 +151,11 @@ fn split_key(key: &str, value: &str) -> Vec<(String, String)> {
 }
 
 /// A value written by [`split_key`], joined again.
-fn joined_key(path: &Path, h: &crate::io::mha::SequenceHeader, key: &str) -> Result<Option<String>> {
+fn joined_key(
+    path: &Path,
+    h: &crate::io::mha::SequenceHeader,
+    key: &str,
+) -> Result<Option<String>> {
     if let Some(v) = h.get(key) {
         return Ok(Some(v.to_string()));
     }

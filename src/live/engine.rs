@@ -417,14 +417,21 @@ impl LiveEngine {
             // older than the main list keeps. Looked at every 1024 samples.
             if sh.poses[s].len() % 1024 == 0 {
                 let seq = s as u8 + 1;
-                let waiting = sh.raw.range((seq, 0)..=(seq, u32::MAX)).next().map(|r| r.1 .0);
+                let waiting = sh
+                    .raw
+                    .range((seq, 0)..=(seq, u32::MAX))
+                    .next()
+                    .map(|r| r.1 .0);
                 let solved = sh
                     .window
                     .iter()
                     .filter_map(|p| p.frames[s].as_ref())
                     .map(|f| f.timestamp_s)
                     .next();
-                let oldest = waiting.into_iter().chain(solved).fold(f64::INFINITY, f64::min);
+                let oldest = waiting
+                    .into_iter()
+                    .chain(solved)
+                    .fold(f64::INFINITY, f64::min);
                 let reach = 1.0 + 2.0 * crate::calibrate::estimate::LAG_BOUND_S;
                 let cut = if oldest.is_finite() {
                     oldest - reach

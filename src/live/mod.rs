@@ -11,7 +11,7 @@ mod output;
 pub mod stream;
 
 pub use engine::{
-    LiveEngine, ESTIMATION_CYCLES, MAX_ESTIMATION_POSES, MAX_HISTORY_CYCLES, MAX_POSES, MAX_UNPAIRED, MAX_WAITING,
-    POSE_WINDOW_S,
+    LiveEngine, ESTIMATION_CYCLES, MAX_ESTIMATION_POSES, MAX_HISTORY_CYCLES, MAX_POSES,
+    MAX_UNPAIRED, MAX_WAITING, POSE_WINDOW_S,
 };
 pub use output::{LiveCounts, LiveCycle, LiveOutput, LivePhase, Reject};

@@ -13,6 +13,9 @@ use sonocal::io;
 
 use super::Command;
 
+/// The name an output's pixel file goes by in messages.
+const SIDECAR: &str = "OUTPUT's pixel file";
+
 /// A folder a command writes whole (staged and renamed), with what `--force` may replace.
 pub(crate) struct FolderOutput<'a> {
     pub path: &'a Path,
@@ -27,7 +30,11 @@ impl Command {
             if !d.is_dir() {
                 // A sequence file, and a `.mhd`'s pixel files.
                 let mut v = vec![d.to_path_buf()];
-                v.extend([true, false].iter().filter_map(|&c| io::mha::sidecar_of(d, c)));
+                v.extend(
+                    [true, false]
+                        .iter()
+                        .filter_map(|&c| io::mha::sidecar_of(d, c)),
+                );
                 return v;
             }
             let mut v: Vec<PathBuf> = ["dataset.json", "frames.csv", "poses.csv", "truth.json"]
@@ -149,7 +156,10 @@ impl Command {
 
     /// The files the command writes.
     fn output_files(&self) -> Vec<PathBuf> {
-        self.output_file_options().into_iter().map(|o| o.1).collect()
+        self.output_file_options()
+            .into_iter()
+            .map(|o| o.1)
+            .collect()
     }
 
     /// The files the command writes, by option.
@@ -185,9 +195,7 @@ impl Command {
             } if io::mha::is_sequence_file(output) => {
                 v.push(("OUTPUT", output.clone()));
                 // A MetaImage header's pixels: the pixel file follows the same policy.
-                v.extend(
-                    io::mha::sidecar_of(output, !uncompressed).map(|p| ("OUTPUT's pixel file", p)),
-                );
+                v.extend(io::mha::sidecar_of(output, !uncompressed).map(|p| (SIDECAR, p)));
             }
             _ => {}
         }
@@ -250,6 +258,14 @@ impl Command {
                     }
                     return Ok(());
                 }
+            }
+        }
+        for (name, path) in self.output_file_options() {
+            if name == SIDECAR && std::fs::symlink_metadata(&path).is_ok_and(|m| !m.is_file()) {
+                return Err(format!(
+                    "{}: the pixel file's name is taken by a link, a folder or a device; not replaced, even with --force",
+                    path.display()
+                ));
             }
         }
         for (name, path) in self.input_file_options() {

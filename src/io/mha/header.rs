@@ -342,13 +342,53 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
             format!("ElementDataFile = {data_file}: LOCAL or one file name expected"),
         ));
     } else {
-        let p = path
-            .parent()
-            .map_or_else(|| PathBuf::from(&data_file), |d| d.join(&data_file));
-        let len = std::fs::metadata(&p)
-            .map_err(|e| Error::file(path, format!("ElementDataFile {}: {e}", p.display())))?
-            .len();
-        (DataLocation::External(p), len)
+        // The same rule as a dataset's frame files: a name inside the header's folder
+        // (no folder part, no `..`), a regular file that does not lead out of it.
+        let name = Path::new(&data_file);
+        let plain = name.components().count() == 1
+            && matches!(
+                name.components().next(),
+                Some(std::path::Component::Normal(_))
+            );
+        if !plain {
+            return Err(Error::file(
+                path,
+                format!(
+                    "ElementDataFile = {}: the pixel file must be a file name beside the header (no folder, no ..)",
+                    crate::error::shown(&data_file)
+                ),
+            ));
+        }
+        let folder = match path.parent() {
+            Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let p = folder.join(name);
+        let m = std::fs::metadata(&p)
+            .map_err(|e| Error::file(path, format!("ElementDataFile {}: {e}", p.display())))?;
+        if !m.is_file() {
+            return Err(Error::file(
+                path,
+                format!(
+                    "ElementDataFile {}: not a regular file (a folder, a device or a pipe)",
+                    p.display()
+                ),
+            ));
+        }
+        let inside = match (std::fs::canonicalize(&p), std::fs::canonicalize(&folder)) {
+            (Ok(real), Ok(dir)) => real.parent() == Some(dir.as_path()),
+            _ => false,
+        };
+        if !inside {
+            return Err(Error::file(
+                path,
+                format!(
+                    "ElementDataFile {} leads out of the header's folder (a symbolic link): refused",
+                    p.display()
+                ),
+            ));
+        }
+        (DataLocation::External(p), m.len())
     };
     if compressed {
         // zlib inflates at most ~1032:1: a header asking for more is lying (and must not

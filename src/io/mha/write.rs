@@ -19,8 +19,9 @@ pub fn sidecar_of(path: &Path, compressed: bool) -> Option<PathBuf> {
 
 /// Writes a sequence file frame by frame (see the module docs). `.mhd` writes the
 /// pixels beside it as `.raw` (or `.zraw` when compressed); any other name one `.mha`.
-/// The pixel file follows the header's policy (a link is followed, its target
-/// replaced); a `.mhd` replaced takes its old pixel file with it. What sonocal's reader
+/// The pixel file follows the header's policy, but for a link, which is refused (the
+/// reader takes a pixel file beside its header only); a `.mhd` replaced takes its old
+/// pixel file with it. What sonocal's reader
 /// would refuse (a header past its limits) is not written.
 pub struct SequenceWriter {
     path: PathBuf,
@@ -147,15 +148,26 @@ impl SequenceWriter {
         match data_name {
             Some(raw) => {
                 // The pixel file the header being replaced named, if it is another.
-                let old = super::read_header(&self.path).ok().and_then(|h| match h.data {
-                    super::DataLocation::External(p) => Some(p),
-                    super::DataLocation::Local { .. } => None,
-                });
-                let target = crate::io::regular_target(&raw)?;
+                let old = super::read_header(&self.path)
+                    .ok()
+                    .and_then(|h| match h.data {
+                        super::DataLocation::External(p) => Some(p),
+                        super::DataLocation::Local { .. } => None,
+                    });
+                // The reader takes a pixel file beside its header only: a link is not
+                // followed, nor replaced.
+                if std::fs::symlink_metadata(&raw).is_ok_and(|m| !m.is_file()) {
+                    return Err(Error::file(
+                        &raw,
+                        "the pixel file's name is taken by a link, a folder or a device: not replaced",
+                    ));
+                }
+                let target = raw.clone();
                 std::fs::rename(&self.data_tmp, &target).map_err(|e| Error::io(&raw, e))?;
                 write_atomic(&self.path, header.as_bytes())?;
                 if let Some(old) = old {
-                    let same = std::fs::canonicalize(&old).ok() == std::fs::canonicalize(&target).ok();
+                    let same =
+                        std::fs::canonicalize(&old).ok() == std::fs::canonicalize(&target).ok();
                     let beside = old.parent() == raw.parent();
                     if !same && beside && old.is_file() {
                         let _ = std::fs::remove_file(&old);

@@ -275,7 +275,10 @@ impl<'a> Bridge<'a> {
             counts: BridgeCounts::default(),
             messages: 0,
             frames: [Order::new(frame_limit), Order::new(frame_limit)],
-            poses: [Order::new(meta.max_pose_gap_s), Order::new(meta.max_pose_gap_s)],
+            poses: [
+                Order::new(meta.max_pose_gap_s),
+                Order::new(meta.max_pose_gap_s),
+            ],
             frame_sample: 0,
             pose_sample: 0,
         })

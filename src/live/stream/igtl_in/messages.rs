@@ -236,8 +236,9 @@ impl Bridge<'_> {
             self.drop_msg("wild", why, on);
         }
         if let Verdict::Back { last } = checked.verdict {
-            let why =
-                format!("sequence {seq} transform at {t:.6} s is before the previous at {last:.6} s");
+            let why = format!(
+                "sequence {seq} transform at {t:.6} s is before the previous at {last:.6} s"
+            );
             self.drop_msg("backwards", why, on);
             return Ok(());
         }
