@@ -254,6 +254,15 @@ pub fn whole_ns(t: f64) -> f64 {
     (t * 1e9).round() / 1e9
 }
 
+/// A time in a message: to the microsecond, in exponent form when absurdly large.
+fn time(t: f64) -> String {
+    if t.abs() < 1e12 {
+        format!("{t:.6}")
+    } else {
+        crate::error::shown_number(t)
+    }
+}
+
 /// See [`Dataset::pose_at`]. `samples` must be sorted by time.
 pub fn pose_at(samples: &[PoseSample], t: f64, max_gap: f64) -> Result<Pose, String> {
     if samples.is_empty() {
@@ -270,17 +279,22 @@ pub fn pose_at(samples: &[PoseSample], t: f64, max_gap: f64) -> Result<Pose, Str
             samples[samples.len() - 1].timestamp_s
         };
         return Err(format!(
-            "no tracker pose within reach at t = {t:.6} s (tracker samples span {:.6}..{:.6} s, nearest {nearest:.6} s)",
-            samples[0].timestamp_s,
-            samples[samples.len() - 1].timestamp_s
+            "no tracker pose within reach at t = {} s (tracker samples span {}..{} s, nearest {} s)",
+            time(t),
+            time(samples[0].timestamp_s),
+            time(samples[samples.len() - 1].timestamp_s),
+            time(nearest)
         ));
     }
     let (a, b) = (&samples[i - 1], &samples[i]);
     let gap = b.timestamp_s - a.timestamp_s;
     if gap > max_gap {
         return Err(format!(
-            "no tracker pose within reach at t = {t:.6} s: the samples around it ({:.6} s, {:.6} s) are {gap:.3} s apart, more than {max_gap} s",
-            a.timestamp_s, b.timestamp_s
+            "no tracker pose within reach at t = {} s: the samples around it ({} s, {} s) are {} s apart, more than {max_gap} s",
+            time(t),
+            time(a.timestamp_s),
+            time(b.timestamp_s),
+            crate::error::shown_number(gap)
         ));
     }
     let s = (t - a.timestamp_s) / gap;

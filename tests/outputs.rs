@@ -307,3 +307,193 @@ fn stale_temporaries_of_dead_writers_are_swept() {
         ]
     );
 }
+
+/// A folder output never holds an input nor lies inside an input folder, `--force` or
+/// not: `--export DATA/frames` would have replaced the frames it calibrates.
+#[test]
+fn an_output_folder_never_holds_or_lies_inside_an_input() {
+    let d = scratch("export-input");
+    let data = d.join("data");
+    std::fs::create_dir_all(&data).expect("data");
+    tiny_dataset(&data);
+    let frames_before = names(&data.join("frames"));
+    for force in [false, true] {
+        for (export, why) in [
+            (data.join("frames"), "holds an input"),
+            (data.clone(), "holds an input"),
+            (d.to_path_buf(), "holds an input"),
+            (data.join("results"), "inside the input folder"),
+        ] {
+            let mut args = Vec::new();
+            if force {
+                args.push("--force");
+            }
+            args.extend([
+                "calibrate",
+                p(&data),
+                "--backend",
+                "cpu",
+                "--export",
+                p(&export),
+            ]);
+            refused(&sonocal(&args), &[why]);
+        }
+    }
+    assert_eq!(
+        names(&data.join("frames")),
+        frames_before,
+        "the frames are intact"
+    );
+    assert!(!data.join("results").exists());
+    // `convert` into a folder inside the dataset, the same.
+    let o = sonocal(&["convert", p(&data), p(&data.join("copy"))]);
+    refused(&o, &["inside the input folder"]);
+}
+
+/// Two outputs of one command on one path are refused before any work (the JSON would
+/// be lost under the PNG), spelled the same or not; a file output inside a folder output
+/// too (the folder is written whole, and was found not empty only after the work).
+#[test]
+fn two_outputs_never_share_a_path() {
+    let d = scratch("same-output");
+    let data = d.join("data");
+    std::fs::create_dir_all(&data).expect("data");
+    tiny_dataset(&data);
+    let out = d.join("same.out");
+    let dotted = format!("{}/./same.out", d.display());
+    for (a, b) in [(p(&out), p(&out)), (p(&out), dotted.as_str())] {
+        let o = sonocal(&[
+            "calibrate",
+            p(&data),
+            "--backend",
+            "cpu",
+            "--json",
+            a,
+            "--figure",
+            b,
+        ]);
+        refused(&o, &["--json", "--figure", "same file"]);
+        assert!(!out.exists());
+    }
+    let cfg = common::plus_data("PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml");
+    let cal = common::plus_data("fCal_Test_Calibration_3NWires.igs.mha");
+    let val = common::plus_data("fCal_Test_Validation_3NWires.igs.mha");
+    let o = sonocal(&[
+        "nwire",
+        "--config",
+        p(&cfg),
+        "--calibration",
+        p(&cal),
+        "--validation",
+        p(&val),
+        "--json",
+        p(&out),
+        "--itk",
+        p(&out),
+    ]);
+    refused(&o, &["--json", "--itk", "same file"]);
+    // --figure inside the --export folder: refused first, the folder left empty.
+    let e = d.join("E");
+    std::fs::create_dir(&e).expect("E");
+    let o = sonocal(&[
+        "calibrate",
+        p(&data),
+        "--backend",
+        "cpu",
+        "--export",
+        p(&e),
+        "--figure",
+        p(&e.join("theta.png")),
+    ]);
+    refused(&o, &["--figure", "inside the output folder"]);
+    assert!(names(&e).is_empty(), "{:?}", names(&e));
+}
+
+/// A `.mhd`'s pixel file follows the output policy like the header: an unrelated file of
+/// its name is not replaced without `--force`, a link of its name never; and a header
+/// replaced with `--force` takes its old pixel file with it (none left unreferenced).
+#[test]
+fn a_pixel_file_follows_the_output_policy() {
+    let d = scratch("sidecar");
+    let data = d.join("data");
+    std::fs::create_dir_all(&data).expect("data");
+    tiny_dataset(&data);
+    let mhd = d.join("out.mhd");
+    let raw = d.join("out.raw");
+    std::fs::write(&raw, b"not yours").expect("raw");
+    let o = sonocal(&["convert", p(&data), p(&mhd), "--uncompressed"]);
+    refused(&o, &["out.raw", "--force"]);
+    assert_eq!(std::fs::read(&raw).expect("raw"), b"not yours");
+    assert!(!mhd.exists());
+    // A link named out.zraw: not replaced, even with --force.
+    let target = d.join("elsewhere.bin");
+    std::fs::write(&target, b"keep").expect("target");
+    std::os::unix::fs::symlink(&target, d.join("out.zraw")).expect("link");
+    let o = sonocal(&["--force", "convert", p(&data), p(&mhd)]);
+    refused(&o, &["out.zraw", "link"]);
+    assert!(std::fs::symlink_metadata(d.join("out.zraw"))
+        .expect("link")
+        .file_type()
+        .is_symlink());
+    assert_eq!(std::fs::read(&target).expect("target"), b"keep");
+    std::fs::remove_file(d.join("out.zraw")).expect("rm link");
+    // Uncompressed with --force, then compressed with --force: out.raw goes with the
+    // header it belonged to.
+    ok(&sonocal(&[
+        "--force",
+        "convert",
+        p(&data),
+        p(&mhd),
+        "--uncompressed",
+    ]));
+    assert!(raw.exists());
+    ok(&sonocal(&["--force", "convert", p(&data), p(&mhd)]));
+    assert!(d.join("out.zraw").exists());
+    assert!(!raw.exists(), "the old pixel file is left unreferenced");
+    ok(&sonocal(&["convert", p(&mhd), p(&d.join("back"))]));
+}
+
+/// Every input is checked before any work: a `--baseline` that never ends and a
+/// `--reference` that blocks on open are refused at once, before the computation, and
+/// nothing is written.
+#[test]
+fn inputs_are_checked_before_the_work() {
+    let d = scratch("inputs-first");
+    let cfg = common::plus_data("PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml");
+    let cal = common::plus_data("fCal_Test_Calibration_3NWires.igs.mha");
+    let val = common::plus_data("fCal_Test_Validation_3NWires.igs.mha");
+    let out = d.join("n.json");
+    let o = sonocal(&[
+        "nwire",
+        "--config",
+        p(&cfg),
+        "--calibration",
+        p(&cal),
+        "--validation",
+        p(&val),
+        "--json",
+        p(&out),
+        "--baseline",
+        "/dev/zero",
+    ]);
+    let line = refused(&o, &["--baseline", "/dev/zero", "not a regular file"]);
+    // Refused before the calibration: it prints nothing on stdout.
+    assert!(o.stdout.is_empty(), "{line}");
+    assert!(!out.exists());
+    let fifo = d.join("ref.xml");
+    assert!(Command::new("mkfifo")
+        .arg(&fifo)
+        .status()
+        .expect("mkfifo")
+        .success());
+    let o = sonocal(&[
+        "detect",
+        p(&val),
+        "--json",
+        p(&out),
+        "--reference",
+        p(&fifo),
+    ]);
+    refused(&o, &["--reference", "not a regular file"]);
+    assert!(!out.exists());
+}

@@ -11,7 +11,7 @@ use std::time::Duration;
 
 /// The `sonocal` binary, quiet and with a runtime folder for Mesa.
 pub fn bin() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_sonocal"));
+    let mut c = Command::new(super::binary());
     c.env("NO_COLOR", "1").env("XDG_RUNTIME_DIR", "/tmp");
     c
 }

@@ -160,10 +160,17 @@ pub fn plus_data(name: &str) -> std::path::PathBuf {
         .join(name)
 }
 
+/// The `sonocal` binary the tests run: this build's, or `SONOCAL_TEST_BIN` (to run the
+/// tests against another build, e.g. an older commit's, and see which fail there).
+#[allow(dead_code)]
+pub fn binary() -> std::ffi::OsString {
+    std::env::var_os("SONOCAL_TEST_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_sonocal").into())
+}
+
 /// Runs the `sonocal` binary.
 #[allow(dead_code)]
 pub fn sonocal(args: &[&str]) -> std::process::Output {
-    std::process::Command::new(env!("CARGO_BIN_EXE_sonocal"))
+    std::process::Command::new(binary())
         .args(args)
         .env("NO_COLOR", "1")
         // Mesa complains on stderr without one; the tests read stderr line by line.
