@@ -10,7 +10,7 @@ use std::path::Path;
 use std::process::Output;
 use std::time::{Duration, Instant};
 
-use common::{p, scratch, sonocal, tiny_dataset};
+use common::{p, refused, scratch, sonocal, tiny_dataset};
 
 /// Exit 1 within `within`, one `error:` line (at most `max_len` characters) holding
 /// every needle.
@@ -373,4 +373,180 @@ fn edge_cases_are_refused_or_give_a_valid_result() {
         }
         eprintln!("{name}: exit {:?}", o.status.code());
     }
+}
+
+/// A few kilobytes of baseline JPEG whose frame header claims 16384 × 16384 (inside the
+/// side limit) are refused before decoding, by the pixel budget: nothing is allocated
+/// for them (it decoded to 256 MiB and took ORB past 4 GB).
+#[test]
+fn an_image_past_the_pixel_budget_is_refused_before_decoding() {
+    let d = scratch("jpeg-bomb");
+    let small = image::GrayImage::from_fn(16, 16, |x, y| image::Luma([((x * 16 + y) % 256) as u8]));
+    let mut bytes = Vec::new();
+    small
+        .write_to(
+            &mut std::io::Cursor::new(&mut bytes),
+            image::ImageFormat::Jpeg,
+        )
+        .expect("jpeg");
+    // The baseline frame header (FF C0): length, precision, then height and width.
+    let sof = bytes
+        .windows(2)
+        .position(|w| w == [0xFF, 0xC0])
+        .expect("SOF0");
+    bytes[sof + 5..sof + 9].copy_from_slice(&[0x40, 0x00, 0x40, 0x00]);
+    let jpg = d.join("bomb.jpg");
+    std::fs::write(&jpg, &bytes).expect("write");
+    let out = d.join("o.json");
+    let line = refused_fast(
+        || sonocal(&["orb", p(&jpg), "--json", p(&out), "--backend", "cpu"]),
+        Duration::from_secs(20),
+        &["bomb.jpg", "16384×16384", "Mi pixels"],
+    );
+    assert!(!out.exists(), "{line}");
+}
+
+/// dataset.json's errors name the field that is wrong, whatever the file's layout (a
+/// one-line file named `format` for every one of these).
+#[test]
+fn dataset_json_errors_name_the_field() {
+    let d = scratch("field-names");
+    tiny_dataset(&d);
+    let text = std::fs::read_to_string(d.join("dataset.json")).expect("meta");
+    let base: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let cases: [(&str, &dyn Fn(&mut serde_json::Value)); 4] = [
+        ("frames_per_cycle", &|m| {
+            m["frames_per_cycle"] = serde_json::json!(1e30)
+        }),
+        ("image.width", &|m| {
+            m["image"]["width"] = serde_json::json!(-640)
+        }),
+        ("image.mm_per_px", &|m| {
+            m["image"]["mm_per_px"] = serde_json::json!([0.1])
+        }),
+        ("fps", &|m| m["fps"] = serde_json::json!("NaN")),
+    ];
+    for (field, edit) in cases {
+        let mut m = base.clone();
+        edit(&mut m);
+        // One line, as a script's json.dump writes it; NaN bare, as Python writes it.
+        let one_line = m.to_string().replace("\"NaN\"", "NaN");
+        std::fs::write(d.join("dataset.json"), one_line).expect("write");
+        refused(&calibrate(&d), &[&format!("field `{field}`")]);
+    }
+}
+
+/// `simulate` refuses, as bad usage (exit 2) and before writing anything, a rig whose
+/// dataset `calibrate` would refuse; numbers out of range elsewhere are exit 2 too.
+#[test]
+fn a_simulated_rig_calibrate_would_refuse_is_not_written() {
+    let d = scratch("sim-bounds");
+    let out = d.join("ds");
+    for args in [
+        vec!["--ball-radius", "10"],
+        vec!["--ball-radius", "0.0001"],
+        vec!["--nominal-radius", "1e-300"],
+        vec!["--echo", "pulse,mhz=1e9"],
+    ] {
+        let mut all = vec!["simulate", p(&out), "--cycles", "1"];
+        all.extend(&args);
+        let o = sonocal(&all);
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(!out.exists(), "{args:?}: written");
+    }
+    tiny_dataset(&d);
+    for args in [
+        vec!["serve", p(&d), "--igtl-listen", "70000"],
+        vec!["igtl-acquire", p(&d), "--connect", "127.0.0.1:99999"],
+        vec!["igtl-acquire", p(&d), "--connect", ""],
+        vec!["igtl-acquire", p(&d), "--connect", "localhost"],
+        vec![
+            "igtl-acquire",
+            p(&d),
+            "--connect",
+            "127.0.0.1:18944",
+            "--image-device",
+            "abcdefghijklmnopqrstuvwxyz",
+        ],
+    ] {
+        let t = Instant::now();
+        let o = sonocal(&args);
+        assert_eq!(
+            o.status.code(),
+            Some(2),
+            "{args:?}: {}",
+            String::from_utf8_lossy(&o.stderr)
+        );
+        assert!(t.elapsed() < Duration::from_secs(20), "{args:?}");
+    }
+}
+
+/// A `.mhd`'s pixel file is held to frames.csv's containment rule: a path elsewhere, a
+/// `..` or a link leading out of the header's folder is refused, naming the field; and a
+/// frame whose probe transform is marked INVALID is never used, whichever field carries
+/// its pose.
+#[test]
+fn a_pixel_file_stays_beside_its_header_and_invalid_poses_are_not_used() {
+    let d = scratch("element-data-file");
+    let data = d.join("data");
+    std::fs::create_dir_all(&data).expect("data");
+    tiny_dataset(&data);
+    let mhd = d.join("x.mhd");
+    common::ok(&sonocal(&["convert", p(&data), p(&mhd), "--uncompressed"]));
+    let header = std::fs::read_to_string(&mhd).expect("header");
+    let outside = scratch("element-data-file-outside");
+    std::fs::rename(d.join("x.raw"), outside.join("x.raw")).expect("move");
+    std::os::unix::fs::symlink(outside.join("x.raw"), d.join("x.raw")).expect("link");
+    std::fs::create_dir_all(d.join("sub")).expect("sub");
+    for name in ["/etc/passwd", "../x.raw", "sub/../x.raw", "x.raw"] {
+        std::fs::write(
+            &mhd,
+            header.replace(
+                "ElementDataFile = x.raw",
+                &format!("ElementDataFile = {name}"),
+            ),
+        )
+        .expect("write");
+        let o = sonocal(&["convert", p(&mhd), p(&d.join("back"))]);
+        refused(&o, &["ElementDataFile"]);
+        assert!(!d.join("back").exists());
+    }
+    // INVALID on every frame, with sonocal's own pose field present: no usable frame.
+    let mha = d.join("x.igs.mha");
+    common::ok(&sonocal(&["convert", p(&data), p(&mha)]));
+    let bytes = std::fs::read(&mha).expect("mha");
+    let at = bytes
+        .windows(18)
+        .position(|w| w == b"ElementDataFile = ")
+        .expect("header end");
+    let head = String::from_utf8(bytes[..at].to_vec()).expect("text");
+    assert!(head.contains("SonocalProbeToTrackerPose"));
+    let head = head.replace(
+        "ProbeToTrackerTransformStatus = OK",
+        "ProbeToTrackerTransformStatus = INVALID",
+    );
+    let mut edited = head.into_bytes();
+    edited.extend_from_slice(&bytes[at..]);
+    std::fs::write(&mha, edited).expect("write");
+    refused(
+        &sonocal(&["calibrate", p(&mha), "--backend", "cpu"]),
+        &["no usable frame"],
+    );
+}
+
+/// A tracker translation beyond ±100 m is refused as a poses.csv row (it calibrated into
+/// overflow), naming the line.
+#[test]
+fn an_absurd_tracker_translation_is_refused() {
+    let d = scratch("far-poses");
+    tiny_dataset(&d);
+    let text = std::fs::read_to_string(d.join("poses.csv")).expect("poses");
+    let edited = text.replacen("224.74,", "2.2474e302,", 1);
+    std::fs::write(d.join("poses.csv"), edited).expect("write");
+    refused(&calibrate(&d), &["poses.csv line 2", "translation", "e302"]);
 }
