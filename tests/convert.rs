@@ -303,3 +303,32 @@ fn sequence_file_poses_are_checked_as_csv_poses_are() {
         );
     }
 }
+
+/// What sonocal writes it reads back: a long simulation's truth (30 cycles: over 1 MiB
+/// of JSON, past a header line's limit) is written over several header lines and read
+/// back whole.
+#[test]
+fn a_long_truth_is_written_so_that_it_reads_back() {
+    use sonocal::sim::{Fidelity, SimConfig};
+    let d = scratch("long-truth");
+    let mut cfg = SimConfig::new(Fidelity::Ideal, 30, 5);
+    // Small frames: the truth's size is per frame, not per pixel.
+    cfg.meta.image.width = 96;
+    cfg.meta.image.height = 64;
+    let ds = sonocal::sim::simulate(&cfg, &|| {});
+    let truth = serde_json::to_string(ds.truth.as_ref().expect("truth")).expect("json");
+    assert!(
+        truth.len() > sonocal::io::mha::MAX_LINE_BYTES,
+        "{}",
+        truth.len()
+    );
+    let seq = d.join("long.igs.mha");
+    sonocal::io::convert::write_sequence(&ds, &seq, true, &|| {}).expect("written");
+    let back = sonocal::io::convert::read_sequence_dataset(&seq, None).expect("read back");
+    // As read through serde_json (which parses floats to within an ulp) the same truth.
+    let reparsed: sonocal::recording::Truth = serde_json::from_str(&truth).expect("parse");
+    let same = serde_json::to_string(back.truth.as_ref().expect("truth back")).expect("json")
+        == serde_json::to_string(&reparsed).expect("json");
+    assert!(same, "the truth read back differs");
+    assert_eq!(back.frames.len(), ds.frames.len());
+}

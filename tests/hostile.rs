@@ -414,7 +414,8 @@ fn dataset_json_errors_name_the_field() {
     tiny_dataset(&d);
     let text = std::fs::read_to_string(d.join("dataset.json")).expect("meta");
     let base: serde_json::Value = serde_json::from_str(&text).expect("json");
-    let cases: [(&str, &dyn Fn(&mut serde_json::Value)); 4] = [
+    type Edit<'a> = &'a dyn Fn(&mut serde_json::Value);
+    let cases: [(&str, Edit); 4] = [
         ("frames_per_cycle", &|m| {
             m["frames_per_cycle"] = serde_json::json!(1e30)
         }),

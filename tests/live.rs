@@ -296,6 +296,7 @@ fn bad_input_is_rejected_counted_and_survived() {
     let order = arrival_order(&ds, &raw);
     let half = order.len() / 2;
     let mut solved = 0;
+    let mut wild = 0;
     for (k, (_, e)) in order.iter().enumerate() {
         if k == half {
             let img = vec![0u8; 64 * 48];
@@ -335,13 +336,72 @@ fn bad_input_is_rejected_counted_and_survived() {
                 engine.on_frame(1, 0, 0.0, full),
                 Err(Reject::Order { .. })
             ));
-            assert_eq!(engine.counts.rejected, 7);
+            // A tracker translation beyond ±100 m is refused as poses.csv's is.
+            let (_, _, q, tr) = raw[0];
+            assert!(matches!(
+                engine.on_pose(2, 1.0, q, [tr[0] * 1e300, tr[1], tr[2]]),
+                Err(Reject::Pose { .. })
+            ));
+            assert_eq!(engine.counts.rejected, 8);
+            // One wild value costs itself only: a tracker sample stamped 2³² s and a
+            // frame numbered 2³²−1 are held, then dropped as wild when the next of their
+            // stream comes before them (every later one was refused as going back).
+            assert!(engine.on_pose(2, 4294967295.5, q, tr).is_ok());
+            assert!(engine.on_frame(2, u32::MAX, 4.0, full).is_ok());
         }
         for out in feed(&mut engine, &ds, e).expect("accepted") {
             solved += matches!(out, LiveOutput::Phase(_)) as usize;
+            if let LiveOutput::Rejected(r) = out {
+                assert!(matches!(r, Reject::Wild { sequence: 2, .. }), "{r}");
+                wild += 1;
+            }
         }
     }
+    for out in engine.flush() {
+        solved += matches!(out, LiveOutput::Phase(_)) as usize;
+    }
+    assert_eq!(wild, 2, "both wild values dropped");
+    assert_eq!(engine.counts.rejected, 10);
     assert_eq!(solved, 90, "every phase still recalibrated");
+}
+
+/// Every buffer the engine keeps is bounded, whatever arrives: a tracker flood with no
+/// frames, and frames of one curve whose partner never comes, are shed past their
+/// bounds and counted.
+#[test]
+fn the_engines_buffers_are_bounded() {
+    use sonocal::live::{MAX_POSES, MAX_UNPAIRED, POSE_WINDOW_S};
+    let mut meta = sonocal::DatasetMeta::paper_default();
+    meta.image.width = 64;
+    meta.image.height = 48;
+    let mut engine = LiveEngine::new(meta, CalibrationConfig::default());
+    let q = [0.5822, -0.3791, 0.7014, 0.1651];
+    let tr = [224.74, -206.98, -2230.78];
+    // 60 s of a 10 kHz tracker on both sequences: past the window and the count cap.
+    for k in 0..600_000u32 {
+        engine
+            .on_pose(1 + k % 2, (k / 2) as f64 * 1e-4, q, tr)
+            .expect("accepted");
+    }
+    let b = engine.buffered();
+    for s in 0..2 {
+        assert!(b.poses[s] <= MAX_POSES + MAX_POSES / 8, "{b:?}");
+        assert!(b.estimation_poses[s] <= (POSE_WINDOW_S * 1e4) as usize + 1024, "{b:?}");
+    }
+    assert!(engine.counts.poses_shed >= 600_000 - 2 * (MAX_POSES + MAX_POSES / 8) as u64);
+    // Frames of curve 1 only, each with its tracker sample: their phases never complete.
+    let black = vec![0u8; 64 * 48];
+    let view = GrayView::new(64, 48, &black).expect("view");
+    let n = MAX_UNPAIRED as u32 + 2_000;
+    for k in 0..n {
+        let t = 100.0 + k as f64 / 30.0;
+        engine.on_pose(1, t, q, tr).expect("pose");
+        engine.on_frame(1, k, t, view).expect("frame");
+    }
+    let b = engine.buffered();
+    assert!(b.unpaired <= MAX_UNPAIRED, "{b:?}");
+    assert!(engine.counts.unpaired_shed >= 1_999, "{:?}", engine.counts);
+    assert!(b.waiting[0] <= sonocal::live::MAX_WAITING, "{b:?}");
 }
 
 /// Frames whose tracker never comes do not pile up without bound: past

@@ -22,8 +22,7 @@ use crate::calibrate::backend::{
 };
 use crate::calibrate::estimate::{EstimateMode, Estimated, FrameInput};
 use crate::calibrate::{
-    assign_frame, frame_chain, phase_observations, Calibration, CalibrationConfig, FrameMarkers,
-    PhaseResult,
+    assign_frame, frame_chain, phase_observations, CalibrationConfig, FrameMarkers, PhaseResult,
 };
 use crate::detect::markers::Detection;
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
@@ -31,29 +30,16 @@ use crate::image::GrayView;
 use crate::recording::{pose_at, Dataset, DatasetMeta, PoseSample};
 use crate::solve::SolverConfig;
 
+pub(super) mod bounds;
 mod cycle;
+
+use bounds::trim_history;
+pub use bounds::{
+    MAX_ESTIMATION_POSES, MAX_HISTORY_CYCLES, MAX_POSES, MAX_UNPAIRED, MAX_WAITING, POSE_WINDOW_S,
+};
 
 use super::order::{FrameStamp, Order, Settled, Verdict};
 use super::output::{LiveCounts, LiveCycle, LiveOutput, LivePhase, Reject};
-
-/// Frames of one sequence that may wait for their tracker sample (20 s at 30 fps).
-pub const MAX_WAITING: usize = 600;
-/// Tracker time kept behind a sequence's newest sample, s: longer than frames may wait
-/// ([`MAX_WAITING`] at 30 fps). Older samples are shed and counted.
-pub const POSE_WINDOW_S: f64 = 30.0;
-/// Tracker samples kept per sequence whatever their times (32 s at 1 kHz); beyond it
-/// the oldest are shed and counted.
-pub const MAX_POSES: usize = 32_768;
-/// Frames waiting for the other sequence's frame of their phase (the curves are scanned
-/// one after the other, so a whole scan of one curve may wait: 36 min at 30 fps); beyond
-/// it the oldest are shed and counted.
-pub const MAX_UNPAIRED: usize = 65_536;
-/// Tracker samples the live estimation keeps per sequence (from its oldest frame still
-/// needed: 73 min at 60 Hz); beyond it the oldest are shed and counted.
-pub const MAX_ESTIMATION_POSES: usize = 262_144;
-/// Cycles of phases kept for a result file ([`LiveEngine::keep_history`]; ~40 kB a
-/// cycle): beyond it the oldest cycle is shed and counted, and the result says so.
-pub const MAX_HISTORY_CYCLES: usize = 2000;
 
 #[derive(Debug)]
 struct Waiting {
@@ -215,28 +201,6 @@ impl LiveEngine {
         }
     }
 
-    /// Waits for the estimation under way, if any, and returns its cycle's result (at the
-    /// end of a run).
-    pub fn flush(&mut self) -> Vec<LiveOutput> {
-        // What was held for the next value, which did not come: taken now.
-        let mut out = Vec::new();
-        for s in 0..2 {
-            if self.pose_order[s].release().is_some() {
-                if let Some(p) = self.held_pose[s].take() {
-                    self.take_pose(s, p);
-                }
-            }
-            if self.frame_order[s].release().is_some() {
-                if let Some(w) = self.held_frame[s].take() {
-                    self.waiting[s].push_back(w);
-                }
-            }
-            out.extend(self.drain(s));
-        }
-        out.extend(self.join_worker());
-        out
-    }
-
     /// Detect each frame and solve each phase's swarm on `gpu` (the identities, the chain
     /// and the refinement stay on the CPU in f64, as offline). A GPU error does that
     /// frame's or phase's work on the CPU, reports a [`LiveOutput::Fallback`], and the
@@ -270,57 +234,6 @@ impl LiveEngine {
 
     pub fn config(&self) -> &CalibrationConfig {
         &self.config
-    }
-
-    /// Keep every phase and its frames (for a result file or the demo's tables at the
-    /// end; memory grows with the run, ~40 kB a cycle).
-    pub fn keep_history(&mut self) {
-        self.history.get_or_insert_with(Default::default);
-    }
-
-    /// Everything recalibrated so far as a [`Calibration`], phases in (cycle, phase)
-    /// order, evaluated as offline; `None` unless [`LiveEngine::keep_history`] was called.
-    pub fn calibration(&self, truth: Option<&Dataset>) -> Option<Calibration> {
-        let (frames, phases) = self.history.as_ref()?;
-        let mut phases = phases.clone();
-        phases.sort_by_key(|p| (p.cycle, p.phase));
-        let mode = self.config.rotation;
-        let evaluation = crate::calibrate::evaluate_with_intervals(&self.ds, frames, &phases, mode);
-        // As offline, without the shared parameters' share (live, they change per cycle).
-        let uncertainty =
-            (self.config.detector == crate::detect::markers::Detector::Markers).then(|| {
-                crate::calibrate::uncertainty::uncertainty(
-                    &self.ds,
-                    frames,
-                    &phases,
-                    mode,
-                    self.config.fitness,
-                    None,
-                )
-            });
-        let truth = truth.and_then(|t| {
-            crate::calibrate::evaluate_truth(t, frames, &phases, mode, uncertainty.as_ref())
-        });
-        Some(Calibration {
-            config: self.config,
-            frames: frames.clone(),
-            phases,
-            evaluation,
-            truth,
-            backend: self.used.clone(),
-            estimated: self.shared_latest().cloned(),
-            warnings: (self.counts.history_shed > 0)
-                .then(|| {
-                    format!(
-                        "the live engine keeps the newest {MAX_HISTORY_CYCLES} cycles for a result: {} earlier phases were shed and are not in it",
-                        self.counts.history_shed
-                    )
-                })
-                .into_iter()
-                .chain(uncertainty.iter().flat_map(|u| u.warnings.clone()))
-                .collect(),
-            uncertainty,
-        })
     }
 
     /// The metadata-only dataset the engine evaluates with.
@@ -404,52 +317,6 @@ impl LiveEngine {
         }
         out.extend(self.drain(s));
         Ok(out)
-    }
-
-    /// A tracker sample in order: kept (within [`POSE_WINDOW_S`] and [`MAX_POSES`] of the
-    /// newest; what falls out is counted as shed).
-    fn take_pose(&mut self, s: usize, sample: PoseSample) {
-        let t = sample.timestamp_s;
-        if let Some(sh) = &mut self.shared {
-            sh.poses[s].push(sample);
-            // The estimation needs the samples from its oldest frame on (the window's, or
-            // one waiting for its phase), a lag's reach before it; with no frame, none
-            // older than the main list keeps. Looked at every 1024 samples.
-            if sh.poses[s].len() % 1024 == 0 {
-                let seq = s as u8 + 1;
-                let waiting = sh
-                    .raw
-                    .range((seq, 0)..=(seq, u32::MAX))
-                    .next()
-                    .map(|r| r.1 .0);
-                let solved = sh
-                    .window
-                    .iter()
-                    .filter_map(|p| p.frames[s].as_ref())
-                    .map(|f| f.timestamp_s)
-                    .next();
-                let oldest = waiting
-                    .into_iter()
-                    .chain(solved)
-                    .fold(f64::INFINITY, f64::min);
-                let reach = 1.0 + 2.0 * crate::calibrate::estimate::LAG_BOUND_S;
-                let cut = if oldest.is_finite() {
-                    oldest - reach
-                } else {
-                    t - POSE_WINDOW_S
-                };
-                let list = &mut sh.poses[s];
-                let n = list.partition_point(|p| p.timestamp_s < cut);
-                let n = n.max(list.len().saturating_sub(MAX_ESTIMATION_POSES));
-                // Only what the cap takes was still needed: counted.
-                let needed = list[..n].iter().filter(|p| p.timestamp_s >= cut).count();
-                self.counts.poses_shed += needed as u64;
-                list.drain(..n);
-            }
-        }
-        self.poses[s].push(sample);
-        self.counts.poses += 1;
-        self.counts.poses_shed += shed_old(&mut self.poses[s], t - POSE_WINDOW_S);
     }
 
     /// A frame, its pixels read in place. Detection runs now; the phase is solved as soon
@@ -641,25 +508,6 @@ impl LiveEngine {
         out
     }
 
-    /// Frames waiting for their partner beyond [`MAX_UNPAIRED`] will not be solved: the
-    /// oldest are shed, counted.
-    fn shed_unpaired(&mut self) {
-        let before = self.pending.len();
-        while self.pending.len() > MAX_UNPAIRED {
-            self.pending.pop_first();
-        }
-        let shed = before - self.pending.len();
-        if shed > 0 {
-            self.counts.unpaired_shed += shed as u64;
-            if let Some(sh) = &mut self.shared {
-                let fpc = self.ds.meta.frames_per_cycle.max(1);
-                let pending = &self.pending;
-                sh.raw
-                    .retain(|&(_, f), _| pending.contains_key(&(f / fpc, f % fpc)));
-            }
-        }
-    }
-
     fn solve_phase(
         &mut self,
         (cycle, phase): (u32, u32),
@@ -668,49 +516,9 @@ impl LiveEngine {
         let fpc = self.ds.meta.frames_per_cycle.max(1);
         let mut out = Vec::new();
         // Estimates from an earlier cycle reach this phase (joined if still running), and
-        // its frames are chained with what is in use.
+        // its frames are chained with what is in use (`engine/cycle.rs`).
         let mut frames = frames;
-        let mut raw: [Option<FrameInput>; 2] = [None, None];
-        if self.shared.is_some() {
-            if self
-                .shared
-                .as_ref()
-                .and_then(|s| s.worker.as_ref())
-                .is_some_and(|w| w.0 < cycle)
-            {
-                out.extend(self.join_worker());
-            }
-            let meta = &self.ds.meta;
-            if let Some(sh) = &mut self.shared {
-                if sh.ready.as_ref().is_some_and(|r| r.0 < cycle) {
-                    if let Some((_, est)) = sh.ready.take() {
-                        sh.applied = est.applied();
-                    }
-                }
-                let [offset, lag] = sh.applied;
-                let dv = offset / meta.image.mm_per_px[1];
-                for (k, f) in frames.iter_mut().enumerate() {
-                    let Some(fm) = f else { continue };
-                    let Some((t, markers)) = sh.raw.remove(&(fm.sequence, fm.frame)) else {
-                        continue;
-                    };
-                    let at = crate::recording::whole_ns(t - crate::recording::whole_ns(lag));
-                    if let Ok(pose) = pose_at(&sh.poses[k], at, meta.max_pose_gap_s) {
-                        fm.image_to_bracket =
-                            frame_chain(meta, fm.sequence, fm.frame, &pose).image_to_bracket;
-                    }
-                    fm.markers = markers
-                        .iter()
-                        .map(|m| m.map(|[u, v]| [u, v + dv]))
-                        .collect();
-                    raw[k] = Some(FrameInput {
-                        sequence: fm.sequence,
-                        timestamp_s: t,
-                        markers,
-                    });
-                }
-            }
-        }
+        let raw = self.apply_shared(cycle, &mut frames, &mut out);
         let obs = phase_observations(&self.ds.meta, [frames[0].as_ref(), frames[1].as_ref()]);
         let key = cycle * fpc + phase;
         let backend = Backend::from(self.gpu.as_ref());
@@ -783,44 +591,4 @@ impl LiveEngine {
         }
         out
     }
-}
-
-/// Sheds the samples of `list` before `cut` (a little late: only once the oldest is a
-/// second past it, so that the list is not shifted on every sample) and any beyond
-/// [`MAX_POSES`]; returns how many.
-fn shed_old(list: &mut Vec<PoseSample>, cut: f64) -> u64 {
-    let mut n = 0;
-    if list.first().is_some_and(|p| p.timestamp_s < cut - 1.0) {
-        n = list.partition_point(|p| p.timestamp_s < cut);
-    }
-    if list.len() - n > MAX_POSES + MAX_POSES / 8 {
-        n = list.len() - MAX_POSES;
-    }
-    list.drain(..n);
-    n as u64
-}
-
-/// Keeps the history's newest phases, at most `keep` of them and whole cycles (the
-/// oldest cycle partly kept is shed too); returns the phases shed.
-fn trim_history(frames: &mut Vec<FrameMarkers>, phases: &mut Vec<PhaseResult>, keep: usize) -> u64 {
-    if phases.len() <= keep {
-        return 0;
-    }
-    let mut cycles: Vec<u32> = phases.iter().map(|p| p.cycle).collect();
-    cycles.sort_unstable();
-    // The cycle of the oldest phase kept, moved on to the next whole cycle.
-    let cut = cycles[phases.len() - keep - 1];
-    let before = phases.len();
-    let old = std::mem::take(frames);
-    let mut old: Vec<Option<FrameMarkers>> = old.into_iter().map(Some).collect();
-    phases.retain(|p| p.cycle > cut);
-    for p in phases.iter_mut() {
-        for f in p.frames.iter_mut() {
-            *f = f.and_then(|i| old.get_mut(i)?.take()).map(|fm| {
-                frames.push(fm);
-                frames.len() - 1
-            });
-        }
-    }
-    (before - phases.len()) as u64
 }

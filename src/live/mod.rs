@@ -10,6 +10,7 @@ pub mod order;
 mod output;
 pub mod stream;
 
+pub use engine::bounds::Buffered;
 pub use engine::{
     LiveEngine, ESTIMATION_CYCLES, MAX_ESTIMATION_POSES, MAX_HISTORY_CYCLES, MAX_POSES,
     MAX_UNPAIRED, MAX_WAITING, POSE_WINDOW_S,

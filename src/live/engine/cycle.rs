@@ -1,11 +1,12 @@
 //! The end of a live cycle: its CR/TRE, and the refresh of the shared estimates on a
 //! worker thread from the last [`super::ESTIMATION_CYCLES`] cycles, applied from a later
-//! cycle's first phase.
+//! cycle's first phase; the end of a run ([`LiveEngine::flush`]).
 
 use super::{LiveEngine, ESTIMATION_CYCLES};
 use crate::calibrate::estimate::{FrameInput, PhaseInput, Problem};
-use crate::calibrate::PhaseResult;
+use crate::calibrate::{frame_chain, FrameMarkers, PhaseResult};
 use crate::live::output::{LiveCycle, LiveOutput};
+use crate::recording::pose_at;
 
 impl LiveEngine {
     /// The cycle's CR/TRE; the first complete cycle is kept as the cross-cycle reference,
@@ -134,5 +135,81 @@ impl LiveEngine {
             }
         }
         vec![LiveOutput::Cycle(Box::new(cyc))]
+    }
+
+    /// The shared parameters in use for a phase of `cycle`: an estimate from an earlier
+    /// cycle is taken up (its worker joined first if still running, its cycle's output
+    /// added to `out`), and the phase's frames are chained and offset with what is in
+    /// use. Returns the frames as detected, for the estimation's window.
+    pub(super) fn apply_shared(
+        &mut self,
+        cycle: u32,
+        frames: &mut [Option<FrameMarkers>; 2],
+        out: &mut Vec<LiveOutput>,
+    ) -> [Option<FrameInput>; 2] {
+        let mut raw: [Option<FrameInput>; 2] = [None, None];
+        if self.shared.is_some() {
+            if self
+                .shared
+                .as_ref()
+                .and_then(|s| s.worker.as_ref())
+                .is_some_and(|w| w.0 < cycle)
+            {
+                out.extend(self.join_worker());
+            }
+            let meta = &self.ds.meta;
+            if let Some(sh) = &mut self.shared {
+                if sh.ready.as_ref().is_some_and(|r| r.0 < cycle) {
+                    if let Some((_, est)) = sh.ready.take() {
+                        sh.applied = est.applied();
+                    }
+                }
+                let [offset, lag] = sh.applied;
+                let dv = offset / meta.image.mm_per_px[1];
+                for (k, f) in frames.iter_mut().enumerate() {
+                    let Some(fm) = f else { continue };
+                    let Some((t, markers)) = sh.raw.remove(&(fm.sequence, fm.frame)) else {
+                        continue;
+                    };
+                    let at = crate::recording::whole_ns(t - crate::recording::whole_ns(lag));
+                    if let Ok(pose) = pose_at(&sh.poses[k], at, meta.max_pose_gap_s) {
+                        fm.image_to_bracket =
+                            frame_chain(meta, fm.sequence, fm.frame, &pose).image_to_bracket;
+                    }
+                    fm.markers = markers
+                        .iter()
+                        .map(|m| m.map(|[u, v]| [u, v + dv]))
+                        .collect();
+                    raw[k] = Some(FrameInput {
+                        sequence: fm.sequence,
+                        timestamp_s: t,
+                        markers,
+                    });
+                }
+            }
+        }
+        raw
+    }
+
+    /// Waits for the estimation under way, if any, and returns its cycle's result (at the
+    /// end of a run).
+    pub fn flush(&mut self) -> Vec<LiveOutput> {
+        // What was held for the next value, which did not come: taken now.
+        let mut out = Vec::new();
+        for s in 0..2 {
+            if self.pose_order[s].release().is_some() {
+                if let Some(p) = self.held_pose[s].take() {
+                    self.take_pose(s, p);
+                }
+            }
+            if self.frame_order[s].release().is_some() {
+                if let Some(w) = self.held_frame[s].take() {
+                    self.waiting[s].push_back(w);
+                }
+            }
+            out.extend(self.drain(s));
+        }
+        out.extend(self.join_worker());
+        out
     }
 }
