@@ -4,6 +4,8 @@
 
 #![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
 
+mod common;
+
 use std::net::TcpStream;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -120,4 +122,202 @@ fn an_unsolved_phase_sends_nothing() {
         n += 1;
     }
     assert_eq!(n, 2, "only the solved phase's two transforms");
+}
+
+/// The descriptors this process holds now.
+fn open_fds() -> usize {
+    std::fs::read_dir("/proc/self/fd").map_or(0, |d| d.count())
+}
+
+/// Clients that connect and close at once are reaped within moments, whether or not a
+/// result is sent meanwhile (each held a thread and two descriptors until the next
+/// message: 600 churns took serve to its descriptor limit, and it received nothing
+/// more); past `MAX_CLIENTS` the rest are told so and closed; a client that reads gets
+/// every phase throughout.
+#[test]
+fn churning_clients_are_reaped_and_capped_and_a_reader_gets_everything() {
+    use sonocal::stream::{MAX_CLIENTS, REAP_INTERVAL};
+    let mut server = ResultServer::bind("127.0.0.1:0", Arc::new(|_: &str| {})).expect("bind");
+    let addr = server.local_addr();
+    let reader = std::thread::spawn(move || {
+        let mut r = Reader::new(TcpStream::connect(addr).expect("connect"), 1 << 20);
+        let mut n = 0usize;
+        while let Some(h) = r.next_header().expect("header") {
+            r.body().expect("CRC");
+            n += (h.type_name.as_str() == "TRANSFORM") as usize;
+        }
+        n
+    });
+    let until = Instant::now() + Duration::from_secs(10);
+    while server.clients() < 1 {
+        assert!(Instant::now() < until, "the reader was not accepted");
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    let before = open_fds();
+    let mut sent = 0u32;
+    let t0 = Instant::now();
+    for k in 0..5_000 {
+        drop(TcpStream::connect(addr).expect("connect"));
+        if k % 1000 == 0 {
+            server.phase(&phase(sent));
+            sent += 1;
+        }
+    }
+    eprintln!("5000 churns in {:?}", t0.elapsed());
+    // Every churned client reaped: the server holds the reader only, and no more
+    // descriptors than before the churn.
+    let until = Instant::now() + Duration::from_secs(20);
+    while server.clients() > 1 || open_fds() > before + 2 {
+        assert!(
+            Instant::now() < until,
+            "{} clients, {} descriptors (before the churn {before})",
+            server.clients(),
+            open_fds()
+        );
+        std::thread::sleep(REAP_INTERVAL);
+    }
+    eprintln!("reaped after {:?}", t0.elapsed());
+    // Past the cap a client is refused with a STATUS; under it, served.
+    let refused = server.counts().refused;
+    let held: Vec<TcpStream> = (0..MAX_CLIENTS + 3)
+        .map(|_| TcpStream::connect(addr).expect("connect"))
+        .collect();
+    let until = Instant::now() + Duration::from_secs(10);
+    while server.counts().refused < refused + 4 || server.clients() < MAX_CLIENTS {
+        assert!(Instant::now() < until, "{:?}", server.counts());
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert_eq!(server.clients(), MAX_CLIENTS);
+    drop(held);
+    for _ in 0..50 {
+        server.phase(&phase(sent));
+        sent += 1;
+    }
+    let counts = server.counts();
+    drop(server);
+    assert_eq!(
+        reader.join().expect("reader"),
+        2 * sent as usize,
+        "the reading client lost phases ({counts:?})"
+    );
+}
+
+/// `igtl-acquire --give-up S` gives up when no connection carries a message for S
+/// seconds, also against a server that accepts and closes at once (it reconnected for
+/// ever): exit 1, saying why.
+#[test]
+fn igtl_acquire_gives_up_on_a_server_that_closes_at_once() {
+    let dir = common::scratch("giveup");
+    let meta = sonocal::DatasetMeta::paper_default();
+    std::fs::write(
+        dir.join("dataset.json"),
+        sonocal::io::dataset::meta_json(&meta),
+    )
+    .expect("meta");
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").expect("bind");
+    let port = listener.local_addr().expect("addr").port();
+    listener.set_nonblocking(true).expect("nonblocking");
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let closer = {
+        let stop = stop.clone();
+        std::thread::spawn(move || {
+            let mut n = 0;
+            while !stop.load(std::sync::atomic::Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((s, _)) => {
+                        drop(s);
+                        n += 1;
+                    }
+                    Err(_) => std::thread::sleep(Duration::from_millis(10)),
+                }
+            }
+            n
+        })
+    };
+    let mut child = std::process::Command::new(common::binary())
+        .arg("igtl-acquire")
+        .arg(dir.join("dataset.json"))
+        .args(["--connect", &format!("127.0.0.1:{port}"), "--give-up", "2"])
+        .args([
+            "--service",
+            &format!("sonocal-test-giveup-{}", std::process::id()),
+        ])
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("igtl-acquire");
+    let until = Instant::now() + Duration::from_secs(30);
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            break Some(s);
+        }
+        if Instant::now() > until {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    let connections = closer.join().expect("closer");
+    let mut err = String::new();
+    use std::io::Read;
+    let _ = child
+        .stderr
+        .take()
+        .expect("stderr")
+        .read_to_string(&mut err);
+    let status = status
+        .unwrap_or_else(|| panic!("still running after 30 s ({connections} connections):\n{err}"));
+    assert_eq!(status.code(), Some(1), "{err}");
+    assert!(err.contains("no message for"), "{err}");
+    assert!(connections >= 1, "{err}");
+}
+
+/// `igtl-replay` drops a client that stops reading after a bounded wait (it blocked for
+/// ever on the socket): exit 1, saying so.
+#[test]
+fn igtl_replay_drops_a_client_that_stops_reading() {
+    let dir = common::scratch("replay-stall");
+    let data = dir.join("data");
+    common::simulated(&data);
+    let mut child = std::process::Command::new(common::binary())
+        .arg("igtl-replay")
+        .arg(&data)
+        .args(["--listen", "0", "--rate", "max"])
+        .env("XDG_RUNTIME_DIR", "/tmp")
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("igtl-replay");
+    use std::io::BufRead;
+    let mut err = std::io::BufReader::new(child.stderr.take().expect("stderr"));
+    let mut line = String::new();
+    let addr = loop {
+        line.clear();
+        assert!(err.read_line(&mut line).expect("read") > 0, "replay ended");
+        if let Some(a) = line.trim().strip_prefix("igtl-replay: listening on ") {
+            break a.to_string();
+        }
+    };
+    // A client that connects and never reads.
+    let stalled = TcpStream::connect(&addr).expect("connect");
+    let until = Instant::now() + Duration::from_secs(40);
+    let status = loop {
+        if let Some(s) = child.try_wait().expect("wait") {
+            break Some(s);
+        }
+        if Instant::now() > until {
+            let _ = child.kill();
+            let _ = child.wait();
+            break None;
+        }
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    drop(stalled);
+    let mut rest = String::new();
+    use std::io::Read;
+    let _ = err.read_to_string(&mut rest);
+    let status = status.unwrap_or_else(|| panic!("igtl-replay still waiting after 40 s:\n{rest}"));
+    assert_eq!(status.code(), Some(1), "{rest}");
+    assert!(rest.contains("read nothing for"), "{rest}");
 }

@@ -386,7 +386,10 @@ fn the_engines_buffers_are_bounded() {
     let b = engine.buffered();
     for s in 0..2 {
         assert!(b.poses[s] <= MAX_POSES + MAX_POSES / 8, "{b:?}");
-        assert!(b.estimation_poses[s] <= (POSE_WINDOW_S * 1e4) as usize + 1024, "{b:?}");
+        assert!(
+            b.estimation_poses[s] <= (POSE_WINDOW_S * 1e4) as usize + 1024,
+            "{b:?}"
+        );
     }
     assert!(engine.counts.poses_shed >= 600_000 - 2 * (MAX_POSES + MAX_POSES / 8) as u64);
     // Frames of curve 1 only, each with its tracker sample: their phases never complete.

@@ -20,7 +20,7 @@ mod watch;
 pub use acquire::{acquire, AcquireReport, Rate, Stream};
 pub use console::Console;
 pub use igtl_in::{igtl_acquire, pose_of, BridgeCounts, BridgeEvent, IgtlSource};
-pub use igtl_out::{ResultServer, ResultServerCounts};
+pub use igtl_out::{ResultServer, ResultServerCounts, MAX_CLIENTS, REAP_INTERVAL};
 pub use measure::{
     igtl_bridge, result_server_costs, transport_latency, wake_floor, IgtlMeasure, ResultServerCost,
     IGTL_DECODE_MESSAGES,

@@ -52,15 +52,19 @@ pub struct ResultServerCounts {
 
 #[derive(Debug)]
 struct Client {
+    id: u64,
     peer: SocketAddr,
     tx: SyncSender<Arc<Vec<u8>>>,
     /// To shut the socket from the engine's side (a writer blocked on a full socket
     /// returns).
     sock: TcpStream,
-    writer: JoinHandle<()>,
+    /// Set once the writer is started (it may end, and remove its client, before).
+    writer: Option<JoinHandle<()>>,
 }
 
 type Log = Arc<dyn Fn(&str) + Send + Sync>;
+type Clients = Arc<Mutex<Vec<Client>>>;
+type Counts = Arc<Mutex<ResultServerCounts>>;
 
 /// The OpenIGTLink server of `serve --igtl-listen`.
 pub struct ResultServer {
@@ -100,9 +104,6 @@ impl ResultServer {
             .map_err(|e| Error::Invalid(format!("--igtl-listen {addr}: {e}")))?;
         let local = listener
             .local_addr()
-            .map_err(|e| Error::Invalid(format!("--igtl-listen {addr}: {e}")))?;
-        listener
-            .set_nonblocking(true)
             .map_err(|e| Error::Invalid(format!("--igtl-listen {addr}: {e}")))?;
         let clients: Arc<Mutex<Vec<Client>>> = Arc::default();
         let counts: Arc<Mutex<ResultServerCounts>> = Arc::default();
@@ -323,6 +324,15 @@ impl Drop for ResultServer {
     /// its socket is shut).
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
+        // The accept loop waits in accept(): a connection of our own wakes it.
+        let mut wake = self.local;
+        if wake.ip().is_unspecified() {
+            wake.set_ip(match wake {
+                SocketAddr::V4(_) => std::net::Ipv4Addr::LOCALHOST.into(),
+                SocketAddr::V6(_) => std::net::Ipv6Addr::LOCALHOST.into(),
+            });
+        }
+        let _ = TcpStream::connect_timeout(&wake, Duration::from_secs(1));
         if let Some(a) = self.accept.take() {
             let _ = a.join();
         }
@@ -339,26 +349,36 @@ impl Drop for ResultServer {
             drop(c.tx);
             left.push((c.sock, c.writer));
         }
-        while left.iter().any(|(_, w)| !w.is_finished()) && std::time::Instant::now() < until {
+        while left
+            .iter()
+            .any(|(_, w)| w.as_ref().is_some_and(|w| !w.is_finished()))
+            && std::time::Instant::now() < until
+        {
             std::thread::sleep(Duration::from_millis(10));
         }
         for (sock, writer) in left {
             let _ = sock.shutdown(Shutdown::Both);
-            let _ = writer.join();
+            if let Some(w) = writer {
+                let _ = w.join();
+            }
         }
     }
 }
 
 fn accept_loop(
     listener: TcpListener,
-    clients: Arc<Mutex<Vec<Client>>>,
-    counts: Arc<Mutex<ResultServerCounts>>,
+    clients: Clients,
+    counts: Counts,
     stop: Arc<AtomicBool>,
     log: Log,
 ) {
-    while !stop.load(Ordering::Relaxed) {
-        reap(&clients, &counts, &log);
-        match listener.accept() {
+    let mut next_id = 0u64;
+    loop {
+        let accepted = listener.accept();
+        if stop.load(Ordering::Relaxed) {
+            return;
+        }
+        match accepted {
             Ok((sock, peer)) => {
                 let full = clients.lock().map_or(true, |c| c.len() >= MAX_CLIENTS);
                 if full {
@@ -371,25 +391,20 @@ fn accept_loop(
                     ));
                     continue;
                 }
-                match start_client(sock, peer) {
-                    Ok(client) => {
+                next_id += 1;
+                match start_client(sock, peer, next_id, &clients, &counts, &log) {
+                    Ok(()) => {
                         if let Ok(mut n) = counts.lock() {
                             n.clients += 1;
                         }
                         log(&format!("igtl: client {peer} connected"));
-                        if let Ok(mut c) = clients.lock() {
-                            c.push(client);
-                        }
                     }
                     Err(e) => log(&format!("igtl: client {peer} not served: {e}")),
                 }
             }
-            Err(e) if e.kind() == std::io::ErrorKind::WouldBlock => {
-                std::thread::sleep(REAP_INTERVAL);
-            }
             Err(e) => {
                 // Out of descriptors, say: said (the console counts repeats), and tried
-                // again once clients have been reaped.
+                // again once clients have gone.
                 log(&format!("igtl: accepting a client: {e}"));
                 std::thread::sleep(Duration::from_millis(200));
             }
@@ -397,30 +412,18 @@ fn accept_loop(
     }
 }
 
-/// Removes the clients whose writer has ended (their client closed or reset), closing
-/// what they held.
-fn reap(clients: &Mutex<Vec<Client>>, counts: &Mutex<ResultServerCounts>, log: &Log) {
-    let gone: Vec<Client> = {
-        let Ok(mut c) = clients.lock() else { return };
-        let (gone, kept) = std::mem::take(&mut *c)
-            .into_iter()
-            .partition(|c| c.writer.is_finished());
-        *c = kept;
-        gone
-    };
-    for c in gone {
-        if let Ok(mut n) = counts.lock() {
-            n.closed += 1;
-        }
-        log(&format!("igtl: client {} gone", c.peer));
-        let _ = c.writer.join();
-    }
-}
-
-/// A client's writer thread: what the engine hands it goes out in order; between
-/// messages it looks every [`REAP_INTERVAL`] whether the client has closed, and ends
-/// (closing the socket) when it has.
-fn start_client(sock: TcpStream, peer: SocketAddr) -> std::io::Result<Client> {
+/// Serves a client: it is listed, then its writer thread sends what the engine hands it,
+/// in order; between messages the writer looks every [`REAP_INTERVAL`] whether its
+/// client has closed, and when it has (or a write fails) it removes the client from the
+/// list and ends, closing the socket.
+fn start_client(
+    sock: TcpStream,
+    peer: SocketAddr,
+    id: u64,
+    clients: &Clients,
+    counts: &Counts,
+    log: &Log,
+) -> std::io::Result<()> {
     sock.set_nonblocking(false)?;
     let _ = sock.set_nodelay(true);
     // A client that stops reading must not hold the writer (and the exit) for ever once
@@ -430,6 +433,16 @@ fn start_client(sock: TcpStream, peer: SocketAddr) -> std::io::Result<Client> {
     sock.set_read_timeout(Some(Duration::from_micros(1)))?;
     let shut = sock.try_clone()?;
     let (tx, rx) = sync_channel::<Arc<Vec<u8>>>(CLIENT_QUEUE);
+    if let Ok(mut c) = clients.lock() {
+        c.push(Client {
+            id,
+            peer,
+            tx,
+            sock: shut,
+            writer: None,
+        });
+    }
+    let (list, n, say) = (clients.clone(), counts.clone(), log.clone());
     let writer = std::thread::Builder::new()
         .name("igtl-client".into())
         .spawn(move || {
@@ -446,16 +459,36 @@ fn start_client(sock: TcpStream, peer: SocketAddr) -> std::io::Result<Client> {
                             break;
                         }
                     }
-                    Err(RecvTimeoutError::Disconnected) => break,
+                    Err(RecvTimeoutError::Disconnected) => return,
                 }
             }
-        })?;
-    Ok(Client {
-        peer,
-        tx,
-        sock: shut,
-        writer,
-    })
+            // Gone: off the list (unless the engine dropped it meanwhile), counted, said.
+            let me = list.lock().ok().and_then(|mut c| {
+                let i = c.iter().position(|c| c.id == id)?;
+                Some(c.swap_remove(i))
+            });
+            if me.is_some() {
+                if let Ok(mut n) = n.lock() {
+                    n.closed += 1;
+                }
+                say(&format!("igtl: client {peer} gone"));
+            }
+        });
+    let writer = match writer {
+        Ok(w) => w,
+        Err(e) => {
+            if let Ok(mut c) = clients.lock() {
+                c.retain(|c| c.id != id);
+            }
+            return Err(e);
+        }
+    };
+    if let Ok(mut c) = clients.lock() {
+        if let Some(me) = c.iter_mut().find(|c| c.id == id) {
+            me.writer = Some(writer);
+        }
+    }
+    Ok(())
 }
 
 /// Whether the client has closed its side (what it sends is read and ignored).
