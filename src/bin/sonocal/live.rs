@@ -273,7 +273,7 @@ pub(super) fn cmd_demo_live(
         if let Some(e) = spawn_error.take() {
             return Err(e);
         }
-        if sonocal_ipc::stop_requested() {
+        if counts.interrupted || sonocal_ipc::stop_requested() {
             bail!("interrupted: nothing written");
         }
         if counts.phases == 0 {

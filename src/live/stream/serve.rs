@@ -46,6 +46,9 @@ pub struct ServeCounts {
     pub cycles: u64,
     /// From the first input to the last, s.
     pub active_s: f64,
+    /// Ended by SIGINT/SIGTERM (not by `--cycles` or `--idle-exit`).
+    #[serde(skip)]
+    pub interrupted: bool,
 }
 
 /// When `serve` stops on its own.
@@ -161,6 +164,7 @@ pub fn serve(
                 // SIGINT/SIGTERM themselves, which the next wait then reports): only a termination
                 // request ends the loop.
                 if r == WaitSetRunResult::TerminationRequest {
+                    counts.interrupted = true;
                     ending = true;
                     break 'round;
                 }
