@@ -246,6 +246,11 @@ impl Dataset {
     }
 }
 
+/// The largest timestamp (in magnitude) a recording may hold, s (317 years): beyond it
+/// the nanosecond grid overflows (`1e308 s` became infinite) and a live message's
+/// integer nanoseconds could not carry it.
+pub const MAX_TIMESTAMP_S: f64 = 1e10;
+
 /// A time in seconds on the nanosecond grid: `round(t·10⁹) / 10⁹`. Every timestamp the
 /// engine uses — read from a dataset folder, simulated, or received live as integer
 /// nanoseconds (`ns as f64 / 1e9`) — is on this grid, so the same instant is the same

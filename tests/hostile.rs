@@ -551,3 +551,20 @@ fn an_absurd_tracker_translation_is_refused() {
     std::fs::write(d.join("poses.csv"), edited).expect("write");
     refused(&calibrate(&d), &["poses.csv line 2", "translation", "e302"]);
 }
+
+/// A huge number in an input is shown in exponent form in the error (1e308 was printed as
+/// a 309-digit decimal).
+#[test]
+fn huge_numbers_are_shown_short() {
+    let d = scratch("huge-number");
+    tiny_dataset(&d);
+    let text = std::fs::read_to_string(d.join("frames.csv")).expect("frames");
+    let mut lines: Vec<String> = text.lines().map(str::to_string).collect();
+    // The last frame of sequence 1 at t = 1e308 s: no tracker sample within reach.
+    let mut cells: Vec<&str> = lines[2].split(',').collect();
+    cells[2] = "1e308";
+    lines[2] = cells.join(",");
+    std::fs::write(d.join("frames.csv"), lines.join("\n") + "\n").expect("write");
+    let line = refused(&calibrate(&d), &["timestamp_s", "1e308"]);
+    assert!(line.len() < 400, "{line}");
+}

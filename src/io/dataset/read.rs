@@ -340,6 +340,23 @@ fn parse_f64(path: &Path, line: usize, field: &str, s: &str) -> Result<f64> {
     Ok(x)
 }
 
+/// A `timestamp_s` cell: finite and within ±[`MAX_TIMESTAMP_S`](crate::recording::MAX_TIMESTAMP_S).
+fn parse_time(path: &Path, line: usize, s: &str) -> Result<f64> {
+    let t = parse_f64(path, line, "timestamp_s", s)?;
+    if t.abs() > crate::recording::MAX_TIMESTAMP_S {
+        return Err(Error::line(
+            path,
+            line,
+            format!(
+                "field `timestamp_s` is {}: timestamps are within ±{:e} s",
+                crate::error::shown(s),
+                crate::recording::MAX_TIMESTAMP_S
+            ),
+        ));
+    }
+    Ok(t)
+}
+
 fn parse_sequence(path: &Path, line: usize, s: &str) -> Result<u8> {
     match s {
         "1" => Ok(1),
@@ -359,7 +376,7 @@ pub fn parse_poses(poses_path: &Path, text: &str) -> Result<([Vec<PoseSample>; 2
     let mut poses: [Vec<PoseSample>; 2] = [Vec::new(), Vec::new()];
     for (line, c) in csv_rows(poses_path, text, POSES_HEADER)? {
         let seq = parse_sequence(poses_path, line, c[0])?;
-        let t = crate::recording::whole_ns(parse_f64(poses_path, line, "timestamp_s", c[1])?);
+        let t = crate::recording::whole_ns(parse_time(poses_path, line, c[1])?);
         let names = ["qw", "qx", "qy", "qz", "tx", "ty", "tz"];
         let mut v = [0.0; 7];
         for k in 0..7 {
@@ -423,8 +440,7 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
                 format!("field `frame` is {frame}, more than {MAX_FRAME_INDEX}"),
             ));
         }
-        let timestamp_s =
-            crate::recording::whole_ns(parse_f64(frames_path, line, "timestamp_s", c[2])?);
+        let timestamp_s = crate::recording::whole_ns(parse_time(frames_path, line, c[2])?);
         if c[3].is_empty() {
             return Err(Error::line(frames_path, line, "field `file` is empty"));
         }

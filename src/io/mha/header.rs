@@ -447,12 +447,19 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
                 },
             );
         } else if name == "Timestamp" {
-            let t = value.parse::<f64>().ok().filter(|t| t.is_finite());
+            let t = value
+                .parse::<f64>()
+                .ok()
+                .filter(|t| t.abs() <= crate::recording::MAX_TIMESTAMP_S);
             f.timestamp_s = Some(t.ok_or_else(|| {
                 Error::line(
                     path,
                     line,
-                    format!("frame {idx}: Timestamp = {value}: not a finite number"),
+                    format!(
+                        "frame {idx}: Timestamp = {}: not a number within ±{:e} s",
+                        crate::error::shown(&value),
+                        crate::recording::MAX_TIMESTAMP_S
+                    ),
                 )
             })?);
         } else if name == "ImageStatus" {

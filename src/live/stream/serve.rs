@@ -504,3 +504,49 @@ fn phase_msg(engine: &LiveEngine, p: &LivePhase) -> PhaseMsg {
     }
     m
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn counts_of(samples: &[(u128, Kind, u32, u64)]) -> ServeCounts {
+        let mut t = Tracks::default();
+        let mut c = ServeCounts::default();
+        for &(p, k, s, n) in samples {
+            t.note(p, k, s, n, &mut c);
+        }
+        c
+    }
+
+    #[test]
+    fn two_publishers_count_their_own_samples() {
+        // Curve 1's publisher and curve 2's, interleaved, each numbering from 0.
+        let mut v = Vec::new();
+        for n in 0..100u64 {
+            v.push((1, Kind::Frames, 1, n));
+            if n >= 30 {
+                v.push((2, Kind::Frames, 2, n - 30));
+            }
+        }
+        let c = counts_of(&v);
+        assert_eq!((c.dropped, c.restarts, c.bad_sample_numbers), (0, 0, 0));
+    }
+
+    #[test]
+    fn a_lying_number_is_not_believed_and_a_real_gap_is_counted() {
+        let v: Vec<_> = [0, 1, 2, u64::MAX - 1, 3, 4, 10, 11]
+            .iter()
+            .map(|&n| (7, Kind::Poses, 1, n))
+            .collect();
+        let c = counts_of(&v);
+        assert_eq!((c.poses_dropped, c.bad_sample_numbers), (5, 1));
+    }
+
+    #[test]
+    fn a_new_publisher_of_a_sequence_is_a_restart() {
+        let mut v: Vec<_> = (0..10).map(|n| (1, Kind::Frames, 1, n)).collect();
+        v.extend((0..10).map(|n| (2, Kind::Frames, 1, n)));
+        let c = counts_of(&v);
+        assert_eq!((c.restarts, c.dropped, c.bad_sample_numbers), (1, 0, 0));
+    }
+}

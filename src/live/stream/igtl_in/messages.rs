@@ -89,11 +89,17 @@ impl Bridge<'_> {
             },
             // No frame index on the wire: the first image is frame 0, each later one as many
             // frame periods on as its timestamp says (at least one), so a gap keeps the phase.
-            None => self.frames[s].last().map_or(0, |l| {
-                let periods = ((t - l.t) * self.meta.fps).round();
-                l.index
-                    .saturating_add(periods.clamp(1.0, u32::MAX as f64) as u32)
-            }),
+            // From the frame before in time: the one held for confirmation when this comes
+            // at or after it, else the last believed.
+            None => self.frames[s]
+                .held()
+                .filter(|h| t >= h.t)
+                .or(self.frames[s].last())
+                .map_or(0, |l| {
+                    let periods = ((t - l.t) * self.meta.fps).round();
+                    l.index
+                        .saturating_add(periods.clamp(1.0, u32::MAX as f64) as u32)
+                }),
         };
         // In order, one wild value costing itself only (`crate::live::order`): a frame
         // that leaps ahead is published (the engine holds it too) but believed only once

@@ -311,24 +311,69 @@ fn device_names_are_read_up_to_their_nul_or_all_twenty_bytes() {
 
 #[test]
 fn timestamps_going_backwards_are_counted_and_the_sample_rejected() {
-    let mut s = transform(2_000_000_000, IDENTITY);
+    // Two in order (the first of a stream is believed once the second follows it), then
+    // one before them.
+    let mut s = transform(1_950_000_000, IDENTITY);
+    s.extend(transform(2_000_000_000, IDENTITY));
     s.extend(transform(1_000_000_000, IDENTITY));
     s.extend(image(&Img {
+        t_ns: 2_966_666_667,
+        ..Img::default()
+    }));
+    s.extend(image(&Img {
         t_ns: 3_000_000_000,
+        frame: Some(1),
         ..Img::default()
     }));
     s.extend(image(&Img {
         t_ns: 2_500_000_000,
-        frame: Some(1),
+        frame: Some(2),
         ..Img::default()
     }));
     let (end, c, frames, poses, said) = run(&s);
     assert_eq!(end, Ok(()));
-    assert_eq!((c.backwards, c.poses, poses, frames.len()), (2, 1, 1, 1));
+    assert_eq!((c.backwards, c.poses, poses, frames.len()), (2, 2, 2, 2));
     assert!(
         said.iter().all(|w| w.contains("before the previous")),
         "{said:?}"
     );
+}
+
+/// One message stamped 4294967295.5 s, or numbered frame 2³²−1, costs that message only:
+/// it is published (the engine holds and drops it too) but not believed, and the valid
+/// messages after it are not taken for going back (all 60 of them were dropped, across
+/// reconnects, until restarted).
+#[test]
+fn one_wild_timestamp_or_frame_index_costs_that_message_only() {
+    let mut s = Vec::new();
+    for k in 0..10u64 {
+        if k == 4 {
+            s.extend(transform(4_294_967_295_500_000_000, IDENTITY));
+        }
+        s.extend(transform(1_000_000_000 + k * 16_666_667, IDENTITY));
+    }
+    for k in 0..6u32 {
+        let t_ns = 1_000_000_000 + k as u64 * 33_333_333;
+        if k == 3 {
+            s.extend(image(&Img {
+                frame: Some(u32::MAX),
+                t_ns,
+                ..Img::default()
+            }));
+        }
+        s.extend(image(&Img {
+            frame: Some(k),
+            t_ns,
+            ..Img::default()
+        }));
+    }
+    let (end, c, frames, poses, said) = run(&s);
+    assert_eq!(end, Ok(()));
+    assert_eq!((c.backwards, c.wild), (0, 2), "{said:?}");
+    assert_eq!((c.poses, poses), (11, 11));
+    assert_eq!(frames.len(), 7);
+    assert_eq!(c.frames_missing, 0, "a wild index is no gap");
+    assert!(frames.last().is_some_and(|f| f.frame == 5 && f.sample == 6));
 }
 
 #[test]
