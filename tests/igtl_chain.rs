@@ -184,7 +184,7 @@ fn pyigtl_server_to_igtl_acquire_to_serve_to_pyigtl_client_gives_calibrates_resu
         )),
         "{acq}"
     );
-    assert!(acq.contains("0 CRC failures, 0 malformed, 0 of unknown types, 0 ignored, 0 images and 0 poses refused, 0 backwards, 0 frames missing"), "{acq}");
+    assert!(acq.contains("0 CRC failures, 0 malformed, 0 of unknown types, 0 ignored, 0 images and 0 poses refused, 0 backwards, 0 wild, 0 frames missing"), "{acq}");
     assert!(log.contains(&format!("serve: {n_frames} frames,")), "{log}");
     assert!(
         log.contains("0 dropped, 0 tracker samples dropped, 0 rejected"),
