@@ -251,14 +251,16 @@ fn malformed_samples_are_rejected_and_the_engine_keeps_running() {
     pp.send_copy(pose(5_000_000_000, [f64::NAN, 0.0, 0.0, 0.0], 0, 0))
         .expect("send"); // NaN
     pp.send_copy(pose(1, [1.0, 0.0, 0.0, 0.0], 0, 1))
-        .expect("send"); // accepted (t = 1 ns)
-    pp.send_copy(pose(0, [1.0, 0.0, 0.0, 0.0], 0, 2))
+        .expect("send"); // accepted (t = 1 ns) once the next follows it
+    pp.send_copy(pose(2, [1.0, 0.0, 0.0, 0.0], 0, 2))
+        .expect("send"); // accepted (t = 2 ns)
+    pp.send_copy(pose(0, [1.0, 0.0, 0.0, 0.0], 0, 3))
         .expect("send"); // backwards
-    pp.send_copy(pose(2, [1.0, 0.0, 0.0, 0.0], 3, 3))
+    pp.send_copy(pose(3, [1.0, 0.0, 0.0, 0.0], 3, 4))
         .expect("send"); // tracker error
     wake.notify().expect("notify");
 
-    // Then the dataset as usual (a sample of sequence 1 at t = 0, before the accepted 1 ns
+    // Then the dataset as usual (a sample of sequence 1 at t = 0, before the accepted 2 ns
     // one, is refused as going backwards; the rest goes through).
     let ds = sonocal::io::dataset::read_dataset(&data).expect("dataset");
     std::thread::scope(|sc| {

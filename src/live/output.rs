@@ -49,6 +49,22 @@ pub enum Reject {
     },
 }
 
+impl Reject {
+    /// The kind of refusal, in a word or two (what a flood of the same is counted as).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Reject::Sequence(_) => "unknown sequence",
+            Reject::Size { .. } => "frame size",
+            Reject::Pose { .. } => "tracker sample",
+            Reject::Backwards { .. } => "backwards",
+            Reject::Order { .. } => "frame order",
+            Reject::Wild { .. } => "wild",
+            Reject::Phase { .. } => "phase",
+            Reject::NoPose { .. } => "no pose",
+        }
+    }
+}
+
 /// What the engine has seen.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
 pub struct LiveCounts {

@@ -155,7 +155,7 @@ fn serve_with(
                     s.cycle(m, fpc, sonocal_ipc::wall_ns());
                 }
             }
-            ServeEvent::Rejected(r) => console.event("rejected", r),
+            ServeEvent::Rejected(kind, r) => console.event_of("rejected", kind, r),
             ServeEvent::DeadNodes(n) => {
                 console.line(format!("serve: {n} dead publisher node(s) cleaned up"))
             }
@@ -265,7 +265,7 @@ pub(super) fn cmd_demo_live(
             &mut |e| match e {
                 ServeEvent::Phase(_, m) => latencies.push(m.latency_ns as f64 * 1e-6),
                 ServeEvent::Cycle(c, _) => println!("  published {c}"),
-                ServeEvent::Rejected(r) => console.event("rejected", r),
+                ServeEvent::Rejected(kind, r) => console.event_of("rejected", kind, r),
                 ServeEvent::Fallback(why) => console.line(why),
                 ServeEvent::DeadNodes(_) => {}
             },

@@ -22,8 +22,8 @@ pub const PER_SECOND: u32 = 5;
 enum Msg {
     /// Said as it is.
     Line(String),
-    /// One of a kind (rate-limited).
-    Event(&'static str, String),
+    /// One of a kind (rate-limited per prefix and kind).
+    Event(&'static str, &'static str, String),
     /// Print what is counted and finish.
     End,
 }
@@ -87,7 +87,13 @@ impl Console {
     /// One of a repeated kind of message (`kind` prefixes it): said at most
     /// [`PER_SECOND`] times a second, the rest as a count.
     pub fn event(&self, kind: &'static str, text: impl Into<String>) {
-        self.send(Msg::Event(kind, text.into()));
+        self.send(Msg::Event(kind, "", text.into()));
+    }
+
+    /// [`Self::event`] limited per `kind` under a common `prefix` (`rejected: …` of each
+    /// reason counted on its own: one flood hides no other reason).
+    pub fn event_of(&self, prefix: &'static str, kind: &'static str, text: impl Into<String>) {
+        self.send(Msg::Event(prefix, kind, text.into()));
     }
 
     /// Lines that could not be queued (the writer was behind).
@@ -137,23 +143,29 @@ struct Window {
 }
 
 fn write_lines(rx: Receiver<Msg>, mut sink: Sink) {
-    let mut windows: BTreeMap<&'static str, Window> = BTreeMap::new();
+    let mut windows: BTreeMap<(&'static str, &'static str), Window> = BTreeMap::new();
     let mut started = Instant::now();
     let say = |sink: &mut Sink, text: &str| {
         let _ = writeln!(sink, "{text}");
     };
-    let flush_counts = |sink: &mut Sink, windows: &mut BTreeMap<&'static str, Window>| {
-        for (kind, w) in windows.iter_mut() {
-            if w.held_back > 0 {
-                let _ = writeln!(
-                    sink,
-                    "{kind}: {} more in the last second (not shown)",
-                    w.held_back
-                );
+    let flush_counts =
+        |sink: &mut Sink, windows: &mut BTreeMap<(&'static str, &'static str), Window>| {
+            for ((prefix, kind), w) in windows.iter_mut() {
+                if w.held_back > 0 {
+                    let of = if kind.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({kind})")
+                    };
+                    let _ = writeln!(
+                        sink,
+                        "{prefix}{of}: {} more in the last second (not shown)",
+                        w.held_back
+                    );
+                }
+                *w = Window::default();
             }
-            *w = Window::default();
-        }
-    };
+        };
     loop {
         let m = match rx.recv_timeout(Duration::from_millis(250)) {
             Ok(m) => Some(m),
@@ -167,11 +179,11 @@ fn write_lines(rx: Receiver<Msg>, mut sink: Sink) {
         match m {
             None => {}
             Some(Msg::Line(text)) => say(&mut sink, &text),
-            Some(Msg::Event(kind, text)) => {
-                let w = windows.entry(kind).or_default();
+            Some(Msg::Event(prefix, kind, text)) => {
+                let w = windows.entry((prefix, kind)).or_default();
                 if w.said < PER_SECOND {
                     w.said += 1;
-                    say(&mut sink, &format!("{kind}: {text}"));
+                    say(&mut sink, &format!("{prefix}: {text}"));
                 } else {
                     w.held_back += 1;
                 }

@@ -65,7 +65,8 @@ pub struct ServeStop {
 pub enum ServeEvent<'a> {
     Phase(&'a LivePhase, &'a PhaseMsg),
     Cycle(&'a LiveCycle, &'a CycleMsg),
-    Rejected(String),
+    /// A refused input: its kind (what a flood of the same is counted as) and why.
+    Rejected(&'static str, String),
     DeadNodes(usize),
     /// The GPU failed; the engine continues on the CPU.
     Fallback(String),
@@ -185,10 +186,10 @@ pub fn serve(
                     tracks.note(publisher, Kind::Poses, m.sequence, m.sample, &mut counts);
                     if m.status != 0 {
                         counts.rejected += 1;
-                        on_event(ServeEvent::Rejected(format!(
-                            "pose sample {}: tracker status {}",
-                            m.sample, m.status
-                        )));
+                        on_event(ServeEvent::Rejected(
+                            "tracker status",
+                            format!("pose sample {}: tracker status {}", m.sample, m.status),
+                        ));
                         continue;
                     }
                     match engine.on_pose(
@@ -200,7 +201,7 @@ pub fn serve(
                         Ok(o) => outputs.extend(o),
                         Err(e) => {
                             counts.rejected += 1;
-                            on_event(ServeEvent::Rejected(e.to_string()));
+                            on_event(ServeEvent::Rejected(e.kind(), e.to_string()));
                         }
                     }
                 }
@@ -225,16 +226,19 @@ pub fn serve(
                             Ok(o) => outputs.extend(o),
                             Err(e) => {
                                 counts.rejected += 1;
-                                on_event(ServeEvent::Rejected(e.to_string()));
+                                on_event(ServeEvent::Rejected(e.kind(), e.to_string()));
                             }
                         }
                     } else {
                         counts.rejected += 1;
-                        on_event(ServeEvent::Rejected(format!(
-                            "frame sample {}: header says {w}×{hh}, payload has {} bytes",
-                            h.sample,
-                            s.payload().len()
-                        )));
+                        on_event(ServeEvent::Rejected(
+                            "frame size",
+                            format!(
+                                "frame sample {}: header says {w}×{hh}, payload has {} bytes",
+                                h.sample,
+                                s.payload().len()
+                            ),
+                        ));
                     }
                 }
             }
@@ -275,7 +279,7 @@ pub fn serve(
                 }
                 LiveOutput::Rejected(r) => {
                     counts.rejected += 1;
-                    on_event(ServeEvent::Rejected(r.to_string()));
+                    on_event(ServeEvent::Rejected(r.kind(), r.to_string()));
                 }
                 LiveOutput::Fallback(why) => on_event(ServeEvent::Fallback(why)),
             }
