@@ -4,7 +4,8 @@
 #
 #   scripts/live_bars.sh [SONOCAL_BINARY] [FLOOD_SECONDS] [CHURNS]
 #
-# 1. `serve` under a tracker flood (`acquire --simulate --poses --rate max`, no frames) for
+# 1. `serve` under a tracker flood (`acquire --simulate --poses --rate max`, no frames, enough
+#    repeats to last) for
 #    FLOOD_SECONDS (default 600): serve's largest resident set, sampled each second.
 # 2. `serve --igtl-listen` under `ulimit -n 256`: CHURNS (default 10 000) clients that
 #    connect and close at once, then a client that reads while a recording is acquired:
@@ -36,7 +37,7 @@ svc="sonocal-bars-flood-$$"
 "$bin" serve "$work/ds" --service "$svc" 2>"$work/serve1.log" &
 serve=$!; pids+=("$serve")
 until grep -q "waiting on" "$work/serve1.log"; do sleep 0.1; done
-"$bin" acquire --simulate --poses --rate max --repeat 100000 --service "$svc" 2>/dev/null &
+"$bin" acquire --simulate --poses --rate max --repeat 4000000 --service "$svc" 2>/dev/null &
 acq=$!; pids+=("$acq")
 max=0; start=$(rss_kb "$serve")
 for _ in $(seq "$flood_s"); do
