@@ -30,56 +30,200 @@ pub fn check_translation(t: [f64; 3]) -> Result<(), String> {
     Ok(())
 }
 
-/// The image-to-probe transform `T_I^S` of eq. 6, with the millimetre-per-pixel
-/// reading of the paper's α and β (erratum E2).
+/// How a pixel maps into the tracked probe body's frame (`T_I^S`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum ImageMap {
+    /// Eq. 6 with the millimetre-per-pixel reading of the paper's α and β (erratum E2):
+    /// `x_S = -k_u (u + c_u)`, `y_S = k_v (v - c_v)`, the pixel at `z_S = -p/2`. It assumes
+    /// the probe body's axes are the image's.
+    Paper {
+        /// `c_u, c_v`: the origin shift in pixels (paper: 19, 19).
+        origin_px: [f64; 2],
+        /// `p`: probe (beam) thickness in mm; the image plane is `z_S = -p/2`.
+        probe_thickness_mm: f64,
+    },
+    /// A probe calibration's ImageToProbe (PLUS's convention, `sonocal nwire`'s result):
+    /// the pixel `(u, v, 0, 1)` maps to the probe body's frame in mm, pixel spacing
+    /// included. Checked by [`check_image_to_probe`].
+    Matrix(Matrix4<f64>),
+}
+
+/// The image's size and its map into the probe body (`T_I^S`).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct ImageGeometry {
     pub width: u32,
     pub height: u32,
-    /// `k_u, k_v`: millimetres per pixel along u and v.
+    /// `k_u, k_v`: millimetres per pixel along u and v, the detector's pixel size. Given
+    /// for [`ImageMap::Paper`]; the lengths of the matrix's first two columns for
+    /// [`ImageMap::Matrix`].
     pub mm_per_px: [f64; 2],
-    /// `c_u, c_v`: the origin shift in pixels (paper: 19, 19).
-    pub origin_px: [f64; 2],
-    /// `p`: probe (beam) thickness in mm; the image plane is `z_S = -p/2`.
-    pub probe_thickness_mm: f64,
+    pub map: ImageMap,
+}
+
+/// How far an ImageToProbe's columns may be from perpendicular (degrees): a least-squares
+/// probe calibration leaves a small shear (`sonocal nwire` on PLUS's recording: 0.09°;
+/// PLUS's own result: 0.01°); more is not a probe calibration.
+pub const MAX_IMAGE_TO_PROBE_SHEAR_DEG: f64 = 0.5;
+
+/// Why a matrix is not an ImageToProbe: its last row is not `0 0 0 1`, a number is not
+/// finite or beyond ±[`MAX_COORDINATE_MM`], a column is empty, two columns are further than
+/// [`MAX_IMAGE_TO_PROBE_SHEAR_DEG`] from perpendicular, or it mirrors (a rotation times a
+/// positive scale per axis is right-handed).
+pub fn check_image_to_probe(m: &Matrix4<f64>) -> Result<(), String> {
+    if let Some(v) = m.iter().find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM) {
+        return Err(format!(
+            "holds {}: every entry must be finite and within ±{MAX_COORDINATE_MM}",
+            crate::error::shown_number(*v)
+        ));
+    }
+    let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
+    if last != [0.0, 0.0, 0.0, 1.0] {
+        return Err(format!(
+            "its last row is {last:?}, not [0, 0, 0, 1] (a projective matrix is not a probe calibration)"
+        ));
+    }
+    let cols: Vec<Vector3<f64>> = (0..3)
+        .map(|c| Vector3::new(m[(0, c)], m[(1, c)], m[(2, c)]))
+        .collect();
+    for (c, v) in cols.iter().enumerate() {
+        if v.norm() < 1e-9 {
+            return Err(format!(
+                "its column {} is zero: the {} axis has no length (a probe calibration scales each axis by its pixel spacing)",
+                c + 1,
+                ["u", "v", "out-of-plane"][c]
+            ));
+        }
+    }
+    for (a, b) in [(0, 1), (0, 2), (1, 2)] {
+        let cos = cols[a].dot(&cols[b]) / (cols[a].norm() * cols[b].norm());
+        let off = 90.0 - cos.clamp(-1.0, 1.0).acos().to_degrees();
+        if off.abs() > MAX_IMAGE_TO_PROBE_SHEAR_DEG {
+            return Err(format!(
+                "its columns {} and {} are {:.3}° from perpendicular (at most {MAX_IMAGE_TO_PROBE_SHEAR_DEG}°): not a rotation times a scale per axis",
+                a + 1,
+                b + 1,
+                off.abs()
+            ));
+        }
+    }
+    if cols[0].cross(&cols[1]).dot(&cols[2]) <= 0.0 {
+        return Err(
+            "it mirrors (determinant ≤ 0): a rotation times a positive scale per axis keeps the image's u, v and normal right-handed"
+                .into(),
+        );
+    }
+    Ok(())
 }
 
 impl ImageGeometry {
-    /// `T_I^S`: `x_s = -k_u (u + c_u)`, `y_s = k_v (v - c_v)`, z unchanged (eq. 6's signs).
+    /// A geometry from a probe calibration's ImageToProbe, checked by
+    /// [`check_image_to_probe`]; the pixel size is the first two columns' lengths.
+    pub fn from_matrix(width: u32, height: u32, m: Matrix4<f64>) -> Result<Self, String> {
+        check_image_to_probe(&m)?;
+        let len = |c: usize| Vector3::new(m[(0, c)], m[(1, c)], m[(2, c)]).norm();
+        Ok(ImageGeometry {
+            width,
+            height,
+            mm_per_px: [len(0), len(1)],
+            map: ImageMap::Matrix(m),
+        })
+    }
+
+    /// The paper's eq. 6 geometry.
+    pub fn paper(
+        width: u32,
+        height: u32,
+        mm_per_px: [f64; 2],
+        origin_px: [f64; 2],
+        probe_thickness_mm: f64,
+    ) -> Self {
+        ImageGeometry {
+            width,
+            height,
+            mm_per_px,
+            map: ImageMap::Paper {
+                origin_px,
+                probe_thickness_mm,
+            },
+        }
+    }
+
+    /// `T_I^S`: eq. 6's (`x_s = -k_u (u + c_u)`, `y_s = k_v (v - c_v)`, z unchanged), or the
+    /// probe calibration's matrix.
     pub fn image_to_probe(&self) -> Matrix4<f64> {
         let [ku, kv] = self.mm_per_px;
-        let [cu, cv] = self.origin_px;
-        Matrix4::new(
-            -ku,
-            0.0,
-            0.0,
-            -ku * cu,
-            0.0,
-            kv,
-            0.0,
-            -kv * cv,
-            0.0,
-            0.0,
-            1.0,
-            0.0,
-            0.0,
-            0.0,
-            0.0,
-            1.0,
-        )
+        match self.map {
+            ImageMap::Paper { origin_px, .. } => {
+                let [cu, cv] = origin_px;
+                Matrix4::new(
+                    -ku,
+                    0.0,
+                    0.0,
+                    -ku * cu,
+                    0.0,
+                    kv,
+                    0.0,
+                    -kv * cv,
+                    0.0,
+                    0.0,
+                    1.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    0.0,
+                    1.0,
+                )
+            }
+            ImageMap::Matrix(m) => m,
+        }
     }
 
-    /// `P_I = [u, v, -p/2, 1]`.
+    /// The pixel as the map takes it: `[u, v, -p/2, 1]` for eq. 6, `[u, v, 0, 1]` for a matrix.
     pub fn pixel_point(&self, u: f64, v: f64) -> Vector4<f64> {
-        Vector4::new(u, v, -self.probe_thickness_mm / 2.0, 1.0)
+        match self.map {
+            ImageMap::Paper {
+                probe_thickness_mm, ..
+            } => Vector4::new(u, v, -probe_thickness_mm / 2.0, 1.0),
+            ImageMap::Matrix(_) => Vector4::new(u, v, 0.0, 1.0),
+        }
     }
 
-    /// Inverse of [`ImageGeometry::image_to_probe`] restricted to the image plane:
-    /// the pixel `(u, v)` at which a probe-frame point projects.
+    /// The inverse map restricted to the image plane: the pixel `(u, v)` at which a
+    /// probe-frame point projects (along the image's normal).
     pub fn probe_to_pixel(&self, p: &Vector3<f64>) -> [f64; 2] {
-        let [ku, kv] = self.mm_per_px;
-        let [cu, cv] = self.origin_px;
-        [-p.x / ku - cu, p.y / kv + cv]
+        let [u, v, _] = self.probe_to_image(p);
+        [u, v]
+    }
+
+    /// A probe-frame point as `[u, v, d]`: the pixel it projects to and its distance from
+    /// the image plane, mm (positive along the image's normal, `z_S` for eq. 6).
+    pub fn probe_to_image(&self, p: &Vector3<f64>) -> [f64; 3] {
+        match self.map {
+            ImageMap::Paper {
+                origin_px,
+                probe_thickness_mm,
+            } => {
+                let [ku, kv] = self.mm_per_px;
+                let [cu, cv] = origin_px;
+                [-p.x / ku - cu, p.y / kv + cv, p.z + probe_thickness_mm / 2.0]
+            }
+            ImageMap::Matrix(m) => {
+                let inv = m.try_inverse().unwrap_or_else(Matrix4::zeros);
+                let q = inv * Vector4::new(p.x, p.y, p.z, 1.0);
+                let sz = Vector3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]).norm();
+                [q.x, q.y, q.z * sz]
+            }
+        }
+    }
+
+    /// The beam's thickness when the geometry states one (eq. 6's `p`).
+    pub fn beam_thickness_mm(&self) -> Option<f64> {
+        match self.map {
+            ImageMap::Paper {
+                probe_thickness_mm, ..
+            } => Some(probe_thickness_mm),
+            ImageMap::Matrix(_) => None,
+        }
     }
 }
 
@@ -132,6 +276,15 @@ impl Pose {
         m
     }
 
+    /// The pose of a rigid homogeneous matrix (its rotation block re-orthonormalised).
+    pub fn from_matrix(m: &Matrix4<f64>) -> Pose {
+        let r = m.fixed_view::<3, 3>(0, 0).into_owned();
+        Pose {
+            rotation: UnitQuaternion::from_matrix(&r),
+            translation: Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]),
+        }
+    }
+
     pub fn compose(&self, other: &Pose) -> Pose {
         Pose {
             rotation: self.rotation * other.rotation,
@@ -175,6 +328,65 @@ impl Pose {
 pub fn tracker_to_bracket(bracket_origin_in_tracker_mm: [f64; 3]) -> Matrix4<f64> {
     let b = bracket_origin_in_tracker_mm;
     Matrix4::new_translation(&Vector3::new(-b[0], -b[1], -b[2]))
+}
+
+/// Where the bracket frame M′ is against the frame the probe's transform maps into (the
+/// tracker, or the reference body of a PLUS `ProbeToReference`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Bracket {
+    /// Eq. 4: M′ has the tracker's axes, its origin at this point of the tracker (mm).
+    Origin([f64; 3]),
+    /// A rigid `tracker_to_bracket` matrix (checked by [`check_rigid`]).
+    Matrix(Matrix4<f64>),
+}
+
+impl Bracket {
+    /// `T_R^M'`.
+    pub fn tracker_to_bracket(&self) -> Matrix4<f64> {
+        match self {
+            Bracket::Origin(o) => tracker_to_bracket(*o),
+            Bracket::Matrix(m) => *m,
+        }
+    }
+
+    /// `T_M'^R`, the bracket's pose in the tracker (what a simulator places).
+    pub fn bracket_to_tracker(&self) -> Pose {
+        match self {
+            Bracket::Origin(o) => Pose {
+                rotation: UnitQuaternion::identity(),
+                translation: Vector3::from(*o),
+            },
+            Bracket::Matrix(m) => Pose::from_matrix(m).inverse(),
+        }
+    }
+}
+
+/// Why a matrix is not a rigid motion: not finite or translation beyond
+/// ±[`MAX_COORDINATE_MM`], last row not `0 0 0 1`, `RᵀR` further than 1e-3 from the
+/// identity, or a mirror.
+pub fn check_rigid(m: &Matrix4<f64>) -> Result<(), String> {
+    if let Some(v) = m.iter().find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM) {
+        return Err(format!(
+            "holds {}: every entry must be finite and within ±{MAX_COORDINATE_MM}",
+            crate::error::shown_number(*v)
+        ));
+    }
+    let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
+    if last != [0.0, 0.0, 0.0, 1.0] {
+        return Err(format!("its last row is {last:?}, not [0, 0, 0, 1]"));
+    }
+    let r = m.fixed_view::<3, 3>(0, 0).into_owned();
+    let off = (r.transpose() * r - Matrix3::identity()).abs().max();
+    if off > 1e-3 {
+        return Err(format!(
+            "is not rigid: RᵀR is {} from the identity (at most 0.001; a scaled or sheared matrix is not a pose)",
+            crate::error::shown_number(off)
+        ));
+    }
+    if r.determinant() <= 0.0 {
+        return Err("mirrors (determinant ≤ 0): not a pose".into());
+    }
+    Ok(())
 }
 
 /// How the breast rotation of `T_M'^M` is parametrised.
@@ -278,9 +490,9 @@ pub fn bracket_to_breast(rotation: &Matrix3<f64>, translation_mm: [f64; 3]) -> M
 pub fn image_to_bracket(
     geometry: &ImageGeometry,
     probe_pose: &Pose,
-    bracket_origin: [f64; 3],
+    bracket: &Bracket,
 ) -> Matrix4<f64> {
-    tracker_to_bracket(bracket_origin) * probe_pose.matrix() * geometry.image_to_probe()
+    bracket.tracker_to_bracket() * probe_pose.matrix() * geometry.image_to_probe()
 }
 
 /// `Q = T_R^M' · T_S^R · T_I^S · P_I` for one pixel, in the bracket frame M'.
@@ -320,13 +532,7 @@ mod tests {
 
     #[test]
     fn image_to_probe_keeps_eq6_signs() {
-        let g = ImageGeometry {
-            width: 640,
-            height: 480,
-            mm_per_px: [0.1148, 0.1148],
-            origin_px: [19.0, 19.0],
-            probe_thickness_mm: 9.0,
-        };
+        let g = ImageGeometry::paper(640, 480, [0.1148, 0.1148], [19.0, 19.0], 9.0);
         let p = g.image_to_probe() * g.pixel_point(62.0, 103.0);
         assert!((p.x + 0.1148 * 81.0).abs() < 1e-12);
         assert!((p.y - 0.1148 * 84.0).abs() < 1e-12);

@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
-use crate::geometry::{ImageGeometry, Pose};
+use crate::geometry::{Bracket, ImageGeometry, Pose};
 use crate::image::GrayImage;
 
 /// Default largest gap between the two tracker samples a frame's pose is
@@ -16,7 +16,8 @@ pub const DEFAULT_MAX_POSE_GAP_S: f64 = 0.1;
 #[derive(Debug, Clone, PartialEq)]
 pub struct DatasetMeta {
     pub image: ImageGeometry,
-    pub bracket_origin_in_tracker_mm: [f64; 3],
+    /// `T_R^M'`: eq. 4's bracket origin, or a rigid `tracker_to_bracket` matrix.
+    pub bracket: Bracket,
     pub bracket_to_breast_translation_mm: [f64; 3],
     /// Known breast-frame marker positions: `[C1, C2]`, marker 1 first.
     pub markers_mm: [Vec<[f64; 3]>; 2],
@@ -27,7 +28,18 @@ pub struct DatasetMeta {
     /// [`DEFAULT_BALL_RADIUS_MM`]): the detector's box sizes and the echo-to-centre
     /// step come from it.
     pub ball_radius_mm: f64,
+    /// A measured lag, s (`tracker_lag_s`, default 0): how late the frames' timestamps are
+    /// against the tracker's clock. A frame stamped `t` takes the tracker's pose at
+    /// `t − tracker_lag_s`; an estimate looks for what remains around it.
+    pub tracker_lag_s: f64,
+    /// The name of the transform a sequence file's probe pose is read from (`probe_transform`,
+    /// default `ProbeToTracker`; e.g. `ProbeToReference`): the frame it maps into is the one
+    /// `bracket` is given in.
+    pub probe_transform: String,
 }
+
+/// The transform a PLUS recording's probe pose is read from unless dataset.json names another.
+pub const DEFAULT_PROBE_TRANSFORM: &str = "ProbeToTracker";
 
 /// The paper's 2 mm steel balls.
 pub const DEFAULT_BALL_RADIUS_MM: f64 = 1.0;
@@ -39,14 +51,8 @@ impl DatasetMeta {
     /// p = 9 mm, bracket at (277.31, −235.02, −2217.08), t0 = (0, 100, 30), 30 fps, 90 frames.
     pub fn paper_default() -> Self {
         DatasetMeta {
-            image: ImageGeometry {
-                width: 640,
-                height: 480,
-                mm_per_px: [0.1148, 0.1148],
-                origin_px: [19.0, 19.0],
-                probe_thickness_mm: 9.0,
-            },
-            bracket_origin_in_tracker_mm: [277.31, -235.02, -2217.08],
+            image: ImageGeometry::paper(640, 480, [0.1148, 0.1148], [19.0, 19.0], 9.0),
+            bracket: Bracket::Origin([277.31, -235.02, -2217.08]),
             bracket_to_breast_translation_mm: [0.0, 100.0, 30.0],
             markers_mm: [
                 vec![
@@ -66,6 +72,18 @@ impl DatasetMeta {
             frames_per_cycle: 90,
             max_pose_gap_s: DEFAULT_MAX_POSE_GAP_S,
             ball_radius_mm: DEFAULT_BALL_RADIUS_MM,
+            tracker_lag_s: 0.0,
+            probe_transform: DEFAULT_PROBE_TRANSFORM.to_string(),
+        }
+    }
+
+    /// The tracker's time of a frame stamped `t` (frame clock): `t − tracker_lag_s` on the
+    /// nanosecond grid (`t` itself when no lag is given).
+    pub fn tracker_time(&self, t: f64) -> f64 {
+        if self.tracker_lag_s == 0.0 {
+            t
+        } else {
+            whole_ns(t - self.tracker_lag_s)
         }
     }
 
@@ -243,6 +261,11 @@ impl Dataset {
     pub fn pose_at(&self, sequence: u8, t: f64) -> Result<Pose, String> {
         let samples = &self.poses[(sequence as usize).saturating_sub(1).min(1)];
         pose_at(samples, t, self.meta.max_pose_gap_s)
+    }
+
+    /// A frame's pose: at its tracker time (`t − tracker_lag_s`, [`DatasetMeta::tracker_time`]).
+    pub fn frame_pose(&self, f: &FrameEntry) -> Result<Pose, String> {
+        self.pose_at(f.sequence, self.meta.tracker_time(f.timestamp_s))
     }
 }
 

@@ -269,12 +269,28 @@ fn timestamps_out_of_order() {
     expect_refused(&d, &["poses.csv line 6", "not after"]);
 }
 
+/// A frame the tracker does not cover is left out with a warning naming it (a tracker that
+/// started late or stopped early costs its frames, not the recording); a sequence none of
+/// whose frames is covered is refused, naming its first frame.
 #[test]
 fn frame_with_no_pose_within_reach() {
     let d = scratch("reach");
     tiny_dataset(&d);
     replace_line(&d.join("frames.csv"), 5, "2,1,3.5,frames/s2_1.png");
-    expect_refused(&d, &["frames.csv line 5", "no tracker pose within reach"]);
+    let o = sonocal(&["calibrate", d.to_str().expect("utf8")]);
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        stderr.contains("warning: 1 frames have no tracker pose")
+            && stderr.contains("s2 f1")
+            && stderr.contains("no tracker pose within reach"),
+        "{stderr}"
+    );
+    assert_ne!(o.status.code(), Some(2), "{stderr}");
+    let d = scratch("reach-all");
+    tiny_dataset(&d);
+    replace_line(&d.join("frames.csv"), 4, "2,0,3.4,frames/s2_0.png");
+    replace_line(&d.join("frames.csv"), 5, "2,1,3.5,frames/s2_1.png");
+    expect_refused(&d, &["sequence 2 frame 0", "none of sequence 2's 2 frames has a tracker pose"]);
 }
 
 #[test]

@@ -196,36 +196,97 @@ fn same_seed_same_result() {
 
 /// The simulator's contract with its truth: the image-plane truth pixels, mapped
 /// through the chain at the truth rotation, land on the known markers (ideal data).
-#[test]
-fn simulated_chain_is_consistent_with_truth() {
-    let ds = simulate(&SimConfig::new(Fidelity::Ideal, 1, 5), &|| {});
-    let truth = ds.truth.as_ref().expect("truth");
-    let g = &ds.meta.image;
-    let t0 = nalgebra::Vector3::from(ds.meta.bracket_to_breast_translation_mm);
-    let mut worst = 0.0f64;
-    for f in &ds.frames {
-        let pose = ds.pose_at(f.sequence, f.timestamp_s).expect("pose");
-        let itb =
-            sonocal::geometry::image_to_bracket(g, &pose, ds.meta.bracket_origin_in_tracker_mm);
-        let r = breast_rotation(
-            RotationMode::Unit,
-            &truth.rotation(0, f.frame).expect("rotation"),
-        );
-        for (i, px) in truth
-            .markers(f.sequence, f.frame)
-            .expect("pixels")
-            .iter()
-            .enumerate()
-        {
-            let q = sonocal::geometry::bracket_point(&itb, g, px[0], px[1]);
-            let p = r * q + t0;
-            let want = nalgebra::Vector3::from(ds.meta.markers(f.sequence)[i]);
-            worst = worst.max((p - want).norm());
+/// A rig as labs have it: the probe's tracked body mounted at an angle to the image (a
+/// probe calibration's ImageToProbe, non-square pixels), the bracket located by a tracked
+/// reference body with its own axes, and a measured lag given in dataset.json.
+fn angled_rig(mut cfg: SimConfig, lag_s: f64) -> SimConfig {
+    use nalgebra::{Matrix4, Rotation3, UnitQuaternion, Vector3};
+    let r = Rotation3::from_euler_angles(0.35, -0.6, 1.9);
+    let scale = [0.1148, 0.1102, 0.112];
+    let mut m = Matrix4::identity();
+    for c in 0..3 {
+        for k in 0..3 {
+            m[(k, c)] = r[(k, c)] * scale[c];
         }
     }
-    // Frame times sit on the nanosecond grid (dataset::whole_ns) while the breathing
-    // truth is per nominal phase: up to 0.5 ns of motion, ~1.5e-9 mm here.
-    assert!(worst < 1e-8, "worst marker misplaced by {worst} mm");
+    m[(0, 3)] = 21.0;
+    m[(1, 3)] = -63.5;
+    m[(2, 3)] = 14.0;
+    cfg.meta.image = sonocal::geometry::ImageGeometry::from_matrix(640, 480, m).expect("angled");
+    let bracket = sonocal::geometry::Pose {
+        rotation: UnitQuaternion::from_euler_angles(0.2, -0.15, 2.4),
+        translation: Vector3::new(-410.0, 260.0, 1890.0),
+    };
+    cfg.meta.bracket = sonocal::geometry::Bracket::Matrix(bracket.matrix());
+    cfg.meta.tracker_lag_s = lag_s;
+    cfg.lag_s = lag_s;
+    cfg
+}
+
+/// Every marker the simulator placed maps back to its breast-frame position through the
+/// chain, to the nanometre: on the paper's rig (eq. 4 and 6), and on an angled one
+/// (ImageToProbe matrix, tracked bracket, a given lag).
+#[test]
+fn simulated_chain_is_consistent_with_truth() {
+    for (name, cfg) in [
+        ("paper", SimConfig::new(Fidelity::Ideal, 1, 5)),
+        (
+            "angled",
+            angled_rig(SimConfig::new(Fidelity::Ideal, 1, 5), 0.065),
+        ),
+    ] {
+        let ds = simulate(&cfg, &|| {});
+        let truth = ds.truth.as_ref().expect("truth");
+        let g = &ds.meta.image;
+        let t0 = nalgebra::Vector3::from(ds.meta.bracket_to_breast_translation_mm);
+        let mut worst = 0.0f64;
+        for f in &ds.frames {
+            let pose = ds.frame_pose(f).expect("pose");
+            let itb = sonocal::geometry::image_to_bracket(g, &pose, &ds.meta.bracket);
+            let r = breast_rotation(
+                RotationMode::Unit,
+                &truth.rotation(0, f.frame).expect("rotation"),
+            );
+            for (i, px) in truth
+                .markers(f.sequence, f.frame)
+                .expect("pixels")
+                .iter()
+                .enumerate()
+            {
+                let q = sonocal::geometry::bracket_point(&itb, g, px[0], px[1]);
+                let p = r * q + t0;
+                let want = nalgebra::Vector3::from(ds.meta.markers(f.sequence)[i]);
+                worst = worst.max((p - want).norm());
+            }
+        }
+        // Frame times sit on the nanosecond grid (dataset::whole_ns) while the breathing
+        // truth is per nominal phase: up to 0.5 ns of motion, ~1.5e-9 mm here.
+        assert!(worst < 1e-8, "{name}: worst marker misplaced by {worst} mm");
+    }
+}
+
+/// The angled rig of [`angled_rig`] calibrates as the paper's does: every ball found, the
+/// rotations within 0.01° of what the truth pixels give.
+#[test]
+fn an_angled_rig_calibrates_as_well_as_the_papers() {
+    let seed = 3;
+    let ds = simulate(&angled_rig(SimConfig::new(Fidelity::Realistic, 2, seed), 0.065), &|| {});
+    let cal = calibrate(
+        &ds,
+        &CalibrationConfig {
+            seed,
+            ..CalibrationConfig::default()
+        },
+        &Progress::default(),
+    )
+    .expect("calibration");
+    let t = cal.truth.as_ref().expect("truth");
+    let rot = t.rotation_error_deg_median.expect("rotations");
+    let floor = truth_pixel_rotation_median(&ds, seed);
+    eprintln!("angled rig: recall {}, rotation median {rot:.4}° (truth pixels {floor:.4}°)", t.recall);
+    assert!(t.recall >= 0.99, "recall {}", t.recall);
+    assert!(rot <= floor + 0.01, "rotation median {rot}° against {floor}°");
+    assert!(rot <= 0.3, "rotation median {rot}°");
 }
 
 /// A ball hidden in one frame: that frame is reported with 3 of 4 markers, the other

@@ -119,6 +119,40 @@ fn nwire_reproduces_plus_calibration() {
     );
     assert_eq!(v["frames"]["calibration"]["middle_wire_points"], 564);
     assert!(stdout.contains("PRE3D validation"), "{stdout}");
+
+    // The result is a rig's geometry as it is: dataset.json may name it for image_to_probe,
+    // as it may PLUS's own calibration result (an XML beside it).
+    std::fs::copy(plus_data(RESULTS), d.join("plus_result.xml")).unwrap();
+    let mut meta: serde_json::Value = serde_json::from_str(&sonocal::io::dataset::meta_json(
+        &sonocal::DatasetMeta::paper_default(),
+    ))
+    .unwrap();
+    let img = meta["image"].as_object_mut().unwrap();
+    for k in ["mm_per_px", "origin_px", "probe_thickness_mm"] {
+        img.remove(k);
+    }
+    img.insert("width".into(), 820.into());
+    img.insert("height".into(), 616.into());
+    for (name, want) in [
+        ("nwire.json", mm),
+        ("plus_result.xml", sonocal::io::plus::read_results(&plus_data(RESULTS)).unwrap().image_to_probe),
+    ] {
+        meta["image_to_probe"] = name.into();
+        let file = d.join("dataset.json");
+        std::fs::write(&file, meta.to_string()).unwrap();
+        let (got, warnings) =
+            sonocal::io::dataset::parse_meta_warned(&file, &meta.to_string()).expect(name);
+        assert!(warnings.is_empty(), "{warnings:?}");
+        assert_eq!(got.image.map, sonocal::geometry::ImageMap::Matrix(want), "{name}");
+        // PLUS's pixels are not square: 0.078 × 0.074 mm.
+        assert!((got.image.mm_per_px[0] - 0.0782).abs() < 5e-4, "{:?}", got.image.mm_per_px);
+        assert!((got.image.mm_per_px[1] - 0.0736).abs() < 5e-4, "{:?}", got.image.mm_per_px);
+    }
+    meta["image_to_probe"] = "../nwire.json".into();
+    let e = sonocal::io::dataset::parse_meta(&d.join("dataset.json"), &meta.to_string())
+        .expect_err("outside")
+        .to_string();
+    assert!(e.contains("inside it"), "{e}");
 }
 
 /// A frame marked INVALID is skipped and counted, not used; the calibration goes on.

@@ -32,7 +32,7 @@ pub fn frame_chain(meta: &DatasetMeta, sequence: u8, frame: u32, pose: &Pose) ->
     FrameMarkers {
         sequence,
         frame,
-        image_to_bracket: image_to_bracket(&meta.image, pose, meta.bracket_origin_in_tracker_mm),
+        image_to_bracket: image_to_bracket(&meta.image, pose, &meta.bracket),
         markers: vec![None; meta.markers(sequence).len()],
         detected: 0,
     }
@@ -42,7 +42,7 @@ pub fn frame_chain(meta: &DatasetMeta, sequence: u8, frame: u32, pose: &Pose) ->
 pub(crate) fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
     let f = &ds.frames[i];
     let pose = ds
-        .pose_at(f.sequence, f.timestamp_s)
+        .frame_pose(f)
         .map_err(|msg| crate::error::Error::Frame {
             path: ds.root.clone().unwrap_or_default().join("frames.csv"),
             sequence: f.sequence,

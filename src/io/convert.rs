@@ -28,8 +28,8 @@ const KEY_TRUTH: &str = "SonocalTruth";
 const FIELD_POSE: &str = "SonocalProbeToTrackerPose";
 const FIELD_SEQUENCE: &str = "SonocalSequence";
 const FIELD_FRAME: &str = "SonocalFrame";
-/// The transform a frame's probe pose comes from.
-pub const PROBE_TRANSFORM: &str = "ProbeToTracker";
+/// The transform a frame's probe pose comes from unless dataset.json names another.
+pub const PROBE_TRANSFORM: &str = crate::recording::DEFAULT_PROBE_TRANSFORM;
 
 /// Writes `ds` as one sequence file; returns the frames written.
 pub fn write_sequence(
@@ -39,6 +39,12 @@ pub fn write_sequence(
     progress: &dyn Fn(),
 ) -> Result<usize> {
     let one_line = |s: String| s.split_whitespace().collect::<Vec<_>>().join(" ");
+    // Each frame's pose is written at its tracker time (a given lag already applied), so
+    // the file's geometry says no lag: read back, each frame finds the pose written with it.
+    let written_meta = DatasetMeta {
+        tracker_lag_s: 0.0,
+        ..ds.meta.clone()
+    };
     let mut global = vec![
         ("UltrasoundImageOrientation".to_string(), "MF".to_string()),
         (
@@ -48,7 +54,7 @@ pub fn write_sequence(
                 ds.meta.image.mm_per_px[0], ds.meta.image.mm_per_px[1]
             ),
         ),
-        (KEY_DATASET.to_string(), one_line(meta_json(&ds.meta))),
+        (KEY_DATASET.to_string(), one_line(meta_json(&written_meta))),
     ];
     if let Some(t) = &ds.truth {
         let json = serde_json::to_string(t)
@@ -80,9 +86,7 @@ pub fn write_sequence(
             return Err(Error::file(out, "interrupted: not written"));
         }
         let img = load_frame(ds, f)?;
-        let pose = ds
-            .pose_at(f.sequence, f.timestamp_s)
-            .map_err(|msg| Error::Frame {
+        let pose = ds.frame_pose(f).map_err(|msg| Error::Frame {
                 path: ds.root.clone().unwrap_or_default(),
                 sequence: f.sequence,
                 frame: f.frame,
@@ -94,10 +98,13 @@ pub fn write_sequence(
             GrayView::from(img.as_ref()),
             vec![
                 (
-                    format!("{PROBE_TRANSFORM}Transform"),
+                    format!("{}Transform", ds.meta.probe_transform),
                     format_transform(&pose.matrix()),
                 ),
-                (format!("{PROBE_TRANSFORM}TransformStatus"), "OK".into()),
+                (
+                    format!("{}TransformStatus", ds.meta.probe_transform),
+                    "OK".into(),
+                ),
                 (
                     FIELD_POSE.into(),
                     format!("{} {} {} {} {} {} {}", q.w, q.i, q.j, q.k, t.x, t.y, t.z),
@@ -181,13 +188,14 @@ fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Erro
 }
 
 /// The probe pose of a frame: `SonocalProbeToTrackerPose` when present, else the
-/// rigid `ProbeToTrackerTransform` (refused when scaled or sheared); none when the
-/// frame's `ProbeToTrackerTransformStatus` is INVALID, whichever field carries the pose.
-fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3])>> {
+/// rigid `<transform>Transform` (dataset.json's `probe_transform`, `ProbeToTracker` by
+/// default; refused when scaled or sheared); none when the frame's
+/// `<transform>TransformStatus` is INVALID, whichever field carries the pose.
+fn frame_pose(path: &Path, info: &FrameInfo, transform: &str) -> Result<Option<([f64; 4], [f64; 3])>> {
     let status = info
         .fields
-        .get(&format!("{PROBE_TRANSFORM}TransformStatus"));
-    if info.transform(PROBE_TRANSFORM).is_some_and(|t| !t.ok)
+        .get(&format!("{transform}TransformStatus"));
+    if info.transform(transform).is_some_and(|t| !t.ok)
         || status.is_some_and(|v| v.trim().eq_ignore_ascii_case("INVALID"))
     {
         return Ok(None);
@@ -221,11 +229,11 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
             .map_err(|m| frame_err(path, info, format!("{FIELD_POSE}: {m}")))?;
         return Ok(Some((q, t)));
     }
-    let Some(t) = info.transform(PROBE_TRANSFORM) else {
+    let Some(t) = info.transform(transform) else {
         return Err(frame_err(
             path,
             info,
-            format!("no {PROBE_TRANSFORM}Transform"),
+            format!("no {transform}Transform"),
         ));
     };
     if !t.ok {
@@ -238,14 +246,14 @@ fn frame_pose(path: &Path, info: &FrameInfo) -> Result<Option<([f64; 4], [f64; 3
             path,
             info,
             format!(
-                "{PROBE_TRANSFORM}Transform is not a rigid transform (scaled, sheared or mirrored)"
+                "{transform}Transform is not a rigid transform (scaled, sheared or mirrored)"
             ),
         ));
     }
     let q = UnitQuaternion::from_matrix(&r);
     let tr = Vector3::new(m[(0, 3)], m[(1, 3)], m[(2, 3)]);
     crate::geometry::check_translation([tr.x, tr.y, tr.z])
-        .map_err(|m| frame_err(path, info, format!("{PROBE_TRANSFORM}Transform: {m}")))?;
+        .map_err(|m| frame_err(path, info, format!("{transform}Transform: {m}")))?;
     Ok(Some(([q.w, q.i, q.j, q.k], [tr.x, tr.y, tr.z])))
 }
 
@@ -341,7 +349,7 @@ fn read_sequence_with(
             skipped_image.push(info.index);
             continue;
         }
-        let Some((q, t)) = frame_pose(path, info)? else {
+        let Some((q, t)) = frame_pose(path, info, &ds.meta.probe_transform)? else {
             skipped_pose.push(info.index);
             continue;
         };
@@ -423,7 +431,7 @@ fn read_sequence_with(
         (skipped_image, "marked INVALID".to_string()),
         (
             skipped_pose,
-            format!("with an INVALID {PROBE_TRANSFORM}Transform"),
+            format!("with an INVALID {}Transform", ds.meta.probe_transform),
         ),
     ] {
         if !skipped.is_empty() {
@@ -442,6 +450,7 @@ fn read_sequence_with(
         t.check(&ds.meta, &ds.frames)
             .map_err(|m| Error::file(path, format!("{KEY_TRUTH}: {m}")))?;
     }
+    crate::io::dataset::leave_out_frames_without_pose(&mut ds, path)?;
     Ok(ds)
 }
 

@@ -93,6 +93,26 @@ fn transform(
     Ok(None)
 }
 
+/// The `ImageToProbe` of a PLUS XML file: a device set's `CoordinateDefinitions` after a
+/// probe calibration, or fCal's `ProbeCalibrationResult` (`Transform From="Image"
+/// To="Probe"`; a `From="Probe" To="Image"` one is inverted).
+pub fn read_image_to_probe(path: &Path) -> Result<Matrix4<f64>> {
+    let text = read_text(path)?;
+    let doc = parse_doc(path, &text)?;
+    if let Some(m) = transform(&doc, path, "Image", "Probe")? {
+        return Ok(m);
+    }
+    if let Some(m) = transform(&doc, path, "Probe", "Image")? {
+        return m.try_inverse().ok_or_else(|| {
+            xml_err(path, "Transform Probe → Image is singular: it has no inverse")
+        });
+    }
+    Err(xml_err(
+        path,
+        "no Transform From=\"Image\" To=\"Probe\" (a device set holds one only after a probe calibration: run fCal, or `sonocal nwire`)",
+    ))
+}
+
 /// A phantom coordinate farther than this is not a phantom, mm.
 const MAX_PHANTOM_MM: f64 = 1e4;
 /// A wire shorter than this has no direction, mm.
@@ -100,34 +120,6 @@ const MIN_WIRE_MM: f64 = 1.0;
 /// The largest opening radius, px (the morphological opening's cost grows with its
 /// square: PLUS's configurations use 3–5 px).
 const MAX_OPENING_PX: f64 = 32.0;
-
-/// Whether `m` is a rigid transform: last row 0 0 0 1, a rotation within 1e-3 of
-/// orthonormal with determinant +1, a finite translation within `MAX_PHANTOM_MM` × 100.
-pub fn rigid(m: &Matrix4<f64>) -> std::result::Result<(), String> {
-    let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
-    if last != [0.0, 0.0, 0.0, 1.0] {
-        return Err(format!("last row is {last:?}, not 0 0 0 1"));
-    }
-    let r = m.fixed_view::<3, 3>(0, 0).into_owned();
-    let off = (r.transpose() * r - nalgebra::Matrix3::identity())
-        .abs()
-        .max();
-    if off.is_nan() || off > 1e-3 {
-        return Err(format!(
-            "not a rotation (RᵀR is {off:.3e} from the identity): singular or scaled"
-        ));
-    }
-    if r.determinant() < 0.0 {
-        return Err("a reflection (determinant −1), not a rotation".into());
-    }
-    if m.fixed_view::<3, 1>(0, 3)
-        .iter()
-        .any(|t| t.abs() > MAX_PHANTOM_MM * 100.0)
-    {
-        return Err("translation beyond 10⁶ mm".into());
-    }
-    Ok(())
-}
 
 /// Reads a PLUS device-set configuration.
 pub fn read_config(path: &Path) -> Result<PlusConfig> {
@@ -197,7 +189,7 @@ pub fn read_config(path: &Path) -> Result<PlusConfig> {
     }
     let phantom_to_reference = transform(&doc, path, "Phantom", "Reference")?
         .ok_or_else(|| xml_err(path, "no Transform From=\"Phantom\" To=\"Reference\""))?;
-    rigid(&phantom_to_reference).map_err(|m| {
+    crate::geometry::check_rigid(&phantom_to_reference).map_err(|m| {
         xml_err(
             path,
             format!("Transform From=\"Phantom\" To=\"Reference\": {m}"),

@@ -428,14 +428,14 @@ impl LiveEngine {
         // A frame stamped `t` was taken at tracker time `t − L` (the lag in use).
         let lag = crate::recording::whole_ns(self.shared_applied()[1]);
         while let Some(w) = self.waiting[s].front() {
-            if latest.is_none_or(|l| l < w.t - lag) {
+            if latest.is_none_or(|l| l < self.ds.meta.tracker_time(w.t) - lag) {
                 break;
             }
             let Some(w) = self.waiting[s].pop_front() else {
                 break;
             };
             let seq = s as u8 + 1;
-            let at = crate::recording::whole_ns(w.t - lag);
+            let at = crate::recording::whole_ns(self.ds.meta.tracker_time(w.t) - lag);
             let pose = match pose_at(&self.poses[s], at, self.ds.meta.max_pose_gap_s) {
                 Ok(p) => p,
                 Err(msg) => {
@@ -471,7 +471,8 @@ impl LiveEngine {
         } else {
             0.0
         };
-        let last_t = self.last_t[s] - reach;
+        // A given lag moves every frame's tracker time by itself.
+        let last_t = self.last_t[s] - reach - self.ds.meta.tracker_lag_s.abs();
         let cut = self.poses[s].partition_point(|p| p.timestamp_s < last_t);
         if cut > 1 {
             self.poses[s].drain(..cut - 1);

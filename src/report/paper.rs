@@ -75,19 +75,19 @@ impl AlphaReading {
 /// The example's eight marker observations under one reading.
 pub fn observations(reading: AlphaReading) -> Vec<MarkerObservation> {
     let k = reading.mm_per_px();
-    let g = ImageGeometry {
-        width: 640,
-        height: 480,
-        mm_per_px: [k, k],
-        origin_px: [ORIGIN_PX, ORIGIN_PX],
-        probe_thickness_mm: PROBE_THICKNESS_MM,
-    };
+    let g = ImageGeometry::paper(
+        640,
+        480,
+        [k, k],
+        [ORIGIN_PX, ORIGIN_PX],
+        PROBE_THICKNESS_MM,
+    );
     let t0 = Vector3::from(T0);
     let mut obs = Vec::new();
     for s in 0..2 {
         let p = NDI_POSES[s];
         let pose = Pose::from_ndi([p[0], p[1], p[2], p[3]], [p[4], p[5], p[6]]);
-        let itb = image_to_bracket(&g, &pose, BRACKET);
+        let itb = image_to_bracket(&g, &pose, &crate::geometry::Bracket::Origin(BRACKET));
         for i in 0..4 {
             let [u, v] = TABLE2[s][i];
             obs.push(MarkerObservation {

@@ -92,7 +92,7 @@ impl SimConfig {
             // The classic cap echo's peak is on the sphere's surface, one radius up.
             EchoModel::Classic => r,
             EchoModel::Pulse(p) => {
-                pulse::cap_profile(p, r, self.meta.image.probe_thickness_mm / 4.0).0
+                pulse::cap_profile(p, r, beam_thickness_mm(&self.meta.image) / 4.0).0
             }
         };
         EchoTruth {
@@ -231,6 +231,15 @@ pub fn plan(config: &SimConfig) -> Plan {
     }
 }
 
+/// The beam's thickness a rig's echoes are drawn with: eq. 6's `p`, or for a probe
+/// calibration's matrix (which states none) [`DEFAULT_BEAM_THICKNESS_MM`].
+pub fn beam_thickness_mm(g: &crate::geometry::ImageGeometry) -> f64 {
+    g.beam_thickness_mm().unwrap_or(DEFAULT_BEAM_THICKNESS_MM)
+}
+
+/// The paper's 9 mm beam, for rigs whose geometry does not state one.
+pub const DEFAULT_BEAM_THICKNESS_MM: f64 = 9.0;
+
 /// Where each ball of the sequence's curve is in the image at clock time `t`.
 fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Scene {
     let meta = &motion.meta;
@@ -242,11 +251,11 @@ fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Sce
         .iter()
         .map(|p| {
             let ps = breast_to_probe.transform_point(&Vector3::from(*p));
-            let [u, v] = g.probe_to_pixel(&ps);
+            let [u, v, out_of_plane_mm] = g.probe_to_image(&ps);
             BallInImage {
                 u,
                 v,
-                out_of_plane_mm: ps.z + g.probe_thickness_mm / 2.0,
+                out_of_plane_mm,
             }
         })
         .collect();
@@ -268,7 +277,7 @@ fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Sce
         width: g.width as usize,
         height: g.height as usize,
         mm_per_px: g.mm_per_px,
-        probe_thickness_mm: g.probe_thickness_mm,
+        probe_thickness_mm: beam_thickness_mm(g),
         balls,
         skin,
     }

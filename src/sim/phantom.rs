@@ -9,9 +9,9 @@
 //! (the dataset contract has one truth rotation per cycle and phase); how much one
 //! breath differs from the next is what the cross-cycle protocol measures.
 
-use nalgebra::{Rotation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix4, Rotation3, UnitQuaternion, Vector3};
 
-use crate::geometry::Pose;
+use crate::geometry::{ImageMap, Pose};
 use crate::recording::DatasetMeta;
 use crate::rng::SplitMix64;
 
@@ -122,10 +122,14 @@ impl Wander {
 /// The probe's nominal placement in the breast frame for one curve.
 #[derive(Debug, Clone, Copy)]
 struct Placement {
-    /// Probe axes in M (columns) and origin in M.
+    /// Probe axes in M (columns) and origin in M. For a probe calibration's matrix these
+    /// are the image frame's (u along −x, v along y, as eq. 6's probe), and `body` places
+    /// the tracked body against them.
     axes: Rotation3<f64>,
     origin: Vector3<f64>,
     wander: [Wander; 6],
+    /// The tracked probe body in the image frame above, for an [`ImageMap::Matrix`] rig.
+    body: Option<Pose>,
 }
 
 /// The whole motion of one simulated acquisition.
@@ -227,7 +231,11 @@ impl Motion {
             translation: local_t,
         };
         // The wobble acts in the probe's own frame, about the image's centre column top.
-        nominal.compose(&wobble)
+        let moved = nominal.compose(&wobble);
+        match &p.body {
+            Some(body) => moved.compose(body),
+            None => moved,
+        }
     }
 
     /// The true probe-to-tracker pose `T_S^R` at clock time `t`.
@@ -240,10 +248,7 @@ impl Motion {
             rotation: UnitQuaternion::from_rotation_matrix(&r.inverse()),
             translation: -(r.inverse() * t0),
         };
-        let bracket_to_tracker = Pose {
-            rotation: UnitQuaternion::identity(),
-            translation: Vector3::from(self.meta.bracket_origin_in_tracker_mm),
-        };
+        let bracket_to_tracker = self.meta.bracket.bracket_to_tracker();
         bracket_to_tracker
             .compose(&m_to_bracket)
             .compose(&self.probe_in_breast(sequence, t))
@@ -279,14 +284,40 @@ fn placement(
     let ez = ex.cross(&ey);
     let axes = Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_columns(&[ex, ey, ez]));
     let g = &meta.image;
-    let xs = -g.mm_per_px[0] * (u1 + g.origin_px[0]);
-    let ys = g.mm_per_px[1] * (v1 - g.origin_px[1]);
-    let origin = first - ex * xs - ey * ys + ez * (g.probe_thickness_mm / 2.0);
+    let [ku, kv] = g.mm_per_px;
+    let (origin, body) = match g.map {
+        ImageMap::Paper {
+            origin_px,
+            probe_thickness_mm,
+        } => {
+            let xs = -ku * (u1 + origin_px[0]);
+            let ys = kv * (v1 - origin_px[1]);
+            (
+                first - ex * xs - ey * ys + ez * (probe_thickness_mm / 2.0),
+                None,
+            )
+        }
+        ImageMap::Matrix(m) => {
+            // The image frame F: pixel (u, v) at (−k_u u, k_v v, 0), its normal −k_z w.
+            // The body's frame from F's is `M · D⁻¹`, D = diag(−k_u, k_v, −k_z): a rotation
+            // (M is a rotation times its column lengths, right-handed).
+            let kz = Vector3::new(m[(0, 2)], m[(1, 2)], m[(2, 2)]).norm();
+            let d_inv = Matrix4::from_diagonal(&nalgebra::Vector4::new(
+                -1.0 / ku,
+                1.0 / kv,
+                -1.0 / kz,
+                1.0,
+            ));
+            let f_to_body = Pose::from_matrix(&(m * d_inv));
+            (first - ex * (-ku * u1) - ey * (kv * v1), Some(f_to_body.inverse()))
+        }
+    };
     let wander = std::array::from_fn(|_| Wander::new(rng, 0.11));
     Placement {
         axes,
         origin,
         wander,
+        body,
     }
 }
 

@@ -54,7 +54,7 @@ pub(super) fn cmd_igtl_replay(r: &Replay<'_>) -> anyhow::Result<()> {
     let image_device = Name::<20>::new(r.image_device).context("--image-device")?;
     let probe_device = Name::<20>::new(r.probe_device).context("--probe-device")?;
     let (image_type, transform_type) = (Name::<12>::new("IMAGE")?, Name::<12>::new("TRANSFORM")?);
-    let ds = sonocal::io::convert::read_any(r.input, r.meta.map(super::read_meta).transpose()?)?;
+    let ds = super::read_input(r.input, r.meta)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
     }
@@ -180,7 +180,7 @@ pub(super) fn cmd_igtl_acquire(
     src: sonocal::live::stream::IgtlSource,
 ) -> anyhow::Result<()> {
     use sonocal::live::stream::{igtl_acquire, BridgeEvent, Console};
-    let meta = super::read_meta(meta)?;
+    let meta = super::read_meta_said(meta)?;
     // Said through the console: a terminal nobody reads never stalls the bridge.
     let console = Console::stderr();
     let names = sonocal::stream_names(service);

@@ -81,7 +81,7 @@ pub(super) fn cmd_serve(
     igtl_listen: Option<&str>,
 ) -> anyhow::Result<()> {
     use sonocal::live::stream::Console;
-    let meta = super::read_meta(meta)?;
+    let meta = super::read_meta_said(meta)?;
     let fpc = meta.frames_per_cycle;
     // Everything serve says goes through the console: a terminal nobody reads never
     // stalls the engine, and a flood of rejections is a count per second.

@@ -37,7 +37,7 @@ use cli::{
 };
 use demo::cmd_demo;
 use live::{cmd_acquire, cmd_demo_live, cmd_serve};
-use plus::read_meta;
+use plus::{read_input, read_meta_said};
 use tools::{cmd_bench, cmd_orb, cmd_paper};
 
 fn bar(len: usize, what: &str) -> ProgressBar {
@@ -286,7 +286,7 @@ fn cmd_calibrate(
     out: CalibrateOutputs<'_>,
 ) -> anyhow::Result<()> {
     let backend = gpu_backend(backend_arg)?;
-    let ds = io::convert::read_any(dataset, meta.map(read_meta).transpose()?)?;
+    let ds = read_input(dataset, meta)?;
     for w in &ds.warnings {
         eprintln!("warning: {w}");
     }

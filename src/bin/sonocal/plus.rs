@@ -461,15 +461,38 @@ CR/TRE (README, protocols) and PRE3D (reprojection of the N-wire middle points) 
     Ok(())
 }
 
-/// `dataset.json` (or its folder) read as geometry.
-pub(super) fn read_meta(path: &Path) -> anyhow::Result<sonocal::DatasetMeta> {
+/// `dataset.json` (or its folder) read as geometry, with its warnings (unknown keys).
+pub(super) fn read_meta(path: &Path) -> anyhow::Result<(sonocal::DatasetMeta, Vec<String>)> {
     let file = if path.is_dir() {
         path.join("dataset.json")
     } else {
         path.to_path_buf()
     };
     let text = sonocal::io::read_text(&file, sonocal::io::limits::DATASET_JSON, "a dataset.json")?;
-    Ok(sonocal::io::dataset::parse_meta(&file, &text)?)
+    Ok(sonocal::io::dataset::parse_meta_warned(&file, &text)?)
+}
+
+/// `dataset.json` read as geometry, its warnings said on stderr (for the live commands,
+/// whose result has no warnings list).
+pub(super) fn read_meta_said(path: &Path) -> anyhow::Result<sonocal::DatasetMeta> {
+    let (meta, warnings) = read_meta(path)?;
+    for w in &warnings {
+        eprintln!("warning: {w}");
+    }
+    Ok(meta)
+}
+
+/// A dataset folder or a sequence file (with `--meta`'s geometry), the geometry's warnings
+/// first among the dataset's.
+pub(super) fn read_input(input: &Path, meta: Option<&Path>) -> anyhow::Result<sonocal::Dataset> {
+    let (meta, mut warnings) = match meta.map(read_meta).transpose()? {
+        Some((m, w)) => (Some(m), w),
+        None => (None, Vec::new()),
+    };
+    let mut ds = sonocal::io::convert::read_any(input, meta)?;
+    warnings.append(&mut ds.warnings);
+    ds.warnings = warnings;
+    Ok(ds)
 }
 
 pub(super) fn cmd_convert(
@@ -482,13 +505,12 @@ pub(super) fn cmd_convert(
     use sonocal::io::convert;
     match (mha::is_sequence_file(input), mha::is_sequence_file(output)) {
         (true, false) => {
-            let ds = convert::sequence_to_folder(
-                input,
-                meta.map(read_meta).transpose()?,
-                output,
-                force,
-            )?;
-            for w in &ds.warnings {
+            let (meta, meta_warnings) = match meta.map(read_meta).transpose()? {
+                Some((m, w)) => (Some(m), w),
+                None => (None, Vec::new()),
+            };
+            let ds = convert::sequence_to_folder(input, meta, output, force)?;
+            for w in meta_warnings.iter().chain(&ds.warnings) {
                 eprintln!("warning: {w}");
             }
             println!(

@@ -83,7 +83,7 @@ pub fn estimate_and_apply(
     let slack = est.lag_s.half_width.unwrap_or(0.0).max(1e-9);
     let mut lost = Vec::new();
     for (fm, f) in frames.iter_mut().zip(&ds.frames) {
-        let t = crate::recording::whole_ns(f.timestamp_s - lag);
+        let t = crate::recording::whole_ns(ds.meta.tracker_time(f.timestamp_s) - lag);
         let samples = &ds.poses[fm.sequence as usize - 1];
         let clamped = match (samples.first(), samples.last()) {
             (Some(a), _) if t < a.timestamp_s && a.timestamp_s - t <= slack => a.timestamp_s,
@@ -93,7 +93,7 @@ pub fn estimate_and_apply(
         match ds.pose_at(fm.sequence, clamped) {
             Ok(pose) => {
                 fm.image_to_bracket =
-                    image_to_bracket(&ds.meta.image, &pose, ds.meta.bracket_origin_in_tracker_mm);
+                    image_to_bracket(&ds.meta.image, &pose, &ds.meta.bracket);
                 for m in fm.markers.iter_mut().flatten() {
                     m[1] += dv;
                 }

@@ -186,7 +186,7 @@ impl<'a> Problem<'a> {
         let samples = self.samples(f.sequence);
         (0..=16).all(|i| {
             let lag = -LAG_BOUND_S + 2.0 * LAG_BOUND_S * i as f64 / 16.0;
-            let t = f.timestamp_s - lag;
+            let t = self.meta.tracker_time(f.timestamp_s) - lag;
             pose_at(samples, t, self.meta.max_pose_gap_s).is_ok()
                 && [-STEP_INSTRUMENT_S, STEP_INSTRUMENT_S].iter().all(|h| {
                     smooth_pose(
@@ -208,7 +208,7 @@ impl<'a> Problem<'a> {
         how: Trajectory,
     ) -> Option<FramePoints> {
         let samples = self.samples(f.sequence);
-        let t = f.timestamp_s - s[1];
+        let t = self.meta.tracker_time(f.timestamp_s) - s[1];
         let pose = match how {
             Trajectory::Interpolated => pose_at(samples, t, self.meta.max_pose_gap_s).ok()?,
             Trajectory::Instrument(h) => smooth_pose(
@@ -219,7 +219,7 @@ impl<'a> Problem<'a> {
             )?,
         };
         let g = &self.meta.image;
-        let itb = image_to_bracket(g, &pose, self.meta.bracket_origin_in_tracker_mm);
+        let itb = image_to_bracket(g, &pose, &self.meta.bracket);
         let dv = s[0] / self.kv();
         Some(FramePoints {
             points: f

@@ -8,276 +8,16 @@
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
-use serde::{Deserialize, Serialize};
-
 use crate::error::{shown_number, Error, Result};
-use crate::geometry::{check_quaternion, ImageGeometry, Pose, QuatCheck};
+use crate::geometry::{check_quaternion, Pose, QuatCheck};
 use crate::image::GrayImage;
 use crate::io::{limits, read_text};
-use crate::recording::{
-    Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample, Truth, DEFAULT_BALL_RADIUS_MM,
-    DEFAULT_MAX_POSE_GAP_S, MAX_BALL_RADIUS_MM,
-};
+use crate::recording::{Dataset, FrameEntry, FrameSource, PoseSample, Truth};
 
-pub const FORMAT: &str = "sonocal-dataset/1";
 /// Bounds that keep a hostile file from asking for absurd allocations.
-pub const MAX_FRAMES_PER_CYCLE: u32 = 100_000;
 pub const MAX_FRAME_INDEX: u32 = 100_000_000;
-/// The largest coordinate, length or pixel offset dataset.json may give (100 m).
-pub use crate::geometry::MAX_COORDINATE_MM;
-/// The most millimetres per pixel and the thickest beam (mm), the fastest frame rate (1/s)
-/// and the longest pose gap (s) dataset.json may give.
-pub const MAX_MM_PER_PX: f64 = 10.0;
-pub const MAX_PROBE_THICKNESS_MM: f64 = 100.0;
-pub const MAX_FPS: f64 = 100_000.0;
-pub const MAX_POSE_GAP_S: f64 = 3_600.0;
 pub const FRAMES_HEADER: &str = "sequence,frame,timestamp_s,file";
 pub const POSES_HEADER: &str = "sequence,timestamp_s,qw,qx,qy,qz,tx,ty,tz";
-
-#[derive(Debug, Serialize, Deserialize)]
-struct MetaFile {
-    format: String,
-    image: ImageFile,
-    bracket_origin_in_tracker_mm: [f64; 3],
-    bracket_to_breast_translation_mm: [f64; 3],
-    markers_mm: MarkersFile,
-    fps: f64,
-    frames_per_cycle: u32,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    max_pose_gap_s: Option<f64>,
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    ball_radius_mm: Option<serde_json::Value>,
-}
-
-#[derive(Debug, Serialize, Deserialize)]
-struct ImageFile {
-    width: u32,
-    height: u32,
-    mm_per_px: [f64; 2],
-    origin_px: [f64; 2],
-    probe_thickness_mm: f64,
-}
-
-#[derive(Debug, Serialize, Deserialize)]
-struct MarkersFile {
-    c1: Vec<[f64; 3]>,
-    c2: Vec<[f64; 3]>,
-}
-
-/// Parses and checks `dataset.json`.
-pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
-    // The path of the value that is wrong (`image.width`, `markers_mm.c1[2]`), whatever
-    // the file's layout: serde_json's line alone names nothing in a one-line file.
-    let de = &mut serde_json::Deserializer::from_str(text);
-    let m: MetaFile = serde_path_to_error::deserialize(de).map_err(|e| {
-        let field = e.path().to_string();
-        let e = e.into_inner();
-        let msg = e.to_string();
-        // serde_json appends " at line L column C"; put the line first, as every other error does.
-        let (what, at) = match msg.rfind(" at line ") {
-            Some(i) => (msg[..i].to_string(), Some(msg[i + 4..].to_string())),
-            None => (msg.clone(), None),
-        };
-        let what = if field.is_empty() || field == "." {
-            what
-        } else {
-            format!("field `{field}`: {what}")
-        };
-        match at {
-            Some(at) if e.line() > 0 => Error::line(path, e.line(), format!("{what} ({at})")),
-            _ => Error::file(path, what),
-        }
-    })?;
-    let bad = |field: &str, why: &str| Error::file(path, format!("field `{field}`: {why}"));
-    if m.format != FORMAT {
-        return Err(bad(
-            "format",
-            &format!("is {:?}, expected {FORMAT:?}", m.format),
-        ));
-    }
-    // Finite, and within what a rig can be (coordinates within ±MAX_COORDINATE_MM): a
-    // finite but absurd geometry (1e308 mm) would calibrate into NaN.
-    let finite = |field: &str, xs: &[f64]| -> Result<()> {
-        if !xs.iter().all(|x| x.is_finite()) {
-            Err(bad(field, "must be finite numbers"))
-        } else if xs.iter().any(|x| x.abs() > MAX_COORDINATE_MM) {
-            Err(bad(
-                field,
-                &format!("must be within ±{MAX_COORDINATE_MM} (mm or px)"),
-            ))
-        } else {
-            Ok(())
-        }
-    };
-    if m.image.width == 0 || m.image.height == 0 || m.image.width > 16384 || m.image.height > 16384
-    {
-        return Err(bad("image.width/height", "must be between 1 and 16384"));
-    }
-    if m.image.width as usize * m.image.height as usize > crate::io::png::MAX_PIXELS {
-        return Err(bad(
-            "image.width/height",
-            &format!(
-                "{}×{} is more than the {} Mi pixels a frame may have",
-                m.image.width,
-                m.image.height,
-                crate::io::png::MAX_PIXELS >> 20
-            ),
-        ));
-    }
-    finite("image.mm_per_px", &m.image.mm_per_px)?;
-    if m.image
-        .mm_per_px
-        .iter()
-        .any(|&k| k <= 0.0 || k > MAX_MM_PER_PX)
-    {
-        return Err(bad(
-            "image.mm_per_px",
-            &format!(
-                "must be above 0 and at most {MAX_MM_PER_PX} (millimetres per pixel, never α)"
-            ),
-        ));
-    }
-    finite("image.origin_px", &m.image.origin_px)?;
-    finite("image.probe_thickness_mm", &[m.image.probe_thickness_mm])?;
-    if m.image.probe_thickness_mm <= 0.0 || m.image.probe_thickness_mm > MAX_PROBE_THICKNESS_MM {
-        return Err(bad(
-            "image.probe_thickness_mm",
-            &format!("must be above 0 and at most {MAX_PROBE_THICKNESS_MM} mm"),
-        ));
-    }
-    finite(
-        "bracket_origin_in_tracker_mm",
-        &m.bracket_origin_in_tracker_mm,
-    )?;
-    finite(
-        "bracket_to_breast_translation_mm",
-        &m.bracket_to_breast_translation_mm,
-    )?;
-    for (name, list) in [
-        ("markers_mm.c1", &m.markers_mm.c1),
-        ("markers_mm.c2", &m.markers_mm.c2),
-    ] {
-        if list.is_empty() || list.len() > 8 {
-            return Err(bad(name, "must list 1 to 8 markers"));
-        }
-        finite(name, &list.concat())?;
-    }
-    if !(m.fps.is_finite() && m.fps > 0.0 && m.fps <= MAX_FPS) {
-        return Err(bad(
-            "fps",
-            &format!("must be above 0 and at most {MAX_FPS}"),
-        ));
-    }
-    if m.frames_per_cycle == 0 || m.frames_per_cycle > MAX_FRAMES_PER_CYCLE {
-        return Err(bad(
-            "frames_per_cycle",
-            &format!("must be between 1 and {MAX_FRAMES_PER_CYCLE}"),
-        ));
-    }
-    let gap = m.max_pose_gap_s.unwrap_or(DEFAULT_MAX_POSE_GAP_S);
-    if !(gap.is_finite() && gap > 0.0 && gap <= MAX_POSE_GAP_S) {
-        return Err(bad(
-            "max_pose_gap_s",
-            &format!("must be above 0 and at most {MAX_POSE_GAP_S} s"),
-        ));
-    }
-    let radius = match &m.ball_radius_mm {
-        None => DEFAULT_BALL_RADIUS_MM,
-        Some(v) => match v.as_f64() {
-            Some(r) if r > 0.0 && r <= MAX_BALL_RADIUS_MM => r,
-            _ => {
-                return Err(bad(
-                    "ball_radius_mm",
-                    &format!(
-                        "is {v}; it must be a number above 0 and at most {MAX_BALL_RADIUS_MM} (mm)"
-                    ),
-                ))
-            }
-        },
-    };
-    // The balls as the detector sees them: at least half a pixel, at most 128 pixels in
-    // radius along each image axis.
-    for (k, axis) in ["u", "v"].iter().enumerate() {
-        let r = radius / m.image.mm_per_px[k];
-        if !(crate::detect::markers::MIN_RADIUS_PX..=crate::detect::markers::MAX_RADIUS_PX)
-            .contains(&r)
-        {
-            return Err(bad(
-                "image.mm_per_px",
-                &format!(
-                    "makes a ball of radius {} mm {} px along {axis}; the detector sees balls of {} to {} px",
-                    shown_number(radius),
-                    shown_number(r),
-                    crate::detect::markers::MIN_RADIUS_PX,
-                    crate::detect::markers::MAX_RADIUS_PX
-                ),
-            ));
-        }
-    }
-    // Steel balls cannot overlap: two markers of a curve closer than a diameter are a
-    // typing error (a repeated row), and would make the curve's identities ambiguous.
-    for (name, list) in [("c1", &m.markers_mm.c1), ("c2", &m.markers_mm.c2)] {
-        for (i, a) in list.iter().enumerate() {
-            for (j, b) in list.iter().enumerate().skip(i + 1) {
-                let d =
-                    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2) + (a[2] - b[2]).powi(2)).sqrt();
-                if d < 2.0 * radius {
-                    return Err(bad(
-                        &format!("markers_mm.{name}"),
-                        &format!(
-                            "markers {} and {} are {d:.3} mm apart; balls of radius {} mm are at least {} mm apart",
-                            i + 1,
-                            j + 1,
-                            shown_number(radius),
-                            shown_number(2.0 * radius)
-                        ),
-                    ));
-                }
-            }
-        }
-    }
-    Ok(DatasetMeta {
-        image: ImageGeometry {
-            width: m.image.width,
-            height: m.image.height,
-            mm_per_px: m.image.mm_per_px,
-            origin_px: m.image.origin_px,
-            probe_thickness_mm: m.image.probe_thickness_mm,
-        },
-        bracket_origin_in_tracker_mm: m.bracket_origin_in_tracker_mm,
-        bracket_to_breast_translation_mm: m.bracket_to_breast_translation_mm,
-        markers_mm: [m.markers_mm.c1, m.markers_mm.c2],
-        fps: m.fps,
-        frames_per_cycle: m.frames_per_cycle,
-        max_pose_gap_s: gap,
-        ball_radius_mm: radius,
-    })
-}
-
-pub fn meta_json(meta: &DatasetMeta) -> String {
-    let m = MetaFile {
-        format: FORMAT.into(),
-        image: ImageFile {
-            width: meta.image.width,
-            height: meta.image.height,
-            mm_per_px: meta.image.mm_per_px,
-            origin_px: meta.image.origin_px,
-            probe_thickness_mm: meta.image.probe_thickness_mm,
-        },
-        bracket_origin_in_tracker_mm: meta.bracket_origin_in_tracker_mm,
-        bracket_to_breast_translation_mm: meta.bracket_to_breast_translation_mm,
-        markers_mm: MarkersFile {
-            c1: meta.markers_mm[0].clone(),
-            c2: meta.markers_mm[1].clone(),
-        },
-        fps: meta.fps,
-        frames_per_cycle: meta.frames_per_cycle,
-        max_pose_gap_s: (meta.max_pose_gap_s != DEFAULT_MAX_POSE_GAP_S)
-            .then_some(meta.max_pose_gap_s),
-        ball_radius_mm: Some(serde_json::json!(meta.ball_radius_mm)),
-    };
-    serde_json::to_string_pretty(&m).unwrap_or_default()
-}
 
 /// Non-empty data lines after the header, with their 1-based line numbers.
 fn csv_rows<'a>(path: &Path, text: &'a str, header: &str) -> Result<Vec<(usize, Vec<&'a str>)>> {
@@ -535,12 +275,12 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         ));
     }
     let meta_path = root.join("dataset.json");
-    let meta = parse_meta(
+    let (meta, mut warnings) = super::parse_meta_warned(
         &meta_path,
         &read_text(&meta_path, limits::DATASET_JSON, "a dataset.json")?,
     )?;
     let poses_path = root.join("poses.csv");
-    let (poses, warnings) = parse_poses(
+    let (poses, pose_warnings) = parse_poses(
         &poses_path,
         &read_text(&poses_path, limits::POSES_CSV, "a poses.csv")?,
     )?;
@@ -563,7 +303,8 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         None
     };
 
-    let ds = Dataset {
+    warnings.extend(pose_warnings);
+    let mut ds = Dataset {
         root: Some(root.to_path_buf()),
         meta,
         frames,
@@ -571,16 +312,73 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         truth,
         warnings,
     };
-    for f in &ds.frames {
-        ds.pose_at(f.sequence, f.timestamp_s).map_err(|msg| {
-            Error::line(
-                &frames_path,
-                f.line,
-                format!("sequence {} frame {}: {msg}", f.sequence, f.frame),
-            )
-        })?;
-    }
+    leave_out_frames_without_pose(&mut ds, &frames_path)?;
     Ok(ds)
+}
+
+/// Leaves out (with a warning naming them) the frames whose tracker time
+/// (`t − tracker_lag_s`) has no tracker pose within reach: a recording whose tracker
+/// started late or stopped early is still calibrated from the frames it covers. A
+/// sequence left with no frame is an error naming its first frame's reason.
+pub fn leave_out_frames_without_pose(ds: &mut Dataset, file: &Path) -> Result<()> {
+    let mut lost: Vec<(usize, String)> = Vec::new();
+    for (i, f) in ds.frames.iter().enumerate() {
+        if let Err(msg) = ds.frame_pose(f) {
+            lost.push((i, msg));
+        }
+    }
+    if lost.is_empty() {
+        return Ok(());
+    }
+    for seq in [1u8, 2] {
+        let total = ds.frames.iter().filter(|f| f.sequence == seq).count();
+        let gone: Vec<&(usize, String)> = lost
+            .iter()
+            .filter(|(i, _)| ds.frames[*i].sequence == seq)
+            .collect();
+        if total > 0 && gone.len() == total {
+            let (i, msg) = gone[0];
+            let f = &ds.frames[*i];
+            return Err(Error::Frame {
+                path: file.to_path_buf(),
+                sequence: seq,
+                frame: f.frame,
+                msg: format!(
+                    "none of sequence {seq}'s {total} frames has a tracker pose (this one: {msg}){}",
+                    if ds.meta.tracker_lag_s != 0.0 {
+                        format!(
+                            "; the frames are looked up at t − tracker_lag_s ({} s)",
+                            shown_number(ds.meta.tracker_lag_s)
+                        )
+                    } else {
+                        String::new()
+                    }
+                ),
+            });
+        }
+    }
+    let names: Vec<String> = lost
+        .iter()
+        .take(8)
+        .map(|(i, _)| {
+            let f = &ds.frames[*i];
+            format!("s{} f{}", f.sequence, f.frame)
+        })
+        .collect();
+    ds.warnings.push(format!(
+        "{} frames have no tracker pose at their time and are left out: {}{} (first: {})",
+        lost.len(),
+        names.join(", "),
+        if lost.len() > 8 { ", …" } else { "" },
+        lost[0].1
+    ));
+    let drop: HashSet<usize> = lost.iter().map(|(i, _)| *i).collect();
+    let mut k = 0;
+    ds.frames.retain(|_| {
+        k += 1;
+        !drop.contains(&(k - 1))
+    });
+    Ok(())
 }
 
 /// Pixels of one frame, checked against the dataset's image size.

@@ -5,7 +5,8 @@
 
 use std::path::Path;
 
-use super::read::{load_frame, meta_json, FRAMES_HEADER, POSES_HEADER};
+use super::meta::meta_json;
+use super::read::{load_frame, FRAMES_HEADER, POSES_HEADER};
 use crate::error::{Error, Result};
 use crate::recording::{Dataset, FrameEntry, FrameSource};
 

@@ -132,7 +132,9 @@ impl LiveEngine {
                     .into_iter()
                     .chain(solved)
                     .fold(f64::INFINITY, f64::min);
-                let reach = 1.0 + 2.0 * crate::calibrate::estimate::LAG_BOUND_S;
+                let reach = 1.0
+                    + 2.0 * crate::calibrate::estimate::LAG_BOUND_S
+                    + self.ds.meta.tracker_lag_s.abs();
                 let cut = if oldest.is_finite() {
                     oldest - reach
                 } else {

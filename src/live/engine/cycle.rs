@@ -85,7 +85,7 @@ impl LiveEngine {
             .fold(f64::INFINITY, f64::min);
         // Frames waiting for their phase need their samples too.
         let t_pending = sh.raw.values().map(|r| r.0).fold(f64::INFINITY, f64::min);
-        let cut = t0.min(t_pending) - 1.0;
+        let cut = t0.min(t_pending) - 1.0 - meta.tracker_lag_s.abs();
         for list in &mut sh.poses {
             let n = list.partition_point(|p| p.timestamp_s < cut);
             list.drain(..n);
@@ -171,7 +171,9 @@ impl LiveEngine {
                     let Some((t, markers)) = sh.raw.remove(&(fm.sequence, fm.frame)) else {
                         continue;
                     };
-                    let at = crate::recording::whole_ns(t - crate::recording::whole_ns(lag));
+                    let at = crate::recording::whole_ns(
+                        meta.tracker_time(t) - crate::recording::whole_ns(lag),
+                    );
                     if let Ok(pose) = pose_at(&sh.poses[k], at, meta.max_pose_gap_s) {
                         fm.image_to_bracket =
                             frame_chain(meta, fm.sequence, fm.frame, &pose).image_to_bracket;
