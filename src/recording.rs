@@ -36,6 +36,19 @@ pub struct DatasetMeta {
     /// default `ProbeToTracker`; e.g. `ProbeToReference`): the frame it maps into is the one
     /// `bracket` is given in.
     pub probe_transform: String,
+    /// The two curves' PLUS recordings, read in place (`recordings`): `[curve 1, curve 2]`.
+    /// `None` for a folder with frames.csv and poses.csv.
+    pub recordings: Option<[Recording; 2]>,
+}
+
+/// One curve's recording (dataset.json `recordings`): a tracked sequence file, or PLUS's
+/// separate video and tracker files. Paths are relative to the dataset folder, inside it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    /// The frames (and, without `tracker`, each frame's probe pose).
+    pub video: PathBuf,
+    /// Every tracker sample, when the tracker was recorded on its own.
+    pub tracker: Option<PathBuf>,
 }
 
 /// The transform a PLUS recording's probe pose is read from unless dataset.json names another.
@@ -74,6 +87,7 @@ impl DatasetMeta {
             ball_radius_mm: DEFAULT_BALL_RADIUS_MM,
             tracker_lag_s: 0.0,
             probe_transform: DEFAULT_PROBE_TRANSFORM.to_string(),
+            recordings: None,
         }
     }
 
@@ -99,6 +113,12 @@ pub enum FrameSource {
     File(PathBuf),
     /// Pixels held in memory (simulated data handed straight to the engine).
     Memory(Arc<GrayImage>),
+    /// Frame `index` of a sequence file read in place (a PLUS recording named in
+    /// dataset.json's `recordings`): inflated when asked for, never held whole.
+    Sequence {
+        file: Arc<crate::io::mha::SequenceFrames>,
+        index: usize,
+    },
 }
 
 /// One row of `frames.csv`.

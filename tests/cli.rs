@@ -553,11 +553,38 @@ fn dataset_json_schema_reader_and_docs_agree() {
         &std::fs::read_to_string(root.join("schema/dataset.schema.json")).expect("schema"),
     )
     .expect("schema json");
+    // Both geometries: eq. 6 and 4 with every optional key (written only when not the
+    // default), and a probe calibration's matrix with a tracked bracket.
     let mut meta = DatasetMeta::paper_default();
-    meta.max_pose_gap_s = 0.05; // written only when not the default
-    let written: serde_json::Value = serde_json::from_str(&meta_json(&meta)).expect("json");
+    meta.max_pose_gap_s = 0.05;
+    meta.tracker_lag_s = 0.02;
+    meta.probe_transform = "ProbeToReference".into();
+    let mut angled = DatasetMeta::paper_default();
+    let mut m = nalgebra::Matrix4::identity() * 0.1;
+    m[(3, 3)] = 1.0;
+    angled.image = sonocal::geometry::ImageGeometry::from_matrix(640, 480, m).expect("matrix");
+    angled.bracket = sonocal::geometry::Bracket::Matrix(nalgebra::Matrix4::identity());
     let validator = jsonschema::validator_for(&schema).expect("valid schema");
-    assert!(validator.is_valid(&written), "{written}");
+    let mut written = serde_json::json!({});
+    for meta in [&meta, &angled] {
+        let one: serde_json::Value = serde_json::from_str(&meta_json(meta)).expect("json");
+        assert!(validator.is_valid(&one), "{one}");
+        json_merge(&mut written, &one);
+    }
+    fn json_merge(into: &mut serde_json::Value, from: &serde_json::Value) {
+        match (into, from) {
+            (serde_json::Value::Object(a), serde_json::Value::Object(b)) => {
+                for (k, v) in b {
+                    json_merge(a.entry(k.clone()).or_insert(serde_json::Value::Null), v);
+                }
+            }
+            (slot, v) => {
+                if slot.is_null() {
+                    *slot = v.clone();
+                }
+            }
+        }
+    }
     // Keys, dotted, of what is written and of the schema.
     fn keys(v: &serde_json::Value, prefix: &str, out: &mut Vec<String>, schema: bool) {
         let map = if schema {

@@ -41,8 +41,10 @@ pub fn write_sequence(
     let one_line = |s: String| s.split_whitespace().collect::<Vec<_>>().join(" ");
     // Each frame's pose is written at its tracker time (a given lag already applied), so
     // the file's geometry says no lag: read back, each frame finds the pose written with it.
+    // Nor does it name the recordings the frames came from: they are in the file.
     let written_meta = DatasetMeta {
         tracker_lag_s: 0.0,
+        recordings: None,
         ..ds.meta.clone()
     };
     let mut global = vec![
@@ -191,7 +193,7 @@ fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Erro
 /// rigid `<transform>Transform` (dataset.json's `probe_transform`, `ProbeToTracker` by
 /// default; refused when scaled or sheared); none when the frame's
 /// `<transform>TransformStatus` is INVALID, whichever field carries the pose.
-fn frame_pose(path: &Path, info: &FrameInfo, transform: &str) -> Result<Option<([f64; 4], [f64; 3])>> {
+pub(crate) fn frame_pose(path: &Path, info: &FrameInfo, transform: &str) -> Result<Option<([f64; 4], [f64; 3])>> {
     let status = info
         .fields
         .get(&format!("{transform}TransformStatus"));
@@ -372,7 +374,12 @@ fn read_sequence_with(
                     ))
                 }
             },
-            None => 1,
+            None => {
+                return Err(Error::file(
+                    path,
+                    "a PLUS recording holds one curve, and nothing here says which: put it beside a dataset.json that names both curves' recordings (\"recordings\": {\"1\": \"c1.igs.mha\", \"2\": \"c2.igs.mha\"}, docs/formats.md) and give that folder",
+                ))
+            }
         };
         let s = sequence as usize - 1;
         let frame = match info.fields.get(FIELD_FRAME) {

@@ -9,6 +9,7 @@ pub mod dataset;
 pub mod mha;
 pub mod plus;
 pub mod png;
+pub mod recordings;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};

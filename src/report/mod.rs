@@ -115,6 +115,11 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     if let Some(e) = &cal.estimated {
         out["estimated"] = estimated_json(e);
     }
+    // The clock: the lag dataset.json gives, what the estimate added, and the frames' tracker
+    // time in use (t − total).
+    let given = ds.meta.tracker_lag_s;
+    let beyond = cal.estimated.as_ref().map_or(0.0, |e| e.applied()[1]);
+    out["tracker_lag_s"] = json!({ "given": given, "estimated": beyond, "total": given + beyond });
     if let Some(u) = unc {
         out["uncertainty"] = json!({
             "noise": u.noise,

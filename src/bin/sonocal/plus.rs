@@ -532,7 +532,25 @@ pub(super) fn cmd_convert(
             "both are sequence files: convert goes between a sequence file and a dataset folder"
         ),
         (false, false) => {
-            anyhow::bail!("one of the two must be a sequence file (.mha, .igs.mha or .mhd)")
+            anyhow::ensure!(meta.is_none(), "a dataset folder has its own dataset.json: --meta is for sequence files");
+            let ds = sonocal::io::dataset::read_dataset(input)?;
+            anyhow::ensure!(
+                ds.meta.recordings.is_some(),
+                "one of the two must be a sequence file (.mha, .igs.mha or .mhd), or the input a folder whose dataset.json names its recordings (written out as frames.csv, poses.csv and PNGs)"
+            );
+            for w in &ds.warnings {
+                eprintln!("warning: {w}");
+            }
+            sonocal::io::dataset::write_dataset(output, force, &ds, &|| {})?;
+            println!(
+                "{} → {}: {} frames ({} in sequence 1, {} in sequence 2), {} tracker samples",
+                input.display(),
+                output.display(),
+                ds.frames.len(),
+                ds.frames.iter().filter(|f| f.sequence == 1).count(),
+                ds.frames.iter().filter(|f| f.sequence == 2).count(),
+                ds.poses[0].len() + ds.poses[1].len()
+            );
         }
     }
     Ok(())

@@ -6,7 +6,7 @@
 //! eq. 4's `bracket_origin_in_tracker_mm` or a rigid `tracker_to_bracket` matrix. Keys sonocal
 //! does not know are warned about, naming the closest known one.
 
-use std::path::{Component, Path};
+use std::path::{Component, Path, PathBuf};
 
 use nalgebra::Matrix4;
 use serde::{Deserialize, Serialize};
@@ -15,8 +15,8 @@ use serde_json::Value;
 use crate::error::{shown, shown_number, Error, Result};
 use crate::geometry::{check_rigid, Bracket, ImageGeometry, ImageMap, MAX_COORDINATE_MM};
 use crate::recording::{
-    DatasetMeta, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S, DEFAULT_PROBE_TRANSFORM,
-    MAX_BALL_RADIUS_MM,
+    DatasetMeta, Recording, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S,
+    DEFAULT_PROBE_TRANSFORM, MAX_BALL_RADIUS_MM,
 };
 
 pub const FORMAT: &str = "sonocal-dataset/1";
@@ -54,6 +54,8 @@ struct MetaFile {
     tracker_lag_s: Option<f64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     probe_transform: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    recordings: Option<Value>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -92,6 +94,7 @@ const KNOWN_KEYS: &[(&str, &[&str])] = &[
             "ball_radius_mm",
             "tracker_lag_s",
             "probe_transform",
+            "recordings",
         ],
     ),
     (
@@ -326,6 +329,10 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             ),
         ));
     }
+    let recordings = match &m.recordings {
+        None => None,
+        Some(v) => Some(recordings(v).map_err(|why| bad("recordings", &why))?),
+    };
     let probe_transform = match &m.probe_transform {
         None => DEFAULT_PROBE_TRANSFORM.to_string(),
         Some(name) => transform_name(name).map_err(|why| bad("probe_transform", &why))?,
@@ -392,9 +399,78 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             ball_radius_mm: radius,
             tracker_lag_s: lag,
             probe_transform,
+            recordings,
         },
         warnings,
     ))
+}
+
+/// `recordings`: `{"1": FILE, "2": FILE}`, each FILE a tracked sequence file or
+/// `{"video": FILE, "tracker": FILE}`, names relative to the folder and inside it.
+fn recordings(v: &Value) -> std::result::Result<[Recording; 2], String> {
+    let Some(obj) = v.as_object() else {
+        return Err(
+            "must be an object naming each curve's recording: {\"1\": \"c1.igs.mha\", \"2\": \"c2.igs.mha\"}"
+                .into(),
+        );
+    };
+    if let Some(k) = obj.keys().find(|k| *k != "1" && *k != "2") {
+        return Err(format!(
+            "names curve {}: the curves are \"1\" (C1) and \"2\" (C2)",
+            shown(k)
+        ));
+    }
+    let name = |curve: &str, what: &str, v: &Value| -> std::result::Result<PathBuf, String> {
+        let Some(s) = v.as_str() else {
+            return Err(format!("curve {curve}'s {what} must be a file name"));
+        };
+        let rel = Path::new(s);
+        if s.is_empty()
+            || !rel
+                .components()
+                .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
+        {
+            return Err(format!(
+                "curve {curve}'s {what} is {}: a file named relative to the dataset folder, inside it (no leading /, no ..)",
+                shown(s)
+            ));
+        }
+        Ok(rel.to_path_buf())
+    };
+    let one = |curve: &str| -> std::result::Result<Recording, String> {
+        match obj.get(curve) {
+            None => Err(format!(
+                "names no recording for curve {curve}: both curves are needed, each its own recording (a PLUS recording holds one curve)"
+            )),
+            Some(v @ Value::String(_)) => Ok(Recording {
+                video: name(curve, "recording", v)?,
+                tracker: None,
+            }),
+            Some(Value::Object(o)) => {
+                if let Some(k) = o.keys().find(|k| *k != "video" && *k != "tracker") {
+                    return Err(format!(
+                        "curve {curve} has {}: a recording is a file, or {{\"video\": FILE, \"tracker\": FILE}}",
+                        shown(k)
+                    ));
+                }
+                Ok(Recording {
+                    video: name(
+                        curve,
+                        "video",
+                        o.get("video").unwrap_or(&Value::Null),
+                    )?,
+                    tracker: o
+                        .get("tracker")
+                        .map(|t| name(curve, "tracker", t))
+                        .transpose()?,
+                })
+            }
+            Some(_) => Err(format!(
+                "curve {curve}'s recording must be a file name, or {{\"video\": FILE, \"tracker\": FILE}}"
+            )),
+        }
+    };
+    Ok([one("1")?, one("2")?])
 }
 
 /// A PLUS transform name (`ProbeToReference`; a trailing `Transform`, as the sequence
@@ -625,6 +701,18 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
         tracker_lag_s: (meta.tracker_lag_s != 0.0).then_some(meta.tracker_lag_s),
         probe_transform: (meta.probe_transform != DEFAULT_PROBE_TRANSFORM)
             .then(|| meta.probe_transform.clone()),
+        recordings: meta.recordings.as_ref().map(|r| {
+            let file = |p: &Path| Value::from(p.to_string_lossy().into_owned());
+            let mut o = serde_json::Map::new();
+            for (k, rec) in ["1", "2"].iter().zip(r) {
+                let v = match &rec.tracker {
+                    None => file(&rec.video),
+                    Some(t) => serde_json::json!({"video": file(&rec.video), "tracker": file(t)}),
+                };
+                o.insert(k.to_string(), v);
+            }
+            Value::Object(o)
+        }),
     };
     serde_json::to_string_pretty(&m).unwrap_or_default()
 }

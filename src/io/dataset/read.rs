@@ -279,40 +279,45 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
         &meta_path,
         &read_text(&meta_path, limits::DATASET_JSON, "a dataset.json")?,
     )?;
-    let poses_path = root.join("poses.csv");
-    let (poses, pose_warnings) = parse_poses(
-        &poses_path,
-        &read_text(&poses_path, limits::POSES_CSV, "a poses.csv")?,
-    )?;
     let frames_path = root.join("frames.csv");
-    let frames = parse_frames(
-        root,
-        &frames_path,
-        &read_text(&frames_path, limits::FRAMES_CSV, "a frames.csv")?,
-    )?;
-
+    let mut ds = if meta.recordings.is_some() {
+        crate::io::recordings::read_recordings(root, meta, warnings)?
+    } else {
+        let poses_path = root.join("poses.csv");
+        let (poses, pose_warnings) = parse_poses(
+            &poses_path,
+            &read_text(&poses_path, limits::POSES_CSV, "a poses.csv")?,
+        )?;
+        let frames = parse_frames(
+            root,
+            &frames_path,
+            &read_text(&frames_path, limits::FRAMES_CSV, "a frames.csv")?,
+        )?;
+        warnings.extend(pose_warnings);
+        Dataset {
+            root: Some(root.to_path_buf()),
+            meta,
+            frames,
+            poses,
+            truth: None,
+            warnings,
+        }
+    };
     let truth_path = root.join("truth.json");
-    let truth = if truth_path.exists() {
+    if truth_path.exists() {
         let t: Truth =
             serde_json::from_str(&read_text(&truth_path, limits::TRUTH_JSON, "a truth.json")?)
                 .map_err(|e| Error::line(&truth_path, e.line().max(1), e.to_string()))?;
-        t.check(&meta, &frames)
+        t.check(&ds.meta, &ds.frames)
             .map_err(|m| Error::file(&truth_path, m))?;
-        Some(t)
+        ds.truth = Some(t);
+    }
+    let listing = if ds.meta.recordings.is_some() {
+        meta_path
     } else {
-        None
+        frames_path
     };
-
-    warnings.extend(pose_warnings);
-    let mut ds = Dataset {
-        root: Some(root.to_path_buf()),
-        meta,
-        frames,
-        poses,
-        truth,
-        warnings,
-    };
-    leave_out_frames_without_pose(&mut ds, &frames_path)?;
+    leave_out_frames_without_pose(&mut ds, &listing)?;
     Ok(ds)
 }
 
@@ -385,6 +390,17 @@ pub fn leave_out_frames_without_pose(ds: &mut Dataset, file: &Path) -> Result<()
 pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayImage>> {
     let img = match &f.source {
         FrameSource::Memory(img) => img.clone(),
+        FrameSource::Sequence { file, index } => {
+            std::sync::Arc::new(file.frame(*index).map_err(|e| match e {
+                Error::File { path, msg } => Error::Frame {
+                    path,
+                    sequence: f.sequence,
+                    frame: f.frame,
+                    msg,
+                },
+                other => other,
+            })?)
+        }
         FrameSource::File(path) => std::sync::Arc::new(
             crate::io::png::read_gray8_sized(
                 path,
@@ -406,6 +422,7 @@ pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayIma
         let path = match &f.source {
             FrameSource::File(p) => p.clone(),
             FrameSource::Memory(_) => PathBuf::from("<memory>"),
+            FrameSource::Sequence { file, .. } => file.path().to_path_buf(),
         };
         return Err(Error::Frame {
             path,

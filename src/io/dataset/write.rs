@@ -113,7 +113,12 @@ pub fn write_tables(dir: &Path, ds: &Dataset) -> Result<()> {
         let p = p.to_path_buf();
         move |e| Error::io(p, e)
     };
-    std::fs::write(dir.join("dataset.json"), meta_json(&ds.meta))
+    // The frames and poses are written as tables: the recordings they came from are not named.
+    let tables = crate::recording::DatasetMeta {
+        recordings: None,
+        ..ds.meta.clone()
+    };
+    std::fs::write(dir.join("dataset.json"), meta_json(&tables))
         .map_err(io(&dir.join("dataset.json")))?;
 
     let mut poses = String::from(POSES_HEADER);

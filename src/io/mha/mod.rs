@@ -27,5 +27,5 @@ pub use header::{
     is_sequence_file, parse_transform, read_header, DataLocation, FrameInfo, SequenceHeader,
     Transform, MAX_HEADER_BYTES, MAX_HEADER_LINES, MAX_LINE_BYTES,
 };
-pub use read::{SequenceFrame, SequenceReader};
+pub use read::{SequenceFrame, SequenceFrames, SequenceReader};
 pub use write::{format_transform, sidecar_of, SequenceWriter};

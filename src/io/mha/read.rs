@@ -38,9 +38,14 @@ impl std::fmt::Debug for SequenceReader {
 
 impl SequenceReader {
     pub fn open(path: &Path) -> Result<Self> {
-        let header = read_header(path)?;
+        Self::from_header(read_header(path)?)
+    }
+
+    /// A reader at frame 0 of a file whose header is already read and checked.
+    pub fn from_header(header: SequenceHeader) -> Result<Self> {
+        let path = header.path.clone();
         let (file_path, offset) = match &header.data {
-            DataLocation::Local { offset } => (path.to_path_buf(), *offset),
+            DataLocation::Local { offset } => (path.clone(), *offset),
             DataLocation::External(p) => (p.clone(), 0),
         };
         let mut file =
@@ -133,6 +138,102 @@ impl SequenceReader {
             info: self.header.frame_info[i].clone(),
             image,
         }))
+    }
+}
+
+impl SequenceReader {
+    /// The index of the frame [`SequenceReader::next_frame`] reads next.
+    pub fn position(&self) -> usize {
+        self.next
+    }
+
+    /// Frame `index`, reading past the frames before it (`index` must not be behind
+    /// [`SequenceReader::position`]).
+    pub fn frame_at(&mut self, index: usize) -> Result<SequenceFrame> {
+        if index < self.next || index >= self.header.frames {
+            return Err(Error::file(
+                &self.header.path,
+                format!(
+                    "frame {index}: not ahead of this reader (at frame {} of {})",
+                    self.next, self.header.frames
+                ),
+            ));
+        }
+        while self.next < index {
+            self.next_frame().transpose()?;
+        }
+        match self.next_frame() {
+            Some(f) => f,
+            None => Err(Error::file(
+                &self.header.path,
+                format!("frame {index}: the pixel data ended before it"),
+            )),
+        }
+    }
+}
+
+/// A sequence file's frames read in place, by index, from several threads: a few readers
+/// are kept at their positions, and a frame is read by the one furthest along that has not
+/// passed it (a file read in order, or in a few runs in order, is inflated about once).
+pub struct SequenceFrames {
+    header: SequenceHeader,
+    readers: std::sync::Mutex<Vec<SequenceReader>>,
+}
+
+/// Readers kept per file: one per core that reads it in order, and one spare.
+const KEPT_READERS: usize = 4;
+
+impl std::fmt::Debug for SequenceFrames {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "SequenceFrames({})", self.header.path.display())
+    }
+}
+
+impl SequenceFrames {
+    /// Frames of a file whose header is read and checked.
+    pub fn new(header: SequenceHeader) -> Self {
+        SequenceFrames {
+            header,
+            readers: std::sync::Mutex::new(Vec::new()),
+        }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.header.path
+    }
+
+    /// The pixels of frame `index`.
+    pub fn frame(&self, index: usize) -> Result<GrayImage> {
+        let taken = {
+            let mut pool = self
+                .readers
+                .lock()
+                .unwrap_or_else(std::sync::PoisonError::into_inner);
+            let best = pool
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.position() <= index)
+                .max_by_key(|(_, r)| r.position())
+                .map(|(i, _)| i);
+            best.map(|i| pool.swap_remove(i))
+        };
+        let mut reader = match taken {
+            Some(r) => r,
+            None => SequenceReader::from_header(self.header.clone())?,
+        };
+        let frame = reader.frame_at(index)?;
+        let mut pool = self
+            .readers
+            .lock()
+            .unwrap_or_else(std::sync::PoisonError::into_inner);
+        if pool.len() >= KEPT_READERS {
+            // Keep the readers furthest along: the one behind every other is the least use.
+            if let Some((i, _)) = pool.iter().enumerate().min_by_key(|(_, r)| r.position()) {
+                pool.swap_remove(i);
+            }
+        }
+        pool.push(reader);
+        Ok(frame.image)
     }
 }
 

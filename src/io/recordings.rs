@@ -1,0 +1,245 @@
+//! A dataset whose curves are PLUS recordings, read in place (dataset.json `recordings`,
+//! docs/formats.md): each curve's frames from its sequence file (pixels inflated when a
+//! stage asks for them, never the file whole), its probe poses from the frames' own
+//! `<probe_transform>Transform`, or — when the tracker was recorded on its own — every
+//! sample of the tracker's sequence file.
+
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
+use crate::geometry::{check_quaternion, Pose, QuatCheck};
+use crate::io::mha::{read_header, FrameInfo, SequenceFrames};
+use crate::recording::{whole_ns, Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample};
+
+/// `root/rel`, refused unless it is a regular file inside `root` (the rule frames.csv's
+/// files follow).
+fn inside(root: &Path, rel: &Path, what: &str) -> Result<PathBuf> {
+    let meta_path = root.join("dataset.json");
+    let file = root.join(rel);
+    let real_root = std::fs::canonicalize(root).map_err(|e| Error::io(root, e))?;
+    match std::fs::metadata(&file) {
+        Ok(m) if m.is_file() => {}
+        Ok(_) => {
+            return Err(Error::file(
+                &meta_path,
+                format!(
+                    "field `recordings`: {what} {} is not a regular file",
+                    file.display()
+                ),
+            ))
+        }
+        Err(_) => {
+            return Err(Error::file(
+                &meta_path,
+                format!("field `recordings`: {what} {} does not exist", file.display()),
+            ))
+        }
+    }
+    if !std::fs::canonicalize(&file).is_ok_and(|f| f.starts_with(&real_root)) {
+        return Err(Error::file(
+            &meta_path,
+            format!(
+                "field `recordings`: {what} {} leads out of the dataset folder (a symbolic link): refused",
+                file.display()
+            ),
+        ));
+    }
+    Ok(file)
+}
+
+fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Error {
+    Error::file(path, format!("frame {}: {msg}", info.index))
+}
+
+/// A frame's timestamp on the nanosecond grid, required and increasing.
+fn stamp(path: &Path, info: &FrameInfo, prev: Option<f64>) -> Result<f64> {
+    let t = info
+        .timestamp_s
+        .ok_or_else(|| frame_err(path, info, "no Timestamp"))?;
+    if !(t.is_finite() && t.abs() <= crate::recording::MAX_TIMESTAMP_S) {
+        return Err(frame_err(
+            path,
+            info,
+            format!(
+                "Timestamp {} is not within ±{:e} s",
+                crate::error::shown_number(t),
+                crate::recording::MAX_TIMESTAMP_S
+            ),
+        ));
+    }
+    let t = whole_ns(t);
+    if let Some(p) = prev {
+        if t <= p {
+            return Err(frame_err(
+                path,
+                info,
+                format!("Timestamp {t} s is not after the previous frame's {p} s"),
+            ));
+        }
+    }
+    Ok(t)
+}
+
+/// The poses a file's frames carry (`<transform>Transform`), with the indices of those
+/// whose transform is INVALID.
+fn poses_of(
+    path: &Path,
+    frames: &[FrameInfo],
+    transform: &str,
+    warnings: &mut Vec<String>,
+) -> Result<(Vec<PoseSample>, Vec<usize>)> {
+    let mut poses: Vec<PoseSample> = Vec::with_capacity(frames.len());
+    let mut invalid = Vec::new();
+    for info in frames {
+        let Some((q, t)) = crate::io::convert::frame_pose(path, info, transform)? else {
+            invalid.push(info.index);
+            continue;
+        };
+        if let QuatCheck::Warn(norm) = check_quaternion(q) {
+            warnings.push(format!(
+                "{} frame {}: quaternion norm {norm:.5} is more than 1e-3 from 1 (normalised)",
+                path.display(),
+                info.index
+            ));
+        }
+        let timestamp_s = stamp(path, info, poses.last().map(|p| p.timestamp_s))?;
+        poses.push(PoseSample {
+            timestamp_s,
+            pose: Pose::from_ndi(q, t),
+            ndi_quaternion: q,
+            line: info.index,
+        });
+    }
+    Ok((poses, invalid))
+}
+
+/// Reads a dataset folder whose dataset.json names `recordings` (no frames.csv, no poses.csv).
+pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) -> Result<Dataset> {
+    let recs = meta
+        .recordings
+        .clone()
+        .ok_or_else(|| Error::file(root.join("dataset.json"), "names no recordings"))?;
+    for table in ["frames.csv", "poses.csv"] {
+        if root.join(table).exists() {
+            return Err(Error::file(
+                root.join("dataset.json"),
+                format!(
+                    "field `recordings`: the folder also has {table}; a dataset is either its recordings or its tables (remove one)"
+                ),
+            ));
+        }
+    }
+    let mut ds = Dataset {
+        root: Some(root.to_path_buf()),
+        meta,
+        frames: Vec::new(),
+        poses: [Vec::new(), Vec::new()],
+        truth: None,
+        warnings,
+    };
+    let (w, h) = (
+        ds.meta.image.width as usize,
+        ds.meta.image.height as usize,
+    );
+    for (k, rec) in recs.iter().enumerate() {
+        let sequence = k as u8 + 1;
+        let video = inside(root, &rec.video, &format!("curve {sequence}'s recording"))?;
+        let header = read_header(&video)?;
+        if (header.width, header.height) != (w, h) {
+            return Err(Error::file(
+                &video,
+                format!(
+                    "frames are {}×{}, dataset.json says {w}×{h}",
+                    header.width, header.height
+                ),
+            ));
+        }
+        if let Some(s) = header
+            .frame_info
+            .iter()
+            .find_map(|f| f.fields.get("SonocalSequence"))
+        {
+            return Err(Error::file(
+                &video,
+                format!(
+                    "is a dataset sonocal wrote (its frames carry SonocalSequence {s}), not one curve's recording: calibrate it as it is"
+                ),
+            ));
+        }
+        let transform = ds.meta.probe_transform.clone();
+        let mut skipped_image = Vec::new();
+        let usable: Vec<&FrameInfo> = header
+            .frame_info
+            .iter()
+            .filter(|f| {
+                if !f.image_ok {
+                    skipped_image.push(f.index);
+                }
+                f.image_ok
+            })
+            .collect();
+        let (poses, invalid) = match &rec.tracker {
+            Some(t) => {
+                let tracker = inside(root, t, &format!("curve {sequence}'s tracker"))?;
+                let th = read_header(&tracker)?;
+                let (poses, invalid) = poses_of(&tracker, &th.frame_info, &transform, &mut ds.warnings)?;
+                if !invalid.is_empty() {
+                    ds.warnings.push(format!(
+                        "{}: {} tracker samples with an INVALID {transform}Transform skipped",
+                        tracker.display(),
+                        invalid.len()
+                    ));
+                }
+                if poses.is_empty() {
+                    return Err(Error::file(
+                        &tracker,
+                        format!("holds no valid {transform}Transform: no tracker sample for curve {sequence}"),
+                    ));
+                }
+                (poses, Vec::new())
+            }
+            None => {
+                let frames: Vec<FrameInfo> = usable.iter().map(|f| (*f).clone()).collect();
+                poses_of(&video, &frames, &transform, &mut ds.warnings)?
+            }
+        };
+        let file = Arc::new(SequenceFrames::new(header.clone()));
+        let mut prev = None;
+        for info in usable.iter().filter(|f| !invalid.contains(&f.index)) {
+            let timestamp_s = stamp(&video, info, prev)?;
+            prev = Some(timestamp_s);
+            let frame = u32::try_from(info.index).map_err(|_| frame_err(&video, info, "index too large"))?;
+            ds.frames.push(FrameEntry {
+                sequence,
+                frame,
+                timestamp_s,
+                source: FrameSource::Sequence {
+                    file: file.clone(),
+                    index: info.index,
+                },
+                line: info.index,
+            });
+        }
+        for (skipped, why) in [
+            (skipped_image, "marked INVALID".to_string()),
+            (invalid, format!("with an INVALID {transform}Transform")),
+        ] {
+            if !skipped.is_empty() {
+                ds.warnings.push(format!(
+                    "{}: {} frames {why} skipped",
+                    video.display(),
+                    skipped.len()
+                ));
+            }
+        }
+        ds.poses[k] = poses;
+    }
+    if ds.frames.is_empty() {
+        return Err(Error::file(
+            root.join("dataset.json"),
+            "the recordings hold no usable frame",
+        ));
+    }
+    Ok(ds)
+}
