@@ -564,6 +564,16 @@ fn dataset_json_schema_reader_and_docs_agree() {
     m[(3, 3)] = 1.0;
     angled.image = sonocal::geometry::ImageGeometry::from_matrix(640, 480, m).expect("matrix");
     angled.bracket = sonocal::geometry::Bracket::Matrix(nalgebra::Matrix4::identity());
+    angled.recordings = Some([
+        sonocal::dataset::Recording {
+            video: "c1.igs.mha".into(),
+            tracker: None,
+        },
+        sonocal::dataset::Recording {
+            video: "c2_video.igs.mha".into(),
+            tracker: Some("c2_tracker.igs.mha".into()),
+        },
+    ]);
     let validator = jsonschema::validator_for(&schema).expect("valid schema");
     let mut written = serde_json::json!({});
     for meta in [&meta, &angled] {
@@ -595,11 +605,13 @@ fn dataset_json_schema_reader_and_docs_agree() {
         for (k, sub) in map.into_iter().flatten() {
             let name = format!("{prefix}{k}");
             out.push(name.clone());
-            let nested = if schema {
-                sub.get("properties").is_some()
-            } else {
-                sub.is_object()
-            };
+            // `recordings` is keyed by curve, its values file names: a leaf, documented whole.
+            let nested = name != "recordings"
+                && if schema {
+                    sub.get("properties").is_some()
+                } else {
+                    sub.is_object()
+                };
             if nested {
                 keys(sub, &format!("{name}."), out, schema);
             }

@@ -108,10 +108,24 @@ fn folder_to_sequence_and_back_calibrates_the_same() {
     }
 }
 
+/// A PLUS recording holds one curve: given alone it is refused with what to do; named in
+/// dataset.json's `recordings` (one curve a tracked sequence file, the other PLUS's separate
+/// video and tracker files) it is read in place, every tracker sample kept, each frame's pose
+/// PLUS's `ProbeToTrackerTransform`, and `convert` writes it out as tables.
 #[test]
-fn plus_recording_reads_as_a_dataset_with_a_geometry() {
+fn plus_recordings_read_in_place() {
     let d = scratch("plus");
     let rec = common::plus_data("fCal_Test_Validation_3NWires.igs.mha");
+    let temporal = |f: &str| {
+        std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/data/plus-temporal")
+            .join(f)
+    };
+    let mut meta = sonocal::DatasetMeta::paper_default();
+    meta.image.width = 820;
+    meta.image.height = 616;
+    let mp = d.join("dataset.json");
+    std::fs::write(&mp, sonocal::io::dataset::meta_json(&meta)).unwrap();
     // Without a geometry: refused, saying what is missing.
     let o = sonocal(&["convert", p(&rec), p(&d.join("nometa"))]);
     assert_eq!(o.status.code(), Some(1));
@@ -120,23 +134,43 @@ fn plus_recording_reads_as_a_dataset_with_a_geometry() {
         err.contains("--meta") && err.contains("fCal_Test_Validation"),
         "{err}"
     );
-    assert!(!d.join("nometa").exists(), "nothing written");
-    // The paper's geometry at the recording's size.
-    let mut meta = sonocal::DatasetMeta::paper_default();
-    meta.image.width = 820;
-    meta.image.height = 616;
-    let mp = d.join("dataset.json");
-    std::fs::write(&mp, sonocal::io::dataset::meta_json(&meta)).unwrap();
-    let out = d.join("folder");
-    let text = ok(&sonocal(&["convert", p(&rec), p(&out), "--meta", p(&mp)]));
-    assert!(
-        text.contains("94 frames (94 in sequence 1, 0 in sequence 2)"),
-        "{text}"
-    );
-    let ds = sonocal::io::dataset::read_dataset(&out).unwrap();
-    assert_eq!(ds.frames.len(), 94);
-    assert_eq!(ds.poses[0].len(), 94);
-    // The first pose is PLUS's ProbeToTrackerTransform of frame 0.
+    // With one, still refused: which curve it is, nothing says.
+    for args in [
+        vec!["convert", p(&rec), p(&d.join("one")), "--meta", p(&mp)],
+        vec!["calibrate", p(&rec), "--meta", p(&mp)],
+    ] {
+        let o = sonocal(&args);
+        assert_eq!(o.status.code(), Some(1), "{args:?}");
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(
+            err.contains("holds one curve") && err.contains("\"recordings\""),
+            "{err}"
+        );
+    }
+    assert!(!d.join("nometa").exists() && !d.join("one").exists(), "nothing written");
+    // In place: the folder's dataset.json names both curves' recordings.
+    let folder = d.join("rig");
+    std::fs::create_dir(&folder).unwrap();
+    std::fs::copy(&rec, folder.join("c1.igs.mha")).unwrap();
+    for f in [
+        "WaterTankBottomTranslationVideoBuffer.igs.mha",
+        "WaterTankBottomTranslationTrackerBuffer.igs.mha",
+    ] {
+        std::fs::copy(temporal(f), folder.join(f)).unwrap();
+    }
+    let mut v: serde_json::Value =
+        serde_json::from_str(&sonocal::io::dataset::meta_json(&meta)).unwrap();
+    v["recordings"] = serde_json::json!({
+        "1": "c1.igs.mha",
+        "2": {"video": "WaterTankBottomTranslationVideoBuffer.igs.mha",
+              "tracker": "WaterTankBottomTranslationTrackerBuffer.igs.mha"}});
+    std::fs::write(folder.join("dataset.json"), v.to_string()).unwrap();
+    let ds = sonocal::io::dataset::read_dataset(&folder).unwrap();
+    assert_eq!(ds.frames.iter().filter(|f| f.sequence == 1).count(), 94);
+    // The tracker's 5000 samples span 125 s; the video's 201 frames its last 17 s.
+    assert_eq!(ds.poses[1].len(), 5000);
+    assert_eq!(ds.frames.iter().filter(|f| f.sequence == 2).count(), 201);
+    // Curve 1's poses are PLUS's ProbeToTrackerTransform of each frame.
     let h = sonocal::io::mha::read_header(&rec).unwrap();
     let m = h.frame_info[0]
         .transform("ProbeToTracker")
@@ -144,25 +178,37 @@ fn plus_recording_reads_as_a_dataset_with_a_geometry() {
         .to_matrix();
     let pm = ds.poses[0][0].pose.matrix();
     assert!((pm - m).norm() < 1e-4, "{pm} vs {m}");
-    // A geometry of another size is refused.
-    let o = sonocal(&[
-        "convert",
-        p(&rec),
-        p(&d.join("wrong")),
-        "--meta",
-        p(&d.join("none.json")),
-    ]);
-    assert_eq!(o.status.code(), Some(1));
-    let small = d.join("small.json");
-    std::fs::write(
-        &small,
-        sonocal::io::dataset::meta_json(&sonocal::DatasetMeta::paper_default()),
-    )
-    .unwrap();
-    let o = sonocal(&["convert", p(&rec), p(&d.join("wrong")), "--meta", p(&small)]);
-    let err = String::from_utf8_lossy(&o.stderr);
+    // A frame read in place is the file's frame, whichever order frames are asked for.
+    let mut reader = sonocal::io::mha::SequenceReader::open(&rec).unwrap();
+    let first = reader.next_frame().unwrap().unwrap().image;
+    let tenth = reader.frame_at(10).unwrap().image;
+    let f10 = ds.frames.iter().find(|f| f.sequence == 1 && f.frame == 10).unwrap();
+    let f0 = ds.frames.iter().find(|f| f.sequence == 1 && f.frame == 0).unwrap();
+    assert_eq!(sonocal::io::dataset::load_frame(&ds, f10).unwrap().data, tenth.data);
+    assert_eq!(sonocal::io::dataset::load_frame(&ds, f0).unwrap().data, first.data);
+    // Out as tables: every tracker sample kept.
+    let out = d.join("tables");
+    let text = ok(&sonocal(&["convert", p(&folder), p(&out)]));
+    assert!(text.contains("295 frames") && text.contains("5094 tracker samples"), "{text}");
+    let back = sonocal::io::dataset::read_dataset(&out).unwrap();
+    assert_eq!(back.poses[1].len(), 5000);
+    assert_eq!(back.poses[0].len(), ds.poses[0].len());
+    for (a, b) in back.poses[0].iter().zip(&ds.poses[0]) {
+        assert_eq!(a.timestamp_s, b.timestamp_s);
+        assert!((a.pose.matrix() - b.pose.matrix()).norm() < 1e-9);
+    }
+    assert!(back.meta.recordings.is_none());
+    // A geometry of another size is refused, naming both sizes.
+    v["image"]["width"] = 640.into();
+    v["image"]["height"] = 480.into();
+    std::fs::write(folder.join("dataset.json"), v.to_string()).unwrap();
+    let err = sonocal::io::dataset::read_dataset(&folder).unwrap_err().to_string();
     assert!(err.contains("820×616") && err.contains("640×480"), "{err}");
-    // Two folders, or two sequence files: not a conversion.
+    // Tables beside recordings: which is meant is not guessed.
+    std::fs::write(folder.join("frames.csv"), "x").unwrap();
+    let err = sonocal::io::dataset::read_dataset(&folder).unwrap_err().to_string();
+    assert!(err.contains("remove one"), "{err}");
+    // Two folders without recordings, or two sequence files: not a conversion.
     for (a, b) in [
         (d.join("x"), d.join("y")),
         (d.join("x.mha"), d.join("y.mha")),

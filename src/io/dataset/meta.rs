@@ -883,6 +883,33 @@ mod tests {
     }
 
     #[test]
+    fn recordings_name_both_curves_inside_the_folder() {
+        let (meta, _) = with(|v| {
+            v["recordings"] = serde_json::json!({"1": "c1.igs.mha",
+                "2": {"video": "v.igs.mha", "tracker": "sub/t.igs.mha"}})
+        })
+        .expect("recordings");
+        let r = meta.recordings.clone().expect("some");
+        assert_eq!(r[0].video, PathBuf::from("c1.igs.mha"));
+        assert_eq!(r[1].tracker, Some(PathBuf::from("sub/t.igs.mha")));
+        let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
+        assert_eq!(again, meta);
+        for (bad, says) in [
+            (serde_json::json!({"1": "c1.igs.mha"}), "no recording for curve 2"),
+            (serde_json::json!({"1": "a", "2": "b", "3": "c"}), "curve \"3\""),
+            (serde_json::json!({"1": "../a.mha", "2": "b"}), "inside it"),
+            (serde_json::json!({"1": "/abs/a.mha", "2": "b"}), "inside it"),
+            (serde_json::json!({"1": {"video": "a", "trakcer": "t"}, "2": "b"}), "\"trakcer\""),
+            (serde_json::json!(["a", "b"]), "must be an object"),
+        ] {
+            let e = with(|v| v["recordings"] = bad.clone())
+                .expect_err("refused")
+                .to_string();
+            assert!(e.contains("field `recordings`") && e.contains(says), "{e}");
+        }
+    }
+
+    #[test]
     fn transform_names() {
         assert_eq!(transform_name("ProbeToReference").unwrap(), "ProbeToReference");
         assert_eq!(

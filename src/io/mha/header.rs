@@ -274,10 +274,17 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
             ))
         }
     };
-    if width == 0 || height == 0 {
+    // PLUS records a tracker on its own as frames without pixels (`DimSize = 0 0 N`,
+    // a byte of filler each): their fields are all they hold. Each such frame must have a
+    // field (a count of lines read bounds what is kept for them).
+    let empty = width == 0 || height == 0;
+    if empty && frames > per_frame.len() {
         return Err(Error::file(
             path,
-            format!("DimSize = {dims_text}: empty frames"),
+            format!(
+                "DimSize = {dims_text}: {frames} frames without pixels but {} per-frame fields",
+                per_frame.len()
+            ),
         ));
     }
     let frame_bytes = width
@@ -407,7 +414,7 @@ pub fn read_header(path: &Path) -> Result<SequenceHeader> {
                 ));
             }
         }
-    } else if available != total {
+    } else if available != total && !empty {
         return Err(Error::file(
             path,
             format!(
