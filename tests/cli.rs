@@ -396,12 +396,15 @@ fn bench_writes_its_table_as_json() {
     assert!(lost <= g["frames"].as_u64().expect("frames"), "{g}");
     assert!(stdout.contains("OpenIGTLink bridge"), "{stdout}");
     // Publishing results: a client that stops reading is dropped within the run (paced or
-    // in the unpaced calls after), a reading one never.
+    // in the unpaced calls after); a reading one never while the calls are paced. (Unpaced,
+    // on a busy machine, a reader whose thread is not scheduled can fall behind as far as
+    // the stalled one and go with it: the fill measures cost, not who keeps up.)
     let rs = g["result_server"].as_array().expect("result_server");
     assert_eq!(rs.len(), 4, "{g}");
     let dropped = |r: &serde_json::Value| r["dropped_slow"].as_u64().expect("dropped_slow");
     assert_eq!(dropped(&rs[0]) + dropped(&rs[1]), 0, "{g}");
-    assert_eq!(dropped(&rs[2]) + dropped(&rs[3]), 1, "{g}");
+    assert!(dropped(&rs[2]) <= 1, "{g}");
+    assert!((1..=2).contains(&(dropped(&rs[2]) + dropped(&rs[3]))), "{g}");
     let rows = json["rows"].as_array().expect("rows");
     for stage in ["markers", "swarm", "cycle", "orb10"] {
         let on: Vec<&str> = rows
@@ -703,6 +706,21 @@ fn simulate_then_calibrate_validates_against_schema() {
             < 0.5
     );
     assert!(v["truth"]["recall"].as_f64().expect("recall") == 1.0);
+    assert_eq!(v["verdict"]["status"], "ok", "{}", v["verdict"]);
+    // A misspelt key: warned with the key meant, and the verdict says to check.
+    let meta = std::fs::read_to_string(ds.join("dataset.json")).expect("dataset.json");
+    let mut m: serde_json::Value = serde_json::from_str(&meta).expect("json");
+    m["ball_radius"] = serde_json::json!(1.0);
+    std::fs::write(ds.join("dataset.json"), m.to_string()).expect("write");
+    let o = sonocal(&["calibrate", ds.to_str().expect("utf8"), "--estimate", "none"]);
+    std::fs::write(ds.join("dataset.json"), &meta).expect("restore");
+    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains("verdict: check")
+            && stdout.contains("unknown key \"ball_radius\" is ignored; did you mean `ball_radius_mm`?"),
+        "{stdout}"
+    );
     let png = sonocal::io::png::decode_gray8(std::io::BufReader::new(
         std::fs::File::open(&fig).expect("fig"),
     ));
@@ -722,10 +740,16 @@ fn simulate_then_calibrate_validates_against_schema() {
         "--json",
         out2.to_str().expect("utf8"),
     ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    // On this phantom the paper's ORB finds almost none of the balls: its verdict is
+    // `fail`, said last, exit 3 — with the result written, to see why.
+    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    let last = stdout.lines().filter(|l| !l.starts_with("  ")).last().unwrap_or("");
+    assert!(last.starts_with("verdict: fail"), "{stdout}");
     let p: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out2).expect("result")).expect("json");
     validate(&p);
+    assert_eq!(p["verdict"]["status"], "fail", "{}", p["verdict"]);
     assert_eq!(
         (
             p["detector"].as_str(),

@@ -411,3 +411,78 @@ fn one_cycle_raises_no_mean_residual_warning() {
     let u = cal.uncertainty.as_ref().expect("uncertainty");
     assert!(u.markers.iter().all(|m| m.observations == 90));
 }
+
+/// The verdict on a new user's usual mistakes, each made on the same simulated recording:
+/// the recording as it is is `ok`; each mistake gives its reason and the hint that names
+/// what to fix.
+#[test]
+fn the_verdict_names_the_usual_mistakes() {
+    use sonocal::calibrate::verdict::Status;
+    let seed = 2;
+    let base = simulate(&SimConfig::new(Fidelity::Realistic, 2, seed), &|| {});
+    let cfg = CalibrationConfig {
+        seed,
+        ..CalibrationConfig::default()
+    };
+    let judge = |ds: &sonocal::Dataset| {
+        let cal = calibrate(ds, &cfg, &Progress::default()).expect("calibration");
+        eprintln!("{:?}", cal.verdict);
+        cal.verdict
+    };
+    let ok = judge(&base);
+    assert_eq!(ok.status, Status::Ok, "{ok:?}");
+    let has = |v: &sonocal::calibrate::verdict::Verdict, needles: &[&str]| {
+        assert!(
+            v.hints
+                .iter()
+                .chain(&v.reasons)
+                .any(|h| needles.iter().all(|n| h.contains(n))),
+            "{needles:?} in {v:?}"
+        );
+    };
+    // A pixel spacing 4 % too large.
+    let mut ds = base.clone();
+    ds.meta.image.mm_per_px = ds.meta.image.mm_per_px.map(|k| k * 1.04);
+    let v = judge(&ds);
+    assert!(v.status >= Status::Check, "{v:?}");
+    has(&v, &["check image.mm_per_px / image_to_probe"]);
+    // Marker 2 of C1 measured 1.5 mm off where it is.
+    let mut ds = base.clone();
+    ds.meta.markers_mm[0][1][0] += 1.5;
+    let v = judge(&ds);
+    assert!(v.status >= Status::Check, "{v:?}");
+    has(&v, &["marker 2 of curve C1"]);
+    assert!(
+        !v.hints.iter().any(|h| h.contains("of curve C2")),
+        "a C1 marker blamed on C2: {v:?}"
+    );
+    // Ball 3 of curve C2 hidden in every frame (out of the image, under a shadow).
+    let mut ds = base.clone();
+    let truth = ds.truth.clone().expect("truth");
+    for f in ds.frames.iter_mut().filter(|f| f.sequence == 2) {
+        let sonocal::dataset::FrameSource::Memory(img) = &f.source else {
+            panic!("in memory")
+        };
+        let mut img = (**img).clone();
+        let [u, v] = truth.markers(2, f.frame).expect("truth")[2];
+        for y in (v as usize).saturating_sub(25)..(v as usize + 25).min(img.height) {
+            for x in (u as usize).saturating_sub(25)..(u as usize + 25).min(img.width) {
+                img.data[y * img.width + x] = 0;
+            }
+        }
+        f.source = sonocal::dataset::FrameSource::Memory(std::sync::Arc::new(img));
+    }
+    let v = judge(&ds);
+    assert!(v.status >= Status::Check, "{v:?}");
+    has(&v, &["the missing markers are on curve C2"]);
+    assert!(
+        !v.hints.iter().any(|h| h.contains("measure marker")),
+        "a hidden ball blamed on a position: {v:?}"
+    );
+    // A curve with no frames: not usable.
+    let mut ds = base.clone();
+    ds.frames.retain(|f| f.sequence == 1);
+    let v = judge(&ds);
+    assert_eq!(v.status, Status::Fail, "{v:?}");
+    has(&v, &["curve C2 has no frames"]);
+}

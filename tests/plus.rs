@@ -262,7 +262,7 @@ fn bad_configuration_and_inputs_are_clear_errors() {
                 "-0.999657 -0.024738 -0.00864693 87.8909",
                 "0 0 0 87.8909",
             ),
-            "Phantom\" To=\"Reference\": not a rotation",
+            "Phantom\" To=\"Reference\": is not rigid",
         ),
     ];
     for (name, text, want) in cases {

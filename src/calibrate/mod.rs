@@ -19,6 +19,7 @@ pub mod frames;
 pub mod identity;
 pub mod stats;
 pub mod uncertainty;
+pub mod verdict;
 
 pub use backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
 pub use config::{detect_frame, CalibrationConfig, ORB_MERGE_PX, RECALL_GATE_PX, TRACK_GATE_PX};
@@ -167,6 +168,8 @@ pub struct Calibration {
     pub uncertainty: Option<uncertainty::Uncertainty>,
     /// Findings about this calibration (dataset warnings are in the dataset).
     pub warnings: Vec<String>,
+    /// Whether it is usable (judged from the recording and the result, never a truth).
+    pub verdict: verdict::Verdict,
 }
 
 impl Calibration {
@@ -406,7 +409,7 @@ pub fn calibrate_detected_on(
     }
     let evaluation = evaluate_with_intervals(ds, &frames, &phases, config.rotation);
     let truth = evaluate_truth(ds, &frames, &phases, config.rotation, uncertainty.as_ref());
-    Ok(Calibration {
+    let mut cal = Calibration {
         config: *config,
         frames,
         phases,
@@ -416,5 +419,8 @@ pub fn calibrate_detected_on(
         estimated: applied.map(|a| a.estimated),
         uncertainty,
         warnings,
-    })
+        verdict: verdict::Verdict::unjudged(),
+    };
+    cal.verdict = verdict::verdict(ds, &cal, Some(&detections.frames));
+    Ok(cal)
 }

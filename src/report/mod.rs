@@ -120,6 +120,7 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     let given = ds.meta.tracker_lag_s;
     let beyond = cal.estimated.as_ref().map_or(0.0, |e| e.applied()[1]);
     out["tracker_lag_s"] = json!({ "given": given, "estimated": beyond, "total": given + beyond });
+    out["verdict"] = json!(cal.verdict);
     if let Some(u) = unc {
         out["uncertainty"] = json!({
             "noise": u.noise,
@@ -139,6 +140,26 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
         out["backend_fallback"] = json!(f);
     }
     out
+}
+
+/// The verdict for people: its status, then each reason and hint on its own line.
+pub fn verdict_lines(v: &crate::calibrate::verdict::Verdict) -> String {
+    let mut s = format!(
+        "verdict: {}{}\n",
+        v.status.name(),
+        match v.status {
+            crate::calibrate::verdict::Status::Ok => " — nothing found against this calibration",
+            crate::calibrate::verdict::Status::Check => " — usable only once the reasons below are understood",
+            crate::calibrate::verdict::Status::Fail => " — not usable",
+        }
+    );
+    for r in &v.reasons {
+        s.push_str(&format!("  because: {r}\n"));
+    }
+    for h in &v.hints {
+        s.push_str(&format!("  hint: {h}\n"));
+    }
+    s
 }
 
 /// The `estimated` block (docs/formats.md): per parameter its value, 95 % interval and whether

@@ -213,6 +213,7 @@ pub(super) fn cmd_demo(
         let cal = default_cal.context("no calibration ran")?;
         println!();
         print!("{}", report::summary(&cal));
+        print!("{}", report::verdict_lines(&cal.verdict));
         println!();
         print!(
             "{}",

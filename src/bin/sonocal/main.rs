@@ -303,8 +303,25 @@ fn cmd_calibrate(
     if let Some(dir) = out.export {
         plus::export_calibration(dir, out.force, &ds, &cal)?;
     }
+    // Last, after everything is written: whether to use it.
+    print!("{}", report::verdict_lines(&cal.verdict));
+    if cal.verdict.status == sonocal::calibrate::verdict::Status::Fail {
+        return Err(NotUsable.into());
+    }
     Ok(())
 }
+
+/// A calibration that ran and was written, but whose verdict is `fail`: exit 3.
+#[derive(Debug)]
+struct NotUsable;
+
+impl std::fmt::Display for NotUsable {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("the calibration is not usable (verdict fail, above)")
+    }
+}
+
+impl std::error::Error for NotUsable {}
 
 fn main() -> ExitCode {
     // Mesa's Vulkan driver prints "XDG_RUNTIME_DIR is invalid or not set" when the
@@ -513,6 +530,7 @@ fn main() -> ExitCode {
     match r {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) if e.to_string() == ALREADY_SAID => ExitCode::from(1),
+        Err(e) if e.downcast_ref::<NotUsable>().is_some() => ExitCode::from(3),
         Err(e) if e.downcast_ref::<Usage>().is_some() => {
             eprintln!("error: {e}");
             ExitCode::from(2)

@@ -70,7 +70,7 @@ impl LiveEngine {
         let truth = truth.and_then(|t| {
             crate::calibrate::evaluate_truth(t, frames, &phases, mode, uncertainty.as_ref())
         });
-        Some(Calibration {
+        let mut cal = Calibration {
             config: self.config,
             frames: frames.clone(),
             phases,
@@ -89,7 +89,10 @@ impl LiveEngine {
                 .chain(uncertainty.iter().flat_map(|u| u.warnings.clone()))
                 .collect(),
             uncertainty,
-        })
+            verdict: crate::calibrate::verdict::Verdict::unjudged(),
+        };
+        cal.verdict = crate::calibrate::verdict::verdict(&self.ds, &cal, None);
+        Some(cal)
     }
 
     /// How much the engine holds now: each number stays within its bound.
