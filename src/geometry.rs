@@ -70,7 +70,10 @@ pub const MAX_IMAGE_TO_PROBE_SHEAR_DEG: f64 = 0.5;
 /// [`MAX_IMAGE_TO_PROBE_SHEAR_DEG`] from perpendicular, or it mirrors (a rotation times a
 /// positive scale per axis is right-handed).
 pub fn check_image_to_probe(m: &Matrix4<f64>) -> Result<(), String> {
-    if let Some(v) = m.iter().find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM) {
+    if let Some(v) = m
+        .iter()
+        .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM)
+    {
         return Err(format!(
             "holds {}: every entry must be finite and within ±{MAX_COORDINATE_MM}",
             crate::error::shown_number(*v)
@@ -205,7 +208,11 @@ impl ImageGeometry {
             } => {
                 let [ku, kv] = self.mm_per_px;
                 let [cu, cv] = origin_px;
-                [-p.x / ku - cu, p.y / kv + cv, p.z + probe_thickness_mm / 2.0]
+                [
+                    -p.x / ku - cu,
+                    p.y / kv + cv,
+                    p.z + probe_thickness_mm / 2.0,
+                ]
             }
             ImageMap::Matrix(m) => {
                 let inv = m.try_inverse().unwrap_or_else(Matrix4::zeros);
@@ -365,7 +372,10 @@ impl Bracket {
 /// ±[`MAX_COORDINATE_MM`], last row not `0 0 0 1`, `RᵀR` further than 1e-3 from the
 /// identity, or a mirror.
 pub fn check_rigid(m: &Matrix4<f64>) -> Result<(), String> {
-    if let Some(v) = m.iter().find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM) {
+    if let Some(v) = m
+        .iter()
+        .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM)
+    {
         return Err(format!(
             "holds {}: every entry must be finite and within ±{MAX_COORDINATE_MM}",
             crate::error::shown_number(*v)

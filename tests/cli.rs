@@ -59,19 +59,6 @@ fn expect_refused(dir: &Path, needles: &[&str]) {
     assert!(leftovers.is_empty(), "temporary files left: {leftovers:?}");
 }
 
-/// `calibrate DIR --json DIR/r.json`, which must succeed: the result.
-fn calibrated(d: &Path) -> serde_json::Value {
-    let out = d.join("r.json");
-    let o = sonocal(&[
-        "calibrate",
-        d.to_str().expect("utf8"),
-        "--json",
-        out.to_str().expect("utf8"),
-    ]);
-    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-    serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json")
-}
-
 /// A dataset whose frames show none of its markers solves no phase: an error naming
 /// what was found against what dataset.json expects, and no result written (it was
 /// exit 0 with a result of unsolved phases).
@@ -88,8 +75,8 @@ fn frames_without_markers_are_refused_with_the_reason() {
     );
 }
 
-/// A dataset with one sequence calibrates, and says that every phase rests on one curve
-/// (issue #11: it said nothing).
+/// A dataset with one sequence calibrates, says that every phase rests on one curve, and
+/// its verdict is `fail` (exit 3, the result written): the method pairs the two curves.
 #[test]
 fn one_sequence_is_warned() {
     let d = scratch("oneseq");
@@ -97,7 +84,22 @@ fn one_sequence_is_warned() {
     let text = std::fs::read_to_string(d.join("frames.csv")).expect("frames.csv");
     let kept: Vec<&str> = text.lines().filter(|l| !l.starts_with("2,")).collect();
     std::fs::write(d.join("frames.csv"), kept.join("\n") + "\n").expect("w");
-    let v = calibrated(&d);
+    let out = d.join("r.json");
+    let o = sonocal(&[
+        "calibrate",
+        d.to_str().expect("utf8"),
+        "--json",
+        out.to_str().expect("utf8"),
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&out).expect("result")).expect("json");
+    assert_eq!(v["verdict"]["status"], "fail", "{}", v["verdict"]);
     let warnings = v["warnings"].as_array().expect("warnings");
     assert!(
         warnings.iter().any(|w| w
@@ -290,7 +292,13 @@ fn frame_with_no_pose_within_reach() {
     tiny_dataset(&d);
     replace_line(&d.join("frames.csv"), 4, "2,0,3.4,frames/s2_0.png");
     replace_line(&d.join("frames.csv"), 5, "2,1,3.5,frames/s2_1.png");
-    expect_refused(&d, &["sequence 2 frame 0", "none of sequence 2's 2 frames has a tracker pose"]);
+    expect_refused(
+        &d,
+        &[
+            "sequence 2 frame 0",
+            "none of sequence 2's 2 frames has a tracker pose",
+        ],
+    );
 }
 
 #[test]
@@ -404,7 +412,10 @@ fn bench_writes_its_table_as_json() {
     let dropped = |r: &serde_json::Value| r["dropped_slow"].as_u64().expect("dropped_slow");
     assert_eq!(dropped(&rs[0]) + dropped(&rs[1]), 0, "{g}");
     assert!(dropped(&rs[2]) <= 1, "{g}");
-    assert!((1..=2).contains(&(dropped(&rs[2]) + dropped(&rs[3]))), "{g}");
+    assert!(
+        (1..=2).contains(&(dropped(&rs[2]) + dropped(&rs[3]))),
+        "{g}"
+    );
     let rows = json["rows"].as_array().expect("rows");
     for stage in ["markers", "swarm", "cycle", "orb10"] {
         let on: Vec<&str> = rows
@@ -712,13 +723,24 @@ fn simulate_then_calibrate_validates_against_schema() {
     let mut m: serde_json::Value = serde_json::from_str(&meta).expect("json");
     m["ball_radius"] = serde_json::json!(1.0);
     std::fs::write(ds.join("dataset.json"), m.to_string()).expect("write");
-    let o = sonocal(&["calibrate", ds.to_str().expect("utf8"), "--estimate", "none"]);
+    let o = sonocal(&[
+        "calibrate",
+        ds.to_str().expect("utf8"),
+        "--estimate",
+        "none",
+    ]);
     std::fs::write(ds.join("dataset.json"), &meta).expect("restore");
-    assert_eq!(o.status.code(), Some(0), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let stdout = String::from_utf8_lossy(&o.stdout);
     assert!(
         stdout.contains("verdict: check")
-            && stdout.contains("unknown key \"ball_radius\" is ignored; did you mean `ball_radius_mm`?"),
+            && stdout
+                .contains("unknown key \"ball_radius\" is ignored; did you mean `ball_radius_mm`?"),
         "{stdout}"
     );
     let png = sonocal::io::png::decode_gray8(std::io::BufReader::new(
@@ -742,9 +764,18 @@ fn simulate_then_calibrate_validates_against_schema() {
     ]);
     // On this phantom the paper's ORB finds almost none of the balls: its verdict is
     // `fail`, said last, exit 3 — with the result written, to see why.
-    assert_eq!(o.status.code(), Some(3), "{}", String::from_utf8_lossy(&o.stderr));
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
     let stdout = String::from_utf8_lossy(&o.stdout);
-    let last = stdout.lines().filter(|l| !l.starts_with("  ")).last().unwrap_or("");
+    let last = stdout
+        .lines()
+        .filter(|l| !l.starts_with("  "))
+        .last()
+        .unwrap_or("");
     assert!(last.starts_with("verdict: fail"), "{stdout}");
     let p: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out2).expect("result")).expect("json");

@@ -207,16 +207,24 @@ fn low_recall_and_dots_are_explained() {
     let d = scratch("explained");
     let data = d.join("ds");
     common::simulated_with(&data, &["--cycles", "2"]);
-    let out = ok(&sonocal(&[
+    // The paper's ORB finds almost none of the balls: said, and the verdict fails (exit 3).
+    let o = sonocal(&[
         "calibrate",
         p(&data),
         "--detector",
         "orb",
         "--backend",
         "cpu",
-    ]));
+    ]);
+    assert_eq!(
+        o.status.code(),
+        Some(3),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let out = String::from_utf8_lossy(&o.stdout).to_string() + &String::from_utf8_lossy(&o.stderr);
     assert!(
-        out.contains("warning: the orb detector found only"),
+        out.contains("warning: the orb detector found only") && out.contains("verdict: fail"),
         "{out}"
     );
     let markers = ok(&sonocal(&["calibrate", p(&data), "--backend", "cpu"]));

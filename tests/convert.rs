@@ -147,7 +147,10 @@ fn plus_recordings_read_in_place() {
             "{err}"
         );
     }
-    assert!(!d.join("nometa").exists() && !d.join("one").exists(), "nothing written");
+    assert!(
+        !d.join("nometa").exists() && !d.join("one").exists(),
+        "nothing written"
+    );
     // In place: the folder's dataset.json names both curves' recordings.
     let folder = d.join("rig");
     std::fs::create_dir(&folder).unwrap();
@@ -182,14 +185,31 @@ fn plus_recordings_read_in_place() {
     let mut reader = sonocal::io::mha::SequenceReader::open(&rec).unwrap();
     let first = reader.next_frame().unwrap().unwrap().image;
     let tenth = reader.frame_at(10).unwrap().image;
-    let f10 = ds.frames.iter().find(|f| f.sequence == 1 && f.frame == 10).unwrap();
-    let f0 = ds.frames.iter().find(|f| f.sequence == 1 && f.frame == 0).unwrap();
-    assert_eq!(sonocal::io::dataset::load_frame(&ds, f10).unwrap().data, tenth.data);
-    assert_eq!(sonocal::io::dataset::load_frame(&ds, f0).unwrap().data, first.data);
+    let f10 = ds
+        .frames
+        .iter()
+        .find(|f| f.sequence == 1 && f.frame == 10)
+        .unwrap();
+    let f0 = ds
+        .frames
+        .iter()
+        .find(|f| f.sequence == 1 && f.frame == 0)
+        .unwrap();
+    assert_eq!(
+        sonocal::io::dataset::load_frame(&ds, f10).unwrap().data,
+        tenth.data
+    );
+    assert_eq!(
+        sonocal::io::dataset::load_frame(&ds, f0).unwrap().data,
+        first.data
+    );
     // Out as tables: every tracker sample kept.
     let out = d.join("tables");
     let text = ok(&sonocal(&["convert", p(&folder), p(&out)]));
-    assert!(text.contains("295 frames") && text.contains("5094 tracker samples"), "{text}");
+    assert!(
+        text.contains("295 frames") && text.contains("5094 tracker samples"),
+        "{text}"
+    );
     let back = sonocal::io::dataset::read_dataset(&out).unwrap();
     assert_eq!(back.poses[1].len(), 5000);
     assert_eq!(back.poses[0].len(), ds.poses[0].len());
@@ -202,11 +222,15 @@ fn plus_recordings_read_in_place() {
     v["image"]["width"] = 640.into();
     v["image"]["height"] = 480.into();
     std::fs::write(folder.join("dataset.json"), v.to_string()).unwrap();
-    let err = sonocal::io::dataset::read_dataset(&folder).unwrap_err().to_string();
+    let err = sonocal::io::dataset::read_dataset(&folder)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("820×616") && err.contains("640×480"), "{err}");
     // Tables beside recordings: which is meant is not guessed.
     std::fs::write(folder.join("frames.csv"), "x").unwrap();
-    let err = sonocal::io::dataset::read_dataset(&folder).unwrap_err().to_string();
+    let err = sonocal::io::dataset::read_dataset(&folder)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("remove one"), "{err}");
     // Two folders without recordings, or two sequence files: not a conversion.
     for (a, b) in [
@@ -377,4 +401,58 @@ fn a_long_truth_is_written_so_that_it_reads_back() {
         == serde_json::to_string(&reparsed).expect("json");
     assert!(same, "the truth read back differs");
     assert_eq!(back.frames.len(), ds.frames.len());
+}
+
+/// The same simulated recording written as a lab's PLUS folder (each curve a video and a
+/// tracker file, no sonocal field) and as tables calibrates to the same phases: within
+/// 1e-8 rad (the tracker's poses go through a matrix one way, a quaternion the other).
+#[test]
+fn a_plus_folder_calibrates_as_its_tables() {
+    use sonocal::calibrate::{calibrate, CalibrationConfig};
+    let d = scratch("as-plus");
+    let ds = sonocal::sim::simulate(
+        &sonocal::sim::SimConfig::new(sonocal::sim::Fidelity::Realistic, 2, 3),
+        &|| {},
+    );
+    let (plus, tables) = (d.join("plus"), d.join("tables"));
+    sonocal::io::recordings::write_plus_dataset(&plus, false, &ds, true).expect("plus");
+    sonocal::io::dataset::write_dataset(&tables, false, &ds, &|| {}).expect("tables");
+    // Nothing of sonocal's in the recordings: what PLUS would have written.
+    let h = sonocal::io::mha::read_header(&plus.join("c1_video.igs.mha")).expect("header");
+    assert!(h
+        .frame_info
+        .iter()
+        .all(|f| f.fields.keys().all(|k| !k.starts_with("Sonocal"))));
+    assert!(h.global.iter().all(|(k, _)| !k.starts_with("Sonocal")));
+    let (a, b) = (
+        sonocal::io::dataset::read_dataset(&plus).expect("read plus"),
+        sonocal::io::dataset::read_dataset(&tables).expect("read tables"),
+    );
+    assert_eq!(a.frames.len(), b.frames.len());
+    assert_eq!(a.poses[0].len(), b.poses[0].len());
+    let cfg = CalibrationConfig::default();
+    let (ca, cb) = (
+        calibrate(&a, &cfg, &Default::default()).expect("plus"),
+        calibrate(&b, &cfg, &Default::default()).expect("tables"),
+    );
+    assert_eq!(ca.phases.len(), 180);
+    for (p, q) in ca.phases.iter().zip(&cb.phases) {
+        let (x, y) = (
+            p.solution.as_ref().expect("a"),
+            q.solution.as_ref().expect("b"),
+        );
+        let d = x
+            .params
+            .iter()
+            .zip(&y.params)
+            .map(|(u, v)| (u - v).abs())
+            .fold(0.0, f64::max);
+        assert!(d < 1e-8, "cycle {} phase {}: {d}", p.cycle, p.phase);
+    }
+    assert_eq!(
+        ca.verdict.status,
+        sonocal::calibrate::verdict::Status::Ok,
+        "{:?}",
+        ca.verdict
+    );
 }

@@ -173,6 +173,36 @@ fn replay_gives_the_offline_answers() {
     assert_eq!(engine.backend().name, "cpu");
 }
 
+/// A lag given in dataset.json (`tracker_lag_s`) is applied live as offline: each frame
+/// takes its pose at `t − lag`, the answers bit for bit the offline ones — and they are not
+/// the answers without it.
+#[test]
+fn a_given_lag_is_applied_live_as_offline() {
+    let mut sim = SimConfig::new(Fidelity::Realistic, 2, 6);
+    sim.lag_s = 0.065;
+    sim.meta.tracker_lag_s = 0.065;
+    let (ds, raw, _dir) = rig_folder(&sim, "given-lag");
+    assert_eq!(ds.meta.tracker_lag_s, 0.065, "read back from dataset.json");
+    let cfg = CalibrationConfig {
+        estimate: EstimateMode::None,
+        ..CalibrationConfig::default()
+    };
+    let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
+    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
+    let (phases, cycles) = replay(&mut engine, &ds, &raw);
+    assert_same(&phases, &cycles, &offline);
+    let mut unlagged = ds.clone();
+    unlagged.meta.tracker_lag_s = 0.0;
+    let without = calibrate(&unlagged, &cfg, &Default::default()).expect("without");
+    let tre = |c: &Calibration| c.evaluation.cross_cycle.expect("cross").tre_mm;
+    assert!(
+        tre(&offline) < tre(&without),
+        "with the lag {} mm, without {} mm",
+        tre(&offline),
+        tre(&without)
+    );
+}
+
 /// On the GPU, frame by frame and phase by phase, the live engine gives what the
 /// offline GPU calibration (batches of 180 frames, 90 phases) gives, bit for bit.
 #[test]

@@ -270,7 +270,10 @@ fn simulated_chain_is_consistent_with_truth() {
 #[test]
 fn an_angled_rig_calibrates_as_well_as_the_papers() {
     let seed = 3;
-    let ds = simulate(&angled_rig(SimConfig::new(Fidelity::Realistic, 2, seed), 0.065), &|| {});
+    let ds = simulate(
+        &angled_rig(SimConfig::new(Fidelity::Realistic, 2, seed), 0.065),
+        &|| {},
+    );
     let cal = calibrate(
         &ds,
         &CalibrationConfig {
@@ -283,9 +286,15 @@ fn an_angled_rig_calibrates_as_well_as_the_papers() {
     let t = cal.truth.as_ref().expect("truth");
     let rot = t.rotation_error_deg_median.expect("rotations");
     let floor = truth_pixel_rotation_median(&ds, seed);
-    eprintln!("angled rig: recall {}, rotation median {rot:.4}° (truth pixels {floor:.4}°)", t.recall);
+    eprintln!(
+        "angled rig: recall {}, rotation median {rot:.4}° (truth pixels {floor:.4}°)",
+        t.recall
+    );
     assert!(t.recall >= 0.99, "recall {}", t.recall);
-    assert!(rot <= floor + 0.01, "rotation median {rot}° against {floor}°");
+    assert!(
+        rot <= floor + 0.01,
+        "rotation median {rot}° against {floor}°"
+    );
     assert!(rot <= 0.3, "rotation median {rot}°");
 }
 

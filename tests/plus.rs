@@ -135,7 +135,12 @@ fn nwire_reproduces_plus_calibration() {
     img.insert("height".into(), 616.into());
     for (name, want) in [
         ("nwire.json", mm),
-        ("plus_result.xml", sonocal::io::plus::read_results(&plus_data(RESULTS)).unwrap().image_to_probe),
+        (
+            "plus_result.xml",
+            sonocal::io::plus::read_results(&plus_data(RESULTS))
+                .unwrap()
+                .image_to_probe,
+        ),
     ] {
         meta["image_to_probe"] = name.into();
         let file = d.join("dataset.json");
@@ -143,10 +148,22 @@ fn nwire_reproduces_plus_calibration() {
         let (got, warnings) =
             sonocal::io::dataset::parse_meta_warned(&file, &meta.to_string()).expect(name);
         assert!(warnings.is_empty(), "{warnings:?}");
-        assert_eq!(got.image.map, sonocal::geometry::ImageMap::Matrix(want), "{name}");
+        assert_eq!(
+            got.image.map,
+            sonocal::geometry::ImageMap::Matrix(want),
+            "{name}"
+        );
         // PLUS's pixels are not square: 0.078 × 0.074 mm.
-        assert!((got.image.mm_per_px[0] - 0.0782).abs() < 5e-4, "{:?}", got.image.mm_per_px);
-        assert!((got.image.mm_per_px[1] - 0.0736).abs() < 5e-4, "{:?}", got.image.mm_per_px);
+        assert!(
+            (got.image.mm_per_px[0] - 0.0782).abs() < 5e-4,
+            "{:?}",
+            got.image.mm_per_px
+        );
+        assert!(
+            (got.image.mm_per_px[1] - 0.0736).abs() < 5e-4,
+            "{:?}",
+            got.image.mm_per_px
+        );
     }
     meta["image_to_probe"] = "../nwire.json".into();
     let e = sonocal::io::dataset::parse_meta(&d.join("dataset.json"), &meta.to_string())

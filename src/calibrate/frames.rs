@@ -41,14 +41,12 @@ pub fn frame_chain(meta: &DatasetMeta, sequence: u8, frame: u32, pose: &Pose) ->
 /// Frame `i` of the dataset with its pose-dependent chain and no markers yet.
 pub(crate) fn frame_geometry(ds: &Dataset, i: usize) -> Result<FrameMarkers> {
     let f = &ds.frames[i];
-    let pose = ds
-        .frame_pose(f)
-        .map_err(|msg| crate::error::Error::Frame {
-            path: ds.root.clone().unwrap_or_default().join("frames.csv"),
-            sequence: f.sequence,
-            frame: f.frame,
-            msg,
-        })?;
+    let pose = ds.frame_pose(f).map_err(|msg| crate::error::Error::Frame {
+        path: ds.root.clone().unwrap_or_default().join("frames.csv"),
+        sequence: f.sequence,
+        frame: f.frame,
+        msg,
+    })?;
     Ok(frame_chain(&ds.meta, f.sequence, f.frame, &pose))
 }
 

@@ -244,7 +244,11 @@ fn ordered_candidates(
         .max_by(|a, b| a.1.total_cmp(b.1))?;
     let dir = eig.eigenvectors.column(axis).into_owned();
     let mut order: Vec<usize> = (0..k).collect();
-    order.sort_by(|&a, &b| (pts[a] - mean).dot(&dir).total_cmp(&(pts[b] - mean).dot(&dir)));
+    order.sort_by(|&a, &b| {
+        (pts[a] - mean)
+            .dot(&dir)
+            .total_cmp(&(pts[b] - mean).dot(&dir))
+    });
     let misfit = |o: &[usize]| -> f64 {
         let mut e = 0.0;
         for i in 0..k {
@@ -260,7 +264,12 @@ fn ordered_candidates(
     if misfit(&reversed) < misfit(&order) {
         order = reversed;
     }
-    Some(order.iter().map(|&i| Some([dets[i].u, dets[i].v])).collect())
+    Some(
+        order
+            .iter()
+            .map(|&i| Some([dets[i].u, dets[i].v]))
+            .collect(),
+    )
 }
 
 /// Detected ball spacings against `markers_mm`: a scale error, or one marker off.
@@ -437,8 +446,7 @@ fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
         }
     }
     if let Some(e) = &cal.estimated {
-        if e
-            .lag_s
+        if e.lag_s
             .reason
             .as_deref()
             .is_some_and(|r| r.contains("search bound"))

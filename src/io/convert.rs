@@ -89,11 +89,11 @@ pub fn write_sequence(
         }
         let img = load_frame(ds, f)?;
         let pose = ds.frame_pose(f).map_err(|msg| Error::Frame {
-                path: ds.root.clone().unwrap_or_default(),
-                sequence: f.sequence,
-                frame: f.frame,
-                msg,
-            })?;
+            path: ds.root.clone().unwrap_or_default(),
+            sequence: f.sequence,
+            frame: f.frame,
+            msg,
+        })?;
         let q = pose.rotation.quaternion();
         let t = pose.translation;
         w.write_frame(
@@ -193,10 +193,12 @@ fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Erro
 /// rigid `<transform>Transform` (dataset.json's `probe_transform`, `ProbeToTracker` by
 /// default; refused when scaled or sheared); none when the frame's
 /// `<transform>TransformStatus` is INVALID, whichever field carries the pose.
-pub(crate) fn frame_pose(path: &Path, info: &FrameInfo, transform: &str) -> Result<Option<([f64; 4], [f64; 3])>> {
-    let status = info
-        .fields
-        .get(&format!("{transform}TransformStatus"));
+pub(crate) fn frame_pose(
+    path: &Path,
+    info: &FrameInfo,
+    transform: &str,
+) -> Result<Option<([f64; 4], [f64; 3])>> {
+    let status = info.fields.get(&format!("{transform}TransformStatus"));
     if info.transform(transform).is_some_and(|t| !t.ok)
         || status.is_some_and(|v| v.trim().eq_ignore_ascii_case("INVALID"))
     {
@@ -232,11 +234,7 @@ pub(crate) fn frame_pose(path: &Path, info: &FrameInfo, transform: &str) -> Resu
         return Ok(Some((q, t)));
     }
     let Some(t) = info.transform(transform) else {
-        return Err(frame_err(
-            path,
-            info,
-            format!("no {transform}Transform"),
-        ));
+        return Err(frame_err(path, info, format!("no {transform}Transform")));
     };
     if !t.ok {
         return Ok(None);
@@ -247,9 +245,7 @@ pub(crate) fn frame_pose(path: &Path, info: &FrameInfo, transform: &str) -> Resu
         return Err(frame_err(
             path,
             info,
-            format!(
-                "{transform}Transform is not a rigid transform (scaled, sheared or mirrored)"
-            ),
+            format!("{transform}Transform is not a rigid transform (scaled, sheared or mirrored)"),
         ));
     }
     let q = UnitQuaternion::from_matrix(&r);

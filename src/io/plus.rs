@@ -104,7 +104,10 @@ pub fn read_image_to_probe(path: &Path) -> Result<Matrix4<f64>> {
     }
     if let Some(m) = transform(&doc, path, "Probe", "Image")? {
         return m.try_inverse().ok_or_else(|| {
-            xml_err(path, "Transform Probe → Image is singular: it has no inverse")
+            xml_err(
+                path,
+                "Transform Probe → Image is singular: it has no inverse",
+            )
         });
     }
     Err(xml_err(

@@ -9,7 +9,8 @@ use std::sync::Arc;
 
 use crate::error::{Error, Result};
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
-use crate::io::mha::{read_header, FrameInfo, SequenceFrames};
+use crate::image::GrayView;
+use crate::io::mha::{format_transform, read_header, FrameInfo, SequenceFrames, SequenceWriter};
 use crate::recording::{whole_ns, Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample};
 
 /// `root/rel`, refused unless it is a regular file inside `root` (the rule frames.csv's
@@ -32,7 +33,10 @@ fn inside(root: &Path, rel: &Path, what: &str) -> Result<PathBuf> {
         Err(_) => {
             return Err(Error::file(
                 &meta_path,
-                format!("field `recordings`: {what} {} does not exist", file.display()),
+                format!(
+                    "field `recordings`: {what} {} does not exist",
+                    file.display()
+                ),
             ))
         }
     }
@@ -138,10 +142,7 @@ pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) ->
         truth: None,
         warnings,
     };
-    let (w, h) = (
-        ds.meta.image.width as usize,
-        ds.meta.image.height as usize,
-    );
+    let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);
     for (k, rec) in recs.iter().enumerate() {
         let sequence = k as u8 + 1;
         let video = inside(root, &rec.video, &format!("curve {sequence}'s recording"))?;
@@ -183,7 +184,8 @@ pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) ->
             Some(t) => {
                 let tracker = inside(root, t, &format!("curve {sequence}'s tracker"))?;
                 let th = read_header(&tracker)?;
-                let (poses, invalid) = poses_of(&tracker, &th.frame_info, &transform, &mut ds.warnings)?;
+                let (poses, invalid) =
+                    poses_of(&tracker, &th.frame_info, &transform, &mut ds.warnings)?;
                 if !invalid.is_empty() {
                     ds.warnings.push(format!(
                         "{}: {} tracker samples with an INVALID {transform}Transform skipped",
@@ -209,7 +211,8 @@ pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) ->
         for info in usable.iter().filter(|f| !invalid.contains(&f.index)) {
             let timestamp_s = stamp(&video, info, prev)?;
             prev = Some(timestamp_s);
-            let frame = u32::try_from(info.index).map_err(|_| frame_err(&video, info, "index too large"))?;
+            let frame = u32::try_from(info.index)
+                .map_err(|_| frame_err(&video, info, "index too large"))?;
             ds.frames.push(FrameEntry {
                 sequence,
                 frame,
@@ -242,4 +245,112 @@ pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) ->
         ));
     }
     Ok(ds)
+}
+
+/// Writes curve `sequence` of `ds` as PLUS records a curve whose tracker was recorded on its
+/// own: `video` (each frame's `Timestamp`, `ImageStatus`, `FrameNumber`, no pose) and
+/// `tracker` (frames without pixels, `DimSize = 0 0 N`: every tracker sample's
+/// `<probe_transform>Transform` with its status and `Timestamp`). No sonocal field: what a
+/// lab's PLUS would have written. The frames must be numbered from 0 without a gap (a
+/// recording's frame number is its index in the file).
+pub fn write_plus_curve(
+    ds: &Dataset,
+    sequence: u8,
+    video: &Path,
+    tracker: &Path,
+    compressed: bool,
+) -> Result<()> {
+    let transform = &ds.meta.probe_transform;
+    let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);
+    let global = vec![("UltrasoundImageOrientation".to_string(), "MF".to_string())];
+    let mut out = SequenceWriter::create(video, w, h, compressed, global.clone())?;
+    for (n, f) in ds
+        .frames
+        .iter()
+        .filter(|f| f.sequence == sequence)
+        .enumerate()
+    {
+        if f.frame as usize != n {
+            return Err(Error::file(
+                video,
+                format!(
+                    "sequence {sequence} frame {}: a PLUS recording numbers its frames by their place (this one is {n})",
+                    f.frame
+                ),
+            ));
+        }
+        let img = crate::io::dataset::load_frame(ds, f)?;
+        out.write_frame(
+            GrayView::from(img.as_ref()),
+            vec![
+                ("FrameNumber".into(), n.to_string()),
+                ("Timestamp".into(), format!("{}", f.timestamp_s)),
+                ("ImageStatus".into(), "OK".into()),
+            ],
+        )?;
+    }
+    out.finish()?;
+    let mut out = SequenceWriter::create(tracker, 0, 0, false, global)?;
+    for (n, p) in ds.poses[sequence as usize - 1].iter().enumerate() {
+        out.write_frame(
+            GrayView::new(0, 0, &[])
+                .ok_or_else(|| Error::file(tracker, "a frame without pixels"))?,
+            vec![
+                ("FrameNumber".into(), n.to_string()),
+                (
+                    format!("{transform}Transform"),
+                    format_transform(&p.pose.matrix()),
+                ),
+                (format!("{transform}TransformStatus"), "OK".into()),
+                ("Timestamp".into(), format!("{}", p.timestamp_s)),
+                ("ImageStatus".into(), "INVALID".into()),
+            ],
+        )?;
+    }
+    out.finish()
+}
+
+/// The files [`write_plus_dataset`] writes: what `--force` may replace in its folder.
+pub fn plus_dataset_entry(name: &str) -> bool {
+    matches!(name, "dataset.json" | "truth.json") || PLUS_FILES.iter().flatten().any(|f| *f == name)
+}
+
+/// Each curve's video and tracker file in a folder [`write_plus_dataset`] writes.
+pub const PLUS_FILES: [[&str; 2]; 2] = [
+    ["c1_video.igs.mha", "c1_tracker.igs.mha"],
+    ["c2_video.igs.mha", "c2_tracker.igs.mha"],
+];
+
+/// Writes `ds` as a lab's folder of PLUS recordings would be: each curve's video and
+/// tracker files ([`write_plus_curve`], [`PLUS_FILES`]), dataset.json naming them in
+/// `recordings`, and truth.json when `ds` has one — whole or not at all.
+pub fn write_plus_dataset(out: &Path, force: bool, ds: &Dataset, compressed: bool) -> Result<()> {
+    crate::io::write_staged(out, force, plus_dataset_entry, |staging| {
+        std::fs::create_dir_all(staging).map_err(|e| Error::io(staging, e))?;
+        for (k, [video, tracker]) in PLUS_FILES.iter().enumerate() {
+            write_plus_curve(
+                ds,
+                k as u8 + 1,
+                &staging.join(video),
+                &staging.join(tracker),
+                compressed,
+            )?;
+        }
+        let meta = DatasetMeta {
+            recordings: Some(PLUS_FILES.map(|[v, t]| crate::recording::Recording {
+                video: PathBuf::from(v),
+                tracker: Some(PathBuf::from(t)),
+            })),
+            ..ds.meta.clone()
+        };
+        let json = staging.join("dataset.json");
+        std::fs::write(&json, crate::io::dataset::meta_json(&meta))
+            .map_err(|e| Error::io(&json, e))?;
+        if let Some(t) = &ds.truth {
+            let text = serde_json::to_string(t).map_err(|e| Error::Invalid(e.to_string()))?;
+            let file = staging.join("truth.json");
+            std::fs::write(&file, text).map_err(|e| Error::io(&file, e))?;
+        }
+        Ok(())
+    })
 }

@@ -149,7 +149,8 @@ pub fn verdict_lines(v: &crate::calibrate::verdict::Verdict) -> String {
         v.status.name(),
         match v.status {
             crate::calibrate::verdict::Status::Ok => " — nothing found against this calibration",
-            crate::calibrate::verdict::Status::Check => " — usable only once the reasons below are understood",
+            crate::calibrate::verdict::Status::Check =>
+                " — usable only once the reasons below are understood",
             crate::calibrate::verdict::Status::Fail => " — not usable",
         }
     );

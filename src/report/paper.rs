@@ -75,13 +75,7 @@ impl AlphaReading {
 /// The example's eight marker observations under one reading.
 pub fn observations(reading: AlphaReading) -> Vec<MarkerObservation> {
     let k = reading.mm_per_px();
-    let g = ImageGeometry::paper(
-        640,
-        480,
-        [k, k],
-        [ORIGIN_PX, ORIGIN_PX],
-        PROBE_THICKNESS_MM,
-    );
+    let g = ImageGeometry::paper(640, 480, [k, k], [ORIGIN_PX, ORIGIN_PX], PROBE_THICKNESS_MM);
     let t0 = Vector3::from(T0);
     let mut obs = Vec::new();
     for s in 0..2 {

@@ -309,7 +309,10 @@ fn placement(
                 1.0,
             ));
             let f_to_body = Pose::from_matrix(&(m * d_inv));
-            (first - ex * (-ku * u1) - ey * (kv * v1), Some(f_to_body.inverse()))
+            (
+                first - ex * (-ku * u1) - ey * (kv * v1),
+                Some(f_to_body.inverse()),
+            )
         }
     };
     let wander = std::array::from_fn(|_| Wander::new(rng, 0.11));

@@ -95,6 +95,10 @@ pub(crate) enum Command {
         /// Seed of every random draw (speckle, tracker noise, breath, a random rig).
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        /// Write each curve as PLUS records it — a video and a tracker sequence file, named
+        /// in dataset.json's `recordings` — instead of frames.csv, poses.csv and PNGs.
+        #[arg(long)]
+        as_plus: bool,
         #[command(flatten)]
         rig: RigArgs,
     },

@@ -96,6 +96,7 @@ pub(super) fn simulate_phantom(
         FidelityArg::Realistic,
         cycles,
         seed,
+        false,
         &crate::RigArgs::default_rig(),
     )
 }

@@ -240,13 +240,20 @@ fn cmd_simulate(
     fidelity: FidelityArg,
     cycles: u32,
     seed: u64,
+    as_plus: bool,
     rig: &RigArgs,
 ) -> anyhow::Result<()> {
     let cfg = sim_config(fidelity, cycles, seed, rig)?;
     let fidelity = cfg.fidelity;
     let n = (cfg.meta.frames_per_cycle * cycles * 2) as usize;
     let pb = bar(n, "simulate");
-    let written = io::dataset::simulate_to_folder(out, force, &cfg, &|| pb.inc(1));
+    let written = if as_plus {
+        // In memory, then each curve's two files (a recording is written whole).
+        let ds = sonocal::sim::simulate(&cfg, &|| pb.inc(1));
+        io::recordings::write_plus_dataset(out, force, &ds, true)
+    } else {
+        io::dataset::simulate_to_folder(out, force, &cfg, &|| pb.inc(1))
+    };
     pb.finish_and_clear();
     written?;
     println!(
@@ -360,10 +367,11 @@ fn main() -> ExitCode {
             fidelity,
             cycles,
             seed,
+            as_plus,
             rig,
         } => {
             sonocal::catch_interrupts();
-            cmd_simulate(&out, force, fidelity, cycles, seed, &rig)
+            cmd_simulate(&out, force, fidelity, cycles, seed, as_plus, &rig)
         }
         Command::Calibrate {
             dataset,

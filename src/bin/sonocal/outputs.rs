@@ -211,6 +211,12 @@ impl Command {
             }
         }
         match self {
+            Command::Simulate {
+                out, as_plus: true, ..
+            } => vec![FolderOutput {
+                path: out,
+                owned: io::recordings::plus_dataset_entry,
+            }],
             Command::Simulate { out, .. } => vec![dataset(out)],
             Command::Convert { output, .. } if !io::mha::is_sequence_file(output) => {
                 vec![dataset(output)]

@@ -532,7 +532,10 @@ pub(super) fn cmd_convert(
             "both are sequence files: convert goes between a sequence file and a dataset folder"
         ),
         (false, false) => {
-            anyhow::ensure!(meta.is_none(), "a dataset folder has its own dataset.json: --meta is for sequence files");
+            anyhow::ensure!(
+                meta.is_none(),
+                "a dataset folder has its own dataset.json: --meta is for sequence files"
+            );
             let ds = sonocal::io::dataset::read_dataset(input)?;
             anyhow::ensure!(
                 ds.meta.recordings.is_some(),

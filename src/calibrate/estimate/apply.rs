@@ -92,8 +92,7 @@ pub fn estimate_and_apply(
         };
         match ds.pose_at(fm.sequence, clamped) {
             Ok(pose) => {
-                fm.image_to_bracket =
-                    image_to_bracket(&ds.meta.image, &pose, &ds.meta.bracket);
+                fm.image_to_bracket = image_to_bracket(&ds.meta.image, &pose, &ds.meta.bracket);
                 for m in fm.markers.iter_mut().flatten() {
                     m[1] += dv;
                 }

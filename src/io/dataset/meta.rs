@@ -794,7 +794,9 @@ mod tests {
         assert_eq!(meta16.image, meta.image);
         // A pixel maps through the matrix at z = 0, and back.
         let p = meta.image.image_to_probe() * meta.image.pixel_point(100.0, 200.0);
-        let back = meta.image.probe_to_image(&nalgebra::Vector3::new(p.x, p.y, p.z));
+        let back = meta
+            .image
+            .probe_to_image(&nalgebra::Vector3::new(p.x, p.y, p.z));
         assert!((back[0] - 100.0).abs() < 1e-9 && (back[1] - 200.0).abs() < 1e-9);
         assert!(back[2].abs() < 1e-9);
     }
@@ -835,7 +837,10 @@ mod tests {
         assert!(e.contains("replaces eq. 6's three"), "{e}");
         // A pixel spacing that makes the balls too small or large for the detector names it.
         let e = err(angled([2.5, 2.5, 2.5]));
-        assert!(e.contains("field `image_to_probe`") && e.contains("px along u"), "{e}");
+        assert!(
+            e.contains("field `image_to_probe`") && e.contains("px along u"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -871,7 +876,10 @@ mod tests {
         })
         .expect_err("scaled")
         .to_string();
-        assert!(e.contains("field `tracker_to_bracket`") && e.contains("not rigid"), "{e}");
+        assert!(
+            e.contains("field `tracker_to_bracket`") && e.contains("not rigid"),
+            "{e}"
+        );
         let e = with(|v| v["tracker_to_bracket"] = rows(&b))
             .expect_err("both")
             .to_string();
@@ -895,11 +903,23 @@ mod tests {
         let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
         assert_eq!(again, meta);
         for (bad, says) in [
-            (serde_json::json!({"1": "c1.igs.mha"}), "no recording for curve 2"),
-            (serde_json::json!({"1": "a", "2": "b", "3": "c"}), "curve \"3\""),
+            (
+                serde_json::json!({"1": "c1.igs.mha"}),
+                "no recording for curve 2",
+            ),
+            (
+                serde_json::json!({"1": "a", "2": "b", "3": "c"}),
+                "curve \"3\"",
+            ),
             (serde_json::json!({"1": "../a.mha", "2": "b"}), "inside it"),
-            (serde_json::json!({"1": "/abs/a.mha", "2": "b"}), "inside it"),
-            (serde_json::json!({"1": {"video": "a", "trakcer": "t"}, "2": "b"}), "\"trakcer\""),
+            (
+                serde_json::json!({"1": "/abs/a.mha", "2": "b"}),
+                "inside it",
+            ),
+            (
+                serde_json::json!({"1": {"video": "a", "trakcer": "t"}, "2": "b"}),
+                "\"trakcer\"",
+            ),
             (serde_json::json!(["a", "b"]), "must be an object"),
         ] {
             let e = with(|v| v["recordings"] = bad.clone())
@@ -911,12 +931,22 @@ mod tests {
 
     #[test]
     fn transform_names() {
-        assert_eq!(transform_name("ProbeToReference").unwrap(), "ProbeToReference");
+        assert_eq!(
+            transform_name("ProbeToReference").unwrap(),
+            "ProbeToReference"
+        );
         assert_eq!(
             transform_name("ProbeToReferenceTransform").unwrap(),
             "ProbeToReference"
         );
-        for bad in ["", "Probe", "ToReference", "ProbeTo", "Probe To Ref", "1ToX"] {
+        for bad in [
+            "",
+            "Probe",
+            "ToReference",
+            "ProbeTo",
+            "Probe To Ref",
+            "1ToX",
+        ] {
             assert!(transform_name(bad).is_err(), "{bad}");
         }
     }

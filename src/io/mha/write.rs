@@ -59,8 +59,12 @@ impl SequenceWriter {
         compressed: bool,
         global: Vec<(String, String)>,
     ) -> Result<Self> {
-        if width == 0 || height == 0 {
-            return Err(Error::file(path, "a sequence file needs non-empty frames"));
+        // 0×0: frames without pixels (a tracker recorded on its own, as PLUS writes it).
+        if (width == 0) != (height == 0) {
+            return Err(Error::file(
+                path,
+                "a sequence file's frames have both sides, or none (a tracker's)",
+            ));
         }
         let path = &crate::io::regular_target(path)?;
         let data_tmp = temp_sibling(&path.with_extension("pixels"));
