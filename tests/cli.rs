@@ -771,11 +771,7 @@ fn simulate_then_calibrate_validates_against_schema() {
         String::from_utf8_lossy(&o.stderr)
     );
     let stdout = String::from_utf8_lossy(&o.stdout);
-    let last = stdout
-        .lines()
-        .filter(|l| !l.starts_with("  "))
-        .last()
-        .unwrap_or("");
+    let last = stdout.lines().rfind(|l| !l.starts_with("  ")).unwrap_or("");
     assert!(last.starts_with("verdict: fail"), "{stdout}");
     let p: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&out2).expect("result")).expect("json");

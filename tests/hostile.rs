@@ -303,7 +303,7 @@ fn frame_formats_are_read_by_rule() {
 
 /// Inputs at the edge of what is accepted: each is refused with one line, or calibrated
 /// with a result that validates against the schema (no `null` where a number belongs, no
-/// exit 0 with a non-finite answer).
+/// exit 0 with a non-finite answer) — exit 3 when its verdict is `fail`.
 #[test]
 fn edge_cases_are_refused_or_give_a_valid_result() {
     let d = scratch("edges");
@@ -357,6 +357,14 @@ fn edge_cases_are_refused_or_give_a_valid_result() {
             Some(0) => {
                 assert!(!name.contains("(refused"), "{name}: accepted");
                 common::validate(&common::json(&out))
+            }
+            // Calibrated, and judged not usable (a geometry that does not fit the frames):
+            // the result is written and says so.
+            Some(3) => {
+                assert!(!name.contains("(refused"), "{name}: accepted");
+                let v = common::json(&out);
+                common::validate(&v);
+                assert_eq!(v["verdict"]["status"], "fail", "{name}: {}", v["verdict"]);
             }
             Some(1) => {
                 let errors = stderr.lines().filter(|l| l.starts_with("error")).count();

@@ -178,7 +178,10 @@ fn replay_gives_the_offline_answers() {
 /// the answers without it.
 #[test]
 fn a_given_lag_is_applied_live_as_offline() {
+    // The robot sweeps the probe along the curve: a lag then moves each frame's pose
+    // (a probe held still against the breast hides it, docs/estimation.md).
     let mut sim = SimConfig::new(Fidelity::Realistic, 2, 6);
+    sim.motion.sweep_mm = 10.0;
     sim.lag_s = 0.065;
     sim.meta.tracker_lag_s = 0.065;
     let (ds, raw, _dir) = rig_folder(&sim, "given-lag");
@@ -194,12 +197,18 @@ fn a_given_lag_is_applied_live_as_offline() {
     let mut unlagged = ds.clone();
     unlagged.meta.tracker_lag_s = 0.0;
     let without = calibrate(&unlagged, &cfg, &Default::default()).expect("without");
-    let tre = |c: &Calibration| c.evaluation.cross_cycle.expect("cross").tre_mm;
+    let rot = |c: &Calibration| {
+        c.truth
+            .as_ref()
+            .and_then(|t| t.rotation_error_deg_median)
+            .expect("truth")
+    };
+    // Measured (seed 6): 0.17° with the lag given, 1.2° without.
     assert!(
-        tre(&offline) < tre(&without),
-        "with the lag {} mm, without {} mm",
-        tre(&offline),
-        tre(&without)
+        rot(&offline) < 0.3 && rot(&without) > 2.0 * rot(&offline),
+        "rotation error median with the lag {}°, without {}°",
+        rot(&offline),
+        rot(&without)
     );
 }
 
