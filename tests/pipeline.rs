@@ -488,6 +488,16 @@ fn the_verdict_names_the_usual_mistakes() {
         !v.hints.iter().any(|h| h.contains("measure marker")),
         "a hidden ball blamed on a position: {v:?}"
     );
+    // Breaths of 90 frames cut as if they lasted 75: the markers' motion says so.
+    let mut ds = base.clone();
+    ds.meta.frames_per_cycle = 75;
+    let v = judge(&ds);
+    assert!(v.status >= Status::Check, "{v:?}");
+    has(
+        &v,
+        &["repeat their motion every", "not the frames_per_cycle = 75"],
+    );
+    has(&v, &["set frames_per_cycle"]);
     // A curve with no frames: not usable.
     let mut ds = base.clone();
     ds.frames.retain(|f| f.sequence == 1);

@@ -68,6 +68,9 @@ pub const MARKER_OFF_CHECK_MM: f64 = 0.5;
 /// …consistently: the frames' spacing errors of that marker scatter by at most this (mm,
 /// median absolute deviation).
 pub const MARKER_OFF_SCATTER_MM: f64 = 0.2;
+/// The probe's motion repeating at a period further than this share from
+/// `frames_per_cycle`: the breaths are not what the phases assume.
+pub const BREATH_MISMATCH: f64 = 0.1;
 /// Frames left out for want of a tracker pose: above this share `check`.
 pub const LEFT_OUT_CHECK: f64 = 0.05;
 
@@ -104,6 +107,7 @@ pub fn verdict(ds: &Dataset, cal: &Calibration, detections: Option<&[Vec<Detecti
     solved(cal, &mut v);
     accuracy(cal, &mut v);
     spacing(ds, cal, detections, &mut v);
+    breath(ds, cal, &mut v);
     warnings(ds, cal, &mut v);
     Verdict {
         status: v.status,
@@ -400,6 +404,108 @@ fn spacing(
                     "check image.mm_per_px / image_to_probe (the pixel spacing): a spacing {:.1} % too {} gives this",
                     100.0 * (scale - 1.0).abs(),
                     if scale > 1.0 { "large" } else { "small" }
+                )),
+            );
+        }
+    }
+}
+
+/// The breath the markers show against the `frames_per_cycle` the phases assume (phase =
+/// frame mod frames_per_cycle). The balls ride on the breast: the mean of a frame's balls in
+/// the bracket frame moves with the breath alone (a robot sweeping the probe along the curve
+/// does not move them). The lag, in frames, at which that motion best repeats: its
+/// autocorrelation over the sequence (frames with every ball found), the first peak within
+/// 90 % of the highest, searched from half to twice `frames_per_cycle`.
+fn breath(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
+    let fpc = ds.meta.frames_per_cycle as usize;
+    if fpc < 4 {
+        return;
+    }
+    let g = &ds.meta.image;
+    for seq in 1..=2u8 {
+        let mut xs: Vec<Option<Vector3<f64>>> = cal
+            .frames
+            .iter()
+            .filter(|f| f.sequence == seq)
+            .map(|f| {
+                if f.found() < f.markers.len() || f.markers.is_empty() {
+                    return None;
+                }
+                let sum = f
+                    .markers
+                    .iter()
+                    .flatten()
+                    .map(|m| crate::geometry::bracket_point(&f.image_to_bracket, g, m[0], m[1]))
+                    .sum::<Vector3<f64>>();
+                Some(sum / f.markers.len() as f64)
+            })
+            .collect();
+        let n = xs.len();
+        let present = xs.iter().flatten().count();
+        // Lags up to three quarters of the sequence (a quarter of it still overlaps).
+        let hi = (2 * fpc).min(3 * n / 4);
+        let lo = fpc / 2;
+        if hi <= lo + 2 || present < n / 2 {
+            continue;
+        }
+        // Mean and linear drift out (over the frames that have their balls).
+        let pts: Vec<(f64, Vector3<f64>)> = xs
+            .iter()
+            .enumerate()
+            .filter_map(|(i, x)| x.map(|x| (i as f64, x)))
+            .collect();
+        let m = pts.len() as f64;
+        let tm = pts.iter().map(|p| p.0).sum::<f64>() / m;
+        let mean = pts.iter().map(|p| p.1).sum::<Vector3<f64>>() / m;
+        let stt: f64 = pts.iter().map(|p| (p.0 - tm).powi(2)).sum();
+        let slope = pts
+            .iter()
+            .map(|(t, x)| (x - mean) * (t - tm))
+            .sum::<Vector3<f64>>()
+            / stt.max(1e-12);
+        for (i, x) in xs.iter_mut().enumerate() {
+            if let Some(x) = x {
+                *x -= mean + slope * (i as f64 - tm);
+            }
+        }
+        let energy = xs.iter().flatten().map(|x| x.norm_squared()).sum::<f64>() / m;
+        // Less than 0.1 mm RMS of motion: no breath to read.
+        if energy <= 0.01 {
+            continue;
+        }
+        let r = |lag: usize| -> f64 {
+            let (mut s, mut k) = (0.0, 0usize);
+            for i in 0..n - lag {
+                if let (Some(a), Some(b)) = (xs[i], xs[i + lag]) {
+                    s += a.dot(&b);
+                    k += 1;
+                }
+            }
+            if k == 0 {
+                f64::MIN
+            } else {
+                s / k as f64 / energy
+            }
+        };
+        let rs: Vec<(usize, f64)> = (lo..=hi).map(|l| (l, r(l))).collect();
+        let best = rs.iter().map(|x| x.1).fold(f64::MIN, f64::max);
+        if best < 0.5 {
+            continue;
+        }
+        let peak = rs
+            .windows(3)
+            .find(|w| w[1].1 >= w[0].1 && w[1].1 >= w[2].1 && w[1].1 >= 0.9 * best)
+            .map(|w| w[1].0);
+        let Some(period) = peak else { continue };
+        if (period as f64 / fpc as f64 - 1.0).abs() > BREATH_MISMATCH {
+            v.add(
+                Status::Check,
+                format!(
+                    "curve C{seq}'s markers repeat their motion every {period} frames ({:.2} s), not the frames_per_cycle = {fpc} frames each breath is assumed to last",
+                    period as f64 / ds.meta.fps
+                ),
+                Some(format!(
+                    "set frames_per_cycle to the breath's length in frames (about {period} here): phase = frame mod frames_per_cycle pairs frames of the same breath state only when every breath lasts that long"
                 )),
             );
         }
