@@ -70,21 +70,7 @@ pub const MAX_IMAGE_TO_PROBE_SHEAR_DEG: f64 = 0.5;
 /// [`MAX_IMAGE_TO_PROBE_SHEAR_DEG`] from perpendicular, or it mirrors (a rotation times a
 /// positive scale per axis is right-handed).
 pub fn check_image_to_probe(m: &Matrix4<f64>) -> Result<(), String> {
-    if let Some(v) = m
-        .iter()
-        .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM)
-    {
-        return Err(format!(
-            "holds {}: every entry must be finite and within ±{MAX_COORDINATE_MM}",
-            crate::error::shown_number(*v)
-        ));
-    }
-    let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
-    if last != [0.0, 0.0, 0.0, 1.0] {
-        return Err(format!(
-            "its last row is {last:?}, not [0, 0, 0, 1] (a projective matrix is not a probe calibration)"
-        ));
-    }
+    check_affine(m, " (a projective matrix is not a probe calibration)")?;
     let cols: Vec<Vector3<f64>> = (0..3)
         .map(|c| Vector3::new(m[(0, c)], m[(1, c)], m[(2, c)]))
         .collect();
@@ -368,10 +354,10 @@ impl Bracket {
     }
 }
 
-/// Why a matrix is not a rigid motion: not finite or translation beyond
-/// ±[`MAX_COORDINATE_MM`], last row not `0 0 0 1`, `RᵀR` further than 1e-3 from the
-/// identity, or a mirror.
-pub fn check_rigid(m: &Matrix4<f64>) -> Result<(), String> {
+/// Why a homogeneous matrix is not an affine map sonocal takes: an entry not finite or
+/// beyond ±[`MAX_COORDINATE_MM`], or a last row other than `0 0 0 1` (`why_last` says what a
+/// projective one is not).
+fn check_affine(m: &Matrix4<f64>, why_last: &str) -> Result<(), String> {
     if let Some(v) = m
         .iter()
         .find(|v| !v.is_finite() || v.abs() > MAX_COORDINATE_MM)
@@ -383,8 +369,18 @@ pub fn check_rigid(m: &Matrix4<f64>) -> Result<(), String> {
     }
     let last = [m[(3, 0)], m[(3, 1)], m[(3, 2)], m[(3, 3)]];
     if last != [0.0, 0.0, 0.0, 1.0] {
-        return Err(format!("its last row is {last:?}, not [0, 0, 0, 1]"));
+        return Err(format!(
+            "its last row is {last:?}, not [0, 0, 0, 1]{why_last}"
+        ));
     }
+    Ok(())
+}
+
+/// Why a matrix is not a rigid motion: not finite or translation beyond
+/// ±[`MAX_COORDINATE_MM`], last row not `0 0 0 1`, `RᵀR` further than 1e-3 from the
+/// identity, or a mirror.
+pub fn check_rigid(m: &Matrix4<f64>) -> Result<(), String> {
+    check_affine(m, "")?;
     let r = m.fixed_view::<3, 3>(0, 0).into_owned();
     let off = (r.transpose() * r - Matrix3::identity()).abs().max();
     if off > 1e-3 {

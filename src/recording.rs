@@ -272,6 +272,8 @@ pub struct Dataset {
     pub truth: Option<Truth>,
     /// Non-fatal findings while reading (e.g. quaternion norms slightly off).
     pub warnings: Vec<String>,
+    /// Frames left out because the tracker does not cover their tracker time (warned about).
+    pub frames_left_out: usize,
 }
 
 impl Dataset {

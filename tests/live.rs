@@ -155,19 +155,25 @@ fn assert_same(phases: &[LivePhase], cycles: &[LiveCycle], offline: &Calibration
     );
 }
 
-#[test]
-fn replay_gives_the_offline_answers() {
-    let (ds, raw, _dir) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
-    // Without shared-parameter estimation (live, each cycle's phases use the estimates
-    // refreshed from the cycles before it: `live_estimates_*` below).
+/// Replays the dataset into a fresh engine and checks it against the offline calibration
+/// ([`assert_same`]), without shared-parameter estimation (live, each cycle's phases use the
+/// estimates refreshed from the cycles before it: `live_estimates_*` below).
+fn replay_as_offline(ds: &Dataset, raw: &[RawPose]) -> (LiveEngine, Calibration) {
     let cfg = CalibrationConfig {
         estimate: EstimateMode::None,
         ..CalibrationConfig::default()
     };
-    let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
+    let offline = calibrate(ds, &cfg, &Default::default()).expect("offline");
     let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
-    let (phases, cycles) = replay(&mut engine, &ds, &raw);
+    let (phases, cycles) = replay(&mut engine, ds, raw);
     assert_same(&phases, &cycles, &offline);
+    (engine, offline)
+}
+
+#[test]
+fn replay_gives_the_offline_answers() {
+    let (ds, raw, _dir) = dataset_folder(2, 4, Fidelity::Realistic, "replay");
+    let (engine, _) = replay_as_offline(&ds, &raw);
     assert_eq!(engine.counts.rejected, 0);
     assert_eq!(engine.counts.phases, 180);
     assert_eq!(engine.backend().name, "cpu");
@@ -186,14 +192,8 @@ fn a_given_lag_is_applied_live_as_offline() {
     sim.meta.tracker_lag_s = 0.065;
     let (ds, raw, _dir) = rig_folder(&sim, "given-lag");
     assert_eq!(ds.meta.tracker_lag_s, 0.065, "read back from dataset.json");
-    let cfg = CalibrationConfig {
-        estimate: EstimateMode::None,
-        ..CalibrationConfig::default()
-    };
-    let offline = calibrate(&ds, &cfg, &Default::default()).expect("offline");
-    let mut engine = LiveEngine::new(ds.meta.clone(), cfg);
-    let (phases, cycles) = replay(&mut engine, &ds, &raw);
-    assert_same(&phases, &cycles, &offline);
+    let (_, offline) = replay_as_offline(&ds, &raw);
+    let cfg = offline.config;
     let mut unlagged = ds.clone();
     unlagged.meta.tracker_lag_s = 0.0;
     let without = calibrate(&unlagged, &cfg, &Default::default()).expect("without");

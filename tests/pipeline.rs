@@ -498,6 +498,25 @@ fn the_verdict_names_the_usual_mistakes() {
         &["repeat their motion every", "not the frames_per_cycle = 75"],
     );
     has(&v, &["set frames_per_cycle"]);
+    // The tracker stopped before the end of curve 1's scan: its last frames left out.
+    let mut ds = base.clone();
+    let s1: Vec<f64> = ds
+        .frames
+        .iter()
+        .filter(|f| f.sequence == 1)
+        .map(|f| f.timestamp_s)
+        .collect();
+    let stop = s1[s1.len() * 3 / 4];
+    ds.poses[0].retain(|p| p.timestamp_s < stop);
+    sonocal::io::dataset::leave_out_frames_without_pose(
+        &mut ds,
+        std::path::Path::new("frames.csv"),
+    )
+    .expect("some frames remain");
+    assert!(ds.frames_left_out > 0);
+    let v = judge(&ds);
+    assert!(v.status >= Status::Check, "{v:?}");
+    has(&v, &["frames were left out: no tracker pose at their time"]);
     // A curve with no frames: not usable.
     let mut ds = base.clone();
     ds.frames.retain(|f| f.sequence == 1);

@@ -514,33 +514,27 @@ fn breath(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
 
 /// What the recording and the calibration warned about that bears on the result.
 fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
-    for w in &ds.warnings {
-        if w.contains("unknown key") {
-            v.add(
-                Status::Check,
-                "dataset.json has a key sonocal does not know (ignored)".into(),
-                Some(w.clone()),
-            );
-        }
-        if let Some(n) = w
-            .split(" frames have no tracker pose")
-            .next()
-            .filter(|_| w.contains(" frames have no tracker pose"))
-            .and_then(|n| n.trim().parse::<usize>().ok())
-        {
-            let total = (cal.frames.len() + n).max(1);
-            if n as f64 / total as f64 > LEFT_OUT_CHECK {
-                v.add(
-                    Status::Check,
-                    format!(
-                        "{n} of {total} frames were left out: no tracker pose at their time"
-                    ),
-                    Some(
-                        "the tracker started late or stopped early, or the clocks disagree: check the timestamps, and tracker_lag_s".into(),
-                    ),
-                );
-            }
-        }
+    for w in ds
+        .warnings
+        .iter()
+        .filter(|w| w.contains(crate::io::dataset::UNKNOWN_KEY))
+    {
+        v.add(
+            Status::Check,
+            "dataset.json has a key sonocal does not know (ignored)".into(),
+            Some(w.clone()),
+        );
+    }
+    let n = ds.frames_left_out;
+    let total = (cal.frames.len() + n).max(1);
+    if n as f64 / total as f64 > LEFT_OUT_CHECK {
+        v.add(
+            Status::Check,
+            format!("{n} of {total} frames were left out: no tracker pose at their time"),
+            Some(
+                "the tracker started late or stopped early, or the clocks disagree: check the timestamps, and tracker_lag_s".into(),
+            ),
+        );
     }
     for w in &cal.warnings {
         if w.contains("residual is") || w.contains("follows the breathing") {

@@ -337,6 +337,7 @@ fn read_sequence_with(
         poses: [Vec::new(), Vec::new()],
         truth,
         warnings: Vec::new(),
+        frames_left_out: 0,
     };
     let mut next_frame = [0u32; 2];
     let (mut skipped_image, mut skipped_pose) = (Vec::new(), Vec::new());

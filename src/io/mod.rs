@@ -63,6 +63,54 @@ pub fn open_regular(path: &Path, limit: u64, what: &str) -> Result<std::fs::File
     std::fs::File::open(path).map_err(|e| Error::io(path, e))
 }
 
+/// Why a file a folder's own listing names (frames.csv's frames, dataset.json's recordings
+/// and matrix files) is not one sonocal opens: a folder cannot make it read what lies
+/// elsewhere.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NotInside {
+    /// Its name leaves the folder (a leading `/`, a `..`) or is empty.
+    Named,
+    /// There is no such file.
+    Missing,
+    /// A folder, a device or a pipe.
+    NotRegular,
+    /// A symbolic link leading out of the folder.
+    LeadsOut,
+}
+
+/// Whether `rel` names something inside a folder by its components alone (relative, no `..`).
+pub fn names_inside(rel: &Path) -> bool {
+    !rel.as_os_str().is_empty()
+        && rel.components().all(|k| {
+            matches!(
+                k,
+                std::path::Component::Normal(_) | std::path::Component::CurDir
+            )
+        })
+}
+
+/// `root/rel` when it is a regular file inside `root` (`real_root`: `root` canonicalised,
+/// once per listing), else why not.
+pub fn file_inside(
+    root: &Path,
+    real_root: &Path,
+    rel: &Path,
+) -> std::result::Result<PathBuf, NotInside> {
+    if !names_inside(rel) {
+        return Err(NotInside::Named);
+    }
+    let file = root.join(rel);
+    match std::fs::metadata(&file) {
+        Ok(m) if m.is_file() => {}
+        Ok(_) => return Err(NotInside::NotRegular),
+        Err(_) => return Err(NotInside::Missing),
+    }
+    if !std::fs::canonicalize(&file).is_ok_and(|f| f.starts_with(real_root)) {
+        return Err(NotInside::LeadsOut);
+    }
+    Ok(file)
+}
+
 /// Checks, before any work, that an input file is there and a regular file (a symlink
 /// to one is followed): a folder, a device, a pipe or a socket is refused now, not
 /// after the computation that needs it.

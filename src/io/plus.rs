@@ -97,8 +97,12 @@ fn transform(
 /// probe calibration, or fCal's `ProbeCalibrationResult` (`Transform From="Image"
 /// To="Probe"`; a `From="Probe" To="Image"` one is inverted).
 pub fn read_image_to_probe(path: &Path) -> Result<Matrix4<f64>> {
-    let text = read_text(path)?;
-    let doc = parse_doc(path, &text)?;
+    image_to_probe_of(path, &read_text(path)?)
+}
+
+/// [`read_image_to_probe`] of a file's text already read.
+pub fn image_to_probe_of(path: &Path, text: &str) -> Result<Matrix4<f64>> {
+    let doc = parse_doc(path, text)?;
     if let Some(m) = transform(&doc, path, "Image", "Probe")? {
         return Ok(m);
     }

@@ -11,45 +11,26 @@ use crate::error::{Error, Result};
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
 use crate::image::GrayView;
 use crate::io::mha::{format_transform, read_header, FrameInfo, SequenceFrames, SequenceWriter};
+use crate::io::NotInside;
 use crate::recording::{whole_ns, Dataset, DatasetMeta, FrameEntry, FrameSource, PoseSample};
 
 /// `root/rel`, refused unless it is a regular file inside `root` (the rule frames.csv's
-/// files follow).
+/// files follow, [`crate::io::file_inside`]).
 fn inside(root: &Path, rel: &Path, what: &str) -> Result<PathBuf> {
-    let meta_path = root.join("dataset.json");
     let file = root.join(rel);
     let real_root = std::fs::canonicalize(root).map_err(|e| Error::io(root, e))?;
-    match std::fs::metadata(&file) {
-        Ok(m) if m.is_file() => {}
-        Ok(_) => {
-            return Err(Error::file(
-                &meta_path,
-                format!(
-                    "field `recordings`: {what} {} is not a regular file",
-                    file.display()
-                ),
-            ))
-        }
-        Err(_) => {
-            return Err(Error::file(
-                &meta_path,
-                format!(
-                    "field `recordings`: {what} {} does not exist",
-                    file.display()
-                ),
-            ))
-        }
-    }
-    if !std::fs::canonicalize(&file).is_ok_and(|f| f.starts_with(&real_root)) {
-        return Err(Error::file(
-            &meta_path,
-            format!(
-                "field `recordings`: {what} {} leads out of the dataset folder (a symbolic link): refused",
-                file.display()
-            ),
-        ));
-    }
-    Ok(file)
+    let why = match crate::io::file_inside(root, &real_root, rel) {
+        Ok(file) => return Ok(file),
+        // dataset.json's reader checked the names.
+        Err(NotInside::Named) => "is not named inside the dataset folder",
+        Err(NotInside::NotRegular) => "is not a regular file",
+        Err(NotInside::Missing) => "does not exist",
+        Err(NotInside::LeadsOut) => "leads out of the dataset folder (a symbolic link): refused",
+    };
+    Err(Error::file(
+        root.join("dataset.json"),
+        format!("field `recordings`: {what} {} {why}", file.display()),
+    ))
 }
 
 fn frame_err(path: &Path, info: &FrameInfo, msg: impl std::fmt::Display) -> Error {
@@ -87,13 +68,13 @@ fn stamp(path: &Path, info: &FrameInfo, prev: Option<f64>) -> Result<f64> {
 
 /// The poses a file's frames carry (`<transform>Transform`), with the indices of those
 /// whose transform is INVALID.
-fn poses_of(
+fn poses_of<'a>(
     path: &Path,
-    frames: &[FrameInfo],
+    frames: impl IntoIterator<Item = &'a FrameInfo>,
     transform: &str,
     warnings: &mut Vec<String>,
 ) -> Result<(Vec<PoseSample>, Vec<usize>)> {
-    let mut poses: Vec<PoseSample> = Vec::with_capacity(frames.len());
+    let mut poses: Vec<PoseSample> = Vec::new();
     let mut invalid = Vec::new();
     for info in frames {
         let Some((q, t)) = crate::io::convert::frame_pose(path, info, transform)? else {
@@ -141,12 +122,15 @@ pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) ->
         poses: [Vec::new(), Vec::new()],
         truth: None,
         warnings,
+        frames_left_out: 0,
     };
     let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);
     for (k, rec) in recs.iter().enumerate() {
         let sequence = k as u8 + 1;
         let video = inside(root, &rec.video, &format!("curve {sequence}'s recording"))?;
-        let header = read_header(&video)?;
+        // Held once, by the frames that read from it; everything below looks through it.
+        let file = Arc::new(SequenceFrames::new(read_header(&video)?));
+        let header = file.header();
         if (header.width, header.height) != (w, h) {
             return Err(Error::file(
                 &video,
@@ -201,14 +185,11 @@ pub fn read_recordings(root: &Path, meta: DatasetMeta, warnings: Vec<String>) ->
                 }
                 (poses, Vec::new())
             }
-            None => {
-                let frames: Vec<FrameInfo> = usable.iter().map(|f| (*f).clone()).collect();
-                poses_of(&video, &frames, &transform, &mut ds.warnings)?
-            }
+            None => poses_of(&video, usable.iter().copied(), &transform, &mut ds.warnings)?,
         };
-        let file = Arc::new(SequenceFrames::new(header.clone()));
         let mut prev = None;
-        for info in usable.iter().filter(|f| !invalid.contains(&f.index)) {
+        let skip: std::collections::HashSet<usize> = invalid.iter().copied().collect();
+        for info in usable.iter().filter(|f| !skip.contains(&f.index)) {
             let timestamp_s = stamp(&video, info, prev)?;
             prev = Some(timestamp_s);
             let frame = u32::try_from(info.index)

@@ -142,6 +142,7 @@ impl LiveEngine {
                 poses: [Vec::new(), Vec::new()],
                 truth: None,
                 warnings: Vec::new(),
+                frames_left_out: 0,
             },
             solver: config.solver(),
             config,

@@ -335,5 +335,6 @@ pub fn simulate(config: &SimConfig, progress: &(dyn Fn() + Sync)) -> Dataset {
         poses: plan.poses,
         truth: Some(plan.truth),
         warnings: Vec::new(),
+        frames_left_out: 0,
     }
 }

@@ -482,13 +482,20 @@ pub(super) fn read_meta_said(path: &Path) -> anyhow::Result<sonocal::DatasetMeta
     Ok(meta)
 }
 
+/// `--meta`'s geometry when given, with its warnings (none without it).
+fn read_meta_opt(
+    meta: Option<&Path>,
+) -> anyhow::Result<(Option<sonocal::DatasetMeta>, Vec<String>)> {
+    Ok(match meta.map(read_meta).transpose()? {
+        Some((m, w)) => (Some(m), w),
+        None => (None, Vec::new()),
+    })
+}
+
 /// A dataset folder or a sequence file (with `--meta`'s geometry), the geometry's warnings
 /// first among the dataset's.
 pub(super) fn read_input(input: &Path, meta: Option<&Path>) -> anyhow::Result<sonocal::Dataset> {
-    let (meta, mut warnings) = match meta.map(read_meta).transpose()? {
-        Some((m, w)) => (Some(m), w),
-        None => (None, Vec::new()),
-    };
+    let (meta, mut warnings) = read_meta_opt(meta)?;
     let mut ds = sonocal::io::convert::read_any(input, meta)?;
     warnings.append(&mut ds.warnings);
     ds.warnings = warnings;
@@ -505,10 +512,7 @@ pub(super) fn cmd_convert(
     use sonocal::io::convert;
     match (mha::is_sequence_file(input), mha::is_sequence_file(output)) {
         (true, false) => {
-            let (meta, meta_warnings) = match meta.map(read_meta).transpose()? {
-                Some((m, w)) => (Some(m), w),
-                None => (None, Vec::new()),
-            };
+            let (meta, meta_warnings) = read_meta_opt(meta)?;
             let ds = convert::sequence_to_folder(input, meta, output, force)?;
             for w in meta_warnings.iter().chain(&ds.warnings) {
                 eprintln!("warning: {w}");

@@ -6,17 +6,16 @@
 //! eq. 4's `bracket_origin_in_tracker_mm` or a rigid `tracker_to_bracket` matrix. Keys sonocal
 //! does not know are warned about, naming the closest known one.
 
-use std::path::{Component, Path, PathBuf};
+use std::path::Path;
 
-use nalgebra::Matrix4;
 use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
-use crate::error::{shown, shown_number, Error, Result};
+use crate::error::{shown_number, Error, Result};
 use crate::geometry::{check_rigid, Bracket, ImageGeometry, ImageMap, MAX_COORDINATE_MM};
 use crate::recording::{
-    DatasetMeta, Recording, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S,
-    DEFAULT_PROBE_TRANSFORM, MAX_BALL_RADIUS_MM,
+    DatasetMeta, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S, DEFAULT_PROBE_TRANSFORM,
+    MAX_BALL_RADIUS_MM,
 };
 
 pub const FORMAT: &str = "sonocal-dataset/1";
@@ -76,40 +75,6 @@ struct MarkersFile {
     c2: Vec<[f64; 3]>,
 }
 
-/// Every key dataset.json may have, by the object it sits in.
-const KNOWN_KEYS: &[(&str, &[&str])] = &[
-    (
-        "",
-        &[
-            "format",
-            "image",
-            "image_to_probe",
-            "bracket_origin_in_tracker_mm",
-            "tracker_to_bracket",
-            "bracket_to_breast_translation_mm",
-            "markers_mm",
-            "fps",
-            "frames_per_cycle",
-            "max_pose_gap_s",
-            "ball_radius_mm",
-            "tracker_lag_s",
-            "probe_transform",
-            "recordings",
-        ],
-    ),
-    (
-        "image",
-        &[
-            "width",
-            "height",
-            "mm_per_px",
-            "origin_px",
-            "probe_thickness_mm",
-        ],
-    ),
-    ("markers_mm", &["c1", "c2"]),
-];
-
 /// Parses and checks `dataset.json`; unknown keys are ignored (see [`parse_meta_warned`]).
 pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
     parse_meta_warned(path, text).map(|(m, _)| m)
@@ -119,10 +84,113 @@ pub fn parse_meta(path: &Path, text: &str) -> Result<DatasetMeta> {
 /// (naming the closest known one: a misspelled optional key is otherwise silently its
 /// default). A matrix given as a file name is read from beside `path`.
 pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<String>)> {
-    // The path of the value that is wrong (`image.width`, `markers_mm.c1[2]`), whatever
-    // the file's layout: serde_json's line alone names nothing in a one-line file.
+    let m = deserialize(path, text)?;
+    let warnings = serde_json::from_str::<Value>(text)
+        .map(|v| unknown_keys(&v))
+        .unwrap_or_default();
+    let bad = |field: &str, why: &str| bad_field(path, field, why);
+    let finite = |field: &str, xs: &[f64]| check_finite(path, field, xs);
+    if m.format != FORMAT {
+        return Err(bad(
+            "format",
+            &format!("is {:?}, expected {FORMAT:?}", m.format),
+        ));
+    }
+    let image = image_of(path, &m)?;
+    let bracket = bracket_of(path, &m)?;
+    finite(
+        "bracket_to_breast_translation_mm",
+        &m.bracket_to_breast_translation_mm,
+    )?;
+    for (name, list) in [
+        ("markers_mm.c1", &m.markers_mm.c1),
+        ("markers_mm.c2", &m.markers_mm.c2),
+    ] {
+        if list.is_empty() || list.len() > 8 {
+            return Err(bad(name, "must list 1 to 8 markers"));
+        }
+        finite(name, &list.concat())?;
+    }
+    if !(m.fps.is_finite() && m.fps > 0.0 && m.fps <= MAX_FPS) {
+        return Err(bad(
+            "fps",
+            &format!("must be above 0 and at most {MAX_FPS}"),
+        ));
+    }
+    if m.frames_per_cycle == 0 || m.frames_per_cycle > MAX_FRAMES_PER_CYCLE {
+        return Err(bad(
+            "frames_per_cycle",
+            &format!("must be between 1 and {MAX_FRAMES_PER_CYCLE}"),
+        ));
+    }
+    let gap = m.max_pose_gap_s.unwrap_or(DEFAULT_MAX_POSE_GAP_S);
+    if !(gap.is_finite() && gap > 0.0 && gap <= MAX_POSE_GAP_S) {
+        return Err(bad(
+            "max_pose_gap_s",
+            &format!("must be above 0 and at most {MAX_POSE_GAP_S} s"),
+        ));
+    }
+    let radius = match &m.ball_radius_mm {
+        None => DEFAULT_BALL_RADIUS_MM,
+        Some(v) => match v.as_f64() {
+            Some(r) if r > 0.0 && r <= MAX_BALL_RADIUS_MM => r,
+            _ => {
+                return Err(bad(
+                    "ball_radius_mm",
+                    &format!(
+                        "is {v}; it must be a number above 0 and at most {MAX_BALL_RADIUS_MM} (mm)"
+                    ),
+                ))
+            }
+        },
+    };
+    let lag = m.tracker_lag_s.unwrap_or(0.0);
+    if !(lag.is_finite() && lag.abs() <= MAX_TRACKER_LAG_S) {
+        return Err(bad(
+            "tracker_lag_s",
+            &format!(
+                "is {}; a measured lag is within ±{MAX_TRACKER_LAG_S} s",
+                shown_number(lag)
+            ),
+        ));
+    }
+    let recordings = match &m.recordings {
+        None => None,
+        Some(v) => Some(recordings(v).map_err(|why| bad("recordings", &why))?),
+    };
+    let probe_transform = match &m.probe_transform {
+        None => DEFAULT_PROBE_TRANSFORM.to_string(),
+        Some(name) => transform_name(name).map_err(|why| bad("probe_transform", &why))?,
+    };
+    check_balls(path, radius, &image, &m.markers_mm)?;
+    let warnings = warnings
+        .into_iter()
+        .map(|w| format!("{}: {w}", path.display()))
+        .collect();
+    Ok((
+        DatasetMeta {
+            image,
+            bracket,
+            bracket_to_breast_translation_mm: m.bracket_to_breast_translation_mm,
+            markers_mm: [m.markers_mm.c1, m.markers_mm.c2],
+            fps: m.fps,
+            frames_per_cycle: m.frames_per_cycle,
+            max_pose_gap_s: gap,
+            ball_radius_mm: radius,
+            tracker_lag_s: lag,
+            probe_transform,
+            recordings,
+        },
+        warnings,
+    ))
+}
+
+/// `dataset.json` as its keys, a wrong value named by its path (`image.width`,
+/// `markers_mm.c1[2]`), whatever the file's layout: serde_json's line alone names nothing in
+/// a one-line file.
+fn deserialize(path: &Path, text: &str) -> Result<MetaFile> {
     let de = &mut serde_json::Deserializer::from_str(text);
-    let m: MetaFile = serde_path_to_error::deserialize(de).map_err(|e| {
+    serde_path_to_error::deserialize(de).map_err(|e| {
         let field = e.path().to_string();
         let e = e.into_inner();
         let msg = e.to_string();
@@ -140,31 +208,35 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             Some(at) if e.line() > 0 => Error::line(path, e.line(), format!("{what} ({at})")),
             _ => Error::file(path, what),
         }
-    })?;
-    let warnings = serde_json::from_str::<Value>(text)
-        .map(|v| unknown_keys(&v))
-        .unwrap_or_default();
-    let bad = |field: &str, why: &str| Error::file(path, format!("field `{field}`: {why}"));
-    if m.format != FORMAT {
-        return Err(bad(
-            "format",
-            &format!("is {:?}, expected {FORMAT:?}", m.format),
-        ));
+    })
+}
+
+/// An error naming the field that is wrong.
+fn bad_field(path: &Path, field: &str, why: &str) -> Error {
+    Error::file(path, format!("field `{field}`: {why}"))
+}
+
+/// Finite, and within what a rig can be (coordinates within ±MAX_COORDINATE_MM): a finite
+/// but absurd geometry (1e308 mm) would calibrate into NaN.
+fn check_finite(path: &Path, field: &str, xs: &[f64]) -> Result<()> {
+    if !xs.iter().all(|x| x.is_finite()) {
+        Err(bad_field(path, field, "must be finite numbers"))
+    } else if xs.iter().any(|x| x.abs() > MAX_COORDINATE_MM) {
+        Err(bad_field(
+            path,
+            field,
+            &format!("must be within ±{MAX_COORDINATE_MM} (mm or px)"),
+        ))
+    } else {
+        Ok(())
     }
-    // Finite, and within what a rig can be (coordinates within ±MAX_COORDINATE_MM): a
-    // finite but absurd geometry (1e308 mm) would calibrate into NaN.
-    let finite = |field: &str, xs: &[f64]| -> Result<()> {
-        if !xs.iter().all(|x| x.is_finite()) {
-            Err(bad(field, "must be finite numbers"))
-        } else if xs.iter().any(|x| x.abs() > MAX_COORDINATE_MM) {
-            Err(bad(
-                field,
-                &format!("must be within ±{MAX_COORDINATE_MM} (mm or px)"),
-            ))
-        } else {
-            Ok(())
-        }
-    };
+}
+
+/// The image's size and its map into the probe body: eq. 6's three keys, or a probe
+/// calibration's `image_to_probe` (never both).
+fn image_of(path: &Path, m: &MetaFile) -> Result<ImageGeometry> {
+    let bad = |field: &str, why: &str| bad_field(path, field, why);
+    let finite = |field: &str, xs: &[f64]| check_finite(path, field, xs);
     let (width, height) = (m.image.width, m.image.height);
     if width == 0 || height == 0 || width > 16384 || height > 16384 {
         return Err(bad("image.width/height", "must be between 1 and 16384"));
@@ -178,7 +250,7 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             ),
         ));
     }
-    let image = match (&m.image_to_probe, &m.image) {
+    Ok(match (&m.image_to_probe, &m.image) {
         (
             Some(_),
             ImageFile {
@@ -249,8 +321,14 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             }
             ImageGeometry::paper(width, height, k, c, p)
         }
-    };
-    let bracket = match (&m.bracket_origin_in_tracker_mm, &m.tracker_to_bracket) {
+    })
+}
+
+/// The bracket: eq. 4's origin, or a rigid `tracker_to_bracket` (never both).
+fn bracket_of(path: &Path, m: &MetaFile) -> Result<Bracket> {
+    let bad = |field: &str, why: &str| bad_field(path, field, why);
+    let finite = |field: &str, xs: &[f64]| check_finite(path, field, xs);
+    Ok(match (&m.bracket_origin_in_tracker_mm, &m.tracker_to_bracket) {
         (Some(o), None) => {
             finite("bracket_origin_in_tracker_mm", o)?;
             Bracket::Origin(*o)
@@ -272,71 +350,17 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
                 "is missing: give the bracket as eq. 4's origin in tracker coordinates, or as a rigid tracker_to_bracket matrix",
             ))
         }
-    };
-    finite(
-        "bracket_to_breast_translation_mm",
-        &m.bracket_to_breast_translation_mm,
-    )?;
-    for (name, list) in [
-        ("markers_mm.c1", &m.markers_mm.c1),
-        ("markers_mm.c2", &m.markers_mm.c2),
-    ] {
-        if list.is_empty() || list.len() > 8 {
-            return Err(bad(name, "must list 1 to 8 markers"));
-        }
-        finite(name, &list.concat())?;
-    }
-    if !(m.fps.is_finite() && m.fps > 0.0 && m.fps <= MAX_FPS) {
-        return Err(bad(
-            "fps",
-            &format!("must be above 0 and at most {MAX_FPS}"),
-        ));
-    }
-    if m.frames_per_cycle == 0 || m.frames_per_cycle > MAX_FRAMES_PER_CYCLE {
-        return Err(bad(
-            "frames_per_cycle",
-            &format!("must be between 1 and {MAX_FRAMES_PER_CYCLE}"),
-        ));
-    }
-    let gap = m.max_pose_gap_s.unwrap_or(DEFAULT_MAX_POSE_GAP_S);
-    if !(gap.is_finite() && gap > 0.0 && gap <= MAX_POSE_GAP_S) {
-        return Err(bad(
-            "max_pose_gap_s",
-            &format!("must be above 0 and at most {MAX_POSE_GAP_S} s"),
-        ));
-    }
-    let radius = match &m.ball_radius_mm {
-        None => DEFAULT_BALL_RADIUS_MM,
-        Some(v) => match v.as_f64() {
-            Some(r) if r > 0.0 && r <= MAX_BALL_RADIUS_MM => r,
-            _ => {
-                return Err(bad(
-                    "ball_radius_mm",
-                    &format!(
-                        "is {v}; it must be a number above 0 and at most {MAX_BALL_RADIUS_MM} (mm)"
-                    ),
-                ))
-            }
-        },
-    };
-    let lag = m.tracker_lag_s.unwrap_or(0.0);
-    if !(lag.is_finite() && lag.abs() <= MAX_TRACKER_LAG_S) {
-        return Err(bad(
-            "tracker_lag_s",
-            &format!(
-                "is {}; a measured lag is within ±{MAX_TRACKER_LAG_S} s",
-                shown_number(lag)
-            ),
-        ));
-    }
-    let recordings = match &m.recordings {
-        None => None,
-        Some(v) => Some(recordings(v).map_err(|why| bad("recordings", &why))?),
-    };
-    let probe_transform = match &m.probe_transform {
-        None => DEFAULT_PROBE_TRANSFORM.to_string(),
-        Some(name) => transform_name(name).map_err(|why| bad("probe_transform", &why))?,
-    };
+    })
+}
+
+/// The balls as the detector sees them and as they lie on the skin.
+fn check_balls(
+    path: &Path,
+    radius: f64,
+    image: &ImageGeometry,
+    markers: &MarkersFile,
+) -> Result<()> {
+    let bad = |field: &str, why: &str| bad_field(path, field, why);
     // The balls as the detector sees them: at least half a pixel, at most 128 pixels in
     // radius along each image axis.
     let spacing_key = if matches!(image.map, ImageMap::Matrix(_)) {
@@ -363,7 +387,7 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
     }
     // Steel balls cannot overlap: two markers of a curve closer than a diameter are a
     // typing error (a repeated row), and would make the curve's identities ambiguous.
-    for (name, list) in [("c1", &m.markers_mm.c1), ("c2", &m.markers_mm.c2)] {
+    for (name, list) in [("c1", &markers.c1), ("c2", &markers.c2)] {
         for (i, a) in list.iter().enumerate() {
             for (j, b) in list.iter().enumerate().skip(i + 1) {
                 let d =
@@ -383,271 +407,7 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             }
         }
     }
-    let warnings = warnings
-        .into_iter()
-        .map(|w| format!("{}: {w}", path.display()))
-        .collect();
-    Ok((
-        DatasetMeta {
-            image,
-            bracket,
-            bracket_to_breast_translation_mm: m.bracket_to_breast_translation_mm,
-            markers_mm: [m.markers_mm.c1, m.markers_mm.c2],
-            fps: m.fps,
-            frames_per_cycle: m.frames_per_cycle,
-            max_pose_gap_s: gap,
-            ball_radius_mm: radius,
-            tracker_lag_s: lag,
-            probe_transform,
-            recordings,
-        },
-        warnings,
-    ))
-}
-
-/// `recordings`: `{"1": FILE, "2": FILE}`, each FILE a tracked sequence file or
-/// `{"video": FILE, "tracker": FILE}`, names relative to the folder and inside it.
-fn recordings(v: &Value) -> std::result::Result<[Recording; 2], String> {
-    let Some(obj) = v.as_object() else {
-        return Err(
-            "must be an object naming each curve's recording: {\"1\": \"c1.igs.mha\", \"2\": \"c2.igs.mha\"}"
-                .into(),
-        );
-    };
-    if let Some(k) = obj.keys().find(|k| *k != "1" && *k != "2") {
-        return Err(format!(
-            "names curve {}: the curves are \"1\" (C1) and \"2\" (C2)",
-            shown(k)
-        ));
-    }
-    let name = |curve: &str, what: &str, v: &Value| -> std::result::Result<PathBuf, String> {
-        let Some(s) = v.as_str() else {
-            return Err(format!("curve {curve}'s {what} must be a file name"));
-        };
-        let rel = Path::new(s);
-        if s.is_empty()
-            || !rel
-                .components()
-                .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
-        {
-            return Err(format!(
-                "curve {curve}'s {what} is {}: a file named relative to the dataset folder, inside it (no leading /, no ..)",
-                shown(s)
-            ));
-        }
-        Ok(rel.to_path_buf())
-    };
-    let one = |curve: &str| -> std::result::Result<Recording, String> {
-        match obj.get(curve) {
-            None => Err(format!(
-                "names no recording for curve {curve}: both curves are needed, each its own recording (a PLUS recording holds one curve)"
-            )),
-            Some(v @ Value::String(_)) => Ok(Recording {
-                video: name(curve, "recording", v)?,
-                tracker: None,
-            }),
-            Some(Value::Object(o)) => {
-                if let Some(k) = o.keys().find(|k| *k != "video" && *k != "tracker") {
-                    return Err(format!(
-                        "curve {curve} has {}: a recording is a file, or {{\"video\": FILE, \"tracker\": FILE}}",
-                        shown(k)
-                    ));
-                }
-                Ok(Recording {
-                    video: name(
-                        curve,
-                        "video",
-                        o.get("video").unwrap_or(&Value::Null),
-                    )?,
-                    tracker: o
-                        .get("tracker")
-                        .map(|t| name(curve, "tracker", t))
-                        .transpose()?,
-                })
-            }
-            Some(_) => Err(format!(
-                "curve {curve}'s recording must be a file name, or {{\"video\": FILE, \"tracker\": FILE}}"
-            )),
-        }
-    };
-    Ok([one("1")?, one("2")?])
-}
-
-/// A PLUS transform name (`ProbeToReference`; a trailing `Transform`, as the sequence
-/// file's field has it, is taken off).
-fn transform_name(name: &str) -> std::result::Result<String, String> {
-    let n = name.strip_suffix("Transform").unwrap_or(name);
-    let ok = !n.is_empty()
-        && n.len() <= 64
-        && n.chars().all(|c| c.is_ascii_alphanumeric())
-        && n.chars().next().is_some_and(|c| c.is_ascii_alphabetic())
-        && n.find("To").is_some_and(|i| i > 0 && i + 2 < n.len());
-    if ok {
-        Ok(n.to_string())
-    } else {
-        Err(format!(
-            "is {}; it must name a PLUS transform `<From>To<To>` (letters and digits, at most 64), e.g. \"ProbeToReference\"",
-            shown(name)
-        ))
-    }
-}
-
-/// A 4×4 matrix given as 4 rows of 4 numbers or 16 numbers row-major; for
-/// `image_to_probe` also a file name beside dataset.json: a PLUS XML (device set or
-/// calibration result) or a `sonocal nwire --json` result.
-fn matrix_value(path: &Path, field: &str, v: &Value, file_allowed: bool) -> Result<Matrix4<f64>> {
-    let bad = |why: String| Error::file(path, format!("field `{field}`: {why}"));
-    let nums = |xs: &[Value]| -> Option<Vec<f64>> { xs.iter().map(Value::as_f64).collect() };
-    match v {
-        Value::Array(rows) if rows.len() == 4 && rows.iter().all(Value::is_array) => {
-            let mut flat = Vec::with_capacity(16);
-            for (r, row) in rows.iter().enumerate() {
-                let row = row.as_array().map(Vec::as_slice).unwrap_or_default();
-                match nums(row) {
-                    Some(xs) if xs.len() == 4 => flat.extend(xs),
-                    _ => {
-                        return Err(bad(format!(
-                            "row {} is not 4 numbers (a matrix is 4 rows of 4 numbers, or 16 numbers row-major)",
-                            r + 1
-                        )))
-                    }
-                }
-            }
-            Ok(Matrix4::from_row_slice(&flat))
-        }
-        Value::Array(xs) if xs.len() == 16 => match nums(xs) {
-            Some(flat) => Ok(Matrix4::from_row_slice(&flat)),
-            None => Err(bad("holds something that is not a number".into())),
-        },
-        Value::String(name) if file_allowed => matrix_file(path, field, name),
-        _ => Err(bad(format!(
-            "must be 4 rows of 4 numbers, or 16 numbers row-major{}",
-            if file_allowed {
-                ", or the name of a file beside dataset.json (a PLUS XML with ImageToProbe, or `sonocal nwire --json`'s result)"
-            } else {
-                ""
-            }
-        ))),
-    }
-}
-
-/// `image_to_probe` from a file beside dataset.json (inside its folder, as frames.csv's files).
-fn matrix_file(path: &Path, field: &str, name: &str) -> Result<Matrix4<f64>> {
-    let bad = |why: String| Error::file(path, format!("field `{field}`: {why}"));
-    let rel = Path::new(name);
-    if name.is_empty()
-        || !rel
-            .components()
-            .all(|c| matches!(c, Component::Normal(_) | Component::CurDir))
-    {
-        return Err(bad(format!(
-            "names {}: a file must be named relative to dataset.json's folder, inside it (no leading /, no ..)",
-            shown(name)
-        )));
-    }
-    let folder = path.parent().unwrap_or(Path::new("."));
-    let file = folder.join(rel);
-    let inside = std::fs::canonicalize(folder)
-        .ok()
-        .zip(std::fs::canonicalize(&file).ok())
-        .is_some_and(|(f, p)| p.starts_with(f));
-    if !inside {
-        return Err(bad(format!(
-            "names {}, which {}",
-            file.display(),
-            if file.exists() {
-                "leads out of dataset.json's folder (a symbolic link): refused"
-            } else {
-                "does not exist"
-            }
-        )));
-    }
-    let text_head = crate::io::read_text(&file, crate::io::limits::PLUS_XML, "a matrix file")?;
-    if text_head.trim_start().starts_with('<') {
-        return crate::io::plus::read_image_to_probe(&file);
-    }
-    let v: Value = serde_json::from_str(&text_head)
-        .map_err(|e| Error::line(&file, e.line().max(1), format!("not JSON or XML: {e}")))?;
-    match v.get("image_to_probe") {
-        Some(m) => matrix_value(&file, "image_to_probe", m, false),
-        None => Err(Error::file(
-            &file,
-            "has no `image_to_probe` (a `sonocal nwire --json` result has one)",
-        )),
-    }
-}
-
-/// Warnings for keys dataset.json has that sonocal does not know.
-fn unknown_keys(v: &Value) -> Vec<String> {
-    let mut out = Vec::new();
-    for (at, known) in KNOWN_KEYS {
-        let obj = if at.is_empty() {
-            v.as_object()
-        } else {
-            v.get(at).and_then(Value::as_object)
-        };
-        let Some(obj) = obj else { continue };
-        for key in obj.keys().filter(|k| !known.contains(&k.as_str())) {
-            let full = |k: &str| {
-                if at.is_empty() {
-                    k.to_string()
-                } else {
-                    format!("{at}.{k}")
-                }
-            };
-            // The closest known key anywhere in the file (a key may also sit at the wrong level).
-            let closest = KNOWN_KEYS
-                .iter()
-                .flat_map(|(a, ks)| {
-                    ks.iter().map(move |k| {
-                        (
-                            if a.is_empty() {
-                                k.to_string()
-                            } else {
-                                format!("{a}.{k}")
-                            },
-                            edit_distance(key, k),
-                        )
-                    })
-                })
-                .min_by_key(|(_, d)| *d);
-            let hint = match closest {
-                Some((name, d)) if d <= (key.len() / 3).max(2) => {
-                    format!("; did you mean `{name}`?")
-                }
-                _ => String::new(),
-            };
-            out.push(format!(
-                "unknown key {} is ignored{hint}",
-                shown(&full(key))
-            ));
-        }
-    }
-    out
-}
-
-/// Levenshtein distance between two keys (characters).
-fn edit_distance(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut row: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.chars().enumerate() {
-        let mut prev = row[0];
-        row[0] = i + 1;
-        for (j, &cb) in b.iter().enumerate() {
-            let cur = row[j + 1];
-            row[j + 1] = (prev + usize::from(ca != cb)).min(row[j] + 1).min(cur + 1);
-            prev = cur;
-        }
-    }
-    row[b.len()]
-}
-
-fn rows(m: &Matrix4<f64>) -> Value {
-    Value::Array(
-        (0..4)
-            .map(|r| Value::from((0..4).map(|c| m[(r, c)]).collect::<Vec<f64>>()))
-            .collect(),
-    )
+    Ok(())
 }
 
 /// `dataset.json` for a geometry: what [`parse_meta`] reads back as the same geometry.
@@ -717,237 +477,11 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
     serde_json::to_string_pretty(&m).unwrap_or_default()
 }
 
+#[path = "meta_values.rs"]
+mod values;
+pub use values::UNKNOWN_KEY;
+use values::{matrix_value, recordings, rows, transform_name, unknown_keys};
+
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::geometry::Pose;
-
-    #[test]
-    fn closest_key_is_named() {
-        let v: Value = serde_json::json!({"ball_radius": 1.0, "image": {"mm_per_pix": [1, 1]}, "zzz_qqq_www": 1});
-        let w = unknown_keys(&v);
-        assert!(
-            w.iter()
-                .any(|w| w.contains("\"ball_radius\"") && w.contains("`ball_radius_mm`")),
-            "{w:?}"
-        );
-        assert!(
-            w.iter()
-                .any(|w| w.contains("\"image.mm_per_pix\"") && w.contains("`image.mm_per_px`")),
-            "{w:?}"
-        );
-        assert!(
-            w.iter()
-                .any(|w| w.contains("zzz_qqq_www") && !w.contains("did you mean")),
-            "{w:?}"
-        );
-        assert_eq!(edit_distance("kitten", "sitting"), 3);
-    }
-
-    fn with(edit: impl Fn(&mut Value)) -> Result<(DatasetMeta, Vec<String>)> {
-        let mut v: Value =
-            serde_json::from_str(&meta_json(&DatasetMeta::paper_default())).expect("json");
-        edit(&mut v);
-        parse_meta_warned(Path::new("dataset.json"), &v.to_string())
-    }
-
-    fn angled(scale: [f64; 3]) -> Matrix4<f64> {
-        let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.5, 1.2);
-        let mut m = Matrix4::identity();
-        for c in 0..3 {
-            for k in 0..3 {
-                m[(k, c)] = r[(k, c)] * scale[c];
-            }
-        }
-        m[(0, 3)] = 12.5;
-        m[(1, 3)] = -40.0;
-        m[(2, 3)] = 7.0;
-        m
-    }
-
-    fn to_matrix_geometry(v: &mut Value, m: &Matrix4<f64>) {
-        let img = v["image"].as_object_mut().expect("image");
-        img.remove("mm_per_px");
-        img.remove("origin_px");
-        img.remove("probe_thickness_mm");
-        v["image_to_probe"] = rows(m);
-    }
-
-    #[test]
-    fn a_probe_calibration_matrix_is_the_geometry() {
-        let m = angled([0.078, 0.0736, 0.076]);
-        let (meta, w) = with(|v| to_matrix_geometry(v, &m)).expect("matrix geometry");
-        assert!(w.is_empty(), "{w:?}");
-        assert_eq!(meta.image.map, ImageMap::Matrix(m));
-        assert!((meta.image.mm_per_px[0] - 0.078).abs() < 1e-12);
-        assert!((meta.image.mm_per_px[1] - 0.0736).abs() < 1e-12);
-        // Written back, read back: the same geometry.
-        let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
-        assert_eq!(again, meta);
-        // 16 numbers row-major, as `sonocal nwire --json` writes it.
-        let flat: Vec<f64> = (0..16).map(|i| m[(i / 4, i % 4)]).collect();
-        let (meta16, _) = with(|v| {
-            to_matrix_geometry(v, &m);
-            v["image_to_probe"] = Value::from(flat.clone());
-        })
-        .expect("flat");
-        assert_eq!(meta16.image, meta.image);
-        // A pixel maps through the matrix at z = 0, and back.
-        let p = meta.image.image_to_probe() * meta.image.pixel_point(100.0, 200.0);
-        let back = meta
-            .image
-            .probe_to_image(&nalgebra::Vector3::new(p.x, p.y, p.z));
-        assert!((back[0] - 100.0).abs() < 1e-9 && (back[1] - 200.0).abs() < 1e-9);
-        assert!(back[2].abs() < 1e-9);
-    }
-
-    #[test]
-    fn a_matrix_that_is_not_a_probe_calibration_is_refused() {
-        let err = |m: Matrix4<f64>| {
-            with(|v| to_matrix_geometry(v, &m))
-                .expect_err("refused")
-                .to_string()
-        };
-        let mut shear = angled([0.1, 0.1, 0.1]);
-        for k in 0..3 {
-            shear[(k, 1)] += 0.02 * shear[(k, 0)];
-        }
-        let e = err(shear);
-        assert!(
-            e.contains("field `image_to_probe`") && e.contains("columns 1 and 2 are 1.146°"),
-            "{e}"
-        );
-        let mut mirror = angled([0.1, 0.1, 0.1]);
-        for k in 0..3 {
-            mirror[(k, 2)] = -mirror[(k, 2)];
-        }
-        assert!(err(mirror).contains("mirrors"), "{}", err(mirror));
-        let mut flat = angled([0.1, 0.1, 0.1]);
-        for k in 0..3 {
-            flat[(k, 2)] = 0.0;
-        }
-        assert!(err(flat).contains("column 3 is zero"), "{}", err(flat));
-        let mut projective = angled([0.1, 0.1, 0.1]);
-        projective[(3, 0)] = 0.001;
-        assert!(err(projective).contains("last row"), "{}", err(projective));
-        // Both maps at once: which one is meant is not guessed.
-        let e = with(|v| v["image_to_probe"] = rows(&angled([0.1, 0.1, 0.1])))
-            .expect_err("both")
-            .to_string();
-        assert!(e.contains("replaces eq. 6's three"), "{e}");
-        // A pixel spacing that makes the balls too small or large for the detector names it.
-        let e = err(angled([2.5, 2.5, 2.5]));
-        assert!(
-            e.contains("field `image_to_probe`") && e.contains("px along u"),
-            "{e}"
-        );
-    }
-
-    #[test]
-    fn a_tracked_bracket_and_a_measured_lag() {
-        let b = Pose {
-            rotation: nalgebra::UnitQuaternion::from_euler_angles(0.1, 0.2, 2.0),
-            translation: nalgebra::Vector3::new(-300.0, 20.0, 1500.0),
-        }
-        .matrix();
-        let (meta, _) = with(|v| {
-            v.as_object_mut()
-                .expect("top")
-                .remove("bracket_origin_in_tracker_mm");
-            v["tracker_to_bracket"] = rows(&b);
-            v["tracker_lag_s"] = Value::from(0.065);
-            v["probe_transform"] = Value::from("ProbeToReference");
-        })
-        .expect("bracket matrix");
-        assert_eq!(meta.bracket, Bracket::Matrix(b));
-        assert_eq!(meta.tracker_lag_s, 0.065);
-        assert_eq!(meta.probe_transform, "ProbeToReference");
-        assert_eq!(meta.tracker_time(1.0), 0.935);
-        let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
-        assert_eq!(again, meta);
-        let scaled = b * 1.01;
-        let mut scaled = scaled;
-        scaled[(3, 3)] = 1.0;
-        let e = with(|v| {
-            v.as_object_mut()
-                .expect("top")
-                .remove("bracket_origin_in_tracker_mm");
-            v["tracker_to_bracket"] = rows(&scaled);
-        })
-        .expect_err("scaled")
-        .to_string();
-        assert!(
-            e.contains("field `tracker_to_bracket`") && e.contains("not rigid"),
-            "{e}"
-        );
-        let e = with(|v| v["tracker_to_bracket"] = rows(&b))
-            .expect_err("both")
-            .to_string();
-        assert!(e.contains("keep one of the two"), "{e}");
-        let e = with(|v| v["tracker_lag_s"] = Value::from(3.0))
-            .expect_err("lag")
-            .to_string();
-        assert!(e.contains("field `tracker_lag_s`"), "{e}");
-    }
-
-    #[test]
-    fn recordings_name_both_curves_inside_the_folder() {
-        let (meta, _) = with(|v| {
-            v["recordings"] = serde_json::json!({"1": "c1.igs.mha",
-                "2": {"video": "v.igs.mha", "tracker": "sub/t.igs.mha"}})
-        })
-        .expect("recordings");
-        let r = meta.recordings.clone().expect("some");
-        assert_eq!(r[0].video, PathBuf::from("c1.igs.mha"));
-        assert_eq!(r[1].tracker, Some(PathBuf::from("sub/t.igs.mha")));
-        let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
-        assert_eq!(again, meta);
-        for (bad, says) in [
-            (
-                serde_json::json!({"1": "c1.igs.mha"}),
-                "no recording for curve 2",
-            ),
-            (
-                serde_json::json!({"1": "a", "2": "b", "3": "c"}),
-                "curve \"3\"",
-            ),
-            (serde_json::json!({"1": "../a.mha", "2": "b"}), "inside it"),
-            (
-                serde_json::json!({"1": "/abs/a.mha", "2": "b"}),
-                "inside it",
-            ),
-            (
-                serde_json::json!({"1": {"video": "a", "trakcer": "t"}, "2": "b"}),
-                "\"trakcer\"",
-            ),
-            (serde_json::json!(["a", "b"]), "must be an object"),
-        ] {
-            let e = with(|v| v["recordings"] = bad.clone())
-                .expect_err("refused")
-                .to_string();
-            assert!(e.contains("field `recordings`") && e.contains(says), "{e}");
-        }
-    }
-
-    #[test]
-    fn transform_names() {
-        assert_eq!(
-            transform_name("ProbeToReference").unwrap(),
-            "ProbeToReference"
-        );
-        assert_eq!(
-            transform_name("ProbeToReferenceTransform").unwrap(),
-            "ProbeToReference"
-        );
-        for bad in [
-            "",
-            "Probe",
-            "ToReference",
-            "ProbeTo",
-            "Probe To Ref",
-            "1ToX",
-        ] {
-            assert!(transform_name(bad).is_err(), "{bad}");
-        }
-    }
-}
+#[path = "meta_tests.rs"]
+mod tests;

@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 use crate::error::{shown_number, Error, Result};
 use crate::geometry::{check_quaternion, Pose, QuatCheck};
 use crate::image::GrayImage;
-use crate::io::{limits, read_text};
+use crate::io::{limits, read_text, NotInside};
 use crate::recording::{Dataset, FrameEntry, FrameSource, PoseSample, Truth};
 
 /// Bounds that keep a hostile file from asking for absurd allocations.
@@ -184,52 +184,25 @@ pub fn parse_frames(root: &Path, frames_path: &Path, text: &str) -> Result<Vec<F
         if c[3].is_empty() {
             return Err(Error::line(frames_path, line, "field `file` is empty"));
         }
-        let rel = Path::new(c[3]);
-        if !rel.components().all(|k| {
-            matches!(
-                k,
-                std::path::Component::Normal(_) | std::path::Component::CurDir
-            )
-        }) {
-            return Err(Error::line(
-                frames_path,
-                line,
-                format!(
-                    "field `file` is {}: it must be a path inside the dataset folder, relative to it (no leading /, no ..)",
-                    crate::error::shown(c[3])
-                ),
-            ));
-        }
-        let file = root.join(rel);
-        match std::fs::metadata(&file) {
-            Ok(m) if m.is_file() => {}
-            Ok(_) => {
-                return Err(Error::line(
-                    frames_path,
-                    line,
-                    format!(
-                        "frame file {} is not a regular file (a folder, a device or a pipe)",
-                        file.display()
-                    ),
-                ))
-            }
-            Err(_) => {
-                return Err(Error::line(
-                    frames_path,
-                    line,
-                    format!("frame file {} does not exist", file.display()),
-                ))
-            }
-        }
-        if !std::fs::canonicalize(&file).is_ok_and(|f| f.starts_with(&real_root)) {
-            return Err(Error::line(
-                frames_path,
-                line,
-                format!(
-                    "frame file {} leads out of the dataset folder (a symbolic link): refused",
-                    file.display()
-                ),
-            ));
+        let file = root.join(c[3]);
+        let why = match crate::io::file_inside(root, &real_root, Path::new(c[3])) {
+            Ok(_) => None,
+            Err(NotInside::Named) => Some(format!(
+                "field `file` is {}: it must be a path inside the dataset folder, relative to it (no leading /, no ..)",
+                crate::error::shown(c[3])
+            )),
+            Err(NotInside::NotRegular) => Some(format!(
+                "frame file {} is not a regular file (a folder, a device or a pipe)",
+                file.display()
+            )),
+            Err(NotInside::Missing) => Some(format!("frame file {} does not exist", file.display())),
+            Err(NotInside::LeadsOut) => Some(format!(
+                "frame file {} leads out of the dataset folder (a symbolic link): refused",
+                file.display()
+            )),
+        };
+        if let Some(why) = why {
+            return Err(Error::line(frames_path, line, why));
         }
         if !seen.insert((sequence, frame)) {
             return Err(Error::line(
@@ -301,6 +274,7 @@ pub fn read_dataset(root: &Path) -> Result<Dataset> {
             poses,
             truth: None,
             warnings,
+            frames_left_out: 0,
         }
     };
     let truth_path = root.join("truth.json");
@@ -377,6 +351,7 @@ pub fn leave_out_frames_without_pose(ds: &mut Dataset, file: &Path) -> Result<()
         if lost.len() > 8 { ", …" } else { "" },
         lost[0].1
     ));
+    ds.frames_left_out += lost.len();
     let drop: HashSet<usize> = lost.iter().map(|(i, _)| *i).collect();
     let mut k = 0;
     ds.frames.retain(|_| {
@@ -388,33 +363,27 @@ pub fn leave_out_frames_without_pose(ds: &mut Dataset, file: &Path) -> Result<()
 
 /// Pixels of one frame, checked against the dataset's image size.
 pub fn load_frame(ds: &Dataset, f: &FrameEntry) -> Result<std::sync::Arc<GrayImage>> {
+    // A file's error names the frame it is.
+    let of_frame = |e: Error| match e {
+        Error::File { path, msg } => Error::Frame {
+            path,
+            sequence: f.sequence,
+            frame: f.frame,
+            msg,
+        },
+        other => other,
+    };
     let img = match &f.source {
         FrameSource::Memory(img) => img.clone(),
         FrameSource::Sequence { file, index } => {
-            std::sync::Arc::new(file.frame(*index).map_err(|e| match e {
-                Error::File { path, msg } => Error::Frame {
-                    path,
-                    sequence: f.sequence,
-                    frame: f.frame,
-                    msg,
-                },
-                other => other,
-            })?)
+            std::sync::Arc::new(file.frame(*index).map_err(of_frame)?)
         }
         FrameSource::File(path) => std::sync::Arc::new(
             crate::io::png::read_gray8_sized(
                 path,
                 Some((ds.meta.image.width as usize, ds.meta.image.height as usize)),
             )
-            .map_err(|e| match e {
-                Error::File { path, msg } => Error::Frame {
-                    path,
-                    sequence: f.sequence,
-                    frame: f.frame,
-                    msg,
-                },
-                other => other,
-            })?,
+            .map_err(of_frame)?,
         ),
     };
     let (w, h) = (ds.meta.image.width as usize, ds.meta.image.height as usize);

@@ -67,6 +67,7 @@ pub fn simulate_to_folder(
             poses: plan.poses.clone(),
             truth: Some(plan.truth.clone()),
             warnings: Vec::new(),
+            frames_left_out: 0,
         };
         write_tables(staging, &ds)
     })

@@ -202,6 +202,11 @@ impl SequenceFrames {
         &self.header.path
     }
 
+    /// The file's header, as read and checked.
+    pub fn header(&self) -> &SequenceHeader {
+        &self.header
+    }
+
     /// The pixels of frame `index`.
     pub fn frame(&self, index: usize) -> Result<GrayImage> {
         let taken = {

@@ -1,0 +1,237 @@
+//! Tests of dataset.json's reader (`meta.rs`).
+
+use super::values::edit_distance;
+use super::*;
+use crate::geometry::Pose;
+use nalgebra::Matrix4;
+use std::path::PathBuf;
+
+#[test]
+fn closest_key_is_named() {
+    let v: Value =
+        serde_json::json!({"ball_radius": 1.0, "image": {"mm_per_pix": [1, 1]}, "zzz_qqq_www": 1});
+    let w = unknown_keys(&v);
+    assert!(
+        w.iter()
+            .any(|w| w.contains("\"ball_radius\"") && w.contains("`ball_radius_mm`")),
+        "{w:?}"
+    );
+    assert!(
+        w.iter()
+            .any(|w| w.contains("\"image.mm_per_pix\"") && w.contains("`image.mm_per_px`")),
+        "{w:?}"
+    );
+    assert!(
+        w.iter()
+            .any(|w| w.contains("zzz_qqq_www") && !w.contains("did you mean")),
+        "{w:?}"
+    );
+    assert_eq!(edit_distance("kitten", "sitting"), 3);
+}
+
+fn with(edit: impl Fn(&mut Value)) -> Result<(DatasetMeta, Vec<String>)> {
+    let mut v: Value =
+        serde_json::from_str(&meta_json(&DatasetMeta::paper_default())).expect("json");
+    edit(&mut v);
+    parse_meta_warned(Path::new("dataset.json"), &v.to_string())
+}
+
+fn angled(scale: [f64; 3]) -> Matrix4<f64> {
+    let r = nalgebra::Rotation3::from_euler_angles(0.3, -0.5, 1.2);
+    let mut m = Matrix4::identity();
+    for c in 0..3 {
+        for k in 0..3 {
+            m[(k, c)] = r[(k, c)] * scale[c];
+        }
+    }
+    m[(0, 3)] = 12.5;
+    m[(1, 3)] = -40.0;
+    m[(2, 3)] = 7.0;
+    m
+}
+
+fn to_matrix_geometry(v: &mut Value, m: &Matrix4<f64>) {
+    let img = v["image"].as_object_mut().expect("image");
+    img.remove("mm_per_px");
+    img.remove("origin_px");
+    img.remove("probe_thickness_mm");
+    v["image_to_probe"] = rows(m);
+}
+
+#[test]
+fn a_probe_calibration_matrix_is_the_geometry() {
+    let m = angled([0.078, 0.0736, 0.076]);
+    let (meta, w) = with(|v| to_matrix_geometry(v, &m)).expect("matrix geometry");
+    assert!(w.is_empty(), "{w:?}");
+    assert_eq!(meta.image.map, ImageMap::Matrix(m));
+    assert!((meta.image.mm_per_px[0] - 0.078).abs() < 1e-12);
+    assert!((meta.image.mm_per_px[1] - 0.0736).abs() < 1e-12);
+    // Written back, read back: the same geometry.
+    let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
+    assert_eq!(again, meta);
+    // 16 numbers row-major, as `sonocal nwire --json` writes it.
+    let flat: Vec<f64> = (0..16).map(|i| m[(i / 4, i % 4)]).collect();
+    let (meta16, _) = with(|v| {
+        to_matrix_geometry(v, &m);
+        v["image_to_probe"] = Value::from(flat.clone());
+    })
+    .expect("flat");
+    assert_eq!(meta16.image, meta.image);
+    // A pixel maps through the matrix at z = 0, and back.
+    let p = meta.image.image_to_probe() * meta.image.pixel_point(100.0, 200.0);
+    let back = meta
+        .image
+        .probe_to_image(&nalgebra::Vector3::new(p.x, p.y, p.z));
+    assert!((back[0] - 100.0).abs() < 1e-9 && (back[1] - 200.0).abs() < 1e-9);
+    assert!(back[2].abs() < 1e-9);
+}
+
+#[test]
+fn a_matrix_that_is_not_a_probe_calibration_is_refused() {
+    let err = |m: Matrix4<f64>| {
+        with(|v| to_matrix_geometry(v, &m))
+            .expect_err("refused")
+            .to_string()
+    };
+    let mut shear = angled([0.1, 0.1, 0.1]);
+    for k in 0..3 {
+        shear[(k, 1)] += 0.02 * shear[(k, 0)];
+    }
+    let e = err(shear);
+    assert!(
+        e.contains("field `image_to_probe`") && e.contains("columns 1 and 2 are 1.146°"),
+        "{e}"
+    );
+    let mut mirror = angled([0.1, 0.1, 0.1]);
+    for k in 0..3 {
+        mirror[(k, 2)] = -mirror[(k, 2)];
+    }
+    assert!(err(mirror).contains("mirrors"), "{}", err(mirror));
+    let mut flat = angled([0.1, 0.1, 0.1]);
+    for k in 0..3 {
+        flat[(k, 2)] = 0.0;
+    }
+    assert!(err(flat).contains("column 3 is zero"), "{}", err(flat));
+    let mut projective = angled([0.1, 0.1, 0.1]);
+    projective[(3, 0)] = 0.001;
+    assert!(err(projective).contains("last row"), "{}", err(projective));
+    // Both maps at once: which one is meant is not guessed.
+    let e = with(|v| v["image_to_probe"] = rows(&angled([0.1, 0.1, 0.1])))
+        .expect_err("both")
+        .to_string();
+    assert!(e.contains("replaces eq. 6's three"), "{e}");
+    // A pixel spacing that makes the balls too small or large for the detector names it.
+    let e = err(angled([2.5, 2.5, 2.5]));
+    assert!(
+        e.contains("field `image_to_probe`") && e.contains("px along u"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_tracked_bracket_and_a_measured_lag() {
+    let b = Pose {
+        rotation: nalgebra::UnitQuaternion::from_euler_angles(0.1, 0.2, 2.0),
+        translation: nalgebra::Vector3::new(-300.0, 20.0, 1500.0),
+    }
+    .matrix();
+    let (meta, _) = with(|v| {
+        v.as_object_mut()
+            .expect("top")
+            .remove("bracket_origin_in_tracker_mm");
+        v["tracker_to_bracket"] = rows(&b);
+        v["tracker_lag_s"] = Value::from(0.065);
+        v["probe_transform"] = Value::from("ProbeToReference");
+    })
+    .expect("bracket matrix");
+    assert_eq!(meta.bracket, Bracket::Matrix(b));
+    assert_eq!(meta.tracker_lag_s, 0.065);
+    assert_eq!(meta.probe_transform, "ProbeToReference");
+    assert_eq!(meta.tracker_time(1.0), 0.935);
+    let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
+    assert_eq!(again, meta);
+    let scaled = b * 1.01;
+    let mut scaled = scaled;
+    scaled[(3, 3)] = 1.0;
+    let e = with(|v| {
+        v.as_object_mut()
+            .expect("top")
+            .remove("bracket_origin_in_tracker_mm");
+        v["tracker_to_bracket"] = rows(&scaled);
+    })
+    .expect_err("scaled")
+    .to_string();
+    assert!(
+        e.contains("field `tracker_to_bracket`") && e.contains("not rigid"),
+        "{e}"
+    );
+    let e = with(|v| v["tracker_to_bracket"] = rows(&b))
+        .expect_err("both")
+        .to_string();
+    assert!(e.contains("keep one of the two"), "{e}");
+    let e = with(|v| v["tracker_lag_s"] = Value::from(3.0))
+        .expect_err("lag")
+        .to_string();
+    assert!(e.contains("field `tracker_lag_s`"), "{e}");
+}
+
+#[test]
+fn recordings_name_both_curves_inside_the_folder() {
+    let (meta, _) = with(|v| {
+        v["recordings"] = serde_json::json!({"1": "c1.igs.mha",
+            "2": {"video": "v.igs.mha", "tracker": "sub/t.igs.mha"}})
+    })
+    .expect("recordings");
+    let r = meta.recordings.clone().expect("some");
+    assert_eq!(r[0].video, PathBuf::from("c1.igs.mha"));
+    assert_eq!(r[1].tracker, Some(PathBuf::from("sub/t.igs.mha")));
+    let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
+    assert_eq!(again, meta);
+    for (bad, says) in [
+        (
+            serde_json::json!({"1": "c1.igs.mha"}),
+            "no recording for curve 2",
+        ),
+        (
+            serde_json::json!({"1": "a", "2": "b", "3": "c"}),
+            "curve \"3\"",
+        ),
+        (serde_json::json!({"1": "../a.mha", "2": "b"}), "inside it"),
+        (
+            serde_json::json!({"1": "/abs/a.mha", "2": "b"}),
+            "inside it",
+        ),
+        (
+            serde_json::json!({"1": {"video": "a", "trakcer": "t"}, "2": "b"}),
+            "\"trakcer\"",
+        ),
+        (serde_json::json!(["a", "b"]), "must be an object"),
+    ] {
+        let e = with(|v| v["recordings"] = bad.clone())
+            .expect_err("refused")
+            .to_string();
+        assert!(e.contains("field `recordings`") && e.contains(says), "{e}");
+    }
+}
+
+#[test]
+fn transform_names() {
+    assert_eq!(
+        transform_name("ProbeToReference").unwrap(),
+        "ProbeToReference"
+    );
+    assert_eq!(
+        transform_name("ProbeToReferenceTransform").unwrap(),
+        "ProbeToReference"
+    );
+    for bad in [
+        "",
+        "Probe",
+        "ToReference",
+        "ProbeTo",
+        "Probe To Ref",
+        "1ToX",
+    ] {
+        assert!(transform_name(bad).is_err(), "{bad}");
+    }
+}
