@@ -39,6 +39,37 @@ pub struct DatasetMeta {
     /// The two curves' PLUS recordings, read in place (`recordings`): `[curve 1, curve 2]`.
     /// `None` for a folder with frames.csv and poses.csv.
     pub recordings: Option<[Recording; 2]>,
+    /// How a frame's breath phase is found (`breathing.phase`, default `index`).
+    pub breathing: PhaseRule,
+}
+
+/// How frames are given their breath phase (dataset.json `breathing`; docs/formats.md,
+/// "Breathing").
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum PhaseRule {
+    /// The paper's rule: phase = frame mod `frames_per_cycle`, cycle = frame div it.
+    #[default]
+    Index,
+    /// Breaths found in the recording itself: the markers' motion in the bracket frame.
+    Motion,
+    /// Breaths found in a breathing signal (a belt, a force sensor): `breathing.csv`'s
+    /// `timestamp_s,value` rows, on the frames' clock.
+    Signal {
+        /// The file it was read from, relative to the dataset folder.
+        file: PathBuf,
+        /// `[timestamp_s, value]`, strictly increasing in time.
+        samples: Arc<Vec<[f64; 2]>>,
+    },
+}
+
+impl PhaseRule {
+    pub fn name(&self) -> &'static str {
+        match self {
+            PhaseRule::Index => "index",
+            PhaseRule::Motion => "motion",
+            PhaseRule::Signal { .. } => "signal",
+        }
+    }
 }
 
 /// One curve's recording (dataset.json `recordings`): a tracked sequence file, or PLUS's
@@ -88,6 +119,7 @@ impl DatasetMeta {
             tracker_lag_s: 0.0,
             probe_transform: DEFAULT_PROBE_TRANSFORM.to_string(),
             recordings: None,
+            breathing: PhaseRule::Index,
         }
     }
 
@@ -151,6 +183,11 @@ pub struct Truth {
     pub phases: Vec<TruthPhase>,
     /// Per sequence ("1", "2"), per frame, the ball centres' pixel positions, marker 1 first.
     pub markers_px: std::collections::BTreeMap<String, Vec<Vec<[f64; 2]>>>,
+    /// Per sequence ("1", "2"), per frame, the breast's true rotation (rotation vector of
+    /// `T_M'^M`'s rotation, rad): a simulation of irregular breaths has it, and a phase is
+    /// then judged against the mean of its frames' (absent: `phases` is the truth).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub frame_rotations: std::collections::BTreeMap<String, Vec<[f64; 3]>>,
     /// How late the frames' timestamps are against the tracker's clock, s (a simulated
     /// rig's lag; absent: none).
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -189,6 +226,14 @@ impl Truth {
             .iter()
             .find(|p| p.cycle == cycle && p.phase == phase)
             .map(|p| p.rotation_vector)
+    }
+
+    /// A frame's true rotation vector, when the truth has every frame's.
+    pub fn frame_rotation(&self, sequence: u8, frame: u32) -> Option<[f64; 3]> {
+        self.frame_rotations
+            .get(&sequence.to_string())?
+            .get(frame as usize)
+            .copied()
     }
 
     pub fn markers(&self, sequence: u8, frame: u32) -> Option<&[[f64; 2]]> {
@@ -230,6 +275,30 @@ impl Truth {
             if m.iter().flatten().any(|v| !v.is_finite()) {
                 return Err(format!(
                     "markers_px[\"{}\"][{}] holds a number that is not finite",
+                    f.sequence, f.frame
+                ));
+            }
+        }
+        for (key, list) in &self.frame_rotations {
+            if key != "1" && key != "2" {
+                return Err(format!(
+                    "frame_rotations has sequence {}; only \"1\" and \"2\" exist",
+                    crate::error::shown(key)
+                ));
+            }
+            if list.iter().flatten().any(|v| !v.is_finite()) {
+                return Err(format!(
+                    "frame_rotations[\"{key}\"] holds a number that is not finite"
+                ));
+            }
+        }
+        if !self.frame_rotations.is_empty() {
+            if let Some(f) = frames
+                .iter()
+                .find(|f| self.frame_rotation(f.sequence, f.frame).is_none())
+            {
+                return Err(format!(
+                    "frame_rotations has no entry for sequence {} frame {}",
                     f.sequence, f.frame
                 ));
             }

@@ -65,18 +65,25 @@ fn realistic_accuracy_over_five_seeds() {
 
 /// The median rotation error (degrees) of the phases solved from the truth pixels.
 fn truth_pixel_rotation_median(ds: &sonocal::Dataset, seed: u64) -> f64 {
+    truth_pixel_calibration(ds, seed).0
+}
+
+/// What the truth pixels give on `ds`: the rotation error median (°) against the truth
+/// (a phase's own, or its frames' mean with irregular breaths) and the cross-cycle TRE (mm).
+fn truth_pixel_calibration(ds: &sonocal::Dataset, seed: u64) -> (f64, Option<f64>) {
     let truth = ds.truth.as_ref().expect("truth");
     let cfg = CalibrationConfig {
         seed,
         ..CalibrationConfig::default()
     };
-    let phases = solve_phases(ds, &truth_pixel_frames(ds), &cfg, &|| {});
+    let frames = truth_pixel_frames(ds);
+    let phases = solve_phases(ds, &frames, &cfg, &|| {});
     let mut e: Vec<f64> = phases
         .iter()
         .map(|p| {
             let s = p.solution.as_ref().expect("solved");
             let (_, _, rv) = sonocal::geometry::describe_rotation(cfg.rotation, &s.params);
-            let t = truth.rotation(p.cycle, p.phase).expect("truth rotation");
+            let t = sonocal::calibrate::truth_rotation(truth, &frames, p).expect("truth rotation");
             rotation_angle_between(
                 &breast_rotation(RotationMode::Unit, &rv),
                 &breast_rotation(RotationMode::Unit, &t),
@@ -86,7 +93,11 @@ fn truth_pixel_rotation_median(ds: &sonocal::Dataset, seed: u64) -> f64 {
         .collect();
     e.sort_by(f64::total_cmp);
     let n = e.len();
-    (e[(n - 1) / 2] + e[n / 2]) / 2.0
+    let eval = sonocal::calibrate::evaluate(ds, &frames, &phases, cfg.rotation);
+    (
+        (e[(n - 1) / 2] + e[n / 2]) / 2.0,
+        eval.cross_cycle.map(|c| c.tre_mm),
+    )
 }
 
 /// On `ideal` data, from the truth pixel positions, every phase's rotation is recovered
@@ -200,24 +211,12 @@ fn same_seed_same_result() {
 /// probe calibration's ImageToProbe, non-square pixels), the bracket located by a tracked
 /// reference body with its own axes, and a measured lag given in dataset.json.
 fn angled_rig(mut cfg: SimConfig, lag_s: f64) -> SimConfig {
-    use nalgebra::{Matrix4, Rotation3, UnitQuaternion, Vector3};
-    let r = Rotation3::from_euler_angles(0.35, -0.6, 1.9);
-    let scale = [0.1148, 0.1102, 0.112];
-    let mut m = Matrix4::identity();
-    for c in 0..3 {
-        for k in 0..3 {
-            m[(k, c)] = r[(k, c)] * scale[c];
-        }
-    }
-    m[(0, 3)] = 21.0;
-    m[(1, 3)] = -63.5;
-    m[(2, 3)] = 14.0;
-    cfg.meta.image = sonocal::geometry::ImageGeometry::from_matrix(640, 480, m).expect("angled");
-    let bracket = sonocal::geometry::Pose {
-        rotation: UnitQuaternion::from_euler_angles(0.2, -0.15, 2.4),
-        translation: Vector3::new(-410.0, 260.0, 1890.0),
-    };
-    cfg.meta.bracket = sonocal::geometry::Bracket::Matrix(bracket.matrix());
+    // The real rig's geometry, with regular breaths phased by index and the given lag.
+    let breaths = cfg.motion.clone();
+    sonocal::sim::family::real_rig(&mut cfg);
+    cfg.motion = breaths;
+    cfg.meta.breathing = sonocal::recording::PhaseRule::Index;
+    cfg.meta.probe_transform = sonocal::recording::DEFAULT_PROBE_TRANSFORM.into();
     cfg.meta.tracker_lag_s = lag_s;
     cfg.lag_s = lag_s;
     cfg
@@ -296,6 +295,185 @@ fn an_angled_rig_calibrates_as_well_as_the_papers() {
         "rotation median {rot}° against {floor}°"
     );
     assert!(rot <= 0.3, "rotation median {rot}°");
+}
+
+/// Issue #22's real rig, end to end: an angled probe body (ImageToProbe), a bracket with its
+/// own axes, poses `ProbeToReference`, irregular breaths (75–125 % of the period, 85–115 %
+/// of the amplitude) phased by `motion`, a 65 ms lag given in dataset.json — read from two
+/// PLUS recordings in place. Every ball found; rotations within 0.01° of what the truth
+/// pixels give on the same rig, cross-cycle TRE within 0.06 mm of theirs. The same rig
+/// phased by `index` is never a quiet `ok`: the verdict names the breaths.
+#[test]
+fn a_real_rig_calibrates_end_to_end() {
+    use sonocal::calibrate::verdict::Status;
+    use sonocal::recording::PhaseRule;
+    let seed = 3;
+    let cfg = sonocal::sim::Scenario::RealRig.config(Fidelity::Realistic, 3, seed);
+    let sim = simulate(&cfg, &|| {});
+    let d = common::scratch("real-rig");
+    let folder = d.join("rig");
+    sonocal::io::recordings::write_plus_dataset(&folder, false, &sim, true).expect("plus");
+    let mut ds = sonocal::io::dataset::read_dataset(&folder).expect("read the recordings");
+    assert!(ds.meta.recordings.is_some());
+    assert_eq!(ds.meta.probe_transform, "ProbeToReference");
+    assert_eq!(ds.meta.breathing, PhaseRule::Motion);
+    assert_eq!(ds.meta.tracker_lag_s, 0.065);
+    assert_eq!(ds.frames.len(), sim.frames.len());
+    let config = CalibrationConfig {
+        seed,
+        ..CalibrationConfig::default()
+    };
+    let cal = calibrate(&ds, &config, &Progress::default()).expect("calibration");
+    let t = cal.truth.as_ref().expect("truth");
+    let rot = t.rotation_error_deg_median.expect("rotations");
+    let cross = cal.evaluation.cross_cycle.expect("two breaths").tre_mm;
+    let (floor, floor_cross) = truth_pixel_calibration(&ds, seed);
+    let floor_cross = floor_cross.expect("two breaths");
+    let breaths = [cal.phasing.breaths[0].len(), cal.phasing.breaths[1].len()];
+    eprintln!(
+        "real rig: {breaths:?} breaths, recall {}, rotation median {rot:.4}° (truth pixels {floor:.4}°), cross-cycle TRE {cross:.4} mm (truth pixels {floor_cross:.4} mm); verdict {:?}",
+        t.recall, cal.verdict
+    );
+    assert!(breaths[0] >= 2 && breaths[1] >= 2, "{breaths:?}");
+    assert!(t.recall >= 0.99, "recall {}", t.recall);
+    assert!(
+        rot <= floor + 0.01,
+        "rotation median {rot}° against {floor}°"
+    );
+    assert!(
+        (cross - floor_cross).abs() <= 0.06,
+        "cross-cycle TRE {cross} mm against {floor_cross} mm"
+    );
+    assert_ne!(cal.verdict.status, Status::Fail, "{:?}", cal.verdict);
+    assert!(
+        !cal.verdict.reasons.iter().any(|r| r.contains("breath")),
+        "{:?}",
+        cal.verdict
+    );
+    // The phases pair frames of one breath state: the two curves' frames of a phase were
+    // truly at rotations a small fraction of the breath's 1.5° apart (the simulator's truth,
+    // not the markers), where phase = frame mod 90 pairs states far apart.
+    let pairing = pairing_mismatch_deg(&ds, &cal);
+    eprintln!("real rig: the curves' frames of a phase truly {pairing:.4}° apart (median)");
+    assert!(pairing < 0.05, "{pairing}°");
+    // Every breath listed, and every phased frame's phase within its breath.
+    for f in cal.phasing.frames.iter() {
+        if let Some(p) = f.phase {
+            assert!((0.0..=90.0).contains(&p), "{f:?}");
+        }
+    }
+
+    ds.meta.breathing = PhaseRule::Index;
+    let by_index = calibrate(&ds, &config, &Progress::default()).expect("calibration");
+    let index_pairing = pairing_mismatch_deg(&ds, &by_index);
+    eprintln!(
+        "real rig by index: frames of a phase truly {index_pairing:.4}° apart; verdict {:?}",
+        by_index.verdict
+    );
+    assert!(
+        index_pairing > 4.0 * pairing,
+        "{index_pairing}° against {pairing}°"
+    );
+    assert_ne!(by_index.verdict.status, Status::Ok);
+    assert!(
+        by_index
+            .verdict
+            .reasons
+            .iter()
+            .any(|r| r.contains("breaths last")),
+        "{:?}",
+        by_index.verdict
+    );
+}
+
+/// The median, over phases with a frame of each curve, of the angle between those two
+/// frames' true rotations (°): how far apart in breath state a phase's frames truly are.
+fn pairing_mismatch_deg(ds: &sonocal::Dataset, cal: &sonocal::calibrate::Calibration) -> f64 {
+    let truth = ds.truth.as_ref().expect("truth");
+    let mut e: Vec<f64> = cal
+        .phases
+        .iter()
+        .filter_map(|p| {
+            let [Some(a), Some(b)] = p.frames else {
+                return None;
+            };
+            let r = |i: usize| {
+                let f = &cal.frames[i];
+                let rv = truth
+                    .frame_rotation(f.sequence, f.frame)
+                    .expect("frame truth");
+                breast_rotation(RotationMode::Unit, &rv)
+            };
+            Some(rotation_angle_between(&r(a), &r(b)).to_degrees())
+        })
+        .collect();
+    e.sort_by(f64::total_cmp);
+    e[e.len() / 2]
+}
+
+/// `breathing.phase: "signal"`: a breathing belt recorded at 50 Hz on the frames' clock,
+/// its value the breast's true breathing angle with 2 % noise — a signal the markers never
+/// saw — phases the real rig's frames as well as their own motion does.
+#[test]
+fn a_breathing_signal_phases_the_frames() {
+    use sonocal::recording::PhaseRule;
+    let seed = 4;
+    let mut cfg = sonocal::sim::Scenario::RealRig.config(Fidelity::Realistic, 3, seed);
+    let plan = sonocal::sim::plan(&cfg);
+    let m = &plan.motion;
+    let rest = breast_rotation(RotationMode::Unit, &m.config.rest_rotation);
+    let mut rng = sonocal::rng::SplitMix64::derive(seed, 99);
+    let mut samples = Vec::new();
+    for seq in 1..=2u8 {
+        let start = m.sequence_start_s[seq as usize - 1];
+        let end = start + m.frames(seq) as f64 / cfg.meta.fps;
+        let mut t = start - 0.5;
+        while t < end + 0.5 {
+            let angle = rotation_angle_between(m.rotation_at(seq, t).matrix(), &rest);
+            let value = angle.to_degrees() + 0.02 * 1.5 * rng.normal();
+            samples.push([sonocal::recording::whole_ns(t + cfg.lag_s), value]);
+            t += 0.02;
+        }
+    }
+    cfg.meta.breathing = PhaseRule::Signal {
+        file: "belt.csv".into(),
+        samples: std::sync::Arc::new(samples),
+    };
+    let d = common::scratch("belt");
+    let folder = d.join("rig");
+    let sim = simulate(&cfg, &|| {});
+    sonocal::io::dataset::write_dataset(&folder, false, &sim, &|| {}).expect("write");
+    // Written as breathing.csv beside the tables, and read back from it.
+    assert!(folder.join("breathing.csv").is_file());
+    let ds = sonocal::io::dataset::read_dataset(&folder).expect("read");
+    assert!(matches!(ds.meta.breathing, PhaseRule::Signal { .. }));
+    let config = CalibrationConfig {
+        seed,
+        ..CalibrationConfig::default()
+    };
+    let by_signal = calibrate(&ds, &config, &Progress::default()).expect("signal");
+    let mut motion = ds.clone();
+    motion.meta.breathing = PhaseRule::Motion;
+    let by_motion = calibrate(&motion, &config, &Progress::default()).expect("motion");
+    let (a, b) = (
+        pairing_mismatch_deg(&ds, &by_signal),
+        pairing_mismatch_deg(&ds, &by_motion),
+    );
+    let rot = |c: &sonocal::calibrate::Calibration| {
+        c.truth
+            .as_ref()
+            .and_then(|t| t.rotation_error_deg_median)
+            .expect("rotations")
+    };
+    eprintln!(
+        "belt: frames of a phase truly {a:.4}° apart (motion {b:.4}°); rotation median {:.4}° (motion {:.4}°); breaths {:?}",
+        rot(&by_signal),
+        rot(&by_motion),
+        by_signal.phasing.breaths.iter().map(Vec::len).collect::<Vec<_>>()
+    );
+    assert!(a < 0.05, "{a}°");
+    assert!(rot(&by_signal) <= rot(&by_motion) + 0.01);
+    assert_eq!(by_signal.phasing.rule, "signal");
 }
 
 /// A ball hidden in one frame: that frame is reported with 3 of 4 markers, the other
@@ -495,7 +673,7 @@ fn the_verdict_names_the_usual_mistakes() {
     assert!(v.status >= Status::Check, "{v:?}");
     has(
         &v,
-        &["repeat their motion every", "not the frames_per_cycle = 75"],
+        &["breaths last a median", "not the frames_per_cycle = 75"],
     );
     has(&v, &["set frames_per_cycle"]);
     // The tracker stopped before the end of curve 1's scan: its last frames left out.

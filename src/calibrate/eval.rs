@@ -334,6 +334,32 @@ fn evaluation(
     }
 }
 
+/// A phase's true rotation vector: with every frame's rotation in the truth (irregular
+/// breaths), the mean of its frames' (they are near one breath state, not at one); else the
+/// truth's rotation for its cycle and phase.
+pub fn truth_rotation(
+    truth: &crate::recording::Truth,
+    frames: &[FrameMarkers],
+    p: &PhaseResult,
+) -> Option<[f64; 3]> {
+    if truth.frame_rotations.is_empty() {
+        return truth.rotation(p.cycle, p.phase);
+    }
+    let rvs: Vec<Vector3<f64>> = p
+        .frames
+        .iter()
+        .flatten()
+        .filter_map(|&i| frames.get(i))
+        .filter_map(|f| truth.frame_rotation(f.sequence, f.frame))
+        .map(Vector3::from)
+        .collect();
+    if rvs.is_empty() {
+        return None;
+    }
+    let mean = rvs.iter().sum::<Vector3<f64>>() / rvs.len() as f64;
+    Some(mean.into())
+}
+
 pub fn evaluate_truth(
     ds: &Dataset,
     frames: &[FrameMarkers],
@@ -345,7 +371,7 @@ pub fn evaluate_truth(
     let mut rot = Vec::new();
     let (mut inside, mut judged) = (0usize, 0usize);
     for (k, p) in phases.iter().enumerate() {
-        let (Some(s), Some(rv)) = (&p.solution, truth.rotation(p.cycle, p.phase)) else {
+        let (Some(s), Some(rv)) = (&p.solution, truth_rotation(truth, frames, p)) else {
             continue;
         };
         let (_, _, solved_rv) = describe_rotation(mode, &s.params);

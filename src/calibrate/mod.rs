@@ -12,6 +12,7 @@
 use nalgebra::Matrix4;
 
 pub mod backend;
+pub mod breathing;
 pub mod config;
 pub mod estimate;
 pub mod eval;
@@ -25,7 +26,8 @@ pub use backend::{Backend, BackendUsed, GpuBackend, GpuKernels};
 pub use config::{detect_frame, CalibrationConfig, ORB_MERGE_PX, RECALL_GATE_PX, TRACK_GATE_PX};
 pub use estimate::apply::{estimate_and_apply, Applied};
 pub use eval::{
-    evaluate, evaluate_truth, evaluate_with_intervals, Evaluation, MarkerRow, TruthEvaluation,
+    evaluate, evaluate_truth, evaluate_with_intervals, truth_rotation, Evaluation, MarkerRow,
+    TruthEvaluation,
 };
 pub use frames::{
     frame_chain, frames_with_markers, observations, phase_observations, FrameMarkers, PhaseResult,
@@ -170,6 +172,8 @@ pub struct Calibration {
     pub warnings: Vec<String>,
     /// Whether it is usable (judged from the recording and the result, never a truth).
     pub verdict: verdict::Verdict,
+    /// Every breath of both curves and every frame's phase.
+    pub phasing: breathing::Phasing,
 }
 
 impl Calibration {
@@ -197,15 +201,12 @@ impl Calibration {
     }
 }
 
-/// Groups frames into (cycle, phase), sorted.
-fn group_phases(ds: &Dataset, frames: &[FrameMarkers]) -> Vec<PhaseResult> {
-    let fpc = ds.meta.frames_per_cycle;
-    let mut map: std::collections::BTreeMap<(u32, u32), [Option<usize>; 2]> = Default::default();
-    for (i, f) in frames.iter().enumerate() {
-        map.entry((f.frame / fpc, f.frame % fpc)).or_default()[f.sequence as usize - 1] = Some(i);
-    }
-    map.into_iter()
-        .map(|((cycle, phase), frames)| PhaseResult {
+/// The phases of `phasing`, unsolved, sorted by (breath, phase).
+fn group_phases(phasing: &breathing::Phasing) -> Vec<PhaseResult> {
+    phasing
+        .groups
+        .iter()
+        .map(|&(cycle, phase, frames)| PhaseResult {
             cycle,
             phase,
             frames,
@@ -214,15 +215,33 @@ fn group_phases(ds: &Dataset, frames: &[FrameMarkers]) -> Vec<PhaseResult> {
         .collect()
 }
 
-/// Groups frames into (cycle, phase) and solves every phase on the CPU (on all cores).
+/// Phases the frames by the dataset's `breathing.phase` ([`breathing::phasing`]) and
+/// solves every phase on the CPU (on all cores).
 pub fn solve_phases(
     ds: &Dataset,
     frames: &[FrameMarkers],
     config: &CalibrationConfig,
     progress: &(dyn Fn() + Sync),
 ) -> Vec<PhaseResult> {
+    solve_phased(
+        ds,
+        frames,
+        &breathing::phasing(ds, frames),
+        config,
+        progress,
+    )
+}
+
+/// Solves every phase of `phasing` on the CPU (on all cores).
+pub fn solve_phased(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phasing: &breathing::Phasing,
+    config: &CalibrationConfig,
+    progress: &(dyn Fn() + Sync),
+) -> Vec<PhaseResult> {
     let fpc = ds.meta.frames_per_cycle;
-    let mut phases = group_phases(ds, frames);
+    let mut phases = group_phases(phasing);
     let solver = config.solver();
     let solutions = crate::par::map(&phases, |p| {
         let solution = solve::solve(
@@ -248,14 +267,27 @@ pub fn solve_phases_on(
     backend: Backend<'_>,
     progress: &(dyn Fn() + Sync),
 ) -> (Vec<PhaseResult>, BackendUsed) {
+    let phasing = breathing::phasing(ds, frames);
+    solve_phased_on(ds, frames, &phasing, config, backend, progress)
+}
+
+/// [`solve_phased`] with the swarm on the chosen backend.
+pub fn solve_phased_on(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phasing: &breathing::Phasing,
+    config: &CalibrationConfig,
+    backend: Backend<'_>,
+    progress: &(dyn Fn() + Sync),
+) -> (Vec<PhaseResult>, BackendUsed) {
     let Backend::Gpu { ctx, kernels } = backend else {
         return (
-            solve_phases(ds, frames, config, progress),
+            solve_phased(ds, frames, phasing, config, progress),
             BackendUsed::cpu(),
         );
     };
     let fpc = ds.meta.frames_per_cycle;
-    let mut phases = group_phases(ds, frames);
+    let mut phases = group_phases(phasing);
     let solver = config.solver();
     let obs: Vec<Vec<MarkerObservation>> = phases
         .iter()
@@ -296,7 +328,7 @@ pub fn solve_phases_on(
             used.fallback = Some(format!(
                 "the GPU swarm failed ({e}); solved on the CPU instead"
             ));
-            (solve_phases(ds, frames, config, progress), used)
+            (solve_phased(ds, frames, phasing, config, progress), used)
         }
     }
 }
@@ -362,10 +394,24 @@ pub fn calibrate_detected_on(
 ) -> Result<Calibration> {
     let nop = || {};
     let mut frames = assign_identities(ds, &detections.frames, config.detector)?;
-    let (mut phases, solved_by) =
-        solve_phases_on(ds, &frames, config, backend, progress.phase.unwrap_or(&nop));
+    let phasing = breathing::phasing(ds, &frames);
+    if phasing.groups.is_empty() && !frames.is_empty() {
+        return Err(crate::error::Error::Invalid(format!(
+            "breathing.phase {:?}: no whole breath was found in either curve, so no frame has a phase ({})",
+            phasing.rule,
+            phasing.warnings.join("; ")
+        )));
+    }
+    let (mut phases, solved_by) = solve_phased_on(
+        ds,
+        &frames,
+        &phasing,
+        config,
+        backend,
+        progress.phase.unwrap_or(&nop),
+    );
     let backend = detections.backend.then(&solved_by);
-    let mut warnings = Vec::new();
+    let mut warnings = phasing.warnings.clone();
     // The method pairs a frame of each curve per phase: with one sequence missing, every
     // phase rests on one curve's markers alone (weaker, and not the paper's method).
     for seq in 1..=2u8 {
@@ -420,6 +466,7 @@ pub fn calibrate_detected_on(
         uncertainty,
         warnings,
         verdict: verdict::Verdict::unjudged(),
+        phasing,
     };
     cal.verdict = verdict::verdict(ds, &cal, Some(&detections.frames));
     Ok(cal)

@@ -5,9 +5,10 @@
 use nalgebra::Vector3;
 use serde::Serialize;
 
+use super::breathing::motion_breaths;
 use super::Calibration;
 use crate::detect::markers::Detection;
-use crate::recording::Dataset;
+use crate::recording::{Dataset, PhaseRule};
 
 /// How usable a calibration is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Serialize)]
@@ -68,9 +69,12 @@ pub const MARKER_OFF_CHECK_MM: f64 = 0.5;
 /// …consistently: the frames' spacing errors of that marker scatter by at most this (mm,
 /// median absolute deviation).
 pub const MARKER_OFF_SCATTER_MM: f64 = 0.2;
-/// The probe's motion repeating at a period further than this share from
+/// Under `index`, a breath (found in the markers' motion) further than this share from
 /// `frames_per_cycle`: the breaths are not what the phases assume.
 pub const BREATH_MISMATCH: f64 = 0.1;
+/// Under `motion` or `signal`, a breath shorter or longer than these shares of the
+/// curve's median breath is said.
+pub const BREATH_ODD: (f64, f64) = (0.6, 1.6);
 /// Frames left out for want of a tracker pose: above this share `check`.
 pub const LEFT_OUT_CHECK: f64 = 0.05;
 
@@ -410,102 +414,73 @@ fn spacing(
     }
 }
 
-/// The breath the markers show against the `frames_per_cycle` the phases assume (phase =
-/// frame mod frames_per_cycle). The balls ride on the breast: the mean of a frame's balls in
-/// the bracket frame moves with the breath alone (a robot sweeping the probe along the curve
-/// does not move them). The lag, in frames, at which that motion best repeats: its
-/// autocorrelation over the sequence (frames with every ball found), the first peak within
-/// 90 % of the highest, searched from half to twice `frames_per_cycle`.
+/// The breaths against what the phases assume. Under `index` (phase = frame mod
+/// `frames_per_cycle`) the breaths the markers' motion shows ([`motion_breaths`]) must each
+/// last `frames_per_cycle` frames; under `motion` or `signal` each breath is phased on its
+/// own, and one far off the others (a sigh, a cough, a breath held, or two breaths the
+/// segmentation could not part) is said.
 fn breath(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
-    let fpc = ds.meta.frames_per_cycle as usize;
-    if fpc < 4 {
+    let fpc = ds.meta.frames_per_cycle as f64;
+    if fpc < 4.0 {
         return;
     }
-    let g = &ds.meta.image;
-    for seq in 1..=2u8 {
-        let mut xs: Vec<Option<Vector3<f64>>> = cal
-            .frames
-            .iter()
-            .filter(|f| f.sequence == seq)
-            .map(|f| {
-                if f.found() < f.markers.len() || f.markers.is_empty() {
-                    return None;
-                }
-                let sum = f
-                    .markers
-                    .iter()
-                    .flatten()
-                    .map(|m| crate::geometry::bracket_point(&f.image_to_bracket, g, m[0], m[1]))
-                    .sum::<Vector3<f64>>();
-                Some(sum / f.markers.len() as f64)
-            })
-            .collect();
-        let n = xs.len();
-        let present = xs.iter().flatten().count();
-        // Lags up to three quarters of the sequence (a quarter of it still overlaps).
-        let hi = (2 * fpc).min(3 * n / 4);
-        let lo = fpc / 2;
-        if hi <= lo + 2 || present < n / 2 {
+    let fps = ds.meta.fps;
+    let index = matches!(ds.meta.breathing, PhaseRule::Index);
+    let found = if index {
+        motion_breaths(ds, &cal.frames)
+    } else {
+        cal.phasing.breaths.clone()
+    };
+    for (k, breaths) in found.iter().enumerate() {
+        let seq = k + 1;
+        if breaths.is_empty() {
             continue;
         }
-        // Mean and linear drift out (over the frames that have their balls).
-        let pts: Vec<(f64, Vector3<f64>)> = xs
+        let frames: Vec<f64> = breaths.iter().map(|b| b.duration_s * fps).collect();
+        let typical = median(frames.clone());
+        let (short, long) = frames
+            .iter()
+            .fold((f64::INFINITY, 0.0f64), |(a, b), &d| (a.min(d), b.max(d)));
+        if index {
+            if (typical / fpc - 1.0).abs() > BREATH_MISMATCH {
+                v.add(
+                    Status::Check,
+                    format!(
+                        "curve C{seq}'s breaths last a median {typical:.0} frames ({:.2} s), not the frames_per_cycle = {fpc} frames each breath is assumed to last",
+                        typical / fps
+                    ),
+                    Some(format!(
+                        "set frames_per_cycle to the breath's length in frames (about {typical:.0} here), or breathing.phase to \"motion\": phase = frame mod frames_per_cycle pairs frames of the same breath state only when every breath lasts that long"
+                    )),
+                );
+            } else if frames
+                .iter()
+                .any(|d| (d / fpc - 1.0).abs() > BREATH_MISMATCH)
+            {
+                v.add(
+                    Status::Check,
+                    format!(
+                        "curve C{seq}'s breaths last {short:.0} to {long:.0} frames, not each the frames_per_cycle = {fpc} frames that phase = frame mod frames_per_cycle assumes"
+                    ),
+                    Some(
+                        "set breathing.phase to \"motion\" (or \"signal\" with a breathing belt's recording): each breath is then phased on its own".into(),
+                    ),
+                );
+            }
+        } else if let Some((b, d)) = frames
             .iter()
             .enumerate()
-            .filter_map(|(i, x)| x.map(|x| (i as f64, x)))
-            .collect();
-        let m = pts.len() as f64;
-        let tm = pts.iter().map(|p| p.0).sum::<f64>() / m;
-        let mean = pts.iter().map(|p| p.1).sum::<Vector3<f64>>() / m;
-        let stt: f64 = pts.iter().map(|p| (p.0 - tm).powi(2)).sum();
-        let slope = pts
-            .iter()
-            .map(|(t, x)| (x - mean) * (t - tm))
-            .sum::<Vector3<f64>>()
-            / stt.max(1e-12);
-        for (i, x) in xs.iter_mut().enumerate() {
-            if let Some(x) = x {
-                *x -= mean + slope * (i as f64 - tm);
-            }
-        }
-        let energy = xs.iter().flatten().map(|x| x.norm_squared()).sum::<f64>() / m;
-        // Less than 0.1 mm RMS of motion: no breath to read.
-        if energy <= 0.01 {
-            continue;
-        }
-        let r = |lag: usize| -> f64 {
-            let (mut s, mut k) = (0.0, 0usize);
-            for i in 0..n - lag {
-                if let (Some(a), Some(b)) = (xs[i], xs[i + lag]) {
-                    s += a.dot(&b);
-                    k += 1;
-                }
-            }
-            if k == 0 {
-                f64::MIN
-            } else {
-                s / k as f64 / energy
-            }
-        };
-        let rs: Vec<(usize, f64)> = (lo..=hi).map(|l| (l, r(l))).collect();
-        let best = rs.iter().map(|x| x.1).fold(f64::MIN, f64::max);
-        if best < 0.5 {
-            continue;
-        }
-        let peak = rs
-            .windows(3)
-            .find(|w| w[1].1 >= w[0].1 && w[1].1 >= w[2].1 && w[1].1 >= 0.9 * best)
-            .map(|w| w[1].0);
-        let Some(period) = peak else { continue };
-        if (period as f64 / fpc as f64 - 1.0).abs() > BREATH_MISMATCH {
+            .find(|(_, &d)| d < BREATH_ODD.0 * typical || d > BREATH_ODD.1 * typical)
+        {
             v.add(
                 Status::Check,
                 format!(
-                    "curve C{seq}'s markers repeat their motion every {period} frames ({:.2} s), not the frames_per_cycle = {fpc} frames each breath is assumed to last",
-                    period as f64 / ds.meta.fps
+                    "curve C{seq}'s breath {b} lasts {:.2} s against a median of {:.2} s",
+                    d / fps,
+                    typical / fps
                 ),
                 Some(format!(
-                    "set frames_per_cycle to the breath's length in frames (about {period} here): phase = frame mod frames_per_cycle pairs frames of the same breath state only when every breath lasts that long"
+                    "look at curve C{seq}'s breath {b} (the result's breathing.breaths): a sigh, a cough or a held breath pairs poorly with the other curve's breath {b}"
                 )),
             );
         }

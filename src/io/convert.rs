@@ -38,6 +38,12 @@ pub fn write_sequence(
     compressed: bool,
     progress: &dyn Fn(),
 ) -> Result<usize> {
+    if let crate::recording::PhaseRule::Signal { file, .. } = &ds.meta.breathing {
+        return Err(Error::Invalid(format!(
+            "this dataset's breaths come from a breathing signal ({}), which a sequence file cannot hold: convert it to a dataset folder instead",
+            file.display()
+        )));
+    }
     let one_line = |s: String| s.split_whitespace().collect::<Vec<_>>().join(" ");
     // Each frame's pose is written at its tracker time (a given lag already applied), so
     // the file's geometry says no lag: read back, each frame finds the pose written with it.

@@ -32,6 +32,8 @@ pub mod limits {
     pub const PLUS_XML: u64 = 64 << 20;
     /// An image file (a frame or `orb`'s image; PNG, JPEG, TIFF or BMP).
     pub const IMAGE: u64 = 256 << 20;
+    /// `breathing.csv`: ~4 million samples (an hour at 1 kHz).
+    pub const BREATHING_CSV: u64 = 128 << 20;
 }
 
 /// Opens `path` for reading if it is a regular file (a symlink to one is followed) of at

@@ -127,6 +127,19 @@ fn sequence_index(sequence: u32) -> Result<usize, Reject> {
 }
 
 impl LiveEngine {
+    /// Whether the live engine can calibrate a rig of this geometry: it phases frames by
+    /// their index (a breath found in the motion or a signal needs the whole breath first,
+    /// and is offline's for now: docs/model.md, "The breath").
+    pub fn supports(meta: &DatasetMeta) -> Result<(), String> {
+        match meta.breathing {
+            crate::recording::PhaseRule::Index => Ok(()),
+            ref rule => Err(format!(
+                "breathing.phase {:?}: the live engine phases frames by their index only (phase = frame mod frames_per_cycle); calibrate the recording offline, or use \"index\"",
+                rule.name()
+            )),
+        }
+    }
+
     pub fn new(meta: DatasetMeta, config: CalibrationConfig) -> Self {
         let period = if meta.fps > 0.0 { 1.0 / meta.fps } else { 0.1 };
         let frame_limit = FrameStamp {

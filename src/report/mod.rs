@@ -121,6 +121,15 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     let beyond = cal.estimated.as_ref().map_or(0.0, |e| e.applied()[1]);
     out["tracker_lag_s"] = json!({ "given": given, "estimated": beyond, "total": given + beyond });
     out["verdict"] = json!(cal.verdict);
+    // The breaths: every breath of each curve and every frame's breath and phase (a
+    // phase's "cycle" above is its breath).
+    let ph = &cal.phasing;
+    out["breathing"] = json!({
+        "phase": ph.rule,
+        "breaths": { "1": ph.breaths[0], "2": ph.breaths[1] },
+        "frames_unphased": { "1": ph.unphased[0], "2": ph.unphased[1] },
+        "frames": ph.frames,
+    });
     if let Some(u) = unc {
         out["uncertainty"] = json!({
             "noise": u.noise,

@@ -27,12 +27,17 @@ pub enum Scenario {
     Still,
     /// 1.5 mm balls, and dataset.json saying 1.0 mm.
     BigBall,
+    /// A lab's rig ([`real_rig`]): the probe's tracked body mounted at an angle (a probe
+    /// calibration's ImageToProbe), the bracket located by a reference body with axes of its
+    /// own (`tracker_to_bracket`, poses `ProbeToReference`), irregular breaths phased from
+    /// the markers' motion, and frames stamped 65 ms late with that lag given.
+    RealRig,
     /// A random member of the family, drawn from the seed ([`random_member`]).
     Random,
 }
 
 impl Scenario {
-    pub const ALL: [Scenario; 9] = [
+    pub const ALL: [Scenario; 10] = [
         Scenario::Default,
         Scenario::Saturated,
         Scenario::Fine,
@@ -41,6 +46,7 @@ impl Scenario {
         Scenario::Lag,
         Scenario::Still,
         Scenario::BigBall,
+        Scenario::RealRig,
         Scenario::Random,
     ];
 
@@ -54,6 +60,7 @@ impl Scenario {
             Scenario::Lag => "lag",
             Scenario::Still => "still",
             Scenario::BigBall => "big-ball",
+            Scenario::RealRig => "real-rig",
             Scenario::Random => "random",
         }
     }
@@ -107,10 +114,51 @@ impl Scenario {
                 c.ultrasound.echo = EchoModel::Pulse(PulseEcho::default());
                 c = c.with_ball_radius(1.5, 1.0);
             }
+            Scenario::RealRig => real_rig(&mut c),
             Scenario::Random => random_member(&mut c),
         }
         c
     }
+}
+
+/// The lag a real rig's frames are stamped with, s, and its dataset.json gives (PLUS's own
+/// water-tank recording measured −65 ms the other way round).
+pub const REAL_RIG_LAG_S: f64 = 0.065;
+
+/// A lab's rig in `c`: the image → probe map a full ImageToProbe matrix (the marker body
+/// turned by Euler angles (0.35, −0.6, 1.9) rad against the image, 0.1148 × 0.1102 mm
+/// pixels, a 0.112 mm out-of-plane column, offset (21, −63.5, 14) mm), the bracket a rigid
+/// `tracker_to_bracket` whose frame is turned (0.2, −0.15, 2.4) rad and offset
+/// (−410, 260, 1890) mm, the tracked poses `ProbeToReference`, irregular breaths
+/// ([`super::MotionConfig::irregular`]) phased by `motion`, and the frames stamped
+/// [`REAL_RIG_LAG_S`] late, the lag given in dataset.json.
+pub fn real_rig(c: &mut SimConfig) {
+    use nalgebra::{Matrix4, Rotation3, UnitQuaternion, Vector3};
+    let r = Rotation3::from_euler_angles(0.35, -0.6, 1.9);
+    let scale = [0.1148, 0.1102, 0.112];
+    let mut m = Matrix4::identity();
+    for col in 0..3 {
+        for row in 0..3 {
+            m[(row, col)] = r[(row, col)] * scale[col];
+        }
+    }
+    m[(0, 3)] = 21.0;
+    m[(1, 3)] = -63.5;
+    m[(2, 3)] = 14.0;
+    let (w, h) = (c.meta.image.width, c.meta.image.height);
+    if let Ok(g) = crate::geometry::ImageGeometry::from_matrix(w, h, m) {
+        c.meta.image = g;
+    }
+    let bracket = crate::geometry::Pose {
+        rotation: UnitQuaternion::from_euler_angles(0.2, -0.15, 2.4),
+        translation: Vector3::new(-410.0, 260.0, 1890.0),
+    };
+    c.meta.bracket = crate::geometry::Bracket::Matrix(bracket.matrix());
+    c.meta.probe_transform = "ProbeToReference".into();
+    c.meta.tracker_lag_s = REAL_RIG_LAG_S;
+    c.lag_s = REAL_RIG_LAG_S;
+    c.meta.breathing = crate::recording::PhaseRule::Motion;
+    c.motion = c.motion.clone().irregular();
 }
 
 /// A 5 MHz echo clipped over ~6 px (49 dB over the tissue), a moderate comet tail,

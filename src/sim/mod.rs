@@ -128,16 +128,19 @@ pub fn plan(config: &SimConfig) -> Plan {
     );
     let realistic = config.fidelity == Fidelity::Realistic;
     let fpc = meta.frames_per_cycle;
-    let n_frames = fpc * config.cycles;
     let mut jitter_rng = SplitMix64::derive(config.seed, 2);
     let mut frames = Vec::new();
     let mut markers_px = std::collections::BTreeMap::new();
     // Frames: taken at tracker time `t`, stamped `t + lag` (whole nanoseconds).
     let lag = config.lag_s;
     let mut taken: Vec<f64> = Vec::new();
+    // Irregular breaths: every frame's true rotation (a phase is then judged by its frames').
+    let irregular = config.motion.is_irregular();
+    let mut frame_rotations = std::collections::BTreeMap::new();
     for seq in 1..=2u8 {
         let mut per_frame = Vec::new();
-        for f in 0..n_frames {
+        let mut rotations = Vec::new();
+        for f in 0..motion.frames(seq) {
             let nominal = motion.sequence_start_s[seq as usize - 1] + f as f64 / meta.fps;
             let t = if realistic {
                 nominal + config.motion.frame_jitter_s * jitter_rng.normal()
@@ -150,10 +153,17 @@ pub fn plan(config: &SimConfig) -> Plan {
             let at = stamp - lag;
             let scene = scene_at(&motion, seq, at, &config.ultrasound);
             per_frame.push(scene.balls.iter().map(|b| [b.u, b.v]).collect::<Vec<_>>());
+            if irregular {
+                let rv = rotation_vector(motion.rotation_at(seq, at).matrix());
+                rotations.push([rv.x, rv.y, rv.z]);
+            }
             frames.push((seq, f, stamp, scene));
             taken.push(at);
         }
         markers_px.insert(seq.to_string(), per_frame);
+        if irregular {
+            frame_rotations.insert(seq.to_string(), rotations);
+        }
     }
 
     let mut noise_rng = SplitMix64::derive(config.seed, 3);
@@ -164,7 +174,7 @@ pub fn plan(config: &SimConfig) -> Plan {
             // (and their stamps, `lag` away).
             let margin = 0.05 + lag.abs();
             let first = motion.sequence_start_s[i] - margin;
-            let last = motion.sequence_start_s[i] + n_frames as f64 / meta.fps + margin;
+            let last = motion.sequence_start_s[i] + motion.frames(seq) as f64 / meta.fps + margin;
             let dt = 1.0 / config.motion.tracker_hz;
             let start = first + noise_rng.uniform() * dt;
             (0..)
@@ -222,6 +232,7 @@ pub fn plan(config: &SimConfig) -> Plan {
         truth: Truth {
             phases,
             markers_px,
+            frame_rotations,
             lag_s: (lag != 0.0).then_some(lag),
             echo: (config.ultrasound.echo != EchoModel::Classic
                 || config.ultrasound.ball_radius_mm != meta.ball_radius_mm

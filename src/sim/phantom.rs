@@ -6,8 +6,10 @@
 //! `w(φ) = sin⁴(π φ)` (a long end-exhale dwell, peak inhale at φ = ½), a per-cycle
 //! amplitude `A_c = A (1 + σ_A n_c)` and axis `k_c` tilted from `k` by a small random
 //! angle: breath-to-breath variation. Both sequences of a cycle see the same breath
-//! (the dataset contract has one truth rotation per cycle and phase); how much one
-//! breath differs from the next is what the cross-cycle protocol measures.
+//! (amplitude and axis: the truth has one rotation per cycle and phase); how much one
+//! breath differs from the next is what the cross-cycle protocol measures. Irregular
+//! breaths ([`MotionConfig::irregular`]) also differ in length, each curve's its own, and
+//! the truth then has every frame's rotation.
 
 use nalgebra::{Matrix4, Rotation3, UnitQuaternion, Vector3};
 
@@ -41,6 +43,12 @@ pub struct MotionConfig {
     pub amplitude_variation: f64,
     /// RMS tilt of the breathing axis from breath to breath (rad).
     pub axis_variation_rad: f64,
+    /// Irregular breaths: each breath of each curve lasts `frames_per_cycle / fps` times a
+    /// factor drawn uniformly within ±this (0: every breath lasts exactly that).
+    pub period_spread: f64,
+    /// …and its amplitude is `A` times a factor drawn uniformly within ±this (0: the
+    /// normal `amplitude_variation` instead).
+    pub amplitude_spread: f64,
     /// Tracker rate (Hz): NDI Polaris Spectra's 60 Hz.
     pub tracker_hz: f64,
     /// Tracker position noise, RMS over the three axes (mm): Polaris Spectra's 0.25 mm.
@@ -61,6 +69,22 @@ pub struct MotionConfig {
     pub sweep_hz: f64,
 }
 
+impl MotionConfig {
+    /// Breaths as patients breathe: each lasts 75–125 % of the nominal period and reaches
+    /// 85–115 % of the nominal amplitude.
+    pub fn irregular(mut self) -> Self {
+        self.period_spread = 0.25;
+        self.amplitude_spread = 0.15;
+        self
+    }
+
+    /// Whether breaths differ in length or are drawn within a spread (the truth then has
+    /// every frame's rotation).
+    pub fn is_irregular(&self) -> bool {
+        self.period_spread > 0.0 || self.amplitude_spread > 0.0
+    }
+}
+
 impl Default for MotionConfig {
     fn default() -> Self {
         let b = Vector3::new(0.052, 0.044, 0.011).normalize() * 7.2f64.to_radians();
@@ -70,6 +94,8 @@ impl Default for MotionConfig {
             breath_axis: [1.0, 0.25, 0.1],
             amplitude_variation: 0.03,
             axis_variation_rad: 1.0f64.to_radians(),
+            period_spread: 0.0,
+            amplitude_spread: 0.0,
             tracker_hz: 60.0,
             tracker_noise_mm: 0.25,
             tracker_rot_noise_rad: 0.05f64.to_radians(),
@@ -139,6 +165,9 @@ pub struct Motion {
     pub fidelity: Fidelity,
     pub meta: DatasetMeta,
     breaths: Vec<Breath>,
+    /// Per curve, when each breath starts (s from the sequence's start), one more than the
+    /// breaths: the last is the sequence's length. Regular breaths: `c · period`.
+    starts: [Vec<f64>; 2],
     placements: [Placement; 2],
     rest: Rotation3<f64>,
     /// Clock time at which each sequence's frame 0 is taken.
@@ -155,10 +184,17 @@ impl Motion {
     ) -> Self {
         let mut rng = SplitMix64::derive(seed, 1);
         let k = Vector3::from(config.breath_axis).normalize();
+        // Irregular breaths draw from a stream of their own (a regular simulation's numbers
+        // stay what they were).
+        let mut spread = SplitMix64::derive(seed, 7);
+        let mut uniform = |half: f64| 1.0 + half * (2.0 * spread.uniform() - 1.0);
         let breaths = (0..cycles.max(1))
             .map(|_| {
-                let amp =
-                    config.breath_amplitude_rad * (1.0 + config.amplitude_variation * rng.normal());
+                let amp = if config.amplitude_spread > 0.0 {
+                    config.breath_amplitude_rad * uniform(config.amplitude_spread)
+                } else {
+                    config.breath_amplitude_rad * (1.0 + config.amplitude_variation * rng.normal())
+                };
                 // Tilt the axis by a random small rotation.
                 let tilt = Vector3::new(rng.normal(), rng.normal(), rng.normal())
                     * (config.axis_variation_rad / 3f64.sqrt());
@@ -173,15 +209,30 @@ impl Motion {
             placement(meta, 2, 175.0, 92.0, -2f64.to_radians(), &mut rng),
         ];
         let period = meta.frames_per_cycle as f64 / meta.fps;
+        let starts: [Vec<f64>; 2] = std::array::from_fn(|_| {
+            let mut at = 0.0;
+            let mut s = vec![0.0];
+            for c in 0..cycles.max(1) {
+                at = if config.period_spread > 0.0 {
+                    at + period * uniform(config.period_spread)
+                } else {
+                    (c + 1) as f64 * period
+                };
+                s.push(at);
+            }
+            s
+        });
+        let c1_length = starts[0].last().copied().unwrap_or(period);
         Motion {
             config: config.clone(),
             fidelity,
             meta: meta.clone(),
             breaths,
+            starts,
             placements,
             rest: Rotation3::new(Vector3::from(config.rest_rotation)),
             // The robot scans C1 for all cycles, then C2, one second later.
-            sequence_start_s: [0.5, 0.5 + cycles.max(1) as f64 * period + 1.0],
+            sequence_start_s: [0.5, 0.5 + c1_length + 1.0],
         }
     }
 
@@ -196,11 +247,34 @@ impl Motion {
         Rotation3::new(b.axis * (b.amplitude * w)) * self.rest
     }
 
+    /// How many frames a sequence has: its breaths' length at `fps`.
+    pub fn frames(&self, sequence: u8) -> u32 {
+        if !self.config.is_irregular() {
+            return self.meta.frames_per_cycle * self.breaths.len() as u32;
+        }
+        let s = &self.starts[sequence as usize - 1];
+        (s.last().copied().unwrap_or(0.0) * self.meta.fps).round() as u32
+    }
+
     /// (cycle, phase fraction) of a sequence at clock time `t`.
     pub fn breath_state(&self, sequence: u8, t: f64) -> (u32, f64) {
-        let x = ((t - self.sequence_start_s[sequence as usize - 1]) / self.period_s()).max(0.0);
+        let since = t - self.sequence_start_s[sequence as usize - 1];
+        if self.config.period_spread > 0.0 {
+            let s = &self.starts[sequence as usize - 1];
+            let last = self.breaths.len() - 1;
+            let c = s[1..].partition_point(|&end| end <= since).min(last);
+            let phi = ((since - s[c]) / (s[c + 1] - s[c])).max(0.0);
+            return (c as u32, phi);
+        }
+        let x = (since / self.period_s()).max(0.0);
         let c = x.floor();
         ((c as u32).min(self.breaths.len() as u32 - 1), x - c)
+    }
+
+    /// The breast's true rotation `R` of `T_M'^M` in a sequence at clock time `t`.
+    pub fn rotation_at(&self, sequence: u8, t: f64) -> Rotation3<f64> {
+        let (cycle, phi) = self.breath_state(sequence, t);
+        self.breast_rotation(cycle, phi)
     }
 
     /// Probe-to-breast pose at clock time `t` (in-plane wobble, and in `realistic`
@@ -240,8 +314,7 @@ impl Motion {
 
     /// The true probe-to-tracker pose `T_S^R` at clock time `t`.
     pub fn probe_in_tracker(&self, sequence: u8, t: f64) -> Pose {
-        let (cycle, phi) = self.breath_state(sequence, t);
-        let r = self.breast_rotation(cycle, phi);
+        let r = self.rotation_at(sequence, t);
         let t0 = Vector3::from(self.meta.bracket_to_breast_translation_mm);
         // M'→M is x ↦ R x + t0, so M→M' is x ↦ Rᵀ (x − t0); M'→R adds the bracket origin.
         let m_to_bracket = Pose {

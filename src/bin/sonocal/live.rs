@@ -351,6 +351,7 @@ fn live_engine(
     cfg: CalibrationConfig,
     backend: BackendArg,
 ) -> anyhow::Result<LiveEngine> {
+    LiveEngine::supports(&meta).map_err(anyhow::Error::msg)?;
     let mut engine = LiveEngine::new(meta, cfg);
     if let Some(gpu) = gpu_backend(backend)? {
         engine.use_gpu(gpu);

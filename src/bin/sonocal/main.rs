@@ -245,7 +245,15 @@ fn cmd_simulate(
 ) -> anyhow::Result<()> {
     let cfg = sim_config(fidelity, cycles, seed, rig)?;
     let fidelity = cfg.fidelity;
-    let n = (cfg.meta.frames_per_cycle * cycles * 2) as usize;
+    // Irregular breaths make each curve as long as its own breaths.
+    let motion = sonocal::sim::phantom::Motion::new(
+        &cfg.meta,
+        &cfg.motion,
+        cfg.fidelity,
+        cfg.cycles,
+        cfg.seed,
+    );
+    let n = (motion.frames(1) + motion.frames(2)) as usize;
     let pb = bar(n, "simulate");
     let written = if as_plus {
         // In memory, then each curve's two files (a recording is written whole).

@@ -14,8 +14,8 @@ use serde_json::Value;
 use crate::error::{shown_number, Error, Result};
 use crate::geometry::{check_rigid, Bracket, ImageGeometry, ImageMap, MAX_COORDINATE_MM};
 use crate::recording::{
-    DatasetMeta, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S, DEFAULT_PROBE_TRANSFORM,
-    MAX_BALL_RADIUS_MM,
+    DatasetMeta, PhaseRule, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S,
+    DEFAULT_PROBE_TRANSFORM, MAX_BALL_RADIUS_MM,
 };
 
 pub const FORMAT: &str = "sonocal-dataset/1";
@@ -55,6 +55,8 @@ struct MetaFile {
     probe_transform: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     recordings: Option<Value>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    breathing: Option<Value>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -162,6 +164,10 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
         None => DEFAULT_PROBE_TRANSFORM.to_string(),
         Some(name) => transform_name(name).map_err(|why| bad("probe_transform", &why))?,
     };
+    let breathing = match &m.breathing {
+        None => PhaseRule::Index,
+        Some(v) => values::breathing(path, v)?,
+    };
     check_balls(path, radius, &image, &m.markers_mm)?;
     let warnings = warnings
         .into_iter()
@@ -180,6 +186,7 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             tracker_lag_s: lag,
             probe_transform,
             recordings,
+            breathing,
         },
         warnings,
     ))
@@ -473,13 +480,20 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
             }
             Value::Object(o)
         }),
+        breathing: match &meta.breathing {
+            PhaseRule::Index => None,
+            PhaseRule::Motion => Some(serde_json::json!({"phase": "motion"})),
+            PhaseRule::Signal { file, .. } => {
+                Some(serde_json::json!({"phase": "signal", "signal": file.to_string_lossy()}))
+            }
+        },
     };
     serde_json::to_string_pretty(&m).unwrap_or_default()
 }
 
 #[path = "meta_values.rs"]
 mod values;
-pub use values::UNKNOWN_KEY;
+pub use values::{breathing_csv, BREATHING_HEADER, DEFAULT_BREATHING_CSV, UNKNOWN_KEY};
 use values::{matrix_value, recordings, rows, transform_name, unknown_keys};
 
 #[cfg(test)]

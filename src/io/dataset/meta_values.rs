@@ -8,7 +8,7 @@ use serde_json::Value;
 
 use crate::error::{shown, Error, Result};
 use crate::io::NotInside;
-use crate::recording::Recording;
+use crate::recording::{PhaseRule, Recording};
 
 /// How a warning about a key dataset.json has and sonocal does not know begins.
 pub const UNKNOWN_KEY: &str = "unknown key";
@@ -32,8 +32,10 @@ pub(super) const KNOWN_KEYS: &[(&str, &[&str])] = &[
             "tracker_lag_s",
             "probe_transform",
             "recordings",
+            "breathing",
         ],
     ),
+    ("breathing", &["phase", "signal"]),
     (
         "image",
         &[
@@ -111,6 +113,143 @@ pub(super) fn recordings(v: &Value) -> std::result::Result<[Recording; 2], Strin
     Ok([one("1")?, one("2")?])
 }
 
+/// The name `breathing.signal` has unless dataset.json gives another.
+pub const DEFAULT_BREATHING_CSV: &str = "breathing.csv";
+/// The header `breathing.csv` begins with.
+pub const BREATHING_HEADER: &str = "timestamp_s,value";
+
+/// `breathing`: `{"phase": "index" | "motion" | "signal", "signal": FILE}` (FILE only for
+/// `signal`, default `breathing.csv`, read from beside dataset.json).
+pub(super) fn breathing(path: &Path, v: &Value) -> Result<PhaseRule> {
+    let bad = |why: String| Error::file(path, format!("field `breathing`: {why}"));
+    let Some(obj) = v.as_object() else {
+        return Err(bad(
+            "must be an object: {\"phase\": \"index\" | \"motion\" | \"signal\"}".into(),
+        ));
+    };
+    let phase = match obj.get("phase") {
+        None => "index",
+        Some(Value::String(s)) => s.as_str(),
+        Some(other) => return Err(bad(format!("`phase` is {other}; it must be a string"))),
+    };
+    let signal = obj.get("signal");
+    let rule = match phase {
+        "index" => PhaseRule::Index,
+        "motion" => PhaseRule::Motion,
+        "signal" => {
+            let name = match signal {
+                None => DEFAULT_BREATHING_CSV,
+                Some(Value::String(s)) => s.as_str(),
+                Some(_) => return Err(bad("`signal` must be a file name".into())),
+            };
+            let file = inside(path, "breathing.signal", name)?;
+            PhaseRule::Signal {
+                file: PathBuf::from(name),
+                samples: std::sync::Arc::new(breathing_csv(&file)?),
+            }
+        }
+        other => {
+            return Err(bad(format!(
+                "`phase` is {}; it is \"index\" (phase = frame mod frames_per_cycle), \"motion\" (breaths found in the markers' motion) or \"signal\" (breaths found in breathing.csv)",
+                shown(other)
+            )))
+        }
+    };
+    if signal.is_some() && !matches!(rule, PhaseRule::Signal { .. }) {
+        return Err(bad(format!(
+            "`signal` is given with phase {}: a breathing signal is read only with \"phase\": \"signal\"",
+            shown(phase)
+        )));
+    }
+    Ok(rule)
+}
+
+/// `breathing.csv`: the header [`BREATHING_HEADER`], then `timestamp_s,value` rows, finite,
+/// strictly increasing in time, at least two.
+pub fn breathing_csv(file: &Path) -> Result<Vec<[f64; 2]>> {
+    let text = crate::io::read_text(file, crate::io::limits::BREATHING_CSV, "breathing.csv")?;
+    let mut lines = text.lines().enumerate();
+    match lines.next() {
+        Some((_, h)) if h.trim().trim_start_matches('\u{feff}') == BREATHING_HEADER => {}
+        _ => {
+            return Err(Error::line(
+                file,
+                1,
+                format!("the header must be `{BREATHING_HEADER}`"),
+            ))
+        }
+    }
+    let mut out: Vec<[f64; 2]> = Vec::new();
+    for (i, line) in lines {
+        let n = i + 1;
+        if line.trim().is_empty() {
+            continue;
+        }
+        let cols: Vec<&str> = line.split(',').map(str::trim).collect();
+        let num = |k: usize, what: &str| -> Result<f64> {
+            cols.get(k)
+                .and_then(|c| c.parse::<f64>().ok())
+                .filter(|x| x.is_finite())
+                .ok_or_else(|| Error::line(file, n, format!("{what} is not a finite number")))
+        };
+        if cols.len() != 2 {
+            return Err(Error::line(
+                file,
+                n,
+                format!("has {} columns; a row is timestamp_s,value", cols.len()),
+            ));
+        }
+        let t = num(0, "timestamp_s")?;
+        let v = num(1, "value")?;
+        if t.abs() > crate::recording::MAX_TIMESTAMP_S {
+            return Err(Error::line(file, n, "timestamp_s is out of range"));
+        }
+        if let Some(last) = out.last() {
+            if t <= last[0] {
+                return Err(Error::line(
+                    file,
+                    n,
+                    format!(
+                        "timestamp_s {t} is not after the row before ({}): rows are in time order, one per instant",
+                        last[0]
+                    ),
+                ));
+            }
+        }
+        out.push([t, v]);
+    }
+    if out.len() < 2 {
+        return Err(Error::file(
+            file,
+            "holds fewer than two samples: a breathing signal needs its breaths",
+        ));
+    }
+    Ok(out)
+}
+
+/// A file named in dataset.json, beside it and inside its folder (as frames.csv's files).
+fn inside(path: &Path, field: &str, name: &str) -> Result<PathBuf> {
+    let folder = path.parent().unwrap_or(Path::new("."));
+    let file = folder.join(name);
+    let real = std::fs::canonicalize(folder).map_err(|e| Error::io(folder, e))?;
+    let why = match crate::io::file_inside(folder, &real, Path::new(name)) {
+        Ok(_) => return Ok(file),
+        Err(NotInside::Named) => format!(
+            "names {}: a file must be named relative to dataset.json's folder, inside it (no leading /, no ..)",
+            shown(name)
+        ),
+        Err(NotInside::Missing) => format!("names {}, which does not exist", file.display()),
+        Err(NotInside::NotRegular) => {
+            format!("names {}, which is not a regular file", file.display())
+        }
+        Err(NotInside::LeadsOut) => format!(
+            "names {}, which leads out of dataset.json's folder (a symbolic link): refused",
+            file.display()
+        ),
+    };
+    Err(Error::file(path, format!("field `{field}`: {why}")))
+}
+
 /// A PLUS transform name (`ProbeToReference`; a trailing `Transform`, as the sequence
 /// file's field has it, is taken off).
 pub(super) fn transform_name(name: &str) -> std::result::Result<String, String> {
@@ -176,29 +315,7 @@ pub(super) fn matrix_value(
 
 /// `image_to_probe` from a file beside dataset.json (inside its folder, as frames.csv's files).
 pub(super) fn matrix_file(path: &Path, field: &str, name: &str) -> Result<Matrix4<f64>> {
-    let bad = |why: String| Error::file(path, format!("field `{field}`: {why}"));
-    let folder = path.parent().unwrap_or(Path::new("."));
-    let file = folder.join(name);
-    let real = std::fs::canonicalize(folder).map_err(|e| Error::io(folder, e))?;
-    let why = match crate::io::file_inside(folder, &real, Path::new(name)) {
-        Ok(_) => None,
-        Err(NotInside::Named) => Some(format!(
-            "names {}: a file must be named relative to dataset.json's folder, inside it (no leading /, no ..)",
-            shown(name)
-        )),
-        Err(NotInside::Missing) => Some(format!("names {}, which does not exist", file.display())),
-        Err(NotInside::NotRegular) => Some(format!(
-            "names {}, which is not a regular file",
-            file.display()
-        )),
-        Err(NotInside::LeadsOut) => Some(format!(
-            "names {}, which leads out of dataset.json's folder (a symbolic link): refused",
-            file.display()
-        )),
-    };
-    if let Some(why) = why {
-        return Err(bad(why));
-    }
+    let file = inside(path, field, name)?;
     let text = crate::io::read_text(&file, crate::io::limits::PLUS_XML, "a matrix file")?;
     if text.trim_start().starts_with('<') {
         return crate::io::plus::image_to_probe_of(&file, &text);

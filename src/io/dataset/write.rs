@@ -8,7 +8,7 @@ use std::path::Path;
 use super::meta::meta_json;
 use super::read::{load_frame, FRAMES_HEADER, POSES_HEADER};
 use crate::error::{Error, Result};
-use crate::recording::{Dataset, FrameEntry, FrameSource};
+use crate::recording::{Dataset, FrameEntry, FrameSource, PhaseRule};
 
 /// Writes a dataset folder with its frames as PNG, atomically: everything goes into a
 /// hidden sibling folder that is renamed into place at the end. `out` must not exist or
@@ -78,7 +78,7 @@ pub fn simulate_to_folder(
 pub fn dataset_entry(name: &str) -> bool {
     matches!(
         name,
-        "dataset.json" | "frames.csv" | "poses.csv" | "truth.json" | "frames"
+        "dataset.json" | "frames.csv" | "poses.csv" | "truth.json" | "breathing.csv" | "frames"
     )
 }
 
@@ -108,15 +108,34 @@ fn write_into(dir: &Path, ds: &Dataset, progress: &(dyn Fn() + Sync)) -> Result<
 }
 
 /// Everything of a dataset folder but the frames' PNGs (already in `dir/frames` under
-/// [`frame_file_name`]): dataset.json, poses.csv, frames.csv, truth.json.
+/// [`frame_file_name`]): dataset.json, poses.csv, frames.csv, truth.json, and a breathing
+/// signal's breathing.csv.
 pub fn write_tables(dir: &Path, ds: &Dataset) -> Result<()> {
     let io = |p: &Path| {
         let p = p.to_path_buf();
         move |e| Error::io(p, e)
     };
     // The frames and poses are written as tables: the recordings they came from are not named.
+    // A breathing signal goes beside them as breathing.csv, whatever its name was.
+    let breathing = match &ds.meta.breathing {
+        PhaseRule::Signal { samples, .. } => {
+            let mut text = String::from(super::BREATHING_HEADER);
+            text.push('\n');
+            for [t, v] in samples.iter() {
+                text.push_str(&format!("{t},{v}\n"));
+            }
+            let path = dir.join(super::DEFAULT_BREATHING_CSV);
+            std::fs::write(&path, text).map_err(io(&path))?;
+            PhaseRule::Signal {
+                file: super::DEFAULT_BREATHING_CSV.into(),
+                samples: samples.clone(),
+            }
+        }
+        other => other.clone(),
+    };
     let tables = crate::recording::DatasetMeta {
         recordings: None,
+        breathing,
         ..ds.meta.clone()
     };
     std::fs::write(dir.join("dataset.json"), meta_json(&tables))

@@ -90,6 +90,7 @@ impl LiveEngine {
                 .collect(),
             uncertainty,
             verdict: crate::calibrate::verdict::Verdict::unjudged(),
+            phasing: crate::calibrate::breathing::phasing(&self.ds, frames),
         };
         cal.verdict = crate::calibrate::verdict::verdict(&self.ds, &cal, None);
         Some(cal)
