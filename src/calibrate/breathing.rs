@@ -92,8 +92,13 @@ pub fn motion_breaths(ds: &Dataset, frames: &[FrameMarkers]) -> [Vec<Breath>; 2]
     let values = motion_signal(ds, frames);
     std::array::from_fn(|k| {
         let (t, v) = curve_series(ds, frames, &values, k as u8 + 1);
-        breaths_of(&breath_points(&t, &v, ds.meta.fps))
+        breaths_of(&breath_points(&t, &v, ds.meta.fps, nominal_s(ds)))
     })
+}
+
+/// The breath `frames_per_cycle` stands for, s.
+fn nominal_s(ds: &Dataset) -> f64 {
+    ds.meta.frames_per_cycle as f64 / ds.meta.fps
 }
 
 /// Frame `i`'s timestamp, NaN when the dataset does not hold it.
@@ -175,7 +180,7 @@ fn by_signal(
             continue;
         }
         let (t, v) = curve_series(ds, frames, values, seq);
-        let list = breaths_of(&breath_points(&t, &v, ds.meta.fps));
+        let list = breaths_of(&breath_points(&t, &v, ds.meta.fps, nominal_s(ds)));
         breaths[k] = list.clone();
         for (b, breath) in list.iter().enumerate() {
             for p in 0..fpc {
@@ -347,7 +352,7 @@ fn procrustes(pairs: &[(Vector3<f64>, Vector3<f64>)]) -> Option<Matrix3<f64>> {
     let svd = h.svd(true, true);
     let (u, vt) = (svd.u?, svd.v_t?);
     let s = svd.singular_values;
-    if !(s[1] > 1e-9 * s[0].max(1e-300)) {
+    if s[1].is_nan() || s[1] <= 1e-9 * s[0].max(1e-300) {
         return None;
     }
     let d = (u * vt).determinant().signum();
@@ -361,17 +366,20 @@ pub const MAX_GAP_S: f64 = 0.5;
 
 /// The breath points of a signal (times sorted, values finite): for every rise from a
 /// trough to a peak, the instant it crosses half-way between them; one list per stretch
-/// of the signal without a gap longer than [`MAX_GAP_S`].
-pub fn breath_points(t: &[f64], v: &[f64], fps: f64) -> Vec<Vec<f64>> {
+/// of the signal without a gap longer than [`MAX_GAP_S`]. Rises are told from falls with
+/// hysteresis on the signal less its mean over a nominal breath (`nominal_s`, centred): a
+/// drifting baseline does not hide them.
+pub fn breath_points(t: &[f64], v: &[f64], fps: f64, nominal_s: f64) -> Vec<Vec<f64>> {
     if t.len() < 8 {
         return Vec::new();
     }
-    let mut sorted = v.to_vec();
+    let d = detrended(t, v, nominal_s);
+    let mut sorted = d.clone();
     sorted.sort_by(f64::total_cmp);
     let q = |p: f64| sorted[((sorted.len() - 1) as f64 * p).round() as usize];
     let (lo, hi) = (q(0.05), q(0.95));
     let range = hi - lo;
-    if !(range > 0.0) {
+    if range.is_nan() || range <= 0.0 {
         return Vec::new();
     }
     let (low, high) = (lo + 0.3 * range, lo + 0.7 * range);
@@ -384,21 +392,52 @@ pub fn breath_points(t: &[f64], v: &[f64], fps: f64) -> Vec<Vec<f64>> {
         }
         // Smoothed over about a tenth of a second, centred (shifts nothing in time).
         let h = ((0.05 * fps).round() as usize).max(1);
-        let raw = &v[start..end];
-        let smooth: Vec<f64> = (0..raw.len())
-            .map(|i| {
-                let (a, b) = (i.saturating_sub(h), (i + h + 1).min(raw.len()));
-                raw[a..b].iter().sum::<f64>() / (b - a) as f64
-            })
-            .collect();
-        points.push(stretch_points(&t[start..end], &smooth, low, high));
+        let smooth = |raw: &[f64]| -> Vec<f64> {
+            (0..raw.len())
+                .map(|i| {
+                    let (a, b) = (i.saturating_sub(h), (i + h + 1).min(raw.len()));
+                    raw[a..b].iter().sum::<f64>() / (b - a) as f64
+                })
+                .collect()
+        };
+        points.push(stretch_points(
+            &t[start..end],
+            &smooth(&v[start..end]),
+            &smooth(&d[start..end]),
+            low,
+            high,
+        ));
         start = end;
     }
     points
 }
 
-/// [`breath_points`] of one stretch without gaps.
-fn stretch_points(t: &[f64], s: &[f64], low: f64, high: f64) -> Vec<f64> {
+/// `v` less its mean over `[t − w/2, t + w/2]` at every sample.
+fn detrended(t: &[f64], v: &[f64], w: f64) -> Vec<f64> {
+    if !(w > 0.0 && w.is_finite()) {
+        return v.to_vec();
+    }
+    let mut prefix = vec![0.0; v.len() + 1];
+    for (i, x) in v.iter().enumerate() {
+        prefix[i + 1] = prefix[i] + x;
+    }
+    let (mut a, mut b) = (0usize, 0usize);
+    (0..v.len())
+        .map(|i| {
+            while t[a] < t[i] - w / 2.0 {
+                a += 1;
+            }
+            while b < v.len() && t[b] <= t[i] + w / 2.0 {
+                b += 1;
+            }
+            v[i] - (prefix[b] - prefix[a]) / (b - a).max(1) as f64
+        })
+        .collect()
+}
+
+/// [`breath_points`] of one stretch without gaps: rises and falls told on the detrended
+/// `d` (thresholds `low`, `high`), each rise's trough, peak and crossing on the signal `s`.
+fn stretch_points(t: &[f64], s: &[f64], d: &[f64], low: f64, high: f64) -> Vec<f64> {
     // Rises and falls with hysteresis: (index it went above `high`, index it went below `low`).
     #[derive(PartialEq)]
     enum State {
@@ -409,7 +448,7 @@ fn stretch_points(t: &[f64], s: &[f64], low: f64, high: f64) -> Vec<f64> {
     let mut state = State::Unknown;
     let mut ups: Vec<usize> = Vec::new();
     let mut downs: Vec<usize> = Vec::new();
-    for (i, &x) in s.iter().enumerate() {
+    for (i, &x) in d.iter().enumerate() {
         if x < low && state != State::Low {
             if state == State::High {
                 downs.push(i);
@@ -454,4 +493,104 @@ fn breaths_of(stretches: &[Vec<f64>]) -> Vec<Breath> {
             duration_s: w[1] - w[0],
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Breaths of 2.4–3.9 s and 85–115 % amplitude, sampled at 30 Hz with noise: each
+    /// breath point lands where the breath's own rise crosses half-way (`sin⁴(πφ) = ½`,
+    /// φ = 0.3183 of that breath) within 0.15 of a frame (the smoothing's ~3 ms, the same
+    /// for every breath). On a baseline drifting by a twentieth of the amplitude a second,
+    /// within half a frame, and every breath's point off by the same within a fifth of a
+    /// frame: what pairs phases is where each breath is cut, alike.
+    #[test]
+    fn breath_points_are_half_way_up_each_rise() {
+        let durations = [3.0, 2.4, 3.9, 3.3, 2.7];
+        let amplitudes = [1.0, 0.85, 1.15, 0.9, 1.1];
+        let mut starts = vec![0.2];
+        for d in durations {
+            starts.push(starts.last().unwrap() + d);
+        }
+        let fps = 30.0;
+        let phi = (0.5f64.powf(0.25)).asin() / std::f64::consts::PI;
+        for (drift, within, spread) in [(0.0, 0.15, 0.15), (0.05, 0.5, 0.2)] {
+            let mut rng = crate::rng::SplitMix64::derive(1, 2);
+            let (mut t, mut v) = (Vec::new(), Vec::new());
+            let mut x = 0.0;
+            while x < *starts.last().unwrap() {
+                let k = starts[1..].partition_point(|&e| e <= x);
+                let w = if k < durations.len() {
+                    let phi = (x - starts[k]) / durations[k];
+                    amplitudes[k] * (std::f64::consts::PI * phi).sin().powi(4)
+                } else {
+                    0.0
+                };
+                t.push(x);
+                v.push(w + drift * x + 0.003 * rng.normal());
+                x += 1.0 / fps;
+            }
+            let points = breath_points(&t, &v, fps, 3.0);
+            assert_eq!(points.len(), 1);
+            assert_eq!(points[0].len(), durations.len(), "{points:?}");
+            let off: Vec<f64> = points[0]
+                .iter()
+                .enumerate()
+                .map(|(k, p)| (p - (starts[k] + phi * durations[k])) * fps)
+                .collect();
+            let (lo, hi) = off
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                    (a.min(x), b.max(x))
+                });
+            assert!(
+                lo > -within && hi < within && hi - lo < spread,
+                "drift {drift}: off by {off:?} frames"
+            );
+            assert_eq!(breaths_of(&points).len(), durations.len() - 1);
+        }
+    }
+
+    /// A gap longer than [`MAX_GAP_S`] parts the signal: no breath spans it.
+    #[test]
+    fn no_breath_spans_a_gap() {
+        let (mut t, mut v) = (Vec::new(), Vec::new());
+        for i in 0..900 {
+            let x = i as f64 / 30.0;
+            if (12.0..13.0).contains(&x) {
+                continue;
+            }
+            t.push(x);
+            v.push((std::f64::consts::PI * x / 3.0).sin().powi(4));
+        }
+        let stretches = breath_points(&t, &v, 30.0, 3.0);
+        assert_eq!(stretches.len(), 2);
+        for b in breaths_of(&stretches) {
+            assert!(b.duration_s < 3.1 && b.duration_s > 2.9, "{b:?}");
+        }
+    }
+
+    #[test]
+    fn procrustes_recovers_a_rotation() {
+        let r = nalgebra::Rotation3::from_euler_angles(0.1, -0.2, 0.3);
+        let pts = [
+            Vector3::new(80.0, 0.0, 40.0),
+            Vector3::new(60.0, 0.0, 20.0),
+            Vector3::new(0.0, 70.0, 30.0),
+        ];
+        let pairs: Vec<_> = pts.iter().map(|p| (*p, r * p)).collect();
+        let got = procrustes(&pairs).expect("rotation");
+        assert!((got - r.matrix()).norm() < 1e-12);
+        // Collinear with the origin: no rotation fixed.
+        let line: Vec<_> = (1..4)
+            .map(|k| {
+                (
+                    Vector3::new(k as f64, 0.0, 0.0),
+                    Vector3::new(k as f64, 0.0, 0.0),
+                )
+            })
+            .collect();
+        assert!(procrustes(&line).is_none());
+    }
 }

@@ -235,3 +235,100 @@ fn transform_names() {
         assert!(transform_name(bad).is_err(), "{bad}");
     }
 }
+
+#[test]
+fn breathing_phase_rules() {
+    let (m, _) = with(|_| {}).expect("no breathing");
+    assert_eq!(m.breathing, PhaseRule::Index);
+    let (m, w) = with(|v| v["breathing"] = serde_json::json!({"phase": "motion"})).expect("motion");
+    assert_eq!(m.breathing, PhaseRule::Motion);
+    assert!(w.is_empty(), "{w:?}");
+    // Written back as read.
+    let again = parse_meta(Path::new("dataset.json"), &meta_json(&m)).expect("again");
+    assert_eq!(again.breathing, PhaseRule::Motion);
+    let e = with(|v| v["breathing"] = serde_json::json!({"phase": "breath"}))
+        .expect_err("unknown rule")
+        .to_string();
+    assert!(
+        e.contains("`breathing`") && e.contains("\"motion\"") && e.contains("\"signal\""),
+        "{e}"
+    );
+    let e = with(|v| v["breathing"] = serde_json::json!({"phase": "motion", "signal": "b.csv"}))
+        .expect_err("signal without its rule")
+        .to_string();
+    assert!(e.contains("`signal` is given with phase \"motion\""), "{e}");
+    let e = with(|v| v["breathing"] = serde_json::json!("motion"))
+        .expect_err("not an object")
+        .to_string();
+    assert!(e.contains("must be an object"), "{e}");
+    let (_, w) = with(|v| v["breathing"] = serde_json::json!({"phase": "index", "phases": 2}))
+        .expect("an unknown key inside");
+    assert!(
+        w.iter()
+            .any(|w| w.contains("breathing.phases") && w.contains("`breathing.phase`")),
+        "{w:?}"
+    );
+}
+
+#[test]
+fn a_breathing_signal_is_read_beside_dataset_json() {
+    let dir = std::env::temp_dir().join(format!("sonocal-meta-breathing-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    // Removed however the test ends.
+    struct Gone(PathBuf);
+    impl Drop for Gone {
+        fn drop(&mut self) {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
+    let _gone = Gone(dir.clone());
+    let path = dir.join("dataset.json");
+    let text = |signal: Option<&str>| {
+        let mut v: Value =
+            serde_json::from_str(&meta_json(&DatasetMeta::paper_default())).expect("json");
+        v["breathing"] = match signal {
+            Some(s) => serde_json::json!({"phase": "signal", "signal": s}),
+            None => serde_json::json!({"phase": "signal"}),
+        };
+        v.to_string()
+    };
+    {
+        // Missing: named.
+        let e = parse_meta(&path, &text(None))
+            .expect_err("missing")
+            .to_string();
+        assert!(
+            e.contains("breathing.csv") && e.contains("does not exist"),
+            "{e}"
+        );
+        let e = parse_meta(&path, &text(Some("../x.csv")))
+            .expect_err("outside")
+            .to_string();
+        assert!(e.contains("inside it"), "{e}");
+        std::fs::write(
+            dir.join("breathing.csv"),
+            "timestamp_s,value\n0,1\n0.04,2\n0.08,1.5\n",
+        )
+        .expect("write");
+        let m = parse_meta(&path, &text(None)).expect("signal");
+        let PhaseRule::Signal { file, samples } = &m.breathing else {
+            panic!("{:?}", m.breathing)
+        };
+        assert_eq!(file, &PathBuf::from("breathing.csv"));
+        assert_eq!(samples.as_slice(), &[[0.0, 1.0], [0.04, 2.0], [0.08, 1.5]]);
+        for (body, want) in [
+            ("time,value\n0,1\n1,2\n", "line 1"),
+            ("timestamp_s,value\n0,1\n0,2\n", "line 3"),
+            ("timestamp_s,value\n0,1\n1,nan\n", "line 3"),
+            ("timestamp_s,value\n0,1\n1,2,3\n", "line 3"),
+            ("timestamp_s,value\n0,1\n", "fewer than two"),
+        ] {
+            std::fs::write(dir.join("belt.csv"), body).expect("write");
+            let e = parse_meta(&path, &text(Some("belt.csv")))
+                .expect_err(body)
+                .to_string();
+            assert!(e.contains("belt.csv") && e.contains(want), "{body:?}: {e}");
+        }
+    }
+}
