@@ -158,6 +158,15 @@ pub struct BenchGpu<'a> {
 }
 
 /// Median wall time of `repeat` runs after one warm-up, in ms.
+/// A scratch folder of the bench's, removed however the bench ends.
+struct ReadFolder(std::path::PathBuf);
+
+impl Drop for ReadFolder {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
 fn time_ms(repeat: usize, mut run: impl FnMut() -> Result<()>) -> Result<f64> {
     run()?;
     let mut t: Vec<f64> = Vec::with_capacity(repeat.max(1));
@@ -367,6 +376,42 @@ pub fn run(
         })?;
         push("orb10", "gpu", work, ms, Some(orb_scale));
     }
+
+    // Reading the recording: as a folder's tables and PNGs, and as two PLUS recordings read
+    // in place (compressed, as PLUS writes them), each read and every frame's pixels decoded.
+    progress("read");
+    let folder =
+        ReadFolder(std::env::temp_dir().join(format!("sonocal-bench-read-{}", std::process::id())));
+    let (tables, plus) = (folder.0.join("tables"), folder.0.join("plus"));
+    crate::io::dataset::write_dataset(&tables, false, &ds, &nop)?;
+    crate::io::recordings::write_plus_dataset(&plus, false, &ds, true)?;
+    let read = |dir: &std::path::Path| -> Result<()> {
+        let d = crate::io::dataset::read_dataset(dir)?;
+        crate::par::try_map(&d.frames, |f| load_frame(&d, f).map(|_| ()))?;
+        Ok(())
+    };
+    let ms_tables = time_ms(cfg.repeat, || read(&tables))?;
+    let ms_plus = time_ms(cfg.repeat, || read(&plus))?;
+    push(
+        "read-tables",
+        "cpu",
+        format!(
+            "{frames} frames: dataset.json, frames.csv, poses.csv, truth.json, every PNG decoded"
+        ),
+        ms_tables,
+        Some(per_cycle),
+    );
+    push(
+        "read-plus",
+        "cpu",
+        format!(
+            "the same as two PLUS recordings per curve (video + tracker, compressed), read in place: {:.2}× the tables",
+            ms_plus / ms_tables
+        ),
+        ms_plus,
+        Some(per_cycle),
+    );
+    drop(folder);
 
     // What one submission costs with nothing in it.
     if let Some(g) = gpu {

@@ -573,6 +573,10 @@ fn dataset_json_schema_reader_and_docs_agree() {
     meta.max_pose_gap_s = 0.05;
     meta.tracker_lag_s = 0.02;
     meta.probe_transform = "ProbeToReference".into();
+    meta.breathing = sonocal::recording::PhaseRule::Signal {
+        file: "belt.csv".into(),
+        samples: std::sync::Arc::new(vec![[0.0, 1.0], [0.1, 2.0]]),
+    };
     let mut angled = DatasetMeta::paper_default();
     let mut m = nalgebra::Matrix4::identity() * 0.1;
     m[(3, 3)] = 1.0;

@@ -434,6 +434,20 @@ fn breath(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
     for (k, breaths) in found.iter().enumerate() {
         let seq = k + 1;
         if breaths.is_empty() {
+            if !index && cal.frames.iter().any(|f| f.sequence as usize == seq) {
+                v.add(
+                    Status::Check,
+                    format!(
+                        "curve C{seq} shows no whole breath in its {}: none of its frames is used, every phase rests on the other curve",
+                        if cal.phasing.rule == "signal" { "breathing signal" } else { "markers' motion" }
+                    ),
+                    Some(format!(
+                        "check curve C{seq}'s {}: at least two rises, no gap over {} s",
+                        if cal.phasing.rule == "signal" { "breathing.csv times against its frames' timestamps" } else { "markers' detection (they must be found in most frames)" },
+                        super::breathing::MAX_GAP_S
+                    )),
+                );
+            }
             continue;
         }
         let frames: Vec<f64> = breaths.iter().map(|b| b.duration_s * fps).collect();
