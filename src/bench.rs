@@ -382,6 +382,7 @@ pub fn run(
     progress("read");
     let folder =
         ReadFolder(std::env::temp_dir().join(format!("sonocal-bench-read-{}", std::process::id())));
+    std::fs::create_dir_all(&folder.0).map_err(|e| Error::io(&folder.0, e))?;
     let (tables, plus) = (folder.0.join("tables"), folder.0.join("plus"));
     crate::io::dataset::write_dataset(&tables, false, &ds, &nop)?;
     crate::io::recordings::write_plus_dataset(&plus, false, &ds, true)?;
