@@ -576,12 +576,33 @@ fn still_probe_reports_lag_not_identifiable() {
     assert_eq!(j["applied"], false);
 }
 
-/// A lag past the search bound (±0.1 s) runs the estimate to the bound: reported as not
-/// identified, naming the bound, and not applied.
+/// A lag past the local search (±0.1 s) is found by the wide scan (±0.5 s): the scan's
+/// valley within a grid step of the truth, and the fit there within its own 95 % interval
+/// of it (applied when that interval is within the lag's resolution, as any lag). One past
+/// the scan runs the estimate to its bound: reported as not identified, naming the bound,
+/// and not applied.
 #[test]
-fn lag_beyond_the_search_bound_is_not_identified() {
+fn lags_far_out_are_found_by_the_wide_scan() {
+    for lag in [0.15, -0.3] {
+        let mut cfg = Scenario::Lag.config(Fidelity::Realistic, 2, 3);
+        cfg.lag_s = lag;
+        let ds = simulate(&cfg, &|| {});
+        let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
+        let e = cal.estimated.as_ref().expect("estimated");
+        let l = &e.lag_s;
+        let scan = e.lag_scan.as_ref().expect("scanned");
+        let chosen = scan.chosen_s.expect("a valley");
+        let (fitted, hw) = (l.fitted.expect("fitted"), l.half_width.expect("interval"));
+        eprintln!(
+            "lag {lag}: scan {chosen} ({:?}), fitted {fitted} ± {hw}, identified {}",
+            scan.alike_s, l.identifiable
+        );
+        assert!((chosen - lag).abs() <= scan.step_s, "{lag}: {scan:?}");
+        assert!((fitted - lag).abs() <= hw, "{lag}: {l:?}");
+        assert_eq!(e.applied()[1], l.value.unwrap_or(0.0));
+    }
     let mut cfg = Scenario::Lag.config(Fidelity::Realistic, 2, 3);
-    cfg.lag_s = 0.15;
+    cfg.lag_s = 0.7;
     let ds = simulate(&cfg, &|| {});
     let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
     let e = cal.estimated.as_ref().expect("estimated");
@@ -590,7 +611,7 @@ fn lag_beyond_the_search_bound_is_not_identified() {
     assert_eq!(lag.fitted, Some(lag.bounds[1]), "{lag:?}");
     let reason = lag.reason.as_deref().unwrap_or("");
     assert!(
-        reason.contains("search bound") && reason.contains("+100.000 ms"),
+        reason.contains("search bound") && reason.contains("+500.000 ms"),
         "{reason}"
     );
     assert_eq!(e.applied()[1], 0.0);
@@ -600,6 +621,39 @@ fn lag_beyond_the_search_bound_is_not_identified() {
         "{summary}"
     );
     assert_eq!(lag_json(&ds, &cal)["identifiable"], false);
+}
+
+/// A sweep of 2.5 Hz repeats every 0.4 s: lags 0.4 s apart fit alike. The valley nearest
+/// the given lag is kept (here the true 50 ms) and the verdict says the lag is an alias's
+/// choice; with every valley alike far from the given lag, the lag is not estimated.
+#[test]
+fn a_lag_alias_is_said() {
+    let mut cfg = Scenario::Lag.config(Fidelity::Realistic, 2, 5);
+    cfg.lag_s = 0.05;
+    cfg.motion.sweep_hz = 2.5;
+    let ds = simulate(&cfg, &|| {});
+    let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
+    let e = cal.estimated.as_ref().expect("estimated");
+    let scan = e.lag_scan.as_ref().expect("scanned");
+    eprintln!("alias: {:?}, chosen {:?}", scan.alike_s, scan.chosen_s);
+    assert!(scan.alike_s.len() >= 2, "{scan:?}");
+    assert!(
+        scan.alike_s
+            .iter()
+            .any(|&l| (l - 0.45).abs() < 0.02 || (l + 0.35).abs() < 0.02),
+        "{scan:?}"
+    );
+    let ci = e.lag_s.ci95.expect("identified");
+    assert!(ci[0] <= 0.05 && 0.05 <= ci[1], "{:?}", e.lag_s);
+    assert_eq!(
+        cal.verdict.status,
+        sonocal::calibrate::verdict::Status::Check
+    );
+    assert!(
+        cal.verdict.reasons.iter().any(|r| r.contains("alias")),
+        "{:?}",
+        cal.verdict
+    );
 }
 
 /// The rigs of issue #10's table, as this simulator draws them (seed 1, 2 cycles), through

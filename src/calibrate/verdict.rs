@@ -526,6 +526,15 @@ fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
         );
     }
     for w in &cal.warnings {
+        if w.contains("fit alike") {
+            v.add(
+                Status::Check,
+                "other lags fit the recording as well as the one kept (an alias)".into(),
+                Some(format!(
+                    "{w}; measure the lag (a temporal calibration) and give it as tracker_lag_s"
+                )),
+            );
+        }
         if w.contains("residual is") || w.contains("follows the breathing") {
             v.add(
                 Status::Check,
@@ -535,6 +544,20 @@ fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
         }
     }
     if let Some(e) = &cal.estimated {
+        if e.lag_s
+            .reason
+            .as_deref()
+            .is_some_and(|r| r.contains("fit alike"))
+        {
+            v.add(
+                Status::Check,
+                "the lag is ambiguous: lags an alias apart fit alike, none near the given one".into(),
+                Some(
+                    "measure the lag (a temporal calibration) and give it as tracker_lag_s in dataset.json"
+                        .into(),
+                ),
+            );
+        }
         if e.lag_s
             .reason
             .as_deref()

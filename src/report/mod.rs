@@ -201,6 +201,7 @@ pub fn estimated_json(e: &Estimated) -> Value {
         "phases_used": e.phases_used,
         "rms_before_mm": e.rms_before_mm,
         "rms_after_mm": e.rms_after_mm,
+        "lag_scan": e.lag_scan,
     })
 }
 

@@ -37,7 +37,7 @@ pub fn estimate_and_apply(
     let solved: Vec<usize> = (0..phases.len())
         .filter(|&i| phases[i].solution.is_some())
         .collect();
-    let problem = Problem::new(
+    let mut problem = Problem::new(
         &ds.meta,
         &ds.poses,
         &inputs,
@@ -55,8 +55,32 @@ pub fn estimate_and_apply(
         config.rotation,
         config.fitness,
     );
+    // Offline, the whole recording is there: the lag is first scanned over ±0.5 s.
+    problem.wide_lag = true;
     let (est, fit) = super::estimate(&problem, config.estimate);
+    if let Some(scan) = est.lag_scan.as_ref().filter(|s| s.alike_s.len() > 1) {
+        if let Some(c) = scan.chosen_s {
+            let others: Vec<String> = scan
+                .alike_s
+                .iter()
+                .filter(|&&l| l != c)
+                .map(|l| format!("{:+.1} ms", l * 1e3))
+                .collect();
+            warnings.push(format!(
+                "the lag's scan finds other lags that fit alike ({}) beside {:+.1} ms beyond the given tracker_lag_s (an alias at the sweep's or the breath's period): the one nearest the given lag is kept",
+                others.join(", "),
+                c * 1e3
+            ));
+        }
+    }
     let s = est.applied();
+    // A lag the wide scan found far out: the sensitivities at it need the frames covered
+    // around it.
+    let problem = if s[1].abs() > super::RECENTRE_S {
+        problem.recentred(s[1])
+    } else {
+        problem
+    };
     let (mask, covariance) = super::error_covariance(&est, &fit);
     // How each phase moves with the shared parameters, for its uncertainty.
     let n_phases = phases.len();

@@ -6,7 +6,6 @@ use nalgebra::{DMatrix, DVector};
 
 use super::problem::{Lin, Problem, Trajectory};
 use super::*;
-use crate::recording::DatasetMeta;
 use crate::solve::fitness::residuals;
 
 /// Student's t quantile (two-sided 95 %) for `dof` degrees of freedom: Cornish–Fisher
@@ -42,9 +41,18 @@ pub struct Fit {
     pub frames_used: usize,
 }
 
-pub(super) fn bounds(meta: &DatasetMeta) -> [[f64; 2]; 2] {
-    let r = OFFSET_BOUND_RADII * meta.ball_radius_mm;
-    [[-r, r], [-LAG_BOUND_S, LAG_BOUND_S]]
+/// The search bounds: the offset's, and the lag's ±[`LAG_BOUND_S`] about the problem's
+/// centre, within the wide scan's ±[`WIDE_LAG_S`].
+pub(super) fn bounds(problem: &Problem<'_>) -> [[f64; 2]; 2] {
+    let r = OFFSET_BOUND_RADII * problem.meta.ball_radius_mm;
+    let c = problem.lag_centre;
+    [
+        [-r, r],
+        [
+            (c - LAG_BOUND_S).max(-WIDE_LAG_S),
+            (c + LAG_BOUND_S).min(WIDE_LAG_S),
+        ],
+    ]
 }
 
 /// Fits the `active` shared parameters (0 offset, 1 lag) from `(0, 0)`.
@@ -65,8 +73,9 @@ pub fn fit(problem: &Problem<'_>, active: [bool; 2]) -> Fit {
         }
     }
     let frames_used = usable.iter().filter(|&&u| u).count();
-    let bnd = bounds(problem.meta);
-    let mut s = [0.0, 0.0];
+    let bnd = bounds(problem);
+    // The lag from its centre (0 unless the wide scan moved it); the offset from 0.
+    let mut s = [0.0, if active[1] { problem.lag_centre } else { 0.0 }];
     let (c0, n0) = problem.cost(
         &phases,
         &problem.points_at(s, usable, Trajectory::Interpolated),

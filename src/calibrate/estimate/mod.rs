@@ -229,6 +229,154 @@ pub struct Estimated {
     /// the estimates applied.
     pub rms_before_mm: f64,
     pub rms_after_mm: f64,
+    /// The wide scan of the lag (offline): its valley and any alias.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lag_scan: Option<LagScan>,
+}
+
+/// The wide scan of the lag: the residual cost, every phase's rotation refitted, over
+/// ±[`WIDE_LAG_S`] beyond the given lag on a grid of [`LagScan::step_s`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct LagScan {
+    /// The grid's lowest cost's lag, s.
+    pub best_s: f64,
+    /// Every valley that fits alike (its cost above the lowest by at most [`ALIAS_SHARE`]
+    /// of the lowest's depth, a ridge of [`RIDGE_SHARE`] of it between them), nearest the
+    /// given lag first, the lowest among them: more than one is an alias (a sweep's or a
+    /// breath's period).
+    pub alike_s: Vec<f64>,
+    /// Where the local fit looks (±[`LAG_BOUND_S`] about it): the valley nearest the
+    /// given lag when it lies within ±[`LAG_BOUND_S`] of it or is the only one; `None`
+    /// when valleys alike all lie further (the lag is then not estimated).
+    pub chosen_s: Option<f64>,
+    pub step_s: f64,
+    /// Frames with a tracker pose over the whole scan (the scan's; the fit uses its own).
+    pub frames_used: usize,
+    /// `[lag s, cost / cost at 0]` per grid point, the cost smoothed over ±2 points.
+    pub profile: Vec<[f64; 2]>,
+}
+
+/// The wide scan reaches ±this beyond the given lag (s).
+pub const WIDE_LAG_S: f64 = 0.5;
+/// A scanned valley further than this from 0 (s) moves the local fit's centre there; one
+/// nearer leaves the fit where it always started (0), within its ±[`LAG_BOUND_S`].
+pub const RECENTRE_S: f64 = LAG_BOUND_S;
+/// A valley whose cost is above the lowest by at most this share of the lowest's depth
+/// (the median cost less the lowest) fits alike.
+pub const ALIAS_SHARE: f64 = 0.25;
+/// …and is parted from it by a ridge at least this share of that depth above it (a wiggle of
+/// the noise is not a valley).
+pub const RIDGE_SHARE: f64 = 0.5;
+/// A profile whose highest cost is within this share of its lowest is flat: nothing to
+/// scan for (the local fit says why the lag is not identified).
+pub const FLAT_SHARE: f64 = 0.05;
+
+/// The wide scan ([`LagScan`]); `None` when too few frames have a pose over it or the
+/// profile is flat.
+fn scan_lag(problem: &Problem<'_>) -> Option<LagScan> {
+    let fps = problem.meta.fps;
+    let step = (0.5 / fps).max(0.01);
+    let n = (WIDE_LAG_S / step).floor() as i64;
+    let lags: Vec<f64> = (-n..=n).map(|k| k as f64 * step).collect();
+    // Frames with a pose at every lag of the grid.
+    let usable: Vec<bool> = crate::par::map(problem.frames, |f| {
+        let samples = problem.samples(f.sequence);
+        lags.iter().all(|l| {
+            let t = problem.meta.tracker_time(f.timestamp_s) - l;
+            crate::recording::pose_at(samples, t, problem.meta.max_pose_gap_s).is_ok()
+        })
+    });
+    let phases: Vec<&PhaseInput> = problem
+        .phases
+        .iter()
+        .filter(|p| {
+            p.frames.iter().flatten().count() > 0 && p.frames.iter().flatten().all(|&i| usable[i])
+        })
+        .collect();
+    let frames_used = usable.iter().filter(|&&u| u).count();
+    if phases.len() < 2 * CLUSTER_PHASES {
+        return None;
+    }
+    let costs: Vec<f64> = lags
+        .iter()
+        .map(|&l| {
+            let points = problem.points_at([0.0, l], &usable, problem::Trajectory::Interpolated);
+            crate::par::map(&phases, |p| {
+                let obs = problem.observations(p, &points);
+                let refined = crate::solve::refine::refine(
+                    problem.rotation,
+                    problem.fitness,
+                    &p.params,
+                    &obs,
+                );
+                let mut r = Vec::new();
+                crate::solve::fitness::residuals(
+                    problem.rotation,
+                    problem.fitness,
+                    &refined.params,
+                    &obs,
+                    &mut r,
+                );
+                r.iter().map(|e| e * e).sum::<f64>()
+            })
+            .iter()
+            .sum()
+        })
+        .collect();
+    // The interpolation's own ripple (a frame on a tracker sample sees one sample's noise,
+    // between two their average's): smoothed out over ±2 steps before any valley is read.
+    let costs: Vec<f64> = (0..costs.len())
+        .map(|i| {
+            let (a, b) = (i.saturating_sub(2), (i + 3).min(costs.len()));
+            costs[a..b].iter().sum::<f64>() / (b - a) as f64
+        })
+        .collect();
+    let (best, &low) = costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
+    let high = costs.iter().copied().fold(f64::MIN, f64::max);
+    if !(low.is_finite() && high.is_finite()) || high - low <= FLAT_SHARE * low {
+        return None;
+    }
+    let mut sorted = costs.clone();
+    sorted.sort_by(f64::total_cmp);
+    let depth = sorted[sorted.len() / 2] - low;
+    // Valleys: local minima of the grid (its ends count), as low as the lowest.
+    let last = costs.len() - 1;
+    let mut alike: Vec<f64> = (0..=last)
+        .filter(|&j| {
+            (j == 0 || costs[j] <= costs[j - 1]) && (j == last || costs[j] <= costs[j + 1])
+        })
+        .filter(|&j| {
+            // A valley of its own: a ridge of half the depth between it and the lowest.
+            let ridge = costs[j.min(best)..=j.max(best)]
+                .iter()
+                .copied()
+                .fold(f64::MIN, f64::max);
+            j == best
+                || (costs[j] - low <= ALIAS_SHARE * depth
+                    && ridge - costs[j] >= RIDGE_SHARE * depth
+                    && j.abs_diff(best) >= 3)
+        })
+        .map(|j| lags[j])
+        .collect();
+    alike.sort_by(|a, b| a.abs().total_cmp(&b.abs()));
+    let chosen_s = match alike.as_slice() {
+        [only] => Some(*only),
+        [near, ..] if near.abs() <= LAG_BOUND_S => Some(*near),
+        _ => None,
+    };
+    let at_zero = costs[n as usize].max(f64::MIN_POSITIVE);
+    Some(LagScan {
+        best_s: lags[best],
+        alike_s: alike,
+        chosen_s,
+        step_s: step,
+        frames_used,
+        profile: lags
+            .iter()
+            .zip(&costs)
+            .map(|(&l, &c)| [l, c / at_zero])
+            .collect(),
+    })
 }
 
 impl Estimated {
@@ -289,7 +437,7 @@ pub fn error_covariance(est: &Estimated, chosen: &Fit) -> ([bool; 2], Option<DMa
 
 /// Each active parameter's report from a fit.
 fn reports(problem: &Problem<'_>, fit: &Fit, active: [bool; 2]) -> [ParamEstimate; 2] {
-    let bnd = bounds(problem.meta);
+    let bnd = bounds(problem);
     let res = [
         OFFSET_RESOLUTION_MM,
         LAG_RESOLUTION_FRAMES / problem.meta.fps,
@@ -357,7 +505,23 @@ fn reports(problem: &Problem<'_>, fit: &Fit, active: [bool; 2]) -> [ParamEstimat
 /// report and the fit whose parameters are applied ([`Estimated::applied`]).
 pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     let asked = mode.asked();
-    let bnd = bounds(problem.meta);
+    // The wide scan first (offline): where the lag's valley is, or that two valleys fit
+    // alike (an alias), before the local fit looks within ±LAG_BOUND_S of it.
+    let scan = (asked[1] && problem.wide_lag)
+        .then(|| scan_lag(problem))
+        .flatten();
+    let recentred = scan
+        .as_ref()
+        .and_then(|s| s.chosen_s)
+        .filter(|c| c.abs() > RECENTRE_S)
+        .map(|c| problem.recentred(c));
+    let problem = recentred.as_ref().unwrap_or(problem);
+    let ambiguous = scan
+        .as_ref()
+        .filter(|s| s.chosen_s.is_none())
+        .map(|s| s.alike_s.clone());
+    let asked = [asked[0], asked[1] && ambiguous.is_none()];
+    let bnd = bounds(problem);
     let res = [
         OFFSET_RESOLUTION_MM,
         LAG_RESOLUTION_FRAMES / problem.meta.fps,
@@ -408,8 +572,21 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
         (None, [false, true]) => solo[1].take().unwrap_or_else(none),
         _ => none(),
     };
-    let [offset_mm, lag_s] = rep;
+    let [offset_mm, mut lag_s] = rep;
+    if let Some(alike) = ambiguous {
+        let ms: Vec<String> = alike
+            .iter()
+            .map(|l| format!("{:+.1} ms", l * 1e3))
+            .collect();
+        lag_s.estimated = true;
+        lag_s.reason = Some(format!(
+            "lags {} beyond the given tracker_lag_s fit alike (an alias at the sweep's or the breath's period), none within ±{:.0} ms of it: the recording cannot tell which; measure the lag and give it as tracker_lag_s",
+            ms.join(", "),
+            LAG_BOUND_S * 1e3
+        ));
+    }
     let est = Estimated {
+        lag_scan: scan,
         mode,
         offset_mm,
         lag_s,

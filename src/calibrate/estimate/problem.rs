@@ -22,6 +22,12 @@ pub struct Problem<'a> {
     pub(super) window: [f64; 2],
     /// Per frame, whether it has both trajectories over the whole lag range.
     pub(super) usable: Vec<bool>,
+    /// The lag the fit starts from and searches ±[`LAG_BOUND_S`] around, s (beyond what
+    /// dataset.json gives): 0, or where the wide scan found the cost's valley.
+    pub(super) lag_centre: f64,
+    /// Whether the lag is first scanned over ±[`WIDE_LAG_S`] ([`super::scan_lag`]):
+    /// offline, where the whole recording is there; the live engine keeps ±[`LAG_BOUND_S`].
+    pub wide_lag: bool,
 }
 
 /// One frame's bracket-frame marker points at one `(δ, L)`, and its probe's z axis
@@ -163,8 +169,28 @@ impl<'a> Problem<'a> {
             fitness,
             window,
             usable: Vec::new(),
+            lag_centre: 0.0,
+            wide_lag: false,
         };
         p.usable = crate::par::map(frames, |f| p.frame_usable(f));
+        p
+    }
+
+    /// This problem with its lag searched around `centre` (the frames usable over that range).
+    pub(super) fn recentred(&self, centre: f64) -> Problem<'a> {
+        let mut p = Problem {
+            meta: self.meta,
+            poses: self.poses,
+            frames: self.frames,
+            phases: self.phases.clone(),
+            rotation: self.rotation,
+            fitness: self.fitness,
+            window: self.window,
+            usable: Vec::new(),
+            lag_centre: centre,
+            wide_lag: self.wide_lag,
+        };
+        p.usable = crate::par::map(self.frames, |f| p.frame_usable(f));
         p
     }
 
@@ -185,7 +211,7 @@ impl<'a> Problem<'a> {
     pub(super) fn frame_usable(&self, f: &FrameInput) -> bool {
         let samples = self.samples(f.sequence);
         (0..=16).all(|i| {
-            let lag = -LAG_BOUND_S + 2.0 * LAG_BOUND_S * i as f64 / 16.0;
+            let lag = self.lag_centre - LAG_BOUND_S + 2.0 * LAG_BOUND_S * i as f64 / 16.0;
             let t = self.meta.tracker_time(f.timestamp_s) - lag;
             pose_at(samples, t, self.meta.max_pose_gap_s).is_ok()
                 && [-STEP_INSTRUMENT_S, STEP_INSTRUMENT_S].iter().all(|h| {
