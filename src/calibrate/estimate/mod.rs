@@ -267,9 +267,10 @@ pub const ALIAS_SHARE: f64 = 0.25;
 /// …and is parted from it by a ridge at least this share of that depth above it (a wiggle of
 /// the noise is not a valley).
 pub const RIDGE_SHARE: f64 = 0.5;
-/// A profile whose highest cost is within this share of its lowest is flat: nothing to
-/// scan for (the local fit says why the lag is not identified).
-pub const FLAT_SHARE: f64 = 0.05;
+/// A profile whose depth (its median cost less its lowest) is within this share of its
+/// lowest is flat: nothing to scan for (the local fit says why the lag is not identified).
+/// A probe held still on the breast: 0.025; a robot's ±0.8 mm wobble alone: 0.19.
+pub const FLAT_SHARE: f64 = 0.1;
 
 /// The wide scan ([`LagScan`]); `None` when too few frames have a pose over it or the
 /// profile is flat.
@@ -324,21 +325,29 @@ fn scan_lag(problem: &Problem<'_>) -> Option<LagScan> {
         })
         .collect();
     // The interpolation's own ripple (a frame on a tracker sample sees one sample's noise,
-    // between two their average's): smoothed out over ±2 steps before any valley is read.
+    // between two their average's, alternating from one grid point to the next): smoothed
+    // out by the binomial [1 4 6 4 1]/16 (which cancels that alternation exactly) before
+    // any valley is read; the ends keep the weights that fall inside.
+    let weights = [1.0, 4.0, 6.0, 4.0, 1.0];
     let costs: Vec<f64> = (0..costs.len())
         .map(|i| {
-            let (a, b) = (i.saturating_sub(2), (i + 3).min(costs.len()));
-            costs[a..b].iter().sum::<f64>() / (b - a) as f64
+            let (mut sum, mut w) = (0.0, 0.0);
+            for (k, wk) in weights.iter().enumerate() {
+                if let Some(c) = (i + k).checked_sub(2).and_then(|j| costs.get(j)) {
+                    sum += wk * c;
+                    w += wk;
+                }
+            }
+            sum / w
         })
         .collect();
     let (best, &low) = costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
-    let high = costs.iter().copied().fold(f64::MIN, f64::max);
-    if !(low.is_finite() && high.is_finite()) || high - low <= FLAT_SHARE * low {
-        return None;
-    }
     let mut sorted = costs.clone();
     sorted.sort_by(f64::total_cmp);
     let depth = sorted[sorted.len() / 2] - low;
+    if !(low.is_finite() && depth.is_finite()) || depth <= FLAT_SHARE * low {
+        return None;
+    }
     // Valleys: local minima of the grid (its ends count), as low as the lowest.
     let last = costs.len() - 1;
     let mut alike: Vec<f64> = (0..=last)
