@@ -24,9 +24,10 @@ run() {
     "$bin" demo --backend cpu --out "$out/demo_cpu" >"$out/demo_cpu.txt"
     "$bin" demo --backend gpu --out "$out/demo_gpu" >"$out/demo_gpu.txt" 2>&1
     "$bin" simulate --echo pulse,mhz=4,gain=45,speckle=0.5 --cycles 2 --lag 0.01 "$out/sim" >/dev/null
-    "$bin" calibrate "$out/sim" --backend cpu --json "$out/cal.json" --export "$out/export" >"$out/cal.txt"
+    # calibrate exits 3 when its verdict is `fail` (the paper's ORB path often is): still compared.
+    "$bin" calibrate "$out/sim" --backend cpu --json "$out/cal.json" --export "$out/export" >"$out/cal.txt" || [ $? -eq 3 ]
     "$bin" calibrate "$out/sim" --backend cpu --detector orb --fitness paper --rotation paper \
-        --json "$out/cal_orb.json" >"$out/cal_orb.txt"
+        --json "$out/cal_orb.json" >"$out/cal_orb.txt" || [ $? -eq 3 ]
     "$bin" convert "$out/sim" "$out/sim.igs.mha" >/dev/null
     "$bin" nwire --config "$plus/PlusDeviceSet_fCal_Sim_SpatialCalibration_1.2.xml" \
         --calibration "$plus/fCal_Test_Calibration_3NWires.igs.mha" \

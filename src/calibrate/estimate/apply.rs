@@ -55,8 +55,10 @@ pub fn estimate_and_apply(
         config.rotation,
         config.fitness,
     );
-    // Offline, the whole recording is there: the lag is first scanned over ±0.5 s.
-    problem.wide_lag = true;
+    // Offline, the whole recording is there: the lag is first scanned over ±0.5 s — with
+    // the full fitness; the paper's (each marker's zero coordinate alone) leaves the scan's
+    // cost falling to an edge for any lag, so it keeps the local search.
+    problem.wide_lag = config.fitness == crate::solve::FitnessMode::Full;
     let (est, fit) = super::estimate(&problem, config.estimate);
     if let Some(scan) = est.lag_scan.as_ref().filter(|s| s.alike_s.len() > 1) {
         if let Some(c) = scan.chosen_s {
