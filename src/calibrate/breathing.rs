@@ -63,13 +63,6 @@ pub struct Phasing {
     pub warnings: Vec<String>,
 }
 
-impl Phasing {
-    /// The breaths of a curve (1 or 2).
-    pub fn curve(&self, sequence: u8) -> &[Breath] {
-        &self.breaths[(sequence as usize).saturating_sub(1).min(1)]
-    }
-}
-
 /// The phasing of a calibration's frames by the dataset's `breathing.phase`.
 pub fn phasing(ds: &Dataset, frames: &[FrameMarkers]) -> Phasing {
     match &ds.meta.breathing {

@@ -426,6 +426,7 @@ fn breath(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
     }
     let fps = ds.meta.fps;
     let index = matches!(ds.meta.breathing, PhaseRule::Index);
+    let signal = matches!(ds.meta.breathing, PhaseRule::Signal { .. });
     let found = if index {
         motion_breaths(ds, &cal.frames)
     } else {
@@ -439,11 +440,11 @@ fn breath(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
                     Status::Check,
                     format!(
                         "curve C{seq} shows no whole breath in its {}: none of its frames is used, every phase rests on the other curve",
-                        if cal.phasing.rule == "signal" { "breathing signal" } else { "markers' motion" }
+                        if signal { "breathing signal" } else { "markers' motion" }
                     ),
                     Some(format!(
                         "check curve C{seq}'s {}: at least two rises, no gap over {} s",
-                        if cal.phasing.rule == "signal" { "breathing.csv times against its frames' timestamps" } else { "markers' detection (they must be found in most frames)" },
+                        if signal { "breathing.csv times against its frames' timestamps" } else { "markers' detection (they must be found in most frames)" },
                         super::breathing::MAX_GAP_S
                     )),
                 );
@@ -526,15 +527,6 @@ fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
         );
     }
     for w in &cal.warnings {
-        if w.contains("fit alike") {
-            v.add(
-                Status::Check,
-                "other lags fit the recording as well as the one kept (an alias)".into(),
-                Some(format!(
-                    "{w}; measure the lag (a temporal calibration) and give it as tracker_lag_s"
-                )),
-            );
-        }
         if w.contains("residual is") || w.contains("follows the breathing") {
             v.add(
                 Status::Check,
@@ -544,34 +536,50 @@ fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
         }
     }
     if let Some(e) = &cal.estimated {
-        if e.lag_s
-            .reason
-            .as_deref()
-            .is_some_and(|r| r.contains("fit alike"))
-        {
-            v.add(
-                Status::Check,
-                "the lag is ambiguous: lags an alias apart fit alike, none near the given one".into(),
-                Some(
-                    "measure the lag (a temporal calibration) and give it as tracker_lag_s in dataset.json"
-                        .into(),
-                ),
-            );
+        lag(e, v);
+    }
+}
+
+/// What the lag's estimate says about the clock: an alias the wide scan found (one kept,
+/// or none near the given lag), or a fit that ran to its search bound.
+fn lag(e: &crate::calibrate::estimate::Estimated, v: &mut Findings) {
+    const MEASURE: &str =
+        "measure the lag (a temporal calibration) and give it as tracker_lag_s in dataset.json";
+    let alias = e.lag_scan.as_ref().filter(|s| s.alike_s.len() > 1);
+    let reason = match alias {
+        Some(s) if s.chosen_s.is_some() => {
+            Some("other lags fit the recording as well as the one kept (an alias)")
         }
-        if e.lag_s
-            .reason
-            .as_deref()
-            .is_some_and(|r| r.contains("search bound"))
-        {
-            v.add(
-                Status::Check,
-                "the lag estimate runs to its search bound".into(),
-                Some(
-                    "measure the lag (a temporal calibration) and give it as tracker_lag_s in dataset.json"
-                        .into(),
-                ),
-            );
+        Some(_) => {
+            Some("the lag is ambiguous: lags an alias apart fit alike, none near the given one")
         }
+        None => None,
+    };
+    if let (Some(reason), Some(s)) = (reason, alias) {
+        let ms: Vec<String> = s
+            .alike_s
+            .iter()
+            .map(|l| format!("{:+.1} ms", l * 1e3))
+            .collect();
+        v.add(
+            Status::Check,
+            reason.into(),
+            Some(format!(
+                "lags {} beyond the given tracker_lag_s fit alike: {MEASURE}",
+                ms.join(", ")
+            )),
+        );
+    }
+    if e.lag_s
+        .reason
+        .as_deref()
+        .is_some_and(|r| r.contains("search bound"))
+    {
+        v.add(
+            Status::Check,
+            "the lag estimate runs to its search bound".into(),
+            Some(MEASURE.into()),
+        );
     }
 }
 
