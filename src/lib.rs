@@ -15,7 +15,8 @@
 //!   dataset's ball size against the detector's range and writes simulations);
 //! - a calibration: [`calibrate`] (the pipeline, its backends, identities, CR/TRE,
 //!   uncertainty, the shared parameters estimated from the recording);
-//! - beside it: [`nwire`] (PLUS's N-wire phantom, image → probe);
+//! - beside it: [`nwire`] (PLUS's N-wire phantom, image → probe) and [`temporal`]
+//!   (PLUS's temporal calibration: the tracker's lag from a water-tank recording);
 //! - the output: [`report`] (the result file, tables, figures, the paper's example);
 //! - live: [`live`] (the engine, and its processes over iceoryx2 and OpenIGTLink);
 //! - [`bench`](mod@bench): times the CPU and GPU paths on one fixture.
@@ -40,6 +41,7 @@ pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod solve;
+pub mod temporal;
 
 // The paths of the flat layout before issue #13, kept so that moving a file breaks no
 // user: `sonocal::dataset::Dataset`, `sonocal::eval::evaluate`, `sonocal::stream::serve`, …

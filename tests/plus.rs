@@ -351,3 +351,136 @@ fn middle_point_is_the_true_crossing() {
         assert!((got - truth).norm() < 1e-9, "{got} vs {truth}");
     }
 }
+
+/// A file of PLUS's temporal-calibration recording in tests/data/plus-temporal.
+fn temporal_data(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/plus-temporal")
+        .join(name)
+}
+
+const TANK_VIDEO: &str = "WaterTankBottomTranslationVideoBuffer.igs.mha";
+const TANK_TRACKER: &str = "WaterTankBottomTranslationTrackerBuffer.igs.mha";
+
+/// PLUS's own result on its recording: `TrackerLagSec` of its baseline file.
+fn plus_tracker_lag_s() -> f64 {
+    let text =
+        std::fs::read_to_string(temporal_data("TemporalCalibrationResultsBaseline.xml")).unwrap();
+    let v = text.split("TrackerLagSec=\"").nth(1).unwrap();
+    v[..v.find('"').unwrap()].parse().unwrap()
+}
+
+/// `sonocal temporal` on PLUS's water-tank recording (video and tracker files, the
+/// probe's ProbeToReference composed from ProbeToTracker and ReferenceToTracker as PLUS's
+/// test asks): PLUS's TrackerLagSec within PLUS's own test tolerance (5 ms), both
+/// conventions in the result, its interval around it, the half-period alias not taken,
+/// and the figure written.
+#[test]
+fn temporal_calibration_reproduces_plus_on_its_recording() {
+    let d = scratch("temporal-plus");
+    let (json_out, fig) = (d.join("t.json"), d.join("t.png"));
+    ok(&sonocal(&[
+        "temporal",
+        p(&temporal_data(TANK_VIDEO)),
+        "--tracker",
+        p(&temporal_data(TANK_TRACKER)),
+        "--probe-transform",
+        "ProbeToReference",
+        "--json",
+        p(&json_out),
+        "--figure",
+        p(&fig),
+    ]));
+    let r = json(&json_out);
+    let plus = plus_tracker_lag_s();
+    assert!((plus + 0.0648).abs() < 1e-3, "baseline read as {plus}");
+    let ours = r["plus_tracker_lag_s"].as_f64().unwrap();
+    assert!((ours - plus).abs() <= 0.005, "{ours} vs PLUS's {plus}");
+    assert_eq!(r["lag_s"].as_f64().unwrap(), -ours);
+    let lo = r["interval_s"][0].as_f64().unwrap();
+    let hi = r["interval_s"][1].as_f64().unwrap();
+    assert!(lo < -ours && -ours < hi && hi - lo < 0.05, "{lo} {hi}");
+    assert_eq!(r["video"]["frames"], 201);
+    assert_eq!(r["tracker"]["transform"], "ProbeToReference");
+    assert!(r["agreement"]["correlation"].as_f64().unwrap().abs() > 0.95);
+    let warnings = r["warnings"].to_string();
+    assert!(!warnings.contains("ambiguous"), "{warnings}");
+    for v in r["valleys"].as_array().unwrap().iter().skip(1) {
+        assert!(v["periods_preferring"].as_u64().unwrap() <= 2, "{v}");
+    }
+    let png = std::fs::read(&fig).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+}
+
+/// The tracker's clock moved by Δ moves the lag by Δ (within 1 ms): the answer follows
+/// the recording, not the search's grid or its start.
+#[test]
+fn temporal_lag_follows_a_moved_tracker_clock() {
+    use sonocal::temporal;
+    let video = temporal::read_video(&temporal_data(TANK_VIDEO), None).unwrap();
+    let tracker = temporal::read_tracker(&temporal_data(TANK_TRACKER), None).unwrap();
+    let opts = temporal::Options::default();
+    let base = temporal::align(&video, &tracker, &opts).unwrap().lag_s;
+    for dt in [-0.1, -0.03, 0.03, 0.1] {
+        let moved = temporal::align(&video, &tracker.shifted(dt), &opts).unwrap();
+        // A tracker stamped Δ later: a frame's pose is Δ later on it, the lag Δ less.
+        let moved_by = base - moved.lag_s;
+        assert!((moved_by - dt).abs() <= 0.001, "Δ {dt}: moved {moved_by}");
+    }
+}
+
+/// The simulated water tank (its own rendering: specular bottom, reverberation, ringdown,
+/// a fixed line-like artefact, speckle; a hand's irregular motion): every lag from −300
+/// to +300 ms recovered within 1 ms, inside its interval, the artefact never taken.
+#[test]
+fn temporal_recovers_simulated_tank_lags() {
+    use sonocal::sim::tank::{simulate_tank, TankConfig};
+    use sonocal::temporal;
+    let rec = simulate_tank(&TankConfig::default());
+    let (w, h) = (rec.config.width, rec.config.height);
+    let frames = rec
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(i, (t, img))| Ok((i, *t, img.clone())));
+    let lines = temporal::frame_lines(frames, temporal::Clip::whole(w, h)).unwrap();
+    let tracker = temporal::TrackerTrack {
+        path: "tracker".into(),
+        transform: "ProbeToReference".into(),
+        made_from: String::new(),
+        timestamps_s: rec.tracker.iter().map(|s| s.0).collect(),
+        positions_mm: rec
+            .tracker
+            .iter()
+            .map(|(_, p, r)| {
+                let m = r.try_inverse().unwrap() * p;
+                [m[(0, 3)], m[(1, 3)], m[(2, 3)]]
+            })
+            .collect(),
+        samples_total: rec.tracker.len(),
+        samples_invalid: 0,
+    };
+    for lag in [-0.3, -0.2, -0.1, -0.04, 0.0, 0.065, 0.15, 0.3] {
+        let mut video = temporal::VideoLines {
+            path: "video".into(),
+            clip: temporal::Clip::whole(w, h),
+            frames: lines.clone(),
+            frames_total: lines.len(),
+            frames_invalid: 0,
+        };
+        for f in &mut video.frames {
+            f.timestamp_s += lag;
+        }
+        // Lags up to ±0.3 s with the search at ±0.5 s.
+        let a = temporal::align(&video, &tracker, &temporal::Options::default()).unwrap();
+        assert!((a.lag_s - lag).abs() <= 0.001, "lag {lag}: {}", a.lag_s);
+        let [lo, hi] = a.interval_s.unwrap();
+        assert!(lo <= lag && lag <= hi, "lag {lag}: {lo}…{hi}");
+        assert_eq!(a.frames_off_line + a.frames_without_line, 0, "lag {lag}");
+        assert!(
+            (a.mm_per_row - rec.config.mm_per_px).abs() < 0.003,
+            "{}",
+            a.mm_per_row
+        );
+    }
+}

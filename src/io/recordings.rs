@@ -335,3 +335,69 @@ pub fn write_plus_dataset(out: &Path, force: bool, ds: &Dataset, compressed: boo
         Ok(())
     })
 }
+
+/// The files [`write_tank`] writes.
+pub const TANK_FILES: [&str; 3] = ["video.igs.mha", "tracker.igs.mha", "truth.json"];
+
+/// The files [`write_tank`] writes: what `--force` may replace in its folder.
+pub fn tank_entry(name: &str) -> bool {
+    TANK_FILES.contains(&name)
+}
+
+/// Writes a simulated water-tank recording as PLUS records one (`sonocal temporal`'s
+/// input): the video's frames with their timestamps, the tracker's samples
+/// (`ProbeToTrackerTransform`, `ReferenceToTrackerTransform`) in a file of their own,
+/// and truth.json with the lag in both conventions — whole or not at all.
+pub fn write_tank(out: &Path, force: bool, rec: &crate::sim::tank::TankRecording) -> Result<()> {
+    crate::io::write_staged(out, force, tank_entry, |staging| {
+        std::fs::create_dir_all(staging).map_err(|e| Error::io(staging, e))?;
+        let (w, h) = (rec.config.width, rec.config.height);
+        let spacing = rec.config.mm_per_px;
+        let global = vec![("UltrasoundImageOrientation".to_string(), "MF".to_string())];
+        let video = staging.join(TANK_FILES[0]);
+        let mut out = SequenceWriter::create(&video, w, h, true, global.clone())?;
+        for (n, (t, img)) in rec.frames.iter().enumerate() {
+            out.write_frame(
+                GrayView::from(img),
+                vec![
+                    ("FrameNumber".into(), n.to_string()),
+                    ("Timestamp".into(), format!("{t}")),
+                    ("ImageStatus".into(), "OK".into()),
+                ],
+            )?;
+        }
+        out.finish()?;
+        let tracker = staging.join(TANK_FILES[1]);
+        let mut out = SequenceWriter::create(&tracker, 0, 0, false, global)?;
+        let empty = GrayView::new(0, 0, &[])
+            .ok_or_else(|| Error::file(&tracker, "a frame without pixels"))?;
+        for (n, (t, probe, reference)) in rec.tracker.iter().enumerate() {
+            out.write_frame(
+                empty,
+                vec![
+                    ("FrameNumber".into(), n.to_string()),
+                    ("ProbeToTrackerTransform".into(), format_transform(probe)),
+                    ("ProbeToTrackerTransformStatus".into(), "OK".into()),
+                    (
+                        "ReferenceToTrackerTransform".into(),
+                        format_transform(reference),
+                    ),
+                    ("ReferenceToTrackerTransformStatus".into(), "OK".into()),
+                    ("Timestamp".into(), format!("{t}")),
+                    ("ImageStatus".into(), "INVALID".into()),
+                ],
+            )?;
+        }
+        out.finish()?;
+        let truth = serde_json::json!({
+            "format": "sonocal-tank-truth/1",
+            "lag_s": rec.config.lag_s,
+            "plus_tracker_lag_s": -rec.config.lag_s,
+            "mm_per_px": spacing,
+            "seed": rec.config.seed,
+        });
+        let file = staging.join(TANK_FILES[2]);
+        std::fs::write(&file, truth.to_string()).map_err(|e| Error::io(&file, e))?;
+        Ok(())
+    })
+}

@@ -163,3 +163,60 @@ pub fn detections_figure(
     );
     c
 }
+
+/// A temporal calibration's signals (each less its mean, over its standard deviation; the
+/// line's row turned to run with the axis): above as stamped, below with the tracker read
+/// at each frame's timestamp less the lag.
+pub fn temporal_figure(a: &crate::temporal::Alignment) -> plot::Canvas {
+    let s = &a.signals;
+    let t0 = s.timestamps_s.first().copied().unwrap_or(0.0);
+    let normal = |v: &[f64], sign: f64| -> Vec<f64> {
+        let n = v.len().max(1) as f64;
+        let m = v.iter().sum::<f64>() / n;
+        let sd = (v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n)
+            .sqrt()
+            .max(1e-12);
+        v.iter().map(|x| sign * (x - m) / sd).collect()
+    };
+    let series = |v: Vec<f64>, label: &str, color: plot::Rgb, joined: bool| plot::Series {
+        label: label.to_string(),
+        points: s
+            .timestamps_s
+            .iter()
+            .zip(v)
+            .map(|(t, y)| (t - t0, y))
+            .collect(),
+        color,
+        joined,
+    };
+    let video = normal(&s.video_px, a.correlation.signum());
+    let panel = |title: &str, tracker: &[f64], label: &str| {
+        plot::chart(
+            title,
+            "frame timestamp (s from the first frame used)",
+            "normalised position",
+            &[
+                series(normal(tracker, 1.0), label, plot::BLUE, true),
+                series(video.clone(), "line in the video", plot::RED, false),
+            ],
+            1200,
+            420,
+        )
+    };
+    plot::stack(&[
+        panel(
+            "before: the tracker read at each frame's timestamp",
+            &s.tracker_mm_as_stamped,
+            "probe along its axis (tracker)",
+        ),
+        panel(
+            &format!(
+                "after: the tracker read at each frame's timestamp less the lag, {:+.1} ms (PLUS's TrackerLagSec {:+.1} ms)",
+                a.lag_s * 1e3,
+                -a.lag_s * 1e3
+            ),
+            &s.tracker_mm_aligned,
+            "probe along its axis, aligned",
+        ),
+    ])
+}

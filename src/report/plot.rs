@@ -292,3 +292,20 @@ pub fn chart(
     }
     c
 }
+
+/// Canvases one above the other (as wide as the widest; white where narrower).
+pub fn stack(parts: &[Canvas]) -> Canvas {
+    let width = parts.iter().map(|c| c.width).max().unwrap_or(0);
+    let height = parts.iter().map(|c| c.height).sum();
+    let mut out = Canvas::new(width, height);
+    let mut top = 0;
+    for c in parts {
+        for y in 0..c.height {
+            let src = &c.rgb[y * c.width * 3..(y + 1) * c.width * 3];
+            let at = ((top + y) * width) * 3;
+            out.rgb[at..at + src.len()].copy_from_slice(src);
+        }
+        top += c.height;
+    }
+    out
+}

@@ -8,6 +8,7 @@ pub mod echo;
 pub mod family;
 pub mod phantom;
 pub mod pulse;
+pub mod tank;
 pub mod ultrasound;
 
 use std::sync::Arc;

@@ -295,6 +295,35 @@ pub(crate) enum Command {
         #[arg(long)]
         uncompressed: bool,
     },
+    /// Temporal calibration, as PLUS fCal's: how late the frames' timestamps are against
+    /// the tracker's (dataset.json's `tracker_lag_s`), from a recording of a flat
+    /// reflector (a water tank's bottom) with the probe moved up and down (docs/temporal.md).
+    Temporal {
+        /// The video: a sequence file (.mha / .igs.mha / .mhd). Without --tracker, its
+        /// frames' own transforms are the tracker's.
+        video: PathBuf,
+        /// The tracker's own sequence file (PLUS's separate tracker buffer).
+        #[arg(long)]
+        tracker: Option<PathBuf>,
+        /// The probe's transform: carried, inverted or composed (`ProbeToReference` from
+        /// `ProbeToTracker` and `ReferenceToTracker`). Default `ProbeToReference` where the
+        /// frames can make it, else `ProbeToTracker`.
+        #[arg(long)]
+        probe_transform: Option<String>,
+        /// Search the lag within ±this: seconds, or with `ms` (up to 5 s).
+        #[arg(long, value_parser = values::max_lag_s, default_value = "0.5")]
+        max_lag: f64,
+        /// The part of each frame searched for the line, `X,Y,WIDTH,HEIGHT` in pixels
+        /// (PLUS's ClipRectangleOrigin and ClipRectangleSize). Default: the whole frame.
+        #[arg(long, value_parser = values::clip)]
+        clip: Option<sonocal::temporal::Clip>,
+        /// Write the result here (JSON, docs/temporal.md).
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write both signals before and after alignment here (PNG).
+        #[arg(long)]
+        figure: Option<PathBuf>,
+    },
     /// Print the engine's results live: phase, θ, fitness, latency, dropped and rejected.
     Watch {
         /// Service name prefix the engine publishes under.
@@ -402,8 +431,9 @@ pub(crate) fn parse_estimate(s: &str) -> Result<EstimateMode, String> {
 #[derive(clap::Args, Default)]
 pub(crate) struct RigArgs {
     /// A preset rig: default, saturated, fine, physical, high-frequency, lag, still,
-    /// big-ball, or random (a member of the family drawn from the seed). The options
-    /// below change it further.
+    /// big-ball, real-rig, or random (a member of the family drawn from the seed). The
+    /// options below change it further. `water-tank` writes a temporal calibration's
+    /// recording instead (a video and a tracker file, for `sonocal temporal`).
     #[arg(long, default_value = "default")]
     pub scenario: String,
     /// The balls' echo: `classic`, or `pulse` and/or key=value pairs, e.g.

@@ -27,6 +27,7 @@ mod igtl;
 mod live;
 mod outputs;
 mod plus;
+mod temporal;
 mod tools;
 mod values;
 
@@ -243,6 +244,9 @@ fn cmd_simulate(
     as_plus: bool,
     rig: &RigArgs,
 ) -> anyhow::Result<()> {
+    if rig.scenario == TANK_SCENARIO {
+        return simulate_tank(out, force, seed, rig);
+    }
     let cfg = sim_config(fidelity, cycles, seed, rig)?;
     let fidelity = cfg.fidelity;
     // Irregular breaths make each curve as long as its own breaths.
@@ -281,6 +285,45 @@ fn cmd_simulate(
         echo.echo_to_centre_mm,
         cfg.lag_s * 1e3,
         cfg.motion.sweep_mm
+    );
+    Ok(())
+}
+
+/// The scenario `simulate` writes as a water-tank recording for `temporal`.
+pub(crate) const TANK_SCENARIO: &str = "water-tank";
+
+/// `simulate --scenario water-tank`: the video and tracker files of a water-tank
+/// recording with the lag `--lag` (docs/simulator.md).
+fn simulate_tank(out: &Path, force: bool, seed: u64, rig: &RigArgs) -> anyhow::Result<()> {
+    let unused = [
+        ("--echo", rig.echo.is_some()),
+        ("--ball-radius", rig.ball_radius.is_some()),
+        ("--nominal-radius", rig.nominal_radius.is_some()),
+        ("--sweep", rig.sweep.is_some()),
+        ("--sweep-hz", rig.sweep_hz.is_some()),
+    ];
+    if let Some((name, _)) = unused.iter().find(|u| u.1) {
+        return usage(format!(
+            "{name} does not apply to --scenario {TANK_SCENARIO} (a water tank has no balls, no breast; --lag and --seed do)"
+        ));
+    }
+    let cfg = sim::tank::TankConfig {
+        seed,
+        lag_s: rig.lag.unwrap_or(0.0),
+        ..Default::default()
+    };
+    let rec = sim::tank::simulate_tank(&cfg);
+    io::recordings::write_tank(out, force, &rec)?;
+    println!(
+        "wrote {} (water tank: {} frames at {} Hz over {} s, {} tracker samples at {} Hz; the frames stamped {:+.1} ms late, PLUS's TrackerLagSec {:+.1} ms; seed {seed})",
+        out.display(),
+        rec.frames.len(),
+        cfg.frame_hz,
+        cfg.seconds,
+        rec.tracker.len(),
+        cfg.tracker_hz,
+        cfg.lag_s * 1e3,
+        -cfg.lag_s * 1e3
     );
     Ok(())
 }
@@ -525,6 +568,23 @@ fn main() -> ExitCode {
             baseline.as_deref(),
             itk.as_deref(),
         ),
+        Command::Temporal {
+            video,
+            tracker,
+            probe_transform,
+            max_lag,
+            clip,
+            json,
+            figure,
+        } => temporal::cmd_temporal(&temporal::TemporalArgs {
+            video: &video,
+            tracker: tracker.as_deref(),
+            probe_transform: probe_transform.as_deref(),
+            max_lag_s: max_lag,
+            clip,
+            json: json.as_deref(),
+            figure: figure.as_deref(),
+        }),
         Command::Compare { plus, seed, json } => {
             plus::cmd_compare(plus.as_deref(), seed, json.as_deref())
         }

@@ -60,6 +60,11 @@ impl Command {
                 v.extend(meta.clone());
             }
             Command::Orb { image, .. } => v.push(image.clone()),
+            Command::Temporal { video, tracker, .. } => {
+                for f in std::iter::once(video).chain(tracker) {
+                    v.extend(dataset(f));
+                }
+            }
             Command::Convert { input, meta, .. } => {
                 v.extend(dataset(input));
                 v.extend(meta.clone());
@@ -108,6 +113,10 @@ impl Command {
                 v.extend(meta.clone().map(|m| ("--meta", m)));
             }
             Command::Orb { image, .. } => v.push(("IMAGE", image.clone())),
+            Command::Temporal { video, tracker, .. } => {
+                v.push(("VIDEO", video.clone()));
+                v.extend(tracker.clone().map(|m| ("--tracker", m)));
+            }
             Command::Detect {
                 input,
                 config,
@@ -174,7 +183,7 @@ impl Command {
                 };
                 v.extend(names.iter().map(|n| ("--out", out.join(n))));
             }
-            Command::Calibrate { json, figure, .. } => {
+            Command::Calibrate { json, figure, .. } | Command::Temporal { json, figure, .. } => {
                 v.extend(json.clone().map(|p| ("--json", p)));
                 v.extend(figure.clone().map(|p| ("--figure", p)));
             }
@@ -211,6 +220,12 @@ impl Command {
             }
         }
         match self {
+            Command::Simulate { out, rig, .. } if rig.scenario == super::TANK_SCENARIO => {
+                vec![FolderOutput {
+                    path: out,
+                    owned: io::recordings::tank_entry,
+                }]
+            }
             Command::Simulate {
                 out, as_plus: true, ..
             } => vec![FolderOutput {

@@ -51,20 +51,61 @@ pub fn sweep_hz(s: &str) -> Result<f64, String> {
     within(s, 0.0, 50.0, false, "Hz")
 }
 
-/// A lag given as seconds (`0.04`, `0.04s`) or milliseconds (`40ms`), within ±1 s.
-pub fn lag_s(s: &str) -> Result<f64, String> {
+/// Seconds (`0.04`, `0.04s`) or milliseconds (`40ms`).
+fn seconds_or_ms(s: &str) -> Result<f64, String> {
     let t = s.trim();
     let (num, scale) = match t.strip_suffix("ms") {
         Some(n) => (n, 1e-3),
         None => (t.strip_suffix('s').unwrap_or(t), 1.0),
     };
-    let v = number(num)
+    Ok(number(num)
         .map_err(|_| format!("{} is not seconds (0.04) or milliseconds (40ms)", shown(s)))?
-        * scale;
+        * scale)
+}
+
+/// A lag given as seconds (`0.04`, `0.04s`) or milliseconds (`40ms`), within ±1 s.
+pub fn lag_s(s: &str) -> Result<f64, String> {
+    let v = seconds_or_ms(s)?;
     if v.abs() <= 1.0 {
         Ok(v)
     } else {
         Err(format!("{} is outside [-1, 1] s", shown(s)))
+    }
+}
+
+/// The lag's search range, seconds or milliseconds: above 1 ms, at most 5 s.
+pub fn max_lag_s(s: &str) -> Result<f64, String> {
+    let v = seconds_or_ms(s)?;
+    let max = sonocal::temporal::align::MAX_LAG_LIMIT_S;
+    if v > 1e-3 && v <= max {
+        Ok(v)
+    } else {
+        Err(format!("{} is outside (0.001, {max}] s", shown(s)))
+    }
+}
+
+/// A clip rectangle, `X,Y,WIDTH,HEIGHT` pixels (each side at least 2).
+pub fn clip(s: &str) -> Result<sonocal::temporal::Clip, String> {
+    let n: Vec<usize> = s
+        .split(',')
+        .map(|v| v.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| format!("{} is not X,Y,WIDTH,HEIGHT (four whole numbers)", shown(s)))?;
+    match n[..] {
+        [x, y, width, height]
+            if width >= 2 && height >= 2 && width <= 1 << 16 && height <= 1 << 16 =>
+        {
+            Ok(sonocal::temporal::Clip {
+                x,
+                y,
+                width,
+                height,
+            })
+        }
+        _ => Err(format!(
+            "{} is not X,Y,WIDTH,HEIGHT with both sides at least 2 pixels",
+            shown(s)
+        )),
     }
 }
 

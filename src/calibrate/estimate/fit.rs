@@ -6,20 +6,8 @@ use nalgebra::{DMatrix, DVector};
 
 use super::problem::{Lin, Problem, Trajectory};
 use super::*;
+use crate::calibrate::stats::t975;
 use crate::solve::fitness::residuals;
-
-/// Student's t quantile (two-sided 95 %) for `dof` degrees of freedom: Cornish–Fisher
-/// expansion about the normal's 1.959964 (within 1e-2 for dof ≥ 5).
-pub fn t975(dof: usize) -> f64 {
-    let z: f64 = 1.959_963_985;
-    let n = dof.max(1) as f64;
-    let z3 = z.powi(3);
-    let z5 = z.powi(5);
-    let z7 = z.powi(7);
-    z + (z3 + z) / (4.0 * n)
-        + (5.0 * z5 + 16.0 * z3 + 3.0 * z) / (96.0 * n * n)
-        + (3.0 * z7 + 19.0 * z5 + 17.0 * z3 - 15.0 * z) / (384.0 * n * n * n)
-}
 
 /// The result of one fit.
 #[derive(Debug, Clone)]

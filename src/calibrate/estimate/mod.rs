@@ -53,8 +53,9 @@ use serde::Serialize;
 pub mod apply;
 mod fit;
 mod problem;
+use crate::calibrate::stats::t975;
 use fit::bounds;
-pub use fit::{fit, sensitivities, t975, Fit};
+pub use fit::{fit, sensitivities, Fit};
 pub use problem::{smooth_pose, Problem};
 
 /// The lag is searched within ±this (s).

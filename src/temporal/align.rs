@@ -1,0 +1,690 @@
+//! The lag that aligns the line's motion in the video with the probe's tracked motion
+//! (docs/temporal.md, "Method"): the probe's position projected on its principal axis of
+//! motion, read at each frame's timestamp less the lag (linear between tracker samples);
+//! the line's row fitted to it, `row = a + b·position`, the cost `1 − r²` — the share of
+//! the line's motion the tracker does not explain, whichever way the image's rows run
+//! against the axis. Searched on a 1 ms grid over ±`max_lag_s`, the lowest valley
+//! refined to a microsecond, the line of each frame re-chosen as the one the fit
+//! predicts (other line-like echoes left out), the search repeated; a 95 % interval
+//! from the lags each motion period gives on its own; every valley that fits reported,
+//! with how many periods prefer it (the motion's half-period alias: the row running the
+//! other way half a period later).
+
+use crate::calibrate::stats::{median, t975};
+use crate::error::{Error, Result};
+
+use super::{TrackerTrack, VideoLines};
+
+/// The search's settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Options {
+    /// The lag is searched within ±this, s (PLUS's `MaximumMovingLagSec`, 0.5 s).
+    pub max_lag_s: f64,
+}
+
+impl Default for Options {
+    fn default() -> Self {
+        Options { max_lag_s: 0.5 }
+    }
+}
+
+/// The largest `max_lag_s` taken.
+pub const MAX_LAG_LIMIT_S: f64 = 5.0;
+/// The coarse grid's step, s.
+const STEP_S: f64 = 0.001;
+/// The refinement's tolerance, s.
+const TOLERANCE_S: f64 = 1e-6;
+/// A frame is used only when the tracker has no gap longer than this within ± the search.
+pub const MAX_GAP_S: f64 = 0.25;
+/// Frames needed.
+pub const MIN_FRAMES: usize = 20;
+/// The probe's motion along its axis (mm), and the line's (rows), at least this.
+pub const MIN_SWING_MM: f64 = 2.0;
+pub const MIN_SWING_PX: f64 = 3.0;
+/// Valleys of the cost below this (r² above a half) are reported.
+const VALLEY_COST: f64 = 0.5;
+/// A valley is the lowest point within this many grid steps either side.
+const VALLEY_WINDOW: usize = 25;
+/// Periods needed for an interval.
+pub const MIN_PERIODS: usize = 3;
+/// A frame whose nearest line is further than this many robust deviations (and 3 rows)
+/// from the fit is left out.
+const GATE_SIGMAS: f64 = 4.0;
+const GATE_MIN_PX: f64 = 3.0;
+
+/// A valley of the cost: a lag that aligns the signals, its correlation (signed: the
+/// row's motion with or against the axis) and how many periods prefer it to the chosen.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Valley {
+    pub lag_s: f64,
+    pub correlation: f64,
+    pub periods_preferring: usize,
+}
+
+/// One motion period's own lag.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeriodLag {
+    pub start_s: f64,
+    pub end_s: f64,
+    pub frames: usize,
+    pub lag_s: f64,
+}
+
+/// The signals as aligned, per frame used (for the figure and the result).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Signals {
+    pub timestamps_s: Vec<f64>,
+    /// The line's row at the clip's middle column.
+    pub video_px: Vec<f64>,
+    /// The probe's position along the axis at the frame's timestamp, and at it less the lag.
+    pub tracker_mm_as_stamped: Vec<f64>,
+    pub tracker_mm_aligned: Vec<f64>,
+}
+
+/// The result (docs/temporal.md, "Result").
+#[derive(Debug, Clone, PartialEq)]
+pub struct Alignment {
+    /// How late the frames' timestamps are against the tracker's (dataset.json's
+    /// `tracker_lag_s`): the frame stamped `t` shows the probe where the tracker had it at
+    /// `t − lag_s`. PLUS's `TrackerLagSec` is its negative.
+    pub lag_s: f64,
+    /// 95 % interval over the motion periods' own lags; `None` with fewer than
+    /// [`MIN_PERIODS`].
+    pub interval_s: Option<[f64; 2]>,
+    /// The fit at the lag: correlation (signed), residual RMS and largest, mm along the
+    /// axis, and the rows' scale against the motion (mm the probe moved per row).
+    pub correlation: f64,
+    pub residual_rms_mm: f64,
+    pub residual_max_mm: f64,
+    pub mm_per_row: f64,
+    pub frames_used: usize,
+    pub frames_without_line: usize,
+    pub frames_off_line: usize,
+    pub frames_outside_tracker: usize,
+    /// The principal axis of the probe's motion (unit, the transform's "to" frame) and
+    /// the motion's peak-to-peak along it; the line's, rows.
+    pub axis: [f64; 3],
+    pub swing_mm: f64,
+    pub swing_rows: f64,
+    /// The motion's median period and each period's lag.
+    pub period_s: Option<f64>,
+    pub periods: Vec<PeriodLag>,
+    /// Every valley, the chosen first.
+    pub valleys: Vec<Valley>,
+    /// The coarse search: (lag, correlation) every grid step.
+    pub profile: Vec<(f64, f64)>,
+    pub signals: Signals,
+    pub warnings: Vec<String>,
+}
+
+/// The tracker's position along the axis, linear between samples.
+struct Motion<'a> {
+    t: &'a [f64],
+    v: Vec<f64>,
+}
+
+impl Motion<'_> {
+    fn at(&self, x: f64) -> f64 {
+        let k = self.t.partition_point(|&t| t <= x);
+        if k == 0 {
+            return self.v[0];
+        }
+        if k == self.t.len() {
+            return self.v[k - 1];
+        }
+        let (t0, t1) = (self.t[k - 1], self.t[k]);
+        let w = (x - t0) / (t1 - t0);
+        self.v[k - 1] + w * (self.v[k] - self.v[k - 1])
+    }
+}
+
+/// `row = a + b·position` over the frames: (r, a, b).
+fn fit(rows: &[f64], times: &[f64], motion: &Motion<'_>, lag: f64) -> (f64, f64, f64) {
+    let n = rows.len() as f64;
+    let (mut sx, mut sy, mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for (&y, &t) in rows.iter().zip(times) {
+        let x = motion.at(t - lag);
+        sx += x;
+        sy += y;
+        sxx += x * x;
+        syy += y * y;
+        sxy += x * y;
+    }
+    let cxx = sxx - sx * sx / n;
+    let cyy = syy - sy * sy / n;
+    let cxy = sxy - sx * sy / n;
+    if cxx <= 0.0 || cyy <= 0.0 {
+        return (0.0, sy / n, 0.0);
+    }
+    let b = cxy / cxx;
+    (
+        (cxy / (cxx * cyy).sqrt()).clamp(-1.0, 1.0),
+        (sy - b * sx) / n,
+        b,
+    )
+}
+
+fn cost(rows: &[f64], times: &[f64], motion: &Motion<'_>, lag: f64) -> f64 {
+    let r = fit(rows, times, motion, lag).0;
+    1.0 - r * r
+}
+
+/// The squared residuals of `row = a + b·position` with `b` given, the offset fitted.
+fn offset_cost(rows: &[f64], times: &[f64], motion: &Motion<'_>, lag: f64, b: f64) -> f64 {
+    let e: Vec<f64> = rows
+        .iter()
+        .zip(times)
+        .map(|(y, t)| y - b * motion.at(t - lag))
+        .collect();
+    let m = e.iter().sum::<f64>() / e.len().max(1) as f64;
+    e.iter().map(|v| (v - m).powi(2)).sum()
+}
+
+/// Golden-section search for the lowest `f` on `[lo, hi]`.
+fn minimise(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
+    let g = 0.5 * (5f64.sqrt() - 1.0);
+    let mut a = hi - g * (hi - lo);
+    let mut b = lo + g * (hi - lo);
+    let (mut fa, mut fb) = (f(a), f(b));
+    while hi - lo > TOLERANCE_S {
+        if fa <= fb {
+            hi = b;
+            b = a;
+            fb = fa;
+            a = hi - g * (hi - lo);
+            fa = f(a);
+        } else {
+            lo = a;
+            a = b;
+            fa = fb;
+            b = lo + g * (hi - lo);
+            fb = f(b);
+        }
+    }
+    0.5 * (lo + hi)
+}
+
+/// The lowest point of a grid scan of `f` over `[lo, hi]`, refined.
+fn scan(f: &impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
+    let n = ((hi - lo) / STEP_S).round().max(1.0) as usize;
+    let at = |k: usize| lo + (hi - lo) * k as f64 / n as f64;
+    let best = (0..=n)
+        .map(|k| (k, f(at(k))))
+        .min_by(|a, b| a.1.total_cmp(&b.1))
+        .map_or(0, |b| b.0);
+    minimise(f, at(best.saturating_sub(1)), at((best + 1).min(n)))
+}
+
+/// The principal axis of the positions (unit; its largest component positive).
+fn principal_axis(p: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
+    let n = p.len().max(1) as f64;
+    let mut mean = [0.0; 3];
+    for q in p {
+        for k in 0..3 {
+            mean[k] += q[k] / n;
+        }
+    }
+    let mut c = nalgebra::Matrix3::<f64>::zeros();
+    for q in p {
+        let d = nalgebra::Vector3::new(q[0] - mean[0], q[1] - mean[1], q[2] - mean[2]);
+        c += d * d.transpose();
+    }
+    let e = c.symmetric_eigen();
+    let k = e.eigenvalues.imax();
+    let mut v = e.eigenvectors.column(k).into_owned();
+    let big = v.iamax();
+    if v[big] < 0.0 {
+        v = -v;
+    }
+    (mean, [v.x, v.y, v.z])
+}
+
+/// Upward crossings of the mean (with hysteresis of 0.3 standard deviations) of the
+/// position at the frames: where each motion period starts.
+fn period_starts(times: &[f64], x: &[f64]) -> Vec<f64> {
+    let n = x.len().max(1) as f64;
+    let mean = x.iter().sum::<f64>() / n;
+    let sd = (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
+    let h = 0.3 * sd;
+    let mut armed = false;
+    let mut out = Vec::new();
+    for i in 0..x.len() {
+        if x[i] < mean - h {
+            armed = true;
+        } else if armed && x[i] >= mean && i > 0 {
+            let w = (mean - x[i - 1]) / (x[i] - x[i - 1]);
+            out.push(times[i - 1] + w.clamp(0.0, 1.0) * (times[i] - times[i - 1]));
+            armed = false;
+        }
+    }
+    out
+}
+
+fn robust_sd(e: &[f64]) -> f64 {
+    let abs: Vec<f64> = e.iter().map(|v| v.abs()).collect();
+    1.4826 * median(&abs).unwrap_or(0.0)
+}
+
+/// Finds the lag (module docs). Errors when too few frames overlap the tracker, when
+/// the probe or the line barely moves, or when no frame has a line.
+pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Result<Alignment> {
+    let max = opts.max_lag_s;
+    if !(max > STEP_S && max <= MAX_LAG_LIMIT_S) {
+        return Err(Error::Invalid(format!(
+            "the lag's search range ±{max} s is not within ±{STEP_S}…{MAX_LAG_LIMIT_S} s"
+        )));
+    }
+    let tt = &tracker.timestamps_s;
+    if tt.len() < 2 {
+        return Err(Error::file(
+            &tracker.path,
+            format!(
+                "{} valid {} samples: a temporal calibration needs the probe tracked",
+                tt.len(),
+                tracker.transform
+            ),
+        ));
+    }
+    let (t_first, t_last) = (tt[0], tt[tt.len() - 1]);
+    let gaps: Vec<(f64, f64)> = tt
+        .windows(2)
+        .filter(|w| w[1] - w[0] > MAX_GAP_S)
+        .map(|w| (w[0], w[1]))
+        .collect();
+    let covered = |t: f64| {
+        t - max >= t_first
+            && t + max <= t_last
+            && gaps.iter().all(|&(a, b)| b <= t - max || a >= t + max)
+    };
+    let mut frames_without_line = 0;
+    let mut frames_outside = 0;
+    let mut used: Vec<usize> = Vec::new();
+    for (i, f) in video.frames.iter().enumerate() {
+        if !covered(f.timestamp_s) {
+            frames_outside += 1;
+        } else if f.lines.is_empty() {
+            frames_without_line += 1;
+        } else {
+            used.push(i);
+        }
+    }
+    let span = |a: f64, b: f64| format!("{a:.3}…{b:.3} s");
+    let v_span = match (video.frames.first(), video.frames.last()) {
+        (Some(a), Some(b)) => span(a.timestamp_s, b.timestamp_s),
+        _ => "none".into(),
+    };
+    if used.len() < MIN_FRAMES {
+        return Err(Error::file(
+            &video.path,
+            format!(
+                "{} frames with a line inside the tracker's time ±{max} s (of {} valid; {frames_without_line} without a line, {frames_outside} outside): at least {MIN_FRAMES} needed. Frames {v_span}, tracker {}{}",
+                used.len(),
+                video.frames.len(),
+                span(t_first, t_last),
+                if gaps.is_empty() { String::new() } else { format!(" with {} gaps over {MAX_GAP_S} s", gaps.len()) }
+            ),
+        ));
+    }
+    let times: Vec<f64> = used.iter().map(|&i| video.frames[i].timestamp_s).collect();
+    let (lo_t, hi_t) = (times[0] - max, times[times.len() - 1] + max);
+    let window: Vec<[f64; 3]> = tt
+        .iter()
+        .zip(&tracker.positions_mm)
+        .filter(|(t, _)| (lo_t..=hi_t).contains(*t))
+        .map(|(_, p)| *p)
+        .collect();
+    let (mean, axis) = principal_axis(&window);
+    let along = |p: &[f64; 3]| (0..3).map(|k| (p[k] - mean[k]) * axis[k]).sum::<f64>();
+    let motion = Motion {
+        t: tt,
+        v: tracker.positions_mm.iter().map(along).collect(),
+    };
+    let swing_mm = window
+        .iter()
+        .map(along)
+        .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
+    let swing_mm = swing_mm.1 - swing_mm.0;
+    if swing_mm < MIN_SWING_MM {
+        return Err(Error::file(
+            &tracker.path,
+            format!(
+                "the probe moved {swing_mm:.2} mm along its principal axis over the video's frames: at least {MIN_SWING_MM} mm needed (move the probe up and down, ~1 s a period)"
+            ),
+        ));
+    }
+    // The line of each frame: first the strongest, then the one the fit predicts.
+    let mut choice: Vec<Option<usize>> = vec![Some(0); used.len()];
+    let mut lag = 0.0;
+    let mut profile = Vec::new();
+    for _round in 0..4 {
+        let (rows, ts) = chosen(video, &used, &choice);
+        let n = (2.0 * max / STEP_S).round() as usize;
+        let grid = |k: usize| -max + 2.0 * max * k as f64 / n as f64;
+        profile = (0..=n)
+            .map(|k| (grid(k), fit(&rows, &ts, &motion, grid(k)).0))
+            .collect();
+        let best = profile
+            .iter()
+            .enumerate()
+            .min_by(|a, b| (1.0 - a.1 .1 * a.1 .1).total_cmp(&(1.0 - b.1 .1 * b.1 .1)))
+            .map_or(0, |b| b.0);
+        lag = minimise(
+            |l| cost(&rows, &ts, &motion, l),
+            grid(best.saturating_sub(1)),
+            grid((best + 1).min(n)),
+        );
+        let (_, a, b) = fit(&rows, &ts, &motion, lag);
+        let resid: Vec<f64> = rows
+            .iter()
+            .zip(&ts)
+            .map(|(y, t)| y - a - b * motion.at(t - lag))
+            .collect();
+        let gate = (GATE_SIGMAS * robust_sd(&resid)).max(GATE_MIN_PX);
+        let next: Vec<Option<usize>> = used
+            .iter()
+            .map(|&i| {
+                let f = &video.frames[i];
+                let pred = a + b * motion.at(f.timestamp_s - lag);
+                f.lines
+                    .iter()
+                    .enumerate()
+                    .map(|(k, l)| (k, (l.y_middle - pred).abs()))
+                    .filter(|&(_, d)| d <= gate)
+                    .min_by(|x, y| x.1.total_cmp(&y.1))
+                    .map(|(k, _)| k)
+            })
+            .collect();
+        if next == choice {
+            break;
+        }
+        choice = next;
+    }
+    let (rows, ts) = chosen(video, &used, &choice);
+    let frames_off_line = choice.iter().filter(|c| c.is_none()).count();
+    if rows.len() < MIN_FRAMES {
+        return Err(Error::file(
+            &video.path,
+            format!(
+                "only {} frames' lines follow the tracked motion ({frames_off_line} off it): at least {MIN_FRAMES} needed",
+                rows.len()
+            ),
+        ));
+    }
+    let swing_rows =
+        rows.iter().fold(f64::MIN, |a, &b| a.max(b)) - rows.iter().fold(f64::MAX, |a, &b| a.min(b));
+    if swing_rows < MIN_SWING_PX {
+        return Err(Error::file(
+            &video.path,
+            format!(
+                "the line moved {swing_rows:.2} rows over the recording: at least {MIN_SWING_PX} needed (is the reflector in the clip?)"
+            ),
+        ));
+    }
+    let (r, a, b) = fit(&rows, &ts, &motion, lag);
+    let resid_mm: Vec<f64> = rows
+        .iter()
+        .zip(&ts)
+        .map(|(y, t)| (y - a - b * motion.at(t - lag)) / b.abs().max(1e-12))
+        .collect();
+    let residual_rms_mm =
+        (resid_mm.iter().map(|e| e * e).sum::<f64>() / resid_mm.len() as f64).sqrt();
+    let residual_max_mm = resid_mm.iter().fold(0f64, |m, e| m.max(e.abs()));
+    // Valleys of the coarse profile.
+    let costs: Vec<f64> = profile.iter().map(|p| 1.0 - p.1 * p.1).collect();
+    let mut valleys: Vec<f64> = (0..costs.len())
+        .filter(|&k| {
+            let lo = k.saturating_sub(VALLEY_WINDOW);
+            let hi = (k + VALLEY_WINDOW).min(costs.len() - 1);
+            // A lowest point at the search's edge is a valley cut off, not a valley.
+            let inside = k >= VALLEY_WINDOW && k + VALLEY_WINDOW < costs.len();
+            inside && costs[k] < VALLEY_COST && (lo..=hi).all(|j| j == k || costs[j] > costs[k])
+        })
+        .map(|k| {
+            let lo = profile[k.saturating_sub(1)].0;
+            let hi = profile[(k + 1).min(costs.len() - 1)].0;
+            minimise(|l| cost(&rows, &ts, &motion, l), lo, hi)
+        })
+        .filter(|v| (v - lag).abs() > 2.0 * STEP_S)
+        .collect();
+    valleys.insert(0, lag);
+    // The motion's periods, each with its own lag: the row's scale `b` (and so its
+    // sign) the whole recording's, the offset the period's own.
+    let aligned: Vec<f64> = ts.iter().map(|t| motion.at(t - lag)).collect();
+    let starts = period_starts(&ts, &aligned);
+    let lengths: Vec<f64> = starts.windows(2).map(|w| w[1] - w[0]).collect();
+    let period_s = median(&lengths);
+    let models: Vec<(f64, f64, f64)> = valleys
+        .iter()
+        .map(|&l| {
+            let (_, a, b) = fit(&rows, &ts, &motion, l);
+            (l, a, b)
+        })
+        .collect();
+    let mut periods = Vec::new();
+    let mut prefer = vec![0usize; valleys.len()];
+    for w in starts.windows(2) {
+        let idx: Vec<usize> = (0..ts.len())
+            .filter(|&i| ts[i] >= w[0] && ts[i] < w[1])
+            .collect();
+        if idx.len() < 5 {
+            continue;
+        }
+        let pr: Vec<f64> = idx.iter().map(|&i| rows[i]).collect();
+        let pt: Vec<f64> = idx.iter().map(|&i| ts[i]).collect();
+        let q = 0.25 * (w[1] - w[0]);
+        let f = |l: f64| offset_cost(&pr, &pt, &motion, l, b);
+        let own = scan(&f, (lag - q).max(-max), (lag + q).min(max));
+        periods.push(PeriodLag {
+            start_s: w[0],
+            end_s: w[1],
+            frames: idx.len(),
+            lag_s: own,
+        });
+        // Each valley a whole model (its lag, offset and scale): the period's squared
+        // residuals under each.
+        let ssd = |&(l, a, b): &(f64, f64, f64)| {
+            pr.iter()
+                .zip(&pt)
+                .map(|(y, t)| (y - a - b * motion.at(t - l)).powi(2))
+                .sum::<f64>()
+        };
+        let chosen_ssd = ssd(&models[0]);
+        for (k, m) in models.iter().enumerate().skip(1) {
+            if ssd(m) < chosen_ssd {
+                prefer[k] += 1;
+            }
+        }
+    }
+    let k = periods.len();
+    let mut warnings = Vec::new();
+    let interval_s = if k >= MIN_PERIODS {
+        let m = periods.iter().map(|p| p.lag_s).sum::<f64>() / k as f64;
+        let sd =
+            (periods.iter().map(|p| (p.lag_s - m).powi(2)).sum::<f64>() / (k - 1) as f64).sqrt();
+        let half = t975(k - 1) * sd / (k as f64).sqrt();
+        Some([lag - half, lag + half])
+    } else {
+        warnings.push(format!(
+            "{k} whole motion periods: an interval needs {MIN_PERIODS} (record longer, ~10 periods)"
+        ));
+        None
+    };
+    let valleys: Vec<Valley> = valleys
+        .iter()
+        .zip(&prefer)
+        .map(|(&l, &p)| Valley {
+            lag_s: l,
+            correlation: fit(&rows, &ts, &motion, l).0,
+            periods_preferring: p,
+        })
+        .collect();
+    for v in valleys.iter().skip(1) {
+        if k > 0 && 4 * v.periods_preferring >= k {
+            warnings.push(format!(
+                "ambiguous: {} of {k} motion periods fit better at {:+.1} ms (r = {:+.3}) than at the chosen {:+.1} ms (r = {:+.3}); a motion of varying period and depth tells them apart",
+                v.periods_preferring,
+                v.lag_s * 1e3,
+                v.correlation,
+                lag * 1e3,
+                r
+            ));
+        }
+    }
+    if max - lag.abs() < 2.0 * STEP_S {
+        warnings.push(format!(
+            "the lag {:+.1} ms is at the search's bound ±{:.0} ms: widen it (--max-lag)",
+            lag * 1e3,
+            max * 1e3
+        ));
+    }
+    let total = video.frames.len().max(1);
+    if 10 * (frames_without_line + frames_off_line) > total {
+        warnings.push(format!(
+            "{frames_without_line} frames without a line and {frames_off_line} whose line is off the tracked motion, of {total}: check the clip and the reflector's echo"
+        ));
+    }
+    if r.abs() < 0.9 {
+        warnings.push(format!(
+            "the line follows the tracked motion poorly (r = {r:+.3}): is the probe moving along the beam over a flat reflector?"
+        ));
+    }
+    let signals = Signals {
+        timestamps_s: ts.clone(),
+        video_px: rows.clone(),
+        tracker_mm_as_stamped: ts.iter().map(|&t| motion.at(t)).collect(),
+        tracker_mm_aligned: aligned,
+    };
+    Ok(Alignment {
+        lag_s: lag,
+        interval_s,
+        correlation: r,
+        residual_rms_mm,
+        residual_max_mm,
+        mm_per_row: 1.0 / b.abs().max(1e-12),
+        frames_used: rows.len(),
+        frames_without_line,
+        frames_off_line,
+        frames_outside_tracker: frames_outside,
+        axis,
+        swing_mm,
+        swing_rows,
+        period_s,
+        periods,
+        valleys,
+        profile,
+        signals,
+        warnings,
+    })
+}
+
+/// The chosen line's row and the frame's timestamp, for each frame with a choice.
+fn chosen(video: &VideoLines, used: &[usize], choice: &[Option<usize>]) -> (Vec<f64>, Vec<f64>) {
+    used.iter()
+        .zip(choice)
+        .filter_map(|(&i, c)| {
+            let f = &video.frames[i];
+            Some((f.lines[(*c)?].y_middle, f.timestamp_s))
+        })
+        .unzip()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::temporal::{Clip, FrameLines, Line};
+
+    /// A line whose row follows an irregular motion 73 ms late (the tracker's positions
+    /// with 0.1 mm of noise), with a second, static line in every frame and a stronger
+    /// spurious one in every seventh: over 20 noise draws the lag within 0.5 ms, the
+    /// spurious frames' lines never chosen, the 95 % interval holding the truth in at
+    /// least 17 (measured: 37 of 40, errors 0.06 ms RMS).
+    #[test]
+    fn a_known_lag_is_found_past_other_lines() {
+        let held = (0..20).filter(|&seed| one_draw(seed)).count();
+        assert!(
+            held >= 17,
+            "the interval held the truth in {held} of 20 draws"
+        );
+    }
+
+    fn one_draw(seed: u64) -> bool {
+        let lag = 0.073;
+        let x = |t: f64| 8.0 * (2.0 * std::f64::consts::PI * (t + 0.05 * t * t)).sin();
+        let mut rng = crate::rng::SplitMix64::new(seed);
+        let tracker = TrackerTrack {
+            path: "tracker".into(),
+            transform: "ProbeToReference".into(),
+            made_from: String::new(),
+            timestamps_s: (0..1200).map(|k| k as f64 / 60.0).collect(),
+            positions_mm: (0..1200)
+                .map(|k| {
+                    let t = k as f64 / 60.0;
+                    let e = 0.1 * rng.normal();
+                    [0.6 * (x(t) + e), 0.8 * (x(t) + e), 0.0]
+                })
+                .collect(),
+            samples_total: 1200,
+            samples_invalid: 0,
+        };
+        let frames = (0..500)
+            .map(|i| {
+                let t = 1.0 + i as f64 / 30.0 + 0.003 * ((i * 7 % 5) as f64 - 2.0);
+                let row = 200.0 - 10.0 * x(t - lag);
+                let mut lines = vec![
+                    Line {
+                        y_middle: row,
+                        slope: 0.0,
+                        support: 100.0,
+                        scanlines: 40,
+                    },
+                    Line {
+                        y_middle: 50.0,
+                        slope: 0.0,
+                        support: 60.0,
+                        scanlines: 40,
+                    },
+                ];
+                if i % 7 == 3 {
+                    lines.insert(
+                        0,
+                        Line {
+                            y_middle: 400.0,
+                            slope: 0.0,
+                            support: 500.0,
+                            scanlines: 40,
+                        },
+                    );
+                }
+                FrameLines {
+                    index: i,
+                    timestamp_s: t,
+                    lines,
+                }
+            })
+            .collect();
+        let video = VideoLines {
+            path: "video".into(),
+            clip: Clip::whole(640, 480),
+            frames,
+            frames_total: 500,
+            frames_invalid: 0,
+        };
+        let a = align(&video, &tracker, &Options::default()).unwrap();
+        assert!((a.lag_s - lag).abs() < 5e-4, "{}", a.lag_s);
+        assert!(a.correlation < -0.99, "{}", a.correlation);
+        assert!((a.mm_per_row - 0.1).abs() < 2e-3, "{}", a.mm_per_row);
+        assert_eq!(
+            a.frames_used + a.frames_off_line + a.frames_outside_tracker,
+            500
+        );
+        assert!(a.residual_rms_mm < 0.2, "{}", a.residual_rms_mm);
+        assert!(a.frames_off_line <= 2, "{}", a.frames_off_line);
+        assert!(a
+            .signals
+            .video_px
+            .iter()
+            .all(|y| (100.0..300.0).contains(y)));
+        let [lo, hi] = a.interval_s.unwrap();
+        lo <= lag && lag <= hi
+    }
+}
