@@ -429,14 +429,11 @@ fn temporal_lag_follows_a_moved_tracker_clock() {
     }
 }
 
-/// The simulated water tank (its own rendering: specular bottom, reverberation, ringdown,
-/// a fixed line-like artefact, speckle; a hand's irregular motion): every lag from −300
-/// to +300 ms recovered within 1 ms, inside its interval, the artefact never taken.
-#[test]
-fn temporal_recovers_simulated_tank_lags() {
-    use sonocal::sim::tank::{simulate_tank, TankConfig};
+/// Each lag recovered from one simulated tank recording, restamped: within 1 ms, inside
+/// its interval, every frame's line the bottom's.
+fn tank_lags(cfg: &sonocal::sim::tank::TankConfig, lags: &[f64]) {
     use sonocal::temporal;
-    let rec = simulate_tank(&TankConfig::default());
+    let rec = sonocal::sim::tank::simulate_tank(cfg);
     let (w, h) = (rec.config.width, rec.config.height);
     let frames = rec
         .frames
@@ -460,7 +457,7 @@ fn temporal_recovers_simulated_tank_lags() {
         samples_total: rec.tracker.len(),
         samples_invalid: 0,
     };
-    for lag in [-0.3, -0.2, -0.1, -0.04, 0.0, 0.065, 0.15, 0.3] {
+    for &lag in lags {
         let mut video = temporal::VideoLines {
             path: "video".into(),
             clip: temporal::Clip::whole(w, h),
@@ -468,19 +465,153 @@ fn temporal_recovers_simulated_tank_lags() {
             frames_total: lines.len(),
             frames_invalid: 0,
         };
+        // The frames' timestamps `lag` later than their truth.
         for f in &mut video.frames {
-            f.timestamp_s += lag;
+            f.timestamp_s += lag - cfg.lag_s;
         }
-        // Lags up to ±0.3 s with the search at ±0.5 s.
         let a = temporal::align(&video, &tracker, &temporal::Options::default()).unwrap();
         assert!((a.lag_s - lag).abs() <= 0.001, "lag {lag}: {}", a.lag_s);
         let [lo, hi] = a.interval_s.unwrap();
         assert!(lo <= lag && lag <= hi, "lag {lag}: {lo}…{hi}");
         assert_eq!(a.frames_off_line + a.frames_without_line, 0, "lag {lag}");
+        // The bottom's line: the motion's scale is the pixel's (a multiple's is half).
         assert!(
-            (a.mm_per_row - rec.config.mm_per_px).abs() < 0.003,
+            (a.mm_per_row - cfg.mm_per_px).abs() < 0.003,
             "{}",
             a.mm_per_row
         );
+    }
+}
+
+/// The simulated water tank (its own rendering: specular bottom, reverberation, ringdown,
+/// a fixed line-like artefact, speckle; a hand's irregular motion): every lag from −300
+/// to +300 ms recovered within 1 ms, inside its interval, the artefact never taken.
+#[test]
+fn temporal_recovers_simulated_tank_lags() {
+    let cfg = sonocal::sim::tank::TankConfig::default();
+    tank_lags(&cfg, &[-0.3, -0.2, -0.1, -0.04, 0.0, 0.065, 0.15, 0.3]);
+}
+
+/// A reverberation as bright as the bottom itself (a line-like echo at twice the depth,
+/// moving twice as far) is not taken for the bottom.
+#[test]
+fn temporal_is_not_misled_by_a_bright_reverberation() {
+    let cfg = sonocal::sim::tank::TankConfig {
+        reverberation: 1.0,
+        seed: 2,
+        ..Default::default()
+    };
+    tank_lags(&cfg, &[-0.12, 0.09]);
+}
+
+/// `simulate --scenario water-tank --lag` writes PLUS's two files and the truth;
+/// `temporal` on them gives the lag the truth says, in both conventions.
+#[test]
+fn temporal_on_a_simulated_tank_from_the_command_line() {
+    let d = scratch("temporal-sim");
+    let tank = d.join("tank");
+    let out = ok(&sonocal(&[
+        "simulate",
+        p(&tank),
+        "--scenario",
+        "water-tank",
+        "--lag",
+        "-150ms",
+        "--seed",
+        "3",
+    ]));
+    assert!(out.contains("water tank"), "{out}");
+    let truth = json(&tank.join("truth.json"));
+    assert_eq!(truth["lag_s"].as_f64().unwrap(), -0.15);
+    let r = d.join("r.json");
+    ok(&sonocal(&[
+        "temporal",
+        p(&tank.join("video.igs.mha")),
+        "--tracker",
+        p(&tank.join("tracker.igs.mha")),
+        "--json",
+        p(&r),
+    ]));
+    let r = json(&r);
+    assert!(
+        (r["lag_s"].as_f64().unwrap() + 0.15).abs() <= 0.001,
+        "{}",
+        r["lag_s"]
+    );
+    assert!((r["plus_tracker_lag_s"].as_f64().unwrap() - 0.15).abs() <= 0.001);
+    assert_eq!(
+        r["tracker"]["made_from"],
+        "ReferenceToTrackerTransform⁻¹ · ProbeToTrackerTransform"
+    );
+    // Options of the breast phantom do not apply to a tank.
+    let o = sonocal(&[
+        "simulate",
+        p(&d.join("x")),
+        "--scenario",
+        "water-tank",
+        "--sweep",
+        "3",
+    ]);
+    assert_eq!(o.status.code(), Some(2));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--sweep does not apply"));
+    assert!(!d.join("x").exists());
+}
+
+/// Bad input to `temporal` is refused with the file and what is wrong, nothing written.
+#[test]
+fn temporal_refuses_bad_input_by_name() {
+    let d = scratch("temporal-bad");
+    let out = d.join("r.json");
+    let video = temporal_data(TANK_VIDEO);
+    let tracker = temporal_data(TANK_TRACKER);
+    let cases: Vec<(Vec<&str>, i32, &str)> = vec![
+        // The tracker's file given as the video.
+        (vec![p(&tracker)], 1, "holds no pixels"),
+        // A transform the frames cannot make.
+        (
+            vec![
+                p(&video),
+                "--tracker",
+                p(&tracker),
+                "--probe-transform",
+                "NeedleToReference",
+            ],
+            1,
+            "no NeedleToReferenceTransform",
+        ),
+        // A video alone that carries no transforms.
+        (vec![p(&video)], 1, "the frames carry no transforms"),
+        // A clip outside the frames.
+        (
+            vec![
+                p(&video),
+                "--tracker",
+                p(&tracker),
+                "--clip",
+                "700,0,200,100",
+            ],
+            1,
+            "is not inside the 820×616 frames",
+        ),
+        (
+            vec![p(&video), "--tracker", p(&tracker), "--clip", "1,2,3"],
+            2,
+            "X,Y,WIDTH,HEIGHT",
+        ),
+        (
+            vec![p(&video), "--tracker", p(&tracker), "--max-lag", "9s"],
+            2,
+            "outside",
+        ),
+    ];
+    for (args, code, says) in cases {
+        let mut a = vec!["temporal"];
+        a.extend(args.iter());
+        a.extend(["--json", p(&out)]);
+        let o = sonocal(&a);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert_eq!(o.status.code(), Some(code), "{a:?}: {err}");
+        assert!(err.contains(says), "{a:?}: {err}");
+        assert!(!out.exists(), "{a:?} wrote its output");
     }
 }

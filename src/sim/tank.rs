@@ -26,6 +26,9 @@ pub struct TankConfig {
     pub width: usize,
     pub height: usize,
     pub mm_per_px: f64,
+    /// The reverberation's strength against the bottom's echo (a multiple at twice the
+    /// depth; 0.3 by default, 1 at most: as bright as the bottom).
+    pub reverberation: f64,
 }
 
 impl Default for TankConfig {
@@ -39,6 +42,7 @@ impl Default for TankConfig {
             width: 320,
             height: 320,
             mm_per_px: 0.125,
+            reverberation: 0.3,
         }
     }
 }
@@ -129,7 +133,7 @@ fn render(cfg: &TankConfig, t: f64, strength: &[f64], frame: u64) -> GrayImage {
         let a = 170.0 * (strength[i] * (1.0 - f) + strength[i + 1] * f);
         for r in 0..cfg.height {
             let d = (r as f64 + 0.5) * cfg.mm_per_px;
-            let mut v = a * echo(d, at) + 0.3 * a * echo(d, 2.0 * at);
+            let mut v = a * echo(d, at) + cfg.reverberation * a * echo(d, 2.0 * at);
             v += 150.0 * (-d / 0.8).exp();
             v += 55.0 * (-0.5 * ((d - 33.0) / 0.2).powi(2)).exp();
             v = (v + rayleigh(&mut rng, 14.0)) * (0.8 + 0.4 * rng.uniform());

@@ -4,8 +4,9 @@
 //! the line's row fitted to it, `row = a + b·position`, the cost `1 − r²` — the share of
 //! the line's motion the tracker does not explain, whichever way the image's rows run
 //! against the axis. Searched on a 1 ms grid over ±`max_lag_s`, the lowest valley
-//! refined to a microsecond, the line of each frame re-chosen as the one the fit
-//! predicts (other line-like echoes left out), the search repeated; a 95 % interval
+//! refined to a microsecond, the line of each frame (first the shallowest strong one:
+//! a reflector's multiples lie deeper) re-chosen as the one the fit predicts (other
+//! line-like echoes left out), the search repeated; a 95 % interval
 //! from the lags each motion period gives on its own; every valley that fits reported,
 //! with how many periods prefer it (the motion's half-period alias: the row running the
 //! other way half a period later).
@@ -51,6 +52,9 @@ pub const MIN_PERIODS: usize = 3;
 /// from the fit is left out.
 const GATE_SIGMAS: f64 = 4.0;
 const GATE_MIN_PX: f64 = 3.0;
+/// The first choice of a frame's line: the shallowest of at least this share of the
+/// strongest's support.
+const FIRST_SHARE: f64 = 0.5;
 
 /// A valley of the cost: a lag that aligns the signals, its correlation (signed: the
 /// row's motion with or against the axis) and how many periods prefer it to the chosen.
@@ -352,53 +356,39 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             ),
         ));
     }
-    // The line of each frame: first the strongest, then the one the fit predicts.
-    let mut choice: Vec<Option<usize>> = vec![Some(0); used.len()];
-    let mut lag = 0.0;
-    let mut profile = Vec::new();
-    for _round in 0..4 {
-        let (rows, ts) = chosen(video, &used, &choice);
-        let n = (2.0 * max / STEP_S).round() as usize;
-        let grid = |k: usize| -max + 2.0 * max * k as f64 / n as f64;
-        profile = (0..=n)
-            .map(|k| (grid(k), fit(&rows, &ts, &motion, grid(k)).0))
-            .collect();
-        let best = profile
+    // The line of each frame: the one the fit predicts, from either of two first
+    // choices — the strongest, or the shallowest of those at least half as strong (a
+    // reflector's multiples lie deeper than it) — whichever fits better, unless it
+    // leaves far fewer frames on its line.
+    let strongest = |lines: &[super::Line]| {
+        let top = lines.iter().fold(0f64, |m, l| m.max(l.support));
+        lines.iter().position(|l| l.support >= top)
+    };
+    let shallowest = |lines: &[super::Line]| {
+        let top = lines.iter().fold(0f64, |m, l| m.max(l.support));
+        lines
             .iter()
             .enumerate()
-            .min_by(|a, b| (1.0 - a.1 .1 * a.1 .1).total_cmp(&(1.0 - b.1 .1 * b.1 .1)))
-            .map_or(0, |b| b.0);
-        lag = minimise(
-            |l| cost(&rows, &ts, &motion, l),
-            grid(best.saturating_sub(1)),
-            grid((best + 1).min(n)),
-        );
-        let (_, a, b) = fit(&rows, &ts, &motion, lag);
-        let resid: Vec<f64> = rows
-            .iter()
-            .zip(&ts)
-            .map(|(y, t)| y - a - b * motion.at(t - lag))
-            .collect();
-        let gate = (GATE_SIGMAS * robust_sd(&resid)).max(GATE_MIN_PX);
-        let next: Vec<Option<usize>> = used
-            .iter()
-            .map(|&i| {
-                let f = &video.frames[i];
-                let pred = a + b * motion.at(f.timestamp_s - lag);
-                f.lines
-                    .iter()
-                    .enumerate()
-                    .map(|(k, l)| (k, (l.y_middle - pred).abs()))
-                    .filter(|&(_, d)| d <= gate)
-                    .min_by(|x, y| x.1.total_cmp(&y.1))
-                    .map(|(k, _)| k)
-            })
-            .collect();
-        if next == choice {
-            break;
-        }
-        choice = next;
-    }
+            .filter(|(_, l)| l.support >= FIRST_SHARE * top)
+            .min_by(|a, b| a.1.y_middle.total_cmp(&b.1.y_middle))
+            .map(|(k, _)| k)
+    };
+    let first = |rule: &dyn Fn(&[super::Line]) -> Option<usize>| -> Vec<Option<usize>> {
+        used.iter().map(|&i| rule(&video.frames[i].lines)).collect()
+    };
+    let settled =
+        [first(&strongest), first(&shallowest)].map(|c| settle(video, &used, c, &motion, max));
+    let [a, b] = &settled;
+    let on = |s: &Settled| s.choice.iter().filter(|c| c.is_some()).count();
+    // The better fit, unless it keeps fewer than four frames in five of the other's.
+    let most = on(a).max(on(b)) as f64;
+    let fair = |s: &Settled| on(s) as f64 >= 0.8 * most;
+    let pick = if fair(b) && (!fair(a) || b.cost < a.cost) {
+        b
+    } else {
+        a
+    };
+    let (choice, lag, profile) = (pick.choice.clone(), pick.lag, pick.profile.clone());
     let (rows, ts) = chosen(video, &used, &choice);
     let frames_off_line = choice.iter().filter(|c| c.is_none()).count();
     if rows.len() < MIN_FRAMES {
@@ -577,6 +567,83 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
     })
 }
 
+/// Where the search settles from a first choice of each frame's line.
+struct Settled {
+    choice: Vec<Option<usize>>,
+    lag: f64,
+    cost: f64,
+    profile: Vec<(f64, f64)>,
+}
+
+/// Searches the lag with the lines chosen, re-chooses each frame's line as the one the
+/// fit predicts (none beyond the gate), and again, until the choice holds (4 rounds at
+/// most).
+fn settle(
+    video: &VideoLines,
+    used: &[usize],
+    mut choice: Vec<Option<usize>>,
+    motion: &Motion<'_>,
+    max: f64,
+) -> Settled {
+    let n = (2.0 * max / STEP_S).round() as usize;
+    let grid = |k: usize| -max + 2.0 * max * k as f64 / n as f64;
+    let mut lag = 0.0;
+    let mut profile = Vec::new();
+    for _round in 0..4 {
+        let (rows, ts) = chosen(video, used, &choice);
+        profile = (0..=n)
+            .map(|k| (grid(k), fit(&rows, &ts, motion, grid(k)).0))
+            .collect();
+        let best = profile
+            .iter()
+            .enumerate()
+            .min_by(|a, b| (1.0 - a.1 .1 * a.1 .1).total_cmp(&(1.0 - b.1 .1 * b.1 .1)))
+            .map_or(0, |b| b.0);
+        lag = minimise(
+            |l| cost(&rows, &ts, motion, l),
+            grid(best.saturating_sub(1)),
+            grid((best + 1).min(n)),
+        );
+        let (_, a, b) = fit(&rows, &ts, motion, lag);
+        let resid: Vec<f64> = rows
+            .iter()
+            .zip(&ts)
+            .map(|(y, t)| y - a - b * motion.at(t - lag))
+            .collect();
+        let gate = (GATE_SIGMAS * robust_sd(&resid)).max(GATE_MIN_PX);
+        let next: Vec<Option<usize>> = used
+            .iter()
+            .map(|&i| {
+                let f = &video.frames[i];
+                let pred = a + b * motion.at(f.timestamp_s - lag);
+                f.lines
+                    .iter()
+                    .enumerate()
+                    .map(|(k, l)| (k, (l.y_middle - pred).abs()))
+                    .filter(|&(_, d)| d <= gate)
+                    .min_by(|x, y| x.1.total_cmp(&y.1))
+                    .map(|(k, _)| k)
+            })
+            .collect();
+        if next == choice {
+            break;
+        }
+        choice = next;
+    }
+    let (rows, ts) = chosen(video, used, &choice);
+    let cost = if rows.len() >= 2 {
+        cost(&rows, &ts, motion, lag)
+    } else {
+        1.0
+    };
+    Settled {
+        choice,
+        lag,
+        cost,
+        profile,
+    }
+}
+
 /// The chosen line's row and the frame's timestamp, for each frame with a choice.
 fn chosen(video: &VideoLines, used: &[usize], choice: &[Option<usize>]) -> (Vec<f64>, Vec<f64>) {
     used.iter()
@@ -686,5 +753,45 @@ mod tests {
             .all(|y| (100.0..300.0).contains(y)));
         let [lo, hi] = a.interval_s.unwrap();
         lo <= lag && lag <= hi
+    }
+
+    /// A probe held still (its position varying by tracker noise alone) is refused,
+    /// saying how far it moved and what to do.
+    #[test]
+    fn a_still_probe_is_refused() {
+        let tracker = TrackerTrack {
+            path: "tracker".into(),
+            transform: "ProbeToTracker".into(),
+            made_from: String::new(),
+            timestamps_s: (0..600).map(|k| k as f64 / 60.0).collect(),
+            positions_mm: (0..600)
+                .map(|k| [0.0, 0.01 * (k % 3) as f64, 0.0])
+                .collect(),
+            samples_total: 600,
+            samples_invalid: 0,
+        };
+        let frames = (0..200)
+            .map(|i| FrameLines {
+                index: i,
+                timestamp_s: 1.0 + i as f64 / 30.0,
+                lines: vec![Line {
+                    y_middle: 100.0,
+                    slope: 0.0,
+                    support: 1.0,
+                    scanlines: 9,
+                }],
+            })
+            .collect();
+        let video = VideoLines {
+            path: "video".into(),
+            clip: Clip::whole(64, 64),
+            frames,
+            frames_total: 200,
+            frames_invalid: 0,
+        };
+        let e = align(&video, &tracker, &Options::default())
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tracker") && e.contains("at least 2 mm"), "{e}");
     }
 }
