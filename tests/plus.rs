@@ -410,6 +410,20 @@ fn temporal_calibration_reproduces_plus_on_its_recording() {
     }
     let png = std::fs::read(&fig).unwrap();
     assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    // docs/temporal.md names every key of the result and of its blocks.
+    let doc =
+        std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("docs/temporal.md"))
+            .unwrap();
+    let mut keys: Vec<String> = r.as_object().unwrap().keys().cloned().collect();
+    for block in ["agreement", "video", "tracker", "search", "signals"] {
+        keys.extend(r[block].as_object().unwrap().keys().cloned());
+    }
+    for k in keys {
+        assert!(
+            doc.contains(&format!("`{k}`")),
+            "docs/temporal.md does not name `{k}`"
+        );
+    }
 }
 
 /// The tracker's clock moved by Δ moves the lag by Δ (within 1 ms): the answer follows
