@@ -202,6 +202,9 @@ pub struct TruthEvaluation {
     /// Share of solved phases whose truth rotation lies inside their 95 % region (when
     /// the calibration has per-phase uncertainties).
     pub rotation_ci95_coverage: Option<f64>,
+    /// The same with the regions from the residuals alone (without the phases' scatter's
+    /// extra covariance, [`crate::calibrate::uncertainty::PhaseScatter`]).
+    pub rotation_ci95_coverage_residuals_only: Option<f64>,
 }
 
 /// Marker errors `|T·P_I − P_B|` of one phase's frames under a rotation block.
@@ -370,6 +373,10 @@ pub fn evaluate_truth(
     let truth = ds.truth.as_ref()?;
     let mut rot = Vec::new();
     let (mut inside, mut judged) = (0usize, 0usize);
+    let (mut inside_alone, mut judged_alone) = (0usize, 0usize);
+    let extra = uncertainty
+        .and_then(|u| u.scatter.as_ref())
+        .map(|s| nalgebra::Matrix3::from_row_slice(&s.extra_cov_rad2));
     for (k, p) in phases.iter().enumerate() {
         let (Some(s), Some(rv)) = (&p.solution, truth_rotation(truth, frames, p)) else {
             continue;
@@ -384,6 +391,14 @@ pub fn evaluate_truth(
         if let Some(c) = region.and_then(|r| r.contains(&solved, &t)) {
             judged += 1;
             inside += c as usize;
+        }
+        let alone = region.and_then(|r| {
+            let c = nalgebra::Matrix3::from_row_slice(&r.rotation_cov_rad2);
+            crate::calibrate::uncertainty::inside(&(c - extra.unwrap_or_default()), &solved, &t)
+        });
+        if let Some(c) = alone {
+            judged_alone += 1;
+            inside_alone += c as usize;
         }
     }
     let (mut n_truth, mut n_found, mut sq) = (0usize, 0usize, 0.0f64);
@@ -419,6 +434,8 @@ pub fn evaluate_truth(
         markers_truth: n_truth,
         markers_recalled: n_found,
         rotation_ci95_coverage: (judged > 0).then(|| inside as f64 / judged as f64),
+        rotation_ci95_coverage_residuals_only: (judged_alone > 0)
+            .then(|| inside_alone as f64 / judged_alone as f64),
     })
 }
 

@@ -58,11 +58,19 @@ pub struct PhaseUncertainty {
 impl PhaseUncertainty {
     /// Whether a rotation lies inside the 95 % region around the solved one.
     pub fn contains(&self, solved: &Matrix3<f64>, other: &Matrix3<f64>) -> Option<bool> {
-        let w = rotation_vector(&(other * solved.transpose()));
-        let c = Matrix3::from_row_slice(&self.rotation_cov_rad2);
-        let inv = c.try_inverse()?;
-        Some((w.transpose() * inv * w)[(0, 0)] <= CHI2_3_95)
+        inside(
+            &Matrix3::from_row_slice(&self.rotation_cov_rad2),
+            solved,
+            other,
+        )
     }
+}
+
+/// Whether `other` lies inside the 95 % region of covariance `cov` around `solved`.
+pub fn inside(cov: &Matrix3<f64>, solved: &Matrix3<f64>, other: &Matrix3<f64>) -> Option<bool> {
+    let w = rotation_vector(&(other * solved.transpose()));
+    let inv = cov.try_inverse()?;
+    Some((w.transpose() * inv * w)[(0, 0)] <= CHI2_3_95)
 }
 
 /// One noise component's variance.
@@ -101,8 +109,12 @@ pub struct MarkerResidual {
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Uncertainty {
     pub noise: Vec<NoiseComponent>,
-    /// Per phase of the calibration (`None`: not solved).
+    /// Per phase of the calibration (`None`: not solved); the regions carry
+    /// [`Self::scatter`]'s extra covariance.
     pub phases: Vec<Option<PhaseUncertainty>>,
+    /// How the phases scatter from one to the next against what their residuals claim,
+    /// and the covariance the residuals cannot see (`None`: too few phases to tell).
+    pub scatter: Option<PhaseScatter>,
     pub markers: Vec<MarkerResidual>,
     pub warnings: Vec<String>,
 }
@@ -368,21 +380,23 @@ pub fn uncertainty(
             }
             let g = tangent(mode, &s.params);
             let cw = &g * cov * g.transpose();
-            let c3 = Matrix3::from_fn(|r, c| cw[(r, c)]);
             // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives
             // no interval rather than a NaN one.
-            if !c3.iter().all(|x| x.is_finite()) {
-                return None;
-            }
-            let eig = c3.symmetric_eigenvalues();
-            let lmax = eig.iter().copied().fold(0.0f64, f64::max);
-            Some(PhaseUncertainty {
-                rotation_sigma_deg: c3.trace().max(0.0).sqrt().to_degrees(),
-                rotation_ci95_deg: (CHI2_3_95 * lmax).sqrt().to_degrees(),
-                rotation_cov_rad2: std::array::from_fn(|k| c3[(k / 3, k % 3)]),
-            })
+            region(Matrix3::from_fn(|r, c| cw[(r, c)]))
         })
         .collect();
+    // What the residuals cannot see, from the phases' scatter, carried by every region.
+    let scatter = phase_scatter(phases, &per_phase, mode, ds.meta.frames_per_cycle);
+    let per_phase: Vec<Option<PhaseUncertainty>> = match &scatter {
+        Some(sc) => {
+            let extra = Matrix3::from_row_slice(&sc.extra_cov_rad2);
+            per_phase
+                .into_iter()
+                .map(|r| region(Matrix3::from_row_slice(&r?.rotation_cov_rad2) + extra))
+                .collect()
+        }
+        None => per_phase,
+    };
     let markers = marker_residuals(ds, frames, phases, mode);
     let mut warnings = structure_warnings(&markers);
     if !outliers.is_empty() {
@@ -398,12 +412,126 @@ pub fn uncertainty(
             if outliers.len() > 8 { ", …" } else { "" }
         ));
     }
+    if let Some(sc) = scatter.as_ref() {
+        if sc.ratio > SCATTER_WARN {
+            warnings.push(format!(
+                "the phases' rotations scatter {:.2}× more from one phase to the next than their residuals claim ({} triples): the regions carry the extra {:.3}° RMS, noise common to a phase's frames (the tracker's orientation, a frame's timing) that its rotation absorbed",
+                sc.ratio, sc.triples, sc.extra_sigma_deg
+            ));
+        } else if sc.ratio < 1.0 / SCATTER_WARN {
+            warnings.push(format!(
+                "the phases' rotations scatter {:.2}× less from one phase to the next than their residuals claim ({} triples): their errors move together from phase to phase (a bias, a lag), or the regions are wider than the errors",
+                sc.ratio, sc.triples
+            ));
+        }
+    }
     Uncertainty {
         noise,
         phases: per_phase,
+        scatter,
         markers,
         warnings,
     }
+}
+
+/// The phases' scatter against their claimed covariance (docs/estimation.md, "What a
+/// phase's residuals cannot see"): over every three consecutive solved phases of a
+/// breath, the second difference of their rotations, `d = log(R₊Rᵀ) − log(R R₋ᵀ)`,
+/// holds each phase's error (`e₊ − 2e + e₋`) and a breath's curvature (0.015° for 3° at
+/// 90 phases a breath, against errors of tenths of a degree). Its mean outer product
+/// against the claimed `C₊ + 4C + C₋` is the self-check; what exceeds the claim, a sixth
+/// of it made positive semi-definite, is noise common to a phase's frames that the
+/// phase's rotation absorbed (the tracker's orientation error of a frame turns all its
+/// markers at once), added to every phase's covariance.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PhaseScatter {
+    /// Second differences used.
+    pub triples: usize,
+    /// √(trace of the observed mean `d dᵀ` / trace of the claimed): 1 when the residuals'
+    /// regions are right, above when they claim too little.
+    pub ratio: f64,
+    /// The same with the extra covariance carried.
+    pub ratio_after: f64,
+    /// The extra covariance (rad², row-major, the left error rotation's vector) and its
+    /// RMS angle (degrees, √trace).
+    pub extra_cov_rad2: [f64; 9],
+    pub extra_sigma_deg: f64,
+}
+
+/// Second differences needed for the self-check.
+pub const SCATTER_MIN_TRIPLES: usize = 20;
+/// Phases a breath at least: fewer, and a breath's own curvature is in the differences.
+pub const SCATTER_MIN_PHASES: u32 = 30;
+/// The self-check warns beyond this ratio either way.
+pub const SCATTER_WARN: f64 = 1.5;
+
+/// [`PhaseScatter`] over the solved phases with a region; `None` with fewer than
+/// [`SCATTER_MIN_TRIPLES`] triples or [`SCATTER_MIN_PHASES`] phases a breath.
+fn phase_scatter(
+    phases: &[PhaseResult],
+    regions: &[Option<PhaseUncertainty>],
+    mode: RotationMode,
+    frames_per_cycle: u32,
+) -> Option<PhaseScatter> {
+    if frames_per_cycle < SCATTER_MIN_PHASES {
+        return None;
+    }
+    let mut at: std::collections::BTreeMap<(u32, u32), (Matrix3<f64>, Matrix3<f64>)> =
+        Default::default();
+    for (p, r) in phases.iter().zip(regions) {
+        if let (Some(s), Some(r)) = (&p.solution, r) {
+            let (_, _, rv) = describe_rotation(mode, &s.params);
+            let rot = breast_rotation(RotationMode::Unit, &rv);
+            at.insert(
+                (p.cycle, p.phase),
+                (rot, Matrix3::from_row_slice(&r.rotation_cov_rad2)),
+            );
+        }
+    }
+    let (mut dd, mut claimed, mut n) = (Matrix3::zeros(), Matrix3::zeros(), 0usize);
+    for (&(c, k), (r, cov)) in &at {
+        let (Some(k0), Some((r1, c1))) = (k.checked_sub(1), at.get(&(c, k + 1))) else {
+            continue;
+        };
+        let Some((r0, c0)) = at.get(&(c, k0)) else {
+            continue;
+        };
+        let d = rotation_vector(&(r1 * r.transpose())) - rotation_vector(&(r * r0.transpose()));
+        dd += d * d.transpose();
+        claimed += c1 + cov * 4.0 + c0;
+        n += 1;
+    }
+    if n < SCATTER_MIN_TRIPLES || claimed.trace() <= 0.0 {
+        return None;
+    }
+    let (dd, claimed) = (dd / n as f64, claimed / n as f64);
+    let excess = (dd - claimed) / 6.0;
+    let e = excess.symmetric_eigen();
+    let clipped = e.eigenvalues.map(|v| v.max(0.0));
+    let extra = e.eigenvectors * Matrix3::from_diagonal(&clipped) * e.eigenvectors.transpose();
+    let ratio = (dd.trace() / claimed.trace()).sqrt();
+    let ratio_after = (dd.trace() / (claimed + extra * 6.0).trace()).sqrt();
+    Some(PhaseScatter {
+        triples: n,
+        ratio,
+        ratio_after,
+        extra_cov_rad2: std::array::from_fn(|k| extra[(k / 3, k % 3)]),
+        extra_sigma_deg: extra.trace().max(0.0).sqrt().to_degrees(),
+    })
+}
+
+/// A region from a covariance (`None` when it is not finite).
+fn region(c3: Matrix3<f64>) -> Option<PhaseUncertainty> {
+    if !c3.iter().all(|x| x.is_finite()) {
+        return None;
+    }
+    let eig = c3.symmetric_eigenvalues();
+    let lmax = eig.iter().copied().fold(0.0f64, f64::max);
+    Some(PhaseUncertainty {
+        rotation_sigma_deg: c3.trace().max(0.0).sqrt().to_degrees(),
+        rotation_ci95_deg: (CHI2_3_95 * lmax).sqrt().to_degrees(),
+        rotation_cov_rad2: std::array::from_fn(|k| c3[(k / 3, k % 3)]),
+    })
 }
 
 /// Per marker: residuals in the image and the breast frame (see [`MarkerResidual`]).

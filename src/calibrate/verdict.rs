@@ -544,7 +544,7 @@ fn warnings(ds: &Dataset, cal: &Calibration, v: &mut Findings) {
 /// or none near the given lag), or a fit that ran to its search bound.
 fn lag(e: &crate::calibrate::estimate::Estimated, v: &mut Findings) {
     const MEASURE: &str =
-        "measure the lag (a temporal calibration) and give it as tracker_lag_s in dataset.json";
+        "measure the lag (`sonocal temporal` on a water-tank recording, docs/temporal.md) and give it as tracker_lag_s in dataset.json";
     let alias = e.lag_scan.as_ref().filter(|s| s.alike_s.len() > 1);
     let reason = match alias {
         Some(s) if s.chosen_s.is_some() => {

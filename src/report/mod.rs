@@ -133,6 +133,7 @@ pub fn result_json(ds: &Dataset, cal: &Calibration) -> Value {
     if let Some(u) = unc {
         out["uncertainty"] = json!({
             "noise": u.noise,
+            "scatter": u.scatter,
             "markers": u.markers,
         });
     }
@@ -434,8 +435,14 @@ pub fn summary(cal: &Calibration) -> String {
         }
         if let Some(c) = t.rotation_ci95_coverage {
             s.push_str(&format!(
-                "against truth: the truth rotation lies inside the phase's 95 % region in {:.1}% of phases\n",
-                100.0 * c
+                "against truth: the truth rotation lies inside the phase's 95 % region in {:.1}% of phases{}\n",
+                100.0 * c,
+                t.rotation_ci95_coverage_residuals_only
+                    .filter(|a| (a - c).abs() > 1e-12)
+                    .map_or(String::new(), |a| format!(
+                        " ({:.1}% with the regions of the residuals alone)",
+                        100.0 * a
+                    ))
             ));
         }
     }
