@@ -278,6 +278,99 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             "the lag's search range ±{max} s is not within ±{STEP_S}…{MAX_LAG_LIMIT_S} s"
         )));
     }
+    let reach = reach(video, tracker, max)?;
+    let (motion, axis, swing_mm) = motion_along_axis(video, tracker, &reach.used, max)?;
+    let pick = settle_best(video, &reach.used, &motion, max);
+    let (rows, ts) = chosen(video, &reach.used, &pick.choice);
+    let frames_off_line = pick.choice.iter().filter(|c| c.is_none()).count();
+    if rows.len() < MIN_FRAMES {
+        return Err(Error::file(
+            &video.path,
+            format!(
+                "only {} frames' lines follow the tracked motion ({frames_off_line} off it): at least {MIN_FRAMES} needed",
+                rows.len()
+            ),
+        ));
+    }
+    let swing_rows =
+        rows.iter().fold(f64::MIN, |a, &b| a.max(b)) - rows.iter().fold(f64::MAX, |a, &b| a.min(b));
+    if swing_rows < MIN_SWING_PX {
+        return Err(Error::file(
+            &video.path,
+            format!(
+                "the line moved {swing_rows:.2} rows over the recording: at least {MIN_SWING_PX} needed (is the reflector in the clip?)"
+            ),
+        ));
+    }
+    let lag = pick.lag;
+    let (r, a, b) = fit(&rows, &ts, &motion, lag);
+    let resid_mm: Vec<f64> = rows
+        .iter()
+        .zip(&ts)
+        .map(|(y, t)| (y - a - b * motion.at(t - lag)) / b.abs().max(1e-12))
+        .collect();
+    let residual_rms_mm =
+        (resid_mm.iter().map(|e| e * e).sum::<f64>() / resid_mm.len() as f64).sqrt();
+    let residual_max_mm = resid_mm.iter().fold(0f64, |m, e| m.max(e.abs()));
+    let sig = Fitted {
+        rows: &rows,
+        ts: &ts,
+        motion: &motion,
+    };
+    let lags = valley_lags(&pick.profile, &sig, lag);
+    let (periods, prefer, period_s) = periods(&sig, &lags, b, max);
+    let valleys: Vec<Valley> = lags
+        .iter()
+        .zip(&prefer)
+        .map(|(&l, &p)| Valley {
+            lag_s: l,
+            correlation: fit(&rows, &ts, &motion, l).0,
+            periods_preferring: p,
+        })
+        .collect();
+    let mut warnings = Vec::new();
+    let interval_s = interval(lag, &periods, &mut warnings);
+    let off = [reach.without_line, frames_off_line, video.frames.len()];
+    warn(&mut warnings, &valleys, periods.len(), off, r, max);
+    let signals = Signals {
+        timestamps_s: ts.clone(),
+        video_px: rows.clone(),
+        tracker_mm_as_stamped: ts.iter().map(|&t| motion.at(t)).collect(),
+        tracker_mm_aligned: ts.iter().map(|t| motion.at(t - lag)).collect(),
+    };
+    Ok(Alignment {
+        lag_s: lag,
+        interval_s,
+        correlation: r,
+        residual_rms_mm,
+        residual_max_mm,
+        mm_per_row: 1.0 / b.abs().max(1e-12),
+        frames_used: rows.len(),
+        frames_without_line: reach.without_line,
+        frames_off_line,
+        frames_outside_tracker: reach.outside,
+        axis,
+        swing_mm,
+        swing_rows,
+        period_s,
+        periods,
+        valleys,
+        profile: pick.profile,
+        signals,
+        warnings,
+    })
+}
+
+/// The frames the search can use: a line, and the tracker around them throughout.
+struct Reach {
+    used: Vec<usize>,
+    without_line: usize,
+    outside: usize,
+}
+
+/// Which frames have a line and the tracker within ± the search around them with no
+/// gap over [`MAX_GAP_S`]; an error naming both time spans when too few.
+fn reach(video: &VideoLines, tracker: &TrackerTrack, max: f64) -> Result<Reach> {
     let tt = &tracker.timestamps_s;
     if tt.len() < 2 {
         return Err(Error::file(
@@ -300,54 +393,66 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             && t + max <= t_last
             && gaps.iter().all(|&(a, b)| b <= t - max || a >= t + max)
     };
-    let mut frames_without_line = 0;
-    let mut frames_outside = 0;
-    let mut used: Vec<usize> = Vec::new();
+    let mut r = Reach {
+        used: Vec::new(),
+        without_line: 0,
+        outside: 0,
+    };
     for (i, f) in video.frames.iter().enumerate() {
         if !covered(f.timestamp_s) {
-            frames_outside += 1;
+            r.outside += 1;
         } else if f.lines.is_empty() {
-            frames_without_line += 1;
+            r.without_line += 1;
         } else {
-            used.push(i);
+            r.used.push(i);
         }
+    }
+    if r.used.len() >= MIN_FRAMES {
+        return Ok(r);
     }
     let span = |a: f64, b: f64| format!("{a:.3}…{b:.3} s");
     let v_span = match (video.frames.first(), video.frames.last()) {
         (Some(a), Some(b)) => span(a.timestamp_s, b.timestamp_s),
         _ => "none".into(),
     };
-    if used.len() < MIN_FRAMES {
-        return Err(Error::file(
-            &video.path,
-            format!(
-                "{} frames with a line inside the tracker's time ±{max} s (of {} valid; {frames_without_line} without a line, {frames_outside} outside): at least {MIN_FRAMES} needed. Frames {v_span}, tracker {}{}",
-                used.len(),
-                video.frames.len(),
-                span(t_first, t_last),
-                if gaps.is_empty() { String::new() } else { format!(" with {} gaps over {MAX_GAP_S} s", gaps.len()) }
-            ),
-        ));
-    }
-    let times: Vec<f64> = used.iter().map(|&i| video.frames[i].timestamp_s).collect();
-    let (lo_t, hi_t) = (times[0] - max, times[times.len() - 1] + max);
+    Err(Error::file(
+        &video.path,
+        format!(
+            "{} frames with a line inside the tracker's time ±{max} s (of {} valid; {} without a line, {} outside): at least {MIN_FRAMES} needed. Frames {v_span}, tracker {}{}",
+            r.used.len(),
+            video.frames.len(),
+            r.without_line,
+            r.outside,
+            span(t_first, t_last),
+            if gaps.is_empty() { String::new() } else { format!(" with {} gaps over {MAX_GAP_S} s", gaps.len()) }
+        ),
+    ))
+}
+
+/// The probe's position along its principal axis of motion (over the used frames' span
+/// ± the search), the axis and the motion's peak-to-peak; an error when it barely moves.
+fn motion_along_axis<'a>(
+    video: &VideoLines,
+    tracker: &'a TrackerTrack,
+    used: &[usize],
+    max: f64,
+) -> Result<(Motion<'a>, [f64; 3], f64)> {
+    let tt = &tracker.timestamps_s;
+    let first = video.frames[used[0]].timestamp_s;
+    let last = video.frames[used[used.len() - 1]].timestamp_s;
     let window: Vec<[f64; 3]> = tt
         .iter()
         .zip(&tracker.positions_mm)
-        .filter(|(t, _)| (lo_t..=hi_t).contains(*t))
+        .filter(|(t, _)| (first - max..=last + max).contains(*t))
         .map(|(_, p)| *p)
         .collect();
     let (mean, axis) = principal_axis(&window);
     let along = |p: &[f64; 3]| (0..3).map(|k| (p[k] - mean[k]) * axis[k]).sum::<f64>();
-    let motion = Motion {
-        t: tt,
-        v: tracker.positions_mm.iter().map(along).collect(),
-    };
-    let swing_mm = window
+    let (lo, hi) = window
         .iter()
         .map(along)
         .fold((f64::MAX, f64::MIN), |(a, b), v| (a.min(v), b.max(v)));
-    let swing_mm = swing_mm.1 - swing_mm.0;
+    let swing_mm = hi - lo;
     if swing_mm < MIN_SWING_MM {
         return Err(Error::file(
             &tracker.path,
@@ -356,10 +461,18 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             ),
         ));
     }
-    // The line of each frame: the one the fit predicts, from either of two first
-    // choices — the strongest, or the shallowest of those at least half as strong (a
-    // reflector's multiples lie deeper than it) — whichever fits better, unless it
-    // leaves far fewer frames on its line.
+    let motion = Motion {
+        t: tt,
+        v: tracker.positions_mm.iter().map(along).collect(),
+    };
+    Ok((motion, axis, swing_mm))
+}
+
+/// The line of each frame: the one the fit predicts, from either of two first choices —
+/// the strongest, or the shallowest of those at least half as strong (a reflector's
+/// multiples lie deeper than it) — whichever fits better, unless it keeps fewer than four
+/// frames in five of the other's on its line.
+fn settle_best(video: &VideoLines, used: &[usize], motion: &Motion<'_>, max: f64) -> Settled {
     let strongest = |lines: &[super::Line]| {
         let top = lines.iter().fold(0f64, |m, l| m.max(l.support));
         lines.iter().position(|l| l.support >= top)
@@ -376,82 +489,72 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
     let first = |rule: &dyn Fn(&[super::Line]) -> Option<usize>| -> Vec<Option<usize>> {
         used.iter().map(|&i| rule(&video.frames[i].lines)).collect()
     };
-    let settled =
-        [first(&strongest), first(&shallowest)].map(|c| settle(video, &used, c, &motion, max));
-    let [a, b] = &settled;
+    let [a, b] =
+        [first(&strongest), first(&shallowest)].map(|c| settle(video, used, c, motion, max));
     let on = |s: &Settled| s.choice.iter().filter(|c| c.is_some()).count();
-    // The better fit, unless it keeps fewer than four frames in five of the other's.
-    let most = on(a).max(on(b)) as f64;
+    let most = on(&a).max(on(&b)) as f64;
     let fair = |s: &Settled| on(s) as f64 >= 0.8 * most;
-    let pick = if fair(b) && (!fair(a) || b.cost < a.cost) {
+    if fair(&b) && (!fair(&a) || b.cost < a.cost) {
         b
     } else {
         a
-    };
-    let (choice, lag, profile) = (pick.choice.clone(), pick.lag, pick.profile.clone());
-    let (rows, ts) = chosen(video, &used, &choice);
-    let frames_off_line = choice.iter().filter(|c| c.is_none()).count();
-    if rows.len() < MIN_FRAMES {
-        return Err(Error::file(
-            &video.path,
-            format!(
-                "only {} frames' lines follow the tracked motion ({frames_off_line} off it): at least {MIN_FRAMES} needed",
-                rows.len()
-            ),
-        ));
     }
-    let swing_rows =
-        rows.iter().fold(f64::MIN, |a, &b| a.max(b)) - rows.iter().fold(f64::MAX, |a, &b| a.min(b));
-    if swing_rows < MIN_SWING_PX {
-        return Err(Error::file(
-            &video.path,
-            format!(
-                "the line moved {swing_rows:.2} rows over the recording: at least {MIN_SWING_PX} needed (is the reflector in the clip?)"
-            ),
-        ));
-    }
-    let (r, a, b) = fit(&rows, &ts, &motion, lag);
-    let resid_mm: Vec<f64> = rows
-        .iter()
-        .zip(&ts)
-        .map(|(y, t)| (y - a - b * motion.at(t - lag)) / b.abs().max(1e-12))
-        .collect();
-    let residual_rms_mm =
-        (resid_mm.iter().map(|e| e * e).sum::<f64>() / resid_mm.len() as f64).sqrt();
-    let residual_max_mm = resid_mm.iter().fold(0f64, |m, e| m.max(e.abs()));
-    // Valleys of the coarse profile.
+}
+
+/// The chosen lines' rows, their frames' timestamps and the tracker's motion.
+struct Fitted<'a> {
+    rows: &'a [f64],
+    ts: &'a [f64],
+    motion: &'a Motion<'a>,
+}
+
+/// The chosen lag first, then every other valley of the coarse profile (cost below
+/// [`VALLEY_COST`], the lowest within [`VALLEY_WINDOW`] steps, not cut off by the edge),
+/// each refined.
+fn valley_lags(profile: &[(f64, f64)], f: &Fitted<'_>, lag: f64) -> Vec<f64> {
     let costs: Vec<f64> = profile.iter().map(|p| 1.0 - p.1 * p.1).collect();
-    let mut valleys: Vec<f64> = (0..costs.len())
+    let n = costs.len();
+    let mut v: Vec<f64> = (VALLEY_WINDOW..n.saturating_sub(VALLEY_WINDOW))
         .filter(|&k| {
-            let lo = k.saturating_sub(VALLEY_WINDOW);
-            let hi = (k + VALLEY_WINDOW).min(costs.len() - 1);
-            // A lowest point at the search's edge is a valley cut off, not a valley.
-            let inside = k >= VALLEY_WINDOW && k + VALLEY_WINDOW < costs.len();
-            inside && costs[k] < VALLEY_COST && (lo..=hi).all(|j| j == k || costs[j] > costs[k])
+            costs[k] < VALLEY_COST
+                && (k - VALLEY_WINDOW..=k + VALLEY_WINDOW).all(|j| j == k || costs[j] > costs[k])
         })
         .map(|k| {
-            let lo = profile[k.saturating_sub(1)].0;
-            let hi = profile[(k + 1).min(costs.len() - 1)].0;
-            minimise(|l| cost(&rows, &ts, &motion, l), lo, hi)
+            minimise(
+                |l| cost(f.rows, f.ts, f.motion, l),
+                profile[k - 1].0,
+                profile[k + 1].0,
+            )
         })
         .filter(|v| (v - lag).abs() > 2.0 * STEP_S)
         .collect();
-    valleys.insert(0, lag);
-    // The motion's periods, each with its own lag: the row's scale `b` (and so its
-    // sign) the whole recording's, the offset the period's own.
+    v.insert(0, lag);
+    v
+}
+
+/// The motion's periods, each with its own lag (the row's scale `b`, and so its sign, the
+/// recording's; the offset the period's own), how many periods prefer each valley's whole
+/// model (lag, offset, scale) to the chosen one's, and the median period.
+fn periods(
+    f: &Fitted<'_>,
+    lags: &[f64],
+    b: f64,
+    max: f64,
+) -> (Vec<PeriodLag>, Vec<usize>, Option<f64>) {
+    let (rows, ts, motion) = (f.rows, f.ts, f.motion);
+    let lag = lags[0];
     let aligned: Vec<f64> = ts.iter().map(|t| motion.at(t - lag)).collect();
-    let starts = period_starts(&ts, &aligned);
+    let starts = period_starts(ts, &aligned);
     let lengths: Vec<f64> = starts.windows(2).map(|w| w[1] - w[0]).collect();
-    let period_s = median(&lengths);
-    let models: Vec<(f64, f64, f64)> = valleys
+    let models: Vec<(f64, f64, f64)> = lags
         .iter()
         .map(|&l| {
-            let (_, a, b) = fit(&rows, &ts, &motion, l);
+            let (_, a, b) = fit(rows, ts, motion, l);
             (l, a, b)
         })
         .collect();
     let mut periods = Vec::new();
-    let mut prefer = vec![0usize; valleys.len()];
+    let mut prefer = vec![0usize; lags.len()];
     for w in starts.windows(2) {
         let idx: Vec<usize> = (0..ts.len())
             .filter(|&i| ts[i] >= w[0] && ts[i] < w[1])
@@ -462,16 +565,17 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
         let pr: Vec<f64> = idx.iter().map(|&i| rows[i]).collect();
         let pt: Vec<f64> = idx.iter().map(|&i| ts[i]).collect();
         let q = 0.25 * (w[1] - w[0]);
-        let f = |l: f64| offset_cost(&pr, &pt, &motion, l, b);
-        let own = scan(&f, (lag - q).max(-max), (lag + q).min(max));
+        let own = scan(
+            &|l: f64| offset_cost(&pr, &pt, motion, l, b),
+            (lag - q).max(-max),
+            (lag + q).min(max),
+        );
         periods.push(PeriodLag {
             start_s: w[0],
             end_s: w[1],
             frames: idx.len(),
             lag_s: own,
         });
-        // Each valley a whole model (its lag, offset and scale): the period's squared
-        // residuals under each.
         let ssd = |&(l, a, b): &(f64, f64, f64)| {
             pr.iter()
                 .zip(&pt)
@@ -485,29 +589,36 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             }
         }
     }
+    (periods, prefer, median(&lengths))
+}
+
+/// The 95 % interval over the periods' own lags, around the lag; none (and a warning)
+/// with fewer than [`MIN_PERIODS`].
+fn interval(lag: f64, periods: &[PeriodLag], warnings: &mut Vec<String>) -> Option<[f64; 2]> {
     let k = periods.len();
-    let mut warnings = Vec::new();
-    let interval_s = if k >= MIN_PERIODS {
-        let m = periods.iter().map(|p| p.lag_s).sum::<f64>() / k as f64;
-        let sd =
-            (periods.iter().map(|p| (p.lag_s - m).powi(2)).sum::<f64>() / (k - 1) as f64).sqrt();
-        let half = t975(k - 1) * sd / (k as f64).sqrt();
-        Some([lag - half, lag + half])
-    } else {
+    if k < MIN_PERIODS {
         warnings.push(format!(
             "{k} whole motion periods: an interval needs {MIN_PERIODS} (record longer, ~10 periods)"
         ));
-        None
-    };
-    let valleys: Vec<Valley> = valleys
-        .iter()
-        .zip(&prefer)
-        .map(|(&l, &p)| Valley {
-            lag_s: l,
-            correlation: fit(&rows, &ts, &motion, l).0,
-            periods_preferring: p,
-        })
-        .collect();
+        return None;
+    }
+    let m = periods.iter().map(|p| p.lag_s).sum::<f64>() / k as f64;
+    let sd = (periods.iter().map(|p| (p.lag_s - m).powi(2)).sum::<f64>() / (k - 1) as f64).sqrt();
+    let half = t975(k - 1) * sd / (k as f64).sqrt();
+    Some([lag - half, lag + half])
+}
+
+/// The result's warnings: an ambiguous alias, a lag at the bound, frames without a line
+/// or off it (`off`: without, off, of all), a poor agreement.
+fn warn(
+    warnings: &mut Vec<String>,
+    valleys: &[Valley],
+    k: usize,
+    off: [usize; 3],
+    r: f64,
+    max: f64,
+) {
+    let lag = valleys[0].lag_s;
     for v in valleys.iter().skip(1) {
         if k > 0 && 4 * v.periods_preferring >= k {
             warnings.push(format!(
@@ -527,10 +638,10 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             max * 1e3
         ));
     }
-    let total = video.frames.len().max(1);
-    if 10 * (frames_without_line + frames_off_line) > total {
+    let [without, off_line, total] = off;
+    if 10 * (without + off_line) > total.max(1) {
         warnings.push(format!(
-            "{frames_without_line} frames without a line and {frames_off_line} whose line is off the tracked motion, of {total}: check the clip and the reflector's echo"
+            "{without} frames without a line and {off_line} whose line is off the tracked motion, of {total}: check the clip and the reflector's echo"
         ));
     }
     if r.abs() < 0.9 {
@@ -538,33 +649,6 @@ pub fn align(video: &VideoLines, tracker: &TrackerTrack, opts: &Options) -> Resu
             "the line follows the tracked motion poorly (r = {r:+.3}): is the probe moving along the beam over a flat reflector?"
         ));
     }
-    let signals = Signals {
-        timestamps_s: ts.clone(),
-        video_px: rows.clone(),
-        tracker_mm_as_stamped: ts.iter().map(|&t| motion.at(t)).collect(),
-        tracker_mm_aligned: aligned,
-    };
-    Ok(Alignment {
-        lag_s: lag,
-        interval_s,
-        correlation: r,
-        residual_rms_mm,
-        residual_max_mm,
-        mm_per_row: 1.0 / b.abs().max(1e-12),
-        frames_used: rows.len(),
-        frames_without_line,
-        frames_off_line,
-        frames_outside_tracker: frames_outside,
-        axis,
-        swing_mm,
-        swing_rows,
-        period_s,
-        periods,
-        valleys,
-        profile,
-        signals,
-        warnings,
-    })
 }
 
 /// Where the search settles from a first choice of each frame's line.
