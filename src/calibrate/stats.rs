@@ -3,7 +3,8 @@
 /// Student's t quantile (two-sided 95 %) for `dof` degrees of freedom: Cornish–Fisher
 /// expansion about the normal's 1.959964 (within 1e-2) from 5 on, exact below.
 pub fn t975(dof: usize) -> f64 {
-    // Below 5 the expansion is off by more than 1e-2: the exact quantiles.
+    // Below 5 the expansion falls short (by 0.007 at 4, 0.13 at 2, 3.0 at 1): the exact
+    // quantiles.
     const SMALL: [f64; 4] = [12.706_205, 4.302_653, 3.182_446, 2.776_445];
     if dof < 5 {
         return SMALL[dof.max(1) - 1];
