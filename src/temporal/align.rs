@@ -14,6 +14,9 @@
 use crate::calibrate::stats::{median, t975};
 use crate::error::{Error, Result};
 
+use super::signal::{
+    cost, fit, minimise, offset_cost, period_starts, principal_axis, robust_sd, scan, Motion,
+};
 use super::{TrackerTrack, VideoLines};
 
 /// The search's settings.
@@ -32,9 +35,9 @@ impl Default for Options {
 /// The largest `max_lag_s` taken.
 pub const MAX_LAG_LIMIT_S: f64 = 5.0;
 /// The coarse grid's step, s.
-const STEP_S: f64 = 0.001;
+pub(super) const STEP_S: f64 = 0.001;
 /// The refinement's tolerance, s.
-const TOLERANCE_S: f64 = 1e-6;
+pub(super) const TOLERANCE_S: f64 = 1e-6;
 /// A frame is used only when the tracker has no gap longer than this within ± the search.
 pub const MAX_GAP_S: f64 = 0.25;
 /// Frames needed.
@@ -119,154 +122,6 @@ pub struct Alignment {
     pub profile: Vec<(f64, f64)>,
     pub signals: Signals,
     pub warnings: Vec<String>,
-}
-
-/// The tracker's position along the axis, linear between samples.
-struct Motion<'a> {
-    t: &'a [f64],
-    v: Vec<f64>,
-}
-
-impl Motion<'_> {
-    fn at(&self, x: f64) -> f64 {
-        let k = self.t.partition_point(|&t| t <= x);
-        if k == 0 {
-            return self.v[0];
-        }
-        if k == self.t.len() {
-            return self.v[k - 1];
-        }
-        let (t0, t1) = (self.t[k - 1], self.t[k]);
-        let w = (x - t0) / (t1 - t0);
-        self.v[k - 1] + w * (self.v[k] - self.v[k - 1])
-    }
-}
-
-/// `row = a + b·position` over the frames: (r, a, b).
-fn fit(rows: &[f64], times: &[f64], motion: &Motion<'_>, lag: f64) -> (f64, f64, f64) {
-    let n = rows.len() as f64;
-    let (mut sx, mut sy, mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0, 0.0, 0.0);
-    for (&y, &t) in rows.iter().zip(times) {
-        let x = motion.at(t - lag);
-        sx += x;
-        sy += y;
-        sxx += x * x;
-        syy += y * y;
-        sxy += x * y;
-    }
-    let cxx = sxx - sx * sx / n;
-    let cyy = syy - sy * sy / n;
-    let cxy = sxy - sx * sy / n;
-    if cxx <= 0.0 || cyy <= 0.0 {
-        return (0.0, sy / n, 0.0);
-    }
-    let b = cxy / cxx;
-    (
-        (cxy / (cxx * cyy).sqrt()).clamp(-1.0, 1.0),
-        (sy - b * sx) / n,
-        b,
-    )
-}
-
-fn cost(rows: &[f64], times: &[f64], motion: &Motion<'_>, lag: f64) -> f64 {
-    let r = fit(rows, times, motion, lag).0;
-    1.0 - r * r
-}
-
-/// The squared residuals of `row = a + b·position` with `b` given, the offset fitted.
-fn offset_cost(rows: &[f64], times: &[f64], motion: &Motion<'_>, lag: f64, b: f64) -> f64 {
-    let e: Vec<f64> = rows
-        .iter()
-        .zip(times)
-        .map(|(y, t)| y - b * motion.at(t - lag))
-        .collect();
-    let m = e.iter().sum::<f64>() / e.len().max(1) as f64;
-    e.iter().map(|v| (v - m).powi(2)).sum()
-}
-
-/// Golden-section search for the lowest `f` on `[lo, hi]`.
-fn minimise(f: impl Fn(f64) -> f64, mut lo: f64, mut hi: f64) -> f64 {
-    let g = 0.5 * (5f64.sqrt() - 1.0);
-    let mut a = hi - g * (hi - lo);
-    let mut b = lo + g * (hi - lo);
-    let (mut fa, mut fb) = (f(a), f(b));
-    while hi - lo > TOLERANCE_S {
-        if fa <= fb {
-            hi = b;
-            b = a;
-            fb = fa;
-            a = hi - g * (hi - lo);
-            fa = f(a);
-        } else {
-            lo = a;
-            a = b;
-            fa = fb;
-            b = lo + g * (hi - lo);
-            fb = f(b);
-        }
-    }
-    0.5 * (lo + hi)
-}
-
-/// The lowest point of a grid scan of `f` over `[lo, hi]`, refined.
-fn scan(f: &impl Fn(f64) -> f64, lo: f64, hi: f64) -> f64 {
-    let n = ((hi - lo) / STEP_S).round().max(1.0) as usize;
-    let at = |k: usize| lo + (hi - lo) * k as f64 / n as f64;
-    let best = (0..=n)
-        .map(|k| (k, f(at(k))))
-        .min_by(|a, b| a.1.total_cmp(&b.1))
-        .map_or(0, |b| b.0);
-    minimise(f, at(best.saturating_sub(1)), at((best + 1).min(n)))
-}
-
-/// The principal axis of the positions (unit; its largest component positive).
-fn principal_axis(p: &[[f64; 3]]) -> ([f64; 3], [f64; 3]) {
-    let n = p.len().max(1) as f64;
-    let mut mean = [0.0; 3];
-    for q in p {
-        for k in 0..3 {
-            mean[k] += q[k] / n;
-        }
-    }
-    let mut c = nalgebra::Matrix3::<f64>::zeros();
-    for q in p {
-        let d = nalgebra::Vector3::new(q[0] - mean[0], q[1] - mean[1], q[2] - mean[2]);
-        c += d * d.transpose();
-    }
-    let e = c.symmetric_eigen();
-    let k = e.eigenvalues.imax();
-    let mut v = e.eigenvectors.column(k).into_owned();
-    let big = v.iamax();
-    if v[big] < 0.0 {
-        v = -v;
-    }
-    (mean, [v.x, v.y, v.z])
-}
-
-/// Upward crossings of the mean (with hysteresis of 0.3 standard deviations) of the
-/// position at the frames: where each motion period starts.
-fn period_starts(times: &[f64], x: &[f64]) -> Vec<f64> {
-    let n = x.len().max(1) as f64;
-    let mean = x.iter().sum::<f64>() / n;
-    let sd = (x.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();
-    let h = 0.3 * sd;
-    let mut armed = false;
-    let mut out = Vec::new();
-    for i in 0..x.len() {
-        if x[i] < mean - h {
-            armed = true;
-        } else if armed && x[i] >= mean && i > 0 {
-            let w = (mean - x[i - 1]) / (x[i] - x[i - 1]);
-            out.push(times[i - 1] + w.clamp(0.0, 1.0) * (times[i] - times[i - 1]));
-            armed = false;
-        }
-    }
-    out
-}
-
-fn robust_sd(e: &[f64]) -> f64 {
-    let abs: Vec<f64> = e.iter().map(|v| v.abs()).collect();
-    1.4826 * median(&abs).unwrap_or(0.0)
 }
 
 /// Finds the lag (module docs). Errors when too few frames overlap the tracker, when
@@ -740,142 +595,5 @@ fn chosen(video: &VideoLines, used: &[usize], choice: &[Option<usize>]) -> (Vec<
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-    use crate::temporal::{Clip, FrameLines, Line};
-
-    /// A line whose row follows an irregular motion 73 ms late (the tracker's positions
-    /// with 0.1 mm of noise), with a second, static line in every frame and a stronger
-    /// spurious one in every seventh: over 20 noise draws the lag within 0.5 ms, the
-    /// spurious frames' lines never chosen, the 95 % interval holding the truth in at
-    /// least 17 (measured: 37 of 40, errors 0.06 ms RMS).
-    #[test]
-    fn a_known_lag_is_found_past_other_lines() {
-        let held = (0..20).filter(|&seed| one_draw(seed)).count();
-        assert!(
-            held >= 17,
-            "the interval held the truth in {held} of 20 draws"
-        );
-    }
-
-    fn one_draw(seed: u64) -> bool {
-        let lag = 0.073;
-        let x = |t: f64| 8.0 * (2.0 * std::f64::consts::PI * (t + 0.05 * t * t)).sin();
-        let mut rng = crate::rng::SplitMix64::new(seed);
-        let tracker = TrackerTrack {
-            path: "tracker".into(),
-            transform: "ProbeToReference".into(),
-            made_from: String::new(),
-            timestamps_s: (0..1200).map(|k| k as f64 / 60.0).collect(),
-            positions_mm: (0..1200)
-                .map(|k| {
-                    let t = k as f64 / 60.0;
-                    let e = 0.1 * rng.normal();
-                    [0.6 * (x(t) + e), 0.8 * (x(t) + e), 0.0]
-                })
-                .collect(),
-            samples_total: 1200,
-            samples_invalid: 0,
-        };
-        let frames = (0..500)
-            .map(|i| {
-                let t = 1.0 + i as f64 / 30.0 + 0.003 * ((i * 7 % 5) as f64 - 2.0);
-                let row = 200.0 - 10.0 * x(t - lag);
-                let mut lines = vec![
-                    Line {
-                        y_middle: row,
-                        slope: 0.0,
-                        support: 100.0,
-                        scanlines: 40,
-                    },
-                    Line {
-                        y_middle: 50.0,
-                        slope: 0.0,
-                        support: 60.0,
-                        scanlines: 40,
-                    },
-                ];
-                if i % 7 == 3 {
-                    lines.insert(
-                        0,
-                        Line {
-                            y_middle: 400.0,
-                            slope: 0.0,
-                            support: 500.0,
-                            scanlines: 40,
-                        },
-                    );
-                }
-                FrameLines {
-                    index: i,
-                    timestamp_s: t,
-                    lines,
-                }
-            })
-            .collect();
-        let video = VideoLines {
-            path: "video".into(),
-            clip: Clip::whole(640, 480),
-            frames,
-            frames_total: 500,
-            frames_invalid: 0,
-        };
-        let a = align(&video, &tracker, &Options::default()).unwrap();
-        assert!((a.lag_s - lag).abs() < 5e-4, "{}", a.lag_s);
-        assert!(a.correlation < -0.99, "{}", a.correlation);
-        assert!((a.mm_per_row - 0.1).abs() < 2e-3, "{}", a.mm_per_row);
-        assert_eq!(
-            a.frames_used + a.frames_off_line + a.frames_outside_tracker,
-            500
-        );
-        assert!(a.residual_rms_mm < 0.2, "{}", a.residual_rms_mm);
-        assert!(a.frames_off_line <= 2, "{}", a.frames_off_line);
-        assert!(a
-            .signals
-            .video_px
-            .iter()
-            .all(|y| (100.0..300.0).contains(y)));
-        let [lo, hi] = a.interval_s.unwrap();
-        lo <= lag && lag <= hi
-    }
-
-    /// A probe held still (its position varying by tracker noise alone) is refused,
-    /// saying how far it moved and what to do.
-    #[test]
-    fn a_still_probe_is_refused() {
-        let tracker = TrackerTrack {
-            path: "tracker".into(),
-            transform: "ProbeToTracker".into(),
-            made_from: String::new(),
-            timestamps_s: (0..600).map(|k| k as f64 / 60.0).collect(),
-            positions_mm: (0..600)
-                .map(|k| [0.0, 0.01 * (k % 3) as f64, 0.0])
-                .collect(),
-            samples_total: 600,
-            samples_invalid: 0,
-        };
-        let frames = (0..200)
-            .map(|i| FrameLines {
-                index: i,
-                timestamp_s: 1.0 + i as f64 / 30.0,
-                lines: vec![Line {
-                    y_middle: 100.0,
-                    slope: 0.0,
-                    support: 1.0,
-                    scanlines: 9,
-                }],
-            })
-            .collect();
-        let video = VideoLines {
-            path: "video".into(),
-            clip: Clip::whole(64, 64),
-            frames,
-            frames_total: 200,
-            frames_invalid: 0,
-        };
-        let e = align(&video, &tracker, &Options::default())
-            .unwrap_err()
-            .to_string();
-        assert!(e.contains("tracker") && e.contains("at least 2 mm"), "{e}");
-    }
-}
+#[path = "align_tests.rs"]
+mod tests;

@@ -13,6 +13,7 @@
 
 pub mod align;
 pub mod line;
+mod signal;
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -1,0 +1,55 @@
+//! Tests of [`super`] (calibrate::uncertainty).
+
+use super::*;
+use crate::solve::pso::StopRule;
+use crate::solve::PhaseSolution;
+
+/// Phases along a smooth breath whose rotations carry errors of 0.2° per axis while
+/// their regions claim 0.1°: the self-check reads a ratio near 2, the extra
+/// covariance is near the 0.03 deg² per axis unclaimed, and with it carried the check
+/// reads 1. Claims that are right read 1 and add nothing beyond noise.
+#[test]
+fn the_phases_scatter_shows_what_their_regions_leave_out() {
+    let run = |true_deg: f64, claimed_deg: f64| {
+        let mut rng = crate::rng::SplitMix64::new(9);
+        let (s, c) = (true_deg.to_radians(), claimed_deg.to_radians());
+        let cov = [c * c, 0.0, 0.0, 0.0, c * c, 0.0, 0.0, 0.0, c * c];
+        let mut phases = Vec::new();
+        let mut regions = Vec::new();
+        for cycle in 0..2u32 {
+            for phase in 0..90u32 {
+                let breath = 0.05 * (std::f64::consts::TAU * phase as f64 / 90.0).sin();
+                let err = Vector3::new(rng.normal(), rng.normal(), rng.normal()) * s;
+                let truth = nalgebra::Rotation3::from_scaled_axis(Vector3::new(0.1, breath, 0.02));
+                let r = nalgebra::Rotation3::from_scaled_axis(err) * truth;
+                phases.push(PhaseResult {
+                    cycle,
+                    phase,
+                    frames: [None, None],
+                    solution: Some(PhaseSolution {
+                        params: r.scaled_axis().as_slice().to_vec(),
+                        fitness_swarm: 0.0,
+                        fitness: 0.0,
+                        iterations: 0,
+                        stop: StopRule::Stagnation,
+                        refine_iterations: 0,
+                        restarts: 0,
+                    }),
+                });
+                regions.push(region(Matrix3::from_row_slice(&cov)));
+            }
+        }
+        phase_scatter(&phases, &regions, RotationMode::Unit, 90).unwrap()
+    };
+    let low = run(0.2, 0.1);
+    assert_eq!(low.triples, 176);
+    assert!((low.ratio - 2.0).abs() < 0.25, "{low:?}");
+    assert!((low.ratio_after - 1.0).abs() < 0.05, "{low:?}");
+    // 0.2² − 0.1² = 0.03 deg² per axis: √(3·0.03) = 0.30° RMS.
+    assert!((low.extra_sigma_deg - 0.30).abs() < 0.05, "{low:?}");
+    assert!(scatter_warning(&low).is_some_and(|w| w.contains("more")));
+    let right = run(0.1, 0.1);
+    assert!((right.ratio - 1.0).abs() < 0.12, "{right:?}");
+    assert!(right.extra_sigma_deg < 0.06, "{right:?}");
+    assert!(scatter_warning(&right).is_none());
+}
