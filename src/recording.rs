@@ -12,6 +12,29 @@ use crate::image::GrayImage;
 /// interpolated from (`max_pose_gap_s` in dataset.json overrides it).
 pub const DEFAULT_MAX_POSE_GAP_S: f64 = 0.1;
 
+/// What dataset.json says of the lag it gives (docs/formats.md, docs/estimation.md).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum LagKnown {
+    /// No `tracker_lag_s`: the lag was not measured. Where the recording cannot fix it,
+    /// every lag the data do not exclude is carried by the phases' regions.
+    Unknown,
+    /// `tracker_lag_s` alone: a measured lag, taken as exact.
+    Given,
+    /// `tracker_lag_s` with `tracker_lag_ci95_s`: the measured lag's 95 % interval (s, the
+    /// same convention as `tracker_lag_s`).
+    Within([f64; 2]),
+}
+
+impl LagKnown {
+    /// The same knowledge of a lag once `shift` (s) of it is applied to the timestamps.
+    pub fn shifted(self, shift: f64) -> Self {
+        match self {
+            LagKnown::Within([lo, hi]) => LagKnown::Within([lo - shift, hi - shift]),
+            k => k,
+        }
+    }
+}
+
 /// `dataset.json`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DatasetMeta {
@@ -32,6 +55,9 @@ pub struct DatasetMeta {
     /// against the tracker's clock. A frame stamped `t` takes the tracker's pose at
     /// `t − tracker_lag_s`; an estimate looks for what remains around it.
     pub tracker_lag_s: f64,
+    /// How well `tracker_lag_s` is known (its presence, `tracker_lag_ci95_s`): what a
+    /// calibration's regions take for a lag the recording itself cannot fix.
+    pub tracker_lag_known: LagKnown,
     /// The name of the transform a sequence file's probe pose is read from (`probe_transform`,
     /// default `ProbeToTracker`; e.g. `ProbeToReference`): the frame it maps into is the one
     /// `bracket` is given in.
@@ -117,6 +143,7 @@ impl DatasetMeta {
             max_pose_gap_s: DEFAULT_MAX_POSE_GAP_S,
             ball_radius_mm: DEFAULT_BALL_RADIUS_MM,
             tracker_lag_s: 0.0,
+            tracker_lag_known: LagKnown::Unknown,
             probe_transform: DEFAULT_PROBE_TRANSFORM.to_string(),
             recordings: None,
             breathing: PhaseRule::Index,

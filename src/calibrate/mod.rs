@@ -423,10 +423,12 @@ pub fn calibrate_detected_on(
         }
     }
     let applied = estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
-    let shared = applied.as_ref().and_then(|a| {
-        a.covariance
+    let shared = applied.as_ref().map(|a| uncertainty::Shared {
+        linear: a
+            .covariance
             .as_ref()
-            .map(|c| (a.sensitivities.as_slice(), c))
+            .map(|c| (a.sensitivities.as_slice(), c)),
+        lag_spread: &a.lag_spread,
     });
     let uncertainty = (config.detector == Detector::Markers).then(|| {
         uncertainty::uncertainty(

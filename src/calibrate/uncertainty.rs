@@ -135,8 +135,16 @@ type Origin = (usize, usize, u8);
 /// A phase's residual origins, residuals and Jacobian.
 type PhaseLin = (Vec<Origin>, DVector<f64>, DMatrix<f64>);
 
-/// Per phase `∂θ/∂s` for the applied shared parameters, and their covariance.
-pub type Shared<'a> = (&'a [Option<DMatrix<f64>>], &'a DMatrix<f64>);
+/// What the shared parameters add to each phase's region.
+#[derive(Debug, Clone, Copy)]
+pub struct Shared<'a> {
+    /// Per phase `∂θ/∂s` for the applied shared parameters, and their covariance.
+    pub linear: Option<(&'a [Option<DMatrix<f64>>], &'a DMatrix<f64>)>,
+    /// Per phase, what a lag the recording cannot fix may do to its rotation (rad²,
+    /// row-major, in `ω`; [`crate::calibrate::estimate::Estimated::lag_spread`]), carried
+    /// as it is; empty for none.
+    pub lag_spread: &'a [Option<[f64; 9]>],
+}
 
 /// Where each residual component of a phase comes from: (frame index, axis).
 fn origins(frames: &[FrameMarkers], idx: [Option<usize>; 2], fitness: FitnessMode) -> Vec<Origin> {
@@ -307,8 +315,8 @@ fn predicted_pixel(
     Some([px.x, px.y])
 }
 
-/// `shared`: per phase of `phases`, `∂θ/∂s` for the applied shared parameters, and
-/// their covariance (`None`: nothing applied).
+/// `shared`: what the shared parameters add to the regions of `phases` (`None`:
+/// nothing estimated).
 pub fn uncertainty(
     ds: &Dataset,
     frames: &[FrameMarkers],
@@ -373,13 +381,16 @@ pub fn uncertainty(
             let inv = (j.transpose() * j).try_inverse()?;
             let pm = &inv * j.transpose();
             let mut cov = &pm * sigma * pm.transpose();
-            if let Some((d, cs)) = shared {
+            if let Some((d, cs)) = shared.and_then(|sh| sh.linear) {
                 if let Some(Some(dth)) = d.get(i) {
                     cov += dth * cs * dth.transpose();
                 }
             }
             let g = tangent(mode, &s.params);
-            let cw = &g * cov * g.transpose();
+            let mut cw = &g * cov * g.transpose();
+            if let Some(Some(spread)) = shared.and_then(|sh| sh.lag_spread.get(i)) {
+                cw += DMatrix::from_row_slice(3, 3, spread);
+            }
             // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives
             // no interval rather than a NaN one.
             region(Matrix3::from_fn(|r, c| cw[(r, c)]))

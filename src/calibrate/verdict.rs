@@ -570,6 +570,24 @@ fn lag(e: &crate::calibrate::estimate::Estimated, v: &mut Findings) {
             )),
         );
     }
+    // A lag the recording cannot fix, that dataset.json does not give as exact: the
+    // regions carry every lag it may be (docs/estimation.md), wide where the breath is fast.
+    if e.lag_spread.is_some() {
+        let within = e.lag_s.not_excluded95.map_or(String::new(), |[lo, hi]| {
+            format!(
+                " ({:+.0} … {:+.0} ms beyond the given one)",
+                lo * 1e3,
+                hi * 1e3
+            )
+        });
+        v.add(
+            Status::Check,
+            "the lag is not identified: the phases' regions carry every lag the data cannot exclude".into(),
+            Some(format!(
+                "the recording cannot fix the tracker–image lag{within}; {MEASURE}, with its interval as tracker_lag_ci95_s"
+            )),
+        );
+    }
     if e.lag_s
         .reason
         .as_deref()

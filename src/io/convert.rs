@@ -50,6 +50,7 @@ pub fn write_sequence(
     // Nor does it name the recordings the frames came from: they are in the file.
     let written_meta = DatasetMeta {
         tracker_lag_s: 0.0,
+        tracker_lag_known: ds.meta.tracker_lag_known.shifted(ds.meta.tracker_lag_s),
         recordings: None,
         ..ds.meta.clone()
     };

@@ -189,6 +189,7 @@ pub fn estimated_json(e: &Estimated) -> Value {
             "resolution": p.resolution,
             "bounds": p.bounds,
             "reason": p.reason,
+            "not_excluded95": p.not_excluded95,
         })
     };
     json!({
@@ -203,6 +204,7 @@ pub fn estimated_json(e: &Estimated) -> Value {
         "rms_before_mm": e.rms_before_mm,
         "rms_after_mm": e.rms_after_mm,
         "lag_scan": e.lag_scan,
+        "lag_test": e.lag_test,
     })
 }
 

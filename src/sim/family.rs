@@ -34,10 +34,13 @@ pub enum Scenario {
     RealRig,
     /// A random member of the family, drawn from the seed ([`random_member`]).
     Random,
+    /// A random member whose probe rests on the breast, with a lag the lab has not
+    /// measured ([`resting_member`]).
+    Resting,
 }
 
 impl Scenario {
-    pub const ALL: [Scenario; 10] = [
+    pub const ALL: [Scenario; 11] = [
         Scenario::Default,
         Scenario::Saturated,
         Scenario::Fine,
@@ -48,6 +51,7 @@ impl Scenario {
         Scenario::BigBall,
         Scenario::RealRig,
         Scenario::Random,
+        Scenario::Resting,
     ];
 
     pub fn name(self) -> &'static str {
@@ -62,6 +66,7 @@ impl Scenario {
             Scenario::BigBall => "big-ball",
             Scenario::RealRig => "real-rig",
             Scenario::Random => "random",
+            Scenario::Resting => "resting",
         }
     }
 
@@ -116,6 +121,7 @@ impl Scenario {
             }
             Scenario::RealRig => real_rig(&mut c),
             Scenario::Random => random_member(&mut c),
+            Scenario::Resting => resting_member(&mut c),
         }
         c
     }
@@ -231,6 +237,32 @@ pub fn random_member(c: &mut SimConfig) {
     }
 }
 
+/// A random member ([`random_member`]'s echo, balls and pixels) whose probe rests on the
+/// breast: no sweep; the robot's wobble 0–0.4 mm and 0–0.4°; the skin sliding under the
+/// probe with the breath by 0–1.6 mm and 0–1.2° at its peak (1 in 4 with none: a probe
+/// quite still against the breast); the frames stamped 20–150 ms late (realistic rigs),
+/// a lag dataset.json does not give.
+pub fn resting_member(c: &mut SimConfig) {
+    random_member(c);
+    let mut r = SplitMix64::derive(c.seed, 0x5E_571);
+    let mut u = |lo: f64, hi: f64| lo + (hi - lo) * r.uniform();
+    c.motion.sweep_mm = 0.0;
+    c.motion.wobble_mm = u(0.0, 0.4);
+    c.motion.wobble_rad = u(0.0, 0.4f64.to_radians());
+    let sliding = u(0.0, 1.0) >= 0.25;
+    let (mm, rad) = (u(0.0, 1.6), u(0.0, 1.2f64.to_radians()));
+    if sliding {
+        c.motion.slide_mm = mm;
+        c.motion.slide_rad = rad;
+    }
+    let lag = u(0.020, 0.150);
+    c.lag_s = if c.fidelity == Fidelity::Realistic {
+        lag
+    } else {
+        0.0
+    };
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -244,9 +276,11 @@ mod tests {
                 .expect("valid");
         }
         for seed in 0..200 {
-            let c = Scenario::Random.config(Fidelity::Realistic, 1, seed);
-            c.validate().expect("valid member");
-            assert_eq!(c, Scenario::Random.config(Fidelity::Realistic, 1, seed));
+            for s in [Scenario::Random, Scenario::Resting] {
+                let c = s.config(Fidelity::Realistic, 1, seed);
+                c.validate().expect("valid member");
+                assert_eq!(c, s.config(Fidelity::Realistic, 1, seed));
+            }
         }
     }
 }

@@ -324,6 +324,19 @@ pub fn render(scene: &Scene, config: &UltrasoundConfig, rng: &mut SplitMix64) ->
     }
 }
 
+/// The rig's dataset.json: a lag its configuration states (a lab that measured it) or no
+/// lag at all (a synchronised rig) is declared, `tracker_lag_s`; a lag the simulation
+/// adds beyond a configuration that states none is the lab's unknown, left out.
+pub fn declared(config: &SimConfig) -> DatasetMeta {
+    let mut meta = config.meta.clone();
+    if meta.tracker_lag_known == crate::recording::LagKnown::Unknown
+        && (meta.tracker_lag_s != 0.0 || config.lag_s == 0.0)
+    {
+        meta.tracker_lag_known = crate::recording::LagKnown::Given;
+    }
+    meta
+}
+
 /// Simulates an acquisition into an in-memory [`Dataset`].
 pub fn simulate(config: &SimConfig, progress: &(dyn Fn() + Sync)) -> Dataset {
     let plan = plan(config);
@@ -342,7 +355,7 @@ pub fn simulate(config: &SimConfig, progress: &(dyn Fn() + Sync)) -> Dataset {
         .collect();
     Dataset {
         root: None,
-        meta: config.meta.clone(),
+        meta: declared(config),
         frames,
         poses: plan.poses,
         truth: Some(plan.truth),

@@ -67,6 +67,11 @@ pub struct MotionConfig {
     /// amplitude (mm) and frequency (Hz); 0 mm: no sweep.
     pub sweep_mm: f64,
     pub sweep_hz: f64,
+    /// The skin sliding under a probe that rests on the breast, with the breath: in-plane
+    /// translation along the image's u axis (mm) and rotation about the beam's normal
+    /// (rad) at the breath's peak, following its waveform (0: none).
+    pub slide_mm: f64,
+    pub slide_rad: f64,
 }
 
 impl MotionConfig {
@@ -106,6 +111,8 @@ impl Default for MotionConfig {
             drift_rad: 0.1f64.to_radians(),
             sweep_mm: 0.0,
             sweep_hz: 0.4,
+            slide_mm: 0.0,
+            slide_rad: 0.0,
         }
     }
 }
@@ -290,6 +297,13 @@ impl Motion {
             // The two curves' sweeps a quarter period apart.
             let phase = std::f64::consts::FRAC_PI_2 * (sequence as f64 - 1.0);
             local_t.x += c.sweep_mm * (std::f64::consts::TAU * c.sweep_hz * t + phase).sin();
+        }
+        if c.slide_mm != 0.0 || c.slide_rad != 0.0 {
+            // About the waveform's mean (3/8), so that the probe rests where it was put.
+            let (_, phi) = self.breath_state(sequence, t);
+            let b = (std::f64::consts::PI * phi).sin().powi(4) - 0.375;
+            local_t.x += c.slide_mm * b;
+            local_r.z += c.slide_rad * b;
         }
         if self.fidelity == Fidelity::Realistic {
             local_t.z = c.drift_mm * w(3);

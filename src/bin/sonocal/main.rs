@@ -278,13 +278,22 @@ fn cmd_simulate(
     );
     let echo = cfg.echo_truth();
     println!(
-        "echo: {}; balls {:.3} mm (dataset.json {:.3} mm), echo {:.4} mm above the centre; lag {:+.1} ms; sweep {:.1} mm",
+        "echo: {}; balls {:.3} mm (dataset.json {:.3} mm), echo {:.4} mm above the centre; lag {:+.1} ms ({}); sweep {:.1} mm; wobble {:.2} mm, {:.2}°; sliding with the breath {:.2} mm, {:.2}°",
         cfg.ultrasound.echo.describe(),
         echo.ball_radius_mm,
         cfg.meta.ball_radius_mm,
         echo.echo_to_centre_mm,
         cfg.lag_s * 1e3,
-        cfg.motion.sweep_mm
+        if sonocal::sim::declared(&cfg).tracker_lag_known == sonocal::recording::LagKnown::Unknown {
+            "not in dataset.json"
+        } else {
+            "dataset.json gives tracker_lag_s"
+        },
+        cfg.motion.sweep_mm,
+        cfg.motion.wobble_mm,
+        cfg.motion.wobble_rad.to_degrees(),
+        cfg.motion.slide_mm,
+        cfg.motion.slide_rad.to_degrees(),
     );
     Ok(())
 }

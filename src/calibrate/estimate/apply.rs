@@ -86,6 +86,12 @@ pub fn estimate_and_apply(
     let (mask, covariance) = super::error_covariance(&est, &fit);
     // How each phase moves with the shared parameters, for its uncertainty.
     let n_phases = phases.len();
+    let mut lag_spread = vec![None; n_phases];
+    if let Some(per) = &est.lag_spread {
+        for (k, &i) in solved.iter().enumerate() {
+            lag_spread[i] = per.get(k).copied().flatten();
+        }
+    }
     let spread = |problem: &Problem<'_>| {
         let sens = super::sensitivities(problem, s, mask);
         let mut out = vec![None; n_phases];
@@ -99,6 +105,7 @@ pub fn estimate_and_apply(
             sensitivities: spread(&problem),
             estimated: est,
             covariance,
+            lag_spread,
         });
     }
     let dv = s[0] / ds.meta.image.mm_per_px[1];
@@ -179,6 +186,7 @@ pub fn estimate_and_apply(
         sensitivities: spread(&problem),
         estimated: est,
         covariance,
+        lag_spread,
     })
 }
 
@@ -191,4 +199,7 @@ pub struct Applied {
     pub sensitivities: Vec<Option<nalgebra::DMatrix<f64>>>,
     /// Their error covariance about the applied values (`None`: nothing estimated).
     pub covariance: Option<nalgebra::DMatrix<f64>>,
+    /// Per phase, what a lag the recording cannot fix may do to its rotation
+    /// ([`crate::calibrate::estimate::Estimated::lag_spread`]; `None`: nothing).
+    pub lag_spread: Vec<Option<[f64; 9]>>,
 }

@@ -53,10 +53,12 @@ use serde::Serialize;
 pub mod apply;
 mod fit;
 mod problem;
+mod scan;
 use crate::calibrate::stats::t975;
 use fit::bounds;
 pub use fit::{fit, sensitivities, Fit};
 pub use problem::{smooth_pose, Problem};
+pub use scan::{LagScan, LagTest, ALIAS_SHARE, FLAT_SHARE, RECENTRE_S, RIDGE_SHARE, WIDE_LAG_S};
 
 /// The lag is searched within ±this (s).
 pub const LAG_BOUND_S: f64 = 0.1;
@@ -178,6 +180,11 @@ pub struct ParamEstimate {
     pub bounds: [f64; 2],
     /// Why it is not identified.
     pub reason: Option<String>,
+    /// The lag only, offline: the lags (s, beyond the given tracker_lag_s) the data cannot
+    /// exclude at 95 % ([`LagTest::not_excluded_s`]), the interval that holds the lag when
+    /// it is not identified (when it is, [`Self::ci95`] lies within it, or is narrower than
+    /// the test's grid); `None` when not tested or every grid lag is rejected.
+    pub not_excluded95: Option<[f64; 2]>,
 }
 
 impl ParamEstimate {
@@ -193,6 +200,7 @@ impl ParamEstimate {
             resolution,
             bounds,
             reason: Some("not estimated".into()),
+            not_excluded95: None,
         }
     }
 
@@ -233,160 +241,14 @@ pub struct Estimated {
     /// The wide scan of the lag (offline): its valley and any alias.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lag_scan: Option<LagScan>,
-}
-
-/// The wide scan of the lag: the residual cost, every phase's rotation refitted, over
-/// ±[`WIDE_LAG_S`] beyond the given lag on a grid of [`LagScan::step_s`].
-#[derive(Debug, Clone, PartialEq, Serialize)]
-pub struct LagScan {
-    /// The grid's lowest cost's lag, s.
-    pub best_s: f64,
-    /// Every valley that fits alike (its cost above the lowest by at most [`ALIAS_SHARE`]
-    /// of the lowest's depth, a ridge of [`RIDGE_SHARE`] of it between them), nearest the
-    /// given lag first, the lowest among them: more than one is an alias (a sweep's or a
-    /// breath's period).
-    pub alike_s: Vec<f64>,
-    /// Where the local fit looks (±[`LAG_BOUND_S`] about it): the valley nearest the
-    /// given lag when it lies within ±[`LAG_BOUND_S`] of it or is the only one; `None`
-    /// when valleys alike all lie further (the lag is then not estimated).
-    pub chosen_s: Option<f64>,
-    pub step_s: f64,
-    /// Frames with a tracker pose over the whole scan (the scan's; the fit uses its own).
-    pub frames_used: usize,
-    /// `[lag s, cost / cost at 0]` per grid point, the cost smoothed over ±2 points.
-    pub profile: Vec<[f64; 2]>,
-}
-
-/// The wide scan reaches ±this beyond the given lag (s).
-pub const WIDE_LAG_S: f64 = 0.5;
-/// A scanned valley further than this from 0 (s) moves the local fit's centre there; one
-/// nearer leaves the fit where it always started (0), within its ±[`LAG_BOUND_S`].
-pub const RECENTRE_S: f64 = LAG_BOUND_S;
-/// A valley whose cost is above the lowest by at most this share of the lowest's depth
-/// (the median cost less the lowest) fits alike.
-pub const ALIAS_SHARE: f64 = 0.25;
-/// …and is parted from it by a ridge at least this share of that depth above it (a wiggle of
-/// the noise is not a valley).
-pub const RIDGE_SHARE: f64 = 0.5;
-/// A profile whose depth (its median cost less its lowest) is within this share of its
-/// lowest is flat: nothing to scan for (the local fit says why the lag is not identified).
-/// A probe held still on the breast: 0.025; a robot's ±0.8 mm wobble alone: 0.19.
-pub const FLAT_SHARE: f64 = 0.1;
-
-/// The wide scan ([`LagScan`]); `None` when too few frames have a pose over it or the
-/// profile is flat.
-fn scan_lag(problem: &Problem<'_>) -> Option<LagScan> {
-    let fps = problem.meta.fps;
-    let step = (0.5 / fps).max(0.01);
-    let n = (WIDE_LAG_S / step).floor() as i64;
-    let lags: Vec<f64> = (-n..=n).map(|k| k as f64 * step).collect();
-    // Frames with a pose at every lag of the grid.
-    let usable: Vec<bool> = crate::par::map(problem.frames, |f| {
-        let samples = problem.samples(f.sequence);
-        lags.iter().all(|l| {
-            let t = problem.meta.tracker_time(f.timestamp_s) - l;
-            crate::recording::pose_at(samples, t, problem.meta.max_pose_gap_s).is_ok()
-        })
-    });
-    let phases: Vec<&PhaseInput> = problem
-        .phases
-        .iter()
-        .filter(|p| {
-            p.frames.iter().flatten().count() > 0 && p.frames.iter().flatten().all(|&i| usable[i])
-        })
-        .collect();
-    let frames_used = usable.iter().filter(|&&u| u).count();
-    if phases.len() < 2 * CLUSTER_PHASES {
-        return None;
-    }
-    let costs: Vec<f64> = lags
-        .iter()
-        .map(|&l| {
-            let points = problem.points_at([0.0, l], &usable, problem::Trajectory::Interpolated);
-            crate::par::map(&phases, |p| {
-                let obs = problem.observations(p, &points);
-                let refined = crate::solve::refine::refine(
-                    problem.rotation,
-                    problem.fitness,
-                    &p.params,
-                    &obs,
-                );
-                let mut r = Vec::new();
-                crate::solve::fitness::residuals(
-                    problem.rotation,
-                    problem.fitness,
-                    &refined.params,
-                    &obs,
-                    &mut r,
-                );
-                r.iter().map(|e| e * e).sum::<f64>()
-            })
-            .iter()
-            .sum()
-        })
-        .collect();
-    // The interpolation's own ripple (a frame on a tracker sample sees one sample's noise,
-    // between two their average's, alternating from one grid point to the next): smoothed
-    // out by the binomial [1 4 6 4 1]/16 (which cancels that alternation exactly) before
-    // any valley is read; the ends keep the weights that fall inside.
-    let weights = [1.0, 4.0, 6.0, 4.0, 1.0];
-    let costs: Vec<f64> = (0..costs.len())
-        .map(|i| {
-            let (mut sum, mut w) = (0.0, 0.0);
-            for (k, wk) in weights.iter().enumerate() {
-                if let Some(c) = (i + k).checked_sub(2).and_then(|j| costs.get(j)) {
-                    sum += wk * c;
-                    w += wk;
-                }
-            }
-            sum / w
-        })
-        .collect();
-    let (best, &low) = costs.iter().enumerate().min_by(|a, b| a.1.total_cmp(b.1))?;
-    let mut sorted = costs.clone();
-    sorted.sort_by(f64::total_cmp);
-    let depth = sorted[sorted.len() / 2] - low;
-    if !(low.is_finite() && depth.is_finite()) || depth <= FLAT_SHARE * low {
-        return None;
-    }
-    // Valleys: local minima of the grid (its ends count), as low as the lowest.
-    let last = costs.len() - 1;
-    let mut alike: Vec<f64> = (0..=last)
-        .filter(|&j| {
-            (j == 0 || costs[j] <= costs[j - 1]) && (j == last || costs[j] <= costs[j + 1])
-        })
-        .filter(|&j| {
-            // A valley of its own: a ridge of half the depth between it and the lowest.
-            let ridge = costs[j.min(best)..=j.max(best)]
-                .iter()
-                .copied()
-                .fold(f64::MIN, f64::max);
-            j == best
-                || (costs[j] - low <= ALIAS_SHARE * depth
-                    && ridge - costs[j] >= RIDGE_SHARE * depth
-                    && j.abs_diff(best) >= 3)
-        })
-        .map(|j| lags[j])
-        .collect();
-    alike.sort_by(|a, b| a.abs().total_cmp(&b.abs()));
-    let chosen_s = match alike.as_slice() {
-        [only] => Some(*only),
-        [near, ..] if near.abs() <= LAG_BOUND_S => Some(*near),
-        _ => None,
-    };
-    let at_zero = costs[n as usize].max(f64::MIN_POSITIVE);
-    Some(LagScan {
-        best_s: lags[best],
-        alike_s: alike,
-        chosen_s,
-        step_s: step,
-        frames_used,
-        profile: lags
-            .iter()
-            .zip(&costs)
-            .map(|(&l, &c)| [l, c / at_zero])
-            .collect(),
-    })
+    /// The score test of every lag of the wide scan (offline).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lag_test: Option<LagTest>,
+    /// Per phase of the problem, the second moment of what a lag the data cannot exclude
+    /// does to its rotation ([`scan::Grid::spread`]), when the lag is not applied and the
+    /// test bounds it; the regions carry it instead of the lag's linearised variance.
+    #[serde(skip)]
+    pub lag_spread: Option<Vec<Option<[f64; 9]>>>,
 }
 
 impl Estimated {
@@ -406,7 +268,9 @@ pub fn error_covariance(est: &Estimated, chosen: &Fit) -> ([bool; 2], Option<DMa
     let params = [&est.offset_mm, &est.lag_s];
     let applied = est.applied();
     let mask: [bool; 2] = std::array::from_fn(|a| {
-        params[a].estimated
+        // A lag whose spread the regions carry is not linearised as well.
+        !(a == 1 && est.lag_spread.is_some())
+            && params[a].estimated
             && params[a].fitted.is_some_and(f64::is_finite)
             && params[a].std_error.is_some_and(f64::is_finite)
     });
@@ -505,6 +369,7 @@ fn reports(problem: &Problem<'_>, fit: &Fit, active: [bool; 2]) -> [ParamEstimat
             resolution: res[a],
             bounds: bnd[a],
             reason,
+            not_excluded95: None,
         }
     })
 }
@@ -517,9 +382,11 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     let asked = mode.asked();
     // The wide scan first (offline): where the lag's valley is, or that two valleys fit
     // alike (an alias), before the local fit looks within ±LAG_BOUND_S of it.
-    let scan = (asked[1] && problem.wide_lag)
-        .then(|| scan_lag(problem))
+    let grid = (asked[1] && problem.wide_lag)
+        .then(|| scan::grid(problem))
         .flatten();
+    let scan = grid.as_ref().and_then(scan::Grid::valleys);
+    let test = grid.as_ref().and_then(|g| g.test(problem));
     let recentred = scan
         .as_ref()
         .and_then(|s| s.chosen_s)
@@ -548,6 +415,9 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
             solo[a] = Some(f);
         }
     }
+    if let Some(t) = &test {
+        held_to(&mut rep[1], t);
+    }
     let ok = [rep[0].identifiable, rep[1].identifiable];
     // With one identified alone, the other may be identified once the first is modelled
     // (a large lag's errors hide an offset): the joint fit is tried when both were asked,
@@ -557,7 +427,10 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     let close = |a: usize| rep[a].half_width.is_some_and(|h| h <= 2.0 * res[a]);
     if asked[0] && asked[1] && ((ok[0] && (ok[1] || close(1))) || (ok[1] && close(0))) {
         let f = fit(problem, [true, true]);
-        let r = reports(problem, &f, [true, true]);
+        let mut r = reports(problem, &f, [true, true]);
+        if let Some(t) = &test {
+            held_to(&mut r[1], t);
+        }
         if r[0].identifiable && r[1].identifiable {
             rep = r;
             joint = Some(f);
@@ -594,9 +467,21 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
             ms.join(", "),
             LAG_BOUND_S * 1e3
         ));
+        if let Some(t) = &test {
+            held_to(&mut lag_s, t);
+        }
     }
+    // A lag left at the given one: the regions carry what any lag it may be does.
+    let lag_spread = match (&grid, &test) {
+        (Some(g), Some(t)) if lag_s.estimated && !lag_s.is_applied() => {
+            spread_window(problem.meta, t).map(|w| g.spread(problem, w))
+        }
+        _ => None,
+    };
     let est = Estimated {
         lag_scan: scan,
+        lag_test: test,
+        lag_spread,
         mode,
         offset_mm,
         lag_s,
@@ -608,6 +493,81 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
         rms_after_mm: chosen.rms_after,
     };
     (est, chosen)
+}
+
+/// The lags (beyond the given one, s) a lag the recording cannot fix may be, for the
+/// regions: those the data do not exclude (the whole scan where it rejects every lag and
+/// yet identifies none), within dataset.json's `tracker_lag_ci95_s` when it gives one (that
+/// interval alone where the two do not meet); `None` for a lag given as exact.
+fn spread_window(meta: &crate::recording::DatasetMeta, test: &LagTest) -> Option<[f64; 2]> {
+    use crate::recording::LagKnown;
+    let data = test.not_excluded_s.unwrap_or_else(|| {
+        let ends = test.profile.first().zip(test.profile.last());
+        ends.map_or([-WIDE_LAG_S, WIDE_LAG_S], |(a, b)| [a[0], b[0]])
+    });
+    match meta.tracker_lag_known {
+        LagKnown::Given => None,
+        LagKnown::Unknown => Some(data),
+        LagKnown::Within([lo, hi]) => {
+            let prior = [lo - meta.tracker_lag_s, hi - meta.tracker_lag_s];
+            let both = [data[0].max(prior[0]), data[1].min(prior[1])];
+            Some(if both[0] <= both[1] { both } else { prior })
+        }
+    }
+}
+
+/// The lag's report held to the score test: an identified lag whose interval leaves out
+/// lags the test cannot exclude (beyond its own half-width, within the local search's
+/// ±[`LAG_BOUND_S`]; further ones are aliases) is not identified after all; one not
+/// identified gets the test's interval, and its reason says so.
+fn held_to(lag: &mut ParamEstimate, test: &LagTest) {
+    if !lag.estimated {
+        return;
+    }
+    lag.not_excluded95 = test.not_excluded_s;
+    let accepted: Vec<f64> = test
+        .profile
+        .iter()
+        .filter(|p| p[1] <= 1.0)
+        .map(|p| p[0])
+        .collect();
+    let ms = |v: f64| v * 1e3;
+    let range = |[lo, hi]: [f64; 2]| {
+        format!(
+            "the data cannot exclude lags from {:+.0}{} to {:+.0}{} ms beyond the given tracker_lag_s (a score test of each lag of the scan)",
+            ms(lo),
+            if test.open[0] { " (the scan's end)" } else { "" },
+            ms(hi),
+            if test.open[1] { " (the scan's end)" } else { "" },
+        )
+    };
+    if let (true, Some([lo, hi])) = (lag.identifiable, lag.ci95) {
+        // The test's set may be a little wider than the fit's interval, not twice it;
+        // lags beyond the local search's reach are aliases, the wide scan's to say.
+        let slack = (hi - lo) / 2.0;
+        let centre = lag.fitted.unwrap_or(0.0);
+        let off: Vec<f64> = accepted
+            .iter()
+            .copied()
+            .filter(|&l| (l - centre).abs() <= LAG_BOUND_S)
+            .filter(|&l| l < lo - slack || l > hi + slack)
+            .collect();
+        if off.is_empty() {
+            return;
+        }
+        lag.identifiable = false;
+        lag.value = None;
+        lag.ci95 = None;
+        lag.reason = Some(format!(
+            "its fit gives {:+.2} ms ± {:.2} ms, but {}: the lag is not identified",
+            ms(lag.fitted.unwrap_or(0.0)),
+            ms(lag.half_width.unwrap_or(0.0)),
+            test.not_excluded_s.map_or_else(String::new, range)
+        ));
+    } else if let Some(r) = test.not_excluded_s {
+        let why = lag.reason.take().unwrap_or_default();
+        lag.reason = Some(format!("{why}; {}", range(r)));
+    }
 }
 
 #[cfg(test)]

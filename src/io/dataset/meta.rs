@@ -14,7 +14,7 @@ use serde_json::Value;
 use crate::error::{shown_number, Error, Result};
 use crate::geometry::{check_rigid, Bracket, ImageGeometry, ImageMap, MAX_COORDINATE_MM};
 use crate::recording::{
-    DatasetMeta, PhaseRule, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S,
+    DatasetMeta, LagKnown, PhaseRule, DEFAULT_BALL_RADIUS_MM, DEFAULT_MAX_POSE_GAP_S,
     DEFAULT_PROBE_TRANSFORM, MAX_BALL_RADIUS_MM,
 };
 
@@ -51,6 +51,8 @@ struct MetaFile {
     ball_radius_mm: Option<Value>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     tracker_lag_s: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    tracker_lag_ci95_s: Option<[f64; 2]>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     probe_transform: Option<String>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -156,6 +158,36 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             ),
         ));
     }
+    let tracker_lag_known = match (m.tracker_lag_s, m.tracker_lag_ci95_s) {
+        (None, None) => LagKnown::Unknown,
+        (Some(_), None) => LagKnown::Given,
+        (None, Some(_)) => {
+            return Err(bad(
+                "tracker_lag_ci95_s",
+                "is the interval of a measured lag: give the lag itself as tracker_lag_s",
+            ))
+        }
+        (Some(_), Some([lo, hi])) => {
+            if !(lo.is_finite()
+                && hi.is_finite()
+                && lo <= lag
+                && lag <= hi
+                && lo.abs() <= MAX_TRACKER_LAG_S
+                && hi.abs() <= MAX_TRACKER_LAG_S)
+            {
+                return Err(bad(
+                    "tracker_lag_ci95_s",
+                    &format!(
+                        "is [{}, {}]; it must be [lo, hi] (s) holding tracker_lag_s ({}), within ±{MAX_TRACKER_LAG_S} s",
+                        shown_number(lo),
+                        shown_number(hi),
+                        shown_number(lag)
+                    ),
+                ));
+            }
+            LagKnown::Within([lo, hi])
+        }
+    };
     let recordings = match &m.recordings {
         None => None,
         Some(v) => Some(recordings(v).map_err(|why| bad("recordings", &why))?),
@@ -184,6 +216,7 @@ pub fn parse_meta_warned(path: &Path, text: &str) -> Result<(DatasetMeta, Vec<St
             max_pose_gap_s: gap,
             ball_radius_mm: radius,
             tracker_lag_s: lag,
+            tracker_lag_known,
             probe_transform,
             recordings,
             breathing,
@@ -465,7 +498,12 @@ pub fn meta_json(meta: &DatasetMeta) -> String {
         max_pose_gap_s: (meta.max_pose_gap_s != DEFAULT_MAX_POSE_GAP_S)
             .then_some(meta.max_pose_gap_s),
         ball_radius_mm: Some(serde_json::json!(meta.ball_radius_mm)),
-        tracker_lag_s: (meta.tracker_lag_s != 0.0).then_some(meta.tracker_lag_s),
+        tracker_lag_s: (meta.tracker_lag_s != 0.0 || meta.tracker_lag_known != LagKnown::Unknown)
+            .then_some(meta.tracker_lag_s),
+        tracker_lag_ci95_s: match meta.tracker_lag_known {
+            LagKnown::Within(ci) => Some(ci),
+            _ => None,
+        },
         probe_transform: (meta.probe_transform != DEFAULT_PROBE_TRANSFORM)
             .then(|| meta.probe_transform.clone()),
         recordings: meta.recordings.as_ref().map(|r| {

@@ -30,6 +30,7 @@ pub(super) const KNOWN_KEYS: &[(&str, &[&str])] = &[
             "max_pose_gap_s",
             "ball_radius_mm",
             "tracker_lag_s",
+            "tracker_lag_ci95_s",
             "probe_transform",
             "recordings",
             "breathing",

@@ -62,7 +62,7 @@ pub fn simulate_to_folder(
         }
         let ds = Dataset {
             root: Some(out.to_path_buf()),
-            meta: config.meta.clone(),
+            meta: crate::sim::declared(config),
             frames,
             poses: plan.poses.clone(),
             truth: Some(plan.truth.clone()),
