@@ -135,11 +135,13 @@ type Origin = (usize, usize, u8);
 /// A phase's residual origins, residuals and Jacobian.
 type PhaseLin = (Vec<Origin>, DVector<f64>, DMatrix<f64>);
 
+/// Per phase `∂θ/∂s` for the applied shared parameters, and their covariance.
+pub type Linear<'a> = (&'a [Option<DMatrix<f64>>], &'a DMatrix<f64>);
+
 /// What the shared parameters add to each phase's region.
 #[derive(Debug, Clone, Copy)]
 pub struct Shared<'a> {
-    /// Per phase `∂θ/∂s` for the applied shared parameters, and their covariance.
-    pub linear: Option<(&'a [Option<DMatrix<f64>>], &'a DMatrix<f64>)>,
+    pub linear: Option<Linear<'a>>,
     /// Per phase, what a lag the recording cannot fix may do to its rotation (rad²,
     /// row-major, in `ω`; [`crate::calibrate::estimate::Estimated::lag_spread`]), carried
     /// as it is; empty for none.

@@ -190,6 +190,7 @@ pub fn estimated_json(e: &Estimated) -> Value {
             "bounds": p.bounds,
             "reason": p.reason,
             "not_excluded95": p.not_excluded95,
+            "midpoint": p.midpoint,
         })
     };
     json!({

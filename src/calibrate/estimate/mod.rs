@@ -185,6 +185,11 @@ pub struct ParamEstimate {
     /// it is not identified (when it is, [`Self::ci95`] lies within it, or is narrower than
     /// the test's grid); `None` when not tested or every grid lag is rejected.
     pub not_excluded95: Option<[f64; 2]>,
+    /// The lag only: not identified, but the lags it may be (what the data cannot exclude,
+    /// within dataset.json's `tracker_lag_ci95_s`) are one closed interval that leaves out
+    /// the given lag, and dataset.json does not give the lag as exact: the interval's
+    /// midpoint, applied (the regions carry the interval about it).
+    pub midpoint: Option<f64>,
 }
 
 impl ParamEstimate {
@@ -201,6 +206,7 @@ impl ParamEstimate {
             bounds,
             reason: Some("not estimated".into()),
             not_excluded95: None,
+            midpoint: None,
         }
     }
 
@@ -208,15 +214,17 @@ impl ParamEstimate {
     /// nominal 0 (a correction the data cannot tell from none would only add its own
     /// noise to every marker).
     pub fn is_applied(&self) -> bool {
-        self.identifiable && self.ci95.is_some_and(|[lo, hi]| lo > 0.0 || hi < 0.0)
+        (self.identifiable && self.ci95.is_some_and(|[lo, hi]| lo > 0.0 || hi < 0.0))
+            || self.midpoint.is_some()
     }
 
-    /// The value to apply: the estimate when [`Self::is_applied`], else the nominal 0.
+    /// The value to apply: the estimate when [`Self::is_applied`], or the interval's
+    /// [`Self::midpoint`], else the nominal 0.
     pub fn applied(&self) -> f64 {
-        if self.is_applied() {
-            self.value.unwrap_or(0.0)
-        } else {
-            0.0
+        match (self.is_applied(), self.value, self.midpoint) {
+            (true, Some(v), _) if self.identifiable => v,
+            (true, _, Some(m)) => m,
+            _ => 0.0,
         }
     }
 }
@@ -370,6 +378,7 @@ fn reports(problem: &Problem<'_>, fit: &Fit, active: [bool; 2]) -> [ParamEstimat
             bounds: bnd[a],
             reason,
             not_excluded95: None,
+            midpoint: None,
         }
     })
 }
@@ -471,10 +480,22 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
             held_to(&mut lag_s, t);
         }
     }
-    // A lag left at the given one: the regions carry what any lag it may be does.
+    // A lag not identified: the regions carry what any lag it may be does, about the
+    // given lag or, where those lags are one closed interval without it, its midpoint.
     let lag_spread = match (&grid, &test) {
-        (Some(g), Some(t)) if lag_s.estimated && !lag_s.is_applied() => {
-            spread_window(problem.meta, t).map(|w| g.spread(problem, w))
+        (Some(g), Some(t)) if lag_s.estimated && !lag_s.identifiable => {
+            spread_window(problem.meta, t).map(|w| {
+                lag_s.midpoint = midpoint(t, w);
+                if let (Some(m), Some(r)) = (lag_s.midpoint, lag_s.reason.as_mut()) {
+                    r.push_str(&format!(
+                        "; they leave out the given lag: their midpoint, {:+.1} ms, is applied, and the regions carry {:+.0} … {:+.0} ms about it",
+                        m * 1e3,
+                        w[0] * 1e3,
+                        w[1] * 1e3
+                    ));
+                }
+                g.spread(problem, w, lag_s.midpoint.unwrap_or(0.0))
+            })
         }
         _ => None,
     };
@@ -514,6 +535,25 @@ fn spread_window(meta: &crate::recording::DatasetMeta, test: &LagTest) -> Option
             Some(if both[0] <= both[1] { both } else { prior })
         }
     }
+}
+
+/// The midpoint of the lags a lag not identified may be (`window`), when the test's set
+/// is closed and whole there (every lag it tested inside not excluded) and the window
+/// leaves out the given lag and is within ±[`LAG_BOUND_S`] of its middle.
+fn midpoint(test: &LagTest, window: [f64; 2]) -> Option<f64> {
+    let [lo, hi] = window;
+    let whole = test
+        .profile
+        .iter()
+        .filter(|p| p[0] > lo && p[0] < hi)
+        .all(|p| p[1] <= 1.0);
+    (test.not_excluded_s.is_some()
+        && !test.open[0]
+        && !test.open[1]
+        && whole
+        && (lo > 0.0 || hi < 0.0)
+        && hi - lo <= 2.0 * LAG_BOUND_S)
+        .then_some((lo + hi) / 2.0)
 }
 
 /// The lag's report held to the score test: an identified lag whose interval leaves out

@@ -68,7 +68,7 @@ pub struct LagTest {
     /// way and kept within the grid (`None`: the test rejects every grid lag, as it does
     /// about a well-identified lag whose interval falls between two grid points).
     pub not_excluded_s: Option<[f64; 2]>,
-    /// Whether that set reaches the grid's first or last lag: the data do not bound the
+    /// Whether that set reaches the first or last lag tested: the data do not bound the
     /// lag on that side within the scan.
     pub open: [bool; 2],
     /// Grid lags not rejected, and tested.
@@ -76,6 +76,7 @@ pub struct LagTest {
     pub tested: usize,
     /// The fewest clusters of [`CLUSTER_PHASES`] phases behind a lag's test.
     pub clusters: usize,
+    /// The test's step: [`TEST_STRIDE`] of the scan's grid.
     pub step_s: f64,
     /// `[lag s, |t| / t(0.975, G−1)]` per tested grid lag: at most 1 is not excluded.
     pub profile: Vec<[f64; 2]>,
@@ -126,21 +127,41 @@ pub(super) fn grid(problem: &Problem<'_>) -> Option<Grid> {
         return None;
     }
     let frames_used = posed.iter().filter(|v| v.iter().all(|&b| b)).count();
-    let mut costs = Vec::with_capacity(lags.len());
-    let mut params = Vec::with_capacity(lags.len());
-    let mut score = Vec::with_capacity(lags.len());
-    for (k, &l) in lags.iter().enumerate() {
+    let m = lags.len();
+    let mut costs = vec![0.0; m];
+    let mut params: Vec<Vec<Option<Vec<f64>>>> = vec![Vec::new(); m];
+    let mut score = vec![None; m];
+    // From lag 0 outwards both ways, each lag's refits starting from its neighbour's (a
+    // phase's rotation moves little from one lag to the next: fewer iterations).
+    let zero = n as usize;
+    let order = (0..=zero).rev().chain(zero + 1..m);
+    let mut from: Vec<Vec<f64>> = problem.phases.iter().map(|p| p.params.clone()).collect();
+    for k in order {
+        if k == zero + 1 {
+            // The upper sweep starts again from lag 0's.
+            for (f, p) in from.iter_mut().zip(&params[zero]) {
+                if let Some(p) = p {
+                    f.clone_from(p);
+                }
+            }
+        }
         let usable: Vec<bool> = posed.iter().map(|v| v[k]).collect();
-        let per = at_lag(problem, l, &usable);
-        costs.push(
-            per.iter()
-                .zip(&whole)
-                .filter(|(_, &w)| w)
-                .filter_map(|(x, _)| x.as_ref().map(|x| x.0))
-                .sum(),
-        );
-        score.push(score_of(&per));
-        params.push(per.into_iter().map(|x| x.map(|x| x.1)).collect());
+        // The test every [`TEST_STRIDE`] grid lags (lag 0 among them; its ends refined).
+        let scored = (k as i64 - n) % TEST_STRIDE as i64 == 0;
+        let per = at_lag(problem, lags[k], &usable, scored, &from);
+        costs[k] = per
+            .iter()
+            .zip(&whole)
+            .filter(|(_, &w)| w)
+            .filter_map(|(x, _)| x.as_ref().map(|x| x.0))
+            .sum();
+        score[k] = score_of(&per);
+        for (f, x) in from.iter_mut().zip(&per) {
+            if let Some(x) = x {
+                f.clone_from(&x.1);
+            }
+        }
+        params[k] = per.into_iter().map(|x| x.map(|x| x.1)).collect();
     }
     Some(Grid {
         lags,
@@ -156,27 +177,36 @@ pub(super) fn grid(problem: &Problem<'_>) -> Option<Grid> {
 /// linearisation).
 type Refit = Option<(f64, Vec<f64>, Option<f64>)>;
 
-/// Every phase refitted at lag `l` (s), on the frames `usable` there (a phase with a
-/// frame not usable is left out): cost, parameters, the instrumental-variables score.
-fn at_lag(problem: &Problem<'_>, l: f64, usable: &[bool]) -> Vec<Refit> {
+/// Every phase refitted at lag `l` (s) from `from` (its parameters, per phase), on the
+/// frames `usable` there (a phase with a frame not usable is left out): cost, parameters
+/// and, when `scored`, the instrumental-variables score.
+fn at_lag(
+    problem: &Problem<'_>,
+    l: f64,
+    usable: &[bool],
+    scored: bool,
+    from: &[Vec<f64>],
+) -> Vec<Refit> {
     let s = [0.0, l];
     let h = STEP_INSTRUMENT_S;
     let base = problem.points_at(s, usable, Trajectory::Interpolated);
     // The instrument's pair (the score needs only `Z`: it stands in for `X` too).
-    let zp = problem.points_at(s, usable, Trajectory::Instrument(-h));
-    let zm = problem.points_at(s, usable, Trajectory::Instrument(h));
-    let sets = PointSets {
-        base,
-        shifted: vec![[(zp.clone(), zm.clone(), h), (zp, zm, h)]],
+    let shifted = if scored {
+        let zp = problem.points_at(s, usable, Trajectory::Instrument(-h));
+        let zm = problem.points_at(s, usable, Trajectory::Instrument(h));
+        vec![[(zp.clone(), zm.clone(), h), (zp, zm, h)]]
+    } else {
+        Vec::new()
     };
-    crate::par::map(&problem.phases, |p| {
+    let sets = PointSets { base, shifted };
+    let phases: Vec<(&PhaseInput, &Vec<f64>)> = problem.phases.iter().zip(from).collect();
+    crate::par::map(&phases, |&(p, start)| {
         let frames: Vec<usize> = p.frames.iter().flatten().copied().collect();
         if frames.is_empty() || frames.iter().any(|&i| !usable[i]) {
             return None;
         }
         let obs = problem.observations(p, &sets.base);
-        let refined =
-            crate::solve::refine::refine(problem.rotation, problem.fitness, &p.params, &obs);
+        let refined = crate::solve::refine::refine(problem.rotation, problem.fitness, start, &obs);
         let mut r = Vec::new();
         crate::solve::fitness::residuals(
             problem.rotation,
@@ -190,10 +220,13 @@ fn at_lag(problem: &Problem<'_>, l: f64, usable: &[bool]) -> Vec<Refit> {
             frames: p.frames,
             params: refined.params,
         };
-        let g = problem.linearise(&at, &sets).map(|lin| {
-            let (_, zt) = lin.reduced();
-            (zt.transpose() * &lin.r)[(0, 0)]
-        });
+        let g = scored
+            .then(|| problem.linearise(&at, &sets))
+            .flatten()
+            .map(|lin| {
+                let (_, zt) = lin.reduced();
+                (zt.transpose() * &lin.r)[(0, 0)]
+            });
         Some((cost, at.params, g))
     })
 }
@@ -223,7 +256,7 @@ fn score_of(per: &[Refit]) -> Option<(f64, usize)> {
 
 /// The test's statistic against its 95 % quantile at lag `l` (s): at most 1 is not
 /// excluded; `None` without enough clusters.
-fn quotient_at(problem: &Problem<'_>, l: f64) -> Option<f64> {
+fn quotient_at(problem: &Problem<'_>, l: f64, from: &[Vec<f64>]) -> Option<f64> {
     let usable: Vec<bool> = problem
         .frames
         .iter()
@@ -233,10 +266,13 @@ fn quotient_at(problem: &Problem<'_>, l: f64) -> Option<f64> {
                 .is_ok()
         })
         .collect();
-    score_of(&at_lag(problem, l, &usable)).map(|(t, nc)| t.abs() / t975(nc - 1))
+    score_of(&at_lag(problem, l, &usable, true, from)).map(|(t, nc)| t.abs() / t975(nc - 1))
 }
 
-/// Fine steps per grid step where the test's set is refined.
+/// The test runs on every this many lags of the scan's grid (the instrument's
+/// trajectories and each phase's linearisation cost as much again as the refits).
+pub const TEST_STRIDE: usize = 3;
+/// Fine steps per test step where the test's set is refined.
 pub const FINE_STEPS: usize = 8;
 
 impl Grid {
@@ -308,16 +344,28 @@ impl Grid {
         })
     }
 
+    /// Per phase, its refit at the grid lag nearest `l` (its own parameters where none).
+    fn near(&self, problem: &Problem<'_>, l: f64) -> Vec<Vec<f64>> {
+        let k =
+            (((l - self.lags[0]) / self.step).round().max(0.0) as usize).min(self.lags.len() - 1);
+        problem
+            .phases
+            .iter()
+            .zip(&self.params[k])
+            .map(|(p, q)| q.clone().unwrap_or_else(|| p.params.clone()))
+            .collect()
+    }
+
     /// The grid's index of lag 0.
     fn zero(&self) -> usize {
         self.lags.len() / 2
     }
 
-    /// The score test ([`LagTest`]); `None` when no lag had enough clusters. The set's
-    /// ends are refined to [`FINE_STEPS`] a grid step between the last lag not excluded
-    /// and the first excluded; a set no grid lag falls in is looked for the same way on
-    /// either side of the grid's least statistic (a lag the data fix to less than a grid
-    /// step, but not to its resolution).
+    /// The score test ([`LagTest`]), on every [`TEST_STRIDE`]-th lag of the grid; `None` when no lag
+    /// had enough clusters. The set's ends are refined to [`FINE_STEPS`] a test step
+    /// between the last lag not excluded and the first excluded; a set no tested lag
+    /// falls in is looked for the same way on either side of the least statistic (a lag
+    /// the data fix to less than a test step, but not to its resolution).
     pub(super) fn test(&self, problem: &Problem<'_>) -> Option<LagTest> {
         let mut tested: Vec<(f64, f64)> = self
             .score
@@ -328,8 +376,10 @@ impl Grid {
         if tested.is_empty() {
             return None;
         }
-        let (first, last) = (self.lags[0], self.lags[self.lags.len() - 1]);
-        let fine = self.step / FINE_STEPS as f64;
+        let (first, last) = (tested[0].0, tested[tested.len() - 1].0);
+        // The test's own grid: every TEST_STRIDE-th lag of the scan's.
+        let tstep = TEST_STRIDE as f64 * self.step;
+        let fine = tstep / FINE_STEPS as f64;
         let between =
             |a: f64| -> Vec<f64> { (1..FINE_STEPS).map(|k| a + k as f64 * fine).collect() };
         let accepted = |v: &[(f64, f64)]| -> Vec<f64> {
@@ -340,7 +390,7 @@ impl Grid {
             (Some(&lo), Some(&hi)) => {
                 let mut e = Vec::new();
                 if lo > first {
-                    e.extend(between(lo - self.step));
+                    e.extend(between(lo - tstep));
                 }
                 if hi < last {
                     e.extend(between(hi));
@@ -354,7 +404,7 @@ impl Grid {
                     .map(|x| x.0)?;
                 let mut e = Vec::new();
                 if best > first {
-                    e.extend(between(best - self.step));
+                    e.extend(between(best - tstep));
                 }
                 if best < last {
                     e.extend(between(best));
@@ -364,7 +414,7 @@ impl Grid {
         };
         let refined: Vec<(f64, f64)> = extra
             .iter()
-            .filter_map(|&l| quotient_at(problem, l).map(|q| (l, q)))
+            .filter_map(|&l| quotient_at(problem, l, &self.near(problem, l)).map(|q| (l, q)))
             .collect();
         tested.extend(refined);
         tested.sort_by(|a, b| a.0.total_cmp(&b.0));
@@ -384,19 +434,25 @@ impl Grid {
             accepted: ok.len(),
             tested: tested.len(),
             clusters: self.score.iter().flatten().map(|s| s.1).min().unwrap_or(0),
-            step_s: self.step,
+            step_s: tstep,
             profile: tested.iter().map(|&(l, q)| [l, q]).collect(),
         })
     }
 
     /// Per phase of the problem, how far its rotation moves over the grid's lags within
     /// `within` (s): the mean of `ω ωᵀ` (rad², row-major; `ω` the left error rotation's
-    /// vector, as a region's) from its rotation at lag 0 — the second moment of the error
-    /// left by a lag anywhere in that interval, uniformly. The refitted rotations are
+    /// vector, as a region's) from its rotation at the lag applied, `about` — the second
+    /// moment of the error left by a lag anywhere in that interval, uniformly. The refitted rotations are
     /// smoothed along the grid first by the binomial [1 4 6 4 1]/16 (each lag's refit
     /// also re-draws which tracker samples its frames interpolate, noise the phase's own
-    /// region already holds). `None` for a phase without a refit at lag 0 or within.
-    pub(super) fn spread(&self, problem: &Problem<'_>, within: [f64; 2]) -> Vec<Option<[f64; 9]>> {
+    /// region already holds). `None` for a phase without a refit at lag 0, about `about`
+    /// or within.
+    pub(super) fn spread(
+        &self,
+        problem: &Problem<'_>,
+        within: [f64; 2],
+        about: f64,
+    ) -> Vec<Option<[f64; 9]>> {
         let z = self.zero();
         let weights = [1.0, 4.0, 6.0, 4.0, 1.0];
         (0..problem.phases.len())
@@ -421,7 +477,12 @@ impl Grid {
                     }
                     w[i].and((n > 0.0).then(|| sum / n))
                 };
-                let origin = smooth(z)?;
+                // The smoothed rotation at `about`, between its two grid lags.
+                let x =
+                    ((about - self.lags[0]) / self.step).clamp(0.0, (self.lags.len() - 1) as f64);
+                let i = (x.floor() as usize).min(self.lags.len() - 2);
+                let f = x - i as f64;
+                let origin = smooth(i)? * (1.0 - f) + smooth(i + 1)? * f;
                 let mut m = Matrix3::<f64>::zeros();
                 let mut count = 0;
                 for i in 0..self.lags.len() {

@@ -175,6 +175,66 @@ fn a_tracked_bracket_and_a_measured_lag() {
     assert!(e.contains("field `tracker_lag_s`"), "{e}");
 }
 
+/// What dataset.json says of its lag: absent, unknown; alone, exact; with its interval,
+/// within it — each read back as written; an interval without the lag, or not holding it,
+/// refused by field.
+#[test]
+fn the_lag_known_as_dataset_json_says() {
+    use crate::recording::LagKnown;
+    let (meta, _) = with(|v| {
+        v.as_object_mut().expect("top").remove("tracker_lag_s");
+    })
+    .expect("no lag");
+    assert_eq!(meta.tracker_lag_known, LagKnown::Unknown);
+    assert!(
+        !meta_json(&meta).contains("tracker_lag"),
+        "unknown stays unsaid"
+    );
+    let (meta, _) = with(|v| v["tracker_lag_s"] = Value::from(0.0)).expect("lag 0");
+    assert_eq!(meta.tracker_lag_known, LagKnown::Given);
+    let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
+    assert_eq!(
+        again.tracker_lag_known,
+        LagKnown::Given,
+        "a given 0 is written"
+    );
+    let (meta, _) = with(|v| {
+        v["tracker_lag_s"] = Value::from(0.065);
+        v["tracker_lag_ci95_s"] = serde_json::json!([0.049, 0.079]);
+    })
+    .expect("with its interval");
+    assert_eq!(meta.tracker_lag_known, LagKnown::Within([0.049, 0.079]));
+    let again = parse_meta(Path::new("d.json"), &meta_json(&meta)).expect("round trip");
+    assert_eq!(again, meta);
+    assert_eq!(
+        meta.tracker_lag_known.shifted(0.065),
+        LagKnown::Within([0.049 - 0.065, 0.079 - 0.065])
+    );
+    for bad in [
+        serde_json::json!([0.07, 0.09]),
+        serde_json::json!([0.08, 0.05]),
+        serde_json::json!([-2.0, 0.1]),
+    ] {
+        let e = with(|v| {
+            v["tracker_lag_s"] = Value::from(0.065);
+            v["tracker_lag_ci95_s"] = bad.clone();
+        })
+        .expect_err("a bad interval")
+        .to_string();
+        assert!(e.contains("field `tracker_lag_ci95_s`"), "{bad}: {e}");
+    }
+    let e = with(|v| {
+        v.as_object_mut().expect("top").remove("tracker_lag_s");
+        v["tracker_lag_ci95_s"] = serde_json::json!([0.0, 0.1]);
+    })
+    .expect_err("an interval alone")
+    .to_string();
+    assert!(
+        e.contains("field `tracker_lag_ci95_s`") && e.contains("tracker_lag_s"),
+        "{e}"
+    );
+}
+
 #[test]
 fn recordings_name_both_curves_inside_the_folder() {
     let (meta, _) = with(|v| {
