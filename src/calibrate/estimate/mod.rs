@@ -480,23 +480,8 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
             held_to(&mut lag_s, t);
         }
     }
-    // A lag not identified: the regions carry what any lag it may be does, about the
-    // given lag or, where those lags are one closed interval without it, its midpoint.
     let lag_spread = match (&grid, &test) {
-        (Some(g), Some(t)) if lag_s.estimated && !lag_s.identifiable => {
-            spread_window(problem.meta, t).map(|w| {
-                lag_s.midpoint = midpoint(t, w);
-                if let (Some(m), Some(r)) = (lag_s.midpoint, lag_s.reason.as_mut()) {
-                    r.push_str(&format!(
-                        "; they leave out the given lag: their midpoint, {:+.1} ms, is applied, and the regions carry {:+.0} … {:+.0} ms about it",
-                        m * 1e3,
-                        w[0] * 1e3,
-                        w[1] * 1e3
-                    ));
-                }
-                g.spread(problem, w, lag_s.midpoint.unwrap_or(0.0))
-            })
-        }
+        (Some(g), Some(t)) => unfixed(problem, g, t, &mut lag_s),
         _ => None,
     };
     let est = Estimated {
@@ -514,6 +499,32 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
         rms_after_mm: chosen.rms_after,
     };
     (est, chosen)
+}
+
+/// A lag not identified: what any lag it may be does to each phase ([`Estimated::lag_spread`]),
+/// about the given lag or, where those lags are one closed interval without it, about its
+/// midpoint (set in `lag`, and said in its reason); `None` for a lag identified, not
+/// estimated, or given as exact.
+fn unfixed(
+    problem: &Problem<'_>,
+    grid: &scan::Grid,
+    test: &LagTest,
+    lag: &mut ParamEstimate,
+) -> Option<Vec<Option<[f64; 9]>>> {
+    if !lag.estimated || lag.identifiable {
+        return None;
+    }
+    let w = spread_window(problem.meta, test)?;
+    lag.midpoint = midpoint(test, w);
+    if let (Some(m), Some(r)) = (lag.midpoint, lag.reason.as_mut()) {
+        r.push_str(&format!(
+            "; they leave out the given lag: their midpoint, {:+.1} ms, is applied, and the regions carry {:+.0} … {:+.0} ms about it",
+            m * 1e3,
+            w[0] * 1e3,
+            w[1] * 1e3
+        ));
+    }
+    Some(grid.spread(problem, w, lag.midpoint.unwrap_or(0.0)))
 }
 
 /// The lags (beyond the given one, s) a lag the recording cannot fix may be, for the
