@@ -572,6 +572,7 @@ fn dataset_json_schema_reader_and_docs_agree() {
     let mut meta = DatasetMeta::paper_default();
     meta.max_pose_gap_s = 0.05;
     meta.tracker_lag_s = 0.02;
+    meta.tracker_lag_known = sonocal::recording::LagKnown::Within([0.01, 0.03]);
     meta.probe_transform = "ProbeToReference".into();
     meta.breathing = sonocal::recording::PhaseRule::Signal {
         file: "belt.csv".into(),
