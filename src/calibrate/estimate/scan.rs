@@ -106,13 +106,7 @@ pub(super) fn grid(problem: &Problem<'_>) -> Option<Grid> {
     let lags: Vec<f64> = (-n..=n).map(|k| k as f64 * step).collect();
     // Per frame, per lag, whether it has a pose there.
     let posed: Vec<Vec<bool>> = crate::par::map(problem.frames, |f| {
-        let samples = problem.samples(f.sequence);
-        lags.iter()
-            .map(|l| {
-                let t = problem.meta.tracker_time(f.timestamp_s) - l;
-                crate::recording::pose_at(samples, t, problem.meta.max_pose_gap_s).is_ok()
-            })
-            .collect()
+        lags.iter().map(|&l| posed_at(problem, f, l)).collect()
     });
     let covered = |p: &PhaseInput, k: usize| {
         p.frames.iter().flatten().count() > 0 && p.frames.iter().flatten().all(|&i| posed[i][k])
@@ -171,6 +165,12 @@ pub(super) fn grid(problem: &Problem<'_>) -> Option<Grid> {
         score,
         frames_used,
     })
+}
+
+/// Whether frame `f` has a tracker pose at lag `l` (s).
+fn posed_at(problem: &Problem<'_>, f: &FrameInput, l: f64) -> bool {
+    let t = problem.meta.tracker_time(f.timestamp_s) - l;
+    crate::recording::pose_at(problem.samples(f.sequence), t, problem.meta.max_pose_gap_s).is_ok()
 }
 
 /// One phase refitted at a lag: its cost, its parameters, its score (`None`: no
@@ -260,11 +260,7 @@ fn quotient_at(problem: &Problem<'_>, l: f64, from: &[Vec<f64>]) -> Option<f64> 
     let usable: Vec<bool> = problem
         .frames
         .iter()
-        .map(|f| {
-            let t = problem.meta.tracker_time(f.timestamp_s) - l;
-            crate::recording::pose_at(problem.samples(f.sequence), t, problem.meta.max_pose_gap_s)
-                .is_ok()
-        })
+        .map(|f| posed_at(problem, f, l))
         .collect();
     score_of(&at_lag(problem, l, &usable, true, from)).map(|(t, nc)| t.abs() / t975(nc - 1))
 }
