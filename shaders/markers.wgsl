@@ -54,14 +54,14 @@ struct MarkerParams {
 // threshold (grey levels); then MAX_OUT × (u, v, response, pixel index).
 @group(0) @binding(5) var<storage, read_write> results: array<u32>;
 
-const MAX_OUT: u32 = 16u;
+const MAX_OUT: u32 = 64u;
 // Rows of a refinement window (the host refuses larger radii).
 const MAX_PROFILE: u32 = 256u;
 const FLAT_LEVELS: i32 = 3;
 const EDGE_LEVELS: i32 = 6;
 const CENTRING_ROUNDS: i32 = 4;
-const OUT_WORDS: u32 = 68u; // 4 + 4 · MAX_OUT
-const MAX_PEAKS: u32 = 64u;
+const OUT_WORDS: u32 = 260u; // 4 + 4 · MAX_OUT
+const MAX_PEAKS: u32 = 256u;
 const BINS: u32 = 512u;
 const SAMPLE_STRIDE: u32 = 7u;
 const MAD_SCALE_E4: i32 = 44478;
@@ -422,9 +422,11 @@ fn markers_select(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
             if (i == NONE) { continue; }
             if (k > 0u) {
                 let last = peak_i[k - 1u];
+                // src/detect/markers/streak.rs `hides`: within sep_x columns, from
+                // tall rows above the pick to sep_y below it.
                 let dx = abs(i32(i % mp.width) - i32(last % mp.width));
-                let dy = abs(i32(i / mp.width) - i32(last / mp.width));
-                if (u32(dx) <= mp.sep_x && u32(dy) <= mp.sep_y) {
+                let dy = i32(i / mp.width) - i32(last / mp.width);
+                if (u32(dx) <= mp.sep_x && dy >= -i32(mp.tall) && dy <= i32(mp.sep_y)) {
                     candidates[slots + j] = NONE;
                     continue;
                 }
@@ -467,8 +469,9 @@ fn markers_select(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocati
                 // src/detect/markers/mod.rs `same_ball`: a stronger detection in its window.
                 var dup = false;
                 for (var j = 0u; j < m; j++) {
+                    let dv = fine[k].y - kept[j].y;
                     if (abs(kept[j].x - fine[k].x) <= f32(mp.sep_x)
-                        && abs(kept[j].y - fine[k].y) <= f32(mp.sep_y)) { dup = true; }
+                        && dv >= -f32(mp.tall) && dv <= f32(mp.sep_y)) { dup = true; }
                 }
                 if (dup) { continue; }
                 kept[m] = fine[k].xy;

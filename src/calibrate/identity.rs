@@ -73,65 +73,149 @@ pub fn select_curve(
         .collect();
     let [ku, kv] = g.mm_per_px;
     let mm = |a: &Detection, b: &Detection| ((a.u - b.u) * ku).hypot((a.v - b.v) * kv);
-    // The previous frame's full set of identities, if there is one.
-    let before: Option<Vec<[f64; 2]>> = prev
-        .filter(|p| p.markers.len() == n)
-        .and_then(|p| p.markers.iter().copied().collect());
-    // (tracking distance if any, −summed score, spacing RMS, order): lowest wins.
-    let mut best: Option<((f64, f64, f64), Vec<usize>)> = None;
-    let mut pick: Vec<usize> = (0..n).collect();
+    // The previous frame's identities, if it has any (a ball it missed is not followed).
+    let before: Option<&[Option<[f64; 2]>]> = prev
+        .filter(|p| p.markers.len() == n && p.markers.iter().any(Option::is_some))
+        .map(|p| p.markers.as_slice());
+    // The candidates in their order along the curve (ties: the stronger first): a
+    // subset's order is then its indices' order, and the search picks marker k among the
+    // candidates after marker k − 1's, pruning as soon as a spacing misses.
+    let mut sorted: Vec<usize> = (0..dets.len()).collect();
+    sorted.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
+    let known_at = |i: usize, j: usize| known[i * n - i * (i + 1) / 2 + (j - i - 1)];
+    let mut sets: Vec<Fitting> = Vec::new();
+    let mut order: Vec<usize> = Vec::with_capacity(n);
+    let mut next = vec![0usize; n];
+    let mut depth = 0;
     loop {
-        let mut order = pick.clone();
-        order.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
-        let mut k = 0;
-        let (mut sq, mut worst) = (0.0, 0.0f64);
+        // Marker `depth`'s next candidate in `sorted` that keeps every spacing so far.
+        let mut found = false;
+        while next[depth] + (n - depth) <= sorted.len() {
+            let c = sorted[next[depth]];
+            next[depth] += 1;
+            let fits = order.iter().enumerate().all(|(m, &o)| {
+                (mm(&dets[o], &dets[c]) - known_at(m, depth)).abs() <= SPACING_TOLERANCE_MM
+            });
+            if fits {
+                order.push(c);
+                found = true;
+                break;
+            }
+        }
+        if !found {
+            if depth == 0 {
+                break;
+            }
+            order.pop();
+            depth -= 1;
+            continue;
+        }
+        if depth + 1 < n {
+            depth += 1;
+            next[depth] = next[depth - 1];
+            continue;
+        }
+        // A full set: every pair within the tolerance.
+        let mut sq = 0.0;
         for i in 0..n {
             for j in i + 1..n {
-                let e = mm(&dets[order[i]], &dets[order[j]]) - known[k];
-                sq += e * e;
-                worst = worst.max(e.abs());
-                k += 1;
+                sq += (mm(&dets[order[i]], &dets[order[j]]) - known_at(i, j)).powi(2);
             }
         }
-        let rms = if k > 0 { (sq / k as f64).sqrt() } else { 0.0 };
-        if worst <= SPACING_TOLERANCE_MM {
-            let track = before.as_ref().map(|b| {
-                let d: Vec<f64> = order
-                    .iter()
-                    .zip(b)
-                    .map(|(&i, p)| (dets[i].u - p[0]).hypot(dets[i].v - p[1]))
-                    .collect();
-                if d.iter().all(|&x| x <= TRACK_GATE_PX) {
-                    d.iter().sum::<f64>()
-                } else {
-                    f64::INFINITY
-                }
-            });
-            let score: f64 = order.iter().map(|&i| dets[i].score).sum();
-            let key = (track.unwrap_or(0.0), -score, rms);
-            let better = best.as_ref().is_none_or(|(b, _)| {
-                key.0
-                    .total_cmp(&b.0)
-                    .then(key.1.total_cmp(&b.1))
-                    .then(key.2.total_cmp(&b.2))
-                    .is_lt()
-            });
-            if better {
-                best = Some((key, order));
-            }
-        }
-        // The next n-subset in lexicographic order.
-        let m = dets.len();
-        let Some(i) = (0..n).rev().find(|&i| pick[i] < m - n + i) else {
-            break;
+        let pairs = n * (n - 1) / 2;
+        let rms = if pairs > 0 {
+            (sq / pairs as f64).sqrt()
+        } else {
+            0.0
         };
-        pick[i] += 1;
-        for j in i + 1..n {
-            pick[j] = pick[j - 1] + 1;
-        }
+        let track = before.map(|b| {
+            let d: Vec<f64> = order
+                .iter()
+                .zip(b)
+                .filter_map(|(&i, p)| p.map(|p| (dets[i].u - p[0]).hypot(dets[i].v - p[1])))
+                .collect();
+            if d.iter().all(|&x| x <= TRACK_GATE_PX) {
+                d.iter().sum::<f64>()
+            } else {
+                f64::INFINITY
+            }
+        });
+        let score: f64 = order.iter().map(|&i| dets[i].score).sum();
+        let depth = order.iter().map(|&i| dets[i].v).sum::<f64>() / n as f64;
+        // A candidate where the previous frame had another of the curve's balls: the set
+        // renames the balls (shifted by one spacing).
+        let renames = before.is_some_and(|b| {
+            order.iter().enumerate().any(|(k, &i)| {
+                b.iter().enumerate().any(|(j, p)| {
+                    j != k
+                        && p.is_some_and(|p| {
+                            (dets[i].u - p[0]).hypot(dets[i].v - p[1]) <= TRACK_GATE_PX
+                        })
+                })
+            })
+        });
+        sets.push(Fitting {
+            renames,
+            track: track.unwrap_or(f64::INFINITY),
+            depth,
+            score,
+            rms,
+            order: order.clone(),
+        });
+        order.pop();
     }
-    let (_, order) = best?;
+    let prev_depth = prev.and_then(|p| {
+        let v: Vec<f64> = p.markers.iter().flatten().map(|m| m[1]).collect();
+        (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
+    });
+    let order = pick_set(sets, SKIN_BAND_RADII * meta.ball_radius_mm / kv, prev_depth)?;
     Some(order.iter().map(|&i| [dets[i].u, dets[i].v]).collect())
+}
+
+/// A subset of candidates that fits the curve's spacings.
+struct Fitting {
+    /// Whether it gives a ball the previous frame's identity of another.
+    renames: bool,
+    /// Summed distance to the previous frame's markers (∞ when one is beyond the gate,
+    /// or without a previous frame).
+    track: f64,
+    /// Mean row of its candidates, pixels.
+    depth: f64,
+    /// Summed score.
+    score: f64,
+    /// Spacing RMS, mm.
+    rms: f64,
+    order: Vec<usize>,
+}
+
+/// Fitting sets whose mean row is within this many ball radii of the shallowest are
+/// told apart by their score: two readings of the same balls (shifted by one spacing along
+/// a tilted skin) lie within it, the tissue under the skin below it.
+pub const SKIN_BAND_RADII: f64 = 2.0;
+
+/// The curve's set among the fitting ones. The markers lie on the skin, the tissue's
+/// structures below it: only the sets within `band_px` rows of the shallowest are the
+/// curve's, and an untracked one more than `band_px` below the previous frame's markers
+/// (`prev_depth`, their mean row) is not (balls do not sink under the skin from one
+/// frame to the next), nor one that renames the previous frame's balls (a set shifted by
+/// one spacing: a false candidate beyond one end, a ball missed at the other; the frame
+/// then follows the previous one instead). Among those left, the one that keeps the
+/// previous frame's identities (least summed distance), else the strongest (summed
+/// score), then the best spacing.
+fn pick_set(sets: Vec<Fitting>, band_px: f64, prev_depth: Option<f64>) -> Option<Vec<usize>> {
+    let top = sets.iter().map(|s| s.depth).min_by(f64::total_cmp)?;
+    sets.iter()
+        .filter(|s| s.depth <= top + band_px)
+        .filter(|s| {
+            s.track.is_finite() || (!s.renames && prev_depth.is_none_or(|d| s.depth <= d + band_px))
+        })
+        .min_by(|a, b| {
+            a.track
+                .total_cmp(&b.track)
+                .then((-a.score).total_cmp(&-b.score))
+                .then(a.rms.total_cmp(&b.rms))
+        })
+        .map(|s| s.order.clone())
 }
 
 /// Detections ordered along the curve (their bracket-frame points projected on the

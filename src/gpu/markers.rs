@@ -19,7 +19,7 @@ use bytemuck::{Pod, Zeroable};
 
 use crate::detect::markers::{
     detect_markers, peak_limit, reverb_period_px, Detection, MarkerParams, RefineWindow,
-    StreakBoxes,
+    StreakBoxes, MAX_CANDIDATES,
 };
 use crate::error::{Error, Result};
 use crate::gpu::{GpuContext, Step};
@@ -27,11 +27,11 @@ use crate::image::GrayView;
 
 pub const SHADER: &str = include_str!("../../shaders/markers.wgsl");
 /// Most markers per frame the shader returns (`MAX_OUT`).
-pub const MAX_OUT: usize = 16;
+pub const MAX_OUT: usize = MAX_CANDIDATES;
 /// Words per frame in the results buffer (`OUT_WORDS`).
 pub const OUT_WORDS: usize = 4 + 4 * MAX_OUT;
 /// Most peaks refined per frame (`MAX_PEAKS`).
-pub const MAX_PEAKS: usize = 64;
+pub const MAX_PEAKS: usize = crate::detect::markers::MAX_PEAKS;
 /// Most rows of a refinement window (`MAX_PROFILE`).
 pub const MAX_PROFILE: usize = 256;
 /// Candidate slots per frame.
@@ -246,7 +246,7 @@ impl MarkerKernel {
                 flank_n: b.flank_n() as i32,
                 denominator: den as i32,
                 min_contrast: p.min_contrast,
-                peak_limit: peak_limit(p.max_markers).min(MAX_PEAKS) as u32,
+                peak_limit: peak_limit(p.max_markers) as u32,
                 max_markers: p.max_markers as u32,
                 up_rows: win.up as u32,
                 down_rows: win.down as u32,

@@ -401,3 +401,28 @@ pub fn write_tank(out: &Path, force: bool, rec: &crate::sim::tank::TankRecording
         Ok(())
     })
 }
+
+/// Real B-mode tissue for the simulator (`simulate --tissue`): the frames of a sequence
+/// file whose `ImageStatus` is OK (at most [`crate::sim::tissue::MAX_FRAMES`], evenly
+/// spaced), cropped to their scanned area. The error names the file and the frame.
+pub fn read_tissue(path: &Path) -> Result<crate::sim::tissue::TissueBackground> {
+    use crate::sim::tissue::{TissueBackground, MAX_FRAMES};
+    let header = read_header(path)?;
+    if header.width == 0 || header.height == 0 {
+        return Err(Error::file(
+            path,
+            "its frames have no pixels (a tracker's recording): real tissue needs a video sequence",
+        ));
+    }
+    let step = header.frames.div_ceil(MAX_FRAMES).max(1);
+    let mut reader = crate::io::mha::SequenceReader::from_header(header)?;
+    let mut frames = Vec::new();
+    while let Some(frame) = reader.next_frame() {
+        let frame = frame?;
+        if frame.info.index % step == 0 && frame.info.image_ok {
+            frames.push(frame.image);
+        }
+    }
+    TissueBackground::from_frames(path.display().to_string(), frames)
+        .map_err(|why| Error::file(path, format!("no real tissue here: {why}")))
+}

@@ -9,6 +9,7 @@ pub mod family;
 pub mod phantom;
 pub mod pulse;
 pub mod tank;
+pub mod tissue;
 pub mod ultrasound;
 
 use std::sync::Arc;
@@ -292,6 +293,9 @@ fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Sce
         probe_thickness_mm: beam_thickness_mm(g),
         balls,
         skin,
+        tissue_frame: us.tissue.as_deref().map_or(0, |b| {
+            b.frame_for(sequence, t - motion.sequence_start_s[sequence as usize - 1])
+        }),
     }
 }
 

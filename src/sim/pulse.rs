@@ -130,7 +130,7 @@ pub fn render_pulse(
     // Speckle is the tissue's texture; the echo's own speckle multiplies by the same
     // field (normalised to unit RMS envelope: E|z|² = 4/π for unit mean).
     let speck_rms = (4.0 / std::f64::consts::PI).sqrt() as f32;
-    let tissue = tissue_echogenicity(scene, config, p.background);
+    let tissue = tissue_echogenicity(scene, config, p.background, p.dynamic_range_db);
     let gain: Vec<f32> = (0..h)
         .map(|y| {
             let cm = (y as f64 - 0.5 * h as f64) * kv / 10.0;
@@ -216,8 +216,15 @@ pub fn render_pulse(
         let (zr, zi) = (re[i] / speck_rms, im[i] / speck_rms);
         let (mr, mi) = (1.0 - s + s * zr, s * zi);
         let (er, ei) = (bre[i] * mr - bim[i] * mi, bre[i] * mi + bim[i] * mr);
-        re[i] = g * (tissue[i] * re[i] + er);
-        im[i] = g * (tissue[i] * im[i] + ei);
+        // Recorded tissue keeps its envelope (its own speckle and depth gain) and takes
+        // the field's phase, so that the ball's echo interferes with it.
+        let t = if tissue.recorded[i] {
+            tissue.amp[i] / (re[i] * re[i] + im[i] * im[i]).sqrt().max(1e-12) / g
+        } else {
+            tissue.amp[i]
+        };
+        re[i] = g * (t * re[i] + er);
+        im[i] = g * (t * im[i] + ei);
         amp[i] = (re[i] * re[i] + im[i] * im[i]).sqrt();
     }
     log_compress(&amp, w, h, p.dynamic_range_db, config.unit_grey)

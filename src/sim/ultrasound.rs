@@ -11,7 +11,10 @@
 use crate::image::GrayImage;
 use crate::rng::SplitMix64;
 
+use std::sync::Arc;
+
 use super::echo::{EchoModel, C_STEEL, C_TISSUE};
+use super::tissue::TissueBackground;
 
 /// Rendering parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -36,6 +39,9 @@ pub struct UltrasoundConfig {
     pub ball_radius_mm: f64,
     /// How the balls' echoes are drawn (default: [`EchoModel::Classic`]).
     pub echo: EchoModel,
+    /// Real B-mode tissue drawn below the skin line in place of the simulated fat and
+    /// gland (`simulate --tissue`; default none).
+    pub tissue: Option<Arc<TissueBackground>>,
 }
 
 impl Default for UltrasoundConfig {
@@ -54,6 +60,7 @@ impl Default for UltrasoundConfig {
             shadow: 0.3,
             ball_radius_mm: 1.0,
             echo: EchoModel::Classic,
+            tissue: None,
         }
     }
 }
@@ -78,20 +85,42 @@ pub struct Scene {
     pub balls: Vec<BallInImage>,
     /// The skin line `v = a + b·u` (pixels).
     pub skin: (f64, f64),
+    /// The frame of [`UltrasoundConfig::tissue`] below the skin (0 without one).
+    pub tissue_frame: usize,
+}
+
+/// The tissue's echo amplitude of a frame, and which pixels are real tissue (their
+/// speckle is recorded, not drawn).
+pub(crate) struct Echogenicity {
+    pub amp: Vec<f32>,
+    pub recorded: Vec<bool>,
 }
 
 /// Tissue echogenicity (linear amplitude, before speckle) by depth below the skin line:
-/// `above` over it (gel, or tissue), the skin line, fat, gland with a slow texture; the
-/// balls' shadows below them.
+/// `above` over it (gel, or tissue), the skin line, fat, gland with a slow texture — or
+/// the real tissue of [`UltrasoundConfig::tissue`], each grey level the envelope that
+/// `dynamic_range_db` of compression draws at that grey, moving with the skin (the
+/// markers' mean column, the skin line's depth); the balls' shadows below them.
 pub(crate) fn tissue_echogenicity(
     scene: &Scene,
     config: &UltrasoundConfig,
     above: f64,
-) -> Vec<f32> {
+    dynamic_range_db: f64,
+) -> Echogenicity {
     let (w, h) = (scene.width, scene.height);
     let [ku, _] = scene.mm_per_px;
     let r_u = config.ball_radius_mm / ku;
     let mut amp = vec![0.0f32; w * h];
+    let mut recorded = vec![false; w * h];
+    let real = config.tissue.as_deref().map(|t| {
+        let n = scene.balls.len().max(1) as f64;
+        let mu = scene.balls.iter().map(|b| b.u).sum::<f64>() / n;
+        // One shift a frame (per column, the tilted skin's rounding would tear the texture).
+        let left = mu.round() as i64 - t.frames[0].width as i64 / 2;
+        let top = (scene.skin.0 + scene.skin.1 * mu).round() as i64;
+        let lut = TissueBackground::amplitudes(dynamic_range_db, config.unit_grey);
+        (t, lut, (left, top))
+    });
     // Per ball: the shadow's lateral profile per column (zero past ~2.6 radii).
     let shadow_cols: Vec<Vec<f32>> = scene
         .balls
@@ -115,6 +144,10 @@ pub(crate) fn tissue_echogenicity(
             let d = yf - skin_v;
             let mut e = if d < 0.0 {
                 above
+            } else if let Some((t, lut, (left, top))) = &real {
+                recorded[y * w + x] = true;
+                let g = t.grey(scene.tissue_frame, x as i64 - left, y as i64 - top);
+                lut[g as usize] as f64
             } else if d < 40.0 {
                 config.fat + (config.gland - config.fat) * smoothstep(25.0, 40.0, d)
             } else {
@@ -133,7 +166,7 @@ pub(crate) fn tissue_echogenicity(
             amp[y * w + x] = e;
         }
     }
-    amp
+    Echogenicity { amp, recorded }
 }
 
 /// The original drawing: each ball's cap echo as a Gaussian in envelope along the
@@ -149,9 +182,12 @@ pub(crate) fn render_classic(
     let [ku, kv] = scene.mm_per_px;
     let r_u = config.ball_radius_mm / ku;
     let r_v = config.ball_radius_mm / kv;
-    let mut amp = tissue_echogenicity(scene, config, config.gel);
-    for (a, s) in amp.iter_mut().zip(&speckle) {
-        *a *= s;
+    let tissue = tissue_echogenicity(scene, config, config.gel, config.dynamic_range_db);
+    let mut amp = tissue.amp;
+    for ((a, s), r) in amp.iter_mut().zip(&speckle).zip(&tissue.recorded) {
+        if !r {
+            *a *= s;
+        }
     }
 
     // Each ball: the cap echo along the sphere's near surface, then its comet tail.

@@ -458,6 +458,10 @@ pub(crate) struct RigArgs {
     /// The sweep's frequency, Hz (at most 50).
     #[arg(long, value_parser = values::sweep_hz)]
     pub sweep_hz: Option<f64>,
+    /// Real B-mode tissue below the skin: a PLUS sequence file (.mha/.igs.mha/.mhd) whose
+    /// frames are drawn in place of the simulated fat and gland (docs/simulator.md).
+    #[arg(long)]
+    pub tissue: Option<std::path::PathBuf>,
 }
 
 impl RigArgs {

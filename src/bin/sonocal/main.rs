@@ -218,6 +218,9 @@ fn sim_config(
     if let Some(f) = rig.sweep_hz {
         cfg.motion.sweep_hz = f;
     }
+    if let Some(path) = &rig.tissue {
+        cfg.ultrasound.tissue = Some(std::sync::Arc::new(io::recordings::read_tissue(path)?));
+    }
     if let Err(e) = cfg.validate() {
         return usage(e.to_string());
     }
@@ -295,6 +298,17 @@ fn cmd_simulate(
         cfg.motion.slide_mm,
         cfg.motion.slide_rad.to_degrees(),
     );
+    if let Some(t) = &cfg.ultrasound.tissue {
+        println!(
+            "tissue below the skin: {} ({} frames of {}×{}, median grey {}, each shown for {} s)",
+            t.source,
+            t.frames.len(),
+            t.frames[0].width,
+            t.frames[0].height,
+            t.median_grey,
+            sonocal::sim::tissue::HOLD_S
+        );
+    }
     Ok(())
 }
 
@@ -310,6 +324,7 @@ fn simulate_tank(out: &Path, force: bool, seed: u64, rig: &RigArgs) -> anyhow::R
         ("--nominal-radius", rig.nominal_radius.is_some()),
         ("--sweep", rig.sweep.is_some()),
         ("--sweep-hz", rig.sweep_hz.is_some()),
+        ("--tissue", rig.tissue.is_some()),
     ];
     if let Some((name, _)) = unused.iter().find(|u| u.1) {
         return usage(format!(

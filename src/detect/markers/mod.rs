@@ -16,9 +16,10 @@
 //!    exact.
 //! 2. **Candidates**: local maxima above a robust threshold (median + 3σ from the MAD of
 //!    a sample of the response, and at least [`MarkerParams::min_contrast`] grey levels),
-//!    greedy non-maximum suppression over two radii × seven radii (one ball's echo and
-//!    tail are one candidate); [`CANDIDATES_PER_MARKER`] per ball are kept, the curve's
-//!    spacings pick the subset ([`crate::calibrate::assign_frame`]).
+//!    greedy non-maximum suppression over two radii across and seven radii below (one
+//!    ball's echo and tail are one candidate; an echo above a stronger peak is kept);
+//!    [`CANDIDATES_PER_MARKER`] per ball are kept, the curve's spacings pick the subset
+//!    ([`crate::calibrate::assign_frame`]).
 //! 3. **Sub-pixel centre** (`refine`) from the echo's own shape in a profile of
 //!    three-column sums: the run of rows at least half-way from the background to the
 //!    peak, walked up to the cap above a brighter tail (`cap_run`); its row from a
@@ -42,7 +43,7 @@ pub use centre::{
 };
 pub use streak::{
     peak_limit, response_bin, response_histogram, streak_peaks, streak_response,
-    threshold_from_histogram, Peak, StreakBoxes, BOX_RADII, MAD_SCALE_E4, RESPONSE_BINS,
+    threshold_from_histogram, Peak, StreakBoxes, BOX_RADII, MAD_SCALE_E4, MAX_PEAKS, RESPONSE_BINS,
     SAMPLE_STRIDE, SEARCH_UP_RADII,
 };
 
@@ -110,7 +111,9 @@ impl MarkerParams {
         Self::new(
             meta.ball_radius_mm,
             meta.image.mm_per_px,
-            markers * CANDIDATES_PER_MARKER,
+            (markers * CANDIDATES_PER_MARKER)
+                .min(MAX_CANDIDATES)
+                .max(markers),
         )
     }
 }
@@ -121,8 +124,12 @@ pub const MIN_RADIUS_PX: f64 = 0.5;
 /// The largest, pixels (a 1 mm ball at 0.008 mm a pixel).
 pub const MAX_RADIUS_PX: f64 = 128.0;
 
-/// Candidates the detector returns per ball of the curve (the strongest first).
-pub const CANDIDATES_PER_MARKER: usize = 3;
+/// Candidates the detector returns per ball of the curve (the strongest first): real
+/// tissue below the skin holds dozens of short bright streaks as strong as a dim ball's
+/// echo (a fibre, a bone's surface), so the curve's spacings pick among many.
+pub const CANDIDATES_PER_MARKER: usize = 12;
+/// Candidates per frame at most (a curve with more balls gets one per ball).
+pub const MAX_CANDIDATES: usize = 64;
 
 /// Bright-sphere markers in one frame, strongest first, at most `max_markers`.
 /// Takes a `&GrayImage` or a [`GrayView`] (pixels in place, e.g. in shared memory).
@@ -150,11 +157,13 @@ pub fn detect_markers<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams) -> Vec
     out
 }
 
-/// Two refined centres inside one suppression window are one ball (a peak deep in a
-/// comet tail whose refinement climbed to the same echo): the stronger is kept. The
-/// shader compares the same way in f32.
+/// A refined centre inside the suppression window of a stronger one (`(u0, v0)`: from
+/// [`StreakBoxes::tall`] above it to [`StreakBoxes::sep_y`] below) is that ball again (a
+/// peak deep in a comet tail whose refinement climbed to the same echo): the stronger is
+/// kept. The shader compares the same way in f32.
 pub fn same_ball(b: &StreakBoxes, u0: f64, v0: f64, u1: f64, v1: f64) -> bool {
-    (u0 - u1).abs() <= b.sep_x as f64 && (v0 - v1).abs() <= b.sep_y as f64
+    let dv = v1 - v0;
+    (u0 - u1).abs() <= b.sep_x as f64 && dv >= -(b.tall as f64) && dv <= b.sep_y as f64
 }
 
 /// ORB features the paper's extraction asks for (§6.3).

@@ -29,7 +29,8 @@ pub struct StreakBoxes {
     /// Rows from the box above's top down to the centre box's top (the box above ends
     /// half a radius over the centre box).
     pub lift: usize,
-    /// Two peaks closer than this along u *and* along v are one.
+    /// A stronger peak hides those within `sep_x` columns, from `tall` rows above it to
+    /// `sep_y` below ([`StreakBoxes::hides`]).
     pub sep_x: usize,
     pub sep_y: usize,
 }
@@ -70,6 +71,15 @@ impl StreakBoxes {
     /// Columns from the centre to the outer edge of a flank.
     pub fn reach(&self) -> usize {
         self.gap + self.flank
+    }
+
+    /// Whether the stronger peak `q` hides `c`: `c` within `sep_x` columns and from
+    /// `tall` rows above `q` to `sep_y` rows below it (the comet tail under an echo). A
+    /// weaker peak further up is kept: an echo above a brighter structure (a tail, a
+    /// tissue layer) is not lost to it.
+    pub fn hides(&self, q: &Peak, c: &Peak) -> bool {
+        let dy = c.y as i64 - q.y as i64;
+        q.x.abs_diff(c.x) <= self.sep_x && dy >= -(self.tall as i64) && dy <= self.sep_y as i64
     }
 
     /// Whether the boxes fit in a `w × h` frame at all.
@@ -227,17 +237,18 @@ pub fn streak_peaks<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams, limit: u
         if peaks.len() >= limit {
             break;
         }
-        if peaks
-            .iter()
-            .all(|q| q.x.abs_diff(c.x) > b.sep_x || q.y.abs_diff(c.y) > b.sep_y)
-        {
+        if peaks.iter().all(|q| !b.hides(q, &c)) {
             peaks.push(c);
         }
     }
     peaks
 }
 
-/// How many streak peaks are refined for `max_markers` markers.
+/// How many streak peaks are refined for `max_markers` markers: four each, at most
+/// [`MAX_PEAKS`].
 pub fn peak_limit(max_markers: usize) -> usize {
-    4 * max_markers.max(1)
+    (4 * max_markers.max(1)).min(MAX_PEAKS)
 }
+
+/// Most streak peaks refined per frame (the shader refines one per invocation).
+pub const MAX_PEAKS: usize = 256;
