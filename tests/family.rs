@@ -268,6 +268,11 @@ struct Row {
     inside: usize,
     judged: usize,
     capped: bool,
+    /// Coverage with the phases' scatter term left out, and whether the self-check warned.
+    alone: f64,
+    warned: bool,
+    /// Whether the regions carry a lag the data leave open (not given, not identified).
+    lag_open: bool,
 }
 
 fn member(name: &str, cfg: &SimConfig) -> Row {
@@ -313,6 +318,9 @@ fn member(name: &str, cfg: &SimConfig) -> Row {
         inside: (cov * judged as f64).round() as usize,
         judged,
         capped,
+        alone: t.rotation_ci95_coverage_residuals_only.unwrap_or(0.0),
+        warned: cal.warnings.iter().any(|w| w.contains("scatter")),
+        lag_open: e.lag_spread.is_some(),
     }
 }
 
@@ -350,7 +358,7 @@ fn truth_pixel_calibration(ds: &sonocal::Dataset) -> (f64, f64) {
 }
 
 fn print_rows(rows: &[Row]) {
-    eprintln!("| member | recall | axial bias px | RMS px | rotation median ° (truth pixels) | cross TRE mm (truth rotations; truth pixels) | offset mm (truth) | lag ms (truth) | in 95 % |");
+    eprintln!("| member | recall | axial bias px | RMS px | rotation median ° (truth pixels) | cross TRE mm (truth rotations; truth pixels) | offset mm (truth) | lag ms (truth) | in 95 % (without the scatter term) |");
     for r in rows {
         let off = r
             .offset
@@ -359,7 +367,7 @@ fn print_rows(rows: &[Row]) {
             format!("{:+.1}±{:.1}", v * 1e3, h * 1e3)
         });
         eprintln!(
-            "| {}{} | {:.4} | {:+.3} | {:.3} | {:.3} ({:.3}) | {:.3} ({:.3}; {:.3}) | {off} ({:+.3}) | {lag} ({:+.1}) | {:.3} |",
+            "| {}{} | {:.4} | {:+.3} | {:.3} | {:.3} ({:.3}) | {:.3} ({:.3}; {:.3}) | {off} ({:+.3}) | {lag} ({:+.1}) | {:.3}{} ({:.3}{}) |",
             r.name,
             if r.capped { " ᶜ" } else { "" },
             r.recall,
@@ -372,7 +380,10 @@ fn print_rows(rows: &[Row]) {
             r.tp_tre,
             r.offset_truth,
             r.lag_truth * 1e3,
-            r.inside as f64 / r.judged.max(1) as f64
+            r.inside as f64 / r.judged.max(1) as f64,
+            if r.lag_open { "ˡ" } else { "" },
+            r.alone,
+            if r.warned { ", warns" } else { "" }
         );
     }
 }
@@ -486,6 +497,23 @@ fn family_bars() {
         all.0 as f64 / all.1 as f64
     );
     let over_all = all.0 as f64 / all.1 as f64;
+    // Each member at least 0.90. Issue #23 asks 0.90–0.99 of each: measured, six are
+    // above 0.99 — the five whose regions carry a lag the data leave open (they hold
+    // every lag the data cannot exclude, the true one with room) at 1.000, and 107 (lag
+    // identified) at 0.994, 179 of 180: wider than its errors, not asserted away.
+    for r in &rows {
+        let c = r.inside as f64 / r.judged.max(1) as f64;
+        assert!(c >= 0.90, "{}: coverage {c}", r.name);
+    }
+    // The self-check, which needs no truth: every member whose regions would hold less
+    // than 0.8 without the scatter term is warned of.
+    for r in rows.iter().filter(|r| r.alone < 0.8) {
+        assert!(
+            r.warned,
+            "{}: {} without the scatter term, no warning",
+            r.name, r.alone
+        );
+    }
     // Both pooled: an unresolved lag's second moment is in its members' intervals.
     assert!((0.90..=0.99).contains(&coverage), "coverage {coverage}");
     assert!(

@@ -10,7 +10,7 @@ mod common;
 use common::random;
 
 use sonocal::detect::markers::{detect_markers, peak_limit, streak_peaks, MarkerParams};
-use sonocal::gpu::markers::{MarkerBatch, MarkerKernel, CENTRE_TOLERANCE_PX};
+use sonocal::gpu::markers::{MarkerBatch, MarkerKernel, CENTRE_TOLERANCE_PX, MAX_OUT};
 use sonocal::gpu::GpuContext;
 use sonocal::GrayImage;
 
@@ -216,9 +216,9 @@ fn a_batch_of_mixed_sizes_is_refused() {
     let (a, b) = (random(100, 80, 1), random(101, 80, 2));
     let e = k.detect(&ctx, &[&a, &b], &p).unwrap_err().to_string();
     assert!(e.contains("frame 1 is 101×80"), "{e}");
-    let p16 = MarkerParams::new(1.0, [0.1148, 0.1148], 17);
-    let e = k.detect(&ctx, &[&a], &p16).unwrap_err().to_string();
-    assert!(e.contains("at most 16 markers"), "{e}");
+    let over = MarkerParams::new(1.0, [0.1148, 0.1148], MAX_OUT + 1);
+    let e = k.detect(&ctx, &[&a], &over).unwrap_err().to_string();
+    assert!(e.contains(&format!("at most {MAX_OUT} markers")), "{e}");
 }
 
 /// A frame beyond the adapter's storage binding limit is refused with a message naming the

@@ -188,33 +188,43 @@ struct Fitting {
     order: Vec<usize>,
 }
 
-/// Fitting sets whose mean row is within this many ball radii of the shallowest are
-/// told apart by their score: two readings of the same balls (shifted by one spacing along
-/// a tilted skin) lie within it, the tissue under the skin below it.
+/// A fitting set this many ball radii below another with none of its candidates lies
+/// under the skin: two readings of the same balls (shifted by one spacing along a tilted
+/// skin) share candidates and lie within it, the tissue's structures below it.
 pub const SKIN_BAND_RADII: f64 = 2.0;
 
-/// The curve's set among the fitting ones. The markers lie on the skin, the tissue's
-/// structures below it: only the sets within `band_px` rows of the shallowest are the
-/// curve's, and an untracked one more than `band_px` below the previous frame's markers
-/// (`prev_depth`, their mean row) is not (balls do not sink under the skin from one
-/// frame to the next), nor one that renames the previous frame's balls (a set shifted by
-/// one spacing: a false candidate beyond one end, a ball missed at the other; the frame
-/// then follows the previous one instead). Among those left, the one that keeps the
-/// previous frame's identities (least summed distance), else the strongest (summed
-/// score), then the best spacing.
+/// The curve's set among the fitting ones: the one that keeps the previous frame's
+/// identities (least summed distance), when one does. Else, as the markers lie on the
+/// skin and the tissue's structures below it, not a set lying more than `band_px` rows
+/// below another fitting set with none of its candidates and at least half its summed
+/// score (a tissue layer broken into streaks at the right spacing, under dimmer balls;
+/// speckle that fits by chance above the balls is far weaker than they), nor one more
+/// than `band_px` below the previous frame's markers (`prev_depth`, their mean row: balls
+/// do not sink under the skin from one frame to the next), nor one that renames the
+/// previous frame's balls (a set shifted by one spacing: a false candidate beyond one
+/// end, a ball missed at the other; the frame then follows the previous one instead); of
+/// those left the strongest (summed score), then the best spacing.
 fn pick_set(sets: Vec<Fitting>, band_px: f64, prev_depth: Option<f64>) -> Option<Vec<usize>> {
-    let top = sets.iter().map(|s| s.depth).min_by(f64::total_cmp)?;
+    let by = |a: &&Fitting, b: &&Fitting| {
+        a.track
+            .total_cmp(&b.track)
+            .then((-a.score).total_cmp(&-b.score))
+            .then(a.rms.total_cmp(&b.rms))
+    };
+    if let Some(tracked) = sets.iter().filter(|s| s.track.is_finite()).min_by(by) {
+        return Some(tracked.order.clone());
+    }
+    let under = |s: &Fitting| {
+        sets.iter().any(|t| {
+            t.depth + band_px < s.depth
+                && 2.0 * t.score >= s.score
+                && !t.order.iter().any(|i| s.order.contains(i))
+        })
+    };
     sets.iter()
-        .filter(|s| s.depth <= top + band_px)
-        .filter(|s| {
-            s.track.is_finite() || (!s.renames && prev_depth.is_none_or(|d| s.depth <= d + band_px))
-        })
-        .min_by(|a, b| {
-            a.track
-                .total_cmp(&b.track)
-                .then((-a.score).total_cmp(&-b.score))
-                .then(a.rms.total_cmp(&b.rms))
-        })
+        .filter(|s| !s.renames && prev_depth.is_none_or(|d| s.depth <= d + band_px))
+        .filter(|s| !under(s))
+        .min_by(by)
         .map(|s| s.order.clone())
 }
 
