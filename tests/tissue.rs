@@ -3,6 +3,8 @@
 //! dim ball, the per-phase regions' coverage on textures sonocal did not draw, and the
 //! self-check that needs no truth.
 
+#![allow(clippy::unwrap_used, clippy::expect_used, clippy::panic)]
+
 mod common;
 
 use std::path::Path;
@@ -113,19 +115,18 @@ fn tissue_bars(seeds: &[u64]) {
     }
 }
 
-/// The members the detector reads on tissue today (seeds 142–144 of 141–146, the issue's
-/// six; 131–132 were looked at while the detector learned tissue). A regression guard,
-/// not the issue's bar: that is [`tissue_bars_on_six_members`].
+/// The members the detector reads on tissue today: seeds 141–145 of the issue's six
+/// (131–132 were looked at while the detector learned tissue). A regression guard, not
+/// the issue's bar: that is [`tissue_bars_on_six_members`]. ~40 s.
 #[test]
 fn tissue_members_the_detector_reads() {
-    tissue_bars(&[142, 143, 144]);
+    tissue_bars(&[141, 142, 143, 144, 145]);
 }
 
 /// Issue #23's bar on real tissue: six members, seeds 141–146, not looked at before the
-/// bars were written. Not met today (measured: 141 and 145 — tissue-like echo above the
-/// balls on the limb — keep a set shifted by one spacing or a tissue set in some frames,
-/// recall 0.50 and 0.75; 146 — a 4.4 MHz echo clipped at 56 dB on the spine phantom's
-/// saturated near-field band — is read 5 px off, recall 0.47). `--ignored`: ~45 s.
+/// bars were written. Not met today: 146 (a 4.4 MHz echo clipped at 56 dB on the spine
+/// phantom's saturated near-field band) is read 5–6 px off, recall 0.47 at the 3 px gate
+/// (docs/detector.md, "Where it is weak"). `--ignored`: ~50 s.
 #[test]
 #[ignore]
 fn tissue_bars_on_six_members() {

@@ -48,8 +48,8 @@ pub const SPACING_TOLERANCE_MM: f64 = 1.0;
 /// shifted by one spacing (a false candidate beyond one end, a ball missed at the other)
 /// fits as well as the true one: among the fitting subsets the one that keeps the
 /// previous frame's identities (`prev`: each marker within [`TRACK_GATE_PX`] of where it
-/// was, the closest in sum) wins; without a usable previous frame, the one of the
-/// strongest candidates (summed score), then the best spacing.
+/// was, the closest in sum) wins; without one, [`pick_set`]'s rules (the markers on the
+/// skin, the best spacing, then the strongest).
 pub fn select_curve(
     meta: &crate::recording::DatasetMeta,
     fm: &FrameMarkers,
@@ -203,7 +203,8 @@ pub const SKIN_BAND_RADII: f64 = 2.0;
 /// do not sink under the skin from one frame to the next), nor one that renames the
 /// previous frame's balls (a set shifted by one spacing: a false candidate beyond one
 /// end, a ball missed at the other; the frame then follows the previous one instead); of
-/// those left the strongest (summed score), then the best spacing.
+/// those left the best spacing (the balls' spacings match to a tenth of a millimetre, a
+/// false candidate's anywhere within [`SPACING_TOLERANCE_MM`]), then the strongest.
 fn pick_set(sets: Vec<Fitting>, band_px: f64, prev_depth: Option<f64>) -> Option<Vec<usize>> {
     let by = |a: &&Fitting, b: &&Fitting| {
         a.track
@@ -224,7 +225,11 @@ fn pick_set(sets: Vec<Fitting>, band_px: f64, prev_depth: Option<f64>) -> Option
     sets.iter()
         .filter(|s| !s.renames && prev_depth.is_none_or(|d| s.depth <= d + band_px))
         .filter(|s| !under(s))
-        .min_by(by)
+        .min_by(|a, b| {
+            a.rms
+                .total_cmp(&b.rms)
+                .then((-a.score).total_cmp(&-b.score))
+        })
         .map(|s| s.order.clone())
 }
 

@@ -127,7 +127,7 @@ pub const MAX_RADIUS_PX: f64 = 128.0;
 /// Candidates the detector returns per ball of the curve (the strongest first): real
 /// tissue below the skin holds dozens of short bright streaks as strong as a dim ball's
 /// echo (a fibre, a bone's surface), so the curve's spacings pick among many.
-pub const CANDIDATES_PER_MARKER: usize = 12;
+pub const CANDIDATES_PER_MARKER: usize = 16;
 /// Candidates per frame at most (a curve with more balls gets one per ball).
 pub const MAX_CANDIDATES: usize = 64;
 
