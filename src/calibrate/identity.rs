@@ -84,37 +84,12 @@ pub fn select_curve(
     sorted.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
     let known_at = |i: usize, j: usize| known[i * n - i * (i + 1) / 2 + (j - i - 1)];
     let mut sets: Vec<Fitting> = Vec::new();
-    let mut order: Vec<usize> = Vec::with_capacity(n);
-    let mut next = vec![0usize; n];
-    let mut depth = 0;
-    loop {
-        // Marker `depth`'s next candidate in `sorted` that keeps every spacing so far.
-        let mut found = false;
-        while next[depth] + (n - depth) <= sorted.len() {
-            let c = sorted[next[depth]];
-            next[depth] += 1;
-            let fits = order.iter().enumerate().all(|(m, &o)| {
-                (mm(&dets[o], &dets[c]) - known_at(m, depth)).abs() <= SPACING_TOLERANCE_MM
-            });
-            if fits {
-                order.push(c);
-                found = true;
-                break;
-            }
-        }
-        if !found {
-            if depth == 0 {
-                break;
-            }
-            order.pop();
-            depth -= 1;
-            continue;
-        }
-        if depth + 1 < n {
-            depth += 1;
-            next[depth] = next[depth - 1];
-            continue;
-        }
+    let fits = |order: &[usize], c: usize| {
+        order.iter().enumerate().all(|(m, &o)| {
+            (mm(&dets[o], &dets[c]) - known_at(m, order.len())).abs() <= SPACING_TOLERANCE_MM
+        })
+    };
+    increasing_subsets(&sorted, n, fits, |order| {
         // A full set: every pair within the tolerance.
         let mut sq = 0.0;
         for i in 0..n {
@@ -160,16 +135,58 @@ pub fn select_curve(
             depth,
             score,
             rms,
-            order: order.clone(),
+            order: order.to_vec(),
         });
-        order.pop();
-    }
+    });
     let prev_depth = prev.and_then(|p| {
         let v: Vec<f64> = p.markers.iter().flatten().map(|m| m[1]).collect();
         (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
     });
     let order = pick_set(sets, SKIN_BAND_RADII * meta.ball_radius_mm / kv, prev_depth)?;
     Some(order.iter().map(|&i| [dets[i].u, dets[i].v]).collect())
+}
+
+/// Calls `each` with every `n`-subset of `sorted` in its order whose every element is
+/// accepted by `fits(chosen so far, candidate)`: a depth-first search that drops a branch
+/// at its first refusal.
+fn increasing_subsets(
+    sorted: &[usize],
+    n: usize,
+    fits: impl Fn(&[usize], usize) -> bool,
+    mut each: impl FnMut(&[usize]),
+) {
+    if n == 0 || sorted.len() < n {
+        return;
+    }
+    let mut order: Vec<usize> = Vec::with_capacity(n);
+    // Per depth, the next position of `sorted` to try.
+    let mut next = vec![0usize; n];
+    let mut depth = 0;
+    loop {
+        let mut found = false;
+        while next[depth] + (n - depth) <= sorted.len() {
+            let c = sorted[next[depth]];
+            next[depth] += 1;
+            if fits(&order, c) {
+                order.push(c);
+                found = true;
+                break;
+            }
+        }
+        if !found {
+            if depth == 0 {
+                return;
+            }
+            order.pop();
+            depth -= 1;
+        } else if depth + 1 < n {
+            depth += 1;
+            next[depth] = next[depth - 1];
+        } else {
+            each(&order);
+            order.pop();
+        }
+    }
 }
 
 /// A subset of candidates that fits the curve's spacings.
@@ -300,4 +317,39 @@ pub fn assign_frame(
         }
     }
     fm.detected = dets.len();
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_subset_search_visits_each_subset_once_and_prunes() {
+        // Accepting everything: all C(6, 3) = 20 subsets, in order, each increasing.
+        let sorted: Vec<usize> = vec![4, 2, 0, 5, 1, 3];
+        let mut seen = Vec::new();
+        increasing_subsets(&sorted, 3, |_, _| true, |s| seen.push(s.to_vec()));
+        assert_eq!(seen.len(), 20);
+        assert_eq!(seen[0], vec![4, 2, 0]);
+        assert_eq!(seen[19], vec![5, 1, 3]);
+        let mut unique = seen.clone();
+        unique.sort();
+        unique.dedup();
+        assert_eq!(unique.len(), 20);
+        // Refusing 0 after anything: only subsets where 0 comes first or not at all.
+        let mut kept = 0;
+        increasing_subsets(
+            &sorted,
+            3,
+            |chosen, c| chosen.is_empty() || c != 0,
+            |s| {
+                assert!(!s[1..].contains(&0), "{s:?}");
+                kept += 1;
+            },
+        );
+        // C(5, 3) = 10 without 0, and 0 first with two of the three after it.
+        assert_eq!(kept, 10 + 3);
+        increasing_subsets(&sorted, 7, |_, _| true, |_| panic!("more than there are"));
+        increasing_subsets(&sorted, 0, |_, _| true, |_| panic!("none asked"));
+    }
 }
