@@ -293,8 +293,10 @@ fn scene_at(motion: &Motion, sequence: u8, t: f64, us: &UltrasoundConfig) -> Sce
         probe_thickness_mm: beam_thickness_mm(g),
         balls,
         skin,
-        tissue_frame: us.tissue.as_deref().map_or(0, |b| {
-            b.frame_for(sequence, t - motion.sequence_start_s[sequence as usize - 1])
+        // The recording moves with the skin: centred on the markers, its top at the skin.
+        tissue: us.tissue.as_deref().map(|b| {
+            let since = t - motion.sequence_start_s[sequence as usize - 1];
+            b.place(sequence, since, mu, skin.0 + skin.1 * mu)
         }),
     }
 }

@@ -16,10 +16,20 @@ pub struct TissueBackground {
     pub median_grey: f64,
 }
 
+/// Where one simulated frame shows the recording: which of its frames, and the image
+/// pixel its top-left corner falls on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct TissuePlace {
+    pub frame: usize,
+    pub left: i64,
+    pub top: i64,
+}
+
 /// Seconds of a sequence each recorded frame is shown for (the probe slides over new
 /// tissue as the robot follows the curve).
 pub const HOLD_S: f64 = 1.5;
-/// Frames kept of a longer recording (evenly spaced).
+/// Frames a reader keeps of a longer recording (evenly spaced:
+/// [`crate::io::recordings::read_tissue`]).
 pub const MAX_FRAMES: usize = 64;
 /// The scanned area's least width and height, pixels.
 pub const MIN_SIDE: usize = 64;
@@ -70,10 +80,8 @@ impl TissueBackground {
                 "the scanned area is {cw}×{ch} pixels: at least {MIN_SIDE}×{MIN_SIDE} needed"
             ));
         }
-        let step = frames.len().div_ceil(MAX_FRAMES);
         let cropped: Vec<GrayImage> = frames
             .iter()
-            .step_by(step)
             .map(|f| GrayImage {
                 width: cw,
                 height: ch,
@@ -119,10 +127,22 @@ impl TissueBackground {
         (held + (sequence as i64 - 1) * n / 2).rem_euclid(n) as usize
     }
 
-    /// Grey of frame `k` at `(x, y)`, the frame mirrored beyond its edges.
-    pub fn grey(&self, k: usize, x: i64, y: i64) -> u8 {
-        let f = &self.frames[k.min(self.frames.len() - 1)];
-        f.data[mirror(y, f.height) * f.width + mirror(x, f.width)]
+    /// The recording as a frame `t_s` seconds into `sequence` shows it: its centre column
+    /// at image column `centre`, its top row at image row `top` (one shift a frame, so
+    /// that the texture moves with the skin in one piece).
+    pub fn place(&self, sequence: u8, t_s: f64, centre: f64, top: f64) -> TissuePlace {
+        TissuePlace {
+            frame: self.frame_for(sequence, t_s),
+            left: centre.round() as i64 - self.frames[0].width as i64 / 2,
+            top: top.round() as i64,
+        }
+    }
+
+    /// Grey of the placed frame at image pixel `(x, y)`, the frame mirrored beyond its
+    /// edges.
+    pub fn grey(&self, at: &TissuePlace, x: i64, y: i64) -> u8 {
+        let f = &self.frames[at.frame.min(self.frames.len() - 1)];
+        f.data[mirror(y - at.top, f.height) * f.width + mirror(x - at.left, f.width)]
     }
 
     /// Linear envelope of each grey level for a log compression of `dynamic_range_db`
@@ -175,12 +195,21 @@ mod tests {
         };
         let bg = TissueBackground::from_frames("t".into(), vec![frame(140, 100, f)]).unwrap();
         assert_eq!((bg.frames[0].width, bg.frames[0].height), (100, 90));
+        let at = TissuePlace {
+            frame: 0,
+            left: 0,
+            top: 0,
+        };
         // Column 20 is the crop's first: 40 + 20 % 7.
-        assert_eq!(bg.grey(0, 0, 0), 46);
-        assert_eq!(bg.grey(0, 1, 0), 40);
+        assert_eq!(bg.grey(&at, 0, 0), 46);
+        assert_eq!(bg.grey(&at, 1, 0), 40);
         // Mirrored beyond the edges.
-        assert_eq!(bg.grey(0, -1, 0), 40);
-        assert_eq!(bg.grey(0, 100, 0), bg.grey(0, 98, 0));
+        assert_eq!(bg.grey(&at, -1, 0), 40);
+        assert_eq!(bg.grey(&at, 100, 0), bg.grey(&at, 98, 0));
+        // Placed: centred on column 300, its top at row 50.5.
+        let moved = bg.place(1, 0.0, 300.0, 50.5);
+        assert_eq!((moved.left, moved.top), (250, 51));
+        assert_eq!(bg.grey(&moved, 250, 51), 46);
         assert!((40.0..=46.0).contains(&bg.median_grey));
         // Unit amplitude at the unit grey; 255 greys span the dynamic range.
         let a = TissueBackground::amplitudes(50.0, 120.0);

@@ -14,7 +14,7 @@ use crate::rng::SplitMix64;
 use std::sync::Arc;
 
 use super::echo::{EchoModel, C_STEEL, C_TISSUE};
-use super::tissue::TissueBackground;
+use super::tissue::{TissueBackground, TissuePlace};
 
 /// Rendering parameters.
 #[derive(Debug, Clone, PartialEq)]
@@ -85,8 +85,8 @@ pub struct Scene {
     pub balls: Vec<BallInImage>,
     /// The skin line `v = a + b·u` (pixels).
     pub skin: (f64, f64),
-    /// The frame of [`UltrasoundConfig::tissue`] below the skin (0 without one).
-    pub tissue_frame: usize,
+    /// Where [`UltrasoundConfig::tissue`] lies in this frame (none without one).
+    pub tissue: Option<TissuePlace>,
 }
 
 /// The tissue's echo amplitude of a frame, and which pixels are real tissue (their
@@ -99,8 +99,8 @@ pub(crate) struct Echogenicity {
 /// Tissue echogenicity (linear amplitude, before speckle) by depth below the skin line:
 /// `above` over it (gel, or tissue), the skin line, fat, gland with a slow texture — or
 /// the real tissue of [`UltrasoundConfig::tissue`], each grey level the envelope that
-/// `dynamic_range_db` of compression draws at that grey, moving with the skin (the
-/// markers' mean column, the skin line's depth); the balls' shadows below them.
+/// `dynamic_range_db` of compression draws at that grey, where [`Scene::tissue`] places
+/// it; the balls' shadows below them.
 pub(crate) fn tissue_echogenicity(
     scene: &Scene,
     config: &UltrasoundConfig,
@@ -112,14 +112,9 @@ pub(crate) fn tissue_echogenicity(
     let r_u = config.ball_radius_mm / ku;
     let mut amp = vec![0.0f32; w * h];
     let mut recorded = vec![false; w * h];
-    let real = config.tissue.as_deref().map(|t| {
-        let n = scene.balls.len().max(1) as f64;
-        let mu = scene.balls.iter().map(|b| b.u).sum::<f64>() / n;
-        // One shift a frame (per column, the tilted skin's rounding would tear the texture).
-        let left = mu.round() as i64 - t.frames[0].width as i64 / 2;
-        let top = (scene.skin.0 + scene.skin.1 * mu).round() as i64;
+    let real = config.tissue.as_deref().zip(scene.tissue).map(|(t, at)| {
         let lut = TissueBackground::amplitudes(dynamic_range_db, config.unit_grey);
-        (t, lut, (left, top))
+        (t, lut, at)
     });
     // Per ball: the shadow's lateral profile per column (zero past ~2.6 radii).
     let shadow_cols: Vec<Vec<f32>> = scene
@@ -144,9 +139,9 @@ pub(crate) fn tissue_echogenicity(
             let d = yf - skin_v;
             let mut e = if d < 0.0 {
                 above
-            } else if let Some((t, lut, (left, top))) = &real {
+            } else if let Some((t, lut, at)) = &real {
                 recorded[y * w + x] = true;
-                let g = t.grey(scene.tissue_frame, x as i64 - left, y as i64 - top);
+                let g = t.grey(at, x as i64, y as i64);
                 lut[g as usize] as f64
             } else if d < 40.0 {
                 config.fat + (config.gland - config.fat) * smoothstep(25.0, 40.0, d)

@@ -162,8 +162,7 @@ pub fn detect_markers<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams) -> Vec
 /// peak deep in a comet tail whose refinement climbed to the same echo): the stronger is
 /// kept. The shader compares the same way in f32.
 pub fn same_ball(b: &StreakBoxes, u0: f64, v0: f64, u1: f64, v1: f64) -> bool {
-    let dv = v1 - v0;
-    (u0 - u1).abs() <= b.sep_x as f64 && dv >= -(b.tall as f64) && dv <= b.sep_y as f64
+    b.within(u1 - u0, v1 - v0)
 }
 
 /// ORB features the paper's extraction asks for (§6.3).

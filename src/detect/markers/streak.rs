@@ -78,8 +78,13 @@ impl StreakBoxes {
     /// weaker peak further up is kept: an echo above a brighter structure (a tail, a
     /// tissue layer) is not lost to it.
     pub fn hides(&self, q: &Peak, c: &Peak) -> bool {
-        let dy = c.y as i64 - q.y as i64;
-        q.x.abs_diff(c.x) <= self.sep_x && dy >= -(self.tall as i64) && dy <= self.sep_y as i64
+        self.within(c.x as f64 - q.x as f64, c.y as f64 - q.y as f64)
+    }
+
+    /// Whether an offset `(du, dv)` from a stronger peak or centre lies in its window:
+    /// within `sep_x` columns, from `tall` rows above to `sep_y` below.
+    pub fn within(&self, du: f64, dv: f64) -> bool {
+        du.abs() <= self.sep_x as f64 && dv >= -(self.tall as f64) && dv <= self.sep_y as f64
     }
 
     /// Whether the boxes fit in a `w × h` frame at all.
