@@ -298,7 +298,8 @@ fn echo_row(prof: ptr<function, array<i32, MAX_PROFILE>>, n: u32, a: u32, b: u32
     }
     // A comet tail follows: the half-level run goes on past the plateau, or starts again.
     let beyond = trail + u32(ceil(0.5 * mp.period));
-    var tail = b > beyond;
+    // ... or the plateau is still flat at the window's end (its tail, or a saturated band).
+    var tail = b > beyond || trail + 1u >= n;
     let stop = min(n, b + 1u + u32(ceil(2.0 * mp.period)));
     for (var r = b + 1u; r < stop; r++) {
         if (2 * (*prof)[r] >= level2) { tail = true; }

@@ -522,6 +522,45 @@ fn family_bars() {
     );
 }
 
+/// The self-check where it has something to catch (no member of `family_bars` falls
+/// below 0.8 without the scatter term): member 113 with its frame clock jittering 5 ms
+/// RMS. Its residuals' noise model then puts the independent part at zero and one
+/// frame axis at 0.67 mm, and the regions thin to ~0.015° along one axis while the
+/// phases err 0.1–0.3° along it: about a fifth hold the truth without the scatter term.
+/// The self-check, judging each direction in the regions' own metric, must warn, and
+/// with the term carried the regions must hold 0.90–0.99. ~10 s.
+#[test]
+fn self_check_catches_regions_too_thin() {
+    let mut cfg = Scenario::Random.config(Fidelity::Realistic, 2, 113);
+    cfg.motion.frame_jitter_s = 5e-3;
+    let ds = simulate(&cfg, &|| {});
+    let cal = calibrate(&ds, &CalibrationConfig::default(), &Progress::default()).expect("cal");
+    let t = cal.truth.as_ref().expect("truth evaluation");
+    let alone = t.rotation_ci95_coverage_residuals_only.expect("coverage");
+    let with = t.rotation_ci95_coverage.expect("coverage");
+    let sc = cal
+        .uncertainty
+        .as_ref()
+        .and_then(|u| u.scatter.clone())
+        .expect("scatter");
+    eprintln!("without the term {alone:.3}, with it {with:.3}, {sc:?}");
+    // The rig must still exercise the check: if the residuals' regions hold here now,
+    // the test has nothing to catch and needs another rig.
+    assert!(
+        alone < 0.8,
+        "the residuals' regions hold ({alone}): pick another rig"
+    );
+    assert!(sc.ratio > 1.5, "{sc:?}");
+    assert!(
+        cal.warnings
+            .iter()
+            .any(|w| w.contains("scatter") && w.contains("more")),
+        "{:?}",
+        cal.warnings
+    );
+    assert!((0.90..=0.99).contains(&with), "with the term {with}");
+}
+
 /// Over noise and motion drawn anew for one rig (seed 112's: 3.1 mm sweep, no lag), the
 /// lag estimate is unbiased and its 95 % interval holds the truth (from truth pixels, so
 /// that only the tracker and the estimation are tested). `--ignored`: ~40 s.

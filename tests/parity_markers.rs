@@ -120,6 +120,41 @@ fn markers_equal_cpu_on_a_simulated_cycle() {
     );
 }
 
+/// Real tissue below the skin (member 146 on the PLUS spine phantom: clipped echoes
+/// running into a saturated band, plateaus with no trailing edge, dozens of tissue
+/// streaks a frame): the twin makes the CPU's decisions there too.
+#[test]
+fn markers_equal_cpu_on_real_tissue() {
+    let Some(ctx) = common::gpu() else { return };
+    let k = MarkerKernel::new(&ctx).expect("kernel");
+    let tissue = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/data/plus-tissue/SpinePhantom.igs.mha");
+    let mut cfg = sonocal::sim::Scenario::Random.config(sonocal::sim::Fidelity::Realistic, 1, 146);
+    cfg.ultrasound.tissue = Some(std::sync::Arc::new(
+        sonocal::io::recordings::read_tissue(&tissue).expect("tissue"),
+    ));
+    let ds = sonocal::sim::simulate(&cfg, &|| {});
+    let imgs: Vec<std::sync::Arc<GrayImage>> = ds
+        .frames
+        .iter()
+        .step_by(6)
+        .map(|f| sonocal::io::dataset::load_frame(&ds, f).expect("frame"))
+        .collect();
+    let frames: Vec<&GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
+    let p = MarkerParams::of(&ds.meta, 4);
+    let batch = run(&k, &ctx, &frames, &p);
+    let worst = check("tissue", &frames, &p, &batch);
+    let found: usize = batch.detections.iter().map(Vec::len).sum();
+    eprintln!(
+        "{} tissue frames, {found} candidates, largest centre difference {worst:.2e} px",
+        frames.len()
+    );
+    assert!(
+        found >= 4 * frames.len(),
+        "the tissue frames show candidates"
+    );
+}
+
 #[test]
 fn markers_equal_cpu_on_real_random_and_odd_frames() {
     let Some(ctx) = common::gpu() else { return };

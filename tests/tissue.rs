@@ -115,20 +115,12 @@ fn tissue_bars(seeds: &[u64]) {
     }
 }
 
-/// The members the detector reads on tissue today: seeds 141–145 of the issue's six
-/// (131–132 were looked at while the detector learned tissue). A regression guard, not
-/// the issue's bar: that is [`tissue_bars_on_six_members`]. ~40 s.
-#[test]
-fn tissue_members_the_detector_reads() {
-    tissue_bars(&[141, 142, 143, 144, 145]);
-}
-
 /// Issue #23's bar on real tissue: six members, seeds 141–146, not looked at before the
-/// bars were written. Not met today: 146 (a 4.4 MHz echo clipped at 56 dB on the spine
-/// phantom's saturated near-field band) is read 5–6 px off, recall 0.47 at the 3 px gate
-/// (docs/detector.md, "Where it is weak"). `--ignored`: ~50 s.
+/// bars were written (131–132 were, while the detector learned tissue). 146 is a 4.4 MHz
+/// echo clipped at 56 dB on the spine phantom's saturated near-field band: its plateau
+/// has no trailing edge, and is taken one tail period long from its leading edge
+/// (docs/detector.md, step 6). ~80 s on two cores.
 #[test]
-#[ignore]
 fn tissue_bars_on_six_members() {
     tissue_bars(&[141, 142, 143, 144, 145, 146]);
 }

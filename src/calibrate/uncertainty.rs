@@ -448,8 +448,10 @@ pub fn uncertainty(
 pub struct PhaseScatter {
     /// Second differences used.
     pub triples: usize,
-    /// √(trace of the observed mean `d dᵀ` / trace of the claimed): 1 when the residuals'
-    /// regions are right, above when they claim too little.
+    /// The second differences against their claimed covariances, in the claims' own
+    /// metric, along the direction where they exceed them most (√ of the largest
+    /// eigenvalue of the mean whitened `d dᵀ`): 1 when the residuals' regions are right,
+    /// above when they claim too little along some axis.
     pub ratio: f64,
     /// The same with the extra covariance carried.
     pub ratio_after: f64,
@@ -489,7 +491,8 @@ fn phase_scatter(
             );
         }
     }
-    let (mut dd, mut claimed, mut n) = (Matrix3::zeros(), Matrix3::zeros(), 0usize);
+    // Each triple's second difference and its claimed covariance C₊ + 4C + C₋.
+    let mut triples: Vec<(Vector3<f64>, Matrix3<f64>)> = Vec::new();
     for (&(c, k), (r, cov)) in &at {
         let (Some(k0), Some((r1, c1))) = (k.checked_sub(1), at.get(&(c, k + 1))) else {
             continue;
@@ -498,20 +501,24 @@ fn phase_scatter(
             continue;
         };
         let d = rotation_vector(&(r1 * r.transpose())) - rotation_vector(&(r * r0.transpose()));
-        dd += d * d.transpose();
-        claimed += c1 + cov * 4.0 + c0;
-        n += 1;
+        triples.push((d, c1 + cov * 4.0 + c0));
     }
+    let n = triples.len();
+    let claimed = triples.iter().map(|t| t.1).sum::<Matrix3<f64>>() / n.max(1) as f64;
     if n < SCATTER_MIN_TRIPLES || claimed.trace() <= 0.0 {
         return None;
     }
-    let (dd, claimed) = (dd / n as f64, claimed / n as f64);
+    let dd = triples
+        .iter()
+        .map(|(d, _)| d * d.transpose())
+        .sum::<Matrix3<f64>>()
+        / n as f64;
     let excess = (dd - claimed) / 6.0;
     let e = excess.symmetric_eigen();
     let clipped = e.eigenvalues.map(|v| v.max(0.0));
     let extra = e.eigenvectors * Matrix3::from_diagonal(&clipped) * e.eigenvectors.transpose();
-    let ratio = (dd.trace() / claimed.trace()).sqrt();
-    let ratio_after = (dd.trace() / (claimed + extra * 6.0).trace()).sqrt();
+    let ratio = whitened_ratio(&triples, Matrix3::zeros())?;
+    let ratio_after = whitened_ratio(&triples, extra * 6.0)?;
     Some(PhaseScatter {
         triples: n,
         ratio,
@@ -521,17 +528,47 @@ fn phase_scatter(
     })
 }
 
-/// The self-check's warning, when the phases scatter more than 1.5× more or less than
-/// their regions claim.
+/// √ of the largest eigenvalue of the mean of `L⁻¹ d dᵀ L⁻ᵀ` over the triples, `L L ᵀ`
+/// each one's claimed covariance plus `add`: 1 when the claims are right in every
+/// direction, above when the phases scatter more than claimed along some direction — a
+/// region thin along one axis is judged along that axis, not by the trace its widest
+/// axes make. Triples whose claim is not positive definite are left out; `None` with
+/// fewer than [`SCATTER_MIN_TRIPLES`] left.
+fn whitened_ratio(triples: &[(Vector3<f64>, Matrix3<f64>)], add: Matrix3<f64>) -> Option<f64> {
+    let (mut m, mut n) = (Matrix3::zeros(), 0usize);
+    for (d, claim) in triples {
+        let Some(w) = (claim + add)
+            .cholesky()
+            .and_then(|l| l.l().solve_lower_triangular(d))
+        else {
+            continue;
+        };
+        m += w * w.transpose();
+        n += 1;
+    }
+    if n < SCATTER_MIN_TRIPLES {
+        return None;
+    }
+    let m = m / n as f64;
+    let top = m
+        .symmetric_eigenvalues()
+        .iter()
+        .copied()
+        .fold(0.0f64, f64::max);
+    top.is_finite().then(|| top.sqrt())
+}
+
+/// The self-check's warning, when the phases scatter more than 1.5× more than their
+/// regions claim along some direction, or 1.5× less along every one.
 fn scatter_warning(sc: &PhaseScatter) -> Option<String> {
     if sc.ratio > SCATTER_WARN {
         Some(format!(
-            "the phases' rotations scatter {:.2}× more from one phase to the next than their residuals claim ({} triples): the regions carry the extra {:.3}° RMS, noise common to a phase's frames (the tracker's orientation, a frame's timing) that its rotation absorbed",
+            "the phases' rotations scatter {:.2}× more from one phase to the next than their residuals claim, along the regions' worst direction ({} triples): the regions carry the extra {:.3}° RMS, noise common to a phase's frames (the tracker's orientation, a frame's timing) that its rotation absorbed",
             sc.ratio, sc.triples, sc.extra_sigma_deg
         ))
     } else if sc.ratio < 1.0 / SCATTER_WARN {
         Some(format!(
-            "the phases' rotations scatter {:.2}× less from one phase to the next than their residuals claim ({} triples): their errors move together from phase to phase (a bias, a lag), or the regions are wider than the errors",
+            "the phases' rotations scatter {:.2}× less from one phase to the next than their residuals claim, in every direction ({} triples): their errors move together from phase to phase (a bias, a lag), or the regions are wider than the errors",
             sc.ratio, sc.triples
         ))
     } else {

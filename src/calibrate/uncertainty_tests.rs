@@ -7,13 +7,26 @@ use crate::solve::PhaseSolution;
 /// Phases along a smooth breath whose rotations carry errors of 0.2° per axis while
 /// their regions claim 0.1°: the self-check reads a ratio near 2, the extra
 /// covariance is near the 0.03 deg² per axis unclaimed, and with it carried the check
-/// reads 1. Claims that are right read 1 and add nothing beyond noise.
+/// reads 1. Claims that are right read 1 and add nothing beyond noise. Regions wide
+/// along two axes and thin along the third, where the errors exceed them twice, read
+/// near 2 too (a trace would have called them three times too wide).
 #[test]
 fn the_phases_scatter_shows_what_their_regions_leave_out() {
-    let run = |true_deg: f64, claimed_deg: f64| {
+    let run_axes = |true_deg: f64, claimed_deg: [f64; 3]| {
         let mut rng = crate::rng::SplitMix64::new(9);
-        let (s, c) = (true_deg.to_radians(), claimed_deg.to_radians());
-        let cov = [c * c, 0.0, 0.0, 0.0, c * c, 0.0, 0.0, 0.0, c * c];
+        let s = true_deg.to_radians();
+        let c = claimed_deg.map(f64::to_radians);
+        let cov = [
+            c[0] * c[0],
+            0.0,
+            0.0,
+            0.0,
+            c[1] * c[1],
+            0.0,
+            0.0,
+            0.0,
+            c[2] * c[2],
+        ];
         let mut phases = Vec::new();
         let mut regions = Vec::new();
         for cycle in 0..2u32 {
@@ -41,6 +54,7 @@ fn the_phases_scatter_shows_what_their_regions_leave_out() {
         }
         phase_scatter(&phases, &regions, RotationMode::Unit, 90).unwrap()
     };
+    let run = |true_deg: f64, claimed_deg: f64| run_axes(true_deg, [claimed_deg; 3]);
     let low = run(0.2, 0.1);
     assert_eq!(low.triples, 176);
     assert!((low.ratio - 2.0).abs() < 0.25, "{low:?}");
@@ -52,4 +66,11 @@ fn the_phases_scatter_shows_what_their_regions_leave_out() {
     assert!((right.ratio - 1.0).abs() < 0.12, "{right:?}");
     assert!(right.extra_sigma_deg < 0.06, "{right:?}");
     assert!(scatter_warning(&right).is_none());
+    let thin = run_axes(0.1, [0.3, 0.3, 0.05]);
+    assert!((thin.ratio - 2.0).abs() < 0.3, "{thin:?}");
+    assert!(scatter_warning(&thin).is_some_and(|w| w.contains("more")));
+    // Wider than the errors in every direction: the other warning.
+    let wide = run_axes(0.05, [0.3, 0.3, 0.15]);
+    assert!(wide.ratio < 0.5, "{wide:?}");
+    assert!(scatter_warning(&wide).is_some_and(|w| w.contains("less")));
 }

@@ -131,7 +131,9 @@ fn cap_run(prof: &[i64], box0: usize, box1: usize, gap: usize) -> Option<(usize,
 /// when a comet tail follows (the run at half level goes on more than half a period past
 /// the plateau, or starts again within two periods below the run), a plateau longer than
 /// `period` rows (the tail's: it may hold the first reverberation) is taken as `period`
-/// long from its leading edge. `level2 = bg + peak` is twice the run's half level.
+/// long from its leading edge; so is a plateau whose trailing edge the profile does not
+/// reach (it ran into its tail or a saturated tissue band right under the skin).
+/// `level2 = bg + peak` is twice the run's half level.
 fn echo_row(prof: &[i64], a: usize, b: usize, period: f64, level2: i64) -> f64 {
     let mut m = a;
     for r in a..=b {
@@ -175,7 +177,10 @@ fn echo_row(prof: &[i64], a: usize, b: usize, period: f64, level2: i64) -> f64 {
     let half = |r: usize| 2 * prof[r] >= level2;
     let beyond = trail + (0.5 * period).ceil() as usize;
     let below = ((b + 1)..n.min(b + 1 + (2.0 * period).ceil() as usize)).any(half);
-    let tail = b > beyond || below;
+    // A plateau still flat at the window's end is longer than a cap alone makes (the
+    // window reaches 1.5 radii below the box): its tail, or tissue it runs into.
+    let open = trail + 1 >= n;
+    let tail = b > beyond || below || open;
     let length = trail_at - lead_at;
     lead_at + 0.5 * if tail { length.min(period) } else { length }
 }
@@ -267,4 +272,38 @@ pub(super) fn refine(
         u = sx / sw;
     }
     (u.is_finite() && v.is_finite()).then_some((u, v))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A clipped plateau seen whole is read at the midpoint of its edges; one still flat
+    /// at the profile's end (a saturated band under the skin, or its tail) is taken one
+    /// tail period long from its leading edge, not to the window's end.
+    #[test]
+    fn a_plateau_without_its_trailing_edge_is_one_period_long() {
+        let period = 4.0;
+        // Background 30, edge rows 10 (300) and 11 (600): the leading edge at 6 levels
+        // below the top (759) is 11 + (759 − 600)/(765 − 600).
+        let mut whole = vec![30i64; 30];
+        whole[10] = 300;
+        whole[11] = 600;
+        for r in 12..16 {
+            whole[r] = 765;
+        }
+        whole[16] = 600;
+        let lead = 11.0 + (759.0 - 600.0) / (765.0 - 600.0);
+        let trail = 15.0 + (765.0 - 759.0) / (765.0 - 600.0);
+        let level2 = 30 + 765;
+        let got = echo_row(&whole, 10, 16, period, level2);
+        assert!((got - 0.5 * (lead + trail)).abs() < 1e-9, "{got}");
+
+        let mut open = whole.clone();
+        for r in 16..30 {
+            open[r] = 765;
+        }
+        let got = echo_row(&open, 10, 29, period, level2);
+        assert!((got - (lead + 0.5 * period)).abs() < 1e-9, "{got}");
+    }
 }
