@@ -524,9 +524,11 @@ fn family_bars() {
 
 /// The self-check where it has something to catch (no member of `family_bars` falls
 /// below 0.8 without the scatter term): member 113 with its frame clock jittering 5 ms
-/// RMS. Its residuals' noise model then puts the independent part at zero and one
-/// frame axis at 0.67 mm, and the regions thin to ~0.015° along one axis while the
-/// phases err 0.1–0.3° along it: about a fifth hold the truth without the scatter term.
+/// RMS. The residuals' noise model (moment equations pooled over the phases) is
+/// fragile there: curve 1's frame-shared z part comes out at 0.011 mm (0.088 with the
+/// family's 0.5 ms jitter; the jitter is only the perturbation that found it), and the
+/// regions thin to 0.006–0.009° along one axis while the phases err up to 0.1° along
+/// it: 0.30 of them hold the truth without the scatter term.
 /// The self-check, judging each direction in the regions' own metric, must warn, and
 /// with the term carried the regions must hold 0.90–0.99. ~10 s.
 #[test]

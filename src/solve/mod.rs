@@ -31,7 +31,10 @@ pub struct PhaseSolution {
 /// An answer whose residuals' RMS exceeds this is implausible for tracked skin markers
 /// (they sit at 0.1–0.3 mm RMS on this rig's data): the swarm has stopped in a local
 /// minimum. Seen once in 9 360 phases of a 10-minute live run (F = 744 mm², θ 5.5°
-/// instead of 7.3°).
+/// instead of 7.3°). So is a swarm whose own answer exceeds it even where the
+/// refinement brought it under: a swarm collapsed on its cube's face (F = 7 431 mm²,
+/// 17.6 mm RMS, one component at π) hands the refinement a start it cannot converge
+/// from in its iterations (it stopped at 0.31 mm RMS, F nine times the phase's minimum).
 pub const RESTART_RMS_MM: f64 = 1.0;
 /// Swarm runs after the first, at most; the lowest refined F wins.
 pub const MAX_RESTARTS: u32 = 3;
@@ -99,8 +102,9 @@ pub fn residual_rms(
 }
 
 /// Runs the swarm again on other random draws (the seed varied per restart, the phase
-/// key kept) while the answer is implausible, up to [`MAX_RESTARTS`] times, and keeps
-/// the lowest refined F. Deterministic; the same on every backend (the GPU's first
+/// key kept) while the answer is implausible — the refined residuals, or the swarm's
+/// own before refinement, above [`RESTART_RMS_MM`] RMS — up to [`MAX_RESTARTS`] times,
+/// and keeps the lowest refined F. Deterministic; the same on every backend (the GPU's first
 /// answer is restarted here, on the CPU).
 pub fn restart_if_implausible(
     config: &SolverConfig,
@@ -110,7 +114,15 @@ pub fn restart_if_implausible(
 ) -> PhaseSolution {
     let mut best = first;
     let mut runs = 0;
-    while runs < MAX_RESTARTS && residual_rms(config, &best, markers) > RESTART_RMS_MM {
+    let implausible = |s: &PhaseSolution| {
+        let swarm = PhaseSolution {
+            fitness: s.fitness_swarm,
+            ..s.clone()
+        };
+        residual_rms(config, s, markers) > RESTART_RMS_MM
+            || residual_rms(config, &swarm, markers) > RESTART_RMS_MM
+    };
+    while runs < MAX_RESTARTS && implausible(&best) {
         runs += 1;
         let problem = fitness::swarm_problem(markers, config.fitness);
         let seed = config.seed ^ runs.wrapping_mul(0x9E37_79B9);

@@ -24,10 +24,20 @@ pub struct Refined {
 }
 
 fn project(mode: RotationMode, p: &mut [f64]) {
-    if mode == RotationMode::Paper {
-        let (lo, hi) = bounds(mode);
-        for (d, x) in p.iter_mut().enumerate() {
-            *x = x.clamp(lo[d] as f64, hi[d] as f64);
+    match mode {
+        RotationMode::Paper => {
+            let (lo, hi) = bounds(mode);
+            for (d, x) in p.iter_mut().enumerate() {
+                *x = x.clamp(lo[d] as f64, hi[d] as f64);
+            }
+        }
+        // The same rotation with its angle in [0, π], for the start and every step: a
+        // start on the swarm's cube face (an angle up to π√3) would otherwise wander on
+        // to rotation vectors tens of radians long, where the steps shrink and the
+        // iterations run out (tests/pipeline.rs, the cube-face test).
+        RotationMode::Unit => {
+            let c = crate::solve::canonical(mode, p.to_vec());
+            p.copy_from_slice(&c);
         }
     }
 }
@@ -162,7 +172,7 @@ pub fn refine(
         RotationMode::Unit => lm(
             p,
             |x, out| residuals(mode, fitness, x, markers, out),
-            |_| {},
+            |x| project(mode, x),
         ),
         RotationMode::Paper => refine_paper(fitness, &p, markers),
     }
