@@ -5,6 +5,9 @@ pub mod fitness;
 pub mod pso;
 pub mod refine;
 
+#[cfg(test)]
+mod solve_tests;
+
 use serde::Serialize;
 
 pub use fitness::{FitnessMode, MarkerObservation};

@@ -34,7 +34,7 @@ fn project(mode: RotationMode, p: &mut [f64]) {
         // The same rotation with its angle in [0, π], for the start and every step: a
         // start on the swarm's cube face (an angle up to π√3) would otherwise wander on
         // to rotation vectors tens of radians long, where the steps shrink and the
-        // iterations run out (tests/pipeline.rs, the cube-face test).
+        // iterations run out (src/solve/solve_tests.rs).
         RotationMode::Unit => {
             let c = crate::solve::canonical(mode, p.to_vec());
             p.copy_from_slice(&c);
