@@ -439,8 +439,9 @@ pub fn uncertainty(
 /// phase's residuals cannot see"): over every three consecutive solved phases of a
 /// breath, the second difference of their rotations, `d = log(R₊Rᵀ) − log(R R₋ᵀ)`,
 /// holds each phase's error (`e₊ − 2e + e₋`) and a breath's curvature (0.015° for 3° at
-/// 90 phases a breath, against errors of tenths of a degree). Its mean outer product
-/// against the claimed `C₊ + 4C + C₋` is the self-check; what exceeds the claim, a sixth
+/// 90 phases a breath, against errors of tenths of a degree). Each `d` whitened by its
+/// claimed `C₊ + 4C + C₋`, their mean outer product's largest eigenvalue is the
+/// self-check; what the mean `d dᵀ` exceeds the mean claim by, a sixth
 /// of it made positive semi-definite, is noise common to a phase's frames that the
 /// phase's rotation absorbed (the tracker's orientation error of a frame turns all its
 /// markers at once), added to every phase's covariance.
