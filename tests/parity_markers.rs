@@ -74,6 +74,26 @@ fn run(k: &MarkerKernel, ctx: &GpuContext, frames: &[&GrayImage], p: &MarkerPara
     k.detect(ctx, frames, p).expect("gpu markers")
 }
 
+/// Every `step`-th frame of a simulated dataset, decoded.
+fn dataset_frames(ds: &sonocal::Dataset, step: usize) -> Vec<std::sync::Arc<GrayImage>> {
+    ds.frames
+        .iter()
+        .step_by(step)
+        .map(|f| sonocal::io::dataset::load_frame(ds, f).expect("frame"))
+        .collect()
+}
+
+/// [`check`], printed: the detections found and the largest centre difference.
+fn checked(name: &str, frames: &[&GrayImage], p: &MarkerParams, gpu: &MarkerBatch) -> usize {
+    let worst = check(name, frames, p, gpu);
+    let found: usize = gpu.detections.iter().map(Vec::len).sum();
+    eprintln!(
+        "{name}: {} frames, {found} detections, largest centre difference {worst:.2e} px",
+        frames.len()
+    );
+    found
+}
+
 #[test]
 fn markers_equal_cpu_on_a_simulated_cycle() {
     let Some(ctx) = common::gpu() else { return };
@@ -82,11 +102,7 @@ fn markers_equal_cpu_on_a_simulated_cycle() {
         &sonocal::sim::SimConfig::new(sonocal::sim::Fidelity::Realistic, 1, 4),
         &|| {},
     );
-    let imgs: Vec<std::sync::Arc<GrayImage>> = ds
-        .frames
-        .iter()
-        .map(|f| sonocal::io::dataset::load_frame(&ds, f).expect("frame"))
-        .collect();
+    let imgs = dataset_frames(&ds, 1);
     let frames: Vec<&GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
     let p = MarkerParams::new(1.0, ds.meta.image.mm_per_px, 4);
     let before = ctx.submissions();
@@ -102,12 +118,7 @@ fn markers_equal_cpu_on_a_simulated_cycle() {
         "no simulated frame overflows: {:?}",
         batch.on_cpu
     );
-    let worst = check("simulated", &frames, &p, &batch);
-    let found: usize = batch.detections.iter().map(Vec::len).sum();
-    eprintln!(
-        "{} frames, {found} markers, largest centre difference {worst:.2e} px",
-        frames.len()
-    );
+    let found = checked("simulated", &frames, &p, &batch);
     assert!(
         found >= 3 * frames.len(),
         "the simulated frames show their markers"
@@ -134,21 +145,11 @@ fn markers_equal_cpu_on_real_tissue() {
         sonocal::io::recordings::read_tissue(&tissue).expect("tissue"),
     ));
     let ds = sonocal::sim::simulate(&cfg, &|| {});
-    let imgs: Vec<std::sync::Arc<GrayImage>> = ds
-        .frames
-        .iter()
-        .step_by(6)
-        .map(|f| sonocal::io::dataset::load_frame(&ds, f).expect("frame"))
-        .collect();
+    let imgs = dataset_frames(&ds, 6);
     let frames: Vec<&GrayImage> = imgs.iter().map(|a| a.as_ref()).collect();
     let p = MarkerParams::of(&ds.meta, 4);
     let batch = run(&k, &ctx, &frames, &p);
-    let worst = check("tissue", &frames, &p, &batch);
-    let found: usize = batch.detections.iter().map(Vec::len).sum();
-    eprintln!(
-        "{} tissue frames, {found} candidates, largest centre difference {worst:.2e} px",
-        frames.len()
-    );
+    let found = checked("tissue", &frames, &p, &batch);
     assert!(
         found >= 4 * frames.len(),
         "the tissue frames show candidates"

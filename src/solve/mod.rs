@@ -97,11 +97,16 @@ pub fn residual_rms(
     solution: &PhaseSolution,
     markers: &[MarkerObservation],
 ) -> f64 {
+    rms_of(config, solution.fitness, markers)
+}
+
+/// RMS of the residual components whose squares sum to `f`, mm.
+fn rms_of(config: &SolverConfig, f: f64, markers: &[MarkerObservation]) -> f64 {
     let n: usize = markers
         .iter()
         .map(|m| m.mask(config.fitness).iter().filter(|k| **k).count())
         .sum();
-    (solution.fitness / n.max(1) as f64).sqrt()
+    (f / n.max(1) as f64).sqrt()
 }
 
 /// Runs the swarm again on other random draws (the seed varied per restart, the phase
@@ -118,12 +123,7 @@ pub fn restart_if_implausible(
     let mut best = first;
     let mut runs = 0;
     let implausible = |s: &PhaseSolution| {
-        let swarm = PhaseSolution {
-            fitness: s.fitness_swarm,
-            ..s.clone()
-        };
-        residual_rms(config, s, markers) > RESTART_RMS_MM
-            || residual_rms(config, &swarm, markers) > RESTART_RMS_MM
+        rms_of(config, s.fitness.max(s.fitness_swarm), markers) > RESTART_RMS_MM
     };
     while runs < MAX_RESTARTS && implausible(&best) {
         runs += 1;
