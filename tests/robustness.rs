@@ -11,10 +11,33 @@ use common::image;
 use proptest::prelude::*;
 use sonocal::dataset::DatasetMeta;
 use sonocal::detect::markers::{
-    detect_markers, paper_orb_markers, streak_response, MarkerParams, StreakBoxes,
+    detect_markers, paper_orb_markers, reference_candidates, streak_peaks, streak_response,
+    threshold_from_histogram, MarkerParams, Peak, StreakBoxes,
 };
 use sonocal::detect::{fast, orb};
 use sonocal::io::dataset::{meta_json, parse_frames, parse_meta, parse_poses};
+
+/// Streak peaks the slow way: every candidate of the whole `i64` map, sorted with a
+/// stable sort, each kept unless a kept one's window (in `f64`) holds it.
+fn peaks_the_slow_way(img: &sonocal::GrayImage, p: &MarkerParams, limit: usize) -> Vec<Peak> {
+    let b = StreakBoxes::of(p);
+    let den = b.denominator();
+    let mut c = reference_candidates(img, &b, |h| {
+        threshold_from_histogram(h, p.min_contrast) * den
+    });
+    c.sort_by(|a, q| q.response.cmp(&a.response).then((a.y, a.x).cmp(&(q.y, q.x))));
+    let mut kept: Vec<Peak> = Vec::new();
+    for c in c {
+        if kept.len() < limit
+            && kept
+                .iter()
+                .all(|q| !b.within(c.x as f64 - q.x as f64, c.y as f64 - q.y as f64))
+        {
+            kept.push(c);
+        }
+    }
+    kept
+}
 
 fn sorted(mut v: Vec<fast::Corner>) -> Vec<fast::Corner> {
     v.sort_by_key(|c| (c.y, c.x));
@@ -38,6 +61,18 @@ proptest! {
         let m = detect_markers(&img, &MarkerParams::new(1.0, [0.1148, 0.1148], 4));
         prop_assert!(m.len() <= 4 && m.iter().all(|d| d.u.is_finite() && d.v.is_finite()));
         prop_assert!(paper_orb_markers(&img, 4, 20.0).len() <= 4);
+    }
+
+    /// The one-sweep candidates (`i32` lanes, doubled box sums, the binned histogram
+    /// with its reciprocal) and the binned suppression against the whole map and the
+    /// plain greedy loop: the same peaks in the same order, for boxes from the smallest
+    /// to ones too large for the lanes.
+    #[test]
+    fn streak_peaks_equal_the_slow_way(w in 20usize..200, h in 12usize..150, seed in any::<u64>(), r in 0.5f64..40.0, limit in 1usize..80, contrast in 0u32..40) {
+        let img = image(w, h, seed, seed % 3 == 0);
+        let mut p = MarkerParams::new(r * 0.1148, [0.1148, 0.1148 * (0.7 + (seed % 7) as f64 * 0.1)], 4);
+        p.min_contrast = contrast;
+        prop_assert_eq!(streak_peaks(&img, &p, limit), peaks_the_slow_way(&img, &p, limit));
     }
 
     /// The streak response (running sums) against its definition: box sums pixel by pixel.
@@ -93,6 +128,21 @@ proptest! {
             let _ = parse_poses(Path::new("poses.csv"), &t);
             let _ = parse_frames(Path::new(env!("CARGO_MANIFEST_DIR")), Path::new("frames.csv"), &t);
         }
+    }
+}
+
+/// Boxes whose sums overflow `i32` lanes (a 128-pixel ball) take the whole map's path,
+/// and agree with it; a frame's worth of pixels at the family's ball size too.
+#[test]
+fn streak_peaks_equal_the_slow_way_on_large_boxes_and_frames() {
+    for (w, h, r, seed) in [(700, 300, 128.0, 3), (640, 480, 8.71, 5), (641, 479, 8.2, 6)] {
+        let img = image(w, h, seed, false);
+        let p = MarkerParams::new(r * 0.1148, [0.1148, 0.1148], 16);
+        assert_eq!(
+            streak_peaks(&img, &p, 256),
+            peaks_the_slow_way(&img, &p, 256),
+            "{w}×{h}, radius {r} px"
+        );
     }
 }
 

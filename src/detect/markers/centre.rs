@@ -226,22 +226,24 @@ pub(super) fn refine(
     column_sums(img, x as i64, win, &mut prof);
     let (a0, b0, _, _) = cap_run(&prof, box0, box1, gap)?;
     let reach = rw.reach as i64;
-    let band = |c: i64, a: usize, b: usize| -> i64 {
-        (a..=b)
-            .map(|r| {
-                (-1..=1)
-                    .map(|dx| px(c + dx, win.top + r as i64))
-                    .sum::<i64>()
-            })
-            .sum()
+    // Each column's sum over rows `rows`, for the columns `from..from + n` (clamped at
+    // the image's edges as `px` is).
+    let col_sums = |rows: std::ops::RangeInclusive<i64>, from: i64, n: usize| -> Vec<i64> {
+        (from..from + n as i64)
+            .map(|c| rows.clone().map(|r| px(c, r)).sum())
+            .collect()
     };
-    let mut xc = x as i64 - reach;
+    // The brightest band of three columns over the cap's rows, within `reach` of `x`.
+    let cap_rows = (win.top + a0 as i64)..=(win.top + b0 as i64);
+    let first = x as i64 - reach;
+    let sums = col_sums(cap_rows, first - 1, 2 * rw.reach + 3);
+    let mut xc = first;
     let mut best = i64::MIN;
-    for c in x as i64 - reach..=x as i64 + reach {
-        let s = band(c, a0, b0);
+    for (i, three) in sums.windows(3).enumerate() {
+        let s = three[0] + three[1] + three[2];
         if s > best {
             best = s;
-            xc = c;
+            xc = first + i as i64;
         }
     }
     column_sums(img, xc, win, &mut prof);
@@ -249,7 +251,16 @@ pub(super) fn refine(
     let v = win.top as f64 + echo_row(&prof, a, b, reverb_period_px(p), bg + peak) + rv;
 
     let rows = (win.top + a as i64)..=(win.top + b as i64);
-    let col = |c: i64| -> i64 { rows.clone().map(|r| px(c, r)).sum() };
+    // The centroid's window stays within a radius of the echo's column (the columns the
+    // rounds can reach are summed once; any beyond, summed when asked).
+    let span = reach + ru.ceil() as i64 + 1;
+    let cached = col_sums(rows.clone(), xc - span, 2 * span as usize + 1);
+    let col = |c: i64| -> i64 {
+        match cached.get((c - (xc - span)) as usize) {
+            Some(&v) if c >= xc - span => v,
+            _ => rows.clone().map(|r| px(c, r)).sum(),
+        }
+    };
     let near: Vec<i64> = (xc - reach..=xc + reach).map(col).collect();
     let floor = near.iter().copied().min().unwrap_or(0);
     let peak = near.iter().copied().max().unwrap_or(0);

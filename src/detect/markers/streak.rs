@@ -78,7 +78,10 @@ impl StreakBoxes {
     /// weaker peak further up is kept: an echo above a brighter structure (a tail, a
     /// tissue layer) is not lost to it.
     pub fn hides(&self, q: &Peak, c: &Peak) -> bool {
-        self.within(c.x as f64 - q.x as f64, c.y as f64 - q.y as f64)
+        // `within` on whole pixels, in integers.
+        c.x.abs_diff(q.x) <= self.sep_x
+            && c.y + self.tall >= q.y
+            && c.y <= q.y + self.sep_y
     }
 
     /// Whether an offset `(du, dv)` from a stronger peak or centre lies in its window:
@@ -218,12 +221,58 @@ pub struct Peak {
 pub fn streak_peaks<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams, limit: usize) -> Vec<Peak> {
     let img: GrayView<'_> = img.into();
     let b = StreakBoxes::of(p);
-    let w = img.width;
-    let resp = streak_response(img, &b);
     let den = b.denominator();
-    let thr = threshold_from_histogram(&response_histogram(&resp, den), p.min_contrast) * den;
-    let mut cands: Vec<Peak> = resp
-        .iter()
+    let threshold = |hist: &[u32]| threshold_from_histogram(hist, p.min_contrast) * den;
+    let mut cands = if super::sweep::fits_i32(&b, img.width) {
+        super::sweep::candidates(img, &b, threshold)
+    } else {
+        reference_candidates(img, &b, threshold)
+    };
+    // Box tops are distinct, so this order is total and an unstable sort gives it.
+    cands.sort_unstable_by_key(|c| (std::cmp::Reverse(c.response), c.y, c.x));
+    suppress(&b, cands, limit)
+}
+
+/// Greedy suppression of candidates sorted strongest first: each kept unless a kept one
+/// [`StreakBoxes::hides`] it, at most `limit`. The kept are filed by column in bins
+/// `sep_x + 1` wide, so a candidate is compared with those of its own bin and the two
+/// beside it only (no other can be within `sep_x` columns).
+fn suppress(b: &StreakBoxes, cands: Vec<Peak>, limit: usize) -> Vec<Peak> {
+    let bin = |x: usize| x / (b.sep_x + 1);
+    let mut bins: Vec<Vec<Peak>> = Vec::new();
+    let mut peaks: Vec<Peak> = Vec::new();
+    for c in cands {
+        if peaks.len() >= limit {
+            break;
+        }
+        let k = bin(c.x);
+        let near = k.saturating_sub(1)..=k + 1;
+        let hidden = near
+            .filter_map(|j| bins.get(j))
+            .any(|kept| kept.iter().any(|q| b.hides(q, &c)));
+        if !hidden {
+            if bins.len() <= k {
+                bins.resize(k + 1, Vec::new());
+            }
+            bins[k].push(c);
+            peaks.push(c);
+        }
+    }
+    peaks
+}
+
+/// The candidates from [`streak_response`]'s whole map: for boxes too large for the
+/// sweep's `i32` lanes, and the reference the sweep is tested against.
+pub fn reference_candidates<'a>(
+    img: impl Into<GrayView<'a>>,
+    b: &StreakBoxes,
+    threshold: impl FnOnce(&[u32]) -> i64,
+) -> Vec<Peak> {
+    let img: GrayView<'_> = img.into();
+    let w = img.width;
+    let resp = streak_response(img, b);
+    let thr = threshold(&response_histogram(&resp, b.denominator()));
+    resp.iter()
         .enumerate()
         .filter(|(_, &r)| r > thr)
         .map(|(i, &r)| Peak {
@@ -231,22 +280,7 @@ pub fn streak_peaks<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams, limit: u
             x: i % w,
             y: i / w,
         })
-        .collect();
-    cands.sort_by(|a, b| {
-        b.response
-            .cmp(&a.response)
-            .then((a.y, a.x).cmp(&(b.y, b.x)))
-    });
-    let mut peaks: Vec<Peak> = Vec::new();
-    for c in cands {
-        if peaks.len() >= limit {
-            break;
-        }
-        if peaks.iter().all(|q| !b.hides(q, &c)) {
-            peaks.push(c);
-        }
-    }
-    peaks
+        .collect()
 }
 
 /// How many streak peaks are refined for `max_markers` markers: four each, at most
