@@ -6,7 +6,8 @@
 //! list (and its own folder's `mod.rs` says what it may use):
 //!
 //! - foundations: [`geometry`] (frames, eq. 1–6, quaternions), [`image`], [`rng`],
-//!   [`par`] (the one way the crate uses cores), [`error`], [`interrupt`];
+//!   [`par`] (the one way the crate uses cores), [`stopwatch`] (the stage clock),
+//!   [`error`], [`interrupt`];
 //! - the input in memory: [`recording`] (a dataset), [`sim`] (the simulated phantom);
 //! - one frame: [`detect`] (the marker detector, OpenCV-exact ORB); one phase: [`solve`]
 //!   (swarm + Levenberg–Marquardt); the same on a GPU: [`gpu`] (`shaders/`), held to the
@@ -41,6 +42,7 @@ pub mod report;
 pub mod rng;
 pub mod sim;
 pub mod solve;
+pub mod stopwatch;
 pub mod temporal;
 
 // The paths of the flat layout before issue #13, kept so that moving a file breaks no

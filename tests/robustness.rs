@@ -25,7 +25,11 @@ fn peaks_the_slow_way(img: &sonocal::GrayImage, p: &MarkerParams, limit: usize) 
     let mut c = reference_candidates(img, &b, |h| {
         threshold_from_histogram(h, p.min_contrast) * den
     });
-    c.sort_by(|a, q| q.response.cmp(&a.response).then((a.y, a.x).cmp(&(q.y, q.x))));
+    c.sort_by(|a, q| {
+        q.response
+            .cmp(&a.response)
+            .then((a.y, a.x).cmp(&(q.y, q.x)))
+    });
     let mut kept: Vec<Peak> = Vec::new();
     for c in c {
         if kept.len() < limit
@@ -135,7 +139,11 @@ proptest! {
 /// and agree with it; a frame's worth of pixels at the family's ball size too.
 #[test]
 fn streak_peaks_equal_the_slow_way_on_large_boxes_and_frames() {
-    for (w, h, r, seed) in [(700, 300, 128.0, 3), (640, 480, 8.71, 5), (641, 479, 8.2, 6)] {
+    for (w, h, r, seed) in [
+        (700, 300, 128.0, 3),
+        (640, 480, 8.71, 5),
+        (641, 479, 8.2, 6),
+    ] {
         let img = image(w, h, seed, false);
         let p = MarkerParams::new(r * 0.1148, [0.1148, 0.1148], 16);
         assert_eq!(

@@ -199,6 +199,5 @@ pub fn finish_swarm(
     obs: &[MarkerObservation],
     swarm: &solve::pso::SwarmResult,
 ) -> PhaseSolution {
-    let first = solve::finish(solver, swarm, obs);
-    solve::restart_if_implausible(solver, key, obs, first)
+    solve::refined(solver, key, obs, swarm)
 }

@@ -84,9 +84,24 @@ pub fn select_curve(
     sorted.sort_by(|&a, &b| along[a].total_cmp(&along[b]));
     let known_at = |i: usize, j: usize| known[i * n - i * (i + 1) / 2 + (j - i - 1)];
     let mut sets: Vec<Fitting> = Vec::new();
+    // Squared distances first: a pair clearly outside the tolerance (by more than
+    // rounding) is refused without the exact distance, which decides the rest.
+    let sq_mm = |a: &Detection, b: &Detection| {
+        let (du, dv) = ((a.u - b.u) * ku, (a.v - b.v) * kv);
+        du * du + dv * dv
+    };
     let fits = |order: &[usize], c: usize| {
         order.iter().enumerate().all(|(m, &o)| {
-            (mm(&dets[o], &dets[c]) - known_at(m, order.len())).abs() <= SPACING_TOLERANCE_MM
+            let k = known_at(m, order.len());
+            let d2 = sq_mm(&dets[o], &dets[c]);
+            let (lo, hi) = (
+                (k - SPACING_TOLERANCE_MM).max(0.0),
+                k + SPACING_TOLERANCE_MM,
+            );
+            if d2 < lo * lo * (1.0 - 1e-9) || d2 > hi * hi * (1.0 + 1e-9) {
+                return false;
+            }
+            (mm(&dets[o], &dets[c]) - k).abs() <= SPACING_TOLERANCE_MM
         })
     };
     increasing_subsets(&sorted, n, fits, |order| {

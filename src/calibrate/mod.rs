@@ -40,6 +40,7 @@ use crate::geometry::{bracket_to_breast, breast_rotation};
 use crate::io::dataset::load_frame;
 use crate::recording::Dataset;
 use crate::solve::{self, MarkerObservation};
+use crate::stopwatch;
 use estimate::Estimated;
 
 /// Detects the markers of every frame (on all cores), reading each frame's pixels once.
@@ -243,19 +244,43 @@ pub fn solve_phased(
     let fpc = ds.meta.frames_per_cycle;
     let mut phases = group_phases(phasing);
     let solver = config.solver();
-    let solutions = crate::par::map(&phases, |p| {
-        let solution = solve::solve(
-            &solver,
-            p.cycle * fpc + p.phase,
-            &observations(ds, frames, p.frames),
-        );
-        progress();
-        solution
+    let obs = chain(ds, frames, &phases);
+    let keyed: Vec<(u32, &[MarkerObservation])> = phases
+        .iter()
+        .zip(&obs)
+        .map(|(p, o)| (p.cycle * fpc + p.phase, o.as_slice()))
+        .collect();
+    let swarms = stopwatch::stage("swarm", || {
+        crate::par::map(&keyed, |&(key, o)| {
+            (!o.is_empty()).then(|| solve::swarm(&solver, key, o))
+        })
+    });
+    let solutions = stopwatch::stage("refinement", || {
+        crate::par::map(
+            &keyed.iter().zip(&swarms).collect::<Vec<_>>(),
+            |&(&(key, o), sw)| {
+                let solution = sw.as_ref().map(|sw| solve::refined(&solver, key, o, sw));
+                progress();
+                solution
+            },
+        )
     });
     for (p, s) in phases.iter_mut().zip(solutions) {
         p.solution = s;
     }
     phases
+}
+
+/// Every phase's markers carried through the chain into the breast frame (the solver's
+/// observations), on all cores.
+fn chain(
+    ds: &Dataset,
+    frames: &[FrameMarkers],
+    phases: &[PhaseResult],
+) -> Vec<Vec<MarkerObservation>> {
+    stopwatch::stage("chain", || {
+        crate::par::map(phases, |p| observations(ds, frames, p.frames))
+    })
 }
 
 /// [`solve_phases`] with the swarm on the chosen backend. A GPU error falls back to the
@@ -289,10 +314,7 @@ pub fn solve_phased_on(
     let fpc = ds.meta.frames_per_cycle;
     let mut phases = group_phases(phasing);
     let solver = config.solver();
-    let obs: Vec<Vec<MarkerObservation>> = phases
-        .iter()
-        .map(|p| observations(ds, frames, p.frames))
-        .collect();
+    let obs = chain(ds, frames, &phases);
     let work: Vec<usize> = (0..phases.len()).filter(|&i| !obs[i].is_empty()).collect();
     let problems: Vec<(u32, crate::solve::fitness::SwarmProblem)> = work
         .iter()
@@ -303,15 +325,25 @@ pub fn solve_phased_on(
             )
         })
         .collect();
-    match kernels
-        .swarm
-        .run(ctx, config.rotation, &config.swarm, solver.seed, &problems)
-    {
+    match stopwatch::stage("swarm", || {
+        kernels
+            .swarm
+            .run(ctx, config.rotation, &config.swarm, solver.seed, &problems)
+    }) {
         Ok(results) => {
-            for (&i, r) in work.iter().zip(&results) {
-                let key = phases[i].cycle * fpc + phases[i].phase;
-                phases[i].solution = Some(backend::finish_swarm(&solver, key, &obs[i], r));
-                progress();
+            let done = stopwatch::stage("refinement", || {
+                crate::par::map(
+                    &work.iter().zip(&results).collect::<Vec<_>>(),
+                    |&(&i, r)| {
+                        let key = phases[i].cycle * fpc + phases[i].phase;
+                        let s = backend::finish_swarm(&solver, key, &obs[i], r);
+                        progress();
+                        s
+                    },
+                )
+            });
+            for (&i, s) in work.iter().zip(done) {
+                phases[i].solution = Some(s);
             }
             (
                 phases,
@@ -363,7 +395,9 @@ pub fn calibrate_on(
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
     let nop = || {};
-    let detections = detect_frames_on(ds, config, backend, progress.frame.unwrap_or(&nop))?;
+    let detections = stopwatch::stage("markers", || {
+        detect_frames_on(ds, config, backend, progress.frame.unwrap_or(&nop))
+    })?;
     calibrate_detected_on(ds, config, &detections, backend, progress)
 }
 
@@ -375,11 +409,16 @@ pub fn recalibrate(
     backend: Backend<'_>,
 ) -> Result<(Vec<PhaseResult>, BackendUsed)> {
     let nop = || {};
-    let d = detect_frames_on(ds, config, backend, &nop)?;
-    let mut frames = assign_identities(ds, &d.frames, config.detector)?;
-    let (mut phases, solved_by) = solve_phases_on(ds, &frames, config, backend, &nop);
+    let d = stopwatch::stage("markers", || detect_frames_on(ds, config, backend, &nop))?;
+    let mut frames = stopwatch::stage("identities", || {
+        assign_identities(ds, &d.frames, config.detector)
+    })?;
+    let phasing = stopwatch::stage("phasing", || breathing::phasing(ds, &frames));
+    let (mut phases, solved_by) = solve_phased_on(ds, &frames, &phasing, config, backend, &nop);
     let mut warnings = Vec::new();
-    estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
+    stopwatch::stage("estimation", || {
+        estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings)
+    });
     Ok((phases, d.backend.then(&solved_by)))
 }
 
@@ -393,8 +432,10 @@ pub fn calibrate_detected_on(
     progress: &Progress<'_>,
 ) -> Result<Calibration> {
     let nop = || {};
-    let mut frames = assign_identities(ds, &detections.frames, config.detector)?;
-    let phasing = breathing::phasing(ds, &frames);
+    let mut frames = stopwatch::stage("identities", || {
+        assign_identities(ds, &detections.frames, config.detector)
+    })?;
+    let phasing = stopwatch::stage("phasing", || breathing::phasing(ds, &frames));
     if phasing.groups.is_empty() && !frames.is_empty() {
         return Err(crate::error::Error::Invalid(format!(
             "breathing.phase {:?}: no whole breath was found in either curve, so no frame has a phase ({})",
@@ -422,7 +463,9 @@ pub fn calibrate_detected_on(
             ));
         }
     }
-    let applied = estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings);
+    let applied = stopwatch::stage("estimation", || {
+        estimate_and_apply(ds, &mut frames, &mut phases, config, &mut warnings)
+    });
     let shared = applied.as_ref().map(|a| uncertainty::Shared {
         linear: a
             .covariance
@@ -431,14 +474,16 @@ pub fn calibrate_detected_on(
         lag_spread: &a.lag_spread,
     });
     let uncertainty = (config.detector == Detector::Markers).then(|| {
-        uncertainty::uncertainty(
-            ds,
-            &frames,
-            &phases,
-            config.rotation,
-            config.fitness,
-            shared,
-        )
+        stopwatch::stage("uncertainty", || {
+            uncertainty::uncertainty(
+                ds,
+                &frames,
+                &phases,
+                config.rotation,
+                config.fitness,
+                shared,
+            )
+        })
     });
     if let Some(u) = &uncertainty {
         warnings.extend(u.warnings.iter().cloned());
@@ -455,8 +500,12 @@ pub fn calibrate_detected_on(
             }
         }
     }
-    let evaluation = evaluate_with_intervals(ds, &frames, &phases, config.rotation);
-    let truth = evaluate_truth(ds, &frames, &phases, config.rotation, uncertainty.as_ref());
+    let evaluation = stopwatch::stage("evaluation", || {
+        evaluate_with_intervals(ds, &frames, &phases, config.rotation)
+    });
+    let truth = stopwatch::stage("truth", || {
+        evaluate_truth(ds, &frames, &phases, config.rotation, uncertainty.as_ref())
+    });
     let mut cal = Calibration {
         config: *config,
         frames,
@@ -470,6 +519,8 @@ pub fn calibrate_detected_on(
         verdict: verdict::Verdict::unjudged(),
         phasing,
     };
-    cal.verdict = verdict::verdict(ds, &cal, Some(&detections.frames));
+    cal.verdict = stopwatch::stage("verdict", || {
+        verdict::verdict(ds, &cal, Some(&detections.frames))
+    });
     Ok(cal)
 }

@@ -75,20 +75,35 @@ pub fn solve(
     if markers.is_empty() {
         return None;
     }
+    let swarm = swarm(config, phase_key, markers);
+    Some(refined(config, phase_key, markers, &swarm))
+}
+
+/// The swarm's answer for one phase (the first half of [`solve`]).
+pub fn swarm(
+    config: &SolverConfig,
+    phase_key: u32,
+    markers: &[MarkerObservation],
+) -> pso::SwarmResult {
     let problem = fitness::swarm_problem(markers, config.fitness);
-    let swarm = pso::solve_phase(
+    pso::solve_phase(
         config.rotation,
         &problem,
         &config.swarm,
         config.seed,
         phase_key,
-    );
-    Some(restart_if_implausible(
-        config,
-        phase_key,
-        markers,
-        finish(config, &swarm, markers),
-    ))
+    )
+}
+
+/// The second half of [`solve`]: the swarm's answer refined, and the phase solved again
+/// from fresh seeds when it is implausible.
+pub fn refined(
+    config: &SolverConfig,
+    phase_key: u32,
+    markers: &[MarkerObservation],
+    swarm: &pso::SwarmResult,
+) -> PhaseSolution {
+    restart_if_implausible(config, phase_key, markers, finish(config, swarm, markers))
 }
 
 /// RMS of the fitness's residual components, mm.
@@ -109,10 +124,14 @@ fn rms_of(config: &SolverConfig, f: f64, markers: &[MarkerObservation]) -> f64 {
     (f / n.max(1) as f64).sqrt()
 }
 
+/// Two refined F within this share of each other are one minimum, reached twice.
+pub const SAME_MINIMUM_REL: f64 = 1e-9;
+
 /// Runs the swarm again on other random draws (the seed varied per restart, the phase
 /// key kept) while the answer is implausible — the refined residuals, or the swarm's
 /// own before refinement, above [`RESTART_RMS_MM`] RMS — up to [`MAX_RESTARTS`] times,
-/// and keeps the lowest refined F. Deterministic; the same on every backend (the GPU's first
+/// and keeps the lowest refined F (a plausible answer at the best's minimum, within
+/// [`SAME_MINIMUM_REL`], before an implausible one). Deterministic; the same on every backend (the GPU's first
 /// answer is restarted here, on the CPU).
 pub fn restart_if_implausible(
     config: &SolverConfig,
@@ -131,7 +150,11 @@ pub fn restart_if_implausible(
         let seed = config.seed ^ runs.wrapping_mul(0x9E37_79B9);
         let swarm = pso::solve_phase(config.rotation, &problem, &config.swarm, seed, phase_key);
         let s = finish(config, &swarm, markers);
-        if s.fitness < best.fitness {
+        // A plausible answer at the same minimum (F within rounding of the best's: the
+        // refinement took an implausible swarm there too) is taken, and ends the
+        // restarts: which of two equal minima is "lower" is rounding's choice.
+        let same_minimum = s.fitness <= best.fitness * (1.0 + SAME_MINIMUM_REL);
+        if s.fitness < best.fitness || (same_minimum && implausible(&best) && !implausible(&s)) {
             best = s;
         }
     }

@@ -8,8 +8,6 @@
 //! [`refine`]). Stops when the step or the relative decrease falls below 1e-14, or after
 //! [`LM_MAX_ITER`] iterations.
 
-use nalgebra::{DMatrix, DVector};
-
 use crate::geometry::{paper_matrix, RotationMode};
 use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
 use crate::solve::pso::bounds;
@@ -169,16 +167,128 @@ pub fn refine(
     let mut p = start[..dims].to_vec();
     project(mode, &mut p);
     match mode {
-        RotationMode::Unit => lm(
-            p,
-            |x, out| residuals(mode, fitness, x, markers, out),
-            |x| project(mode, x),
-        ),
+        RotationMode::Unit => {
+            if fitness == FitnessMode::Full {
+                if let Some(r) = closed_form(&p, markers) {
+                    return r;
+                }
+            }
+            lm(
+                p,
+                |x, out| residuals(mode, fitness, x, markers, out),
+                |x| project(mode, x),
+            )
+        }
         RotationMode::Paper => refine_paper(fitness, &p, markers),
     }
 }
 
-/// Levenberg–Marquardt on `residual(x)` with every trial projected by `project`.
+/// The largest eigenvalue of Horn's matrix must lead the next by this share of it for the
+/// closed form to be taken (below, the rotation is not fixed by the markers: a degenerate
+/// set, all along one line through the centre, and the iterative search decides).
+const CLOSED_FORM_GAP: f64 = 1e-9;
+
+/// `unit` mode with the full fitness: `Σ |R q − b|²` over every marker is least at the
+/// rotation Horn's closed form gives (Horn 1987, "Closed-form solution of absolute
+/// orientation using unit quaternions"; no translation here: the rotation is about the
+/// breast frame's origin): the unit quaternion of `N(Σ q bᵀ)`'s largest eigenvalue. The
+/// exact minimum, in one pass over the markers; `None` when it is not unique
+/// ([`CLOSED_FORM_GAP`]). The start is kept if its F is lower (rounding: the two are one
+/// minimum), so that refinement never worsens its start. `iterations` is 1.
+fn closed_form(start: &[f64], markers: &[MarkerObservation]) -> Option<Refined> {
+    use nalgebra::{Matrix3, Matrix4, Quaternion, SymmetricEigen, UnitQuaternion};
+    if markers.is_empty() {
+        return None;
+    }
+    let mut h = Matrix3::<f64>::zeros();
+    for m in markers {
+        h += m.q * m.b.transpose();
+    }
+    let s = |i: usize, j: usize| h[(i, j)];
+    #[rustfmt::skip]
+    let n = Matrix4::new(
+        s(0, 0) + s(1, 1) + s(2, 2), s(1, 2) - s(2, 1), s(2, 0) - s(0, 2), s(0, 1) - s(1, 0),
+        s(1, 2) - s(2, 1), s(0, 0) - s(1, 1) - s(2, 2), s(0, 1) + s(1, 0), s(2, 0) + s(0, 2),
+        s(2, 0) - s(0, 2), s(0, 1) + s(1, 0), -s(0, 0) + s(1, 1) - s(2, 2), s(1, 2) + s(2, 1),
+        s(0, 1) - s(1, 0), s(2, 0) + s(0, 2), s(1, 2) + s(2, 1), -s(0, 0) - s(1, 1) + s(2, 2),
+    );
+    let eig = SymmetricEigen::new(n);
+    let mut order = [0usize, 1, 2, 3];
+    order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
+    let (top, next) = (eig.eigenvalues[order[0]], eig.eigenvalues[order[1]]);
+    let scale = eig.eigenvalues.iter().fold(0.0f64, |a, v| a.max(v.abs()));
+    if !(top - next > CLOSED_FORM_GAP * scale) {
+        return None;
+    }
+    let v = eig.eigenvectors.column(order[0]);
+    let q = UnitQuaternion::from_quaternion(Quaternion::new(v[0], v[1], v[2], v[3]));
+    let rv = q.scaled_axis();
+    let mut params = vec![rv.x, rv.y, rv.z];
+    project(RotationMode::Unit, &mut params);
+    let cost = |p: &[f64]| {
+        crate::solve::fitness::fitness_f64(RotationMode::Unit, FitnessMode::Full, p, markers)
+    };
+    let (fit, at_start) = (cost(&params), cost(start));
+    if !(fit.is_finite() && params.iter().all(|x| x.is_finite())) {
+        return None;
+    }
+    let (params, fitness) = if at_start < fit {
+        (start.to_vec(), at_start)
+    } else {
+        (params, fit)
+    };
+    Some(Refined {
+        params,
+        fitness,
+        iterations: 1,
+    })
+}
+
+/// Most search dimensions: three in `unit` mode, `w` and up to three free components in
+/// `paper` mode.
+const MAX_DIMS: usize = 4;
+
+/// `a · x = b` for the `n × n` leading block, by Gaussian elimination with partial
+/// pivoting (LU's); `None` when a pivot is exactly zero.
+fn solve_small(
+    mut a: [[f64; MAX_DIMS]; MAX_DIMS],
+    mut b: [f64; MAX_DIMS],
+    n: usize,
+) -> Option<[f64; MAX_DIMS]> {
+    for c in 0..n {
+        let mut piv = c;
+        for r in c + 1..n {
+            if a[r][c].abs() > a[piv][c].abs() {
+                piv = r;
+            }
+        }
+        if a[piv][c] == 0.0 {
+            return None;
+        }
+        a.swap(c, piv);
+        b.swap(c, piv);
+        for r in c + 1..n {
+            let f = a[r][c] / a[c][c];
+            for k in c..n {
+                a[r][k] -= f * a[c][k];
+            }
+            b[r] -= f * b[c];
+        }
+    }
+    let mut x = [0.0; MAX_DIMS];
+    for c in (0..n).rev() {
+        let mut s = b[c];
+        for k in c + 1..n {
+            s -= a[c][k] * x[k];
+        }
+        x[c] = s / a[c][c];
+    }
+    Some(x)
+}
+
+/// Levenberg–Marquardt on `residual(x)` with every trial projected by `project`. The
+/// Jacobian's columns are kept in one buffer and reduced straight to `JᵀJ` and `Jᵀr`
+/// (at most [`MAX_DIMS`] square): nothing is allocated per iteration.
 fn lm(
     start: Vec<f64>,
     residual: impl Fn(&[f64], &mut Vec<f64>),
@@ -190,7 +300,7 @@ fn lm(
     residual(&p, &mut r);
     let mut cost: f64 = r.iter().map(|e| e * e).sum();
     let m = r.len();
-    if m == 0 {
+    if m == 0 || dims > MAX_DIMS {
         return Refined {
             params: p,
             fitness: cost,
@@ -200,36 +310,47 @@ fn lm(
     let mut lambda = 1e-3;
     let mut iterations = 0;
     let (mut rp, mut rm) = (Vec::new(), Vec::new());
+    let mut jac = vec![0.0; m * dims];
+    let mut trial = vec![0.0; dims];
     let h = 1e-6;
     while iterations < LM_MAX_ITER {
         iterations += 1;
-        let mut jac = DMatrix::<f64>::zeros(m, dims);
         for d in 0..dims {
-            let mut pp = p.clone();
-            let mut pm = p.clone();
-            pp[d] += h;
-            pm[d] -= h;
-            residual(&pp, &mut rp);
-            residual(&pm, &mut rm);
-            for i in 0..m {
-                jac[(i, d)] = (rp[i] - rm[i]) / (2.0 * h);
+            trial.copy_from_slice(&p);
+            trial[d] = p[d] + h;
+            residual(&trial, &mut rp);
+            trial[d] = p[d] - h;
+            residual(&trial, &mut rm);
+            for (j, (a, b)) in jac[d * m..(d + 1) * m].iter_mut().zip(rp.iter().zip(&rm)) {
+                *j = (a - b) / (2.0 * h);
             }
         }
-        let rv = DVector::from_column_slice(&r);
-        let jtj = jac.transpose() * &jac;
-        let jtr = jac.transpose() * rv;
+        let col = |d: usize| &jac[d * m..(d + 1) * m];
+        let dot = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(x, y)| x * y).sum::<f64>();
+        let mut jtj = [[0.0; MAX_DIMS]; MAX_DIMS];
+        let mut neg_jtr = [0.0; MAX_DIMS];
+        for d in 0..dims {
+            for e in 0..=d {
+                let v = dot(col(d), col(e));
+                jtj[d][e] = v;
+                jtj[e][d] = v;
+            }
+            neg_jtr[d] = -dot(col(d), &r);
+        }
         let mut accepted = false;
         let mut step_norm = 0.0;
         for _ in 0..12 {
-            let mut a = jtj.clone();
+            let mut a = jtj;
             for d in 0..dims {
-                a[(d, d)] += lambda * jtj[(d, d)].max(1e-12);
+                a[d][d] += lambda * jtj[d][d].max(1e-12);
             }
-            let Some(delta) = a.lu().solve(&(-&jtr)) else {
+            let Some(delta) = solve_small(a, neg_jtr, dims) else {
                 lambda *= 10.0;
                 continue;
             };
-            let mut trial: Vec<f64> = p.iter().zip(delta.iter()).map(|(x, dx)| x + dx).collect();
+            for (t, (x, dx)) in trial.iter_mut().zip(p.iter().zip(&delta)) {
+                *t = x + dx;
+            }
             project(&mut trial);
             residual(&trial, &mut rp);
             let trial_cost: f64 = rp.iter().map(|e| e * e).sum();
@@ -241,7 +362,7 @@ fn lm(
                     .sum::<f64>()
                     .sqrt();
                 let decrease = cost - trial_cost;
-                p = trial;
+                p.copy_from_slice(&trial);
                 std::mem::swap(&mut r, &mut rp);
                 let old = cost;
                 cost = trial_cost;
@@ -289,6 +410,57 @@ mod tests {
                 }
             })
             .collect()
+    }
+
+    /// The closed form (unit mode, full fitness) against the iterative search on the
+    /// same residuals: one rotation (the search stops within its tolerance of it) and
+    /// never a higher F; on exact data, the truth.
+    #[test]
+    fn the_closed_form_is_the_iterative_minimum() {
+        let obs = markers();
+        let start = [0.05, 0.05, 0.05];
+        let closed = refine(RotationMode::Unit, FitnessMode::Full, &start, &obs);
+        assert_eq!(closed.iterations, 1, "the closed form was taken");
+        let search = lm(
+            start.to_vec(),
+            |x, out| residuals(RotationMode::Unit, FitnessMode::Full, x, &obs, out),
+            |x| project(RotationMode::Unit, x),
+        );
+        let apart = rotation_angle_between(
+            &breast_rotation(RotationMode::Unit, &closed.params),
+            &breast_rotation(RotationMode::Unit, &search.params),
+        );
+        assert!(apart < 1e-8, "{apart} rad");
+        assert!(
+            closed.fitness <= search.fitness * (1.0 + 1e-12),
+            "{} {}",
+            closed.fitness,
+            search.fitness
+        );
+        let truth = [0.3, -1.2, 2.1];
+        let r = breast_rotation(RotationMode::Unit, &truth);
+        let exact: Vec<MarkerObservation> = obs
+            .iter()
+            .map(|m| MarkerObservation { b: r * m.q, ..*m })
+            .collect();
+        let got = refine(
+            RotationMode::Unit,
+            FitnessMode::Full,
+            &[0.0, 0.0, 0.0],
+            &exact,
+        );
+        let err = rotation_angle_between(&breast_rotation(RotationMode::Unit, &got.params), &r);
+        assert!(err < 1e-12, "{err} rad");
+        // Markers all on one line through the centre do not fix the rotation about it:
+        // the iterative search decides.
+        let line: Vec<MarkerObservation> = obs
+            .iter()
+            .map(|m| MarkerObservation {
+                q: nalgebra::Vector3::new(1.0, 2.0, 3.0) * m.q.x,
+                ..*m
+            })
+            .collect();
+        assert!(closed_form(&start, &line).is_none());
     }
 
     /// Neighbouring starts end on one solution in the paper's rotation mode (the valley

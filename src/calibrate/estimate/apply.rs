@@ -59,7 +59,9 @@ pub fn estimate_and_apply(
     // the full fitness; the paper's (each marker's zero coordinate alone) leaves the scan's
     // cost falling to an edge for any lag, so it keeps the local search.
     problem.wide_lag = config.fitness == crate::solve::FitnessMode::Full;
-    let (est, fit) = super::estimate(&problem, config.estimate);
+    let (est, fit) = crate::stopwatch::stage("estimation: estimate", || {
+        super::estimate(&problem, config.estimate)
+    });
     if let Some(scan) = est.lag_scan.as_ref().filter(|s| s.alike_s.len() > 1) {
         if let Some(c) = scan.chosen_s {
             let others: Vec<String> = scan
@@ -93,7 +95,9 @@ pub fn estimate_and_apply(
         }
     }
     let spread = |problem: &Problem<'_>| {
-        let sens = super::sensitivities(problem, s, mask);
+        let sens = crate::stopwatch::stage("estimation: sensitivities", || {
+            super::sensitivities(problem, s, mask)
+        });
         let mut out = vec![None; n_phases];
         for (k, &i) in solved.iter().enumerate() {
             out[i] = sens[k].clone();
@@ -145,18 +149,20 @@ pub fn estimate_and_apply(
         ));
     }
     let solver = config.solver();
-    let polished = crate::par::map(&solved, |&i| {
-        let obs = observations(ds, frames, phases[i].frames);
-        let k = solved.iter().position(|&j| j == i);
-        let start = k
-            .and_then(|k| fit.params[k].clone())
-            .or_else(|| phases[i].solution.as_ref().map(|s| s.params.clone()));
-        match (start, &phases[i].solution) {
-            (Some(start), Some(old)) if !obs.is_empty() => {
-                Some(solve::repolish(&solver, old, &start, &obs))
+    let polished = crate::stopwatch::stage("estimation: repolish", || {
+        crate::par::map(&solved, |&i| {
+            let obs = observations(ds, frames, phases[i].frames);
+            let k = solved.iter().position(|&j| j == i);
+            let start = k
+                .and_then(|k| fit.params[k].clone())
+                .or_else(|| phases[i].solution.as_ref().map(|s| s.params.clone()));
+            match (start, &phases[i].solution) {
+                (Some(start), Some(old)) if !obs.is_empty() => {
+                    Some(solve::repolish(&solver, old, &start, &obs))
+                }
+                _ => None,
             }
-            _ => None,
-        }
+        })
     });
     for (&i, sol) in solved.iter().zip(polished) {
         phases[i].solution = sol;

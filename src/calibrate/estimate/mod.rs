@@ -392,10 +392,12 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     // The wide scan first (offline): where the lag's valley is, or that two valleys fit
     // alike (an alias), before the local fit looks within ±LAG_BOUND_S of it.
     let grid = (asked[1] && problem.wide_lag)
-        .then(|| scan::grid(problem))
+        .then(|| crate::stopwatch::stage("estimation: lag scan", || scan::grid(problem)))
         .flatten();
     let scan = grid.as_ref().and_then(scan::Grid::valleys);
-    let test = grid.as_ref().and_then(|g| g.test(problem));
+    let test = grid
+        .as_ref()
+        .and_then(|g| crate::stopwatch::stage("estimation: lag test", || g.test(problem)));
     let recentred = scan
         .as_ref()
         .and_then(|s| s.chosen_s)
@@ -419,8 +421,10 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     for a in 0..2 {
         if asked[a] {
             let only = [a == 0, a == 1];
-            let f = fit(problem, only);
-            rep[a] = reports(problem, &f, only)[a].clone();
+            let f = crate::stopwatch::stage("estimation: fits", || fit(problem, only));
+            rep[a] = crate::stopwatch::stage("estimation: reports", || {
+                reports(problem, &f, only)[a].clone()
+            });
             solo[a] = Some(f);
         }
     }
@@ -435,8 +439,9 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     // Worth trying when the one not identified alone is within twice its resolution.
     let close = |a: usize| rep[a].half_width.is_some_and(|h| h <= 2.0 * res[a]);
     if asked[0] && asked[1] && ((ok[0] && (ok[1] || close(1))) || (ok[1] && close(0))) {
-        let f = fit(problem, [true, true]);
-        let mut r = reports(problem, &f, [true, true]);
+        let f = crate::stopwatch::stage("estimation: fits", || fit(problem, [true, true]));
+        let mut r =
+            crate::stopwatch::stage("estimation: reports", || reports(problem, &f, [true, true]));
         if let Some(t) = &test {
             held_to(&mut r[1], t);
         }
@@ -481,7 +486,9 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
         }
     }
     let lag_spread = match (&grid, &test) {
-        (Some(g), Some(t)) => unfixed(problem, g, t, &mut lag_s),
+        (Some(g), Some(t)) => crate::stopwatch::stage("estimation: lag spread", || {
+            unfixed(problem, g, t, &mut lag_s)
+        }),
         _ => None,
     };
     let est = Estimated {

@@ -259,11 +259,26 @@ impl<'a> Problem<'a> {
 
     pub(super) fn points_at(&self, s: [f64; 2], used: &[bool], how: Trajectory) -> Points {
         let idx: Vec<usize> = (0..self.frames.len()).collect();
-        crate::par::map(&idx, |&i| {
-            used[i]
-                .then(|| self.frame_points(&self.frames[i], s, how))
-                .flatten()
-        })
+        crate::par::map(&idx, |&i| self.point_of(i, s, used, how))
+    }
+
+    /// [`Problem::points_at`] on this thread (a caller already on every core).
+    pub(super) fn points_at_here(&self, s: [f64; 2], used: &[bool], how: Trajectory) -> Points {
+        (0..self.frames.len())
+            .map(|i| self.point_of(i, s, used, how))
+            .collect()
+    }
+
+    fn point_of(
+        &self,
+        i: usize,
+        s: [f64; 2],
+        used: &[bool],
+        how: Trajectory,
+    ) -> Option<FramePoints> {
+        used[i]
+            .then(|| self.frame_points(&self.frames[i], s, how))
+            .flatten()
     }
 
     /// A phase's observations from precomputed points (frames without are left out),

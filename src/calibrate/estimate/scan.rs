@@ -18,7 +18,7 @@
 use nalgebra::Matrix3;
 use serde::Serialize;
 
-use super::problem::{PointSets, Trajectory};
+use super::problem::{PointSets, Points, Trajectory};
 use super::*;
 use crate::geometry::{breast_rotation, rotation_vector};
 
@@ -122,27 +122,41 @@ pub(super) fn grid(problem: &Problem<'_>) -> Option<Grid> {
     }
     let frames_used = posed.iter().filter(|v| v.iter().all(|&b| b)).count();
     let m = lags.len();
+    // Every lag's points, on all cores; then every phase across the lags, on all cores:
+    // from lag 0 outwards both ways, each lag's refit starting from the phase's at the
+    // neighbouring lag (a phase's rotation moves little from one lag to the next), the
+    // upper sweep again from lag 0's.
+    let usable: Vec<Vec<bool>> = (0..m)
+        .map(|k| posed.iter().map(|v| v[k]).collect())
+        .collect();
+    // The test every [`TEST_STRIDE`] grid lags (lag 0 among them; its ends refined).
+    let scored = |k: usize| (k as i64 - n) % TEST_STRIDE as i64 == 0;
+    let ks: Vec<usize> = (0..m).collect();
+    let sets: Vec<PointSets> = crate::par::map(&ks, |&k| {
+        point_sets(problem, lags[k], &usable[k], scored(k), false)
+    });
+    let zero = n as usize;
+    let walked: Vec<Vec<Refit>> = crate::par::map(&problem.phases, |p: &PhaseInput| {
+        let mut per: Vec<Refit> = vec![None; m];
+        let mut from = p.params.clone();
+        for k in (0..=zero).rev().chain(zero + 1..m) {
+            if k == zero + 1 {
+                if let Some(x) = &per[zero] {
+                    from.clone_from(&x.1);
+                }
+            }
+            per[k] = refit(problem, p, &from, &sets[k], &usable[k], scored(k));
+            if let Some(x) = &per[k] {
+                from.clone_from(&x.1);
+            }
+        }
+        per
+    });
     let mut costs = vec![0.0; m];
     let mut params: Vec<Vec<Option<Vec<f64>>>> = vec![Vec::new(); m];
     let mut score = vec![None; m];
-    // From lag 0 outwards both ways, each lag's refits starting from its neighbour's (a
-    // phase's rotation moves little from one lag to the next: fewer iterations).
-    let zero = n as usize;
-    let order = (0..=zero).rev().chain(zero + 1..m);
-    let mut from: Vec<Vec<f64>> = problem.phases.iter().map(|p| p.params.clone()).collect();
-    for k in order {
-        if k == zero + 1 {
-            // The upper sweep starts again from lag 0's.
-            for (f, p) in from.iter_mut().zip(&params[zero]) {
-                if let Some(p) = p {
-                    f.clone_from(p);
-                }
-            }
-        }
-        let usable: Vec<bool> = posed.iter().map(|v| v[k]).collect();
-        // The test every [`TEST_STRIDE`] grid lags (lag 0 among them; its ends refined).
-        let scored = (k as i64 - n) % TEST_STRIDE as i64 == 0;
-        let per = at_lag(problem, lags[k], &usable, scored, &from);
+    for k in 0..m {
+        let per: Vec<Refit> = walked.iter().map(|w| w[k].clone()).collect();
         costs[k] = per
             .iter()
             .zip(&whole)
@@ -150,11 +164,6 @@ pub(super) fn grid(problem: &Problem<'_>) -> Option<Grid> {
             .filter_map(|(x, _)| x.as_ref().map(|x| x.0))
             .sum();
         score[k] = score_of(&per);
-        for (f, x) in from.iter_mut().zip(&per) {
-            if let Some(x) = x {
-                f.clone_from(&x.1);
-            }
-        }
         params[k] = per.into_iter().map(|x| x.map(|x| x.1)).collect();
     }
     Some(Grid {
@@ -177,6 +186,37 @@ fn posed_at(problem: &Problem<'_>, f: &FrameInput, l: f64) -> bool {
 /// linearisation).
 type Refit = Option<(f64, Vec<f64>, Option<f64>)>;
 
+/// The points every phase's refit at lag `l` (s) uses, on the frames `usable` there (on
+/// all cores when `spread`, else on this thread); with the instrument's pair when
+/// `scored`.
+fn point_sets(
+    problem: &Problem<'_>,
+    l: f64,
+    usable: &[bool],
+    scored: bool,
+    spread: bool,
+) -> PointSets {
+    let s = [0.0, l];
+    let points = |s: [f64; 2], used: &[bool], how: Trajectory| -> Points {
+        if spread {
+            problem.points_at(s, used, how)
+        } else {
+            problem.points_at_here(s, used, how)
+        }
+    };
+    let h = STEP_INSTRUMENT_S;
+    let base = points(s, usable, Trajectory::Interpolated);
+    // The instrument's pair (the score needs only `Z`: it stands in for `X` too).
+    let shifted = if scored {
+        let zp = points(s, usable, Trajectory::Instrument(-h));
+        let zm = points(s, usable, Trajectory::Instrument(h));
+        vec![[(zp.clone(), zm.clone(), h), (zp, zm, h)]]
+    } else {
+        Vec::new()
+    };
+    PointSets { base, shifted }
+}
+
 /// Every phase refitted at lag `l` (s) from `from` (its parameters, per phase), on the
 /// frames `usable` there (a phase with a frame not usable is left out): cost, parameters
 /// and, when `scored`, the instrumental-variables score.
@@ -187,48 +227,49 @@ fn at_lag(
     scored: bool,
     from: &[Vec<f64>],
 ) -> Vec<Refit> {
-    let s = [0.0, l];
-    let h = STEP_INSTRUMENT_S;
-    let base = problem.points_at(s, usable, Trajectory::Interpolated);
-    // The instrument's pair (the score needs only `Z`: it stands in for `X` too).
-    let shifted = if scored {
-        let zp = problem.points_at(s, usable, Trajectory::Instrument(-h));
-        let zm = problem.points_at(s, usable, Trajectory::Instrument(h));
-        vec![[(zp.clone(), zm.clone(), h), (zp, zm, h)]]
-    } else {
-        Vec::new()
-    };
-    let sets = PointSets { base, shifted };
+    let sets = point_sets(problem, l, usable, scored, true);
     let phases: Vec<(&PhaseInput, &Vec<f64>)> = problem.phases.iter().zip(from).collect();
     crate::par::map(&phases, |&(p, start)| {
-        let frames: Vec<usize> = p.frames.iter().flatten().copied().collect();
-        if frames.is_empty() || frames.iter().any(|&i| !usable[i]) {
-            return None;
-        }
-        let obs = problem.observations(p, &sets.base);
-        let refined = crate::solve::refine::refine(problem.rotation, problem.fitness, start, &obs);
-        let mut r = Vec::new();
-        crate::solve::fitness::residuals(
-            problem.rotation,
-            problem.fitness,
-            &refined.params,
-            &obs,
-            &mut r,
-        );
-        let cost = r.iter().map(|e| e * e).sum::<f64>();
-        let at = PhaseInput {
-            frames: p.frames,
-            params: refined.params,
-        };
-        let g = scored
-            .then(|| problem.linearise(&at, &sets))
-            .flatten()
-            .map(|lin| {
-                let (_, zt) = lin.reduced();
-                (zt.transpose() * &lin.r)[(0, 0)]
-            });
-        Some((cost, at.params, g))
+        refit(problem, p, start, &sets, usable, scored)
     })
+}
+
+/// One phase refitted from `start` on `sets`' points ([`at_lag`]).
+fn refit(
+    problem: &Problem<'_>,
+    p: &PhaseInput,
+    start: &[f64],
+    sets: &PointSets,
+    usable: &[bool],
+    scored: bool,
+) -> Refit {
+    let frames: Vec<usize> = p.frames.iter().flatten().copied().collect();
+    if frames.is_empty() || frames.iter().any(|&i| !usable[i]) {
+        return None;
+    }
+    let obs = problem.observations(p, &sets.base);
+    let refined = crate::solve::refine::refine(problem.rotation, problem.fitness, start, &obs);
+    let mut r = Vec::new();
+    crate::solve::fitness::residuals(
+        problem.rotation,
+        problem.fitness,
+        &refined.params,
+        &obs,
+        &mut r,
+    );
+    let cost = r.iter().map(|e| e * e).sum::<f64>();
+    let at = PhaseInput {
+        frames: p.frames,
+        params: refined.params,
+    };
+    let g = scored
+        .then(|| problem.linearise(&at, sets))
+        .flatten()
+        .map(|lin| {
+            let (_, zt) = lin.reduced();
+            (zt.transpose() * &lin.r)[(0, 0)]
+        });
+    Some((cost, at.params, g))
 }
 
 /// The score's cluster-robust t statistic over clusters of [`CLUSTER_PHASES`]

@@ -43,9 +43,9 @@ pub use centre::{
     reverb_period_px, RefineWindow, BELOW_RADII, CENTRING_ROUNDS, EDGE_LEVELS, FLAT_LEVELS,
 };
 pub use streak::{
-    peak_limit, reference_candidates, response_bin, response_histogram, streak_peaks, streak_response,
-    threshold_from_histogram, Peak, StreakBoxes, BOX_RADII, MAD_SCALE_E4, MAX_PEAKS, RESPONSE_BINS,
-    SAMPLE_STRIDE, SEARCH_UP_RADII,
+    peak_limit, reference_candidates, response_bin, response_histogram, streak_peaks,
+    streak_response, threshold_from_histogram, Peak, StreakBoxes, BOX_RADII, MAD_SCALE_E4,
+    MAX_PEAKS, RESPONSE_BINS, SAMPLE_STRIDE, SEARCH_UP_RADII,
 };
 
 /// Which marker detector runs.

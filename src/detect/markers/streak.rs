@@ -79,9 +79,7 @@ impl StreakBoxes {
     /// tissue layer) is not lost to it.
     pub fn hides(&self, q: &Peak, c: &Peak) -> bool {
         // `within` on whole pixels, in integers.
-        c.x.abs_diff(q.x) <= self.sep_x
-            && c.y + self.tall >= q.y
-            && c.y <= q.y + self.sep_y
+        c.x.abs_diff(q.x) <= self.sep_x && c.y + self.tall >= q.y && c.y <= q.y + self.sep_y
     }
 
     /// Whether an offset `(du, dv)` from a stronger peak or centre lies in its window:

@@ -202,8 +202,7 @@ fn sweep(
         let right = &flank[reach + gap + 1..][..n];
         let r = y - lift;
         let out = &mut s.map[r * n..(r + 1) * n];
-        for ((((o, &c), &a), &l), &rt) in out.iter_mut().zip(here).zip(above).zip(left).zip(right)
-        {
+        for ((((o, &c), &a), &l), &rt) in out.iter_mut().zip(here).zip(above).zip(left).zip(right) {
             *o = c * fnn - (l.max(rt) * cn).max(a * fnn);
         }
         let bm = &mut s.block_max[r * blocks..(r + 1) * blocks];
@@ -213,17 +212,17 @@ fn sweep(
         s.row_max[r] = bm.iter().copied().fold(i32::MIN, i32::max);
         // The histogram's samples of this row: the border columns respond zero.
         let base = y * w;
-        hist[zero_bin] +=
-            sampled_in(base, base + reach) + sampled_in(base + w - reach, base + w);
+        hist[zero_bin] += sampled_in(base, base + reach) + sampled_in(base + w - reach, base + w);
         let first = (base + reach).div_ceil(SAMPLE_STRIDE) * SAMPLE_STRIDE - base - reach;
         s.samples.clear();
         s.samples
             .extend(out.iter().skip(first).step_by(SAMPLE_STRIDE).copied());
         s.bins.clear();
-        s.bins
-            .extend(s.samples.iter().map(|&v| {
+        s.bins.extend(
+            s.samples.iter().map(|&v| {
                 (floor_div(v, den, inv) + 256).clamp(0, RESPONSE_BINS as i32 - 1) as usize
-            }));
+            }),
+        );
         // Four histograms in turn: a run of samples in one bin is not one chain of
         // increments through memory.
         for (i, &bin) in s.bins.iter().enumerate() {
