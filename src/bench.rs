@@ -46,10 +46,27 @@ pub struct BenchReport {
     pub repeat: usize,
     pub frames_per_cycle: usize,
     pub rows: Vec<BenchRow>,
+    /// One whole calibration (offset and lag estimated, uncertainty, CR/TRE) on the CPU,
+    /// stage by stage ([`crate::stopwatch`]): each stage's median over the runs.
+    pub stages: Vec<StageTime>,
+    /// The machine's floor under the stages that read the frames: copying the cycle's
+    /// frames' bytes once, one core, ms.
+    pub floor_frames_copy_ms: f64,
     /// iceoryx2 alone: a 640×480 frame from `send` to the subscriber holding it.
     pub transport: Option<Transport>,
     /// The OpenIGTLink bridge (`igtl-acquire`) on 640×480 IMAGE messages.
     pub igtl: Option<IgtlBench>,
+}
+
+/// One stage of a calibration.
+#[derive(Debug, Clone, Serialize)]
+pub struct StageTime {
+    /// The stage's name (`estimation: lag scan` is inside `estimation`).
+    pub stage: &'static str,
+    /// Median wall time over the runs, ms.
+    pub ms: f64,
+    /// Its ratio to the machine's floor, where one is stated (the frames' bytes copied).
+    pub over_floor: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -350,6 +367,11 @@ pub fn run(
         }
     }
 
+    // One whole calibration, stage by stage, and the floor under the stages that read
+    // every frame: a copy of the same bytes.
+    progress("stages");
+    let (stages, floor_frames_copy_ms) = stage_times(&ds, &config, cfg.repeat)?;
+
     // The paper's detector: ORB with 10 features per frame.
     progress("orb");
     let n = cfg.orb_frames.clamp(1, frames);
@@ -478,6 +500,16 @@ pub fn run(
         None
     };
 
+    if let Some(row) = rows
+        .iter_mut()
+        .find(|r| r.stage == "markers" && r.backend == "cpu")
+    {
+        row.work = format!(
+            "{}; {:.1}× copying the frames' bytes ({floor_frames_copy_ms:.2} ms)",
+            row.work,
+            row.ms_per_run / floor_frames_copy_ms
+        );
+    }
     Ok(BenchReport {
         format: "sonocal-bench-1",
         machine: Machine {
@@ -493,9 +525,69 @@ pub fn run(
         repeat: cfg.repeat,
         frames_per_cycle: cycle_frames,
         rows,
+        stages,
+        floor_frames_copy_ms,
         transport,
         igtl,
     })
+}
+
+/// The stages of `calibrate_on` (CPU, offset and lag estimated) as medians of `repeat`
+/// runs after a warm-up, and the time to copy every frame's bytes once (one core).
+fn stage_times(
+    ds: &Dataset,
+    config: &CalibrationConfig,
+    repeat: usize,
+) -> Result<(Vec<StageTime>, f64)> {
+    let config = CalibrationConfig {
+        estimate: EstimateMode::Auto,
+        ..*config
+    };
+    let progress = crate::calibrate::Progress::default();
+    let mut runs: Vec<Vec<(&'static str, f64)>> = Vec::new();
+    for i in 0..=repeat.max(1) {
+        let (r, stages) = crate::stopwatch::timed(|| {
+            crate::calibrate::calibrate_on(ds, &config, Backend::Cpu, &progress)
+        });
+        r?;
+        if i > 0 {
+            runs.push(crate::stopwatch::totals(&stages));
+        }
+    }
+    let imgs = ds
+        .frames
+        .iter()
+        .map(|f| load_frame(ds, f))
+        .collect::<Result<Vec<_>>>()?;
+    let mut copy: Vec<u8> = Vec::new();
+    let floor = time_ms(repeat.max(5), || {
+        copy.clear();
+        for img in &imgs {
+            copy.extend_from_slice(&img.data);
+        }
+        std::hint::black_box(&copy);
+        Ok(())
+    })?;
+    let names: Vec<&'static str> = runs
+        .first()
+        .map_or(Vec::new(), |r| r.iter().map(|s| s.0).collect());
+    let stages = names
+        .into_iter()
+        .map(|stage| {
+            let mut t: Vec<f64> = runs
+                .iter()
+                .map(|r| r.iter().find(|s| s.0 == stage).map_or(0.0, |s| s.1))
+                .collect();
+            t.sort_by(f64::total_cmp);
+            let ms = t[t.len() / 2];
+            StageTime {
+                stage,
+                ms,
+                over_floor: (stage == "markers").then(|| ms / floor),
+            }
+        })
+        .collect();
+    Ok((stages, floor))
 }
 
 /// The report as a text table.
@@ -555,6 +647,43 @@ pub fn table(r: &BenchReport) -> String {
                 "estimating the offset and lag ({on}): {:.2}× the recalibration without it",
                 b / a
             );
+        }
+    }
+    if !r.stages.is_empty() {
+        let whole: f64 = r
+            .stages
+            .iter()
+            .filter(|s| !s.stage.contains(": "))
+            .map(|s| s.ms)
+            .sum();
+        let _ = writeln!(
+            s,
+            "\none calibration on the CPU, stage by stage (offset and lag estimated, uncertainty, CR/TRE; median of {} runs): {whole:.1} ms in all",
+            r.repeat
+        );
+        // Each stage, then the parts of it that were timed (`stage: part`).
+        let part_of =
+            |p: &StageTime, top: &str| p.stage.split_once(": ").is_some_and(|(t, _)| t == top);
+        let ordered = r
+            .stages
+            .iter()
+            .filter(|st| !st.stage.contains(": "))
+            .flat_map(|st| {
+                std::iter::once(st).chain(r.stages.iter().filter(move |p| part_of(p, st.stage)))
+            });
+        for st in ordered {
+            let indent = if st.stage.contains(": ") {
+                "    "
+            } else {
+                "  "
+            };
+            let floor = st.over_floor.map_or(String::new(), |f| {
+                format!(
+                    "  ({f:.1}× the floor: copying the frames' bytes, {:.2} ms)",
+                    r.floor_frames_copy_ms
+                )
+            });
+            let _ = writeln!(s, "{indent}{:<34} {:>8.2} ms{floor}", st.stage, st.ms);
         }
     }
     if let Some(t) = &r.transport {

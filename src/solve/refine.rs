@@ -217,7 +217,9 @@ fn closed_form(start: &[f64], markers: &[MarkerObservation]) -> Option<Refined> 
     order.sort_by(|&a, &b| eig.eigenvalues[b].total_cmp(&eig.eigenvalues[a]));
     let (top, next) = (eig.eigenvalues[order[0]], eig.eigenvalues[order[1]]);
     let scale = eig.eigenvalues.iter().fold(0.0f64, |a, v| a.max(v.abs()));
-    if !(top - next > CLOSED_FORM_GAP * scale) {
+    // (A NaN gap refuses too.)
+    let unique = top - next > CLOSED_FORM_GAP * scale;
+    if !unique {
         return None;
     }
     let v = eig.eigenvectors.column(order[0]);
