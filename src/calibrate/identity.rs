@@ -22,14 +22,29 @@ pub fn assign_identities(
     detections: &[Vec<Detection>],
     detector: Detector,
 ) -> Result<Vec<FrameMarkers>> {
-    let mut out: Vec<FrameMarkers> = Vec::with_capacity(ds.frames.len());
-    for (i, dets) in detections.iter().enumerate() {
-        let mut fm = frame_geometry(ds, i)?;
-        let prev = out.last();
-        assign_frame(&ds.meta, &mut fm, dets, prev, detector);
-        out.push(fm);
-    }
-    Ok(out)
+    // A frame follows only the one before it in its sequence ([`assign_frame`]): the
+    // runs of consecutive frames are independent, and go on all cores.
+    let n = detections.len();
+    let follows = |i: usize| match (ds.frames.get(i - 1), ds.frames.get(i)) {
+        (Some(a), Some(b)) => a.sequence == b.sequence && a.frame + 1 == b.frame,
+        _ => false,
+    };
+    let starts: Vec<usize> = (0..n).filter(|&i| i == 0 || !follows(i)).collect();
+    let runs: Vec<std::ops::Range<usize>> = starts
+        .iter()
+        .zip(starts.iter().skip(1).chain(std::iter::once(&n)))
+        .map(|(&a, &b)| a..b)
+        .collect();
+    let assigned = crate::par::try_map(&runs, |run| {
+        let mut out: Vec<FrameMarkers> = Vec::with_capacity(run.len());
+        for i in run.clone() {
+            let mut fm = frame_geometry(ds, i)?;
+            assign_frame(&ds.meta, &mut fm, &detections[i], out.last(), detector);
+            out.push(fm);
+        }
+        Ok(out)
+    })?;
+    Ok(assigned.into_iter().flatten().collect())
 }
 
 /// A subset of candidates is a curve's full set of markers when every one of its

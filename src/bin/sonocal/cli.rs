@@ -191,7 +191,8 @@ pub(crate) enum Command {
         #[arg(long, default_value = "real", value_parser = values::rate)]
         rate: sonocal::live::stream::Rate,
         /// Play the dataset this many times back to back, frame indices and timestamps
-        /// continuing (a long run, e.g. the soak, from a short recording).
+        /// continuing (a long run, e.g. the soak, from a short recording); its frames are
+        /// decoded once when their pixels fit in 256 MiB.
         #[arg(long, default_value_t = 1, value_parser = clap::value_parser!(u32).range(1..))]
         repeat: u32,
         /// Service name prefix (several stacks can run side by side).

@@ -36,6 +36,9 @@ pub struct AcquireReport {
     pub interrupted: bool,
 }
 
+/// The most pixels a replay keeps decoded between its passes (bytes).
+pub const REPLAY_CACHE_BYTES: usize = 256 << 20;
+
 /// Publishes one stream of a dataset in time order; never blocks on a slow subscriber.
 /// `repeat` plays the dataset that many times back to back, frame indices and timestamps
 /// continuing (a long run from a short recording: the soak).
@@ -104,6 +107,14 @@ pub fn acquire(
     let span = last - t0 + 1.0 / ds.meta.fps.max(1e-3);
     let frames_per_pass = ds.frames.iter().map(|f| f.frame + 1).max().unwrap_or(0);
     let n = items.len();
+    // A recording played more than once is decoded once, when its pixels fit in
+    // [`REPLAY_CACHE_BYTES`]: a replay as fast as possible then runs at the transport's
+    // speed, not the image decoder's.
+    let cache_frames = repeat > 1
+        && stream == Stream::Frames
+        && ds.frames.len().saturating_mul(bytes) <= REPLAY_CACHE_BYTES;
+    let mut decoded: Vec<Option<std::sync::Arc<crate::image::GrayImage>>> =
+        vec![None; if cache_frames { ds.frames.len() } else { 0 }];
     for k in 0..n * repeat.max(1) as usize {
         let pass = (k / n.max(1)) as u32;
         let (t, s, i) = items[k % n];
@@ -121,7 +132,11 @@ pub fn acquire(
         }
         if let Some(p) = &frame_pub {
             let f = &ds.frames[i];
-            let img = load_frame(ds, f)?;
+            let img = match decoded.get_mut(i) {
+                Some(Some(img)) => img.clone(),
+                Some(slot) => slot.insert(load_frame(ds, f)?).clone(),
+                None => load_frame(ds, f)?,
+            };
             let mut sample = p
                 .loan_slice_uninit(img.data.len())
                 .map_err(io2("loaning a frame"))?;
