@@ -59,9 +59,7 @@ pub fn estimate_and_apply(
     // the full fitness; the paper's (each marker's zero coordinate alone) leaves the scan's
     // cost falling to an edge for any lag, so it keeps the local search.
     problem.wide_lag = config.fitness == crate::solve::FitnessMode::Full;
-    let (est, fit) = crate::stopwatch::stage("estimation: estimate", || {
-        super::estimate(&problem, config.estimate)
-    });
+    let (est, fit) = super::estimate(&problem, config.estimate);
     if let Some(scan) = est.lag_scan.as_ref().filter(|s| s.alike_s.len() > 1) {
         if let Some(c) = scan.chosen_s {
             let others: Vec<String> = scan
