@@ -145,7 +145,8 @@ pub(crate) enum Command {
         backend: BackendArg,
     },
     /// CPU against GPU on the same fixture (one simulated cycle in memory): markers,
-    /// swarm, the whole recalibration, ORB and an empty submission; a table and JSON.
+    /// swarm, the whole recalibration, ORB and an empty submission, then one calibration
+    /// stage by stage with the machine's floor under the markers; a table and JSON.
     Bench {
         /// Also write the table here (JSON).
         #[arg(long)]
