@@ -250,19 +250,19 @@ pub fn solve_phased(
         .zip(&obs)
         .map(|(p, o)| (p.cycle * fpc + p.phase, o.as_slice()))
         .collect();
+    // Progress is counted by the swarm, the long half (the refinement is a closed form
+    // or a few steps).
     let swarms = stopwatch::stage("swarm", || {
         crate::par::map(&keyed, |&(key, o)| {
-            (!o.is_empty()).then(|| solve::swarm(&solver, key, o))
+            let s = (!o.is_empty()).then(|| solve::swarm(&solver, key, o));
+            progress();
+            s
         })
     });
     let solutions = stopwatch::stage("refinement", || {
         crate::par::map(
             &keyed.iter().zip(&swarms).collect::<Vec<_>>(),
-            |&(&(key, o), sw)| {
-                let solution = sw.as_ref().map(|sw| solve::refined(&solver, key, o, sw));
-                progress();
-                solution
-            },
+            |&(&(key, o), sw)| sw.as_ref().map(|sw| solve::refined(&solver, key, o, sw)),
         )
     });
     for (p, s) in phases.iter_mut().zip(solutions) {
