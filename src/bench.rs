@@ -19,6 +19,11 @@ use crate::rng::fold_seed;
 use crate::sim::{simulate, Fidelity, SimConfig};
 use crate::solve::{fitness, pso};
 
+#[path = "bench_stages.rs"]
+mod stages;
+use stages::stage_times;
+pub use stages::StageTime;
+
 /// One row of the table.
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchRow {
@@ -56,17 +61,6 @@ pub struct BenchReport {
     pub transport: Option<Transport>,
     /// The OpenIGTLink bridge (`igtl-acquire`) on 640×480 IMAGE messages.
     pub igtl: Option<IgtlBench>,
-}
-
-/// One stage of a calibration.
-#[derive(Debug, Clone, Serialize)]
-pub struct StageTime {
-    /// The stage's name (`estimation: lag scan` is inside `estimation`).
-    pub stage: &'static str,
-    /// Median wall time over the runs, ms.
-    pub ms: f64,
-    /// Its ratio to the machine's floor, where one is stated (the frames' bytes copied).
-    pub over_floor: Option<f64>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -532,64 +526,6 @@ pub fn run(
     })
 }
 
-/// The stages of `calibrate_on` (CPU, offset and lag estimated) as medians of `repeat`
-/// runs after a warm-up, and the time to copy every frame's bytes once (one core).
-fn stage_times(
-    ds: &Dataset,
-    config: &CalibrationConfig,
-    repeat: usize,
-) -> Result<(Vec<StageTime>, f64)> {
-    let config = CalibrationConfig {
-        estimate: EstimateMode::Auto,
-        ..*config
-    };
-    let progress = crate::calibrate::Progress::default();
-    let mut runs: Vec<Vec<(&'static str, f64)>> = Vec::new();
-    for i in 0..=repeat.max(1) {
-        let (r, stages) = crate::stopwatch::timed(|| {
-            crate::calibrate::calibrate_on(ds, &config, Backend::Cpu, &progress)
-        });
-        r?;
-        if i > 0 {
-            runs.push(crate::stopwatch::totals(&stages));
-        }
-    }
-    let imgs = ds
-        .frames
-        .iter()
-        .map(|f| load_frame(ds, f))
-        .collect::<Result<Vec<_>>>()?;
-    let mut copy: Vec<u8> = Vec::new();
-    let floor = time_ms(repeat.max(5), || {
-        copy.clear();
-        for img in &imgs {
-            copy.extend_from_slice(&img.data);
-        }
-        std::hint::black_box(&copy);
-        Ok(())
-    })?;
-    let names: Vec<&'static str> = runs
-        .first()
-        .map_or(Vec::new(), |r| r.iter().map(|s| s.0).collect());
-    let stages = names
-        .into_iter()
-        .map(|stage| {
-            let mut t: Vec<f64> = runs
-                .iter()
-                .map(|r| r.iter().find(|s| s.0 == stage).map_or(0.0, |s| s.1))
-                .collect();
-            t.sort_by(f64::total_cmp);
-            let ms = t[t.len() / 2];
-            StageTime {
-                stage,
-                ms,
-                over_floor: (stage == "markers").then(|| ms / floor),
-            }
-        })
-        .collect();
-    Ok((stages, floor))
-}
-
 /// The report as a text table.
 pub fn table(r: &BenchReport) -> String {
     use std::fmt::Write;
@@ -649,43 +585,7 @@ pub fn table(r: &BenchReport) -> String {
             );
         }
     }
-    if !r.stages.is_empty() {
-        let whole: f64 = r
-            .stages
-            .iter()
-            .filter(|s| !s.stage.contains(": "))
-            .map(|s| s.ms)
-            .sum();
-        let _ = writeln!(
-            s,
-            "\none calibration on the CPU, stage by stage (offset and lag estimated, uncertainty, CR/TRE; median of {} runs): {whole:.1} ms in all",
-            r.repeat
-        );
-        // Each stage, then the parts of it that were timed (`stage: part`).
-        let part_of =
-            |p: &StageTime, top: &str| p.stage.split_once(": ").is_some_and(|(t, _)| t == top);
-        let ordered = r
-            .stages
-            .iter()
-            .filter(|st| !st.stage.contains(": "))
-            .flat_map(|st| {
-                std::iter::once(st).chain(r.stages.iter().filter(move |p| part_of(p, st.stage)))
-            });
-        for st in ordered {
-            let indent = if st.stage.contains(": ") {
-                "    "
-            } else {
-                "  "
-            };
-            let floor = st.over_floor.map_or(String::new(), |f| {
-                format!(
-                    "  ({f:.1}× the floor: copying the frames' bytes, {:.2} ms)",
-                    r.floor_frames_copy_ms
-                )
-            });
-            let _ = writeln!(s, "{indent}{:<34} {:>8.2} ms{floor}", st.stage, st.ms);
-        }
-    }
+    stages::table(r, &mut s);
     if let Some(t) = &r.transport {
         let _ = writeln!(
             s,

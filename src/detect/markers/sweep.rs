@@ -111,6 +111,32 @@ fn floor_div(num: i32, den: i32, inv: f32) -> i32 {
     q + ((q + 1) * den <= num) as i32
 }
 
+/// A response row's histogram samples (every [`SAMPLE_STRIDE`]-th from `first`) binned
+/// into `parts`, four histograms in turn: a run of samples in one bin is not one chain of
+/// increments through memory.
+fn sample_row(
+    samples: &mut Vec<i32>,
+    bins: &mut Vec<usize>,
+    row: &[i32],
+    first: usize,
+    b: &StreakBoxes,
+    parts: &mut [[u32; RESPONSE_BINS]; 4],
+) {
+    let den = b.denominator() as i32;
+    let inv = 1.0 / den as f32;
+    samples.clear();
+    samples.extend(row.iter().skip(first).step_by(SAMPLE_STRIDE).copied());
+    bins.clear();
+    bins.extend(
+        samples
+            .iter()
+            .map(|&v| (floor_div(v, den, inv) + 256).clamp(0, RESPONSE_BINS as i32 - 1) as usize),
+    );
+    for (i, &bin) in bins.iter().enumerate() {
+        parts[i % 4][bin] += 1;
+    }
+}
+
 /// The candidates of [`super::streak_peaks`] before suppression: every box top whose
 /// response numerator exceeds the threshold, in row-major order, and the threshold's
 /// histogram; exactly those of [`super::streak_response`]'s map. The caller checks
@@ -140,8 +166,6 @@ fn sweep(
     let (tall, lift, half, gap, reach) = (b.tall, b.lift, b.half, b.gap, b.reach());
     let (cw, fw) = (2 * half + 1, b.flank);
     let (cn, fnn) = (b.centre_n() as i32, b.flank_n() as i32);
-    let den = b.denominator() as i32;
-    let inv = 1.0 / den as f32;
     let rows = h - tall;
     let n = w - 2 * reach;
     let ring = lift + 1;
@@ -214,20 +238,8 @@ fn sweep(
         let base = y * w;
         hist[zero_bin] += sampled_in(base, base + reach) + sampled_in(base + w - reach, base + w);
         let first = (base + reach).div_ceil(SAMPLE_STRIDE) * SAMPLE_STRIDE - base - reach;
-        s.samples.clear();
-        s.samples
-            .extend(out.iter().skip(first).step_by(SAMPLE_STRIDE).copied());
-        s.bins.clear();
-        s.bins.extend(
-            s.samples.iter().map(|&v| {
-                (floor_div(v, den, inv) + 256).clamp(0, RESPONSE_BINS as i32 - 1) as usize
-            }),
-        );
-        // Four histograms in turn: a run of samples in one bin is not one chain of
-        // increments through memory.
-        for (i, &bin) in s.bins.iter().enumerate() {
-            parts[i % 4][bin] += 1;
-        }
+        let row = &s.map[r * n..(r + 1) * n];
+        sample_row(&mut s.samples, &mut s.bins, row, first, b, &mut parts);
     }
 
     for part in &parts {
@@ -236,8 +248,22 @@ fn sweep(
         }
     }
     let t = threshold(&hist);
+    above(s, rows - lift, n, t, |r, i| (reach + i, r + lift))
+}
+
+/// The map's entries over `t` (rows of `n`), strongest or not, in row-major order: only
+/// the rows and blocks whose maximum passes are read. `at(row, column)` gives a map
+/// entry's box top.
+fn above(
+    s: &Scratch,
+    rows: usize,
+    n: usize,
+    t: i64,
+    at: impl Fn(usize, usize) -> (usize, usize),
+) -> Vec<Peak> {
+    let blocks = n.div_ceil(BLOCK);
     let mut out = Vec::new();
-    for r in 0..rows - lift {
+    for r in 0..rows {
         if (s.row_max[r] as i64) <= t {
             continue;
         }
@@ -249,10 +275,11 @@ fn sweep(
             let x0 = k * BLOCK;
             for (i, &v) in row[x0..(x0 + BLOCK).min(n)].iter().enumerate() {
                 if v as i64 > t {
+                    let (x, y) = at(r, x0 + i);
                     out.push(Peak {
                         response: v as i64,
-                        x: reach + x0 + i,
-                        y: r + lift,
+                        x,
+                        y,
                     });
                 }
             }
