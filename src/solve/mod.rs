@@ -131,8 +131,8 @@ pub const SAME_MINIMUM_REL: f64 = 1e-9;
 /// key kept) while the answer is implausible — the refined residuals, or the swarm's
 /// own before refinement, above [`RESTART_RMS_MM`] RMS — up to [`MAX_RESTARTS`] times,
 /// and keeps the lowest refined F (a plausible answer at the best's minimum, within
-/// [`SAME_MINIMUM_REL`], before an implausible one). Deterministic; the same on every backend (the GPU's first
-/// answer is restarted here, on the CPU).
+/// [`SAME_MINIMUM_REL`], before an implausible one). Deterministic; the same on every
+/// backend (the GPU's first answer is restarted here, on the CPU).
 pub fn restart_if_implausible(
     config: &SolverConfig,
     phase_key: u32,
@@ -146,10 +146,11 @@ pub fn restart_if_implausible(
     };
     while runs < MAX_RESTARTS && implausible(&best) {
         runs += 1;
-        let problem = fitness::swarm_problem(markers, config.fitness);
-        let seed = config.seed ^ runs.wrapping_mul(0x9E37_79B9);
-        let swarm = pso::solve_phase(config.rotation, &problem, &config.swarm, seed, phase_key);
-        let s = finish(config, &swarm, markers);
+        let draws = SolverConfig {
+            seed: config.seed ^ runs.wrapping_mul(0x9E37_79B9),
+            ..*config
+        };
+        let s = finish(config, &swarm(&draws, phase_key, markers), markers);
         // A plausible answer at the same minimum (F within rounding of the best's: the
         // refinement took an implausible swarm there too) is taken, and ends the
         // restarts: which of two equal minima is "lower" is rounding's choice.

@@ -422,9 +422,7 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
         if asked[a] {
             let only = [a == 0, a == 1];
             let f = crate::stopwatch::stage("estimation: fits", || fit(problem, only));
-            rep[a] = crate::stopwatch::stage("estimation: reports", || {
-                reports(problem, &f, only)[a].clone()
-            });
+            rep[a] = reports(problem, &f, only)[a].clone();
             solo[a] = Some(f);
         }
     }
@@ -440,8 +438,7 @@ pub fn estimate(problem: &Problem<'_>, mode: EstimateMode) -> (Estimated, Fit) {
     let close = |a: usize| rep[a].half_width.is_some_and(|h| h <= 2.0 * res[a]);
     if asked[0] && asked[1] && ((ok[0] && (ok[1] || close(1))) || (ok[1] && close(0))) {
         let f = crate::stopwatch::stage("estimation: fits", || fit(problem, [true, true]));
-        let mut r =
-            crate::stopwatch::stage("estimation: reports", || reports(problem, &f, [true, true]));
+        let mut r = reports(problem, &f, [true, true]);
         if let Some(t) = &test {
             held_to(&mut r[1], t);
         }

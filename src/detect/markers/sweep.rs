@@ -1,8 +1,8 @@
 //! Steps 1 and 2 of the detector ([`super`]) in one sweep down the image, at close to
 //! the speed the pixels are read: the same integers as [`super::streak_response`] and
 //! the same candidates as thresholding its map, computed in `i32` lanes the compiler
-//! vectorises, with no full-size map of `i64` and no allocation per frame. Uses the
-//! detector's boxes and the image only.
+//! vectorises, in buffers each thread keeps from frame to frame (no full-size map of
+//! `i64`). Uses the detector's boxes and the image only.
 //!
 //! Row by row, the column sums over the boxes' height are updated in place (one row
 //! added, one taken away); the box sums along the row are built by doubling (sums of 1,
@@ -33,7 +33,8 @@ pub(super) fn fits_i32(b: &StreakBoxes, w: usize) -> bool {
 #[derive(Default)]
 struct Scratch {
     col: Vec<i32>,
-    /// Centre-box sums of the last `lift + 1` rows, `w` each (box starting at the index).
+    /// Centre-box sums of the last `lift + 1` rows, `w + 1 − width` each (the box
+    /// starting at the index).
     centre: Vec<i32>,
     flank: Vec<i32>,
     /// The doubling's buffers.
@@ -138,9 +139,8 @@ fn sample_row(
 }
 
 /// The candidates of [`super::streak_peaks`] before suppression: every box top whose
-/// response numerator exceeds the threshold, in row-major order, and the threshold's
-/// histogram; exactly those of [`super::streak_response`]'s map. The caller checks
-/// [`fits_i32`] first.
+/// response numerator exceeds `threshold(histogram)`, in row-major order; exactly those
+/// of [`super::streak_response`]'s map. The caller checks [`fits_i32`] first.
 pub(super) fn candidates(
     img: GrayView<'_>,
     b: &StreakBoxes,
@@ -156,13 +156,13 @@ fn sweep(
     threshold: impl FnOnce(&[u32]) -> i64,
 ) -> Vec<Peak> {
     let (w, h) = (img.width, img.height);
-    let mut hist = vec![0u32; RESPONSE_BINS];
-    let zero_bin = response_bin(0, b.denominator());
+    // Boxes that do not fit respond zero everywhere, and zero never passes a threshold
+    // of at least `min_contrast` above the median.
     if !b.fits(w, h) {
-        hist[zero_bin] += sampled_in(0, w * h);
-        let _ = threshold(&hist);
         return Vec::new();
     }
+    let mut hist = vec![0u32; RESPONSE_BINS];
+    let zero_bin = response_bin(0, b.denominator());
     let (tall, lift, half, gap, reach) = (b.tall, b.lift, b.half, b.gap, b.reach());
     let (cw, fw) = (2 * half + 1, b.flank);
     let (cn, fnn) = (b.centre_n() as i32, b.flank_n() as i32);
