@@ -39,6 +39,8 @@ pub struct Corner {
 
 /// Pixels per block of the row scan (fixed-size arrays the compiler vectorises).
 const BLOCK: usize = 32;
+// The suppression packs a block's survivors into a u32.
+const _: () = assert!(BLOCK <= 32);
 
 /// FAST corners of `img` inside `3 ≤ x < w−3`, `3 ≤ y < h−3`, with non-maximum
 /// suppression (a corner survives when its score is strictly greater than all 8
@@ -76,150 +78,221 @@ pub fn detect_in(
         return Vec::new();
     }
     let t = threshold.clamp(0, 255) as u8;
-    let data = &img.data;
-    let mut scores = vec![0u8; w * h];
     let mut corners = Vec::new();
+    // Three rows of scores (0: not a corner), rolling: row y's suppression runs once
+    // row y + 1 is scored. Rows outside the rectangle stay 0.
+    let mut rows = [vec![0u8; w], vec![0u8; w], vec![0u8; w]];
+    let mut has = [false; 3];
+    let mut ring = Ring::default();
+    for y in ry0..=ry1 {
+        let cur = y % 3;
+        rows[cur].fill(0);
+        has[cur] = false;
+        if y < ry1 {
+            let all = (!nonmax).then_some(&mut corners);
+            has[cur] = score_row(img, y, (rx0, rx1), t, &mut ring, &mut rows[cur], all);
+        }
+        let prev = (y + 2) % 3;
+        if nonmax && y > ry0 && has[prev] {
+            let up = &rows[(y + 1) % 3];
+            suppress_row(up, &rows[prev], &rows[cur], y - 1, (rx0, rx1), &mut corners);
+        }
+    }
+    corners
+}
+
+/// Scratch reused by every block: the ring walked 24 steps, sliding max/min of 2 and 4.
+struct Ring {
+    ring: [[u8; BLOCK]; 24],
+    mx2: [[u8; BLOCK]; 22],
+    mn2: [[u8; BLOCK]; 22],
+    mx4: [[u8; BLOCK]; 20],
+    mn4: [[u8; BLOCK]; 20],
+}
+
+impl Default for Ring {
+    fn default() -> Self {
+        Ring {
+            ring: [[0; BLOCK]; 24],
+            mx2: [[0; BLOCK]; 22],
+            mn2: [[0; BLOCK]; 22],
+            mx4: [[0; BLOCK]; 20],
+            mn4: [[0; BLOCK]; 20],
+        }
+    }
+}
+
+/// Row `y`'s scores over `[x0, x1)` into `out` (which holds 0 elsewhere); whether any
+/// pixel is a corner. With `all`, every corner is also pushed there in scan order
+/// (a corner's score can be 0 when `t` is 0).
+fn score_row(
+    img: &GrayImage,
+    y: usize,
+    (rx0, rx1): (usize, usize),
+    t: u8,
+    s: &mut Ring,
+    out: &mut [u8],
+    mut all: Option<&mut Vec<Corner>>,
+) -> bool {
+    let (w, data) = (img.width, &img.data);
+    let row0 = y * w + rx0;
+    let starts = CIRCLE.map(|(dx, dy)| {
+        ((y as isize + dy as isize) * w as isize + (rx0 as isize + dx as isize)) as usize
+    });
     let len = rx1 - rx0;
-    // Scratch reused by every block (the ring walked 24 steps, sliding max/min of 2 and 4).
-    let mut ring = [[0u8; BLOCK]; 24];
-    let mut mx2 = [[0u8; BLOCK]; 22];
-    let mut mn2 = [[0u8; BLOCK]; 22];
-    let mut mx4 = [[0u8; BLOCK]; 20];
-    let mut mn4 = [[0u8; BLOCK]; 20];
-    for y in ry0..ry1 {
-        let row0 = y * w + rx0;
-        let starts = CIRCLE.map(|(dx, dy)| {
-            ((y as isize + dy as isize) * w as isize + (rx0 as isize + dx as isize)) as usize
-        });
-        let mut x0 = 0;
-        while x0 < len {
-            let n = BLOCK.min(len - x0);
-            let load = |start: usize| -> [u8; BLOCK] {
-                match data[start + x0..].first_chunk::<BLOCK>() {
-                    Some(a) if n == BLOCK => *a,
-                    _ => {
-                        let mut a = [0u8; BLOCK];
-                        a[..n].copy_from_slice(&data[start + x0..start + x0 + n]);
-                        a
-                    }
-                }
-            };
-            let centre = load(row0);
-            let mut hi = [0u8; BLOCK];
-            let mut lo = [0u8; BLOCK];
-            for i in 0..BLOCK {
-                hi[i] = centre[i].saturating_add(t);
-                lo[i] = centre[i].saturating_sub(t);
-            }
-            let card = [
-                load(starts[0]),
-                load(starts[4]),
-                load(starts[8]),
-                load(starts[12]),
-            ];
-            let mut any = 0u8;
-            for i in 0..BLOCK {
-                let b = |k: usize| card[k][i] > hi[i];
-                let d = |k: usize| card[k][i] < lo[i];
-                let pass = (b(0) & b(1))
-                    | (b(1) & b(2))
-                    | (b(2) & b(3))
-                    | (b(3) & b(0))
-                    | (d(0) & d(1))
-                    | (d(1) & d(2))
-                    | (d(2) & d(3))
-                    | (d(3) & d(0));
-                any |= pass as u8;
-            }
-            if any == 0 {
-                x0 += n;
-                continue;
-            }
-            // The ring walked 24 steps: arcs start at 0..16 and span 9.
-            for (k, r) in ring.iter_mut().enumerate() {
-                *r = load(starts[k & 15]);
-            }
-            for k in 0..22 {
-                for i in 0..BLOCK {
-                    mx2[k][i] = ring[k][i].max(ring[k + 1][i]);
-                    mn2[k][i] = ring[k][i].min(ring[k + 1][i]);
+    let mut found = 0u8;
+    let mut x0 = 0;
+    while x0 < len {
+        let n = BLOCK.min(len - x0);
+        let load = |start: usize| -> [u8; BLOCK] {
+            match data[start + x0..].first_chunk::<BLOCK>() {
+                Some(a) if n == BLOCK => *a,
+                _ => {
+                    let mut a = [0u8; BLOCK];
+                    a[..n].copy_from_slice(&data[start + x0..start + x0 + n]);
+                    a
                 }
             }
-            for k in 0..20 {
-                for i in 0..BLOCK {
-                    mx4[k][i] = mx2[k][i].max(mx2[k + 2][i]);
-                    mn4[k][i] = mn2[k][i].min(mn2[k + 2][i]);
-                }
-            }
-            let mut a = [255u8; BLOCK];
-            let mut b = [0u8; BLOCK];
-            for s in 0..16 {
-                for i in 0..BLOCK {
-                    let arc_max = mx4[s][i].max(mx4[s + 4][i]).max(ring[s + 8][i]);
-                    let arc_min = mn4[s][i].min(mn4[s + 4][i]).min(ring[s + 8][i]);
-                    a[i] = a[i].min(arc_max);
-                    b[i] = b[i].max(arc_min);
-                }
-            }
-            for i in 0..n {
-                if a[i] < lo[i] || b[i] > hi[i] {
-                    let c = centre[i] as i32;
-                    let best = (c - a[i] as i32).max(b[i] as i32 - c);
-                    let s = (best - 1).clamp(0, 255) as u8;
-                    let at = row0 + x0 + i;
-                    scores[at] = s;
-                    if !nonmax {
-                        corners.push(Corner {
-                            x: (rx0 + x0 + i) as u32,
-                            y: y as u32,
-                            score: s,
-                        });
-                    }
-                }
-            }
+        };
+        let centre = load(row0);
+        let mut hi = [0u8; BLOCK];
+        let mut lo = [0u8; BLOCK];
+        for i in 0..BLOCK {
+            hi[i] = centre[i].saturating_add(t);
+            lo[i] = centre[i].saturating_sub(t);
+        }
+        let card = [
+            load(starts[0]),
+            load(starts[4]),
+            load(starts[8]),
+            load(starts[12]),
+        ];
+        let mut any = 0u8;
+        for i in 0..BLOCK {
+            let b = |k: usize| card[k][i] > hi[i];
+            let d = |k: usize| card[k][i] < lo[i];
+            let pass = (b(0) & b(1))
+                | (b(1) & b(2))
+                | (b(2) & b(3))
+                | (b(3) & b(0))
+                | (d(0) & d(1))
+                | (d(1) & d(2))
+                | (d(2) & d(3))
+                | (d(3) & d(0));
+            any |= pass as u8;
+        }
+        if any == 0 {
             x0 += n;
+            continue;
         }
-    }
-    if !nonmax {
-        return corners;
-    }
-    // Suppression row by row over the score map (vectorised compares against the 8
-    // neighbours), then the survivors in scan order.
-    let mut kept = Vec::with_capacity(corners.len() / 3);
-    let mut keep = vec![false; w];
-    for y in ry0..ry1 {
-        let (up, row, down) = (
-            &scores[(y - 1) * w..y * w],
-            &scores[y * w..(y + 1) * w],
-            &scores[(y + 1) * w..(y + 2) * w],
-        );
-        let mut any = false;
-        for x in rx0..rx1 {
-            let c = row[x];
-            let k = (c > row[x - 1])
-                & (c > row[x + 1])
-                & (c > up[x - 1])
-                & (c > up[x])
-                & (c > up[x + 1])
-                & (c > down[x - 1])
-                & (c > down[x])
-                & (c > down[x + 1]);
-            keep[x] = k;
-            any |= k;
+        // The ring walked 24 steps: arcs start at 0..16 and span 9.
+        for (k, r) in s.ring.iter_mut().enumerate() {
+            *r = load(starts[k & 15]);
         }
-        if any {
-            for x in rx0..rx1 {
-                if keep[x] {
-                    kept.push(Corner {
-                        x: x as u32,
-                        y: y as u32,
-                        score: row[x],
-                    });
-                }
+        for k in 0..22 {
+            for i in 0..BLOCK {
+                s.mx2[k][i] = s.ring[k][i].max(s.ring[k + 1][i]);
+                s.mn2[k][i] = s.ring[k][i].min(s.ring[k + 1][i]);
             }
         }
+        for k in 0..20 {
+            for i in 0..BLOCK {
+                s.mx4[k][i] = s.mx2[k][i].max(s.mx2[k + 2][i]);
+                s.mn4[k][i] = s.mn2[k][i].min(s.mn2[k + 2][i]);
+            }
+        }
+        let mut a = [255u8; BLOCK];
+        let mut b = [0u8; BLOCK];
+        for k in 0..16 {
+            for i in 0..BLOCK {
+                let arc_max = s.mx4[k][i].max(s.mx4[k + 4][i]).max(s.ring[k + 8][i]);
+                let arc_min = s.mn4[k][i].min(s.mn4[k + 4][i]).min(s.ring[k + 8][i]);
+                a[i] = a[i].min(arc_max);
+                b[i] = b[i].max(arc_min);
+            }
+        }
+        // Branch-free: a corner's best side exceeds t ≥ 0, so the saturating
+        // differences give max(I_c − A, B − I_c) exactly, and the score is that − 1.
+        let mut score = [0u8; BLOCK];
+        let mut corner = [false; BLOCK];
+        for i in 0..BLOCK {
+            corner[i] = (a[i] < lo[i]) | (b[i] > hi[i]);
+            let best = centre[i].saturating_sub(a[i]).max(b[i].saturating_sub(centre[i]));
+            score[i] = if corner[i] { best.saturating_sub(1) } else { 0 };
+            found |= corner[i] as u8;
+        }
+        out[rx0 + x0..rx0 + x0 + n].copy_from_slice(&score[..n]);
+        if let Some(list) = all.as_deref_mut() {
+            for i in (0..n).filter(|&i| corner[i]) {
+                list.push(Corner {
+                    x: (rx0 + x0 + i) as u32,
+                    y: y as u32,
+                    score: score[i],
+                });
+            }
+        }
+        x0 += n;
     }
-    kept
+    found != 0
+}
+
+/// Non-maximum suppression of row `y` (`row`, between `up` and `down`): a pixel
+/// survives when its score is strictly above all 8 neighbours'. Blocks of `BLOCK`
+/// pixels compared at once; the survivors in scan order.
+fn suppress_row(
+    up: &[u8],
+    row: &[u8],
+    down: &[u8],
+    y: usize,
+    (rx0, rx1): (usize, usize),
+    out: &mut Vec<Corner>,
+) {
+    let mut x0 = rx0;
+    while x0 < rx1 {
+        let n = BLOCK.min(rx1 - x0);
+        // Every pixel read lies in [x0 − 1, x0 + BLOCK + 1) ⊂ [rx0 − 1, w): rx1 ≤ w − 3.
+        let win = |r: &[u8], dx: usize| -> [u8; BLOCK] {
+            match r[x0 + dx - 1..].first_chunk::<BLOCK>() {
+                Some(a) => *a,
+                None => {
+                    let mut a = [0u8; BLOCK];
+                    let s = &r[x0 + dx - 1..];
+                    a[..s.len()].copy_from_slice(s);
+                    a
+                }
+            }
+        };
+        let c = win(row, 1);
+        let (l, r) = (win(row, 0), win(row, 2));
+        let (ul, u, ur) = (win(up, 0), win(up, 1), win(up, 2));
+        let (dl, d, dr) = (win(down, 0), win(down, 1), win(down, 2));
+        let mut mask = 0u32;
+        for i in 0..BLOCK {
+            let v = c[i];
+            let keep = (v > l[i])
+                & (v > r[i])
+                & (v > ul[i])
+                & (v > u[i])
+                & (v > ur[i])
+                & (v > dl[i])
+                & (v > d[i])
+                & (v > dr[i]);
+            mask |= (keep as u32) << i;
+        }
+        if n < BLOCK {
+            mask &= (1u32 << n) - 1;
+        }
+        while mask != 0 {
+            let i = mask.trailing_zeros() as usize;
+            mask &= mask - 1;
+            out.push(Corner {
+                x: (x0 + i) as u32,
+                y: y as u32,
+                score: c[i],
+            });
+        }
+        x0 += n;
+    }
 }
 
 /// The slow obvious reference: the segment test and score straight from the definition.

@@ -21,7 +21,8 @@ pub const DEFAULT_NFEATURES: usize = 500;
 const UMAX: [i32; 16] = [15, 15, 15, 15, 14, 14, 14, 13, 13, 12, 11, 10, 9, 8, 6, 3];
 
 /// OpenCV's `bit_pattern_31_`: 256 point pairs `(x1, y1, x2, y2)`.
-pub static PATTERN: [[i8; 4]; 256] = include!("bit_pattern_31.in");
+pub static PATTERN: [[i8; 4]; 256] = PATTERN_TABLE;
+const PATTERN_TABLE: [[i8; 4]; 256] = include!("bit_pattern_31.in");
 
 /// One ORB keypoint in level-0 coordinates, as OpenCV reports it.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -192,7 +193,26 @@ fn blurred_at(img: &GrayImage, taps: &[f32; 7], x: usize, y: usize) -> u8 {
     for k in 1..=3 {
         s += taps[3 + k] * (rows[3 + k] + rows[3 - k]);
     }
-    s.round_ties_even().clamp(0.0, 255.0) as u8
+    round_to_u8(s)
+}
+
+/// Adding it to an f32 of magnitude at most 2²² rounds it to the nearest integer, ties
+/// to even (the sum lies in [2²³, 2²⁴), where the ulp is 1; the constant is even), and
+/// leaves that integer plus 0x4B40_0000 in the sum's bits.
+const MAGIC: f32 = 12_582_912.0;
+
+/// `x.round_ties_even() as i32` for `|x| ≤ 2²²`, in lanes the compiler vectorises.
+#[inline]
+fn round_small(x: f32) -> i32 {
+    (x + MAGIC).to_bits() as i32 - MAGIC.to_bits() as i32
+}
+
+/// `round_ties_even(s).clamp(0, 255) as u8`, in lanes the compiler vectorises (see
+/// [`MAGIC`]). Clamping before rounding is the same as after, the bounds being
+/// integers. `s` is never NaN (taps and pixels are finite).
+#[inline]
+fn round_to_u8(s: f32) -> u8 {
+    ((s.clamp(0.0, 255.0) + MAGIC).to_bits() & 0xFF) as u8
 }
 
 /// The whole level blurred by `blurred_at`'s arithmetic (same operations in the same
@@ -204,10 +224,11 @@ pub fn blur_level(img: &GrayImage, taps: &[f32; 7]) -> GrayImage {
     if w < 7 || h < 7 {
         return out;
     }
-    let mut rows = vec![0f32; w * h];
-    for y in 0..h {
+    // The row filter's results for the 7 rows under the column filter, rolling: source
+    // row y lives in slot y % 7.
+    let mut rows = vec![0f32; 7 * w];
+    let row_filter = |y: usize, dst: &mut [f32]| {
         let src = img.row(y);
-        let dst = &mut rows[y * w..(y + 1) * w];
         for x in 3..w - 3 {
             let px = &src[x - 3..x + 4];
             let mut s = 0f32;
@@ -216,9 +237,17 @@ pub fn blur_level(img: &GrayImage, taps: &[f32; 7]) -> GrayImage {
             }
             dst[x] = s;
         }
+    };
+    for y in 0..6 {
+        row_filter(y, &mut rows[y * w..(y + 1) * w]);
     }
     for y in 3..h - 3 {
-        let r = |k: usize| &rows[(y + k - 3) * w..(y + k - 2) * w];
+        let next = y + 3;
+        row_filter(next, &mut rows[(next % 7) * w..(next % 7 + 1) * w]);
+        let r = |k: usize| {
+            let slot = (y + k - 3) % 7;
+            &rows[slot * w..(slot + 1) * w]
+        };
         let (m3, m2, m1, c, p1, p2, p3) = (r(0), r(1), r(2), r(3), r(4), r(5), r(6));
         let dst = &mut out.data[y * w..(y + 1) * w];
         for x in 3..w - 3 {
@@ -226,7 +255,7 @@ pub fn blur_level(img: &GrayImage, taps: &[f32; 7]) -> GrayImage {
             s += taps[4] * (p1[x] + m1[x]);
             s += taps[5] * (p2[x] + m2[x]);
             s += taps[6] * (p3[x] + m3[x]);
-            dst[x] = s.round_ties_even().clamp(0.0, 255.0) as u8;
+            dst[x] = round_to_u8(s);
         }
     }
     out
@@ -240,17 +269,6 @@ enum Blurred<'a> {
     Level(&'a GrayImage),
 }
 
-impl Blurred<'_> {
-    #[inline]
-    fn at(&self, x: usize, y: usize) -> u8 {
-        match self {
-            Blurred::OnDemand(img, taps) => blurred_at(img, taps, x, y),
-            Blurred::Level(b) => b.get(x, y),
-        }
-    }
-}
-
-/// Rotated BRIEF for a keypoint at integer level position `(cx, cy)`.
 /// `(cos θ, sin θ)` of a keypoint angle in degrees, as OpenCV: `θ = angle·(float)(π/180)`,
 /// then the f64 cosine and sine rounded to f32.
 pub fn angle_cos_sin(angle: f32) -> (f32, f32) {
@@ -267,22 +285,57 @@ pub fn level_position(kp: &Keypoint) -> (usize, usize) {
     )
 }
 
+/// The pattern's 512 sample points in pattern order (pair k's first point at 2k, its
+/// second at 2k + 1), as f32 coordinates.
+static PATTERN_POINTS: ([f32; 512], [f32; 512]) = {
+    let table = PATTERN_TABLE;
+    let (mut xs, mut ys) = ([0f32; 512], [0f32; 512]);
+    let mut k = 0;
+    while k < 256 {
+        xs[2 * k] = table[k][0] as f32;
+        ys[2 * k] = table[k][1] as f32;
+        xs[2 * k + 1] = table[k][2] as f32;
+        ys[2 * k + 1] = table[k][3] as f32;
+        k += 1;
+    }
+    (xs, ys)
+};
+
+/// Rotated BRIEF: each pattern point `(px, py)` is read at
+/// `(cx + round(px·a − py·b), cy + round(px·b + py·a))`, `(a, b) = (cos θ, sin θ)`,
+/// and bit j of byte i is `first < second` of pair `8i + j`. The 512 rotations are
+/// computed in f32 lanes (the same operations in the same order as one at a time).
 fn describe(src: &Blurred<'_>, cx: usize, cy: usize, angle: f32) -> [u8; 32] {
     let (a, b) = angle_cos_sin(angle);
-    let sample = |px: i8, py: i8| -> u8 {
-        let (px, py) = (px as f32, py as f32);
-        let ix = (px * a - py * b).round_ties_even() as isize;
-        let iy = (px * b + py * a).round_ties_even() as isize;
-        src.at((cx as isize + ix) as usize, (cy as isize + iy) as usize)
-    };
+    let (xs, ys) = &PATTERN_POINTS;
+    let mut ix = [0i32; 512];
+    let mut iy = [0i32; 512];
+    for k in 0..512 {
+        ix[k] = round_small(xs[k] * a - ys[k] * b);
+        iy[k] = round_small(xs[k] * b + ys[k] * a);
+    }
+    let mut v = [0u8; 512];
+    match src {
+        Blurred::Level(img) => {
+            let w = img.width as isize;
+            let centre = (cy * img.width + cx) as isize;
+            for k in 0..512 {
+                v[k] = img.data[(centre + iy[k] as isize * w + ix[k] as isize) as usize];
+            }
+        }
+        Blurred::OnDemand(img, taps) => {
+            for k in 0..512 {
+                let x = (cx as isize + ix[k] as isize) as usize;
+                let y = (cy as isize + iy[k] as isize) as usize;
+                v[k] = blurred_at(img, taps, x, y);
+            }
+        }
+    }
     let mut desc = [0u8; 32];
-    for (i, byte) in desc.iter_mut().enumerate() {
+    for (byte, pairs) in desc.iter_mut().zip(v.chunks_exact(16)) {
         let mut val = 0u8;
         for j in 0..8 {
-            let p = PATTERN[i * 8 + j];
-            if sample(p[0], p[1]) < sample(p[2], p[3]) {
-                val |= 1 << j;
-            }
+            val |= ((pairs[2 * j] < pairs[2 * j + 1]) as u8) << j;
         }
         *byte = val;
     }
@@ -404,6 +457,25 @@ mod tests {
             for x in 3..38 {
                 assert_eq!(whole.get(x, y), blurred_at(&img, &taps, x, y), "({x}, {y})");
             }
+        }
+    }
+
+    #[test]
+    fn magic_rounding_is_plain_rounding() {
+        let mut rng = crate::rng::SplitMix64::new(3);
+        let mut xs: Vec<f32> = (0..20_000)
+            .map(|_| (rng.next_u64() >> 40) as f32 / (1u64 << 24) as f32 * 600.0 - 300.0)
+            .collect();
+        // Ties (both parities), integers, the bounds and just past them.
+        xs.extend((-300..300).flat_map(|k| [k as f32, k as f32 + 0.5, k as f32 - 0.5]));
+        xs.extend([0.0, -0.0, 255.0, 255.49998, 255.5, 256.0, -0.49999997, 1e-30, -1e-30]);
+        for &x in &xs {
+            assert_eq!(round_small(x), x.round_ties_even() as i32, "{x}");
+            assert_eq!(
+                round_to_u8(x),
+                x.round_ties_even().clamp(0.0, 255.0) as u8,
+                "{x}"
+            );
         }
     }
 
