@@ -57,6 +57,14 @@ proptest! {
         prop_assert_eq!(sorted(fast::detect(&img, t, true)), sorted(fast::detect_reference(&img, t)));
     }
 
+    /// Without suppression, in scan order; down to threshold 0, where a corner can
+    /// score 0 and must still be listed.
+    #[test]
+    fn unsuppressed_fast_equals_reference(w in 7usize..90, h in 7usize..70, seed in any::<u64>(), blocky in any::<bool>(), t in 0i32..40) {
+        let img = image(w, h, seed, blocky);
+        prop_assert_eq!(fast::detect(&img, t, false), fast::detect_reference_unsuppressed(&img, t));
+    }
+
     #[test]
     fn detectors_never_panic_on_arbitrary_images(w in 1usize..200, h in 1usize..160, seed in any::<u64>()) {
         let img = image(w, h, seed, seed % 2 == 0);

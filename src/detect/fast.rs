@@ -217,7 +217,9 @@ fn score_row(
         let mut corner = [false; BLOCK];
         for i in 0..BLOCK {
             corner[i] = (a[i] < lo[i]) | (b[i] > hi[i]);
-            let best = centre[i].saturating_sub(a[i]).max(b[i].saturating_sub(centre[i]));
+            let best = centre[i]
+                .saturating_sub(a[i])
+                .max(b[i].saturating_sub(centre[i]));
             score[i] = if corner[i] { best.saturating_sub(1) } else { 0 };
             found |= corner[i] as u8;
         }
@@ -295,10 +297,10 @@ fn suppress_row(
     }
 }
 
-/// The slow obvious reference: the segment test and score straight from the definition.
-pub fn detect_reference(img: &GrayImage, threshold: i32) -> Vec<Corner> {
+/// The slow obvious reference without suppression: every pixel that passes the segment
+/// test, with its score, straight from the definition (scan order).
+pub fn detect_reference_unsuppressed(img: &GrayImage, threshold: i32) -> Vec<Corner> {
     let (w, h) = (img.width, img.height);
-    let mut score = vec![0i32; w * h];
     let mut out = Vec::new();
     if w < 7 || h < 7 {
         return out;
@@ -323,9 +325,28 @@ pub fn detect_reference(img: &GrayImage, threshold: i32) -> Vec<Corner> {
                     })
                     .max()
                     .unwrap_or(0);
-                score[y * w + x] = best - 1;
+                out.push(Corner {
+                    x: x as u32,
+                    y: y as u32,
+                    score: (best - 1).clamp(0, 255) as u8,
+                });
             }
         }
+    }
+    out
+}
+
+/// The slow obvious reference: [`detect_reference_unsuppressed`], then a corner kept
+/// when its score is above all 8 neighbours' (non-corners 0).
+pub fn detect_reference(img: &GrayImage, threshold: i32) -> Vec<Corner> {
+    let (w, h) = (img.width, img.height);
+    let mut score = vec![0i32; w * h];
+    for c in detect_reference_unsuppressed(img, threshold) {
+        score[c.y as usize * w + c.x as usize] = c.score as i32;
+    }
+    let mut out = Vec::new();
+    if w < 7 || h < 7 {
+        return out;
     }
     for y in 3..h - 3 {
         for x in 3..w - 3 {
@@ -382,6 +403,29 @@ mod tests {
             data: vec![77; 256],
         };
         assert!(detect(&img, 20, true).is_empty());
+    }
+
+    #[test]
+    fn a_corner_scoring_zero_is_still_a_corner() {
+        // Threshold 0, nine ring pixels one grey level above the centre: a corner whose
+        // score (best difference − 1) is 0. Listed unsuppressed; never kept by the
+        // suppression (it is not above its neighbours' 0).
+        let mut img = GrayImage {
+            width: 7,
+            height: 7,
+            data: vec![100; 49],
+        };
+        for &(dx, dy) in &CIRCLE[..9] {
+            img.data[((3 + dy) * 7 + 3 + dx) as usize] = 101;
+        }
+        let corner = Corner {
+            x: 3,
+            y: 3,
+            score: 0,
+        };
+        assert_eq!(detect(&img, 0, false), vec![corner]);
+        assert_eq!(detect_reference_unsuppressed(&img, 0), vec![corner]);
+        assert!(detect(&img, 0, true).is_empty());
     }
 
     #[test]

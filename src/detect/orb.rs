@@ -468,7 +468,17 @@ mod tests {
             .collect();
         // Ties (both parities), integers, the bounds and just past them.
         xs.extend((-300..300).flat_map(|k| [k as f32, k as f32 + 0.5, k as f32 - 0.5]));
-        xs.extend([0.0, -0.0, 255.0, 255.49998, 255.5, 256.0, -0.49999997, 1e-30, -1e-30]);
+        xs.extend([
+            0.0,
+            -0.0,
+            255.0,
+            255.49998,
+            255.5,
+            256.0,
+            -0.49999997,
+            1e-30,
+            -1e-30,
+        ]);
         for &x in &xs {
             assert_eq!(round_small(x), x.round_ties_even() as i32, "{x}");
             assert_eq!(
