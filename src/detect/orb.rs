@@ -90,13 +90,18 @@ pub fn harris_response(img: &GrayImage, x: usize, y: usize) -> f32 {
     let d = &img.data;
     let r = HARRIS_BLOCK / 2;
     let (mut a, mut b, mut c) = (0i32, 0i32, 0i32);
+    // The block's rows one at a time: the Sobel pair of its 7 pixels from the 9 columns
+    // of the rows above, at and below it (integer sums, so order does not matter).
+    const N: usize = 2 * (HARRIS_BLOCK / 2) + 1;
     for yy in y - r..=y + r {
-        for xx in x - r..=x + r {
-            let p = |dx: isize, dy: isize| {
-                d[((yy as isize + dy) as usize) * w + (xx as isize + dx) as usize] as i32
-            };
-            let ix = (p(1, 0) - p(-1, 0)) * 2 + (p(1, -1) - p(-1, -1)) + (p(1, 1) - p(-1, 1));
-            let iy = (p(0, 1) - p(0, -1)) * 2 + (p(-1, 1) - p(-1, -1)) + (p(1, 1) - p(1, -1));
+        let line = |row: usize| -> [i32; N + 2] {
+            let s = &d[row * w + x - r - 1..][..N + 2];
+            std::array::from_fn(|k| s[k] as i32)
+        };
+        let (up, mid, down) = (line(yy - 1), line(yy), line(yy + 1));
+        for k in 0..N {
+            let ix = (mid[k + 2] - mid[k]) * 2 + (up[k + 2] - up[k]) + (down[k + 2] - down[k]);
+            let iy = (down[k + 1] - up[k + 1]) * 2 + (down[k] - up[k]) + (down[k + 2] - up[k + 2]);
             a += ix * ix;
             b += iy * iy;
             c += ix * iy;
@@ -146,14 +151,19 @@ pub fn ic_angle(img: &GrayImage, x: usize, y: usize) -> f32 {
     for u in -15..=15isize {
         m10 += u as i32 * at(u);
     }
+    // Each row pair over all 31 columns, those outside the disc weighted 0: integer
+    // sums, so the same moments as OpenCV's row-by-row walk, in vector lanes.
     for v in 1..=15isize {
-        let dd = UMAX[v as usize] as isize;
+        let dd = UMAX[v as usize];
+        let (p0, m0) = ((c + v * w - 15) as usize, (c - v * w - 15) as usize);
+        let (plus, minus) = (&d[p0..p0 + 31], &d[m0..m0 + 31]);
         let mut v_sum = 0i32;
-        for u in -dd..=dd {
-            let plus = at(u + v * w);
-            let minus = at(u - v * w);
-            v_sum += plus - minus;
-            m10 += u as i32 * (plus + minus);
+        for k in 0..31 {
+            let u = k as i32 - 15;
+            let inside = (u.abs() <= dd) as i32;
+            let (p, m) = (plus[k] as i32 * inside, minus[k] as i32 * inside);
+            v_sum += p - m;
+            m10 += u * (p + m);
         }
         m01 += v as i32 * v_sum;
     }
