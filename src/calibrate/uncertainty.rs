@@ -26,6 +26,7 @@ use crate::calibrate::stats::median;
 use crate::geometry::{breast_rotation, describe_rotation, rotation_vector, RotationMode};
 use crate::recording::Dataset;
 use crate::solve::fitness::{residuals, FitnessMode, MarkerObservation};
+use crate::stopwatch::stage;
 
 #[path = "uncertainty_scatter.rs"]
 mod scatter;
@@ -267,14 +268,7 @@ fn noise_variances(lins: &[PhaseLin]) -> Vec<f64> {
             continue;
         };
         let proj = DMatrix::<f64>::identity(m, m) - j * inv * j.transpose();
-        let v = structures(orig);
-        let mv: Vec<DMatrix<f64>> = v.iter().map(|vk| &proj * vk * &proj).collect();
-        for jx in 0..k {
-            b[jx] += (r.transpose() * &v[jx] * r)[(0, 0)];
-            for kx in 0..k {
-                a[(jx, kx)] += (&v[jx] * &mv[kx]).trace();
-            }
-        }
+        moments(orig, r, &proj, &mut a, &mut b);
     }
     // Components with no data (a zero row) and negative ones are dropped in turn.
     let mut keep: Vec<bool> = (0..k).map(|i| a[(i, i)] > 0.0).collect();
@@ -308,6 +302,72 @@ fn noise_variances(lins: &[PhaseLin]) -> Vec<f64> {
     }
 }
 
+/// One phase's terms of the moment equations, `b_j += rᵀ V_j r` and
+/// `a_jk += tr(V_j M V_k M)`, without forming a `V_k`: a frame-shared `V_k` is
+/// `Σ_g 1_g 1_gᵀ` over its groups `g` (one frame's residuals along one axis), so with
+/// `S_gh = 1_gᵀ M 1_h`, `tr(V_j M V_k M) = Σ_{g∈j, h∈k} S_gh S_hg`; the independent
+/// `V = I` is the same sum over single residuals. `O(m²)` a phase where the product
+/// of `m × m` matrices was `O(m³)` for each of the 49 pairs; the same sums but for
+/// rounding.
+fn moments(
+    orig: &[Origin],
+    r: &DVector<f64>,
+    proj: &DMatrix<f64>,
+    a: &mut DMatrix<f64>,
+    b: &mut DVector<f64>,
+) {
+    let m = r.len();
+    // The groups (component, residual indices) of the frame-shared components.
+    let mut groups: Vec<(usize, Vec<usize>)> = Vec::new();
+    for (i, &(f, axis, seq)) in orig.iter().enumerate() {
+        if !(1..=2).contains(&seq) {
+            continue;
+        }
+        let comp = 1 + 3 * (seq as usize - 1) + axis;
+        match groups
+            .iter_mut()
+            .find(|(c, idx)| *c == comp && orig[idx[0]].0 == f)
+        {
+            Some((_, idx)) => idx.push(i),
+            None => groups.push((comp, vec![i])),
+        }
+    }
+    // Per group: M's rows summed over the group (1_gᵀ M) and its columns (M 1_g).
+    let rows: Vec<Vec<f64>> = groups
+        .iter()
+        .map(|(_, idx)| {
+            (0..m)
+                .map(|c| idx.iter().map(|&i| proj[(i, c)]).sum())
+                .collect()
+        })
+        .collect();
+    let cols: Vec<Vec<f64>> = groups
+        .iter()
+        .map(|(_, idx)| {
+            (0..m)
+                .map(|c| idx.iter().map(|&i| proj[(c, i)]).sum())
+                .collect()
+        })
+        .collect();
+    b[0] += r.dot(r);
+    a[(0, 0)] += (0..m)
+        .map(|i| (0..m).map(|l| proj[(i, l)] * proj[(l, i)]).sum::<f64>())
+        .sum::<f64>();
+    for (g, (cg, idx_g)) in groups.iter().enumerate() {
+        let sum: f64 = idx_g.iter().map(|&i| r[i]).sum();
+        b[*cg] += sum * sum;
+        // tr(I·M V_k M) = tr(V_k M I M) = Σ_{h∈k} (1_hᵀ M)(M 1_h).
+        let own: f64 = rows[g].iter().zip(&cols[g]).map(|(x, y)| x * y).sum();
+        a[(0, *cg)] += own;
+        a[(*cg, 0)] += own;
+        for (h, (ch, idx_h)) in groups.iter().enumerate() {
+            let s_gh: f64 = idx_g.iter().map(|&i| cols[h][i]).sum();
+            let s_hg: f64 = idx_h.iter().map(|&i| cols[g][i]).sum();
+            a[(*cg, *ch)] += s_gh * s_hg;
+        }
+    }
+}
+
 /// The predicted pixel of a known breast-frame point through a frame's chain and the
 /// phase's rotation: `itb⁻¹ · (Rᵀ (P − t0))`.
 fn predicted_pixel(
@@ -332,12 +392,14 @@ pub fn uncertainty(
     fitness: FitnessMode,
     shared: Option<Shared<'_>>,
 ) -> Uncertainty {
-    let lins: Vec<Option<PhaseLin>> = crate::par::map(phases, |p| {
-        let s = p.solution.as_ref()?;
-        let obs = observations(ds, frames, p.frames);
-        let (r, j) = phase_jacobian(mode, fitness, &s.params, &obs)?;
-        let orig = origins(frames, p.frames, fitness);
-        (orig.len() == r.len()).then_some((orig, r, j))
+    let lins: Vec<Option<PhaseLin>> = stage("uncertainty: linearise", || {
+        crate::par::map(phases, |p| {
+            let s = p.solution.as_ref()?;
+            let obs = observations(ds, frames, p.frames);
+            let (r, j) = phase_jacobian(mode, fitness, &s.params, &obs)?;
+            let orig = origins(frames, p.frames, fitness);
+            (orig.len() == r.len()).then_some((orig, r, j))
+        })
     });
     // Phases whose residuals are far above the rest (a marker misidentified, a ball lost
     // in a shadow) would set the noise model on their own: they are left out of it, and
@@ -360,7 +422,7 @@ pub fn uncertainty(
         .filter(|(i, _)| !outliers.contains(i))
         .filter_map(|(_, l)| l.clone())
         .collect();
-    let var = noise_variances(&flat);
+    let var = stage("uncertainty: noise model", || noise_variances(&flat));
     let names = ["x", "y", "z"];
     let mut noise = vec![NoiseComponent {
         name: "independent".into(),
@@ -374,35 +436,37 @@ pub fn uncertainty(
             });
         }
     }
-    let per_phase: Vec<Option<PhaseUncertainty>> = phases
-        .iter()
-        .enumerate()
-        .map(|(i, p)| {
-            let s = p.solution.as_ref()?;
-            let (orig, _, j) = lins[i].as_ref()?;
-            let v = structures(orig);
-            let mut sigma = &v[0] * var[0];
-            for (k, vk) in v.iter().enumerate().skip(1) {
-                sigma += vk * var[k];
-            }
-            let inv = (j.transpose() * j).try_inverse()?;
-            let pm = &inv * j.transpose();
-            let mut cov = &pm * sigma * pm.transpose();
-            if let Some((d, cs)) = shared.and_then(|sh| sh.linear) {
-                if let Some(Some(dth)) = d.get(i) {
-                    cov += dth * cs * dth.transpose();
+    let per_phase: Vec<Option<PhaseUncertainty>> = stage("uncertainty: regions", || {
+        phases
+            .iter()
+            .enumerate()
+            .map(|(i, p)| {
+                let s = p.solution.as_ref()?;
+                let (orig, _, j) = lins[i].as_ref()?;
+                let v = structures(orig);
+                let mut sigma = &v[0] * var[0];
+                for (k, vk) in v.iter().enumerate().skip(1) {
+                    sigma += vk * var[k];
                 }
-            }
-            let g = tangent(mode, &s.params);
-            let mut cw = &g * cov * g.transpose();
-            if let Some(Some(spread)) = shared.and_then(|sh| sh.lag_spread.get(i)) {
-                cw += DMatrix::from_row_slice(3, 3, spread);
-            }
-            // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives
-            // no interval rather than a NaN one.
-            region(Matrix3::from_fn(|r, c| cw[(r, c)]))
-        })
-        .collect();
+                let inv = (j.transpose() * j).try_inverse()?;
+                let pm = &inv * j.transpose();
+                let mut cov = &pm * sigma * pm.transpose();
+                if let Some((d, cs)) = shared.and_then(|sh| sh.linear) {
+                    if let Some(Some(dth)) = d.get(i) {
+                        cov += dth * cs * dth.transpose();
+                    }
+                }
+                let g = tangent(mode, &s.params);
+                let mut cw = &g * cov * g.transpose();
+                if let Some(Some(spread)) = shared.and_then(|sh| sh.lag_spread.get(i)) {
+                    cw += DMatrix::from_row_slice(3, 3, spread);
+                }
+                // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives
+                // no interval rather than a NaN one.
+                region(Matrix3::from_fn(|r, c| cw[(r, c)]))
+            })
+            .collect()
+    });
     // What the residuals cannot see, from the phases' scatter, carried by every region.
     let scatter = phase_scatter(phases, &per_phase, mode, ds.meta.frames_per_cycle);
     let per_phase: Vec<Option<PhaseUncertainty>> = match &scatter {
@@ -415,7 +479,9 @@ pub fn uncertainty(
         }
         None => per_phase,
     };
-    let markers = marker_residuals(ds, frames, phases, mode);
+    let markers = stage("uncertainty: marker residuals", || {
+        marker_residuals(ds, frames, phases, mode)
+    });
     let mut warnings = structure_warnings(&markers);
     if !outliers.is_empty() {
         let names: Vec<String> = outliers

@@ -74,3 +74,54 @@ fn the_phases_scatter_shows_what_their_regions_leave_out() {
     assert!(wide.ratio < 0.5, "{wide:?}");
     assert!(scatter_warning(&wide).is_some_and(|w| w.contains("less")));
 }
+
+/// The moments from group sums equal the definition with every `V_k` as a dense matrix
+/// (`tr(V_j M V_k M)` by matrix products), on random phases: two frames of each
+/// sequence or one, markers per frame 3–8, Jacobians of 1–4 columns, a projector that
+/// is not exactly symmetric (as rounding leaves it).
+#[test]
+fn the_moments_from_group_sums_are_the_dense_traces() {
+    let mut rng = crate::rng::SplitMix64::new(17);
+    let mut uniform = || (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0;
+    for case in 0..40 {
+        let frames: Vec<(usize, u8)> = match case % 3 {
+            0 => vec![(0, 1), (1, 2)],
+            1 => vec![(4, 2)],
+            _ => vec![(2, 1), (3, 1), (5, 2)],
+        };
+        let mut orig: Vec<Origin> = Vec::new();
+        for &(f, seq) in &frames {
+            let markers = 3 + case % 6;
+            for _ in 0..markers {
+                for axis in 0..3 {
+                    orig.push((f, axis, seq));
+                }
+            }
+        }
+        let m = orig.len();
+        let d = 1 + case % 4;
+        let r = DVector::from_fn(m, |_, _| uniform());
+        let j = DMatrix::from_fn(m, d, |_, _| uniform());
+        let inv = (j.transpose() * &j).try_inverse().expect("full rank");
+        let mut proj = DMatrix::<f64>::identity(m, m) - &j * inv * j.transpose();
+        proj[(0, 1)] += 1e-3;
+        let (mut a, mut b) = (DMatrix::zeros(7, 7), DVector::zeros(7));
+        moments(&orig, &r, &proj, &mut a, &mut b);
+        let v = structures(&orig);
+        for x in 0..7 {
+            let want_b = (r.transpose() * &v[x] * &r)[(0, 0)];
+            assert!(
+                (b[x] - want_b).abs() <= 1e-12 * want_b.abs().max(1.0),
+                "case {case} b{x}"
+            );
+            for y in 0..7 {
+                let want = (&v[x] * &proj * &v[y] * &proj).trace();
+                assert!(
+                    (a[(x, y)] - want).abs() <= 1e-12 * want.abs().max(1.0),
+                    "case {case} a{x}{y}: {} vs {want}",
+                    a[(x, y)]
+                );
+            }
+        }
+    }
+}
