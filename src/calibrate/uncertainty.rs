@@ -332,23 +332,22 @@ fn moments(
             None => groups.push((comp, vec![i])),
         }
     }
-    // Per group: M's rows summed over the group (1_gᵀ M) and its columns (M 1_g).
-    let rows: Vec<Vec<f64>> = groups
-        .iter()
-        .map(|(_, idx)| {
-            (0..m)
-                .map(|c| idx.iter().map(|&i| proj[(i, c)]).sum())
-                .collect()
-        })
-        .collect();
-    let cols: Vec<Vec<f64>> = groups
-        .iter()
-        .map(|(_, idx)| {
-            (0..m)
-                .map(|c| idx.iter().map(|&i| proj[(c, i)]).sum())
-                .collect()
-        })
-        .collect();
+    // Per group: M's columns summed over the group (M 1_g) and its rows (1_gᵀ M, the
+    // columns of Mᵀ).
+    let column_sums = |mat: &DMatrix<f64>| -> Vec<DVector<f64>> {
+        groups
+            .iter()
+            .map(|(_, idx)| {
+                let mut sum = DVector::zeros(m);
+                for &i in idx {
+                    sum += mat.column(i);
+                }
+                sum
+            })
+            .collect()
+    };
+    let cols = column_sums(proj);
+    let rows = column_sums(&proj.transpose());
     b[0] += r.dot(r);
     a[(0, 0)] += (0..m)
         .map(|i| (0..m).map(|l| proj[(i, l)] * proj[(l, i)]).sum::<f64>())
@@ -357,7 +356,7 @@ fn moments(
         let sum: f64 = idx_g.iter().map(|&i| r[i]).sum();
         b[*cg] += sum * sum;
         // tr(I·M V_k M) = tr(V_k M I M) = Σ_{h∈k} (1_hᵀ M)(M 1_h).
-        let own: f64 = rows[g].iter().zip(&cols[g]).map(|(x, y)| x * y).sum();
+        let own = rows[g].dot(&cols[g]);
         a[(0, *cg)] += own;
         a[(*cg, 0)] += own;
         for (h, (ch, idx_h)) in groups.iter().enumerate() {
@@ -437,34 +436,8 @@ pub fn uncertainty(
         }
     }
     let per_phase: Vec<Option<PhaseUncertainty>> = stage("uncertainty: regions", || {
-        phases
-            .iter()
-            .enumerate()
-            .map(|(i, p)| {
-                let s = p.solution.as_ref()?;
-                let (orig, _, j) = lins[i].as_ref()?;
-                let v = structures(orig);
-                let mut sigma = &v[0] * var[0];
-                for (k, vk) in v.iter().enumerate().skip(1) {
-                    sigma += vk * var[k];
-                }
-                let inv = (j.transpose() * j).try_inverse()?;
-                let pm = &inv * j.transpose();
-                let mut cov = &pm * sigma * pm.transpose();
-                if let Some((d, cs)) = shared.and_then(|sh| sh.linear) {
-                    if let Some(Some(dth)) = d.get(i) {
-                        cov += dth * cs * dth.transpose();
-                    }
-                }
-                let g = tangent(mode, &s.params);
-                let mut cw = &g * cov * g.transpose();
-                if let Some(Some(spread)) = shared.and_then(|sh| sh.lag_spread.get(i)) {
-                    cw += DMatrix::from_row_slice(3, 3, spread);
-                }
-                // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives
-                // no interval rather than a NaN one.
-                region(Matrix3::from_fn(|r, c| cw[(r, c)]))
-            })
+        (0..phases.len())
+            .map(|i| phase_region(phases, &lins, &var, mode, shared, i))
             .collect()
     });
     // What the residuals cannot see, from the phases' scatter, carried by every region.
@@ -504,6 +477,41 @@ pub fn uncertainty(
         markers,
         warnings,
     }
+}
+
+/// Phase `i`'s region from its linearisation and the pooled noise variances `var`, with
+/// what the shared parameters add.
+fn phase_region(
+    phases: &[PhaseResult],
+    lins: &[Option<PhaseLin>],
+    var: &[f64],
+    mode: RotationMode,
+    shared: Option<Shared<'_>>,
+    i: usize,
+) -> Option<PhaseUncertainty> {
+    let s = phases[i].solution.as_ref()?;
+    let (orig, _, j) = lins[i].as_ref()?;
+    let v = structures(orig);
+    let mut sigma = &v[0] * var[0];
+    for (k, vk) in v.iter().enumerate().skip(1) {
+        sigma += vk * var[k];
+    }
+    let inv = (j.transpose() * j).try_inverse()?;
+    let pm = &inv * j.transpose();
+    let mut cov = &pm * sigma * pm.transpose();
+    if let Some((d, cs)) = shared.and_then(|sh| sh.linear) {
+        if let Some(Some(dth)) = d.get(i) {
+            cov += dth * cs * dth.transpose();
+        }
+    }
+    let g = tangent(mode, &s.params);
+    let mut cw = &g * cov * g.transpose();
+    if let Some(Some(spread)) = shared.and_then(|sh| sh.lag_spread.get(i)) {
+        cw += DMatrix::from_row_slice(3, 3, spread);
+    }
+    // A degenerate linearisation (the paper's rotation at θ ≈ 0 has no axis) gives no
+    // interval rather than a NaN one.
+    region(Matrix3::from_fn(|r, c| cw[(r, c)]))
 }
 
 /// A region from a covariance (`None` when it is not finite).

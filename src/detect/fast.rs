@@ -122,6 +122,42 @@ impl Default for Ring {
     }
 }
 
+impl Ring {
+    /// With `ring` loaded (the circle walked 24 steps: arcs start at 0..16 and span 9),
+    /// per lane `(A, B)`: the smallest over the arcs of the arc's largest ring pixel, and
+    /// the largest of the arc's smallest (sliding max/min over 9 by doubling).
+    #[inline]
+    fn arc_extremes(&mut self) -> ([u8; BLOCK], [u8; BLOCK]) {
+        for k in 0..22 {
+            for i in 0..BLOCK {
+                self.mx2[k][i] = self.ring[k][i].max(self.ring[k + 1][i]);
+                self.mn2[k][i] = self.ring[k][i].min(self.ring[k + 1][i]);
+            }
+        }
+        for k in 0..20 {
+            for i in 0..BLOCK {
+                self.mx4[k][i] = self.mx2[k][i].max(self.mx2[k + 2][i]);
+                self.mn4[k][i] = self.mn2[k][i].min(self.mn2[k + 2][i]);
+            }
+        }
+        let mut a = [255u8; BLOCK];
+        let mut b = [0u8; BLOCK];
+        for k in 0..16 {
+            for i in 0..BLOCK {
+                let arc_max = self.mx4[k][i]
+                    .max(self.mx4[k + 4][i])
+                    .max(self.ring[k + 8][i]);
+                let arc_min = self.mn4[k][i]
+                    .min(self.mn4[k + 4][i])
+                    .min(self.ring[k + 8][i]);
+                a[i] = a[i].min(arc_max);
+                b[i] = b[i].max(arc_min);
+            }
+        }
+        (a, b)
+    }
+}
+
 /// Row `y`'s scores over `[x0, x1)` into `out` (which holds 0 elsewhere); whether any
 /// pixel is a corner. With `all`, every corner is also pushed there in scan order
 /// (a corner's score can be 0 when `t` is 0).
@@ -185,32 +221,10 @@ fn score_row(
             x0 += n;
             continue;
         }
-        // The ring walked 24 steps: arcs start at 0..16 and span 9.
         for (k, r) in s.ring.iter_mut().enumerate() {
             *r = load(starts[k & 15]);
         }
-        for k in 0..22 {
-            for i in 0..BLOCK {
-                s.mx2[k][i] = s.ring[k][i].max(s.ring[k + 1][i]);
-                s.mn2[k][i] = s.ring[k][i].min(s.ring[k + 1][i]);
-            }
-        }
-        for k in 0..20 {
-            for i in 0..BLOCK {
-                s.mx4[k][i] = s.mx2[k][i].max(s.mx2[k + 2][i]);
-                s.mn4[k][i] = s.mn2[k][i].min(s.mn2[k + 2][i]);
-            }
-        }
-        let mut a = [255u8; BLOCK];
-        let mut b = [0u8; BLOCK];
-        for k in 0..16 {
-            for i in 0..BLOCK {
-                let arc_max = s.mx4[k][i].max(s.mx4[k + 4][i]).max(s.ring[k + 8][i]);
-                let arc_min = s.mn4[k][i].min(s.mn4[k + 4][i]).min(s.ring[k + 8][i]);
-                a[i] = a[i].min(arc_max);
-                b[i] = b[i].max(arc_min);
-            }
-        }
+        let (a, b) = s.arc_extremes();
         // Branch-free: a corner's best side exceeds t ≥ 0, so the saturating
         // differences give max(I_c − A, B − I_c) exactly, and the score is that − 1.
         let mut score = [0u8; BLOCK];
@@ -405,19 +419,25 @@ mod tests {
         assert!(detect(&img, 20, true).is_empty());
     }
 
-    #[test]
-    fn a_corner_scoring_zero_is_still_a_corner() {
-        // Threshold 0, nine ring pixels one grey level above the centre: a corner whose
-        // score (best difference − 1) is 0. Listed unsuppressed; never kept by the
-        // suppression (it is not above its neighbours' 0).
+    /// A 7×7 image of grey 100 whose first `arc` ring pixels (OpenCV's order) are `value`.
+    fn arc_image(arc: usize, value: u8) -> GrayImage {
         let mut img = GrayImage {
             width: 7,
             height: 7,
             data: vec![100; 49],
         };
-        for &(dx, dy) in &CIRCLE[..9] {
-            img.data[((3 + dy) * 7 + 3 + dx) as usize] = 101;
+        for &(dx, dy) in &CIRCLE[..arc] {
+            img.data[((3 + dy) * 7 + 3 + dx) as usize] = value;
         }
+        img
+    }
+
+    #[test]
+    fn a_corner_scoring_zero_is_still_a_corner() {
+        // Threshold 0, nine ring pixels one grey level above the centre: a corner whose
+        // score (best difference − 1) is 0. Listed unsuppressed; never kept by the
+        // suppression (it is not above its neighbours' 0).
+        let img = arc_image(9, 101);
         let corner = Corner {
             x: 3,
             y: 3,
@@ -431,14 +451,7 @@ mod tests {
     #[test]
     fn eight_contiguous_is_not_enough() {
         // Ring pixels 0..8 bright (8 of them), the rest equal to the centre.
-        let mut img = GrayImage {
-            width: 7,
-            height: 7,
-            data: vec![100; 49],
-        };
-        for &(dx, dy) in &CIRCLE[..8] {
-            img.data[((3 + dy) * 7 + 3 + dx) as usize] = 200;
-        }
+        let mut img = arc_image(8, 200);
         assert!(detect(&img, 20, false).is_empty());
         img.data[((3 + CIRCLE[8].1) * 7 + 3 + CIRCLE[8].0) as usize] = 200;
         assert_eq!(detect(&img, 20, false).len(), 1);

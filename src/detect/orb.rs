@@ -92,7 +92,7 @@ pub fn harris_response(img: &GrayImage, x: usize, y: usize) -> f32 {
     let (mut a, mut b, mut c) = (0i32, 0i32, 0i32);
     // The block's rows one at a time: the Sobel pair of its 7 pixels from the 9 columns
     // of the rows above, at and below it (integer sums, so order does not matter).
-    const N: usize = 2 * (HARRIS_BLOCK / 2) + 1;
+    const N: usize = HARRIS_BLOCK;
     for yy in y - r..=y + r {
         let line = |row: usize| -> [i32; N + 2] {
             let s = &d[row * w + x - r - 1..][..N + 2];
