@@ -213,7 +213,7 @@ const MAGIC: f32 = 12_582_912.0;
 
 /// `x.round_ties_even() as i32` for `|x| ≤ 2²²`, in lanes the compiler vectorises.
 #[inline]
-fn round_small(x: f32) -> i32 {
+pub(crate) fn round_small(x: f32) -> i32 {
     (x + MAGIC).to_bits() as i32 - MAGIC.to_bits() as i32
 }
 

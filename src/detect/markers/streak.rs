@@ -221,13 +221,14 @@ pub fn streak_peaks<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams, limit: u
     let b = StreakBoxes::of(p);
     let den = b.denominator();
     let threshold = |hist: &[u32]| threshold_from_histogram(hist, p.min_contrast) * den;
-    let mut cands = if super::sweep::fits_i32(&b, img.width) {
+    let cands = if super::sweep::fits_i32(&b, img.width) {
         super::sweep::candidates(img, &b, threshold)
     } else {
-        reference_candidates(img, &b, threshold)
+        let mut c = reference_candidates(img, &b, threshold);
+        // Box tops are distinct, so this order is total and an unstable sort gives it.
+        c.sort_unstable_by_key(|c| (std::cmp::Reverse(c.response), c.y, c.x));
+        c
     };
-    // Box tops are distinct, so this order is total and an unstable sort gives it.
-    cands.sort_unstable_by_key(|c| (std::cmp::Reverse(c.response), c.y, c.x));
     suppress(&b, cands, limit)
 }
 
