@@ -1,19 +1,20 @@
-//! Steps 1 and 2 of the detector ([`super`]) in one sweep down the image, at close to
-//! the speed the pixels are read: the same integers as [`super::streak_response`] and
-//! the same candidates as thresholding its map, computed in lanes the compiler
-//! vectorises, in buffers each thread keeps from frame to frame (no full-size map of
-//! `i64`). Uses the detector's boxes and the image only.
+//! Steps 1 and 2 of the detector ([`super`]) in one sweep down the image: the same
+//! integers as [`super::streak_response`] and the same candidates as thresholding its
+//! map, computed in lanes the compiler vectorises, in buffers each thread keeps from
+//! frame to frame (no full-size map of `i64`). Uses the detector's boxes and the image
+//! only.
 //!
 //! Row by row, the column sums over the boxes' height are updated in place (one row
-//! added, one taken away); the box sums along the row are built by doubling (sums of 1,
-//! 2, 4, … columns, each step one pass of adds), so a box of `k` columns costs
-//! `O(log k)` passes; the centre boxes' sums are kept for the last `lift + 1` rows, so
-//! the box above is a lookup. Column and box sums are `u16` where every box sum fits
-//! one (twice the lanes of `i32`), the response `i32`. Every pass runs over a whole
-//! number of [`CHUNK`]s, past the row's end into zeroed padding, so no pass ends in a
-//! scalar remainder; what lies past the valid columns is never read as a result. The
-//! response row is written to a map of `i32` and the histogram's samples taken from it
-//! as it is made; once the threshold is known, only the rows whose maximum passes it
+//! added, one taken away). The box sums along the row are summed in registers for boxes
+//! up to [`DIRECT`] columns; wider ones are built by doubling (sums of 1, 2, 4, …
+//! columns, each step one pass of adds, `O(log k)` passes for `k` columns). The centre
+//! boxes' sums are kept for the last `lift + 1` rows, so the box above is a lookup.
+//! Column and box sums are `u16` where every box sum fits one (twice the lanes of
+//! `i32`), the response `i32`. Every pass runs over a whole number of [`CHUNK`]s, past
+//! the row's end into zeroed padding, so no pass ends in a scalar remainder; what lies
+//! past the valid columns is never read as a result. The response row is written to a
+//! map of `i32` and the histogram's samples taken from it as it is made; once the
+//! threshold is known, only the rows, and in them the chunks, whose maximum passes it
 //! are read again.
 
 use std::cell::RefCell;
@@ -30,6 +31,9 @@ const CHUNK: usize = 64;
 /// run of samples in one bin is not one chain of increments through memory.
 const PARTS: usize = 8;
 
+/// Boxes up to this many columns are summed in registers, [`CHUNK`] columns at a time
+/// (`k` loads and adds, one store); wider ones by doubling (`O(log k)` passes through
+/// memory, where the direct sum's cost grows with `k`).
 const DIRECT: usize = 16;
 
 fn padded(n: usize) -> usize {
@@ -109,6 +113,7 @@ struct Maps {
     /// `stride` apart; past the valid columns `i32::MIN`.
     map: Vec<i32>,
     stride: usize,
+    /// At least each row's maximum.
     row_max: Vec<i32>,
     samples: Vec<i32>,
     bins: Vec<u16>,
@@ -153,7 +158,7 @@ impl Layout {
 }
 
 /// `out[x] = v[x] + … + v[x + k − 1]` for `x < out.len()` (`v`, `a`, `b` of the
-/// layout's length, `k ≥ 1`), by doubling: sums of `2^j` columns, each made from the
+/// layout's length, `k ≥ 1`): up to [`DIRECT`] columns directly, else by doubling: sums of `2^j` columns, each made from the
 /// last in one pass over [`Layout::pass`] entries (in `a` and `b` in turn), added into
 /// `out` at the offsets of `k`'s set bits. Entries whose sums would reach past `v`'s
 /// valid columns hold sums of its padding.
@@ -395,11 +400,15 @@ fn responses<L: Lane>(
         let right = &flank[reach + gap + 1..][..stride];
         let r = y - lift;
         let out = &mut m.map[r * stride..(r + 1) * stride];
+        // The maximum is taken over the padding too: at least the row's, which is all
+        // a filter needs.
+        let mut most = i32::MIN;
         for ((((o, &c), &a), &l), &rt) in out.iter_mut().zip(here).zip(above).zip(left).zip(right) {
             *o = c.wide() * fnn - (l.max(rt).wide() * cn).max(a.wide() * fnn);
+            most = most.max(*o);
         }
         out[n..].fill(i32::MIN);
-        m.row_max[r] = out.iter().copied().fold(i32::MIN, i32::max);
+        m.row_max[r] = most;
         // The histogram's samples of this row: the border columns respond zero.
         let base = y * w;
         hist[zero_bin] += sampled_in(base, base + reach) + sampled_in(base + w - reach, base + w);
@@ -424,7 +433,7 @@ fn responses<L: Lane>(
 }
 
 /// The map's entries over `t`, in row-major order: only the rows whose maximum passes
-/// are read, [`CHUNK`] entries at a time into a bit mask. `at(row, column)` gives a map
+/// are read, and of them the [`CHUNK`]s whose maximum passes, into a bit mask. `at(row, column)` gives a map
 /// entry's box top.
 fn above(m: &Maps, t: i64, at: impl Fn(usize, usize) -> (usize, usize)) -> Vec<Peak> {
     let mut out = Vec::new();
@@ -439,6 +448,9 @@ fn above(m: &Maps, t: i64, at: impl Fn(usize, usize) -> (usize, usize)) -> Vec<P
         }
         let row = &m.map[r * m.stride..(r + 1) * m.stride];
         for (k, chunk) in row.chunks_exact(CHUNK).enumerate() {
+            if chunk.iter().copied().fold(i32::MIN, i32::max) <= t {
+                continue;
+            }
             let mut mask = 0u64;
             for (j, &v) in chunk.iter().enumerate() {
                 mask |= ((v > t) as u64) << j;
