@@ -1,5 +1,8 @@
-//! The one way the CPU path uses both cores: a map over a slice in contiguous chunks,
-//! one scoped thread per core, results in input order.
+//! The one way the CPU path uses both cores: a map over a slice on rayon's pool (one
+//! thread per core, started once; items split and stolen as threads come free), results
+//! in input order. A pool, not threads started per map: starting a thread cost about
+//! 100 µs on the 2-vCPU VMs sonocal is measured on, and a calibration's estimation makes
+//! about 80 maps.
 
 use std::cell::Cell;
 
@@ -22,22 +25,10 @@ pub fn map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> 
     if SERIAL.with(Cell::get) {
         return items.iter().map(f).collect();
     }
-    let threads = std::thread::available_parallelism()
-        .map(|n| n.get())
-        .unwrap_or(1);
-    let chunk = items.len().div_ceil(threads).max(1);
+    use rayon::prelude::*;
+    // A panic in `f` is a bug, not input: rayon carries it to the caller.
     let f = &f;
-    std::thread::scope(|s| {
-        let handles: Vec<_> = items
-            .chunks(chunk)
-            .map(|part| s.spawn(move || part.iter().map(f).collect::<Vec<R>>()))
-            .collect();
-        // A panic in `f` is a bug, not input: carry it to the caller.
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
-            .collect()
-    })
+    items.par_iter().map(f).collect()
 }
 
 /// [`map`] for fallible work: the first error (in input order) wins.

@@ -281,37 +281,64 @@ impl<'a> Problem<'a> {
             .flatten()
     }
 
-    /// A phase's observations from precomputed points (frames without are left out),
-    /// and for each the index of its frame among the phase's and that frame's normal.
+    /// A phase's observations from precomputed points (frames without are left out).
     pub(super) fn observations(&self, p: &PhaseInput, points: &Points) -> Vec<MarkerObservation> {
-        self.observations_with_frames(p, points).0
+        let mut obs = Vec::with_capacity(Self::most_observations(p, points));
+        self.each_observation(p, points, |o, _, _| obs.push(o));
+        obs
     }
 
+    /// [`Problem::observations`], and for each the index of its frame among the phase's
+    /// and that frame's normal.
     pub(super) fn observations_with_frames(
         &self,
         p: &PhaseInput,
         points: &Points,
     ) -> (Vec<MarkerObservation>, Vec<(usize, Vector3<f64>)>) {
+        let most = Self::most_observations(p, points);
+        let (mut obs, mut which) = (Vec::with_capacity(most), Vec::with_capacity(most));
+        self.each_observation(p, points, |o, k, normal| {
+            obs.push(o);
+            which.push((k, normal));
+        });
+        (obs, which)
+    }
+
+    /// At least as many observations as a phase has (every point of its frames).
+    fn most_observations(p: &PhaseInput, points: &Points) -> usize {
+        p.frames
+            .iter()
+            .flatten()
+            .filter_map(|&f| points[f].as_ref())
+            .map(|fp| fp.points.len())
+            .sum()
+    }
+
+    /// Each observation of a phase, in order, with the index of its frame among the
+    /// phase's and that frame's normal.
+    fn each_observation(
+        &self,
+        p: &PhaseInput,
+        points: &Points,
+        mut each: impl FnMut(MarkerObservation, usize, Vector3<f64>),
+    ) {
         let t0 = Vector3::from(self.meta.bracket_to_breast_translation_mm);
-        let mut obs = Vec::new();
-        let mut which = Vec::new();
         for (k, f) in p.frames.iter().enumerate() {
             let Some(f) = f else { continue };
             let Some(fp) = &points[*f] else { continue };
             let known = self.meta.markers(self.frames[*f].sequence);
             for (i, q) in fp.points.iter().enumerate() {
                 if let (Some(q), Some(b)) = (q, known.get(i)) {
-                    obs.push(MarkerObservation {
+                    let o = MarkerObservation {
                         curve: self.frames[*f].sequence,
                         index: i as u8,
                         q: *q,
                         b: Vector3::from(*b) - t0,
-                    });
-                    which.push((k, fp.normal));
+                    };
+                    each(o, k, fp.normal);
                 }
             }
         }
-        (obs, which)
     }
 
     pub(super) fn cost(&self, phases: &[PhaseInput], points: &Points) -> (f64, usize) {

@@ -243,8 +243,8 @@ fn refit(
     usable: &[bool],
     scored: bool,
 ) -> Refit {
-    let frames: Vec<usize> = p.frames.iter().flatten().copied().collect();
-    if frames.is_empty() || frames.iter().any(|&i| !usable[i]) {
+    let mut frames = p.frames.iter().flatten();
+    if frames.clone().next().is_none() || frames.any(|&i| !usable[i]) {
         return None;
     }
     let obs = problem.observations(p, &sets.base);
