@@ -392,13 +392,10 @@ impl<'a> Problem<'a> {
         PointSets { base, shifted }
     }
 
-    /// A phase's linearisation. Its own parameters are the rotation's and, per frame, a
-    /// shift of the frame's markers along its image plane's normal: the robot's drift out
-    /// of the plane, which the chain (markers on the plane) cannot see and which would
-    /// otherwise bias the shared parameters of a short recording (one drift for a whole
-    /// cycle). Only the rotation's part of a step is kept.
-    pub(super) fn linearise(&self, p: &PhaseInput, sets: &PointSets) -> Option<Lin> {
-        let (obs, which) = self.observations_with_frames(p, &sets.base);
+    /// A phase's residuals at its parameters on `base`, and their Jacobian in its own
+    /// parameters ([`Problem::linearise`]); `None` with no more residuals than columns.
+    fn jacobian(&self, p: &PhaseInput, base: &Points) -> Option<(Vec<f64>, DMatrix<f64>)> {
+        let (obs, which) = self.observations_with_frames(p, base);
         let mut r0 = Vec::new();
         residuals(self.rotation, self.fitness, &p.params, &obs, &mut r0);
         let m = r0.len();
@@ -438,21 +435,69 @@ impl<'a> Problem<'a> {
                 }
             }
         }
+        Some((r0, j))
+    }
+
+    /// The derivative of a phase's residuals (`m` of them) along a pair of point sets
+    /// `h` either side, by central difference; `None` when the pair's residuals are not
+    /// `m` long.
+    fn derivative<'v>(
+        &self,
+        p: &PhaseInput,
+        (plus, minus, h): &(Points, Points, f64),
+        m: usize,
+        rp: &'v mut Vec<f64>,
+        rm: &'v mut Vec<f64>,
+    ) -> Option<impl Iterator<Item = f64> + 'v> {
+        let op = self.observations(p, plus);
+        let om = self.observations(p, minus);
+        residuals(self.rotation, self.fitness, &p.params, &op, rp);
+        residuals(self.rotation, self.fitness, &p.params, &om, rm);
+        if rp.len() != m || rm.len() != m {
+            return None;
+        }
+        let h = *h;
+        Some(
+            rp.iter()
+                .zip(rm.iter())
+                .map(move |(a, b)| (a - b) / (2.0 * h)),
+        )
+    }
+
+    /// The instrumental-variables score `Z̃ᵀ r` of a phase for the instrument of the
+    /// first shifted set (what [`Lin::reduced`] gives the scan), from the normal
+    /// equations: `zᵀr − (Jᵀz)ᵀ (JᵀJ)⁻¹ Jᵀr`, the same quantity without the `cols × m`
+    /// pseudo-inverse or the derivative's own columns, which the score does not use.
+    pub(super) fn score(&self, p: &PhaseInput, sets: &PointSets) -> Option<f64> {
+        let (r0, j) = self.jacobian(p, &sets.base)?;
+        let (mut rp, mut rm) = (Vec::new(), Vec::new());
+        let z: DVector<f64> = DVector::from_iterator(
+            r0.len(),
+            self.derivative(p, &sets.shifted.first()?[1], r0.len(), &mut rp, &mut rm)?,
+        );
+        let r = DVector::from_vec(r0);
+        let a = j.tr_mul(&j).try_inverse()? * j.tr_mul(&r);
+        Some(z.dot(&r) - j.tr_mul(&z).dot(&a))
+    }
+
+    /// A phase's linearisation. Its own parameters are the rotation's and, per frame, a
+    /// shift of the frame's markers along its image plane's normal: the robot's drift out
+    /// of the plane, which the chain (markers on the plane) cannot see and which would
+    /// otherwise bias the shared parameters of a short recording (one drift for a whole
+    /// cycle). Only the rotation's part of a step is kept.
+    pub(super) fn linearise(&self, p: &PhaseInput, sets: &PointSets) -> Option<Lin> {
+        let (r0, j) = self.jacobian(p, &sets.base)?;
+        let m = r0.len();
+        let d = p.params.len();
         let k = sets.shifted.len();
         let mut x = DMatrix::<f64>::zeros(m, k);
         let mut z = DMatrix::<f64>::zeros(m, k);
+        let (mut rp, mut rm) = (Vec::new(), Vec::new());
         for (c, pairs) in sets.shifted.iter().enumerate() {
-            for (which, (plus, minus, h)) in pairs.iter().enumerate() {
-                let op = self.observations(p, plus);
-                let om = self.observations(p, minus);
-                residuals(self.rotation, self.fitness, &p.params, &op, &mut rp);
-                residuals(self.rotation, self.fitness, &p.params, &om, &mut rm);
-                if rp.len() != m || rm.len() != m {
-                    return None;
-                }
+            for (which, pair) in pairs.iter().enumerate() {
                 let target = if which == 0 { &mut x } else { &mut z };
-                for i in 0..m {
-                    target[(i, c)] = (rp[i] - rm[i]) / (2.0 * h);
+                for (i, v) in self.derivative(p, pair, m, &mut rp, &mut rm)?.enumerate() {
+                    target[(i, c)] = v;
                 }
             }
         }

@@ -262,13 +262,7 @@ fn refit(
         frames: p.frames,
         params: refined.params,
     };
-    let g = scored
-        .then(|| problem.linearise(&at, sets))
-        .flatten()
-        .map(|lin| {
-            let (_, zt) = lin.reduced();
-            (zt.transpose() * &lin.r)[(0, 0)]
-        });
+    let g = scored.then(|| problem.score(&at, sets)).flatten();
     Some((cost, at.params, g))
 }
 
@@ -539,5 +533,70 @@ impl Grid {
                 })
             })
             .collect()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calibrate::{assign_identities, detect_frames, solve_phases, CalibrationConfig};
+
+    /// The scan's score from the normal equations ([`Problem::score`]) against its
+    /// definition, `Z̃ᵀ r` with `Z̃` from the phase's linearisation ([`Lin::reduced`]), on
+    /// every phase at lags across the scan.
+    #[test]
+    fn the_score_is_the_reduced_instruments_product() {
+        let ds = crate::bench::fixture(3);
+        let cfg = CalibrationConfig::default();
+        let dets = detect_frames(&ds, &cfg, &|| {}).expect("detections");
+        let frames = assign_identities(&ds, &dets, cfg.detector).expect("identities");
+        let phases = solve_phases(&ds, &frames, &cfg, &|| {});
+        let inputs: Vec<FrameInput> = frames
+            .iter()
+            .zip(&ds.frames)
+            .map(|(fm, f)| FrameInput {
+                sequence: fm.sequence,
+                timestamp_s: f.timestamp_s,
+                markers: fm.markers.clone(),
+            })
+            .collect();
+        let solved: Vec<PhaseInput> = phases
+            .iter()
+            .filter_map(|p| {
+                let s = p.solution.as_ref()?;
+                Some(PhaseInput {
+                    frames: p.frames,
+                    params: s.params.clone(),
+                })
+            })
+            .collect();
+        let problem = Problem::new(
+            &ds.meta,
+            &ds.poses,
+            &inputs,
+            solved,
+            cfg.rotation,
+            cfg.fitness,
+        );
+        let mut compared = 0;
+        for l in [-0.3, -0.05, 0.0, 0.02, 0.25] {
+            let usable: Vec<bool> = inputs.iter().map(|f| posed_at(&problem, f, l)).collect();
+            let sets = point_sets(&problem, l, &usable, true, false);
+            for p in &problem.phases {
+                let (Some(g), Some(lin)) = (problem.score(p, &sets), problem.linearise(p, &sets))
+                else {
+                    continue;
+                };
+                let (_, zt) = lin.reduced();
+                let want = (zt.transpose() * &lin.r)[(0, 0)];
+                let scale = zt.norm() * lin.r.norm();
+                assert!(
+                    (g - want).abs() <= 1e-9 * scale.max(f64::MIN_POSITIVE),
+                    "lag {l}: score {g} against {want} (scale {scale})"
+                );
+                compared += 1;
+            }
+        }
+        assert!(compared >= 200, "only {compared} phases compared");
     }
 }
