@@ -147,8 +147,8 @@ impl Layout {
         // The response row reads box starts up to `w + CHUNK` (see `responses`).
         let out = padded(w) + CHUNK;
         let pass = out + padded(widest);
-        // Doubling widths are powers of two at most `widest / 2 ≤ CHUNK` (a box is at
-        // most 2·MAX_RADIUS_PX + 1 columns), read past `pass` by at most that.
+        // A doubling pass over `pass` entries reads its source up to `width ≤ widest / 2`
+        // past them; a box's last take reads up to `widest − 1` past `out`, inside `pass`.
         Layout {
             out,
             pass,
@@ -158,10 +158,10 @@ impl Layout {
 }
 
 /// `out[x] = v[x] + … + v[x + k − 1]` for `x < out.len()` (`v`, `a`, `b` of the
-/// layout's length, `k ≥ 1`): up to [`DIRECT`] columns directly, else by doubling: sums of `2^j` columns, each made from the
-/// last in one pass over [`Layout::pass`] entries (in `a` and `b` in turn), added into
-/// `out` at the offsets of `k`'s set bits. Entries whose sums would reach past `v`'s
-/// valid columns hold sums of its padding.
+/// layout's length, `k ≥ 1`): up to [`DIRECT`] columns directly, else by doubling, sums
+/// of `2^j` columns each made from the last in one pass over [`Layout::pass`] entries
+/// (in `a` and `b` in turn) and added into `out` at the offsets of `k`'s set bits.
+/// Entries whose sums would reach past `v`'s valid columns hold sums of its padding.
 fn box_sums<L: Lane>(v: &[L], k: usize, lay: Layout, a: &mut [L], b: &mut [L], out: &mut [L]) {
     let n = out.len();
     if k <= DIRECT {
@@ -433,8 +433,8 @@ fn responses<L: Lane>(
 }
 
 /// The map's entries over `t`, in row-major order: only the rows whose maximum passes
-/// are read, and of them the [`CHUNK`]s whose maximum passes, into a bit mask. `at(row, column)` gives a map
-/// entry's box top.
+/// are read, and of them the [`CHUNK`]s whose maximum passes, into a bit mask.
+/// `at(row, column)` gives a map entry's box top.
 fn above(m: &Maps, t: i64, at: impl Fn(usize, usize) -> (usize, usize)) -> Vec<Peak> {
     let mut out = Vec::new();
     // Every entry, the padding's `i32::MIN` included, is at most `i32::MAX`; and is
