@@ -10,6 +10,38 @@ use crate::geometry::image_to_bracket;
 use crate::recording::Dataset;
 use crate::solve;
 
+/// The estimation's frames: each frame's curve, time and markers.
+pub(super) fn frame_inputs(ds: &Dataset, frames: &[FrameMarkers]) -> Vec<FrameInput> {
+    frames
+        .iter()
+        .enumerate()
+        .map(|(i, fm)| FrameInput {
+            sequence: fm.sequence,
+            timestamp_s: ds.frames.get(i).map_or(f64::NAN, |f| f.timestamp_s),
+            markers: fm.markers.clone(),
+        })
+        .collect()
+}
+
+/// The solved phases' indices among `phases`, and each one's frames and parameters.
+pub(super) fn solved_phases(phases: &[PhaseResult]) -> (Vec<usize>, Vec<PhaseInput>) {
+    let solved: Vec<usize> = (0..phases.len())
+        .filter(|&i| phases[i].solution.is_some())
+        .collect();
+    let inputs = solved
+        .iter()
+        .map(|&i| PhaseInput {
+            frames: phases[i].frames,
+            params: phases[i]
+                .solution
+                .as_ref()
+                .map(|s| s.params.clone())
+                .unwrap_or_default(),
+        })
+        .collect();
+    (solved, inputs)
+}
+
 /// Estimates the shared parameters `config.estimate` asks for ([`crate::calibrate::estimate`]) and
 /// applies what the data identify: every frame's markers move by the axial offset, its
 /// chain takes the pose at the lag-shifted time (a frame without a tracker pose there
@@ -25,33 +57,13 @@ pub fn estimate_and_apply(
     if config.estimate == EstimateMode::None || config.detector == Detector::Orb {
         return None;
     }
-    let inputs: Vec<FrameInput> = frames
-        .iter()
-        .enumerate()
-        .map(|(i, fm)| FrameInput {
-            sequence: fm.sequence,
-            timestamp_s: ds.frames.get(i).map_or(f64::NAN, |f| f.timestamp_s),
-            markers: fm.markers.clone(),
-        })
-        .collect();
-    let solved: Vec<usize> = (0..phases.len())
-        .filter(|&i| phases[i].solution.is_some())
-        .collect();
+    let inputs = frame_inputs(ds, frames);
+    let (solved, solved_inputs) = solved_phases(phases);
     let mut problem = Problem::new(
         &ds.meta,
         &ds.poses,
         &inputs,
-        solved
-            .iter()
-            .map(|&i| PhaseInput {
-                frames: phases[i].frames,
-                params: phases[i]
-                    .solution
-                    .as_ref()
-                    .map(|s| s.params.clone())
-                    .unwrap_or_default(),
-            })
-            .collect(),
+        solved_inputs,
         config.rotation,
         config.fitness,
     );

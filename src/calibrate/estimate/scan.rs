@@ -538,6 +538,7 @@ impl Grid {
 
 #[cfg(test)]
 mod tests {
+    use super::super::apply::{frame_inputs, solved_phases};
     use super::*;
     use crate::calibrate::{assign_identities, detect_frames, solve_phases, CalibrationConfig};
 
@@ -551,25 +552,8 @@ mod tests {
         let dets = detect_frames(&ds, &cfg, &|| {}).expect("detections");
         let frames = assign_identities(&ds, &dets, cfg.detector).expect("identities");
         let phases = solve_phases(&ds, &frames, &cfg, &|| {});
-        let inputs: Vec<FrameInput> = frames
-            .iter()
-            .zip(&ds.frames)
-            .map(|(fm, f)| FrameInput {
-                sequence: fm.sequence,
-                timestamp_s: f.timestamp_s,
-                markers: fm.markers.clone(),
-            })
-            .collect();
-        let solved: Vec<PhaseInput> = phases
-            .iter()
-            .filter_map(|p| {
-                let s = p.solution.as_ref()?;
-                Some(PhaseInput {
-                    frames: p.frames,
-                    params: s.params.clone(),
-                })
-            })
-            .collect();
+        let inputs = frame_inputs(&ds, &frames);
+        let (_, solved) = solved_phases(&phases);
         let problem = Problem::new(
             &ds.meta,
             &ds.poses,

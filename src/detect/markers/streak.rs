@@ -221,15 +221,41 @@ pub fn streak_peaks<'a>(img: impl Into<GrayView<'a>>, p: &MarkerParams, limit: u
     let b = StreakBoxes::of(p);
     let den = b.denominator();
     let threshold = |hist: &[u32]| threshold_from_histogram(hist, p.min_contrast) * den;
-    let cands = if super::sweep::fits_i32(&b, img.width) {
+    let mut cands = if super::sweep::fits_i32(&b, img.width) {
         super::sweep::candidates(img, &b, threshold)
     } else {
-        let mut c = reference_candidates(img, &b, threshold);
-        // Box tops are distinct, so this order is total and an unstable sort gives it.
-        c.sort_unstable_by_key(|c| (std::cmp::Reverse(c.response), c.y, c.x));
-        c
+        reference_candidates(img, &b, threshold)
     };
+    strongest_first(&mut cands, img.width, img.height);
     suppress(&b, cands, limit)
+}
+
+/// Sorts peaks strongest first, ties by row, then column: box tops are distinct, so the
+/// order is total and an unstable sort gives it. Where every response fits an `i32` and
+/// the frame is at most 2^16 pixels a side (the sweep's candidates always are), a peak
+/// is sorted as one `u64` (the response's complement over the row over the column),
+/// compared in one instruction where the tuple takes three.
+fn strongest_first(c: &mut Vec<Peak>, w: usize, h: usize) {
+    let packed =
+        w <= 1 << 16 && h <= 1 << 16 && c.iter().all(|p| i32::try_from(p.response).is_ok());
+    if !packed {
+        c.sort_unstable_by_key(|c| (std::cmp::Reverse(c.response), c.y, c.x));
+        return;
+    }
+    // Order-preserving: i32 → u32 by flipping the sign bit; strongest first by the
+    // complement.
+    let key = |p: &Peak| {
+        let r = !((p.response as i32 as u32) ^ 0x8000_0000);
+        (r as u64) << 32 | (p.y as u64) << 16 | p.x as u64
+    };
+    let mut keys: Vec<u64> = c.iter().map(key).collect();
+    keys.sort_unstable();
+    c.clear();
+    c.extend(keys.iter().map(|&k| Peak {
+        response: ((!(k >> 32) as u32) ^ 0x8000_0000) as i32 as i64,
+        x: (k & 0xFFFF) as usize,
+        y: (k >> 16 & 0xFFFF) as usize,
+    }));
 }
 
 /// Greedy suppression of candidates sorted strongest first: each kept unless a kept one

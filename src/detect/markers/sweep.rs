@@ -63,35 +63,27 @@ trait Lane: Copy + Default + Ord {
     fn wide(self) -> i32;
 }
 
-impl Lane for u16 {
-    fn of(p: u8) -> Self {
-        p as u16
-    }
-    fn plus(self, o: Self) -> Self {
-        self.wrapping_add(o)
-    }
-    fn minus(self, o: Self) -> Self {
-        self.wrapping_sub(o)
-    }
-    fn wide(self) -> i32 {
-        self as i32
-    }
+/// Both lanes: exact wrapping arithmetic, widened to the response's `i32`.
+macro_rules! lane {
+    ($t:ty) => {
+        impl Lane for $t {
+            fn of(p: u8) -> Self {
+                p as $t
+            }
+            fn plus(self, o: Self) -> Self {
+                self.wrapping_add(o)
+            }
+            fn minus(self, o: Self) -> Self {
+                self.wrapping_sub(o)
+            }
+            fn wide(self) -> i32 {
+                self as i32
+            }
+        }
+    };
 }
-
-impl Lane for i32 {
-    fn of(p: u8) -> Self {
-        p as i32
-    }
-    fn plus(self, o: Self) -> Self {
-        self.wrapping_add(o)
-    }
-    fn minus(self, o: Self) -> Self {
-        self.wrapping_sub(o)
-    }
-    fn wide(self) -> i32 {
-        self
-    }
-}
+lane!(u16);
+lane!(i32);
 
 /// The column and box sums' buffers, all [`Layout::len`] long.
 #[derive(Default)]
@@ -273,9 +265,8 @@ fn sample_row(
 }
 
 /// The candidates of [`super::streak_peaks`] before suppression: every box top whose
-/// response numerator exceeds `threshold(histogram)` (exactly those of
-/// [`super::streak_response`]'s map), strongest first, ties by row, then column. The
-/// caller checks [`fits_i32`] first.
+/// response numerator exceeds `threshold(histogram)`, in row-major order; exactly those
+/// of [`super::streak_response`]'s map. The caller checks [`fits_i32`] first.
 pub(super) fn candidates(
     img: GrayView<'_>,
     b: &StreakBoxes,
@@ -295,35 +286,8 @@ pub(super) fn candidates(
         };
         let t = threshold(&hist);
         let (reach, lift) = (b.reach(), b.lift);
-        let mut c = above(maps, t, |r, i| (reach + i, r + lift));
-        strongest_first(&mut c, img.width, img.height);
-        c
+        above(maps, t, |r, i| (reach + i, r + lift))
     })
-}
-
-/// Sorts peaks of `i32` responses strongest first, ties by row, then column: box tops
-/// are distinct, so the order is total and an unstable sort gives it. On frames up to
-/// 2^16 pixels a side, a peak is sorted as one `u64` (the response's complement over
-/// the row over the column), compared in one instruction where the tuple takes three.
-fn strongest_first(c: &mut Vec<Peak>, w: usize, h: usize) {
-    if w > 1 << 16 || h > 1 << 16 {
-        c.sort_unstable_by_key(|c| (std::cmp::Reverse(c.response), c.y, c.x));
-        return;
-    }
-    // Order-preserving: i32 → u32 by flipping the sign bit; strongest first by the
-    // complement.
-    let key = |p: &Peak| {
-        let r = !((p.response as i32 as u32) ^ 0x8000_0000);
-        (r as u64) << 32 | (p.y as u64) << 16 | p.x as u64
-    };
-    let mut keys: Vec<u64> = c.iter().map(key).collect();
-    keys.sort_unstable();
-    c.clear();
-    c.extend(keys.iter().map(|&k| Peak {
-        response: ((!(k >> 32) as u32) ^ 0x8000_0000) as i32 as i64,
-        x: (k & 0xFFFF) as usize,
-        y: (k >> 16 & 0xFFFF) as usize,
-    }));
 }
 
 /// The response map of every box top with its row maxima, and the histogram of its
